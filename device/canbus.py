@@ -1,0 +1,247 @@
+"""The device's CANopen master: NMT, SYNC, heartbeat, and the PDOs of two drives and the F/T sensor.
+
+It speaks :mod:`protocol.can_frames` over any python-can bus, so only the config decides whether the
+other end is the robot (``socketcan`` on ``can0``) or the emulated hardware (``socketcand``). The
+control thread polls the bus itself (no Notifier thread): control.md measured polling in the control
+thread as what makes a 500 Hz - 1 kHz cycle hold its deadline in Python.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from device.config import CanConfig
+from device.errors import BusError, NodeMissingError
+from protocol import can_frames as cf
+from protocol.cia402 import DriveState, drive_state
+from protocol.errors import CanFrameError
+
+logger = logging.getLogger(__name__)
+
+NODE_NAMES = {cf.RAIL_NODE: "rail drive", cf.ROTATION_NODE: "rotation drive", cf.FT_NODE: "F/T sensor"}
+
+#: The six TPDOs each SYNC must bring back.
+_EXPECTED = frozenset(
+    [cf.tpdo1_id(n) for n in (*cf.DRIVE_NODES, cf.FT_NODE)] + [cf.tpdo2_id(n) for n in (*cf.DRIVE_NODES, cf.FT_NODE)]
+)
+
+
+@dataclass
+class DriveReading:
+    statusword: int = 0
+    position: float = 0.0  # m or rad
+    velocity: float = 0.0  # m/s or rad/s
+    effort: float = 0.0  # N or N m
+    mode: int = 0
+
+    @property
+    def state(self) -> DriveState:
+        return drive_state(self.statusword)
+
+
+@dataclass
+class Measurements:
+    """Everything one SYNC cycle brought back, in SI units."""
+
+    rail: DriveReading = field(default_factory=DriveReading)
+    rotation: DriveReading = field(default_factory=DriveReading)
+    force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    torque_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ft_status: int = 0
+    complete: bool = False
+    missing: tuple[int, ...] = ()
+    t_ns: int = 0
+
+
+@dataclass(frozen=True)
+class DriveOutput:
+    controlword: int
+    velocity: float  # m/s (rail) or rad/s (rotation)
+
+
+class CanMaster:
+    """Owns the bus; every method is called from the control thread only.
+
+    Example::
+
+        with CanMaster(config.can, period_s=0.002) as master:
+            master.start_nodes()
+            meas = master.cycle()
+            master.command(rail=DriveOutput(0x0F, 0.005), rotation=DriveOutput(0x0F, 0.0))
+    """
+
+    def __init__(self, config: CanConfig, *, period_s: float, bus: can.BusABC | None = None) -> None:
+        self._config = config
+        self._period_s = period_s
+        self._bus = bus
+        self._owns_bus = bus is None
+        self._sync_counter = 0
+        self._last = Measurements()
+        self._heard: set[int] = set()
+        self._last_heartbeat_sent = 0.0
+        self._modes_sent: dict[int, int] = {}
+        self.bad_frames = 0
+        self.emergencies: list[tuple[int, int]] = []
+
+    def open(self) -> CanMaster:
+        if self._bus is None:
+            try:
+                self._bus = can.Bus(**self._config.bus_kwargs())
+            except (can.CanError, OSError, TimeoutError, ValueError) as exc:
+                raise BusError(f"cannot open CAN bus {self._config.bus_kwargs()}: {exc}") from exc
+        logger.info("CAN bus open: %s", getattr(self._bus, "channel_info", self._config.channel))
+        return self
+
+    def close(self) -> None:
+        if self._bus is not None and self._owns_bus:
+            self._bus.shutdown()
+        self._bus = None
+
+    def __enter__(self) -> CanMaster:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- low level ----------------------------------------------------------------------------
+
+    def _send(self, can_id: int, data: bytes) -> None:
+        if self._bus is None:
+            raise BusError("bus not open")
+        try:
+            self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"send failed id=0x{can_id:03x}: {exc}") from exc
+
+    def _recv(self, timeout_s: float) -> can.Message | None:
+        if self._bus is None:
+            raise BusError("bus not open")
+        try:
+            return self._bus.recv(timeout=max(0.0, timeout_s))
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"receive failed: {exc}") from exc
+
+    # --- start-up -----------------------------------------------------------------------------
+
+    def start_nodes(self) -> None:
+        """Put every node in OPERATIONAL and wait until each has sent a heartbeat.
+
+        Raises:
+            NodeMissingError: If a node stays silent for ``node_start_timeout_s``.
+        """
+        self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, 0))
+        deadline = time.monotonic() + self._config.node_start_timeout_s
+        next_nmt = time.monotonic() + 0.5
+        while self._heard != set(NODE_NAMES):
+            now = time.monotonic()
+            if now > deadline:
+                missing = ", ".join(f"node {n} ({NODE_NAMES[n]})" for n in sorted(set(NODE_NAMES) - self._heard))
+                raise NodeMissingError(
+                    f"no heartbeat from {missing} within {self._config.node_start_timeout_s:.1f} s on "
+                    f"{self._config.interface}:{self._config.channel}: is the robot (or pin-sim hardware) up?"
+                )
+            if now > next_nmt:  # a node that booted after our first NMT start needs another
+                self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, 0))
+                next_nmt = now + 0.5
+            msg = self._recv(0.05)
+            if msg is not None:
+                self._dispatch(msg, self._last)
+        logger.info("all CAN nodes answered: %s", ", ".join(NODE_NAMES.values()))
+
+    def stop_nodes(self) -> None:
+        """NMT stop: nodes leave OPERATIONAL and stop exchanging process data."""
+        self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.STOP, 0))
+
+    # --- the cycle ----------------------------------------------------------------------------
+
+    def cycle(self) -> Measurements:
+        """Send SYNC and collect the six TPDOs until they are all in or the PDO deadline passes."""
+        self._sync_counter = cf.next_sync_counter(self._sync_counter)
+        t_sync = time.monotonic()
+        self._send(cf.SYNC_ID, cf.pack_sync(self._sync_counter))
+        deadline = t_sync + self._config.pdo_deadline_fraction * self._period_s
+        meas = Measurements(
+            rail=DriveReading(**vars(self._last.rail)),
+            rotation=DriveReading(**vars(self._last.rotation)),
+            force_n=self._last.force_n,
+            torque_nm=self._last.torque_nm,
+        )
+        got: set[int] = set()
+        while got != _EXPECTED:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            msg = self._recv(remaining)
+            if msg is None:
+                break
+            can_id = self._dispatch(msg, meas)
+            if can_id in _EXPECTED:
+                got.add(can_id)
+        meas.complete = got == _EXPECTED
+        meas.missing = tuple(sorted(_EXPECTED - got))
+        meas.t_ns = time.time_ns()
+        self._last = meas
+        return meas
+
+    def _dispatch(self, msg: can.Message, meas: Measurements) -> int:
+        can_id, data = msg.arbitration_id, bytes(msg.data)
+        try:
+            if can_id in (cf.tpdo1_id(cf.RAIL_NODE), cf.tpdo1_id(cf.ROTATION_NODE)):
+                sw, pos, tq = cf.unpack_drive_tpdo1(data)
+                if can_id == cf.tpdo1_id(cf.RAIL_NODE):
+                    meas.rail.statusword, meas.rail.position = sw, cf.rail_counts_to_m(pos)
+                    meas.rail.effort = tq * cf.RAIL_RATED_FORCE_N / 1000.0
+                else:
+                    meas.rotation.statusword, meas.rotation.position = sw, cf.rotation_counts_to_rad(pos)
+                    meas.rotation.effort = tq * cf.ROTATION_RATED_TORQUE_NM / 1000.0
+            elif can_id in (cf.tpdo2_id(cf.RAIL_NODE), cf.tpdo2_id(cf.ROTATION_NODE)):
+                vel, mode, _counter = cf.unpack_drive_tpdo2(data)
+                if can_id == cf.tpdo2_id(cf.RAIL_NODE):
+                    meas.rail.velocity, meas.rail.mode = cf.rail_counts_to_m(vel), mode
+                else:
+                    meas.rotation.velocity, meas.rotation.mode = cf.rotation_counts_to_rad(vel), mode
+            elif can_id == cf.tpdo1_id(cf.FT_NODE):
+                meas.force_n, status, _ = cf.unpack_ft_tpdo(data, cf.FT_FORCE_N_PER_COUNT)
+                meas.ft_status |= status
+            elif can_id == cf.tpdo2_id(cf.FT_NODE):
+                meas.torque_nm, status, _ = cf.unpack_ft_tpdo(data, cf.FT_TORQUE_NM_PER_COUNT)
+                meas.ft_status |= status
+            elif cf.HEARTBEAT_BASE < can_id <= cf.HEARTBEAT_BASE + 0x7F:
+                node = can_id - cf.HEARTBEAT_BASE
+                cf.unpack_heartbeat(data)
+                if node in NODE_NAMES:
+                    self._heard.add(node)
+            elif cf.EMCY_BASE < can_id <= cf.EMCY_BASE + 0x7F and len(data) == 8:
+                code = int.from_bytes(data[:2], "little")
+                self.emergencies.append((can_id - cf.EMCY_BASE, code))
+                logger.error("EMCY from node %d: error code 0x%04x", can_id - cf.EMCY_BASE, code)
+        except CanFrameError as exc:
+            self.bad_frames += 1
+            logger.warning("dropped bad frame 0x%03x: %s", can_id, exc)
+        return can_id
+
+    def command(self, *, rail: DriveOutput, rotation: DriveOutput, mode: int) -> None:
+        """Send both drives' RPDO1 (controlword + target velocity); RPDO2 (mode) when it changes."""
+        for node, out, to_counts in (
+            (cf.RAIL_NODE, rail, cf.rail_m_to_counts),
+            (cf.ROTATION_NODE, rotation, cf.rotation_rad_to_counts),
+        ):
+            if self._modes_sent.get(node) != mode:
+                self._send(cf.rpdo2_id(node), cf.pack_drive_rpdo2(cf.DriveSetpoint(0, mode)))
+                self._modes_sent[node] = mode
+            self._send(
+                cf.rpdo1_id(node),
+                cf.pack_drive_rpdo1(cf.DriveCommand(out.controlword, 0, round(to_counts(out.velocity)))),
+            )
+        now = time.monotonic()
+        if now - self._last_heartbeat_sent >= self._config.heartbeat_period_s:
+            self._send(cf.heartbeat_id(cf.MASTER_NODE), cf.pack_heartbeat(cf.NmtState.OPERATIONAL))
+            self._last_heartbeat_sent = now
+
+    def resend_mode(self) -> None:
+        """Forget which mode was sent, so the next command sends RPDO2 again (after a fault reset)."""
+        self._modes_sent.clear()

@@ -1,0 +1,125 @@
+"""``pin-device``: the device process on the robot PC (or against ``pin-sim hardware``).
+
+Exit codes: 0 after a clean stop (SIGINT/SIGTERM), 2 bad configuration, 3 CAN bus or nodes
+unavailable at start, 4 the control loop stopped on a bus failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from protocol import transport
+
+logger = logging.getLogger("device")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pin-device", description="PIN device: sensing, control and CAN actuation.")
+    p.add_argument("--config", type=Path, help="device config TOML (default: the simulated robot's)")
+    p.add_argument("--robot-id", help="overrides robot_id")
+    p.add_argument("--can-interface", help="overrides can.interface (socketcand, socketcan, ...)")
+    p.add_argument("--can-channel", help="overrides can.channel")
+    p.add_argument("--can-host", help="overrides can.host (socketcand)")
+    p.add_argument("--can-port", type=int, help="overrides can.port (socketcand)")
+    p.add_argument("--period-ms", type=float, help="overrides loop.period_s")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    transport.add_zenoh_arguments(p)
+    return p
+
+
+def _overrides(ns: argparse.Namespace) -> dict[str, Any]:
+    pairs = {
+        "robot_id": ns.robot_id, "can.interface": ns.can_interface, "can.channel": ns.can_channel,
+        "can.host": ns.can_host, "can.port": ns.can_port,
+        "loop.period_s": ns.period_ms / 1e3 if ns.period_ms is not None else None,
+    }
+    return {k: v for k, v in pairs.items() if v is not None}
+
+
+def main(argv: list[str] | None = None) -> int:
+    # The signal handlers come first, so a Ctrl-C during start-up is a clean stop too.
+    stop_requested = threading.Event()
+    why: list[str] = []
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        why.append(signal.Signals(signum).name)
+        stop_requested.set()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+
+    ns = _parser().parse_args(argv)
+    logging.basicConfig(level=ns.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+    import zenoh  # heavy imports after the handlers
+
+    from device.canbus import CanMaster
+    from device.config import load_config
+    from device.controller import PidSteering
+    from device.errors import BusError, ConfigError
+    from device.estimator import TipEstimator
+    from device.loop import ControlLoop
+    from device.node import DeviceNode
+    from device.supervisor import Supervisor
+
+    try:
+        config = load_config(ns.config, _overrides(ns))
+        zargs = transport.zenoh_args_from(ns)
+    except (ConfigError, ValueError) as exc:
+        print(f"pin-device: {exc}", file=sys.stderr)
+        return 2
+    zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
+    for path, value in transport.session_settings(zargs):
+        zconf.insert_json5(path, value)
+    logger.info("robot %s, %s, CAN %s:%s, period %.1f ms", config.robot_id, transport.describe(zargs),
+                config.can.interface, config.can.channel, config.loop.period_s * 1e3)
+
+    supervisor = Supervisor(max_depth_m=config.limits.max_depth_m)
+    estimator = TipEstimator(max_age_s=config.zenoh.imaging_max_age_s)
+    controller = PidSteering(config.pid, config.limits)
+    loop_stop = threading.Event()
+    with zenoh.open(zconf) as session:
+        master = CanMaster(config.can, period_s=config.loop.period_s)
+        try:
+            master.open()
+            master.start_nodes()
+        except BusError as exc:
+            logger.error("%s", exc)
+            master.close()
+            return 3
+        node = DeviceNode(session, robot_id=config.robot_id, supervisor=supervisor, estimator=estimator,
+                          abort_ack_timeout_s=max(0.02, 5 * config.loop.period_s))
+        loop = ControlLoop(config, master=master, supervisor=supervisor, controller=controller,
+                           estimator=estimator, node=node)
+        thread = threading.Thread(target=loop.run, args=(loop_stop,), name="control-loop")
+        thread.start()
+        node.announce()
+        logger.info("device ready: %s", config.robot_id)
+        code = 0
+        while not stop_requested.wait(0.1):
+            if not thread.is_alive():
+                code = 4
+                break
+        if code == 0:
+            # A local signal takes the same path as an operator abort: stop the drives, then leave.
+            supervisor.abort(f"{why[0] if why else 'stop'} on the device")
+            if not supervisor.wait_stop_sent(0.5):
+                logger.error("drives were not sent a stop before shutdown")
+        loop_stop.set()
+        thread.join(timeout=2.0)
+        node.close()
+        master.close()
+        c = loop.counters
+        logger.info("device stopped: %d periods, %d overruns, %d incomplete CAN cycles, %d rejected messages",
+                    c.ticks, c.overruns, c.missed_can_cycles, node.decoder.rejected)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

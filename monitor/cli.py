@@ -1,0 +1,244 @@
+"""``pin-monitor``: record and view sessions, send operator commands, inspect recordings.
+
+    pin-monitor [record] --robot r1|'*' --out DIR     record (MCAP) + view (.rrd); 'a' or space aborts
+    pin-monitor abort --robot r1                      one-shot abort, prints the acknowledgement
+    pin-monitor command arm|insert|reset --robot r1 [--depth-mm 60] [--wait-state TARGET_REACHED]
+    pin-monitor info SESSION.mcap [--json]            duration, counts per key, gaps, events, tip error
+
+Exit codes: 0 done; 1 command refused or wait ended in ABORTED/FAULT; 2 bad arguments;
+3 no acknowledgement / device not reachable / unreadable file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+import uuid
+from datetime import datetime, timezone
+from pathlib import Path
+
+from protocol import transport
+
+logger = logging.getLogger("monitor")
+
+SUBCOMMANDS = ("record", "abort", "command", "info")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pin-monitor", description="PIN monitoring station.")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    sub = p.add_subparsers(dest="command", required=True)
+
+    rec = sub.add_parser("record", help="record and view a session (the default)")
+    rec.add_argument("--robot", default="*", help="robot id, or * for every robot (default)")
+    rec.add_argument("--out", type=Path, help="session folder (default: ./pin-session-YYYYmmdd-HHMMSS)")
+    rec.add_argument("--no-rrd", action="store_true", help="record MCAP only, no Rerun view")
+    rec.add_argument("--view-rate-hz", type=float, default=30.0)
+    rec.add_argument("--note", default="", help="operator note stored in the session metadata")
+    rec.add_argument("--duration-s", type=float, help="stop by itself after this long")
+    transport.add_zenoh_arguments(rec)
+
+    ab = sub.add_parser("abort", help="send abort to one robot and print its acknowledgement")
+    ab.add_argument("--robot", required=True)
+    ab.add_argument("--timeout-s", type=float, default=1.0, help="wait this long for the acknowledgement")
+    transport.add_zenoh_arguments(ab)
+
+    cmd = sub.add_parser("command", help="send arm, insert or reset to one robot")
+    cmd.add_argument("kind", choices=("arm", "insert", "reset", "abort"))
+    cmd.add_argument("--robot", required=True)
+    cmd.add_argument("--depth-mm", type=float, help="target depth for insert")
+    cmd.add_argument("--wait-state", help="after the ack, wait until the device reports this state")
+    cmd.add_argument("--wait-timeout-s", type=float, default=60.0)
+    cmd.add_argument("--timeout-s", type=float, default=1.0)
+    transport.add_zenoh_arguments(cmd)
+
+    info = sub.add_parser("info", help="summarise a session file")
+    info.add_argument("file", type=Path)
+    info.add_argument("--json", action="store_true")
+    info.add_argument("--events", type=int, default=30, help="how many events to list (0: none)")
+    return p
+
+
+def _session(ns: argparse.Namespace):  # noqa: ANN202 - zenoh is imported lazily
+    import zenoh
+
+    zargs = transport.zenoh_args_from(ns)
+    conf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
+    for path, value in transport.session_settings(zargs):
+        conf.insert_json5(path, value)
+    logger.info("%s", transport.describe(zargs))
+    return zenoh.open(conf)
+
+
+def _monitor_id() -> str:
+    host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:40]
+    return f"mon-{host}-{os.getpid()}"
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": sys.version.split()[0]}
+    for dist in ("pin-mpc", "eclipse-zenoh", "mcap", "rerun-sdk", "pydantic"):
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            out[dist] = "?"
+    return out
+
+
+def _keyboard(station, stop: threading.Event) -> None:  # noqa: ANN001
+    """'a' or space aborts every watched robot; runs only when stdin is a terminal."""
+    import termios
+    import tty
+
+    fd = sys.stdin.fileno()
+    saved = termios.tcgetattr(fd)
+    tty.setcbreak(fd)
+    try:
+        while not stop.is_set():
+            ch = os.read(fd, 1)
+            if not ch:
+                return
+            if ch in (b"a", b"A", b" "):
+                print("\nABORT requested from the keyboard", file=sys.stderr, flush=True)
+                results = station.abort_all()
+                if not results:
+                    print("  no device online to abort", file=sys.stderr, flush=True)
+                for r in results:
+                    print(f"  {r.describe()}", file=sys.stderr, flush=True)
+    finally:
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
+    from monitor.station import Station
+
+    out = ns.out or Path.cwd() / datetime.now().strftime("pin-session-%Y%m%d-%H%M%S")
+    monitor_id = _monitor_id()
+    metadata = {
+        "session_id": uuid.uuid4().hex, "monitor_id": monitor_id, "robots": ns.robot,
+        "started_utc": datetime.now(timezone.utc).isoformat(), "hostname": socket.gethostname(),
+        "note": ns.note, "argv": json.dumps(sys.argv), "versions": json.dumps(_versions()),
+    }
+    with _session(ns) as session:
+        station = Station(session, robot=ns.robot, out_dir=out, monitor_id=monitor_id, metadata=metadata,
+                          rrd=not ns.no_rrd, view_rate_hz=ns.view_rate_hz).start()
+        print(f"pin-monitor: recording {ns.robot} into {out}" + (" — press 'a' or space to ABORT" if sys.stdin.isatty() else ""),
+              file=sys.stderr, flush=True)
+        if sys.stdin.isatty():
+            threading.Thread(target=_keyboard, args=(station, stop), name="keyboard", daemon=True).start()
+        deadline = time.monotonic() + ns.duration_s if ns.duration_s else None
+        while not stop.wait(0.1):
+            if deadline is not None and time.monotonic() > deadline:
+                break
+        summary = station.close()
+    gaps = sum(s.gaps for s in summary.per_key.values())
+    rejects = sum(summary.rejects.values())
+    print(f"pin-monitor: {summary.messages} messages on {len(summary.per_key)} keys, {gaps} missing by sequence, "
+          f"{rejects} rejected -> {summary.path}", file=sys.stderr, flush=True)
+    return 0
+
+
+def _command(ns: argparse.Namespace, kind_name: str) -> int:
+    from monitor.operator import Operator
+    from protocol import keys
+    from protocol.codec import Decoder
+    from protocol.messages import CommandKind, DeviceStatus
+
+    kind = CommandKind(kind_name)
+    depth_m = ns.depth_mm / 1e3 if getattr(ns, "depth_mm", None) is not None else None
+    if kind is CommandKind.INSERT and depth_m is None:
+        print("pin-monitor: insert needs --depth-mm", file=sys.stderr)
+        return 2
+    with _session(ns) as session:
+        states: list[DeviceStatus] = []
+        decoder = Decoder()
+        state_key = keys.topic_key(ns.robot, keys.Topic.STATE)
+        wait_state = getattr(ns, "wait_state", None)
+        sub = None
+        if wait_state:
+            def on_state(sample) -> None:  # noqa: ANN001
+                msg = decoder.decode(state_key, DeviceStatus, sample.payload.to_bytes())
+                if msg is not None:
+                    states.append(msg)
+            sub = session.declare_subscriber(state_key, on_state)
+        op = Operator(session, issuer=_monitor_id(), timeout_s=ns.timeout_s)
+        if not op.wait_for_device(ns.robot, timeout_s=5.0):
+            print(f"pin-monitor: device {ns.robot} not reachable (no command queryable)", file=sys.stderr)
+            if kind is not CommandKind.ABORT:
+                return 3
+        result = op.send(ns.robot, kind, target_depth_m=depth_m)
+        print(result.describe(), flush=True)
+        if result.ack is None:
+            return 3
+        if not result.ack.accepted:
+            return 1
+        if wait_state:
+            deadline = time.monotonic() + ns.wait_timeout_s
+            while time.monotonic() < deadline:
+                if states:
+                    last = states[-1].state.value
+                    if last == wait_state:
+                        print(f"{ns.robot}: {last}", flush=True)
+                        return 0
+                    if last in ("ABORTED", "FAULT"):
+                        print(f"{ns.robot}: {last} ({states[-1].reason})", flush=True)
+                        return 1
+                time.sleep(0.02)
+            print(f"pin-monitor: {ns.robot} did not reach {wait_state} within {ns.wait_timeout_s} s", file=sys.stderr)
+            return 3
+        if sub is not None:
+            sub.undeclare()
+        op.close()
+    return 0
+
+
+def _info(ns: argparse.Namespace) -> int:
+    from monitor.errors import RecordingError
+    from monitor.info import format_session, read_session
+
+    try:
+        info = read_session(ns.file)
+    except RecordingError as exc:
+        print(f"pin-monitor: {exc}", file=sys.stderr)
+        return 3
+    print(json.dumps(info.as_dict(), indent=2) if ns.json else format_session(info, max_events=ns.events))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    stop = threading.Event()
+
+    def _on_signal(_signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not any(a in SUBCOMMANDS for a in args) and "-h" not in args and "--help" not in args:
+        args.insert(0, "record")  # `pin-monitor --robot r1` records
+    ns = _parser().parse_args(args)
+    logging.basicConfig(level=ns.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        if ns.command == "record":
+            return _record(ns, stop)
+        if ns.command == "abort":
+            return _command(ns, "abort")
+        if ns.command == "command":
+            return _command(ns, ns.kind)
+        return _info(ns)
+    except ValueError as exc:  # bad Zenoh flags
+        print(f"pin-monitor: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

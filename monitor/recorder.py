@@ -1,0 +1,249 @@
+"""The session recorder: every message of every watched key into one MCAP file, from one thread.
+
+Zenoh callbacks only enqueue (a slow callback stalls the whole session: middleware.md); one writer
+thread decodes, checks sequence numbers, writes and flushes at least every ``flush_period_s`` so a
+killed monitor loses at most that much. Channels are made on first sight: one per Zenoh key, with
+the JSON Schema of its message type, so any MCAP reader can validate what it reads. A payload that
+fails to decode is counted, reported on the monitor's events channel, and not written.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO
+
+from mcap.writer import CompressionType, Writer
+
+from monitor.records import MONITOR_EVENTS_TOPIC, MonitorEvent, MonitorEventKind
+from protocol import keys
+from protocol.codec import Decoder, json_schema
+from protocol.errors import UnknownKeyError
+from protocol.messages import TOPIC_MESSAGES, Command, Message, TipPose
+
+logger = logging.getLogger(__name__)
+
+#: Called by the writer thread with every decoded message (the live view); must not block.
+MessageSink = Callable[[str, Message], None]
+
+
+@dataclass
+class KeyStats:
+    count: int = 0
+    gaps: int = 0  # messages missing by sequence number
+    last_seq: int | None = None
+    first_t_ns: int = 0
+    last_t_ns: int = 0
+
+
+@dataclass
+class RecordingSummary:
+    path: Path
+    messages: int
+    per_key: dict[str, KeyStats] = field(default_factory=dict)
+    rejects: dict[tuple[str, str], int] = field(default_factory=dict)
+    events: int = 0
+    max_backlog: int = 0
+
+
+def _message_type(key: str) -> type[Message]:
+    parts = key.split("/")
+    if len(parts) == 3 and parts[0] == keys.ROOT and parts[2] == keys.COMMAND:
+        return Command
+    _robot, topic = keys.parse_topic_key(key)
+    return TOPIC_MESSAGES[topic.value]
+
+
+class SessionRecorder:
+    """Record a session into ``path``.
+
+    Example::
+
+        rec = SessionRecorder(Path("session.mcap"), metadata={"operator": "dr-x"}).start()
+        rec.submit_sample(key, payload, time.time_ns())       # from any thread
+        summary = rec.close()
+    """
+
+    def __init__(self, path: Path, *, metadata: dict[str, str], flush_period_s: float = 1.0,
+                 chunk_size: int = 256 * 1024, sink: MessageSink | None = None) -> None:
+        self.path = Path(path)
+        self._metadata = metadata
+        self._flush_period_s = flush_period_s
+        self._chunk_size = chunk_size
+        self._sink = sink
+        self._queue: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._stream: BinaryIO | None = None
+        self._writer: Writer | None = None
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._event_seq = 0
+        self.decoder = Decoder()
+        self.stats: dict[str, KeyStats] = {}
+        self._messages = 0
+        self._events = 0
+        self._max_backlog = 0
+        self._reported: set[tuple[str, str]] = set()
+        self.error: BaseException | None = None
+
+    # --- lifecycle ----------------------------------------------------------------------------
+
+    def start(self) -> SessionRecorder:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._stream, compression=CompressionType.ZSTD, chunk_size=self._chunk_size)
+        self._writer.start(profile="", library="pin-monitor")
+        self._writer.add_metadata("session", self._metadata)
+        self._writer.flush()  # a file that is readable from the first second
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+        logger.info("recording to %s", self.path)
+        return self
+
+    def close(self, *, extra_metadata: dict[str, str] | None = None) -> RecordingSummary:
+        """Write everything queued so far, the summary metadata and the MCAP index, and close."""
+        if self._thread is not None:
+            self._queue.put(("stop", extra_metadata or {}))
+            self._thread.join()
+            self._thread = None
+        return RecordingSummary(self.path, self._messages, dict(self.stats), self.decoder.rejects(),
+                                self._events, self._max_backlog)
+
+    # --- producers (any thread) -----------------------------------------------------------------
+
+    def submit_sample(self, key: str, payload: bytes, recv_t_ns: int) -> None:
+        self._queue.put(("sample", key, payload, recv_t_ns))
+
+    def submit_event(self, kind: MonitorEventKind, detail: str, *, key: str = "",
+                     latency_s: float | None = None) -> None:
+        self._queue.put(("event", MonitorEvent(t_ns=time.time_ns(), kind=kind, key=key, detail=detail[:1000],
+                                               latency_s=latency_s)))
+
+    @property
+    def backlog(self) -> int:
+        return self._queue.qsize()
+
+    # --- the writer thread --------------------------------------------------------------------
+
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self._flush_period_s
+        try:
+            while True:
+                timeout = max(0.0, next_flush - time.monotonic())
+                try:
+                    item = self._queue.get(timeout=timeout)
+                except queue.Empty:
+                    item = None
+                if item is not None:
+                    if item[0] == "stop":
+                        self._finish(item[1])
+                        return
+                    self._handle(item)
+                    backlog = self._queue.qsize()
+                    if backlog > self._max_backlog:
+                        self._max_backlog = backlog
+                if time.monotonic() >= next_flush:
+                    self._require_writer().flush()
+                    next_flush = time.monotonic() + self._flush_period_s
+        except Exception as exc:  # the recording must end readable whatever went wrong
+            self.error = exc
+            logger.exception("recorder failed; finishing the file with what it has")
+            self._finish({"recorder_error": repr(exc)})
+
+    def _require_writer(self) -> Writer:
+        if self._writer is None:
+            raise RuntimeError("recorder not started")
+        return self._writer
+
+    def _handle(self, item: tuple) -> None:
+        if item[0] == "event":
+            self._write_event(item[1])
+            return
+        _kind, key, payload, recv_t_ns = item
+        try:
+            cls = _message_type(key)
+        except UnknownKeyError as exc:
+            self.decoder.count_reject(key, "unknown_key", str(exc))
+            self._report_reject(key, "unknown_key", str(exc))
+            return
+        msg = self.decoder.decode(key, cls, payload)
+        if msg is None:
+            self._report_reject(key, "decode", self.decoder.last_error)
+            return
+        st = self.stats.setdefault(key, KeyStats(first_t_ns=msg.t_ns))
+        if st.last_seq is not None and msg.seq != st.last_seq + 1:
+            missing = msg.seq - st.last_seq - 1
+            if missing > 0:
+                st.gaps += missing
+                self._write_event(MonitorEvent(t_ns=recv_t_ns, kind=MonitorEventKind.GAP, key=key,
+                                               detail=f"{missing} message(s) missing before seq {msg.seq}"))
+            else:
+                self._write_event(MonitorEvent(t_ns=recv_t_ns, kind=MonitorEventKind.GAP, key=key,
+                                               detail=f"sequence restarted at {msg.seq} after {st.last_seq}"))
+        st.last_seq = msg.seq
+        st.count += 1
+        st.last_t_ns = msg.t_ns
+        channel = self._channel(key, cls, msg.robot_id)
+        self._require_writer().add_message(channel, log_time=recv_t_ns, data=payload, publish_time=msg.t_ns,
+                                           sequence=msg.seq & 0xFFFFFFFF)
+        self._messages += 1
+        if self._sink is not None:
+            self._sink(key, msg)
+
+    def _report_reject(self, key: str, reason: str, detail: str) -> None:
+        count = sum(n for (k, _r), n in self.decoder.rejects().items() if k == key)
+        if (key, reason) not in self._reported or count % 1000 == 0:  # first of its kind, then 1 in 1000
+            self._reported.add((key, reason))
+            logger.error("rejected payload on %s (%s): %s", key, reason, detail)
+            self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.REJECT, key=key,
+                                           detail=detail[:1000]))
+
+    def _schema(self, name: str, schema: bytes) -> int:
+        if name not in self._schemas:
+            self._schemas[name] = self._require_writer().register_schema(name=name, encoding="jsonschema", data=schema)
+        return self._schemas[name]
+
+    def _channel(self, key: str, cls: type[Message], robot_id: str) -> int:
+        if key not in self._channels:
+            # Foxglove recognises a tip pose by its well-known schema name; the body is ours (a superset).
+            name = TipPose.FOXGLOVE_SCHEMA if cls is TipPose else cls.SCHEMA
+            sid = self._schema(name, json_schema(cls))
+            self._channels[key] = self._require_writer().register_channel(
+                topic=key, message_encoding="json", schema_id=sid,
+                metadata={"zenoh_key": key, "pin_schema": cls.SCHEMA, "robot_id": robot_id},
+            )
+        return self._channels[key]
+
+    def _write_event(self, event: MonitorEvent) -> None:
+        writer = self._require_writer()
+        if MONITOR_EVENTS_TOPIC not in self._channels:
+            schema = dict(MonitorEvent.model_json_schema(), **{"$id": MonitorEvent.SCHEMA})
+            sid = self._schema(MonitorEvent.SCHEMA, json.dumps(schema, sort_keys=True).encode())
+            self._channels[MONITOR_EVENTS_TOPIC] = writer.register_channel(
+                topic=MONITOR_EVENTS_TOPIC, message_encoding="json", schema_id=sid, metadata={})
+        writer.add_message(self._channels[MONITOR_EVENTS_TOPIC], log_time=event.t_ns, publish_time=event.t_ns,
+                           data=event.model_dump_json().encode(), sequence=self._event_seq)
+        self._event_seq += 1
+        self._events += 1
+
+    def _finish(self, extra: dict[str, str]) -> None:
+        writer = self._require_writer()
+        summary = {
+            "messages": str(self._messages),
+            "events": str(self._events),
+            "max_backlog": str(self._max_backlog),
+            "keys": json.dumps({k: {"count": s.count, "gaps": s.gaps} for k, s in self.stats.items()}),
+            "rejects": json.dumps({f"{k}|{r}": n for (k, r), n in self.decoder.rejects().items()}),
+            **extra,
+        }
+        writer.add_metadata("summary", summary)
+        writer.finish()
+        if self._stream is not None:
+            self._stream.close()
+        logger.info("recording closed: %s, %d messages, %d events", self.path, self._messages, self._events)

@@ -1,0 +1,160 @@
+"""The live Rerun view of a session, saved as ``.rrd``: what a clinician reads at a glance.
+
+Left, the 3D scene in millimetres: the planned line, the target, the needle (drawn from the tip
+pose and heading) and its tip. Right, over device time: lateral tip error (x, y), depth vs target,
+the F/T force, tip heading, and the device's events. Logging costs about 0.6 ms per full frame
+(middleware.md), so telemetry is decimated to ``rate_hz`` per robot; events and state changes are
+logged every time. The view runs on its own thread behind a bounded queue: if it falls behind it
+drops telemetry (counted), never the recording.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from protocol.messages import DeviceStatus, Event, Heading, Message, TipPose, Wrench
+
+logger = logging.getLogger(__name__)
+
+_LEVEL = {"alarm": "ERROR", "state_change": "INFO", "command": "INFO", "info": "DEBUG"}
+_STOPPED = ("ABORTED", "FAULT")
+
+
+def blueprint() -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/world", name="Needle (mm)"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/telemetry/lateral_error_mm", name="Lateral tip error (mm)"),
+                rrb.TimeSeriesView(origin="/telemetry/depth_mm", name="Depth (mm)"),
+                rrb.TimeSeriesView(origin="/telemetry/force_n", name="Tip force at base (N)"),
+                rrb.TimeSeriesView(origin="/telemetry/heading_deg", name="Tip heading (deg)"),
+                rrb.TextLogView(origin="/events", name="Events"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def needle_points_mm(tip: TipPose, n: int = 20) -> np.ndarray:
+    """Points along the needle from the skin to the tip: a curve leaving the entry point along the
+    planned axis and meeting the tip position (the device reports only the tip and its heading)."""
+    p = tip.pose.position
+    depth = max(p.z, 0.0)
+    s = np.linspace(0.0, 1.0, n)
+    pts = np.stack([p.x * s**2, p.y * s**2, depth * s], axis=1)
+    return pts * 1e3
+
+
+class RerunViewer:
+    """Feed decoded messages with :meth:`submit` (non-blocking, from the recorder thread)."""
+
+    def __init__(self, rrd_path: Path, *, recording_id: str, rate_hz: float = 30.0, max_queue: int = 2000) -> None:
+        self.path = Path(rrd_path)
+        self._rec = rr.RecordingStream("pin_monitor", recording_id=recording_id)
+        self._rec.save(str(self.path), default_blueprint=blueprint())
+        self._min_dt_ns = int(1e9 / rate_hz)
+        self._queue: queue.Queue[tuple[str, Message] | None] = queue.Queue(maxsize=max_queue)
+        self._last_ns: dict[tuple[str, str], int] = {}
+        self._last_state: dict[str, str] = {}
+        self._targets: dict[str, float] = {}
+        self.dropped = 0
+        self.logged = 0
+        self._robots: set[str] = set()
+        self._thread = threading.Thread(target=self._run, name="rerun-viewer", daemon=True)
+        self._thread.start()
+
+    def submit(self, key: str, msg: Message) -> None:
+        try:
+            self._queue.put_nowait((key, msg))
+        except queue.Full:
+            self.dropped += 1
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=10.0)
+        self._rec.flush()
+        self._rec.disconnect()
+
+    # --- the view thread ------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            try:
+                self._log(*item)
+            except Exception:  # a view problem must never take the monitor down
+                logger.exception("rerun logging failed for %s", item[0])
+
+    def _due(self, robot: str, kind: str, t_ns: int) -> bool:
+        last = self._last_ns.get((robot, kind))
+        if last is not None and t_ns - last < self._min_dt_ns:
+            return False
+        self._last_ns[(robot, kind)] = t_ns
+        return True
+
+    def _static(self, robot: str) -> None:
+        rec = self._rec
+        rec.log(f"telemetry/lateral_error_mm/{robot}", rr.SeriesLines(names=["x", "y"]), static=True)
+        rec.log(f"telemetry/force_n/{robot}", rr.SeriesLines(names=["Fx", "Fy", "Fz"]), static=True)
+        rec.log(f"telemetry/depth_mm/{robot}", rr.SeriesLines(names=["depth", "target"]), static=True)
+        rec.log(f"telemetry/heading_deg/{robot}", rr.SeriesLines(names=["deviation", "x", "y"]), static=True)
+        self._robots.add(robot)
+
+    def _log(self, key: str, msg: Message) -> None:
+        rec, robot = self._rec, msg.robot_id
+        if robot not in self._robots:
+            self._static(robot)
+        if isinstance(msg, Event):
+            rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
+            rec.log("events", rr.TextLog(f"[{robot}] {msg.kind.value}: {msg.detail}",
+                                         level=_LEVEL.get(msg.kind.value, "INFO")))
+            self.logged += 1
+            return
+        if isinstance(msg, DeviceStatus):
+            if msg.target_depth_m is not None:
+                self._targets[robot] = msg.target_depth_m
+            if self._last_state.get(robot) != msg.state.value:
+                self._last_state[robot] = msg.state.value
+                rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
+                level = "ERROR" if msg.state.value in _STOPPED else "INFO"
+                rec.log("events", rr.TextLog(f"[{robot}] state {msg.state.value}: {msg.reason}", level=level))
+                self.logged += 1
+            return
+        kind = type(msg).__name__
+        if not self._due(robot, kind, msg.t_ns):
+            return
+        rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
+        if isinstance(msg, TipPose):
+            p = msg.pose.position
+            target = msg.target_depth_m if msg.target_depth_m is not None else self._targets.get(robot)
+            base = f"world/{robot}"
+            rec.log(f"{base}/needle", rr.LineStrips3D([needle_points_mm(msg)], radii=0.3, colors=[180, 180, 190]))
+            rec.log(f"{base}/tip", rr.Points3D([[p.x * 1e3, p.y * 1e3, p.z * 1e3]], radii=0.6, colors=[230, 80, 60]))
+            if target is not None:
+                rec.log(f"{base}/target", rr.Points3D([[0.0, 0.0, target * 1e3]], radii=0.8, colors=[60, 200, 90]))
+                rec.log(f"{base}/planned", rr.LineStrips3D([[[0, 0, 0], [0, 0, target * 1e3]]], radii=0.1,
+                                                           colors=[60, 200, 90]))
+            rec.log(f"telemetry/lateral_error_mm/{robot}", rr.Scalars([p.x * 1e3, p.y * 1e3]))
+            rec.log(f"telemetry/depth_mm/{robot}", rr.Scalars([msg.depth_m * 1e3, (target or 0.0) * 1e3]))
+        elif isinstance(msg, Wrench):
+            f = msg.force_n
+            rec.log(f"telemetry/force_n/{robot}", rr.Scalars([f.x, f.y, f.z]))
+        elif isinstance(msg, Heading):
+            rec.log(f"telemetry/heading_deg/{robot}", rr.Scalars([math.degrees(msg.deviation_rad),
+                                                         math.degrees(msg.heading_x_rad),
+                                                         math.degrees(msg.heading_y_rad)]))
+        else:
+            return
+        self.logged += 1

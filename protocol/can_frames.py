@@ -1,0 +1,286 @@
+"""The CAN frame layout shared by the device and the hardware (emulated or real).
+
+CANopen (CiA 301) communication objects with the pre-defined connection set, and CiA 402 process data
+for the two drives. All payloads are little-endian and packed with :mod:`struct`; this module knows
+nothing of python-can (callers wrap ``(can_id, data)`` in their bus's message type).
+
+=========  =======  ============================================================================
+COB-ID     dir      payload
+=========  =======  ============================================================================
+0x000      dev->    NMT: command specifier u8, node id u8 (0 = all)
+0x080      dev->    SYNC: counter u8 (1..240)
+0x080+n    ->dev    EMCY: error code u16, error register u8, 5 manufacturer bytes
+0x180+n    ->dev    drive TPDO1: statusword u16, position actual i32, torque actual i16
+0x280+n    ->dev    drive TPDO2: velocity actual i32, mode display i8, SYNC counter u8, 2 pad
+0x200+n    dev->    drive RPDO1: controlword u16, target torque i16, target velocity i32
+0x300+n    dev->    drive RPDO2: target position i32, mode of operation i8, 3 pad
+0x183      ->dev    F/T TPDO1: fx, fy, fz i16 (1 mN), status u8, SYNC counter u8
+0x283      ->dev    F/T TPDO2: tx, ty, tz i16 (10 uN m), status u8, SYNC counter u8
+0x700+n    both     heartbeat: NMT state u8
+=========  =======  ============================================================================
+
+Drive units (the drives' factor group): rail 0.1 um per count, rotation 2^16 counts per revolution,
+velocities in counts/s, torque in per mille of the rated force/torque below.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from enum import IntEnum
+
+from protocol.errors import CanFrameError
+
+# Node ids on the bus.
+RAIL_NODE = 1
+ROTATION_NODE = 2
+FT_NODE = 3
+MASTER_NODE = 0x7F
+DRIVE_NODES = (RAIL_NODE, ROTATION_NODE)
+
+# Function codes of the pre-defined connection set.
+NMT_ID = 0x000
+SYNC_ID = 0x080
+EMCY_BASE = 0x080
+TPDO1_BASE = 0x180
+RPDO1_BASE = 0x200
+TPDO2_BASE = 0x280
+RPDO2_BASE = 0x300
+HEARTBEAT_BASE = 0x700
+
+# Scaling of drive units.
+RAIL_COUNTS_PER_M = 10_000_000.0
+ROTATION_COUNTS_PER_RAD = 65536.0 / (2.0 * math.pi)
+RAIL_RATED_FORCE_N = 20.0
+ROTATION_RATED_TORQUE_NM = 0.05
+FT_FORCE_N_PER_COUNT = 1e-3
+FT_TORQUE_NM_PER_COUNT = 1e-5
+
+# F/T status bits.
+FT_STATUS_SATURATED = 0x01
+FT_STATUS_FAULT = 0x02
+
+_I16 = (-32768, 32767)
+_I32 = (-(2**31), 2**31 - 1)
+
+
+class NmtCommand(IntEnum):
+    START = 0x01
+    STOP = 0x02
+    PRE_OPERATIONAL = 0x80
+    RESET_NODE = 0x81
+    RESET_COMMUNICATION = 0x82
+
+
+class NmtState(IntEnum):
+    BOOT_UP = 0x00
+    STOPPED = 0x04
+    OPERATIONAL = 0x05
+    PRE_OPERATIONAL = 0x7F
+
+
+def tpdo1_id(node: int) -> int:
+    return TPDO1_BASE + node
+
+
+def tpdo2_id(node: int) -> int:
+    return TPDO2_BASE + node
+
+
+def rpdo1_id(node: int) -> int:
+    return RPDO1_BASE + node
+
+
+def rpdo2_id(node: int) -> int:
+    return RPDO2_BASE + node
+
+
+def heartbeat_id(node: int) -> int:
+    return HEARTBEAT_BASE + node
+
+
+def emcy_id(node: int) -> int:
+    return EMCY_BASE + node
+
+
+def _check_len(data: bytes | bytearray, size: int, what: str) -> None:
+    if len(data) != size:
+        raise CanFrameError(f"{what}: expected {size} data bytes, got {len(data)}")
+
+
+def _to_int(value: float, lo_hi: tuple[int, int], what: str) -> int:
+    if not math.isfinite(value):
+        raise CanFrameError(f"{what}: not finite: {value!r}")
+    n = round(value)
+    if not lo_hi[0] <= n <= lo_hi[1]:
+        raise CanFrameError(f"{what}: {value!r} outside [{lo_hi[0]}, {lo_hi[1]}]")
+    return n
+
+
+def _saturate(value: float, lo_hi: tuple[int, int]) -> int:
+    if math.isnan(value):
+        return 0
+    return int(max(lo_hi[0], min(lo_hi[1], round(value))))
+
+
+# --- NMT, SYNC, heartbeat ------------------------------------------------------------------------
+
+
+def pack_nmt(command: NmtCommand, node: int = 0) -> bytes:
+    return struct.pack("<BB", int(command), node)
+
+
+def unpack_nmt(data: bytes | bytearray) -> tuple[NmtCommand, int]:
+    _check_len(data, 2, "NMT")
+    cs, node = struct.unpack("<BB", data)
+    try:
+        return NmtCommand(cs), node
+    except ValueError:
+        raise CanFrameError(f"NMT: unknown command specifier 0x{cs:02x}") from None
+
+
+def pack_sync(counter: int) -> bytes:
+    if not 1 <= counter <= 240:
+        raise CanFrameError(f"SYNC counter {counter} outside 1..240")
+    return bytes([counter])
+
+
+def unpack_sync(data: bytes | bytearray) -> int:
+    if len(data) == 0:
+        return 0
+    _check_len(data, 1, "SYNC")
+    return data[0]
+
+
+def next_sync_counter(counter: int) -> int:
+    return 1 if counter >= 240 else counter + 1
+
+
+def pack_heartbeat(state: NmtState) -> bytes:
+    return bytes([int(state)])
+
+
+def unpack_heartbeat(data: bytes | bytearray) -> NmtState:
+    _check_len(data, 1, "heartbeat")
+    try:
+        return NmtState(data[0] & 0x7F)
+    except ValueError:
+        raise CanFrameError(f"heartbeat: unknown NMT state 0x{data[0]:02x}") from None
+
+
+# --- drives (CiA 402) ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class DriveCommand:
+    """RPDO1 of a drive, in drive units."""
+
+    controlword: int
+    target_torque_permille: int
+    target_velocity_counts_s: int
+
+
+@dataclass(frozen=True, slots=True)
+class DriveSetpoint:
+    """RPDO2 of a drive, in drive units."""
+
+    target_position_counts: int
+    mode: int
+
+
+@dataclass(frozen=True, slots=True)
+class DriveFeedback:
+    """TPDO1 + TPDO2 of a drive, in drive units."""
+
+    statusword: int
+    position_counts: int
+    torque_permille: int
+    velocity_counts_s: int = 0
+    mode_display: int = 0
+    sync_counter: int = 0
+
+
+def pack_drive_rpdo1(cmd: DriveCommand) -> bytes:
+    return struct.pack(
+        "<Hhi",
+        cmd.controlword & 0xFFFF,
+        _to_int(cmd.target_torque_permille, _I16, "target torque"),
+        _to_int(cmd.target_velocity_counts_s, _I32, "target velocity"),
+    )
+
+
+def unpack_drive_rpdo1(data: bytes | bytearray) -> DriveCommand:
+    _check_len(data, 8, "drive RPDO1")
+    cw, tq, vel = struct.unpack("<Hhi", data)
+    return DriveCommand(cw, tq, vel)
+
+
+def pack_drive_rpdo2(sp: DriveSetpoint) -> bytes:
+    return struct.pack("<ib3x", _to_int(sp.target_position_counts, _I32, "target position"), sp.mode)
+
+
+def unpack_drive_rpdo2(data: bytes | bytearray) -> DriveSetpoint:
+    _check_len(data, 8, "drive RPDO2")
+    pos, mode = struct.unpack("<ib3x", data)
+    return DriveSetpoint(pos, mode)
+
+
+def pack_drive_tpdo1(statusword: int, position_counts: float, torque_permille: float) -> bytes:
+    return struct.pack(
+        "<Hih", statusword & 0xFFFF, _saturate(position_counts, _I32), _saturate(torque_permille, _I16)
+    )
+
+
+def unpack_drive_tpdo1(data: bytes | bytearray) -> tuple[int, int, int]:
+    _check_len(data, 8, "drive TPDO1")
+    return struct.unpack("<Hih", data)
+
+
+def pack_drive_tpdo2(velocity_counts_s: float, mode_display: int, sync_counter: int) -> bytes:
+    return struct.pack("<ibB2x", _saturate(velocity_counts_s, _I32), mode_display, sync_counter & 0xFF)
+
+
+def unpack_drive_tpdo2(data: bytes | bytearray) -> tuple[int, int, int]:
+    _check_len(data, 8, "drive TPDO2")
+    return struct.unpack("<ibB2x", data)
+
+
+# --- force/torque sensor -------------------------------------------------------------------------
+
+
+def pack_ft_tpdo(values: tuple[float, float, float], per_count: float, status: int, counter: int) -> bytes:
+    """Pack three force (N) or torque (N m) values; values beyond int16 saturate and set the flag."""
+    counts = []
+    for v in values:
+        c = v / per_count
+        if not math.isfinite(c) or abs(c) > 32767:
+            status |= FT_STATUS_SATURATED
+        counts.append(_saturate(c, _I16))
+    return struct.pack("<hhhBB", *counts, status & 0xFF, counter & 0xFF)
+
+
+def unpack_ft_tpdo(data: bytes | bytearray, per_count: float) -> tuple[tuple[float, float, float], int, int]:
+    """Return ((a, b, c) in SI, status, counter)."""
+    _check_len(data, 8, "F/T TPDO")
+    a, b, c, status, counter = struct.unpack("<hhhBB", data)
+    return (a * per_count, b * per_count, c * per_count), status, counter
+
+
+# --- unit conversion -----------------------------------------------------------------------------
+
+
+def rail_m_to_counts(x_m: float) -> float:
+    return x_m * RAIL_COUNTS_PER_M
+
+
+def rail_counts_to_m(counts: float) -> float:
+    return counts / RAIL_COUNTS_PER_M
+
+
+def rotation_rad_to_counts(x_rad: float) -> float:
+    return x_rad * ROTATION_COUNTS_PER_RAD
+
+
+def rotation_counts_to_rad(counts: float) -> float:
+    return counts / ROTATION_COUNTS_PER_RAD

@@ -1,0 +1,77 @@
+"""CiA 402 (CANopen drive profile) definitions shared by the device and the emulated drives.
+
+Only the definitions live here (controlword commands, statusword decoding, modes); the state machine
+that obeys them is the drive's (``sim`` emulates one, a real robot has EPOS-class drives).
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum, StrEnum
+
+
+class Controlword(IntEnum):
+    """Controlword (0x6040) values of the CiA 402 device-control commands."""
+
+    DISABLE_VOLTAGE = 0x0000
+    QUICK_STOP = 0x0002
+    SHUTDOWN = 0x0006
+    SWITCH_ON = 0x0007  # also "disable operation" from OPERATION ENABLED
+    ENABLE_OPERATION = 0x000F
+    FAULT_RESET = 0x0080  # acts on the rising edge of bit 7
+
+
+class Mode(IntEnum):
+    """Modes of operation (0x6060)."""
+
+    NONE = 0
+    PROFILE_POSITION = 1
+    CYCLIC_SYNC_POSITION = 8
+    CYCLIC_SYNC_VELOCITY = 9
+    CYCLIC_SYNC_TORQUE = 10
+
+
+class DriveState(StrEnum):
+    NOT_READY_TO_SWITCH_ON = "NOT READY TO SWITCH ON"
+    SWITCH_ON_DISABLED = "SWITCH ON DISABLED"
+    READY_TO_SWITCH_ON = "READY TO SWITCH ON"
+    SWITCHED_ON = "SWITCHED ON"
+    OPERATION_ENABLED = "OPERATION ENABLED"
+    QUICK_STOP_ACTIVE = "QUICK STOP ACTIVE"
+    FAULT_REACTION_ACTIVE = "FAULT REACTION ACTIVE"
+    FAULT = "FAULT"
+
+
+#: (mask, value, state), tried in order, as tabulated in CiA 402 part 2.
+_STATUS_PATTERNS: tuple[tuple[int, int, DriveState], ...] = (
+    (0x4F, 0x00, DriveState.NOT_READY_TO_SWITCH_ON),
+    (0x4F, 0x40, DriveState.SWITCH_ON_DISABLED),
+    (0x6F, 0x21, DriveState.READY_TO_SWITCH_ON),
+    (0x6F, 0x23, DriveState.SWITCHED_ON),
+    (0x6F, 0x27, DriveState.OPERATION_ENABLED),
+    (0x6F, 0x07, DriveState.QUICK_STOP_ACTIVE),
+    (0x4F, 0x0F, DriveState.FAULT_REACTION_ACTIVE),
+    (0x4F, 0x08, DriveState.FAULT),
+)
+
+#: The statusword (0x6041) each state reports (bit 4 "voltage enabled" set where it applies).
+STATUSWORD: dict[DriveState, int] = {
+    DriveState.NOT_READY_TO_SWITCH_ON: 0x0000,
+    DriveState.SWITCH_ON_DISABLED: 0x0040,
+    DriveState.READY_TO_SWITCH_ON: 0x0021,
+    DriveState.SWITCHED_ON: 0x0033,
+    DriveState.OPERATION_ENABLED: 0x0037,
+    DriveState.QUICK_STOP_ACTIVE: 0x0017,
+    DriveState.FAULT_REACTION_ACTIVE: 0x001F,
+    DriveState.FAULT: 0x0008,
+}
+
+STATUS_TARGET_REACHED = 0x0400  # bit 10
+STATUS_WARNING = 0x0080  # bit 7
+
+
+def drive_state(statusword: int) -> DriveState:
+    """Decode the CiA 402 state from a statusword."""
+    for mask, value, state in _STATUS_PATTERNS:
+        if statusword & mask == value:
+            return state
+    return DriveState.NOT_READY_TO_SWITCH_ON

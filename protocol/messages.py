@@ -1,0 +1,246 @@
+"""Message models carried on the PIN Zenoh keys.
+
+Every message is a frozen pydantic model with SI units in its field names (``_m``, ``_n``, ``_nm``,
+``_rad``, ``_s``), a device timestamp ``t_ns`` (CLOCK_REALTIME of the sender, nanoseconds), a per-key
+sequence number ``seq`` that the sender increments by one on every publish, and a versioned schema
+name in the class variable ``SCHEMA`` (sent as the Zenoh encoding's schema and stored as the MCAP
+schema name). Non-finite numbers are rejected: a NaN never reaches the wire.
+
+``TipPose`` is a superset of Foxglove's well-known ``foxglove.PoseInFrame`` (``timestamp``,
+``frame_id``, ``pose``), so Foxglove reads a recorded tip pose as a pose without a plugin.
+"""
+
+from __future__ import annotations
+
+import uuid
+from enum import StrEnum
+from typing import ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+#: Frame of the tip pose: origin at the skin entry point on the planned line, z along the planned
+#: insertion direction, x and y lateral. Target at (0, 0, target_depth_m).
+TEMPLATE_FRAME = "template"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class Vector3(_Model):
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+
+
+class Quaternion(_Model):
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    w: float = 1.0
+
+
+class Pose(_Model):
+    position: Vector3 = Vector3()
+    orientation: Quaternion = Quaternion()
+
+
+class Time(_Model):
+    """Foxglove ``time``: seconds and nanoseconds since the Unix epoch."""
+
+    sec: int = Field(ge=0)
+    nsec: int = Field(ge=0, lt=1_000_000_000)
+
+    @classmethod
+    def from_ns(cls, t_ns: int) -> Time:
+        return cls(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
+
+
+class Message(_Model):
+    """Fields every message carries."""
+
+    SCHEMA: ClassVar[str] = "pin.Message/1"
+    robot_id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    seq: int = Field(ge=0, description="per-key sequence number, +1 on every publish")
+    t_ns: int = Field(ge=0, description="sender's CLOCK_REALTIME when the data was sampled, ns")
+
+
+class DeviceState(StrEnum):
+    """States of the device's supervisor. ABORTED and FAULT are latched until RESET."""
+
+    IDLE = "IDLE"
+    ARMING = "ARMING"
+    ARMED = "ARMED"
+    INSERTING = "INSERTING"
+    TARGET_REACHED = "TARGET_REACHED"
+    ABORTED = "ABORTED"
+    FAULT = "FAULT"
+
+
+class CommandKind(StrEnum):
+    ARM = "arm"
+    INSERT = "insert"
+    ABORT = "abort"
+    RESET = "reset"
+
+
+class TipPose(Message):
+    """Estimated needle-tip pose in the template frame (Foxglove PoseInFrame-compatible)."""
+
+    SCHEMA: ClassVar[str] = "pin.TipPose/1"
+    #: Foxglove recognises the channel by this schema name.
+    FOXGLOVE_SCHEMA: ClassVar[str] = "foxglove.PoseInFrame"
+    timestamp: Time
+    frame_id: Literal["template"] = TEMPLATE_FRAME
+    pose: Pose
+    depth_m: float = Field(description="insertion depth along the planned line")
+    target_depth_m: float | None = Field(default=None, description="commanded target depth, if any")
+    lateral_error_m: float = Field(ge=0.0, description="distance of the tip from the planned line")
+    source: Literal["imaging", "encoders"] = Field(
+        description="imaging: lateral position from the tip tracker; encoders: no tip measurement yet"
+    )
+
+
+class Wrench(Message):
+    """Force and torque measured at the needle base by the 6-axis F/T sensor (sensor frame)."""
+
+    SCHEMA: ClassVar[str] = "pin.Wrench/1"
+    frame_id: Literal["ft_sensor"] = "ft_sensor"
+    force_n: Vector3
+    torque_nm: Vector3
+    saturated: bool = False
+
+
+class Heading(Message):
+    """Direction of the needle tip relative to the planned insertion axis."""
+
+    SCHEMA: ClassVar[str] = "pin.Heading/1"
+    heading_x_rad: float = Field(description="tip direction angle in the x-z plane")
+    heading_y_rad: float = Field(description="tip direction angle in the y-z plane")
+    deviation_rad: float = Field(ge=0.0, description="angle between tip direction and planned axis")
+    bevel_angle_rad: float = Field(description="needle rotation phi, from the rotation encoder")
+
+
+class DriveStatus(_Model):
+    name: Literal["rail", "rotation"]
+    statusword: int = Field(ge=0, le=0xFFFF)
+    enabled: bool
+    fault: bool
+    position: float = Field(description="rail: m; rotation: rad")
+    velocity: float = Field(description="rail: m/s; rotation: rad/s")
+
+
+class DeviceStatus(Message):
+    """The supervisor's state and why it is in it."""
+
+    SCHEMA: ClassVar[str] = "pin.DeviceStatus/1"
+    state: DeviceState
+    reason: str = Field(max_length=200)
+    abort_latched: bool
+    depth_m: float
+    target_depth_m: float | None = None
+    drives: tuple[DriveStatus, ...] = ()
+    overruns: int = Field(ge=0, description="control periods that ended after their deadline")
+    missed_can_cycles: int = Field(ge=0, description="cycles in which a node's PDO did not arrive")
+
+
+class ControllerStatus(Message):
+    """What the controller computed this period."""
+
+    SCHEMA: ClassVar[str] = "pin.ControllerStatus/1"
+    controller: str = Field(max_length=32)
+    status: Literal["ok", "idle", "failed"]
+    compute_time_s: float = Field(ge=0.0)
+    period_s: float = Field(gt=0.0)
+    iterations: int = Field(ge=0, default=0)
+    cost: float | None = None
+    lateral_error_x_m: float
+    lateral_error_y_m: float
+    insertion_velocity_cmd_m_s: float
+    rotation_velocity_cmd_rad_s: float
+    predicted_tip_path_m: tuple[Vector3, ...] = Field(default=(), max_length=200)
+
+
+class EventKind(StrEnum):
+    STATE_CHANGE = "state_change"
+    COMMAND = "command"
+    ALARM = "alarm"
+    INFO = "info"
+
+
+class Event(Message):
+    """Something that happened once: a state change, a command and its answer, an alarm."""
+
+    SCHEMA: ClassVar[str] = "pin.Event/1"
+    kind: EventKind
+    state: DeviceState
+    detail: str = Field(max_length=500)
+    command_id: str | None = None
+
+
+class ImagingTip(Message):
+    """A tip position measured by the image-based tracker (ultrasound-like), in the template frame."""
+
+    SCHEMA: ClassVar[str] = "pin.ImagingTip/1"
+    position_m: Vector3
+    sigma_m: float = Field(ge=0.0, description="1-sigma measurement noise of each axis")
+    latency_s: float = Field(ge=0.0, description="age of the measurement when published")
+
+
+def _new_command_id() -> str:
+    return uuid.uuid4().hex
+
+
+class Command(Message):
+    """An operator command, sent as a Zenoh query to ``pin/<robot_id>/cmd``."""
+
+    SCHEMA: ClassVar[str] = "pin.Command/1"
+    seq: int = Field(ge=0, default=0)
+    command: CommandKind
+    command_id: str = Field(default_factory=_new_command_id, min_length=1, max_length=64)
+    issuer: str = Field(min_length=1, max_length=64)
+    target_depth_m: float | None = Field(default=None, gt=0.0, le=0.2)
+
+    @model_validator(mode="after")
+    def _insert_needs_depth(self) -> Command:
+        if self.command is CommandKind.INSERT and self.target_depth_m is None:
+            raise ValueError("insert needs target_depth_m")
+        if self.command is not CommandKind.INSERT and self.target_depth_m is not None:
+            raise ValueError(f"{self.command.value} takes no target_depth_m")
+        return self
+
+
+class CommandAck(Message):
+    """The device's answer to a command: accepted or refused, and the state after handling it."""
+
+    SCHEMA: ClassVar[str] = "pin.CommandAck/1"
+    command_id: str = Field(min_length=1, max_length=64)
+    command: CommandKind
+    accepted: bool
+    state: DeviceState
+    detail: str = Field(max_length=500)
+    drives_stopped: bool = Field(description="true when the drives have been sent a stop this period")
+
+
+#: The message type carried on each data topic (see :mod:`protocol.keys`).
+TOPIC_MESSAGES: dict[str, type[Message]] = {
+    "tip_pose": TipPose,
+    "wrench": Wrench,
+    "heading": Heading,
+    "state": DeviceStatus,
+    "controller": ControllerStatus,
+    "events": Event,
+    "imaging": ImagingTip,
+}
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    TipPose,
+    Wrench,
+    Heading,
+    DeviceStatus,
+    ControllerStatus,
+    Event,
+    ImagingTip,
+    Command,
+    CommandAck,
+)

@@ -1,0 +1,121 @@
+"""``pin-sim``: the emulated robot hardware (``pin-sim hardware``) and the one-command demo (``pin-sim demo``)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from protocol import transport
+
+logger = logging.getLogger("sim")
+
+
+def _add_hardware_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot-id", default="r1")
+    p.add_argument("--can-host", default="127.0.0.1", help="address of the embedded CAN hub")
+    p.add_argument("--can-port", type=int, default=29536, help="port of the embedded CAN hub (socketcand)")
+    p.add_argument("--can-channel", default="pin0")
+    p.add_argument("--no-can-hub", action="store_true", help="join an existing socketcand hub instead of starting one")
+    p.add_argument("--sync-period-ms", type=float, default=2.0, help="the device's SYNC period (lockstep dt)")
+    p.add_argument("--imaging-rate-hz", type=float, default=50.0, help="tip tracker rate; 0 = none")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pin-sim", description="PIN simulator: emulated hardware and the demo.")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    sub = p.add_subparsers(dest="command", required=True)
+    hw = sub.add_parser("hardware", help="emulated drives, F/T sensor and imager on a CAN hub")
+    _add_hardware_args(hw)
+    transport.add_zenoh_arguments(hw)
+    demo = sub.add_parser("demo", help="sim + device + monitor on a loopback Zenoh: one simulated insertion")
+    demo.add_argument("--depth-mm", type=float, default=60.0)
+    demo.add_argument("--out", help="output folder (default: ./pin-session-YYYYmmdd-HHMMSS)")
+    demo.add_argument("--endpoint", default=transport.DEMO_ENDPOINT, help="the embedded Zenoh router's endpoint")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--timeout-s", type=float, default=60.0, help="give up if the insertion takes longer")
+    return p
+
+
+def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
+    import can
+    import zenoh
+
+    from protocol import keys
+    from protocol.codec import encode
+    from protocol.messages import ImagingTip
+    from sim.canhub import CanHub
+    from sim.errors import HubError
+    from sim.hardware import EmulatedHardware, HardwareConfig
+
+    try:
+        config = HardwareConfig(robot_id=ns.robot_id, sync_period_s=ns.sync_period_ms / 1e3,
+                                imaging_rate_hz=ns.imaging_rate_hz, seed=ns.seed)
+        zargs = transport.zenoh_args_from(ns)
+    except ValueError as exc:
+        print(f"pin-sim hardware: {exc}", file=sys.stderr)
+        return 2
+    hub = None
+    if not ns.no_can_hub:
+        try:
+            hub = CanHub(host=ns.can_host, port=ns.can_port).start()
+        except HubError as exc:
+            logger.error("%s", exc)
+            return 3
+    zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
+    for path, value in transport.session_settings(zargs):
+        zconf.insert_json5(path, value)
+    try:
+        with zenoh.open(zconf) as session:
+            imaging_key = keys.topic_key(config.robot_id, keys.Topic.IMAGING)
+            pub = session.declare_publisher(imaging_key, encoding=zenoh.Encoding.APPLICATION_JSON,
+                                            congestion_control=zenoh.CongestionControl.DROP,
+                                            priority=zenoh.Priority.DATA_HIGH, express=True)
+            encoding = zenoh.Encoding.APPLICATION_JSON.with_schema(ImagingTip.SCHEMA)
+
+            def publish(msg: ImagingTip) -> None:
+                pub.put(encode(msg), encoding=encoding)
+
+            bus = can.Bus(interface="socketcand", host=ns.can_host, port=hub.port if hub else ns.can_port,
+                          channel=ns.can_channel, tcp_tune=True)
+            try:
+                hw = EmulatedHardware(bus, config, publish_imaging=publish)
+                logger.info("hardware ready: CAN socketcand %s:%d channel %s, %s, imaging %.0f Hz",
+                            ns.can_host, hub.port if hub else ns.can_port, ns.can_channel,
+                            transport.describe(zargs), config.imaging_rate_hz)
+                hw.run(stop)
+                truth = hw.truth()
+                logger.info("hardware stopped after %d SYNCs; true tip x %.3f mm y %.3f mm depth %.3f mm",
+                            hw.counters.syncs, truth["tip_x_m"] * 1e3, truth["tip_y_m"] * 1e3, truth["depth_m"] * 1e3)
+            finally:
+                bus.shutdown()
+                pub.undeclare()
+    finally:
+        if hub is not None:
+            hub.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    stop = threading.Event()
+
+    def _on_signal(_signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    ns = _parser().parse_args(argv)
+    logging.basicConfig(level=ns.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)  # "incomplete message" chatter
+    if ns.command == "hardware":
+        return _hardware(ns, stop)
+    from sim.demo import run_demo
+
+    return run_demo(ns, stop)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,221 @@
+"""``pin-sim demo``: one simulated insertion with sim, device and monitor as three processes.
+
+The demo itself hosts an embedded Zenoh router on ``--endpoint`` (default tcp/127.0.0.1:7447, no
+router binary to install, multicast scouting off) and starts, as commands::
+
+    pin-monitor record --robot r1 --out DIR     records session.mcap and session.rrd
+    pin-sim hardware --robot-id r1 ...          drives, F/T sensor and imager on a CAN hub
+    pin-device --robot-id r1 --can-port P ...   the controller, over CAN to the sim
+
+then arms the device and inserts to ``--depth-mm`` with ``pin-monitor command``, resets it once the
+target is reached, stops the three, and prints ``pin-monitor info``. Ctrl-C at any moment stops all
+three (each handles SIGINT itself; the demo forwards it too) and still leaves a readable recording.
+Each process's log is in DIR/<name>.log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import IO
+
+from protocol import keys, transport
+
+ROBOT_ID = "r1"
+
+
+class DemoError(Exception):
+    """A step of the demo failed; the message says which and where its log is."""
+
+
+def _command(name: str) -> list[str]:
+    """The console script, or ``python -m`` of its module when scripts are not on PATH."""
+    script = shutil.which(name)
+    if script is not None:
+        return [script]
+    module = {"pin-sim": "sim.cli", "pin-device": "device.cli", "pin-monitor": "monitor.cli"}[name]
+    return [sys.executable, "-m", module]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class _Stack:
+    def __init__(self, out: Path, endpoint: str, stop: threading.Event) -> None:
+        self.out = out
+        self.endpoint = endpoint
+        self.stop = stop
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: dict[str, IO[bytes]] = {}
+
+    def start(self, name: str, argv: list[str], *, stdin_tty: bool = False) -> None:
+        log = open(self.out / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop_all
+        self._logs[name] = log
+        self.procs[name] = subprocess.Popen(
+            argv, stdout=log, stderr=subprocess.STDOUT, stdin=None if stdin_tty else subprocess.DEVNULL,
+        )
+
+    def check_alive(self, *names: str) -> None:
+        for name in names:
+            code = self.procs[name].poll()
+            if code is not None:
+                raise DemoError(f"{name} exited with code {code}; see {self.out / (name + '.log')}:\n"
+                                + self.tail(name))
+
+    def tail(self, name: str, lines: int = 12) -> str:
+        try:
+            text = (self.out / f"{name}.log").read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + line for line in text[-lines:])
+
+    def wait_until(self, what: str, predicate, timeout_s: float, *names: str) -> None:  # noqa: ANN001
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if self.stop.is_set():
+                raise KeyboardInterrupt
+            self.check_alive(*names)
+            if time.monotonic() > deadline:
+                raise DemoError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+            time.sleep(0.05)
+
+    def run(self, name: str, argv: list[str], timeout_s: float) -> str:
+        """Run a one-shot command; interruptible by the stop event."""
+        with open(self.out / f"{name}.log", "ab") as log:
+            proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL)
+            deadline = time.monotonic() + timeout_s
+            while proc.poll() is None:
+                if self.stop.is_set() or time.monotonic() > deadline:
+                    proc.send_signal(signal.SIGINT)
+                    proc.wait(timeout=5)
+                    if self.stop.is_set():
+                        raise KeyboardInterrupt
+                    raise DemoError(f"{' '.join(argv[-6:])} timed out after {timeout_s:.0f} s")
+                time.sleep(0.02)
+            output = proc.stdout.read().decode(errors="replace").strip() if proc.stdout else ""
+            if proc.returncode != 0:
+                raise DemoError(f"`{name}` failed (exit {proc.returncode}): {output}")
+            return output
+
+    def stop_one(self, name: str, timeout_s: float) -> int | None:
+        proc = self.procs.get(name)
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=2.0)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        return proc.returncode
+
+    def stop_all(self) -> dict[str, int | None]:
+        codes = {}
+        # The monitor last but one: it records the others' final state; the sim last: the device
+        # needs its bus to send the drives their stop.
+        for name, timeout in (("device", 3.0), ("monitor", 15.0), ("sim", 3.0)):
+            codes[name] = self.stop_one(name, timeout)
+        for log in self._logs.values():
+            log.close()
+        return codes
+
+
+def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
+    import zenoh
+
+    out = Path(ns.out) if ns.out else Path.cwd() / datetime.now().strftime("pin-session-%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    endpoint = ns.endpoint
+    can_port = _free_port()
+    connect = ["--connect", endpoint]
+    print(f"PIN demo: Zenoh router on {endpoint} (connect any peer or client there to watch r1)", flush=True)
+    conf = zenoh.Config()
+    for path, value in transport.session_settings(transport.ZenohArgs(mode="router", listen=(endpoint,))):
+        conf.insert_json5(path, value)
+    try:
+        router = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        print(f"pin-sim demo: cannot open the Zenoh router on {endpoint}: {exc} (is another demo running? "
+              "use --endpoint)", file=sys.stderr)
+        return 3
+    stack = _Stack(out, endpoint, stop)
+    t0 = time.monotonic()
+    code = 0
+    interrupted = False
+    try:
+        def alive(selector: str) -> bool:
+            return any(r.ok is not None for r in router.liveliness().get(selector, timeout=0.5))
+
+        stack.start("monitor", [*_command("pin-monitor"), "record", "--robot", ROBOT_ID, "--out", str(out),
+                                "--note", f"pin-sim demo, insertion to {ns.depth_mm:g} mm", *connect], stdin_tty=True)
+        stack.wait_until("the monitor", lambda: alive(keys.monitors_alive_selector(ROBOT_ID)), 30, "monitor")
+        print(f"  monitor recording into {out}", flush=True)
+        stack.start("sim", [*_command("pin-sim"), "hardware", "--robot-id", ROBOT_ID, "--can-port", str(can_port),
+                            "--seed", str(ns.seed), *connect])
+
+        def hub_up() -> bool:
+            try:
+                socket.create_connection(("127.0.0.1", can_port), timeout=0.2).close()
+                return True
+            except OSError:
+                return False
+
+        stack.wait_until("the sim's CAN hub", hub_up, 30, "sim")
+        print(f"  sim hardware on CAN hub 127.0.0.1:{can_port}", flush=True)
+        stack.start("device", [*_command("pin-device"), "--robot-id", ROBOT_ID, "--can-port", str(can_port), *connect])
+        stack.wait_until("the device", lambda: alive(keys.device_alive_key(ROBOT_ID)), 30, "device", "sim")
+        print("  device up: CAN nodes answered, control loop at 500 Hz", flush=True)
+        cmd = [*_command("pin-monitor"), "command"]
+        print("  " + stack.run("operator", [*cmd, "arm", "--robot", ROBOT_ID, "--wait-state", "ARMED",
+                                            "--wait-timeout-s", "5", *connect], 20).replace("\n", "\n  "), flush=True)
+        t_insert = time.monotonic()
+        print("  " + stack.run("operator", [*cmd, "insert", "--robot", ROBOT_ID, "--depth-mm", f"{ns.depth_mm:g}",
+                                            "--wait-state", "TARGET_REACHED", "--wait-timeout-s", str(ns.timeout_s),
+                                            *connect], ns.timeout_s + 10).replace("\n", "\n  "), flush=True)
+        print(f"  insertion took {time.monotonic() - t_insert:.1f} s", flush=True)
+        stack.run("operator", [*cmd, "reset", "--robot", ROBOT_ID, *connect], 20)
+        time.sleep(0.3)  # let the monitor receive the last periods
+    except KeyboardInterrupt:
+        interrupted = True
+    except DemoError as exc:
+        print(f"pin-sim demo: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        interrupted = interrupted or stop.is_set()
+        if interrupted:
+            print("\nPIN demo: interrupted; stopping sim, device and monitor", flush=True)
+        codes = stack.stop_all()
+        router.close()
+    bad = {n: c for n, c in codes.items() if c not in (0, None)}
+    if bad:
+        print(f"pin-sim demo: process exit codes {json.dumps(bad)}; logs in {out}", file=sys.stderr)
+        code = code or 1
+    mcap_path = out / "session.mcap"
+    print(f"\nPIN demo: {'interrupted after' if interrupted else 'done in'} {time.monotonic() - t0:.1f} s; "
+          f"recording in {out}", flush=True)
+    if mcap_path.exists():
+        info = subprocess.run([*_command("pin-monitor"), "info", str(mcap_path), "--events", "0"],
+                              capture_output=True, text=True, check=False)
+        print(info.stdout.rstrip() or info.stderr.rstrip(), flush=True)
+        if info.returncode != 0:
+            code = code or 1
+    if interrupted:
+        return 130
+    return code

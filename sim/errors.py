@@ -1,0 +1,20 @@
+"""Errors of the hardware emulator.
+
+    SimError
+     ├── ScenarioError      a scenario or sim option that is out of range
+     └── HubError           the CAN hub could not start (port in use, bad address)
+"""
+
+from __future__ import annotations
+
+
+class SimError(Exception):
+    """Base of every error raised by :mod:`sim`."""
+
+
+class ScenarioError(SimError):
+    """A scenario field or sim option that is invalid; the message names the field."""
+
+
+class HubError(SimError):
+    """The socketcand CAN hub could not be started."""
