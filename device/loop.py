@@ -250,7 +250,7 @@ class ControlLoop:
                             fault=d.state is DriveState.FAULT, position=d.position, velocity=d.velocity)
                 for name, d in (("rail", meas.rail), ("rotation", meas.rotation))
             ),
-            overruns=c.overruns, missed_can_cycles=c.missed_can_cycles,
+            overruns=c.overruns, missed_can_cycles=c.missed_can_cycles, rejected_messages=node.decoder.rejected,
         ))
         node.publish(Topic.CONTROLLER, ControllerStatus(
             robot_id=rid, seq=node.next_seq(Topic.CONTROLLER), t_ns=t_ns, controller=self._controller.name,

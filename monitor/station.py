@@ -32,6 +32,7 @@ class Station:
         self.robot = robot
         self.out_dir = Path(out_dir)
         self.monitor_id = monitor_id
+        self.out_dir.mkdir(parents=True, exist_ok=True)
         self.viewer = (
             RerunViewer(self.out_dir / "session.rrd", recording_id=metadata.get("session_id", monitor_id),
                         rate_hz=view_rate_hz) if rrd else None
@@ -45,7 +46,6 @@ class Station:
         self._token: zenoh.LivelinessToken | None = None
 
     def start(self) -> Station:
-        self.out_dir.mkdir(parents=True, exist_ok=True)
         self.recorder.start()
         rec = self.recorder
         self._entities.append(self._session.declare_subscriber(

@@ -142,6 +142,7 @@ class DeviceStatus(Message):
     drives: tuple[DriveStatus, ...] = ()
     overruns: int = Field(ge=0, description="control periods that ended after their deadline")
     missed_can_cycles: int = Field(ge=0, description="cycles in which a node's PDO did not arrive")
+    rejected_messages: int = Field(0, ge=0, description="malformed payloads the device counted and dropped")
 
 
 class ControllerStatus(Message):

@@ -186,6 +186,7 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         print("  " + stack.run("operator", [*cmd, "arm", "--robot", ROBOT_ID, "--wait-state", "ARMED",
                                             "--wait-timeout-s", "5", *connect], 20).replace("\n", "\n  "), flush=True)
         t_insert = time.monotonic()
+        print(f"  inserting to {ns.depth_mm:g} mm ...", flush=True)
         print("  " + stack.run("operator", [*cmd, "insert", "--robot", ROBOT_ID, "--depth-mm", f"{ns.depth_mm:g}",
                                             "--wait-state", "TARGET_REACHED", "--wait-timeout-s", str(ns.timeout_s),
                                             *connect], ns.timeout_s + 10).replace("\n", "\n  "), flush=True)

@@ -1,0 +1,126 @@
+"""Abort during insertion, against the three real processes: acknowledged, ABORTED within 50 ms of
+the command, the drives sent a quick stop on the CAN bus, and no motion until reset."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from monitor.operator import Operator
+from protocol import can_frames as cf
+from protocol import keys
+from protocol.cia402 import Controlword
+from protocol.codec import decode
+from protocol.messages import CommandKind, DeviceState, DeviceStatus
+from tests.conftest import Stack, wait_for
+
+
+class Sniffer:
+    """Listens to the sim's CAN bus like a bus analyser: every RPDO1 the device sends the drives."""
+
+    def __init__(self, port: int) -> None:
+        self.bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="pin0", tcp_tune=True)
+        self.frames: list[tuple[float, int, cf.DriveCommand]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        rpdo1 = {cf.rpdo1_id(n): n for n in cf.DRIVE_NODES}
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.05)
+            if msg is not None and msg.arbitration_id in rpdo1:
+                self.frames.append((time.monotonic(), rpdo1[msg.arbitration_id],
+                                    cf.unpack_drive_rpdo1(bytes(msg.data))))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.bus.shutdown()
+
+
+class StateWatch:
+    def __init__(self, stack: Stack) -> None:
+        self.samples: list[tuple[float, DeviceStatus]] = []
+        key = keys.topic_key("r1", keys.Topic.STATE)
+        self._sub = stack.session.declare_subscriber(
+            key, lambda s: self.samples.append((time.monotonic(), decode(DeviceStatus, s.payload.to_bytes()))))
+
+    @property
+    def last(self) -> DeviceStatus:
+        return self.samples[-1][1]
+
+    def first_after(self, t: float, state: DeviceState) -> float | None:
+        return next((ts for ts, m in list(self.samples) if ts >= t and m.state is state), None)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+@pytest.fixture
+def operator(stack: Stack) -> Iterator[Operator]:
+    op = Operator(stack.session, issuer="test-operator")
+    assert op.wait_for_device("r1", timeout_s=10)
+    yield op
+    op.close()
+
+
+def test_abort_during_insertion_is_acknowledged_latched_and_stops_the_drives(stack: Stack, operator: Operator) -> None:
+    sniffer = Sniffer(stack.can_port)
+    watch = StateWatch(stack)
+    try:
+        assert operator.send("r1", CommandKind.ARM).ok
+        wait_for(lambda: bool(watch.samples) and watch.last.state is DeviceState.ARMED, 5, "ARMED")
+        assert operator.send("r1", CommandKind.INSERT, target_depth_m=0.09).ok
+        wait_for(lambda: watch.last.depth_m > 0.01, 10, "insertion under way")
+
+        t_cmd = time.monotonic()
+        result = operator.send("r1", CommandKind.ABORT)
+        assert result.ack is not None and result.via == "query"
+        assert result.ack.accepted and result.ack.state is DeviceState.ABORTED and result.ack.drives_stopped
+        wait_for(lambda: watch.first_after(t_cmd, DeviceState.ABORTED) is not None, 1, "ABORTED on the state key")
+        t_aborted = watch.first_after(t_cmd, DeviceState.ABORTED)
+        assert t_aborted is not None and t_aborted - t_cmd < 0.050
+
+        # On the bus: both drives got a quick stop with zero velocity, within 50 ms of the command.
+        stops = {node: next((t for t, n, c in sniffer.frames if n == node and t >= t_cmd
+                             and c.controlword == Controlword.QUICK_STOP and c.target_velocity_counts_s == 0), None)
+                 for node in cf.DRIVE_NODES}
+        assert all(t is not None and t - t_cmd < 0.050 for t in stops.values()), stops
+
+        # Latched: commands to move are refused, nothing on the bus enables the drives, nothing moves.
+        depth_at_stop = watch.last.depth_m
+        refused = operator.send("r1", CommandKind.INSERT, target_depth_m=0.1)
+        assert refused.ack is not None and not refused.ack.accepted and refused.ack.state is DeviceState.ABORTED
+        assert not operator.send("r1", CommandKind.ARM).ok
+        time.sleep(1.0)
+        latest = max(stops.values())  # type: ignore[type-var]
+        after = [c for t, _n, c in sniffer.frames if t > latest]
+        assert after, "the device keeps commanding the drives every period"
+        assert all(c.controlword == Controlword.QUICK_STOP and c.target_velocity_counts_s == 0 for c in after)
+        assert watch.last.state is DeviceState.ABORTED and watch.last.abort_latched
+        assert abs(watch.last.depth_m - depth_at_stop) < 2e-5  # stopped within the quick-stop distance
+
+        # Reset leaves ABORTED; the device can be armed again.
+        reset = operator.send("r1", CommandKind.RESET)
+        assert reset.ok and reset.ack is not None and reset.ack.state is DeviceState.IDLE
+        assert operator.send("r1", CommandKind.ARM).ok
+        wait_for(lambda: watch.last.state is DeviceState.ARMED, 5, "ARMED again after reset")
+    finally:
+        watch.close()
+        sniffer.close()
+
+
+def test_abort_by_the_one_shot_cli(stack: Stack) -> None:
+    import subprocess
+
+    from tests.conftest import command
+
+    result = subprocess.run([*command("pin-monitor"), "abort", "--robot", "r1", "--connect", stack.endpoint],
+                            capture_output=True, text=True, timeout=60, check=False)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "abort -> r1: accepted, state ABORTED, drives stopped" in result.stdout

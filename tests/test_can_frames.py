@@ -1,0 +1,70 @@
+"""The CAN frame layout and the CiA 402 decoding shared by device and sim."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from protocol import can_frames as cf
+from protocol.cia402 import STATUSWORD, DriveState, drive_state
+from protocol.errors import CanFrameError
+
+
+def test_drive_rpdo_round_trip() -> None:
+    cmd = cf.DriveCommand(0x000F, -250, 123_456)
+    data = cf.pack_drive_rpdo1(cmd)
+    assert len(data) == 8 and cf.unpack_drive_rpdo1(data) == cmd
+    sp = cf.DriveSetpoint(-42, 9)
+    assert cf.unpack_drive_rpdo2(cf.pack_drive_rpdo2(sp)) == sp
+
+
+def test_out_of_range_commands_raise_instead_of_wrapping() -> None:
+    with pytest.raises(CanFrameError):
+        cf.pack_drive_rpdo1(cf.DriveCommand(0x0F, 40_000, 0))
+    with pytest.raises(CanFrameError):
+        cf.pack_drive_rpdo1(cf.DriveCommand(0x0F, 0, 2**31))
+    with pytest.raises(CanFrameError):
+        cf.pack_drive_rpdo1(cf.DriveCommand(0x0F, 0, math.nan))  # type: ignore[arg-type]
+
+
+def test_feedback_saturates_rather_than_wraps() -> None:
+    sw, pos, tq = cf.unpack_drive_tpdo1(cf.pack_drive_tpdo1(0x37, 1e12, -1e9))
+    assert (sw, pos, tq) == (0x37, 2**31 - 1, -32768)
+
+
+def test_wrong_lengths_are_frame_errors() -> None:
+    for unpack in (cf.unpack_drive_rpdo1, cf.unpack_drive_tpdo1, cf.unpack_drive_tpdo2, cf.unpack_nmt):
+        with pytest.raises(CanFrameError):
+            unpack(b"\x00\x01\x02")
+    with pytest.raises(CanFrameError):
+        cf.unpack_ft_tpdo(b"\x00" * 7, cf.FT_FORCE_N_PER_COUNT)
+    with pytest.raises(CanFrameError):
+        cf.unpack_heartbeat(b"\x33")
+
+
+def test_ft_scaling_resolution_and_saturation_flag() -> None:
+    (fx, fy, fz), status, counter = cf.unpack_ft_tpdo(
+        cf.pack_ft_tpdo((0.0123, -1.5, 0.0004), cf.FT_FORCE_N_PER_COUNT, 0, 17), cf.FT_FORCE_N_PER_COUNT)
+    assert (fx, fy, fz) == pytest.approx((0.012, -1.5, 0.0), abs=6e-4)
+    assert status == 0 and counter == 17
+    (_, _, fz), status, _ = cf.unpack_ft_tpdo(cf.pack_ft_tpdo((0, 0, -50.0), cf.FT_FORCE_N_PER_COUNT, 0, 1),
+                                              cf.FT_FORCE_N_PER_COUNT)
+    assert fz == pytest.approx(-32.768) and status & cf.FT_STATUS_SATURATED
+
+
+def test_units() -> None:
+    assert cf.rail_counts_to_m(cf.rail_m_to_counts(0.0601)) == pytest.approx(0.0601)
+    assert cf.rotation_rad_to_counts(2 * math.pi) == pytest.approx(65536)
+
+
+def test_sync_counter_wraps_at_240() -> None:
+    assert cf.next_sync_counter(240) == 1 and cf.next_sync_counter(1) == 2
+    with pytest.raises(CanFrameError):
+        cf.pack_sync(0)
+
+
+@pytest.mark.parametrize("state", list(DriveState))
+def test_statusword_of_every_state_decodes_to_that_state(state: DriveState) -> None:
+    assert drive_state(STATUSWORD[state]) is state
+    assert drive_state(STATUSWORD[state] | 0x0400 | 0x0200) is state  # target reached, remote bits ignored

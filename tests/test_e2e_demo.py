@@ -1,0 +1,149 @@
+"""The README's main job, end to end: ``pin-sim demo`` runs sim, device and monitor as three real
+processes over real Zenoh and real CAN frames; the recording is read back with the mcap library's
+reader and Rerun's own reader, never with the project's code."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import jsonschema
+import pyarrow as pa
+import pytest
+from mcap.reader import make_reader
+from rerun.chunk import RrdReader
+
+from tests.conftest import command, free_port, processes_with
+
+KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging")}
+DEPTH_MM = 60.0
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], Path, str]:
+    out = tmp_path_factory.mktemp("demo") / "session"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    result = subprocess.run([*command("pin-sim"), "demo", "--out", str(out), "--endpoint", endpoint,
+                             "--depth-mm", f"{DEPTH_MM:g}"], capture_output=True, text=True, timeout=180,
+                            stdin=subprocess.DEVNULL, check=False)
+    return result, out, endpoint
+
+
+def test_demo_exits_zero_and_prints_the_summary(demo) -> None:  # noqa: ANN001
+    result, out, endpoint = demo
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert f"Zenoh router on {endpoint}" in result.stdout
+    assert "TARGET_REACHED" in result.stdout
+    assert "final tip error" in result.stdout and "largest lateral error" in result.stdout
+    for key in KEYS:
+        assert key in result.stdout
+    assert str(out) in result.stdout
+    assert processes_with(endpoint) == [], "a demo process was left running"
+
+
+def _read(path: Path) -> tuple[dict, dict[str, list], dict[str, dict[str, str]]]:
+    channels: dict[str, dict] = {}
+    messages: dict[str, list] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None  # finished, indexed file
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.topic not in channels:
+                assert schema is not None and schema.encoding == "jsonschema"
+                assert channel.message_encoding == "json"
+                channels[channel.topic] = {"schema": json.loads(schema.data), "name": schema.name}
+            messages.setdefault(channel.topic, []).append((message.sequence, json.loads(message.data)))
+    return channels, messages, metadata
+
+
+def test_recording_has_every_key_without_gaps_and_valid_messages(demo) -> None:  # noqa: ANN001
+    _result, out, _ = demo
+    channels, messages, metadata = _read(out / "session.mcap")
+    assert KEYS <= set(channels)
+    assert channels["pin/r1/tip_pose"]["name"] == "foxglove.PoseInFrame"
+    for topic, msgs in messages.items():
+        seqs = [s for s, _ in msgs]
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"gap or reorder on {topic}"
+        validator = jsonschema.Draft202012Validator(channels[topic]["schema"])
+        for _seq, body in msgs:
+            validator.validate(body)
+        if topic in KEYS:
+            assert all(body["seq"] == seq for seq, body in msgs)
+    periodic = [len(messages[f"pin/r1/{t}"]) for t in ("tip_pose", "wrench", "heading", "state", "controller")]
+    assert min(periodic) > 1500 and max(periodic) - min(periodic) <= 5  # every key every period
+    assert metadata["session"]["robots"] == "r1" and "versions" in metadata["session"]
+    assert all(v["gaps"] == 0 for v in json.loads(metadata["summary"]["keys"]).values())
+
+
+def test_the_tip_reached_the_target(demo) -> None:  # noqa: ANN001
+    _result, out, _ = demo
+    _channels, messages, _ = _read(out / "session.mcap")
+    states = [b["state"] for _, b in messages["pin/r1/state"]]
+    assert "TARGET_REACHED" in states and "FAULT" not in states
+    at_target = [b for _, b in messages["pin/r1/tip_pose"] if b["target_depth_m"] is not None]
+    last = at_target[-1]
+    assert last["target_depth_m"] == pytest.approx(DEPTH_MM / 1e3)
+    assert last["pose"]["position"]["z"] == pytest.approx(DEPTH_MM / 1e3, abs=5e-5)
+    assert last["source"] == "imaging"
+    # First fidelity (PID, kinematic plant): the tip stays within a millimetre of the line.
+    assert max(b["lateral_error_m"] for _, b in messages["pin/r1/tip_pose"]) < 1e-3
+    events = [b["detail"] for _, b in messages["pin/r1/events"]]
+    assert any("INSERTING -> TARGET_REACHED" in e for e in events)
+
+
+def test_rrd_matches_the_recording(demo) -> None:  # noqa: ANN001
+    _result, out, _ = demo
+    _channels, messages, _ = _read(out / "session.mcap")
+    store = RrdReader(str(out / "session.rrd")).store()
+    tips = pa.Table.from_batches([c.to_record_batch() for c in
+                                  store.stream().filter(content="/world/r1/tip", is_static=False).to_chunks()])
+    assert tips.num_rows > 50  # decimated to 30 Hz over several seconds
+    times = tips.column("device_time").cast(pa.int64()).to_pylist()
+    positions = tips.column("Points3D:positions").to_pylist()
+    last_i = max(range(len(times)), key=lambda i: times[i])
+    z_mm = positions[last_i][0][2]
+    final_depth_mm = messages["pin/r1/tip_pose"][-1][1]["pose"]["position"]["z"] * 1e3
+    assert z_mm == pytest.approx(final_depth_mm, abs=0.5)
+    texts = pa.Table.from_batches([c.to_record_batch() for c in
+                                   store.stream().filter(content="/events", is_static=False).to_chunks()])
+    joined = " ".join(t[0] for t in texts.column("TextLog:text").to_pylist())
+    assert "TARGET_REACHED" in joined
+
+
+def test_ctrl_c_mid_insertion_stops_all_three_and_leaves_a_readable_recording(tmp_path: Path) -> None:
+    out = tmp_path / "interrupted"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([*command("pin-sim"), "demo", "--out", str(out), "--endpoint", endpoint,
+                             "--depth-mm", "90"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if "inserting to 90 mm" in line:
+                break
+            assert time.monotonic() < deadline, "insertion did not start"
+        time.sleep(1.0)
+        # What a terminal does on Ctrl-C: SIGINT to the whole foreground process group.
+        os.killpg(proc.pid, signal.SIGINT)
+        rest, _ = proc.communicate(timeout=40)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, rest
+    assert "interrupted" in rest
+    assert processes_with(endpoint) == []
+    _channels, messages, metadata = _read(out / "session.mcap")
+    assert "summary" in metadata
+    states = [b["state"] for _, b in messages["pin/r1/state"]]
+    assert "INSERTING" in states and "TARGET_REACHED" not in states
+    depth = messages["pin/r1/tip_pose"][-1][1]["depth_m"]
+    assert 0.005 < depth < 0.09  # stopped part-way
+    assert math.isfinite(depth)

@@ -1,0 +1,88 @@
+"""The device's state machine: allowed transitions, latching, refusals."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from device.supervisor import TRANSITIONS, Supervisor
+from protocol.messages import CommandKind, DeviceState, EventKind
+
+S = DeviceState
+
+
+def _armed() -> Supervisor:
+    sup = Supervisor(max_depth_m=0.12)
+    assert sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t").accepted
+    sup.advance(S.ARMED, "drives enabled")
+    return sup
+
+
+def test_every_state_has_a_row_and_stopped_states_leave_only_by_reset() -> None:
+    assert set(TRANSITIONS) == set(DeviceState)
+    assert TRANSITIONS[S.ABORTED] <= {S.IDLE, S.FAULT}
+    assert TRANSITIONS[S.FAULT] == {S.IDLE}
+    for state, targets in TRANSITIONS.items():
+        if state is not S.FAULT:
+            assert S.FAULT in targets, f"{state} must be able to fault"
+
+
+def test_normal_insertion_sequence() -> None:
+    sup = _armed()
+    d = sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
+    assert d.accepted and d.state is S.INSERTING
+    sup.advance(S.TARGET_REACHED, "depth reached")
+    assert sup.snapshot() == (S.TARGET_REACHED, "depth reached", 0.06)
+    kinds = [e.kind for e in sup.drain_events()]
+    assert kinds == [EventKind.STATE_CHANGE] * 4 and sup.drain_events() == []
+
+
+def test_abort_is_latched_until_reset() -> None:
+    sup = _armed()
+    sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
+    assert sup.abort("operator").state is S.ABORTED
+    for kind, depth in ((CommandKind.ARM, None), (CommandKind.INSERT, 0.05)):
+        d = sup.handle_command(kind, target_depth_m=depth, issuer="t")
+        assert not d.accepted and d.state is S.ABORTED
+    sup.advance(S.ARMED, "loop must not leave ABORTED")
+    assert sup.state is S.ABORTED
+    assert sup.abort("again").detail == "already ABORTED"
+    assert sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t").state is S.IDLE
+    assert sup.snapshot()[2] is None
+
+
+def test_refusals_leave_the_state_unchanged() -> None:
+    sup = Supervisor(max_depth_m=0.12)
+    assert not sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="t").accepted  # not armed
+    sup = _armed()
+    for depth in (0.0, -0.01, 0.13):
+        d = sup.handle_command(CommandKind.INSERT, target_depth_m=depth, issuer="t")
+        assert not d.accepted and "outside" in d.detail and sup.state is S.ARMED
+    sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="t")
+    d = sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t")
+    assert not d.accepted and sup.state is S.INSERTING and "abort first" in d.detail
+
+
+def test_fault_overrides_abort_and_is_latched() -> None:
+    sup = _armed()
+    sup.abort("x")
+    sup.fault("drive fault")
+    assert sup.state is S.FAULT
+    sup.abort("y")
+    assert sup.state is S.FAULT
+
+
+def test_illegal_internal_transition_is_a_bug_not_a_silent_change() -> None:
+    sup = Supervisor(max_depth_m=0.1)
+    with pytest.raises(RuntimeError, match="not allowed"):
+        sup._transition(S.TARGET_REACHED, "bug")  # noqa: SLF001
+
+
+def test_wait_stop_sent_waits_for_the_loop() -> None:
+    sup = _armed()
+    assert not sup.wait_stop_sent(0.01)  # not stopped at all
+    sup.abort("t")
+    assert not sup.wait_stop_sent(0.01)  # stopped, but the loop has not sent the stop yet
+    threading.Timer(0.02, sup.stop_sent).start()
+    assert sup.wait_stop_sent(1.0)
