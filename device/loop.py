@@ -204,9 +204,11 @@ class ControlLoop:
         if self._fault_reset_ticks > 0:
             self._fault_reset_ticks -= 1
         moving = state is DeviceState.INSERTING
+        v_rail = out.insertion_velocity_m_s if moving else 0.0
+        v_rot = out.rotation_velocity_rad_s if moving else 0.0
         self._master.command(
-            rail=DriveOutput(self._controlword(state, meas.rail), out.insertion_velocity_m_s if moving else 0.0),
-            rotation=DriveOutput(self._controlword(state, meas.rotation), out.rotation_velocity_rad_s if moving else 0.0),
+            rail=DriveOutput(self._controlword(state, meas.rail), v_rail),
+            rotation=DriveOutput(self._controlword(state, meas.rotation), v_rot),
             mode=Mode.CYCLIC_SYNC_VELOCITY,
         )
 
@@ -238,7 +240,8 @@ class ControlLoop:
         hx, hy = math.atan(tip.slope_x), math.atan(tip.slope_y)
         node.publish(Topic.HEADING, Heading(
             robot_id=rid, seq=node.next_seq(Topic.HEADING), t_ns=t_ns, heading_x_rad=hx, heading_y_rad=hy,
-            deviation_rad=math.atan(math.hypot(tip.slope_x, tip.slope_y)), bevel_angle_rad=math.remainder(phi, 2 * math.pi),
+            deviation_rad=math.atan(math.hypot(tip.slope_x, tip.slope_y)),
+            bevel_angle_rad=math.remainder(phi, 2 * math.pi),
         ))
         _state, reason, _target = self._sup.snapshot()
         c = self.counters
@@ -256,5 +259,6 @@ class ControlLoop:
             robot_id=rid, seq=node.next_seq(Topic.CONTROLLER), t_ns=t_ns, controller=self._controller.name,
             status=out.status, compute_time_s=out.compute_time_s, period_s=self._period_s, iterations=out.iterations,
             cost=out.cost, lateral_error_x_m=tip.x_m, lateral_error_y_m=tip.y_m,
-            insertion_velocity_cmd_m_s=out.insertion_velocity_m_s, rotation_velocity_cmd_rad_s=out.rotation_velocity_rad_s,
+            insertion_velocity_cmd_m_s=out.insertion_velocity_m_s,
+            rotation_velocity_cmd_rad_s=out.rotation_velocity_rad_s,
         ))

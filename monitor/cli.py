@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 import uuid
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from protocol import transport
@@ -125,14 +125,14 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
     monitor_id = _monitor_id()
     metadata = {
         "session_id": uuid.uuid4().hex, "monitor_id": monitor_id, "robots": ns.robot,
-        "started_utc": datetime.now(timezone.utc).isoformat(), "hostname": socket.gethostname(),
+        "started_utc": datetime.now(UTC).isoformat(), "hostname": socket.gethostname(),
         "note": ns.note, "argv": json.dumps(sys.argv), "versions": json.dumps(_versions()),
     }
     with _session(ns) as session:
         station = Station(session, robot=ns.robot, out_dir=out, monitor_id=monitor_id, metadata=metadata,
                           rrd=not ns.no_rrd, view_rate_hz=ns.view_rate_hz).start()
-        print(f"pin-monitor: recording {ns.robot} into {out}" + (" — press 'a' or space to ABORT" if sys.stdin.isatty() else ""),
-              file=sys.stderr, flush=True)
+        hint = " - press 'a' or space to ABORT" if sys.stdin.isatty() else ""
+        print(f"pin-monitor: recording {ns.robot} into {out}{hint}", file=sys.stderr, flush=True)
         if sys.stdin.isatty():
             threading.Thread(target=_keyboard, args=(station, stop), name="keyboard", daemon=True).start()
         deadline = time.monotonic() + ns.duration_s if ns.duration_s else None

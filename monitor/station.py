@@ -10,8 +10,8 @@ from pathlib import Path
 import zenoh
 
 from monitor.operator import CommandResult, Operator
-from monitor.records import MonitorEventKind
 from monitor.recorder import RecordingSummary, SessionRecorder
+from monitor.records import MonitorEventKind
 from monitor.viewer import RerunViewer
 from protocol import keys
 from protocol.messages import CommandKind

@@ -1,0 +1,58 @@
+"""Bad configuration and unreachable hardware fail at start, with the field or the node named."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+from sim.canhub import CanHub
+from tests.conftest import command, free_port
+
+
+def _run(argv: list[str], timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(argv, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL, check=False)
+
+
+def test_device_config_with_an_unknown_field_names_it(tmp_path: Path) -> None:
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[loop]\nperiod_s = 0.002\n[can]\nbaudrate = 500000\n')
+    r = _run([*command("pin-device"), "--config", str(cfg), "--connect", "tcp/127.0.0.1:1"])
+    assert r.returncode == 2
+    assert "can.baudrate" in r.stderr and "Extra inputs are not permitted" in r.stderr
+
+
+def test_device_config_out_of_range_names_the_field(tmp_path: Path) -> None:
+    r = _run([*command("pin-device"), "--period-ms", "500", "--connect", "tcp/127.0.0.1:1"])
+    assert r.returncode == 2 and "loop.period_s" in r.stderr
+    cfg = tmp_path / "broken.toml"
+    cfg.write_text("robot_id = [")
+    r = _run([*command("pin-device"), "--config", str(cfg), "--connect", "tcp/127.0.0.1:1"])
+    assert r.returncode == 2 and "not valid TOML" in r.stderr
+
+
+def test_a_client_without_an_endpoint_is_refused() -> None:
+    for argv in ([*command("pin-device")], [*command("pin-monitor"), "abort", "--robot", "r1"],
+                 [*command("pin-sim"), "hardware"]):
+        r = _run(argv)
+        assert r.returncode == 2, argv
+        assert "--connect" in r.stderr
+
+
+def test_device_names_the_silent_nodes_and_exits(tmp_path: Path) -> None:
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[can]\nnode_start_timeout_s = 0.5\n")
+    with CanHub(port=0) as hub:  # a bus with nobody on it
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        r = _run([*command("pin-device"), "--config", str(cfg), "--can-port", str(hub.port), "--listen", endpoint])
+    assert r.returncode == 3
+    for node in ("rail drive", "rotation drive", "F/T sensor"):
+        assert node in r.stderr
+
+
+def test_info_on_a_file_that_is_not_a_session(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    r = _run([*command("pin-monitor"), "info", str(junk)])
+    assert r.returncode == 3 and "not a readable PIN session" in r.stderr
+    r = _run([*command("pin-monitor"), "info", str(tmp_path / "missing.mcap")])
+    assert r.returncode == 3 and "no such session file" in r.stderr
