@@ -14,12 +14,12 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from protocol import transport
-
 logger = logging.getLogger("device")
 
 
 def _parser() -> argparse.ArgumentParser:
+    from protocol import transport
+
     p = argparse.ArgumentParser(prog="pin-device", description="PIN device: sensing, control and CAN actuation.")
     p.add_argument("--config", type=Path, help="device config TOML (default: the simulated robot's)")
     p.add_argument("--robot-id", help="overrides robot_id")
@@ -67,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     from device.loop import ControlLoop
     from device.node import DeviceNode
     from device.supervisor import Supervisor
+    from protocol import transport
 
     try:
         config = load_config(ns.config, _overrides(ns))

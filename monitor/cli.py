@@ -24,14 +24,14 @@ import uuid
 from datetime import UTC, datetime
 from pathlib import Path
 
-from protocol import transport
-
 logger = logging.getLogger("monitor")
 
 SUBCOMMANDS = ("record", "abort", "command", "info")
 
 
 def _parser() -> argparse.ArgumentParser:
+    from protocol import transport
+
     p = argparse.ArgumentParser(prog="pin-monitor", description="PIN monitoring station.")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     sub = p.add_subparsers(dest="command", required=True)
@@ -68,6 +68,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def _session(ns: argparse.Namespace):  # noqa: ANN202 - zenoh is imported lazily
     import zenoh
+
+    from protocol import transport
 
     zargs = transport.zenoh_args_from(ns)
     conf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()

@@ -8,8 +8,6 @@ import signal
 import sys
 import threading
 
-from protocol import transport
-
 logger = logging.getLogger("sim")
 
 
@@ -25,6 +23,8 @@ def _add_hardware_args(p: argparse.ArgumentParser) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from protocol import transport
+
     p = argparse.ArgumentParser(prog="pin-sim", description="PIN simulator: emulated hardware and the demo.")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     sub = p.add_subparsers(dest="command", required=True)
@@ -44,7 +44,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     import can
     import zenoh
 
-    from protocol import keys
+    from protocol import keys, transport
     from protocol.codec import encode
     from protocol.messages import ImagingTip
     from sim.canhub import CanHub

@@ -163,6 +163,8 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         def alive(selector: str) -> bool:
             return any(r.ok is not None for r in router.liveliness().get(selector, timeout=0.5))
 
+        if stop.is_set():
+            raise KeyboardInterrupt
         stack.start("monitor", [*_command("pin-monitor"), "record", "--robot", ROBOT_ID, "--out", str(out),
                                 "--note", f"pin-sim demo, insertion to {ns.depth_mm:g} mm", *connect], stdin_tty=True)
         stack.wait_until("the monitor", lambda: alive(keys.monitors_alive_selector(ROBOT_ID)), 30, "monitor")
@@ -209,9 +211,12 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         print(f"pin-sim demo: process exit codes {json.dumps(bad)}; logs in {out}", file=sys.stderr)
         code = code or 1
     mcap_path = out / "session.mcap"
-    print(f"\nPIN demo: {'interrupted after' if interrupted else 'done in'} {time.monotonic() - t0:.1f} s; "
-          f"recording in {out}", flush=True)
-    if mcap_path.exists():
+    where = f"; recording in {out}" if mcap_path.exists() else ""
+    print(f"\nPIN demo: {'interrupted after' if interrupted else 'done in'} {time.monotonic() - t0:.1f} s{where}",
+          flush=True)
+    if not mcap_path.exists():
+        print("  nothing was recorded: interrupted before the monitor had started", flush=True)
+    else:
         info = subprocess.run([*_command("pin-monitor"), "info", str(mcap_path), "--events", "0"],
                               capture_output=True, text=True, check=False)
         print(info.stdout.rstrip() or info.stderr.rstrip(), flush=True)

@@ -15,10 +15,11 @@ from pathlib import Path
 import jsonschema
 import pyarrow as pa
 import pytest
+import zenoh
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from tests.conftest import command, free_port, processes_with
+from tests.conftest import command, free_port, processes_with, zenoh_config
 
 KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging")}
 DEPTH_MM = 60.0
@@ -130,7 +131,13 @@ def test_ctrl_c_mid_insertion_stops_all_three_and_leaves_a_readable_recording(tm
             if "inserting to 90 mm" in line:
                 break
             assert time.monotonic() < deadline, "insertion did not start"
-        time.sleep(1.0)
+        # Any other Zenoh peer that connects to the demo's endpoint sees the session's keys.
+        seen: dict[str, int] = {}
+        with zenoh.open(zenoh_config(mode="peer", connect=(endpoint,))) as peer:
+            sub = peer.declare_subscriber("pin/r1/*", lambda s: seen.__setitem__(str(s.key_expr), 1))
+            time.sleep(1.0)
+            sub.undeclare()
+        assert {"pin/r1/tip_pose", "pin/r1/wrench", "pin/r1/state", "pin/r1/imaging"} <= set(seen)
         # What a terminal does on Ctrl-C: SIGINT to the whole foreground process group.
         os.killpg(proc.pid, signal.SIGINT)
         rest, _ = proc.communicate(timeout=40)

@@ -1,0 +1,56 @@
+"""The monitoring station's operator paths: a key press aborts, a Zenoh JSON5 config file works."""
+
+from __future__ import annotations
+
+import json
+import os
+import pty
+import subprocess
+import time
+from pathlib import Path
+
+from protocol import codec, keys
+from protocol.messages import DeviceState, DeviceStatus
+from tests.conftest import Stack, command, liveliness_present, wait_for
+
+
+def test_a_key_press_in_the_running_monitor_aborts(stack: Stack, tmp_path: Path) -> None:
+    states: list[DeviceStatus] = []
+    sub = stack.session.declare_subscriber(keys.topic_key("r1", keys.Topic.STATE),
+                                           lambda s: states.append(codec.decode(DeviceStatus, s.payload.to_bytes())))
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([*command("pin-monitor"), "record", "--robot", "r1", "--out", str(tmp_path / "kbd"),
+                             "--no-rrd", "--connect", stack.endpoint], stdin=slave, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
+    os.close(slave)
+    try:
+        wait_for(lambda: len([r for r in stack.session.liveliness().get("pin/*/alive/monitor/*", timeout=0.5)
+                              if r.ok is not None]) >= 2, 30, "the second monitor")
+        time.sleep(0.5)  # its liveliness subscriber has seen the device
+        wait_for(lambda: bool(states) and states[-1].state is DeviceState.IDLE, 5, "telemetry")
+        os.write(master, b"a")
+        wait_for(lambda: states[-1].state is DeviceState.ABORTED, 5, "ABORTED after the key press")
+        assert "abort from mon-" in states[-1].reason
+    finally:
+        proc.send_signal(2)
+        out, _ = proc.communicate(timeout=20)
+        os.close(master)
+        sub.undeclare()
+    text = out.decode(errors="replace")
+    assert "ABORT requested from the keyboard" in text
+    assert "abort -> r1: accepted, state ABORTED, drives stopped" in text
+    assert proc.returncode == 0
+
+
+def test_commands_accept_a_zenoh_json5_config_file(stack: Stack, tmp_path: Path) -> None:
+    conf = tmp_path / "client.json5"
+    conf.write_text("// a monitoring station's Zenoh config\n" + json.dumps({
+        "mode": "client", "connect": {"endpoints": [stack.endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+    }))
+    result = subprocess.run([*command("pin-monitor"), "command", "arm", "--robot", "r1", "--zenoh-config", str(conf),
+                             "--wait-state", "ARMED", "--wait-timeout-s", "5"], capture_output=True, text=True,
+                            timeout=60, check=False)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "arm -> r1: accepted" in result.stdout and "r1: ARMED" in result.stdout
+    assert liveliness_present(stack.session, "pin/r1/alive/device")
