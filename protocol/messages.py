@@ -186,6 +186,7 @@ class ImagingTip(Message):
     position_m: Vector3
     sigma_m: float = Field(ge=0.0, description="1-sigma measurement noise of each axis")
     latency_s: float = Field(ge=0.0, description="age of the measurement when published")
+    target_m: Vector3 | None = Field(default=None, description="the target as imaged in the same frame, if seen")
 
 
 def _new_command_id() -> str:

@@ -7,6 +7,7 @@ import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 
 logger = logging.getLogger("sim")
 
@@ -18,8 +19,9 @@ def _add_hardware_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--can-channel", default="pin0")
     p.add_argument("--no-can-hub", action="store_true", help="join an existing socketcand hub instead of starting one")
     p.add_argument("--sync-period-ms", type=float, default=2.0, help="the device's SYNC period (lockstep dt)")
-    p.add_argument("--imaging-rate-hz", type=float, default=50.0, help="tip tracker rate; 0 = none")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenario", help="a shipped scenario (paper, realistic, stress) or a TOML file")
+    p.add_argument("--seed", type=int, help="overrides noise.seed")
+    p.add_argument("--forces", type=Path, help="drive the axial tissue forces from a recorded SESSION.mcap")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -35,7 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--depth-mm", type=float, default=60.0)
     demo.add_argument("--out", help="output folder (default: ./pin-session-YYYYmmdd-HHMMSS)")
     demo.add_argument("--endpoint", default=transport.DEMO_ENDPOINT, help="the embedded Zenoh router's endpoint")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--scenario", help="a shipped scenario (paper, realistic, stress) or a TOML file")
+    demo.add_argument("--seed", type=int, help="overrides noise.seed")
     demo.add_argument("--timeout-s", type=float, default=60.0, help="give up if the insertion takes longer")
     return p
 
@@ -48,14 +51,17 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     from protocol.codec import encode
     from protocol.messages import ImagingTip
     from sim.canhub import CanHub
-    from sim.errors import HubError
+    from sim.errors import HubError, SimError
     from sim.hardware import EmulatedHardware, HardwareConfig
+    from sim.replay import forces_from_session
+    from sim.scenario import load_scenario
 
     try:
-        config = HardwareConfig(robot_id=ns.robot_id, sync_period_s=ns.sync_period_ms / 1e3,
-                                imaging_rate_hz=ns.imaging_rate_hz, seed=ns.seed)
+        scenario = load_scenario(ns.scenario, {"noise.seed": ns.seed} if ns.seed is not None else None)
+        config = HardwareConfig(robot_id=ns.robot_id, sync_period_s=ns.sync_period_ms / 1e3, scenario=scenario)
         zargs = transport.zenoh_args_from(ns)
-    except ValueError as exc:
+        forces = forces_from_session(ns.forces) if ns.forces else None
+    except (SimError, ValueError) as exc:
         print(f"pin-sim hardware: {exc}", file=sys.stderr)
         return 2
     hub = None
@@ -82,10 +88,11 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
             bus = can.Bus(interface="socketcand", host=ns.can_host, port=hub.port if hub else ns.can_port,
                           channel=ns.can_channel, tcp_tune=True)
             try:
-                hw = EmulatedHardware(bus, config, publish_imaging=publish)
-                logger.info("hardware ready: CAN socketcand %s:%d channel %s, %s, imaging %.0f Hz",
+                hw = EmulatedHardware(bus, config, publish_imaging=publish, forces_by_depth=forces)
+                logger.info("hardware ready: CAN socketcand %s:%d channel %s, %s, imaging %.0f Hz%s",
                             ns.can_host, hub.port if hub else ns.can_port, ns.can_channel,
-                            transport.describe(zargs), config.imaging_rate_hz)
+                            transport.describe(zargs), scenario.imaging.rate_hz,
+                            f", axial forces replayed from {ns.forces}" if forces else "")
                 hw.run(stop)
                 truth = hw.truth()
                 logger.info("hardware stopped after %d SYNCs; true tip x %.3f mm y %.3f mm depth %.3f mm",

@@ -169,8 +169,10 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
                                 "--note", f"pin-sim demo, insertion to {ns.depth_mm:g} mm", *connect], stdin_tty=True)
         stack.wait_until("the monitor", lambda: alive(keys.monitors_alive_selector(ROBOT_ID)), 30, "monitor")
         print(f"  monitor recording into {out}", flush=True)
+        scenario_args = ["--scenario", ns.scenario] if ns.scenario else []
+        seed_args = ["--seed", str(ns.seed)] if ns.seed is not None else []
         stack.start("sim", [*_command("pin-sim"), "hardware", "--robot-id", ROBOT_ID, "--can-port", str(can_port),
-                            "--seed", str(ns.seed), *connect])
+                            *scenario_args, *seed_args, *connect])
 
         def hub_up() -> bool:
             try:

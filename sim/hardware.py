@@ -1,9 +1,11 @@
-"""The emulated robot hardware on a CAN bus: drives, F/T sensor, the plant behind them, an imager.
+"""The emulated robot hardware on a CAN bus: drives, F/T sensor and imager around the needle plant.
 
-One thread polls the bus. On every SYNC from the master it steps the plant by the nominal SYNC period
-(lockstep, so a run is deterministic for a seed whatever the scheduling jitter) and answers with the
-nodes' TPDOs, as cyclic-synchronous CiA 402 drives do. Heartbeats run on wall time. The image-based
-tip tracker publishes on the ``imaging`` Zenoh key every ``imaging_every`` SYNCs.
+One thread polls the bus. On every SYNC from the master it advances the plant by the nominal SYNC
+period in fixed steps (lockstep, so a run is a function of its scenario and seed whatever the
+scheduling jitter), the drives' servo loops running at the plant step, and answers with the nodes'
+TPDOs, as cyclic-synchronous CiA 402 drives do. Heartbeats run on wall time. The image-based tip
+tracker publishes on the ``imaging`` Zenoh key at its rate, each frame its latency after it was
+imaged (plant time).
 """
 
 from __future__ import annotations
@@ -23,8 +25,11 @@ from protocol import can_frames as cf
 from protocol.cia402 import DriveState
 from protocol.errors import CanFrameError
 from protocol.messages import ImagingTip, Vector3
+from sim.drives import ServoLoop
+from sim.needle import NeedleTissue
 from sim.nodes import HEARTBEAT_ERROR, Cia402Drive
-from sim.plant import Loads, NeedlePlant, PlantParams
+from sim.scenario import Scenario
+from sim.sensors import ForceTorqueSensor, TipTracker
 
 logger = logging.getLogger(__name__)
 
@@ -33,7 +38,7 @@ _SAFE_DRIVE_STATES = (DriveState.SWITCH_ON_DISABLED, DriveState.FAULT, DriveStat
 
 
 class HardwareConfig(BaseModel):
-    """Options of the emulated hardware (SI units)."""
+    """Options of the emulated hardware (SI units); the physics is the scenario's."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -41,12 +46,7 @@ class HardwareConfig(BaseModel):
     sync_period_s: float = Field(0.002, gt=0.0, le=0.1, description="the master's nominal SYNC period")
     heartbeat_period_s: float = Field(0.1, gt=0.0, le=10.0)
     heartbeat_consumer_s: float = Field(0.5, gt=0.0, le=10.0, description="master silent this long: drives fault")
-    ft_noise_n: float = Field(0.004, ge=0.0, description="1-sigma F/T force noise")
-    ft_torque_noise_nm: float = Field(2e-5, ge=0.0)
-    imaging_rate_hz: float = Field(50.0, ge=0.0, le=1000.0, description="0 turns the tip tracker off")
-    imaging_sigma_m: float = Field(2e-5, ge=0.0, description="paper scenario: 0.02 mm")
-    seed: int = 0
-    plant: PlantParams = PlantParams()
+    scenario: Scenario = Scenario()
 
 
 @dataclass
@@ -56,37 +56,71 @@ class HardwareCounters:
     imaging_published: int = 0
 
 
+@dataclass(frozen=True)
+class RunDraw:
+    """What the seed drew for this run (logged, and kept in the truth)."""
+
+    bevel_angle_rad: float
+    guide_offset_m: tuple[float, float]
+    target_drift_dir_rad: float
+
+
+def draw_run(scenario: Scenario) -> tuple[Scenario, RunDraw]:
+    """The per-run plant of the evaluation protocol: randomised parameters, bevel angle, template offset."""
+    sc = scenario.randomized()
+    rng = np.random.default_rng([scenario.noise.seed, 0xD1CE])
+    bevel = (math.radians(sc.tip.bevel_angle_deg) if sc.tip.bevel_angle_deg is not None
+             else float(rng.uniform(-math.pi, math.pi)))
+    sigma = sc.template.offset_mm * 1e-3
+    offset = (float(rng.normal(0.0, sigma)), float(rng.normal(0.0, sigma))) if sigma > 0 else (0.0, 0.0)
+    return sc, RunDraw(bevel, offset, float(rng.uniform(-math.pi, math.pi)))
+
+
 class EmulatedHardware:
     """Drives, F/T sensor and imager answering on ``bus``.
 
     Args:
-        bus: Any python-can bus (the sim uses socketcand through its own hub).
-        config: Hardware options.
+        bus: Any python-can bus (the sim uses socketcand through its own hub; tests use ``virtual``).
+        config: Hardware options and the scenario.
         publish_imaging: Called with each tip measurement (the CLI publishes it on Zenoh).
+        forces_by_depth: Recorded (depth, F_w, M_w) that replace the tissue's axial model.
     """
 
     def __init__(self, bus: can.BusABC, config: HardwareConfig,
-                 publish_imaging: Callable[[ImagingTip], None] | None = None) -> None:
+                 publish_imaging: Callable[[ImagingTip], None] | None = None,
+                 forces_by_depth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         self._bus = bus
         self.config = config
-        self.plant = NeedlePlant(config.plant, seed=config.seed)
-        self._rng = np.random.default_rng(config.seed + 1)
+        sc, self.draw = draw_run(config.scenario)
+        self.scenario = sc
+        self.plant = NeedleTissue(sc, bevel_angle_rad=self.draw.bevel_angle_rad,
+                                  guide_offset_m=self.draw.guide_offset_m,
+                                  target_drift_dir=self.draw.target_drift_dir_rad, forces_by_depth=forces_by_depth)
+        self.substeps = max(1, round(config.sync_period_s / self.plant.dt))
+        d = sc.drives
+        self.rail_servo = ServoLoop(self.plant.m_rail, d.rail_max_force_n, cf.RAIL_RATED_FORCE_N,
+                                    d.velocity_bandwidth_hz, quick_stop_decel=5.0)
+        self.rotation_servo = ServoLoop(d.rotation_inertia_kg_m2, d.rotation_max_torque_nm,
+                                        cf.ROTATION_RATED_TORQUE_NM, d.velocity_bandwidth_hz, quick_stop_decel=1000.0)
+        self.ft = ForceTorqueSensor(sigma_n=sc.noise.ft_sigma_n, drift_n_per_min=sc.noise.ft_drift_n,
+                                    seed=sc.noise.seed)
+        self.tracker = TipTracker(rate_hz=sc.imaging.rate_hz, latency_s=sc.imaging.latency_ms * 1e-3,
+                                  sigma_m=sc.noise.imaging_sigma_mm * 1e-3, seed=sc.noise.seed)
         self.rail = Cia402Drive(cf.RAIL_NODE, "rail", heartbeat_consumer_s=config.heartbeat_consumer_s)
         self.rotation = Cia402Drive(cf.ROTATION_NODE, "rotation", heartbeat_consumer_s=config.heartbeat_consumer_s)
         self.drives = {cf.RAIL_NODE: self.rail, cf.ROTATION_NODE: self.rotation}
         self.ft_nmt = cf.NmtState.PRE_OPERATIONAL
         self._publish_imaging = publish_imaging
-        self._imaging_every = (
-            max(1, round(1.0 / (config.imaging_rate_hz * config.sync_period_s))) if config.imaging_rate_hz > 0 else 0
-        )
         self._imaging_seq = 0
-        self._ft_counter = 0
-        self._loads = self.plant.step(config.sync_period_s, velocity_cmd_m_s=0.0, omega_cmd_rad_s=0.0,
-                                      rail_enabled=False, rotation_enabled=False)
         self._last_master_heartbeat: float | None = None
         self._next_heartbeat = 0.0
         self.counters = HardwareCounters()
         self._lock = threading.Lock()
+        logger.info("scenario %s (seed %d): k_t %.4f N/mm2, F_b %.3f N, friction %.3f N/mm, bevel %.0f deg, "
+                    "template offset (%.3f, %.3f) mm, %d modes, dt %.2f ms x %d per SYNC",
+                    sc.name, sc.noise.seed, sc.tissue.stiffness_n_per_mm2, sc.tip.bevel_force_n, sc.friction.n_per_mm,
+                    math.degrees(self.draw.bevel_angle_rad), *(v * 1e3 for v in self.draw.guide_offset_m),
+                    sc.needle.modes, self.plant.dt * 1e3, self.substeps)
 
     # --- bus I/O ------------------------------------------------------------------------------
 
@@ -132,8 +166,7 @@ class EmulatedHardware:
             command, node = cf.unpack_nmt(data)
             self._nmt(command, node)
         elif can_id == cf.SYNC_ID:
-            counter = cf.unpack_sync(data)
-            self._on_sync(counter)
+            self._on_sync(cf.unpack_sync(data))
         elif can_id == cf.heartbeat_id(cf.MASTER_NODE):
             cf.unpack_heartbeat(data)
             self._last_master_heartbeat = now
@@ -174,68 +207,58 @@ class EmulatedHardware:
 
     # --- the synchronous cycle ----------------------------------------------------------------
 
-    def _on_sync(self, counter: int) -> None:
-        dt = self.config.sync_period_s
-        rail, rot = self.rail, self.rotation
+    def advance(self) -> None:
+        """Advance the plant by one SYNC period with the drives' current commands."""
+        plant, rail, rot = self.plant, self.rail, self.rotation
+        v_rail = cf.rail_counts_to_m(rail.inputs.target_velocity_counts_s)
+        v_rot = cf.rotation_counts_to_rad(rot.inputs.target_velocity_counts_s)
         with self._lock:
-            self._loads = self.plant.step(
-                dt,
-                velocity_cmd_m_s=cf.rail_counts_to_m(rail.inputs.target_velocity_counts_s),
-                omega_cmd_rad_s=cf.rotation_counts_to_rad(rot.inputs.target_velocity_counts_s),
-                rail_enabled=rail.enabled,
-                rotation_enabled=rot.enabled,
-            )
+            for _ in range(self.substeps):
+                st = plant.st
+                force = self.rail_servo.effort_for(rail, v_rail, st.v, plant.dt)
+                torque = self.rotation_servo.effort_for(rot, v_rot, st.omega, plant.dt)
+                plant.step(force_u_n=force, torque_u_nm=torque)
+
+    def _on_sync(self, counter: int) -> None:
+        self.advance()
         self.counters.syncs += 1
-        s, loads = self.plant.state, self._loads
-        for drive, pos, vel, effort, rated in (
-            (rail, cf.rail_m_to_counts(s.depth_m), cf.rail_m_to_counts(s.velocity_m_s), loads.rail_force_n,
-             cf.RAIL_RATED_FORCE_N),
-            (rot, cf.rotation_rad_to_counts(s.phi_rad), cf.rotation_rad_to_counts(s.omega_rad_s),
-             loads.rotation_torque_nm, cf.ROTATION_RATED_TORQUE_NM),
+        st, out = self.plant.st, self.plant.outputs
+        for drive, servo, pos, vel in (
+            (self.rail, self.rail_servo, cf.rail_m_to_counts(st.s), cf.rail_m_to_counts(st.v)),
+            (self.rotation, self.rotation_servo, cf.rotation_rad_to_counts(st.phi),
+             cf.rotation_rad_to_counts(st.omega)),
         ):
             if drive.nmt is not cf.NmtState.OPERATIONAL:
                 continue
-            self._send(cf.tpdo1_id(drive.node_id), cf.pack_drive_tpdo1(drive.statusword, pos, 1000.0 * effort / rated))
+            self._send(cf.tpdo1_id(drive.node_id),
+                       cf.pack_drive_tpdo1(drive.statusword, pos, 1000.0 * servo.effort / servo.rated_effort))
             self._send(cf.tpdo2_id(drive.node_id), cf.pack_drive_tpdo2(vel, drive.inputs.mode, counter))
         if self.ft_nmt is cf.NmtState.OPERATIONAL:
-            self._send_ft(loads, counter)
-        if self._imaging_every and self.counters.syncs % self._imaging_every == 0:
-            self._imaging()
+            force, torque, status = self.ft.measure(out.base_force_body_n, out.base_torque_body_nm,
+                                                    self.config.sync_period_s)
+            self._send(cf.tpdo1_id(cf.FT_NODE), cf.pack_ft_tpdo(force, cf.FT_FORCE_N_PER_COUNT, status, counter))
+            self._send(cf.tpdo2_id(cf.FT_NODE), cf.pack_ft_tpdo(torque, cf.FT_TORQUE_NM_PER_COUNT, status, counter))
+        self._imaging(st.time_s, out.tip_m)
 
-    def _send_ft(self, loads: Loads, counter: int) -> None:
-        cfg = self.config
-        lever = self.plant.lever_arm_m
-        fx, fy = loads.lateral_force_n
-        force = (fx, fy, -loads.axial_resistance_n)
-        torque = (-fy * lever, fx * lever, -loads.resist_torque_nm)
-        noise_f = self._rng.normal(0.0, cfg.ft_noise_n, 3) if cfg.ft_noise_n > 0 else np.zeros(3)
-        noise_t = self._rng.normal(0.0, cfg.ft_torque_noise_nm, 3) if cfg.ft_torque_noise_nm > 0 else np.zeros(3)
-        f = tuple(float(v + n) for v, n in zip(force, noise_f, strict=True))
-        t = tuple(float(v + n) for v, n in zip(torque, noise_t, strict=True))
-        self._send(cf.tpdo1_id(cf.FT_NODE), cf.pack_ft_tpdo(f, cf.FT_FORCE_N_PER_COUNT, 0, counter))
-        self._send(cf.tpdo2_id(cf.FT_NODE), cf.pack_ft_tpdo(t, cf.FT_TORQUE_NM_PER_COUNT, 0, counter))
-
-    def _imaging(self) -> None:
+    def _imaging(self, now_s: float, tip_m: tuple[float, float, float]) -> None:
         if self._publish_imaging is None:
             return
-        s, sigma = self.plant.state, self.config.imaging_sigma_m
-        noise = self._rng.normal(0.0, sigma, 3) if sigma > 0 else np.zeros(3)
-        msg = ImagingTip(
-            robot_id=self.config.robot_id,
-            seq=self._imaging_seq,
-            t_ns=time.time_ns(),
-            position_m=Vector3(x=s.tip_x_m + noise[0], y=s.tip_y_m + noise[1], z=max(s.depth_m, 0.0) + noise[2]),
-            sigma_m=sigma,
-            latency_s=0.0,
-        )
-        self._imaging_seq += 1
-        self.counters.imaging_published += 1
-        self._publish_imaging(msg)
+        self.tracker.sample(now_s, tip_m, self.plant.target_m(self.scenario.target.depth_mm * 1e-3))
+        for fix in self.tracker.due(now_s):
+            x, y, z = fix.tip_m
+            tx, ty, tz = fix.target_m
+            msg = ImagingTip(
+                robot_id=self.config.robot_id, seq=self._imaging_seq, t_ns=time.time_ns(),
+                position_m=Vector3(x=x, y=y, z=z), sigma_m=self.scenario.noise.imaging_sigma_mm * 1e-3,
+                latency_s=max(0.0, now_s - fix.imaged_at_s), target_m=Vector3(x=tx, y=ty, z=tz),
+            )
+            self._imaging_seq += 1
+            self.counters.imaging_published += 1
+            self._publish_imaging(msg)
 
     def truth(self) -> dict[str, float]:
         """The plant's true state, for the sim's own log (never sent to the device)."""
         with self._lock:
-            s = self.plant.state
-            return {"depth_m": s.depth_m, "tip_x_m": s.tip_x_m, "tip_y_m": s.tip_y_m,
-                    "phi_rad": math.remainder(s.phi_rad, 2 * math.pi)}
-
+            out, st = self.plant.outputs, self.plant.st
+            return {"depth_m": out.insertion_depth_m, "rail_m": st.s, "tip_x_m": out.tip_m[0], "tip_y_m": out.tip_m[1],
+                    "phi_rad": math.remainder(st.phi, 2 * math.pi)}

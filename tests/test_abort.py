@@ -93,7 +93,10 @@ def test_abort_during_insertion_is_acknowledged_latched_and_stops_the_drives(sta
         assert all(t is not None and t - t_cmd < 0.050 for t in stops.values()), stops
 
         # Latched: commands to move are refused, nothing on the bus enables the drives, nothing moves.
+        depth_at_abort = watch.last.depth_m
+        time.sleep(0.1)  # the quick-stop ramp (5 m/s^2 from 10 mm/s: 10 um) and the servo settling
         depth_at_stop = watch.last.depth_m
+        assert depth_at_stop - depth_at_abort < 2e-4
         refused = operator.send("r1", CommandKind.INSERT, target_depth_m=0.1)
         assert refused.ack is not None and not refused.ack.accepted and refused.ack.state is DeviceState.ABORTED
         assert not operator.send("r1", CommandKind.ARM).ok
@@ -103,7 +106,7 @@ def test_abort_during_insertion_is_acknowledged_latched_and_stops_the_drives(sta
         assert after, "the device keeps commanding the drives every period"
         assert all(c.controlword == Controlword.QUICK_STOP and c.target_velocity_counts_s == 0 for c in after)
         assert watch.last.state is DeviceState.ABORTED and watch.last.abort_latched
-        assert abs(watch.last.depth_m - depth_at_stop) < 2e-5  # stopped within the quick-stop distance
+        assert abs(watch.last.depth_m - depth_at_stop) < 5e-6  # and held still
 
         # Reset leaves ABORTED; the device can be armed again.
         reset = operator.send("r1", CommandKind.RESET)

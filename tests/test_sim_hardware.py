@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 import uuid
@@ -14,7 +13,7 @@ import pytest
 from protocol import can_frames as cf
 from protocol.cia402 import Controlword, DriveState, Mode, drive_state
 from sim.hardware import EmulatedHardware, HardwareConfig
-from sim.plant import NeedlePlant, PlantParams
+from sim.scenario import load_scenario
 
 
 class Rig:
@@ -56,7 +55,8 @@ class Rig:
 
 @pytest.fixture
 def rig() -> Iterator[Rig]:
-    r = Rig(HardwareConfig(imaging_rate_hz=0, heartbeat_consumer_s=0.3, plant=PlantParams(initial_bevel_rad=0.0)))
+    scenario = load_scenario(None, {"imaging.rate_hz": 0, "tip.bevel_angle_deg": 0.0})
+    r = Rig(HardwareConfig(heartbeat_consumer_s=0.3, scenario=scenario))
     yield r
     r.close()
 
@@ -99,12 +99,18 @@ def test_cia402_sequence_motion_and_quick_stop(rig: Rig) -> None:
     depth = cf.rail_counts_to_m(cf.unpack_drive_tpdo1(frames[cf.tpdo1_id(cf.RAIL_NODE)])[1])
     assert depth == pytest.approx(0.005 * 0.4, rel=0.05)
     velocity = cf.rail_counts_to_m(cf.unpack_drive_tpdo2(frames[cf.tpdo2_id(cf.RAIL_NODE)])[0])
-    assert velocity == pytest.approx(0.005, rel=1e-3)
+    # the drive's PI velocity loop lags a little behind the growing pre-puncture load
+    assert velocity == pytest.approx(0.005, rel=0.08)
     rig.command(cf.RAIL_NODE, Controlword.QUICK_STOP, v)  # quick stop wins over the velocity
     for _ in range(20):
         frames = rig.sync()
     assert _state(frames, cf.RAIL_NODE) is DriveState.QUICK_STOP_ACTIVE
-    assert cf.unpack_drive_tpdo2(frames[cf.tpdo2_id(cf.RAIL_NODE)])[0] == 0
+    stopped_at = cf.unpack_drive_tpdo1(frames[cf.tpdo1_id(cf.RAIL_NODE)])[1]
+    for _ in range(50):
+        frames = rig.sync()
+    held = cf.unpack_drive_tpdo1(frames[cf.tpdo1_id(cf.RAIL_NODE)])[1]
+    assert abs(cf.rail_counts_to_m(held - stopped_at)) < 2e-5  # stopped and held within 20 um
+    assert abs(cf.rail_counts_to_m(cf.unpack_drive_tpdo2(frames[cf.tpdo2_id(cf.RAIL_NODE)])[0])) < 2e-4
 
 
 def test_drives_fault_when_the_master_heartbeat_stops(rig: Rig) -> None:
@@ -123,29 +129,3 @@ def test_drives_fault_when_the_master_heartbeat_stops(rig: Rig) -> None:
     rig.command(cf.RAIL_NODE, Controlword.FAULT_RESET)  # rising edge of bit 7
     time.sleep(0.02)
     assert _state(rig.sync(), cf.RAIL_NODE) is DriveState.SWITCH_ON_DISABLED
-
-
-def _insert(phi_schedule, depth_m: float = 0.06, dt: float = 0.002, seed: int = 0) -> NeedlePlant:  # noqa: ANN001
-    plant = NeedlePlant(PlantParams(initial_bevel_rad=0.0), seed=seed)
-    while plant.state.depth_m < depth_m:
-        target_phi = phi_schedule(plant.state.depth_m)
-        omega = 50.0 * math.remainder(target_phi - plant.state.phi_rad, 2 * math.pi)
-        plant.step(dt, velocity_cmd_m_s=0.01, omega_cmd_rad_s=omega, rail_enabled=True, rotation_enabled=True)
-    return plant
-
-
-def test_plant_bevel_drift_and_a_180_degree_flip() -> None:
-    straight = _insert(lambda z: 0.0)
-    k = PlantParams().bevel_curvature_per_m
-    assert straight.state.tip_x_m == pytest.approx(k * 0.06**2 / 2, rel=0.05)  # constant curvature
-    flipped = _insert(lambda z: 0.0 if z < 0.03 else math.pi)
-    # Closed form for a flip at half depth L/2: x(L) = k L^2 / 4 (half the drift), heading back to 0.
-    assert flipped.state.tip_x_m == pytest.approx(straight.state.tip_x_m / 2, rel=0.15)
-    assert flipped.state.slope_x == pytest.approx(0.0, abs=0.1 * straight.state.slope_x)
-
-
-def test_plant_is_deterministic_for_a_seed() -> None:
-    a = NeedlePlant(PlantParams(), seed=7)
-    b = NeedlePlant(PlantParams(), seed=7)
-    c = NeedlePlant(PlantParams(), seed=8)
-    assert a.state.phi_rad == b.state.phi_rad != c.state.phi_rad
