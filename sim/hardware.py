@@ -1,5 +1,10 @@
 """The emulated robot hardware on a CAN bus: drives, F/T sensor and imager around the needle plant.
 
+Each node is a ``canopen.LocalNode`` built from its EDS file (``sim/eds``): the object dictionary,
+the SDO server (identity, supported modes, rated values, PDO mapping, live process values) and the
+NMT slave are the canopen library's. The process data themselves are packed with
+:mod:`protocol.can_frames`, whose layout the tests check against the EDS PDO mapping.
+
 One thread polls the bus. On every SYNC from the master it advances the plant by the nominal SYNC
 period in fixed steps (lockstep, so a run is a function of its scenario and seed whatever the
 scheduling jitter), the drives' servo loops running at the plant step, and answers with the nodes'
@@ -16,8 +21,11 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from importlib import resources
+from typing import Any
 
 import can
+import canopen
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -44,7 +52,6 @@ class HardwareConfig(BaseModel):
 
     robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     sync_period_s: float = Field(0.002, gt=0.0, le=0.1, description="the master's nominal SYNC period")
-    heartbeat_period_s: float = Field(0.1, gt=0.0, le=10.0)
     heartbeat_consumer_s: float = Field(0.5, gt=0.0, le=10.0, description="master silent this long: drives fault")
     scenario: Scenario = Scenario()
 
@@ -74,6 +81,15 @@ def draw_run(scenario: Scenario) -> tuple[Scenario, RunDraw]:
     sigma = sc.template.offset_mm * 1e-3
     offset = (float(rng.normal(0.0, sigma)), float(rng.normal(0.0, sigma))) if sigma > 0 else (0.0, 0.0)
     return sc, RunDraw(bevel, offset, float(rng.uniform(-math.pi, math.pi)))
+
+
+def eds_path(name: str) -> str:
+    """Path of a shipped EDS file (``cia402_drive.eds``, ``ft_sensor.eds``)."""
+    return str(resources.files("sim") / "eds" / name)
+
+
+_NMT_STATES = {0: cf.NmtState.BOOT_UP, 4: cf.NmtState.STOPPED, 5: cf.NmtState.OPERATIONAL,
+               127: cf.NmtState.PRE_OPERATIONAL}
 
 
 class EmulatedHardware:
@@ -109,11 +125,18 @@ class EmulatedHardware:
         self.rail = Cia402Drive(cf.RAIL_NODE, "rail", heartbeat_consumer_s=config.heartbeat_consumer_s)
         self.rotation = Cia402Drive(cf.ROTATION_NODE, "rotation", heartbeat_consumer_s=config.heartbeat_consumer_s)
         self.drives = {cf.RAIL_NODE: self.rail, cf.ROTATION_NODE: self.rotation}
-        self.ft_nmt = cf.NmtState.PRE_OPERATIONAL
+        self.network = canopen.Network(bus)
+        self.od: dict[int, canopen.LocalNode] = {}
+        self._heartbeat_s: dict[int, float] = {}
+        for node_id, eds in ((cf.RAIL_NODE, "cia402_drive.eds"), (cf.ROTATION_NODE, "cia402_drive.eds"),
+                             (cf.FT_NODE, "ft_sensor.eds")):
+            self.od[node_id] = self._make_node(node_id, eds_path(eds))
+        self.od[cf.RAIL_NODE].sdo[0x6076].raw = round(cf.RAIL_RATED_FORCE_N * 1e3)  # mN (a linear axis)
+        self.od[cf.ROTATION_NODE].sdo[0x6076].raw = round(cf.ROTATION_RATED_TORQUE_NM * 1e3)  # mN m
         self._publish_imaging = publish_imaging
         self._imaging_seq = 0
         self._last_master_heartbeat: float | None = None
-        self._next_heartbeat = 0.0
+        self._next_heartbeat: dict[int, float] = {}
         self.counters = HardwareCounters()
         self._lock = threading.Lock()
         logger.info("scenario %s (seed %d): k_t %.4f N/mm2, F_b %.3f N, friction %.3f N/mm, bevel %.0f deg, "
@@ -127,10 +150,66 @@ class EmulatedHardware:
     def _send(self, can_id: int, data: bytes) -> None:
         self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
 
+    def _make_node(self, node_id: int, eds: str) -> canopen.LocalNode:
+        node = canopen.LocalNode(node_id, eds)
+        self.network.add_node(node)
+        node.tpdo.read(from_od=True)
+        # Heartbeats are sent by the poll loop at the period in 0x1017, not by python-can's cyclic
+        # tasks: those would write the bus from a second thread.
+        node.nmt.start_heartbeat = lambda ms, node_id=node_id: self._heartbeat_s.__setitem__(node_id, ms / 1e3)
+        node.nmt.stop_heartbeat = lambda node_id=node_id: self._heartbeat_s.__setitem__(node_id, 0.0)
+        node.nmt.update_heartbeat = lambda: None
+        self._heartbeat_s[node_id] = node.object_dictionary[0x1017].default / 1e3
+        node.add_read_callback(lambda index, subindex, od, node_id=node_id: self._read_live(node_id, index, subindex))
+        node.add_write_callback(lambda index, subindex, od, data, node_id=node_id:
+                                self._write_live(node_id, index, od, data))
+        return node
+
+    def nmt_state(self, node_id: int) -> cf.NmtState:
+        return _NMT_STATES.get(self.od[node_id].nmt._state, cf.NmtState.STOPPED)  # noqa: SLF001
+
+    def _read_live(self, node_id: int, index: int, subindex: int) -> Any:
+        """Process values read by SDO are the live ones."""
+        st = self.plant.st
+        drive = self.drives.get(node_id)
+        if drive is not None:
+            servo = self.rail_servo if drive is self.rail else self.rotation_servo
+            to_counts = cf.rail_m_to_counts if drive is self.rail else cf.rotation_rad_to_counts
+            live = {
+                0x6040: drive.inputs.controlword, 0x6041: drive.statusword, 0x6060: drive.inputs.mode,
+                0x6061: drive.inputs.mode, 0x6071: drive.inputs.target_torque_permille,
+                0x60FF: drive.inputs.target_velocity_counts_s, 0x607A: drive.inputs.target_position_counts,
+                0x6064: round(to_counts(st.s if drive is self.rail else st.phi)),
+                0x606C: round(to_counts(st.v if drive is self.rail else st.omega)),
+                0x6077: round(1000.0 * servo.effort / servo.rated_effort), 0x1001: 1 if drive.error_code else 0,
+            }
+            return live.get(index)
+        return None
+
+    def _write_live(self, node_id: int, index: int, od: Any, data: bytes) -> None:
+        """SDO downloads from the master act on the drive as its RPDOs do."""
+        value = od.decode_raw(data)
+        if index == 0x1017:
+            self._heartbeat_s[node_id] = value / 1e3
+            return
+        drive = self.drives.get(node_id)
+        if drive is None:
+            return
+        if index == 0x6060:
+            drive.inputs.mode = value
+        elif index == 0x6040:
+            drive.apply_controlword(value)
+            drive.inputs.controlword = value
+        elif index == 0x60FF:
+            drive.inputs.target_velocity_counts_s = value
+        elif index == 0x6071:
+            drive.inputs.target_torque_permille = value
+
     def boot(self) -> None:
-        """Send the boot-up heartbeat of every node (CiA 301: state 0 after power-on)."""
-        for node in (cf.RAIL_NODE, cf.ROTATION_NODE, cf.FT_NODE):
-            self._send(cf.heartbeat_id(node), cf.pack_heartbeat(cf.NmtState.BOOT_UP))
+        """Power-on: every node sends its boot-up message and enters PRE-OPERATIONAL (CiA 301)."""
+        for node in self.od.values():
+            node.nmt.send_command(0x81)
+            node.nmt.send_command(0x80)
 
     def run(self, stop: threading.Event) -> None:
         """Serve the bus until ``stop`` is set."""
@@ -147,11 +226,10 @@ class EmulatedHardware:
             self._tick_timers(now)
 
     def _tick_timers(self, now: float) -> None:
-        if now >= self._next_heartbeat:
-            self._next_heartbeat = now + self.config.heartbeat_period_s
-            for node, drive in self.drives.items():
-                self._send(cf.heartbeat_id(node), cf.pack_heartbeat(drive.nmt))
-            self._send(cf.heartbeat_id(cf.FT_NODE), cf.pack_heartbeat(self.ft_nmt))
+        for node_id, period in self._heartbeat_s.items():
+            if period > 0 and now >= self._next_heartbeat.get(node_id, 0.0):
+                self._next_heartbeat[node_id] = now + period
+                self._send(cf.heartbeat_id(node_id), cf.pack_heartbeat(self.nmt_state(node_id)))
         if self._last_master_heartbeat is not None:
             silent = now - self._last_master_heartbeat
             for drive in self.drives.values():
@@ -164,15 +242,18 @@ class EmulatedHardware:
         """Handle one frame from the bus."""
         if can_id == cf.NMT_ID:
             command, node = cf.unpack_nmt(data)
-            self._nmt(command, node)
+            self.network.notify(can_id, bytearray(data), now)
+            self._after_nmt(command, node)
         elif can_id == cf.SYNC_ID:
             self._on_sync(cf.unpack_sync(data))
         elif can_id == cf.heartbeat_id(cf.MASTER_NODE):
             cf.unpack_heartbeat(data)
             self._last_master_heartbeat = now
+        elif 0x600 < can_id <= 0x67F:  # SDO requests: the canopen SDO servers answer
+            self.network.notify(can_id, bytearray(data), now)
         else:
             for node, drive in self.drives.items():
-                if drive.nmt is not cf.NmtState.OPERATIONAL:
+                if self.nmt_state(node) is not cf.NmtState.OPERATIONAL:
                     continue
                 if can_id == cf.rpdo1_id(node):
                     cmd = cf.unpack_drive_rpdo1(data)
@@ -185,24 +266,14 @@ class EmulatedHardware:
                     drive.inputs.target_position_counts = sp.target_position_counts
                     drive.inputs.mode = sp.mode
 
-    def _nmt(self, command: cf.NmtCommand, node: int) -> None:
-        targets = [cf.RAIL_NODE, cf.ROTATION_NODE, cf.FT_NODE] if node == 0 else [node]
-        new = {
-            cf.NmtCommand.START: cf.NmtState.OPERATIONAL,
-            cf.NmtCommand.STOP: cf.NmtState.STOPPED,
-            cf.NmtCommand.PRE_OPERATIONAL: cf.NmtState.PRE_OPERATIONAL,
-            cf.NmtCommand.RESET_NODE: cf.NmtState.PRE_OPERATIONAL,
-            cf.NmtCommand.RESET_COMMUNICATION: cf.NmtState.PRE_OPERATIONAL,
-        }[command]
+    def _after_nmt(self, command: cf.NmtCommand, node: int) -> None:
+        targets = list(self.od) if node == 0 else [node] if node in self.od else []
         for n in targets:
-            if n in self.drives:
-                self.drives[n].nmt = new
-                if command in (cf.NmtCommand.RESET_NODE, cf.NmtCommand.STOP):
-                    self.drives[n].apply_controlword(0)
-            elif n == cf.FT_NODE:
-                self.ft_nmt = new
+            if command in (cf.NmtCommand.RESET_NODE, cf.NmtCommand.STOP) and n in self.drives:
+                self.drives[n].apply_controlword(0)  # the drive leaves OPERATION ENABLED
             if command in (cf.NmtCommand.RESET_NODE, cf.NmtCommand.RESET_COMMUNICATION):
-                self._send(cf.heartbeat_id(n), cf.pack_heartbeat(cf.NmtState.BOOT_UP))
+                self.od[n].nmt.send_command(0x81)  # boot-up message, then PRE-OPERATIONAL
+                self.od[n].nmt.send_command(0x80)
         logger.info("NMT %s for node(s) %s", command.name, targets)
 
     # --- the synchronous cycle ----------------------------------------------------------------
@@ -228,12 +299,12 @@ class EmulatedHardware:
             (self.rotation, self.rotation_servo, cf.rotation_rad_to_counts(st.phi),
              cf.rotation_rad_to_counts(st.omega)),
         ):
-            if drive.nmt is not cf.NmtState.OPERATIONAL:
+            if self.nmt_state(drive.node_id) is not cf.NmtState.OPERATIONAL:
                 continue
             self._send(cf.tpdo1_id(drive.node_id),
                        cf.pack_drive_tpdo1(drive.statusword, pos, 1000.0 * servo.effort / servo.rated_effort))
             self._send(cf.tpdo2_id(drive.node_id), cf.pack_drive_tpdo2(vel, drive.inputs.mode, counter))
-        if self.ft_nmt is cf.NmtState.OPERATIONAL:
+        if self.nmt_state(cf.FT_NODE) is cf.NmtState.OPERATIONAL:
             force, torque, status = self.ft.measure(out.base_force_body_n, out.base_torque_body_nm,
                                                     self.config.sync_period_s)
             self._send(cf.tpdo1_id(cf.FT_NODE), cf.pack_ft_tpdo(force, cf.FT_FORCE_N_PER_COUNT, status, counter))

@@ -1,9 +1,8 @@
-"""Emulated CANopen nodes: two CiA 402 drives and a 6-axis force/torque sensor.
+"""The CiA 402 device-control state machine of an emulated drive.
 
-Each node answers the frames of :mod:`protocol.can_frames` the way a real node does: boot-up
-heartbeat, NMT start/stop/reset, process data only while OPERATIONAL, the CiA 402 device-control
-state machine (shutdown, switch on, enable, quick stop, fault, fault reset), and a heartbeat-consumer
-timeout on the master: a drive whose master falls silent faults and stops, as a real drive does.
+Shutdown, switch on, enable operation, quick stop, disable voltage, fault and fault reset (rising
+edge of bit 7), as tabulated in CiA 402 part 2. The NMT slave and the object dictionary are the
+canopen library's (``sim.hardware``); a drive whose master falls silent faults and stops there.
 """
 
 from __future__ import annotations
@@ -11,7 +10,6 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from protocol import can_frames as cf
 from protocol.cia402 import STATUSWORD, Controlword, DriveState, Mode
 
 logger = logging.getLogger(__name__)
@@ -37,7 +35,6 @@ class Cia402Drive:
         self.node_id = node_id
         self.name = name
         self.heartbeat_consumer_s = heartbeat_consumer_s
-        self.nmt = cf.NmtState.PRE_OPERATIONAL
         self.state = DriveState.SWITCH_ON_DISABLED
         self.inputs = DriveInputs()
         self.error_code = 0

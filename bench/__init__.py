@@ -1,0 +1,1 @@
+"""Benchmarks and studies: they print figures (medians and percentiles); tests check correctness."""
