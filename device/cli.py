@@ -94,8 +94,16 @@ def main(argv: list[str] | None = None) -> int:
             logger.error("%s", exc)
             master.close()
             return 3
+        import time
+
+        from protocol import __version__
+        from protocol.messages import DeviceInfo
+
+        info = DeviceInfo(robot_id=config.robot_id, seq=0, t_ns=time.time_ns(), software_version=__version__,
+                          controller=controller.name, period_s=config.loop.period_s,
+                          config_json=config.model_dump_json())
         node = DeviceNode(session, robot_id=config.robot_id, supervisor=supervisor, estimator=estimator,
-                          abort_ack_timeout_s=max(0.02, 5 * config.loop.period_s))
+                          abort_ack_timeout_s=max(0.02, 5 * config.loop.period_s), info=info)
         loop = ControlLoop(config, master=master, supervisor=supervisor, controller=controller,
                            estimator=estimator, node=node)
         thread = threading.Thread(target=loop.run, args=(loop_stop,), name="control-loop")

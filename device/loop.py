@@ -250,7 +250,8 @@ class ControlLoop:
             abort_latched=state in STOPPED_STATES, depth_m=meas.rail.position, target_depth_m=target,
             drives=tuple(
                 DriveStatus(name=name, statusword=d.statusword, enabled=d.state is DriveState.OPERATION_ENABLED,
-                            fault=d.state is DriveState.FAULT, position=d.position, velocity=d.velocity)
+                            fault=d.state is DriveState.FAULT, position=d.position, velocity=d.velocity,
+                            effort=d.effort)
                 for name, d in (("rail", meas.rail), ("rotation", meas.rotation))
             ),
             overruns=c.overruns, missed_can_cycles=c.missed_can_cycles, rejected_messages=node.decoder.rejected,

@@ -19,7 +19,7 @@ from device.supervisor import Supervisor
 from protocol import keys
 from protocol.codec import Decoder, encode
 from protocol.keys import Topic
-from protocol.messages import Command, CommandAck, CommandKind, EventKind, ImagingTip, Message
+from protocol.messages import Command, CommandAck, CommandKind, DeviceInfo, EventKind, ImagingTip, Message
 
 logger = logging.getLogger(__name__)
 
@@ -28,7 +28,7 @@ class DeviceNode:
     """Zenoh I/O of one device. Publishing is done from the control thread only."""
 
     def __init__(self, session: zenoh.Session, *, robot_id: str, supervisor: Supervisor,
-                 estimator: TipEstimator, abort_ack_timeout_s: float) -> None:
+                 estimator: TipEstimator, abort_ack_timeout_s: float, info: DeviceInfo | None = None) -> None:
         self._session = session
         self.robot_id = robot_id
         self._supervisor = supervisor
@@ -55,6 +55,8 @@ class DeviceNode:
         self._queryable = session.declare_queryable(self._cmd_key, self._on_query)
         self._cmd_sub = session.declare_subscriber(self._cmd_key, self._on_command_put)
         self._imaging_sub = session.declare_subscriber(self._imaging_key, self._on_imaging)
+        self._info = info
+        self._info_queryable = session.declare_queryable(keys.info_key(robot_id), self._on_info)
         self._token: zenoh.LivelinessToken | None = None
         self.imaging_received = 0
 
@@ -65,7 +67,8 @@ class DeviceNode:
     def close(self) -> None:
         if self._token is not None:
             self._token.undeclare()
-        for entity in (self._queryable, self._cmd_sub, self._imaging_sub, *self._publishers.values()):
+        for entity in (self._queryable, self._info_queryable, self._cmd_sub, self._imaging_sub,
+                       *self._publishers.values()):
             entity.undeclare()
 
     # --- publishing (control thread) ----------------------------------------------------------
@@ -122,6 +125,14 @@ class DeviceNode:
                 return
             ack = self._execute(cmd, "query")
             query.reply(query.key_expr, encode(ack), encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(ack.SCHEMA))
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        with query:
+            if self._info is None:
+                query.reply_err("no device info")
+                return
+            query.reply(query.key_expr, encode(self._info),
+                        encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(self._info.SCHEMA))
 
     def _on_command_put(self, sample: zenoh.Sample) -> None:
         cmd = self.decoder.decode(self._cmd_key, Command, sample.payload.to_bytes())

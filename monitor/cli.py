@@ -4,6 +4,9 @@
     pin-monitor abort --robot r1                      one-shot abort, prints the acknowledgement
     pin-monitor command arm|insert|reset --robot r1 [--depth-mm 60] [--wait-state TARGET_REACHED]
     pin-monitor info SESSION.mcap [--json]            duration, counts per key, gaps, events, tip error
+    pin-monitor replay SESSION.mcap [--rate 1] [--loop] [--topics G] [--exclude G] [--start-offset S]
+                       [--robot NEW_ID] | --to-rrd OUT.rrd
+    pin-monitor recover BROKEN.mcap --out FIXED.mcap  salvage a session whose writer was killed
 
 Exit codes: 0 done; 1 command refused or wait ended in ABORTED/FAULT; 2 bad arguments;
 3 no acknowledgement / device not reachable / unreadable file.
@@ -26,7 +29,7 @@ from pathlib import Path
 
 logger = logging.getLogger("monitor")
 
-SUBCOMMANDS = ("record", "abort", "command", "info")
+SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -43,6 +46,13 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--view-rate-hz", type=float, default=30.0)
     rec.add_argument("--note", default="", help="operator note stored in the session metadata")
     rec.add_argument("--duration-s", type=float, help="stop by itself after this long")
+    rec.add_argument("--stale-ms", type=float, default=500.0, help="alarm when no tip pose arrives for this long")
+    rec.add_argument("--split-mb", type=float, help="start a new session-NNN.mcap at this size")
+    rec.add_argument("--split-s", type=float, help="start a new session-NNN.mcap after this long")
+    live = rec.add_mutually_exclusive_group()
+    live.add_argument("--spawn", action="store_true", help="also show the session in a native Rerun viewer")
+    live.add_argument("--serve-web", type=int, metavar="PORT",
+                      help="also serve the web viewer on http://127.0.0.1:PORT (bound to loopback only)")
     transport.add_zenoh_arguments(rec)
 
     ab = sub.add_parser("abort", help="send abort to one robot and print its acknowledgement")
@@ -58,6 +68,21 @@ def _parser() -> argparse.ArgumentParser:
     cmd.add_argument("--wait-timeout-s", type=float, default=60.0)
     cmd.add_argument("--timeout-s", type=float, default=1.0)
     transport.add_zenoh_arguments(cmd)
+
+    rp = sub.add_parser("replay", help="republish a session on Zenoh with its timing (never commands)")
+    rp.add_argument("file", type=Path)
+    rp.add_argument("--rate", type=float, default=1.0, help="pace vs recorded (0: as fast as possible)")
+    rp.add_argument("--loop", action="store_true")
+    rp.add_argument("--topics", action="append", default=[], metavar="GLOB", help="only these keys (repeatable)")
+    rp.add_argument("--exclude", action="append", default=[], metavar="GLOB", help="not these keys (repeatable)")
+    rp.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    rp.add_argument("--robot", help="publish as this robot id (keys and payloads)")
+    rp.add_argument("--to-rrd", type=Path, metavar="OUT.rrd", help="convert to a Rerun recording instead")
+    transport.add_zenoh_arguments(rp)
+
+    rc = sub.add_parser("recover", help="salvage a session file whose writer was killed")
+    rc.add_argument("file", type=Path)
+    rc.add_argument("--out", type=Path, required=True)
 
     info = sub.add_parser("info", help="summarise a session file")
     info.add_argument("file", type=Path)
@@ -130,9 +155,19 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
         "started_utc": datetime.now(UTC).isoformat(), "hostname": socket.gethostname(),
         "note": ns.note, "argv": json.dumps(sys.argv), "versions": json.dumps(_versions()),
     }
+    web = None
+    live = "spawn" if ns.spawn else None
+    if ns.serve_web is not None:
+        from monitor.webviewer import WebViewer
+
+        web = WebViewer(web_port=ns.serve_web).start()
+        live = web.grpc_url
+        print(f"pin-monitor: web viewer on {web.url}", file=sys.stderr, flush=True)
     with _session(ns) as session:
         station = Station(session, robot=ns.robot, out_dir=out, monitor_id=monitor_id, metadata=metadata,
-                          rrd=not ns.no_rrd, view_rate_hz=ns.view_rate_hz).start()
+                          rrd=not ns.no_rrd, view_rate_hz=ns.view_rate_hz, stale_after_s=ns.stale_ms / 1e3,
+                          split_bytes=int(ns.split_mb * 1e6) if ns.split_mb else None, split_s=ns.split_s,
+                          live=live).start()
         hint = " - press 'a' or space to ABORT" if sys.stdin.isatty() else ""
         print(f"pin-monitor: recording {ns.robot} into {out}{hint}", file=sys.stderr, flush=True)
         if sys.stdin.isatty():
@@ -142,6 +177,8 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
             if deadline is not None and time.monotonic() > deadline:
                 break
         summary = station.close()
+    if web is not None:
+        web.close()
     gaps = sum(s.gaps for s in summary.per_key.values())
     rejects = sum(summary.rejects.values())
     print(f"pin-monitor: {summary.messages} messages on {len(summary.per_key)} keys, {gaps} missing by sequence, "
@@ -216,6 +253,44 @@ def _info(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _replay(ns: argparse.Namespace, stop: threading.Event) -> int:
+    from monitor.errors import RecordingError
+
+    try:
+        if ns.to_rrd is not None:
+            from monitor.convert import mcap_to_rrd
+
+            written = mcap_to_rrd(ns.file, ns.to_rrd)
+            print(f"wrote {ns.to_rrd}: " + ", ".join(f"{k} {v}" for k, v in written.items()))
+            return 0
+        from monitor.replay import replay
+
+        if ns.rate < 0:
+            print("pin-monitor: --rate must be >= 0", file=sys.stderr)
+            return 2
+        with _session(ns) as session:
+            report = replay(session, ns.file, rate=ns.rate, loop=ns.loop, topics=ns.topics, exclude=ns.exclude,
+                            start_offset_s=ns.start_offset, robot=ns.robot, stop=stop)
+        print(report.describe(), flush=True)
+        return 0
+    except RecordingError as exc:
+        print(f"pin-monitor: {exc}", file=sys.stderr)
+        return 3
+
+
+def _recover(ns: argparse.Namespace) -> int:
+    from monitor.errors import RecordingError
+    from monitor.recover import recover
+
+    try:
+        report = recover(ns.file, ns.out)
+    except RecordingError as exc:
+        print(f"pin-monitor: {exc}", file=sys.stderr)
+        return 3
+    print(report.describe())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
 
@@ -236,6 +311,10 @@ def main(argv: list[str] | None = None) -> int:
             return _command(ns, "abort")
         if ns.command == "command":
             return _command(ns, ns.kind)
+        if ns.command == "replay":
+            return _replay(ns, stop)
+        if ns.command == "recover":
+            return _recover(ns)
         return _info(ns)
     except ValueError as exc:  # bad Zenoh flags
         print(f"pin-monitor: {exc}", file=sys.stderr)

@@ -50,6 +50,7 @@ class RecordingSummary:
     rejects: dict[tuple[str, str], int] = field(default_factory=dict)
     events: int = 0
     max_backlog: int = 0
+    parts: list[Path] = field(default_factory=list)
 
 
 def _message_type(key: str) -> type[Message]:
@@ -71,8 +72,14 @@ class SessionRecorder:
     """
 
     def __init__(self, path: Path, *, metadata: dict[str, str], flush_period_s: float = 1.0,
-                 chunk_size: int = 256 * 1024, sink: MessageSink | None = None) -> None:
-        self.path = Path(path)
+                 chunk_size: int = 256 * 1024, sink: MessageSink | None = None,
+                 split_bytes: int | None = None, split_s: float | None = None) -> None:
+        self.base_path = Path(path)
+        self._split_bytes = split_bytes
+        self._split_s = split_s
+        self._part = 0
+        self.parts: list[Path] = []
+        self.path = self._part_path(0)
         self._metadata = metadata
         self._flush_period_s = flush_period_s
         self._chunk_size = chunk_size
@@ -94,16 +101,31 @@ class SessionRecorder:
 
     # --- lifecycle ----------------------------------------------------------------------------
 
-    def start(self) -> SessionRecorder:
+    def _part_path(self, index: int) -> Path:
+        if self._split_bytes is None and self._split_s is None:
+            return self.base_path
+        return self.base_path.with_name(f"{self.base_path.stem}-{index:03d}{self.base_path.suffix}")
+
+    def _open_part(self) -> None:
+        self.path = self._part_path(self._part)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in _close_part()
         self._writer = Writer(self._stream, compression=CompressionType.ZSTD, chunk_size=self._chunk_size)
         self._writer.start(profile="", library="pin-monitor")
-        self._writer.add_metadata("session", self._metadata)
+        self._writer.add_metadata("session", {**self._metadata, "part": str(self._part)})
+        for name, data in self._extra_metadata:
+            self._writer.add_metadata(name, data)
         self._writer.flush()  # a file that is readable from the first second
+        self._schemas, self._channels = {}, {}
+        self._part_started = time.monotonic()
+        self.parts.append(self.path)
+        logger.info("recording to %s", self.path)
+
+    def start(self) -> SessionRecorder:
+        self._extra_metadata: list[tuple[str, dict[str, str]]] = []
+        self._open_part()
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
-        logger.info("recording to %s", self.path)
         return self
 
     def close(self, *, extra_metadata: dict[str, str] | None = None) -> RecordingSummary:
@@ -113,12 +135,16 @@ class SessionRecorder:
             self._thread.join()
             self._thread = None
         return RecordingSummary(self.path, self._messages, dict(self.stats), self.decoder.rejects(),
-                                self._events, self._max_backlog)
+                                self._events, self._max_backlog, list(self.parts))
 
     # --- producers (any thread) -----------------------------------------------------------------
 
     def submit_sample(self, key: str, payload: bytes, recv_t_ns: int) -> None:
         self._queue.put(("sample", key, payload, recv_t_ns))
+
+    def submit_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record (e.g. a device's configuration); repeated in every split part."""
+        self._queue.put(("metadata", name, dict(data)))
 
     def submit_event(self, kind: MonitorEventKind, detail: str, *, key: str = "",
                      latency_s: float | None = None) -> None:
@@ -161,10 +187,25 @@ class SessionRecorder:
             raise RuntimeError("recorder not started")
         return self._writer
 
+    def _maybe_split(self) -> None:
+        if self._stream is None:
+            return
+        too_big = self._split_bytes is not None and self._stream.tell() >= self._split_bytes
+        too_long = self._split_s is not None and time.monotonic() - self._part_started >= self._split_s
+        if too_big or too_long:
+            self._finish({"next_part": str(self._part_path(self._part + 1).name)})
+            self._part += 1
+            self._open_part()
+
     def _handle(self, item: tuple) -> None:
         if item[0] == "event":
             self._write_event(item[1])
             return
+        if item[0] == "metadata":
+            self._extra_metadata.append((item[1], item[2]))
+            self._require_writer().add_metadata(item[1], item[2])
+            return
+        self._maybe_split()
         _kind, key, payload, recv_t_ns = item
         try:
             cls = _message_type(key)

@@ -14,7 +14,9 @@ from monitor.recorder import RecordingSummary, SessionRecorder
 from monitor.records import MonitorEventKind
 from monitor.viewer import RerunViewer
 from protocol import keys
-from protocol.messages import CommandKind
+from protocol.codec import decode
+from protocol.errors import DecodeError
+from protocol.messages import CommandKind, DeviceInfo, Message
 
 logger = logging.getLogger(__name__)
 
@@ -27,7 +29,9 @@ class Station:
     """
 
     def __init__(self, session: zenoh.Session, *, robot: str, out_dir: Path, monitor_id: str,
-                 metadata: dict[str, str], rrd: bool = True, view_rate_hz: float = 30.0) -> None:
+                 metadata: dict[str, str], rrd: bool = True, view_rate_hz: float = 30.0,
+                 stale_after_s: float = 0.5, split_bytes: int | None = None, split_s: float | None = None,
+                 live: str | None = None) -> None:
         self._session = session
         self.robot = robot
         self.out_dir = Path(out_dir)
@@ -35,12 +39,18 @@ class Station:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.viewer = (
             RerunViewer(self.out_dir / "session.rrd", recording_id=metadata.get("session_id", monitor_id),
-                        rate_hz=view_rate_hz) if rrd else None
+                        rate_hz=view_rate_hz, live=live) if rrd else None
         )
-        self.recorder = SessionRecorder(self.out_dir / "session.mcap", metadata=metadata,
-                                        sink=self.viewer.submit if self.viewer else None)
+        self.recorder = SessionRecorder(self.out_dir / "session.mcap", metadata=metadata, sink=self._on_message,
+                                        split_bytes=split_bytes, split_s=split_s)
+        self.stale_after_s = stale_after_s
+        self._last_tip: dict[str, float] = {}
+        self._stale: set[str] = set()
+        self._stop = threading.Event()
+        self._watchdog = threading.Thread(target=self._watch, name="stale-watchdog", daemon=True)
         self.operator = Operator(session, issuer=monitor_id)
         self._devices: set[str] = set()
+        self._online_since: dict[str, float] = {}
         self._lock = threading.Lock()
         self._entities: list[object] = []
         self._token: zenoh.LivelinessToken | None = None
@@ -57,7 +67,51 @@ class Station:
         ))
         self._token = self._session.liveliness().declare_token(keys.monitor_alive_key(self.robot, self.monitor_id))
         rec.submit_event(MonitorEventKind.SESSION, f"recording {keys.data_selector(self.robot)} as {self.monitor_id}")
+        self._watchdog.start()
         return self
+
+    # --- alarms ---------------------------------------------------------------------------------
+
+    def _on_message(self, key: str, msg: Message) -> None:
+        """Every decoded message (recorder thread): feed the view, note when the tip pose was seen."""
+        if key.endswith("/tip_pose"):
+            self._last_tip[msg.robot_id] = time.monotonic()
+        if self.viewer is not None:
+            self.viewer.submit(key, msg)
+
+    def alarm(self, detail: str, *, key: str = "") -> None:
+        logger.error("ALARM: %s", detail)
+        self.recorder.submit_event(MonitorEventKind.ALARM, detail, key=key)
+        if self.viewer is not None:
+            self.viewer.alarm(detail)
+
+    def _watch(self) -> None:
+        while not self._stop.wait(0.05):
+            now = time.monotonic()
+            for robot in self.devices:
+                seen = self._last_tip.get(robot)
+                stale = seen is None or now - seen > self.stale_after_s
+                if stale and robot not in self._stale and (seen is not None or robot in self._online_since and
+                                                           now - self._online_since[robot] > self.stale_after_s):
+                    self._stale.add(robot)
+                    age = "never" if seen is None else f"{(now - seen) * 1e3:.0f} ms ago"
+                    self.alarm(f"{robot}: telemetry STALE (last tip pose {age})",
+                               key=keys.topic_key(robot, keys.Topic.TIP_POSE))
+                elif not stale and robot in self._stale:
+                    self._stale.discard(robot)
+                    self.recorder.submit_event(MonitorEventKind.DEVICE, f"{robot}: telemetry resumed")
+
+    def _fetch_info(self, robot: str) -> None:
+        try:
+            for reply in self._session.get(keys.info_key(robot), timeout=2.0):
+                if reply.ok is not None:
+                    info = decode(DeviceInfo, reply.ok.payload.to_bytes())
+                    self.recorder.submit_metadata(f"device/{robot}", {
+                        "software_version": info.software_version, "controller": info.controller,
+                        "period_s": repr(info.period_s), "config": info.config_json})
+                    return
+        except (zenoh.ZError, DecodeError) as exc:
+            logger.warning("no device info from %s: %s", robot, exc)
 
     def _on_device_liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -65,13 +119,15 @@ class Station:
         if sample.kind == zenoh.SampleKind.PUT:
             with self._lock:
                 self._devices.add(robot)
+                self._online_since[robot] = time.monotonic()
             self.recorder.submit_event(MonitorEventKind.DEVICE, f"device {robot} online", key=key)
             logger.info("device %s online", robot)
+            threading.Thread(target=self._fetch_info, args=(robot,), daemon=True).start()
         else:
             with self._lock:
                 self._devices.discard(robot)
-            self.recorder.submit_event(MonitorEventKind.ALARM, f"device {robot} LOST (liveliness)", key=key)
-            logger.error("device %s lost (liveliness token gone)", robot)
+            self._stale.discard(robot)
+            self.alarm(f"device {robot} LOST (liveliness token gone)", key=key)
 
     @property
     def devices(self) -> list[str]:
@@ -90,6 +146,9 @@ class Station:
         return [self.command(r, CommandKind.ABORT) for r in targets]
 
     def close(self) -> RecordingSummary:
+        self._stop.set()
+        if self._watchdog.is_alive():
+            self._watchdog.join()
         for entity in self._entities:
             entity.undeclare()  # type: ignore[attr-defined]
         if self._token is not None:

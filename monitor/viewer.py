@@ -20,7 +20,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from protocol.messages import DeviceStatus, Event, Heading, Message, TipPose, Wrench
+from protocol.messages import ControllerStatus, DeviceStatus, Event, Heading, Message, TipPose, Wrench
 
 logger = logging.getLogger(__name__)
 
@@ -31,13 +31,19 @@ _STOPPED = ("ABORTED", "FAULT")
 def blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="/world", name="Needle (mm)"),
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="/world", name="Needle (mm)"),
+                rrb.StateTimelineView(origin="/state", name="Device state"),
+                rrb.TextLogView(origin="/events", name="Events and alarms"),
+                row_shares=[5, 1, 2],
+            ),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/telemetry/lateral_error_mm", name="Lateral tip error (mm)"),
                 rrb.TimeSeriesView(origin="/telemetry/depth_mm", name="Depth (mm)"),
-                rrb.TimeSeriesView(origin="/telemetry/force_n", name="Tip force at base (N)"),
                 rrb.TimeSeriesView(origin="/telemetry/heading_deg", name="Tip heading (deg)"),
-                rrb.TextLogView(origin="/events", name="Events"),
+                rrb.TimeSeriesView(origin="/telemetry/force_n", name="Wrench at the needle base (N)"),
+                rrb.TimeSeriesView(origin="/telemetry/drive_effort", name="Drives: F_u (N), M_u (N mm)"),
+                rrb.TimeSeriesView(origin="/telemetry/solve_ms", name="Controller compute (ms)"),
             ),
             column_shares=[3, 2],
         ),
@@ -58,22 +64,37 @@ def needle_points_mm(tip: TipPose, n: int = 20) -> np.ndarray:
 class RerunViewer:
     """Feed decoded messages with :meth:`submit` (non-blocking, from the recorder thread)."""
 
-    def __init__(self, rrd_path: Path, *, recording_id: str, rate_hz: float = 30.0, max_queue: int = 2000) -> None:
+    def __init__(self, rrd_path: Path, *, recording_id: str, rate_hz: float = 30.0, max_queue: int = 2000,
+                 live: str | None = None) -> None:
+        """``live``: None (only the .rrd), ``"spawn"`` (the native viewer too) or a gRPC URL of a viewer
+        or of ``rerun --serve-web --bind 127.0.0.1`` to stream to as well."""
         self.path = Path(rrd_path)
         self._rec = rr.RecordingStream("pin_monitor", recording_id=recording_id)
-        self._rec.save(str(self.path), default_blueprint=blueprint())
+        sinks: list[object] = [rr.FileSink(str(self.path))]
+        if live == "spawn":
+            self._rec.spawn(connect=False)
+            sinks.append(rr.GrpcSink())
+        elif live:
+            sinks.append(rr.GrpcSink(url=live))
+        self._rec.set_sinks(*sinks, default_blueprint=blueprint())
         self._min_dt_ns = int(1e9 / rate_hz)
-        self._queue: queue.Queue[tuple[str, Message] | None] = queue.Queue(maxsize=max_queue)
+        self._queue: queue.Queue[tuple[str, Message | str] | None] = queue.Queue(maxsize=max_queue)
         self._last_ns: dict[tuple[str, str], int] = {}
         self._last_state: dict[str, str] = {}
         self._targets: dict[str, float] = {}
+        self._last_tip: dict[str, list[float]] = {}
         self.dropped = 0
         self.logged = 0
         self._robots: set[str] = set()
         self._thread = threading.Thread(target=self._run, name="rerun-viewer", daemon=True)
         self._thread.start()
 
+    def alarm(self, text: str) -> None:
+        """An alarm goes into the view at once (from any thread), never dropped."""
+        self._queue.put(("alarm", text))
+
     def submit(self, key: str, msg: Message) -> None:
+        """Queue a message for the view; drops (counted) if the view has fallen behind."""
         try:
             self._queue.put_nowait((key, msg))
         except queue.Full:
@@ -110,9 +131,17 @@ class RerunViewer:
         rec.log(f"telemetry/force_n/{robot}", rr.SeriesLines(names=["Fx", "Fy", "Fz"]), static=True)
         rec.log(f"telemetry/depth_mm/{robot}", rr.SeriesLines(names=["depth", "target"]), static=True)
         rec.log(f"telemetry/heading_deg/{robot}", rr.SeriesLines(names=["deviation", "x", "y"]), static=True)
+        rec.log(f"telemetry/drive_effort/{robot}", rr.SeriesLines(names=["F_u rail (N)", "M_u rotation (N mm)"]),
+                static=True)
         self._robots.add(robot)
 
-    def _log(self, key: str, msg: Message) -> None:
+    def _log(self, key: str, msg: Message | str) -> None:
+        if key == "alarm":
+            self._rec.log("events", rr.TextLog(f"ALARM {msg}", level="ERROR"))
+            self.logged += 1
+            return
+        if isinstance(msg, str):
+            return
         rec, robot = self._rec, msg.robot_id
         if robot not in self._robots:
             self._static(robot)
@@ -130,7 +159,13 @@ class RerunViewer:
                 rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
                 level = "ERROR" if msg.state.value in _STOPPED else "INFO"
                 rec.log("events", rr.TextLog(f"[{robot}] state {msg.state.value}: {msg.reason}", level=level))
+                rec.log(f"state/{robot}", rr.StateChange(state=msg.state.value))
                 self.logged += 1
+            if msg.drives and self._due(robot, "drives", msg.t_ns):
+                rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
+                efforts = {d.name: d.effort for d in msg.drives}
+                rec.log(f"telemetry/drive_effort/{robot}",
+                        rr.Scalars([efforts.get("rail", 0.0), efforts.get("rotation", 0.0) * 1e3]))
             return
         kind = type(msg).__name__
         if not self._due(robot, kind, msg.t_ns):
@@ -141,7 +176,8 @@ class RerunViewer:
             target = msg.target_depth_m if msg.target_depth_m is not None else self._targets.get(robot)
             base = f"world/{robot}"
             rec.log(f"{base}/needle", rr.LineStrips3D([needle_points_mm(msg)], radii=0.3, colors=[180, 180, 190]))
-            rec.log(f"{base}/tip", rr.Points3D([[p.x * 1e3, p.y * 1e3, p.z * 1e3]], radii=0.6, colors=[230, 80, 60]))
+            self._last_tip[robot] = [p.x * 1e3, p.y * 1e3, p.z * 1e3]
+            rec.log(f"{base}/tip", rr.Points3D([self._last_tip[robot]], radii=0.6, colors=[230, 80, 60]))
             if target is not None:
                 rec.log(f"{base}/target", rr.Points3D([[0.0, 0.0, target * 1e3]], radii=0.8, colors=[60, 200, 90]))
                 rec.log(f"{base}/planned", rr.LineStrips3D([[[0, 0, 0], [0, 0, target * 1e3]]], radii=0.1,
@@ -151,6 +187,12 @@ class RerunViewer:
         elif isinstance(msg, Wrench):
             f = msg.force_n
             rec.log(f"telemetry/force_n/{robot}", rr.Scalars([f.x, f.y, f.z]))
+            tip = self._last_tip.get(robot)
+            if tip is not None:  # lateral force at the base, drawn at the tip (10 mm per 0.1 N)
+                rec.log(f"world/{robot}/force", rr.Arrows3D(origins=[tip], vectors=[[f.x * 100, f.y * 100, 0.0]],
+                                                            colors=[240, 200, 40]))
+        elif isinstance(msg, ControllerStatus):
+            rec.log(f"telemetry/solve_ms/{robot}", rr.Scalars([msg.compute_time_s * 1e3]))
         elif isinstance(msg, Heading):
             rec.log(f"telemetry/heading_deg/{robot}", rr.Scalars([math.degrees(msg.deviation_rad),
                                                          math.degrees(msg.heading_x_rad),

@@ -11,6 +11,7 @@ Every key of one robot lives under ``pin/<robot_id>/``, so a monitor can watch o
     pin/<robot_id>/events        Event          device -> all   on every state change and command
     pin/<robot_id>/imaging       ImagingTip     imager -> device  at the imaging rate
     pin/<robot_id>/cmd           Command        queryable on the device; reply is CommandAck
+    pin/<robot_id>/info          DeviceInfo     queryable on the device: its configuration and versions
     pin/<robot_id>/alive/device  liveliness token of the device
     pin/<robot_id>/alive/monitor/<monitor_id>  liveliness token of each monitor
 """
@@ -48,6 +49,7 @@ PERIODIC_TOPICS: tuple[Topic, ...] = (
 )
 
 COMMAND = "cmd"
+INFO = "info"
 ALIVE = "alive"
 
 
@@ -76,6 +78,11 @@ def topic_key(robot_id: str, topic: Topic) -> str:
 def command_key(robot_id: str) -> str:
     """Key of the device's command queryable."""
     return f"{ROOT}/{check_robot_id(robot_id)}/{COMMAND}"
+
+
+def info_key(robot_id: str) -> str:
+    """Key of the device's info queryable (configuration, software version)."""
+    return f"{ROOT}/{check_robot_id(robot_id)}/{INFO}"
 
 
 def device_alive_key(robot_id: str) -> str:

@@ -128,6 +128,7 @@ class DriveStatus(_Model):
     fault: bool
     position: float = Field(description="rail: m; rotation: rad")
     velocity: float = Field(description="rail: m/s; rotation: rad/s")
+    effort: float = Field(0.0, description="the drive's actual force (rail, N: F_u) or torque (rotation, N m: M_u)")
 
 
 class DeviceStatus(Message):
@@ -189,6 +190,16 @@ class ImagingTip(Message):
     target_m: Vector3 | None = Field(default=None, description="the target as imaged in the same frame, if seen")
 
 
+class DeviceInfo(Message):
+    """What a device is: answered by its ``info`` queryable, stored in every session's metadata."""
+
+    SCHEMA: ClassVar[str] = "pin.DeviceInfo/1"
+    software_version: str = Field(max_length=64)
+    controller: str = Field(max_length=32)
+    period_s: float = Field(gt=0.0)
+    config_json: str = Field(max_length=32_000, description="the validated device configuration")
+
+
 def _new_command_id() -> str:
     return uuid.uuid4().hex
 
@@ -245,4 +256,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     ImagingTip,
     Command,
     CommandAck,
+    DeviceInfo,
 )

@@ -18,6 +18,7 @@ from protocol.messages import (
     CommandAck,
     CommandKind,
     ControllerStatus,
+    DeviceInfo,
     DeviceState,
     DeviceStatus,
     DriveStatus,
@@ -57,6 +58,7 @@ def examples() -> list[Message]:
         Command(**base, command=CommandKind.INSERT, issuer="mon", target_depth_m=0.06),
         CommandAck(**base, command_id="abc", command=CommandKind.ABORT, accepted=True, state=DeviceState.ABORTED,
                    detail="abort", drives_stopped=True),
+        DeviceInfo(**base, software_version="0.1.0", controller="pid", period_s=0.002, config_json='{"a": 1}'),
     ]
 
 
