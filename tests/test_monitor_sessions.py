@@ -1,0 +1,247 @@
+"""The monitoring station's recordings: crash-safe, replayable, convertible, with alarms and metadata."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pyarrow as pa
+import pytest
+import zenoh
+from mcap.reader import make_reader
+from rerun.chunk import RrdReader
+
+from monitor.operator import Operator
+from monitor.recorder import SessionRecorder
+from protocol import codec
+from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, Heading
+from tests.conftest import Procs, Stack, command, free_port, liveliness_present, wait_for
+
+
+def _read(path: Path) -> tuple[dict[str, list[tuple[int, int, dict]]], dict[str, dict[str, str]]]:
+    by_topic: dict[str, list[tuple[int, int, dict]]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        for _s, channel, message in reader.iter_messages(log_time_order=True):
+            row = (message.log_time, message.sequence, json.loads(message.data))
+            by_topic.setdefault(channel.topic, []).append(row)
+    return by_topic, meta
+
+
+def _drive_insertion(stack: Stack, depth_m: float = 0.04) -> None:
+    op = Operator(stack.session, issuer="test")
+    try:
+        assert op.wait_for_device("r1", 10)
+        assert op.send("r1", CommandKind.ARM).ok
+        time.sleep(0.2)
+        assert op.send("r1", CommandKind.INSERT, target_depth_m=depth_m).ok
+    finally:
+        op.close()
+
+
+def test_kill_9_of_the_monitor_loses_at_most_the_last_second(stack: Stack, tmp_path: Path) -> None:
+    _drive_insertion(stack)
+    time.sleep(3.0)
+    stack.procs.procs["monitor"].kill()  # SIGKILL: no chance to finish the file
+    stack.procs.procs["monitor"].wait()
+    t_kill = time.time_ns()
+    broken = stack.out / "session.mcap"
+    with open(broken, "rb") as f, pytest.raises(Exception):  # noqa: B017 - no footer: the reader refuses it
+        make_reader(f).get_summary()
+    fixed = tmp_path / "fixed.mcap"
+    r = subprocess.run([*command("pin-monitor"), "recover", str(broken), "--out", str(fixed)],
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 0, r.stderr
+    assert "recovered" in r.stdout
+    by_topic, meta = _read(fixed)
+    assert "session" in meta and "recovery" in meta
+    last = max(m[0] for msgs in by_topic.values() for m in msgs)
+    assert (t_kill - last) / 1e9 < 1.2  # flushed every second
+    tips = by_topic["pin/r1/tip_pose"]
+    assert len(tips) > 1000
+    seqs = [s for _t, s, _b in tips]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+def test_replay_reproduces_the_session_in_order_with_its_timing_and_never_sends_commands(
+        procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    session, endpoint = router
+    # A session with telemetry and, on purpose, a recorded command put.
+    source = tmp_path / "source.mcap"
+    rec = SessionRecorder(source, metadata={"robots": "r1"}).start()
+    t0 = time.time_ns()
+    for i in range(400):  # 2 s at 200 Hz
+        m = Heading(robot_id="r1", seq=i, t_ns=t0 + i * 5_000_000, heading_x_rad=i * 1e-4, heading_y_rad=0.0,
+                    deviation_rad=i * 1e-4, bevel_angle_rad=0.0)
+        rec.submit_sample("pin/r1/heading", codec.encode(m), t0 + i * 5_000_000)
+    abort = codec.encode(Command(robot_id="r1", t_ns=t0, command=CommandKind.ABORT, issuer="recorded"))
+    rec.submit_sample("pin/r1/cmd", abort, t0 + 1_000_000_000)
+    rec.close()
+
+    # A second monitor records the replay, remapped to robot r7.
+    out = tmp_path / "second"
+    procs.start("monitor2", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out), "--no-rrd",
+                             "--connect", endpoint])
+    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the second monitor")
+    commands: list[bytes] = []
+    sub = session.declare_subscriber("pin/*/cmd", lambda s: commands.append(s.payload.to_bytes()))
+    received: list[tuple[float, dict]] = []
+    sub2 = session.declare_subscriber("pin/r7/heading",
+                                      lambda s: received.append((time.monotonic(), json.loads(s.payload.to_bytes()))))
+    time.sleep(0.5)
+    r = subprocess.run([*command("pin-monitor"), "replay", str(source), "--robot", "r7", "--connect", endpoint],
+                       capture_output=True, text=True, timeout=60, check=False)
+    time.sleep(0.5)
+    sub.undeclare()
+    sub2.undeclare()
+    assert r.returncode == 0, r.stderr
+    assert "replayed 400 messages" in r.stdout and "1 command messages never sent" in r.stdout
+    assert commands == []  # the recorded abort was not sent
+    assert [b["seq"] for _t, b in received] == list(range(400))  # every message, in order
+    assert all(b["robot_id"] == "r7" for _t, b in received)
+    span = received[-1][0] - received[0][0]
+    assert span == pytest.approx(399 * 0.005, abs=0.05)  # the recorded 1.995 s
+    assert procs.stop("monitor2") == 0
+    by_topic, _meta = _read(out / "session.mcap")
+    assert [b["seq"] for _t, _s, b in by_topic["pin/r7/heading"]] == list(range(400))
+    assert "pin/r7/cmd" not in by_topic and "pin/r1/cmd" not in by_topic
+
+
+def test_replay_filters_and_rate(router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    session, endpoint = router
+    source = tmp_path / "s.mcap"
+    rec = SessionRecorder(source, metadata={}).start()
+    t0 = time.time_ns()
+    for i in range(100):
+        for topic in ("heading", "state"):
+            cls_body = Heading(robot_id="r1", seq=i, t_ns=t0, heading_x_rad=0.0, heading_y_rad=0.0,
+                               deviation_rad=0.0, bevel_angle_rad=0.0)
+            if topic == "heading":
+                rec.submit_sample("pin/r1/heading", codec.encode(cls_body), t0 + i * 10_000_000)
+            else:
+                st = DeviceStatus(robot_id="r1", seq=i, t_ns=t0, state=DeviceState.IDLE, reason="x",
+                                  abort_latched=False, depth_m=0.0, overruns=0, missed_can_cycles=0)
+                rec.submit_sample("pin/r1/state", codec.encode(st), t0 + i * 10_000_000)
+    rec.close()
+    got: list[str] = []
+    sub = session.declare_subscriber("pin/r1/*", lambda s: got.append(str(s.key_expr)))
+    time.sleep(0.3)
+    t = time.monotonic()
+    r = subprocess.run([*command("pin-monitor"), "replay", str(source), "--rate", "0", "--exclude", "*/state",
+                        "--start-offset", "0.5", "--connect", endpoint], capture_output=True, text=True, timeout=60,
+                       check=False)
+    elapsed = time.monotonic() - t
+    time.sleep(0.3)
+    sub.undeclare()
+    assert r.returncode == 0, r.stderr
+    assert set(got) == {"pin/r1/heading"} and len(got) == 50  # the second half, without the state key
+    assert elapsed < 10  # flat out, not the recorded 1 s pace plus start-up ... (start-up dominates)
+
+
+def test_converted_rrd_matches_the_mcap(tmp_path: Path, stack: Stack) -> None:
+    _drive_insertion(stack, 0.02)
+    time.sleep(2.5)
+    assert stack.procs.stop("monitor") == 0
+    rrd = tmp_path / "conv.rrd"
+    r = subprocess.run([*command("pin-monitor"), "replay", str(stack.out / "session.mcap"), "--to-rrd", str(rrd)],
+                       capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 0, r.stderr
+    by_topic, _ = _read(stack.out / "session.mcap")
+    store = RrdReader(str(rrd)).store()
+    tips = pa.Table.from_batches([c.to_record_batch() for c in
+                                  store.stream().filter(content="/world/r1/tip", is_static=False).to_chunks()])
+    assert tips.num_rows == len(by_topic["pin/r1/tip_pose"])
+    z_mm = sorted(p[0][2] for p in tips.column("Points3D:positions").to_pylist())
+    expected = sorted(b["pose"]["position"]["z"] * 1e3 for _t, _s, b in by_topic["pin/r1/tip_pose"])
+    assert z_mm == pytest.approx(expected, abs=1e-3)
+    states = pa.Table.from_batches([c.to_record_batch() for c in
+                                    store.stream().filter(content="/state/r1", is_static=False).to_chunks()])
+    seen = [s[0] for s in states.column("StateChange:state").to_pylist()]
+    assert seen[:4] == ["IDLE", "ARMING", "ARMED", "INSERTING"]
+
+
+def test_device_info_goes_into_the_session_metadata(stack: Stack) -> None:
+    time.sleep(0.5)
+    assert stack.procs.stop("monitor") == 0
+    _by_topic, meta = _read(stack.out / "session.mcap")
+    info = meta["device/r1"]
+    config = json.loads(info["config"])
+    assert info["controller"] == "pid" and config["robot_id"] == "r1" and config["loop"]["period_s"] == 0.002
+
+
+def test_stale_telemetry_and_a_lost_device_raise_alarms(stack: Stack) -> None:
+    time.sleep(0.5)
+    device = stack.procs.procs["device"]
+    device.send_signal(signal.SIGSTOP)  # hung: telemetry stops, liveliness ends after the lease (~1 s)
+    try:
+        time.sleep(2.0)
+    finally:
+        device.send_signal(signal.SIGCONT)
+    time.sleep(0.5)
+    stack.procs.procs["device"].kill()
+    time.sleep(0.5)
+    assert stack.procs.stop("monitor") == 0
+    by_topic, _ = _read(stack.out / "session.mcap")
+    alarms = [b["detail"] for _t, _s, b in by_topic["monitor/events"] if b["kind"] == "alarm"]
+    assert any("telemetry STALE" in a for a in alarms)
+    assert any("LOST" in a for a in alarms)
+    store = RrdReader(str(stack.out / "session.rrd")).store()
+    texts = pa.Table.from_batches([c.to_record_batch() for c in
+                                   store.stream().filter(content="/events", is_static=False).to_chunks()])
+    assert any("ALARM" in t[0] and "STALE" in t[0] for t in texts.column("TextLog:text").to_pylist())
+
+
+def test_split_by_size_keeps_every_message(procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    session, endpoint = router
+    out = tmp_path / "split"
+    procs.start("m", [*command("pin-monitor"), "record", "--robot", "r1", "--out", str(out), "--no-rrd",
+                      "--split-mb", "0.2", "--connect", endpoint])
+    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
+    pub = session.declare_publisher("pin/r1/heading", congestion_control=zenoh.CongestionControl.BLOCK)
+    n = 6000
+    for i in range(n):
+        pub.put(codec.encode(Heading(robot_id="r1", seq=i, t_ns=time.time_ns(), heading_x_rad=i * 1e-6,
+                                     heading_y_rad=0.0, deviation_rad=0.0, bevel_angle_rad=0.0)))
+        if i % 500 == 0:
+            time.sleep(0.01)
+    time.sleep(1.0)
+    assert procs.stop("m") == 0
+    parts = sorted(out.glob("session-*.mcap"))
+    assert len(parts) >= 2
+    seqs = []
+    for part in parts:
+        by_topic, meta = _read(part)
+        assert "session" in meta and "summary" in meta
+        seqs += [s for _t, s, _b in by_topic.get("pin/r1/heading", [])]
+    assert seqs == list(range(n))
+
+
+def test_web_viewer_listens_on_loopback_only(procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    session, endpoint = router
+    web_port = free_port()
+    procs.start("m", [*command("pin-monitor"), "record", "--robot", "r1", "--out", str(tmp_path / "w"),
+                      "--serve-web", str(web_port), "--connect", endpoint])
+    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 60, "the monitor")
+
+    def listeners() -> dict[int, str]:
+        found = {}
+        for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+            if not os.path.exists(table):
+                continue
+            for line in Path(table).read_text().splitlines()[1:]:
+                local, state = line.split()[1], line.split()[3]
+                if state == "0A":  # LISTEN
+                    addr, port = local.split(":")
+                    found[int(port, 16)] = addr
+        return found
+
+    wait_for(lambda: web_port in listeners(), 30, "the web viewer port")
+    addr = listeners()[web_port]
+    assert addr in ("0100007F", "00000000000000000000000001000000"), f"bound to {addr}, not 127.0.0.1"
+    assert procs.stop("m") == 0
+    assert "web viewer on http://127.0.0.1" in procs.log("m")
