@@ -73,7 +73,8 @@ class SessionRecorder:
 
     def __init__(self, path: Path, *, metadata: dict[str, str], flush_period_s: float = 1.0,
                  chunk_size: int = 256 * 1024, sink: MessageSink | None = None,
-                 split_bytes: int | None = None, split_s: float | None = None) -> None:
+                 split_bytes: int | None = None, split_s: float | None = None,
+                 event_sink: Callable[[MonitorEvent], None] | None = None) -> None:
         self.base_path = Path(path)
         self._split_bytes = split_bytes
         self._split_s = split_s
@@ -84,6 +85,7 @@ class SessionRecorder:
         self._flush_period_s = flush_period_s
         self._chunk_size = chunk_size
         self._sink = sink
+        self._event_sink = event_sink
         self._queue: queue.SimpleQueue[tuple] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._stream: BinaryIO | None = None
@@ -272,6 +274,8 @@ class SessionRecorder:
                            data=event.model_dump_json().encode(), sequence=self._event_seq)
         self._event_seq += 1
         self._events += 1
+        if self._event_sink is not None:
+            self._event_sink(event)
 
     def _finish(self, extra: dict[str, str]) -> None:
         writer = self._require_writer()

@@ -42,7 +42,8 @@ class Station:
                         rate_hz=view_rate_hz, live=live) if rrd else None
         )
         self.recorder = SessionRecorder(self.out_dir / "session.mcap", metadata=metadata, sink=self._on_message,
-                                        split_bytes=split_bytes, split_s=split_s)
+                                        split_bytes=split_bytes, split_s=split_s,
+                                        event_sink=self.viewer.monitor_event if self.viewer else None)
         self.stale_after_s = stale_after_s
         self._last_tip: dict[str, float] = {}
         self._stale: set[str] = set()

@@ -20,6 +20,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from monitor.records import MonitorEvent
 from protocol.messages import ControllerStatus, DeviceStatus, Event, Heading, Message, TipPose, Wrench
 
 logger = logging.getLogger(__name__)
@@ -93,6 +94,11 @@ class RerunViewer:
         """An alarm goes into the view at once (from any thread), never dropped."""
         self._queue.put(("alarm", text))
 
+    def monitor_event(self, event: MonitorEvent) -> None:
+        """The monitor's own events (gaps, rejects, commands and their acks) go into the view too."""
+        if event.kind.value != "alarm":  # alarms arrive through alarm()
+            self._queue.put(("monitor", f"{event.kind.value}: {event.detail}"))
+
     def submit(self, key: str, msg: Message) -> None:
         """Queue a message for the view; drops (counted) if the view has fallen behind."""
         try:
@@ -136,8 +142,9 @@ class RerunViewer:
         self._robots.add(robot)
 
     def _log(self, key: str, msg: Message | str) -> None:
-        if key == "alarm":
-            self._rec.log("events", rr.TextLog(f"ALARM {msg}", level="ERROR"))
+        if key in ("alarm", "monitor"):
+            text, level = (f"ALARM {msg}", "ERROR") if key == "alarm" else (f"[monitor] {msg}", "WARN")
+            self._rec.log("events", rr.TextLog(text, level=level))
             self.logged += 1
             return
         if isinstance(msg, str):

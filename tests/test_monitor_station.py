@@ -54,3 +54,26 @@ def test_commands_accept_a_zenoh_json5_config_file(stack: Stack, tmp_path: Path)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "arm -> r1: accepted" in result.stdout and "r1: ARMED" in result.stdout
     assert liveliness_present(stack.session, "pin/r1/alive/device")
+
+
+def test_abort_falls_back_to_a_plain_put_when_no_reply_comes(router) -> None:  # noqa: ANN001
+    """A device whose queryable is gone but which still listens on the key gets the abort as a put."""
+    import zenoh
+
+    from monitor.operator import Operator
+    from protocol.messages import Command, CommandKind
+    from tests.conftest import zenoh_config
+
+    session, endpoint = router
+    got: list[Command] = []
+    with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as fake_device:
+        sub = fake_device.declare_subscriber(keys.command_key("r9"),
+                                             lambda s: got.append(codec.decode(Command, s.payload.to_bytes())))
+        time.sleep(0.3)
+        op = Operator(session, issuer="test", timeout_s=0.3)
+        result = op.send("r9", CommandKind.ABORT)
+        wait_for(lambda: bool(got), 2, "the fallback put")
+        op.close()
+        sub.undeclare()
+    assert result.ack is None and result.via == "put" and "NO ACK" in result.describe()
+    assert got[0].command is CommandKind.ABORT and got[0].command_id == result.command.command_id
