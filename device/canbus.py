@@ -54,6 +54,8 @@ class Measurements:
     ft_status: int = 0
     complete: bool = False
     missing: tuple[int, ...] = ()
+    stale_counter: tuple[int, ...] = ()  # nodes whose sample counter did not advance (frozen data)
+    sync_counter: int = 0
     t_ns: int = 0
 
 
@@ -75,6 +77,8 @@ class CanMaster:
     """
 
     def __init__(self, config: CanConfig, *, period_s: float, bus: can.BusABC | None = None) -> None:
+        self._counters: dict[int, int] = {}
+        self._previous_counters: dict[int, int] = {}
         self._config = config
         self._period_s = period_s
         self._bus = bus
@@ -86,6 +90,7 @@ class CanMaster:
         self._modes_sent: dict[int, int] = {}
         self.bad_frames = 0
         self.emergencies: list[tuple[int, int]] = []
+        self.heartbeat_at: dict[int, float] = {}
 
     def open(self) -> CanMaster:
         if self._bus is None:
@@ -159,7 +164,12 @@ class CanMaster:
     # --- the cycle ----------------------------------------------------------------------------
 
     def cycle(self) -> Measurements:
-        """Send SYNC and collect the six TPDOs until they are all in or the PDO deadline passes."""
+        """Send SYNC and collect the nodes' TPDOs until this SYNC's burst has ended or the PDO deadline.
+
+        Every frame that arrives is applied in order (a frame of an earlier SYNC that arrives late is
+        newer than what we had). The cycle is *complete* when every expected PDO arrived at least once;
+        a node whose sample counter repeats the previous cycle's is *stale* (frozen data).
+        """
         self._sync_counter = cf.next_sync_counter(self._sync_counter)
         t_sync = time.monotonic()
         self._send(cf.SYNC_ID, cf.pack_sync(self._sync_counter))
@@ -170,8 +180,11 @@ class CanMaster:
             force_n=self._last.force_n,
             torque_nm=self._last.torque_nm,
         )
+        meas.sync_counter = self._sync_counter
+        self._counters = {}
         got: set[int] = set()
-        while got != _EXPECTED:
+        burst_end = cf.tpdo2_id(cf.FT_NODE)  # the last PDO the nodes send after a SYNC
+        while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
@@ -181,8 +194,13 @@ class CanMaster:
             can_id = self._dispatch(msg, meas)
             if can_id in _EXPECTED:
                 got.add(can_id)
+                if can_id == burst_end and self._counters.get(cf.FT_NODE) == self._sync_counter and got == _EXPECTED:
+                    break
         meas.complete = got == _EXPECTED
         meas.missing = tuple(sorted(_EXPECTED - got))
+        meas.stale_counter = tuple(sorted(
+            n for n, c in self._counters.items() if self._previous_counters.get(n) == c))
+        self._previous_counters.update(self._counters)
         meas.t_ns = time.time_ns()
         self._last = meas
         return meas
@@ -199,22 +217,26 @@ class CanMaster:
                     meas.rotation.statusword, meas.rotation.position = sw, cf.rotation_counts_to_rad(pos)
                     meas.rotation.effort = tq * cf.ROTATION_RATED_TORQUE_NM / 1000.0
             elif can_id in (cf.tpdo2_id(cf.RAIL_NODE), cf.tpdo2_id(cf.ROTATION_NODE)):
-                vel, mode, _counter = cf.unpack_drive_tpdo2(data)
+                vel, mode, counter = cf.unpack_drive_tpdo2(data)
+                self._check_counter(can_id - cf.TPDO2_BASE, counter, meas)
                 if can_id == cf.tpdo2_id(cf.RAIL_NODE):
                     meas.rail.velocity, meas.rail.mode = cf.rail_counts_to_m(vel), mode
                 else:
                     meas.rotation.velocity, meas.rotation.mode = cf.rotation_counts_to_rad(vel), mode
             elif can_id == cf.tpdo1_id(cf.FT_NODE):
-                meas.force_n, status, _ = cf.unpack_ft_tpdo(data, cf.FT_FORCE_N_PER_COUNT)
+                meas.force_n, status, counter = cf.unpack_ft_tpdo(data, cf.FT_FORCE_N_PER_COUNT)
                 meas.ft_status |= status
+                self._check_counter(cf.FT_NODE, counter, meas)
             elif can_id == cf.tpdo2_id(cf.FT_NODE):
-                meas.torque_nm, status, _ = cf.unpack_ft_tpdo(data, cf.FT_TORQUE_NM_PER_COUNT)
+                meas.torque_nm, status, counter = cf.unpack_ft_tpdo(data, cf.FT_TORQUE_NM_PER_COUNT)
                 meas.ft_status |= status
+                self._check_counter(cf.FT_NODE, counter, meas)
             elif cf.HEARTBEAT_BASE < can_id <= cf.HEARTBEAT_BASE + 0x7F:
                 node = can_id - cf.HEARTBEAT_BASE
                 cf.unpack_heartbeat(data)
                 if node in NODE_NAMES:
                     self._heard.add(node)
+                    self.heartbeat_at[node] = time.monotonic()
             elif cf.EMCY_BASE < can_id <= cf.EMCY_BASE + 0x7F and len(data) == 8:
                 code = int.from_bytes(data[:2], "little")
                 self.emergencies.append((can_id - cf.EMCY_BASE, code))
@@ -223,6 +245,14 @@ class CanMaster:
             self.bad_frames += 1
             logger.warning("dropped bad frame 0x%03x: %s", can_id, exc)
         return can_id
+
+    def _check_counter(self, node: int, counter: int, meas: Measurements) -> None:
+        self._counters[node] = counter
+
+    def silent_nodes(self, timeout_s: float) -> list[int]:
+        """Nodes whose heartbeat has not been heard for ``timeout_s``."""
+        now = time.monotonic()
+        return [n for n in NODE_NAMES if now - self.heartbeat_at.get(n, now) > timeout_s]
 
     def command(self, *, rail: DriveOutput, rotation: DriveOutput, mode: int) -> None:
         """Send both drives' RPDO1 (controlword + target velocity); RPDO2 (mode) when it changes."""

@@ -81,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     logger.info("robot %s, %s, CAN %s:%s, period %.1f ms", config.robot_id, transport.describe(zargs),
                 config.can.interface, config.can.channel, config.loop.period_s * 1e3)
 
-    supervisor = Supervisor(max_depth_m=config.limits.max_depth_m)
+    from protocol.messages import ReasonCode
+
+    supervisor = Supervisor(max_depth_m=config.limits.max_depth_m,
+                            retract_on=[ReasonCode(c) for c in config.safety.retract_on])
     estimator = TipEstimator(max_age_s=config.zenoh.imaging_max_age_s)
     controller = PidSteering(config.pid, config.limits)
     loop_stop = threading.Event()
@@ -103,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
                           controller=controller.name, period_s=config.loop.period_s,
                           config_json=config.model_dump_json())
         node = DeviceNode(session, robot_id=config.robot_id, supervisor=supervisor, estimator=estimator,
-                          abort_ack_timeout_s=max(0.02, 5 * config.loop.period_s), info=info)
+                          abort_ack_timeout_s=max(0.02, 5 * config.loop.period_s), info=info,
+                          on_monitor_lost=config.safety.on_monitor_lost, require_monitor=config.safety.require_monitor)
         loop = ControlLoop(config, master=master, supervisor=supervisor, controller=controller,
                            estimator=estimator, node=node)
         thread = threading.Thread(target=loop.run, args=(loop_stop,), name="control-loop")
@@ -117,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
                 break
         if code == 0:
             # A local signal takes the same path as an operator abort: stop the drives, then leave.
-            supervisor.abort(f"{why[0] if why else 'stop'} on the device")
+            supervisor.abort(f"{why[0] if why else 'stop'} on the device", ReasonCode.LOCAL_SIGNAL)
             if not supervisor.wait_stop_sent(0.5):
                 logger.error("drives were not sent a stop before shutdown")
         loop_stop.set()

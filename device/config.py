@@ -14,6 +14,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from device.errors import ConfigError
+from protocol.messages import ReasonCode
 
 
 class _Section(BaseModel):
@@ -47,6 +48,8 @@ class LoopConfig(_Section):
     period_s: float = Field(0.002, ge=0.0005, le=0.05, description="control period (SYNC period)")
     max_missed_cycles: int = Field(3, ge=1, le=100, description="consecutive incomplete CAN cycles before FAULT")
     arm_timeout_s: float = Field(1.0, gt=0.0, le=10.0)
+    realtime_priority: int | None = Field(
+        20, ge=1, le=99, description="SCHED_FIFO priority of the control thread (None: normal scheduling)")
 
 
 class PidConfig(_Section):
@@ -69,6 +72,31 @@ class LimitsConfig(_Section):
     max_axial_force_n: float = Field(10.0, gt=0.0, le=20.0)
 
 
+class SafetyConfig(_Section):
+    """Watchdogs and the safe action per cause (see device/supervisor.py and the README's safety section)."""
+
+    on_monitor_lost: Literal["hold", "abort", "ignore"] = Field(
+        "hold", description="when the last monitoring station's liveliness token goes away")
+    require_monitor: bool = Field(True, description="refuse arm and insert while no monitor is connected")
+    retract_on: tuple[str, ...] = Field(
+        (), description="reason codes whose safe action is stop-and-retract instead of stop-and-hold")
+    retract_speed_m_s: float = Field(0.001, gt=0.0, le=0.005)
+    retract_to_m: float = Field(0.0005, ge=0.0, le=0.01, description="retraction ends at this depth")
+    node_heartbeat_timeout_s: float = Field(0.35, gt=0.0, le=5.0, description="a node silent this long: FAULT")
+    max_overrun_streak: int = Field(10, ge=1, le=10_000, description="consecutive late periods before FAULT")
+    max_lateral_m: float = Field(0.005, gt=0.0, le=0.05, description="tip off the line by more: FAULT")
+    max_bending_force_n: float = Field(1.0, gt=0.0, le=20.0, description="lateral force at the needle base")
+    overspeed_factor: float = Field(1.5, ge=1.0, le=5.0, description="measured speed over the limit by this ...")
+    overspeed_s: float = Field(0.05, ge=0.0, le=1.0, description="... for this long: a runaway (puncture jolts pass)")
+
+    @model_validator(mode="after")
+    def _codes(self) -> SafetyConfig:
+        unknown = [c for c in self.retract_on if c not in ReasonCode.__members__]
+        if unknown:
+            raise ValueError(f"safety.retract_on: unknown reason codes {unknown}")
+        return self
+
+
 class ZenohConfig(_Section):
     imaging_max_age_s: float = Field(0.5, gt=0.0, le=10.0, description="older tip measurements are not used")
 
@@ -80,6 +108,7 @@ class DeviceConfig(_Section):
     loop: LoopConfig = LoopConfig()
     pid: PidConfig = PidConfig()
     limits: LimitsConfig = LimitsConfig()
+    safety: SafetyConfig = SafetyConfig()
     zenoh: ZenohConfig = ZenohConfig()
 
     @model_validator(mode="after")

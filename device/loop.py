@@ -8,20 +8,22 @@ absolute (``next += period``) on the monotonic clock; a period that ends late co
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
 
-from device.canbus import CanMaster, DriveOutput, DriveReading, Measurements
+from device.canbus import NODE_NAMES, CanMaster, DriveOutput, DriveReading, Measurements
 from device.config import DeviceConfig
 from device.controller import ControlInputs, Controller, ControlOutput
 from device.errors import BusError
 from device.estimator import TipEstimate, TipEstimator
 from device.node import DeviceNode
-from device.supervisor import ENABLED_STATES, STOPPED_STATES, Supervisor
-from protocol.can_frames import FT_STATUS_SATURATED
+from device.supervisor import ENABLED_STATES, LATCHED_STATES, STOPPED_STATES, Supervisor
+from protocol.can_frames import FT_NODE, FT_STATUS_SATURATED
 from protocol.cia402 import Controlword, DriveState, Mode
 from protocol.keys import Topic
 from protocol.messages import (
@@ -33,6 +35,7 @@ from protocol.messages import (
     Heading,
     Pose,
     Quaternion,
+    ReasonCode,
     Time,
     TipPose,
     Vector3,
@@ -42,6 +45,7 @@ from protocol.messages import (
 logger = logging.getLogger(__name__)
 
 _IDLE_OUTPUT = ControlOutput(0.0, 0.0, "idle", 0.0)
+R = ReasonCode
 
 #: Controlword that moves a drive one step towards OPERATION ENABLED.
 _ENABLE_STEP = {
@@ -57,8 +61,11 @@ _ENABLE_STEP = {
 class LoopCounters:
     ticks: int = 0
     overruns: int = 0
+    overrun_streak: int = 0
     missed_can_cycles: int = 0
     missed_streak: int = 0
+    stale_streak: int = 0
+    overspeed_streak: int = 0
 
 
 def _tip_quaternion(slope_x: float, slope_y: float, phi: float) -> Quaternion:
@@ -84,6 +91,19 @@ def _tip_quaternion(slope_x: float, slope_y: float, phi: float) -> Quaternion:
     )
 
 
+def set_realtime(priority: int | None, what: str) -> bool:
+    """Run the calling thread under SCHED_FIFO at ``priority``; logs and carries on if not permitted."""
+    if priority is None:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        logger.warning("%s: SCHED_FIFO %d not permitted (%s); running with normal scheduling", what, priority, exc)
+        return False
+    logger.info("%s: SCHED_FIFO priority %d", what, priority)
+    return True
+
+
 class ControlLoop:
     def __init__(self, config: DeviceConfig, *, master: CanMaster, supervisor: Supervisor,
                  controller: Controller, estimator: TipEstimator, node: DeviceNode) -> None:
@@ -97,19 +117,22 @@ class ControlLoop:
         self.counters = LoopCounters()
         self._arming_since: float | None = None
         self._fault_reset_ticks = 0
+        self._emcy_seen = 0
         self._last_state = supervisor.state
 
     # --- run ----------------------------------------------------------------------------------
 
     def run(self, stop: threading.Event) -> None:
         """Run periods until ``stop`` is set; a bus failure latches FAULT and ends the loop."""
+        set_realtime(self._cfg.loop.realtime_priority, "control loop")
+        gc.freeze()  # everything allocated so far is never scanned again: shorter collector pauses
         period = self._period_s
         next_t = time.monotonic()
         while not stop.is_set():
             try:
                 self.tick()
             except BusError as exc:
-                self._sup.fault(f"CAN bus failed: {exc}")
+                self._sup.fault(f"CAN bus failed: {exc}", R.CAN_BUS_ERROR)
                 self._publish_events()
                 logger.error("control loop stopped: %s", exc)
                 return
@@ -117,9 +140,11 @@ class ControlLoop:
             slack = next_t - time.monotonic()
             if slack < 0:
                 self.counters.overruns += 1
+                self.counters.overrun_streak += 1
                 if slack < -period:  # more than a whole period late: re-phase instead of bursting
                     next_t = time.monotonic()
             else:
+                self.counters.overrun_streak = 0
                 time.sleep(slack)
 
     def tick(self) -> None:
@@ -136,51 +161,91 @@ class ControlLoop:
                 slope_x=tip.slope_x, slope_y=tip.slope_y, phi_rad=meas.rotation.position, dt_s=self._period_s,
             ))
             if out.status != "ok":
-                self._sup.fault(f"controller {self._controller.name} failed: {out.status}")
+                self._sup.fault(f"controller {self._controller.name} failed: {out.status}", R.CONTROLLER_FAILED)
                 out = _IDLE_OUTPUT
             elif out.insertion_velocity_m_s == 0.0:
-                self._sup.advance(DeviceState.TARGET_REACHED, f"depth {meas.rail.position * 1e3:.3f} mm")
+                self._sup.advance(DeviceState.TARGET_REACHED, f"depth {meas.rail.position * 1e3:.3f} mm",
+                                  R.TARGET_REACHED)
+                out = _IDLE_OUTPUT
+            elif tip.lateral_error_m > self._cfg.safety.max_lateral_m:
+                self._sup.fault(f"tip {tip.lateral_error_m * 1e3:.2f} mm off the line", R.LIMIT_LATERAL)
                 out = _IDLE_OUTPUT
         state = self._sup.state
         self._command(state, meas, out)
-        if state in STOPPED_STATES:
+        if state in LATCHED_STATES:
             self._sup.stop_sent()
         self._publish(meas, tip, out, state, target)
 
     # --- checks -------------------------------------------------------------------------------
 
     def _check(self, meas: Measurements, now: float) -> None:
-        state = self._sup.state
-        c = self.counters
+        """The watchdogs and limits of one period. Each fault latches once (the supervisor ignores repeats)."""
+        cfg, sup, c = self._cfg, self._sup, self.counters
+        safety = cfg.safety
+        state = sup.state
         if meas.complete:
             c.missed_streak = 0
         else:
             c.missed_can_cycles += 1
             c.missed_streak += 1
-            if c.missed_streak == self._cfg.loop.max_missed_cycles and state in ENABLED_STATES:
+        c.stale_streak = c.stale_streak + 1 if meas.stale_counter else 0
+        active = state in ENABLED_STATES
+        if active:
+            if c.stale_streak >= cfg.loop.max_missed_cycles:
+                nodes = ", ".join(NODE_NAMES.get(n, str(n)) for n in meas.stale_counter)
+                code = R.FT_FROZEN if FT_NODE in meas.stale_counter else R.CAN_TIMEOUT
+                sup.fault(f"frozen data from {nodes}: sample counter not following SYNC", code)
+            if c.missed_streak >= cfg.loop.max_missed_cycles:
                 ids = ", ".join(f"0x{i:03x}" for i in meas.missing)
-                self._sup.fault(f"CAN: no PDO {ids} for {c.missed_streak} periods")
-        if state in ENABLED_STATES:
+                sup.fault(f"CAN: no PDO {ids} for {c.missed_streak} periods", R.CAN_TIMEOUT)
+            silent = self._master.silent_nodes(safety.node_heartbeat_timeout_s)
+            if silent:
+                names = ", ".join(NODE_NAMES[n] for n in silent)
+                sup.fault(f"heartbeat lost: {names}", R.NODE_HEARTBEAT_LOST)
+            if len(self._master.emergencies) > self._emcy_seen:
+                node, code = self._master.emergencies[-1]
+                sup.fault(f"EMCY 0x{code:04x} from {NODE_NAMES.get(node, node)}", R.DRIVE_FAULT)
             for name, drive in (("rail", meas.rail), ("rotation", meas.rotation)):
                 if drive.state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
-                    self._sup.fault(f"{name} drive reports FAULT (statusword 0x{drive.statusword:04x})")
-            if abs(meas.force_n[2]) > self._cfg.limits.max_axial_force_n:
-                self._sup.fault(f"axial force {meas.force_n[2]:.2f} N beyond {self._cfg.limits.max_axial_force_n} N")
-        state = self._sup.state
+                    sup.fault(f"{name} drive reports FAULT (statusword 0x{drive.statusword:04x})", R.DRIVE_FAULT)
+            if meas.ft_status & FT_STATUS_SATURATED:
+                sup.fault("F/T sensor saturated", R.FT_SATURATED)
+            lim = cfg.limits
+            if abs(meas.force_n[2]) > lim.max_axial_force_n:
+                sup.fault(f"axial force {meas.force_n[2]:.2f} N beyond {lim.max_axial_force_n} N", R.LIMIT_AXIAL_FORCE)
+            bending = math.hypot(meas.force_n[0], meas.force_n[1])
+            if bending > safety.max_bending_force_n:
+                sup.fault(f"lateral force at the base {bending:.2f} N beyond {safety.max_bending_force_n} N",
+                          R.LIMIT_BENDING)
+            if meas.rail.position > lim.max_depth_m:
+                sup.fault(f"depth {meas.rail.position * 1e3:.2f} mm beyond {lim.max_depth_m * 1e3:.1f} mm",
+                          R.LIMIT_DEPTH)
+            fast = abs(meas.rail.velocity) > safety.overspeed_factor * lim.max_insertion_speed_m_s or \
+                abs(meas.rotation.velocity) > safety.overspeed_factor * lim.max_rotation_speed_rad_s
+            c.overspeed_streak = c.overspeed_streak + 1 if fast else 0
+            if c.overspeed_streak * self._period_s > safety.overspeed_s:
+                sup.fault(f"overspeed for {c.overspeed_streak} periods: rail {meas.rail.velocity * 1e3:.1f} mm/s, "
+                          f"rotation {meas.rotation.velocity:.1f} rad/s", R.LIMIT_SPEED)
+            if c.overrun_streak >= safety.max_overrun_streak:
+                sup.fault(f"{c.overrun_streak} control periods in a row ended late", R.OVERRUN_STREAK)
+        self._emcy_seen = len(self._master.emergencies)
+        state = sup.state
         if state is DeviceState.ARMING:
             if self._arming_since is None:
                 self._arming_since = now
                 self._master.resend_mode()
             if all(d.state is DriveState.OPERATION_ENABLED and d.mode == Mode.CYCLIC_SYNC_VELOCITY
                    for d in (meas.rail, meas.rotation)):
-                self._sup.advance(DeviceState.ARMED, "both drives OPERATION ENABLED")
-            elif now - self._arming_since > self._cfg.loop.arm_timeout_s:
-                self._sup.fault(
-                    f"drives not enabled within {self._cfg.loop.arm_timeout_s} s "
-                    f"(rail {meas.rail.state.value}, rotation {meas.rotation.state.value})"
+                sup.advance(DeviceState.ARMED, "both drives OPERATION ENABLED", R.OPERATOR)
+            elif now - self._arming_since > cfg.loop.arm_timeout_s:
+                sup.fault(
+                    f"drives not enabled within {cfg.loop.arm_timeout_s} s "
+                    f"(rail {meas.rail.state.value}, rotation {meas.rotation.state.value})", R.DRIVES_NOT_ENABLED,
                 )
         else:
             self._arming_since = None
+        if state is DeviceState.RETRACTING and meas.rail.position <= safety.retract_to_m:
+            sup.retracted(f"retracted to {meas.rail.position * 1e3:.2f} mm")
 
     # --- outputs ------------------------------------------------------------------------------
 
@@ -206,6 +271,8 @@ class ControlLoop:
         moving = state is DeviceState.INSERTING
         v_rail = out.insertion_velocity_m_s if moving else 0.0
         v_rot = out.rotation_velocity_rad_s if moving else 0.0
+        if state is DeviceState.RETRACTING:  # withdraw slowly along the axis, no rotation
+            v_rail, v_rot = -self._cfg.safety.retract_speed_m_s, 0.0
         self._master.command(
             rail=DriveOutput(self._controlword(state, meas.rail), v_rail),
             rotation=DriveOutput(self._controlword(state, meas.rotation), v_rot),
@@ -217,7 +284,7 @@ class ControlLoop:
         for ev in self._sup.drain_events():
             node.publish(Topic.EVENTS, Event(
                 robot_id=node.robot_id, seq=node.next_seq(Topic.EVENTS), t_ns=time.time_ns(), kind=ev.kind,
-                state=ev.state, detail=ev.detail[:500], command_id=ev.command_id,
+                state=ev.state, detail=ev.detail[:500], reason_code=ev.code, command_id=ev.command_id,
             ))
 
     def _publish(self, meas: Measurements, tip: TipEstimate, out: ControlOutput, state: DeviceState,
@@ -247,7 +314,8 @@ class ControlLoop:
         c = self.counters
         node.publish(Topic.STATE, DeviceStatus(
             robot_id=rid, seq=node.next_seq(Topic.STATE), t_ns=t_ns, state=state, reason=reason[:200],
-            abort_latched=state in STOPPED_STATES, depth_m=meas.rail.position, target_depth_m=target,
+            reason_code=self._sup.code, abort_latched=state in LATCHED_STATES, depth_m=meas.rail.position,
+            target_depth_m=target,
             drives=tuple(
                 DriveStatus(name=name, statusword=d.statusword, enabled=d.state is DriveState.OPERATION_ENABLED,
                             fault=d.state is DriveState.FAULT, position=d.position, velocity=d.velocity,

@@ -19,7 +19,16 @@ from device.supervisor import Supervisor
 from protocol import keys
 from protocol.codec import Decoder, encode
 from protocol.keys import Topic
-from protocol.messages import Command, CommandAck, CommandKind, DeviceInfo, EventKind, ImagingTip, Message
+from protocol.messages import (
+    Command,
+    CommandAck,
+    CommandKind,
+    DeviceInfo,
+    EventKind,
+    ImagingTip,
+    Message,
+    ReasonCode,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -28,7 +37,8 @@ class DeviceNode:
     """Zenoh I/O of one device. Publishing is done from the control thread only."""
 
     def __init__(self, session: zenoh.Session, *, robot_id: str, supervisor: Supervisor,
-                 estimator: TipEstimator, abort_ack_timeout_s: float, info: DeviceInfo | None = None) -> None:
+                 estimator: TipEstimator, abort_ack_timeout_s: float, info: DeviceInfo | None = None,
+                 on_monitor_lost: str = "hold", require_monitor: bool = True) -> None:
         self._session = session
         self.robot_id = robot_id
         self._supervisor = supervisor
@@ -57,6 +67,13 @@ class DeviceNode:
         self._imaging_sub = session.declare_subscriber(self._imaging_key, self._on_imaging)
         self._info = info
         self._info_queryable = session.declare_queryable(keys.info_key(robot_id), self._on_info)
+        self._on_monitor_lost = on_monitor_lost
+        self._require_monitor = require_monitor
+        self._monitors: set[str] = set()
+        self._monitors_lock = threading.Lock()
+        self.monitor_lost_at: float | None = None
+        self._monitor_sub = session.liveliness().declare_subscriber(
+            keys.monitors_alive_selector(robot_id), self._on_monitor_liveliness, history=True)
         self._token: zenoh.LivelinessToken | None = None
         self.imaging_received = 0
 
@@ -67,7 +84,7 @@ class DeviceNode:
     def close(self) -> None:
         if self._token is not None:
             self._token.undeclare()
-        for entity in (self._queryable, self._info_queryable, self._cmd_sub, self._imaging_sub,
+        for entity in (self._queryable, self._info_queryable, self._cmd_sub, self._imaging_sub, self._monitor_sub,
                        *self._publishers.values()):
             entity.undeclare()
 
@@ -91,8 +108,39 @@ class DeviceNode:
         p = msg.position_m
         self._estimator.on_imaging(p.x, p.y, p.z, time.monotonic() - msg.latency_s)
 
+    @property
+    def monitor_present(self) -> bool:
+        with self._monitors_lock:
+            return bool(self._monitors)
+
+    def _on_monitor_liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        watched = key.split("/")[1]
+        if watched not in ("*", self.robot_id):
+            return
+        with self._monitors_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._monitors.add(key)
+                remaining = len(self._monitors)
+            else:
+                self._monitors.discard(key)
+                remaining = len(self._monitors)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._supervisor.note(EventKind.INFO, f"monitor {key.rsplit('/', 1)[-1]} connected")
+            return
+        self._supervisor.note(EventKind.ALARM, f"monitor {key.rsplit('/', 1)[-1]} lost ({remaining} left)",
+                              code=ReasonCode.MONITOR_LOST)
+        if remaining == 0:
+            self.monitor_lost_at = time.monotonic()
+            if self._on_monitor_lost == "hold":
+                self._supervisor.hold("no monitoring station connected", ReasonCode.MONITOR_LOST)
+            elif self._on_monitor_lost == "abort":
+                self._supervisor.abort("no monitoring station connected", ReasonCode.MONITOR_LOST)
+
     def _execute(self, cmd: Command, via: str) -> CommandAck:
-        decision = self._supervisor.handle_command(cmd.command, target_depth_m=cmd.target_depth_m, issuer=cmd.issuer)
+        decision = self._supervisor.handle_command(
+            cmd.command, target_depth_m=cmd.target_depth_m, issuer=cmd.issuer,
+            monitor_present=self.monitor_present or not self._require_monitor)
         stopped = False
         if cmd.command is CommandKind.ABORT:
             stopped = self._supervisor.wait_stop_sent(self._abort_ack_timeout_s)

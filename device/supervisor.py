@@ -1,10 +1,19 @@
 """The device's supervisor: the state machine, with every allowed transition in one table.
 
-ABORTED and FAULT are latched: only RESET leaves them. Abort from the monitor, from a signal on the
-device and from the supervisor's own checks all go through :meth:`Supervisor.abort` / :meth:`fault`,
-which change the state at once (under a lock, from any thread); the control loop sees the new state
-at its next period and commands the drives to a quick stop. Every transition is logged once and
-queued once as an event for publication.
+    IDLE -> ARMING -> ARMED -> INSERTING -> TARGET_REACHED
+                        \\          |  ^          |
+                         +-------> HOLD ---------+       (monitor lost: stop and hold, resumable)
+    any moving state -> ABORTED | FAULT                   (latched until RESET; drives quick-stopped)
+                     -> RETRACTING -> ABORTED | FAULT     (if that cause's safe action is "retract")
+
+ABORTED, FAULT and RETRACTING are latched: only RESET leaves them. Abort from the monitor, from a
+signal on the device and from the supervisor's own checks all go through :meth:`Supervisor.abort`
+and :meth:`Supervisor.fault`, which change the state at once (under a lock, from any thread); the
+control loop sees the new state at its next period and commands the safe action. The safe action of
+each cause is "hold" (stop and hold in place, the conservative default: a needle is not moved
+inside a patient without a clinician) or "retract" (stop, then withdraw slowly to the skin), set by
+``safety.retract_on`` in the device config. Every transition is logged once and queued once for
+publication, with its reason code.
 """
 
 from __future__ import annotations
@@ -12,29 +21,37 @@ from __future__ import annotations
 import logging
 import threading
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 
-from protocol.messages import CommandKind, DeviceState, EventKind
+from protocol.messages import CommandKind, DeviceState, EventKind, ReasonCode
 
 logger = logging.getLogger(__name__)
 
 S = DeviceState
+R = ReasonCode
 
 #: Allowed transitions. Anything else is refused (commands) or is a bug (raises).
 TRANSITIONS: dict[DeviceState, frozenset[DeviceState]] = {
-    S.IDLE: frozenset({S.ARMING, S.ABORTED, S.FAULT}),
-    S.ARMING: frozenset({S.ARMED, S.ABORTED, S.FAULT}),
-    S.ARMED: frozenset({S.INSERTING, S.IDLE, S.ABORTED, S.FAULT}),
-    S.INSERTING: frozenset({S.TARGET_REACHED, S.ABORTED, S.FAULT}),
-    S.TARGET_REACHED: frozenset({S.INSERTING, S.IDLE, S.ABORTED, S.FAULT}),
-    S.ABORTED: frozenset({S.IDLE, S.FAULT}),
+    S.IDLE: frozenset({S.ARMING, S.ABORTED, S.FAULT, S.RETRACTING}),
+    S.ARMING: frozenset({S.ARMED, S.ABORTED, S.FAULT, S.RETRACTING}),
+    S.ARMED: frozenset({S.INSERTING, S.HOLD, S.IDLE, S.ABORTED, S.FAULT, S.RETRACTING}),
+    S.INSERTING: frozenset({S.TARGET_REACHED, S.HOLD, S.ABORTED, S.FAULT, S.RETRACTING}),
+    S.HOLD: frozenset({S.INSERTING, S.IDLE, S.ABORTED, S.FAULT, S.RETRACTING}),
+    S.TARGET_REACHED: frozenset({S.INSERTING, S.HOLD, S.IDLE, S.ABORTED, S.FAULT, S.RETRACTING}),
+    S.RETRACTING: frozenset({S.ABORTED, S.FAULT, S.IDLE}),
+    S.ABORTED: frozenset({S.IDLE, S.FAULT, S.RETRACTING}),
     S.FAULT: frozenset({S.IDLE}),
 }
 
 #: States in which the drives are commanded to a quick stop every period.
 STOPPED_STATES = frozenset({S.ABORTED, S.FAULT})
+#: States only RESET leaves.
+LATCHED_STATES = frozenset({S.ABORTED, S.FAULT, S.RETRACTING})
 #: States in which the drives are enabled.
-ENABLED_STATES = frozenset({S.ARMING, S.ARMED, S.INSERTING, S.TARGET_REACHED})
+ENABLED_STATES = frozenset({S.ARMING, S.ARMED, S.INSERTING, S.HOLD, S.TARGET_REACHED, S.RETRACTING})
+#: States in which a lost monitor makes the device hold.
+MOVING_STATES = frozenset({S.ARMED, S.INSERTING, S.TARGET_REACHED})
 
 
 @dataclass(frozen=True)
@@ -42,6 +59,7 @@ class QueuedEvent:
     kind: EventKind
     state: DeviceState
     detail: str
+    code: ReasonCode = ReasonCode.NONE
     command_id: str | None = None
 
 
@@ -53,15 +71,18 @@ class Decision:
 
 
 class Supervisor:
-    def __init__(self, *, max_depth_m: float) -> None:
+    def __init__(self, *, max_depth_m: float, retract_on: Iterable[ReasonCode] = ()) -> None:
         self._max_depth_m = max_depth_m
+        self._retract_on = frozenset(retract_on)
         self._cond = threading.Condition()
         self._state = S.IDLE
         self._reason = "started"
+        self._code = R.STARTED
+        self._latched_as: DeviceState | None = None  # where RETRACTING ends
         self._target_depth_m: float | None = None
         self._events: deque[QueuedEvent] = deque(maxlen=1000)
-        self._stop_generation = 0  # bumped on entering a stopped state
-        self._stop_sent_generation = 0  # set by the loop after it sent the stop
+        self._stop_generation = 0  # bumped on entering a safe (latched) state
+        self._stop_sent_generation = 0  # set by the loop after it sent the safe action
 
     # --- read -----------------------------------------------------------------------------
 
@@ -69,6 +90,11 @@ class Supervisor:
     def state(self) -> DeviceState:
         with self._cond:
             return self._state
+
+    @property
+    def code(self) -> ReasonCode:
+        with self._cond:
+            return self._code
 
     def snapshot(self) -> tuple[DeviceState, str, float | None]:
         with self._cond:
@@ -80,48 +106,73 @@ class Supervisor:
             self._events.clear()
             return events
 
-    def note(self, kind: EventKind, detail: str, *, command_id: str | None = None) -> None:
+    def note(self, kind: EventKind, detail: str, *, command_id: str | None = None,
+             code: ReasonCode = ReasonCode.NONE) -> None:
         """Queue an event that is not a state change (a command and its answer, an alarm)."""
         with self._cond:
-            self._events.append(QueuedEvent(kind, self._state, detail, command_id))
+            self._events.append(QueuedEvent(kind, self._state, detail, code, command_id))
 
     # --- change ---------------------------------------------------------------------------
 
-    def _transition(self, new: DeviceState, reason: str) -> None:
+    def _transition(self, new: DeviceState, reason: str, code: ReasonCode) -> None:
         old = self._state
         if new is old:
             return
         if new not in TRANSITIONS[old]:
             raise RuntimeError(f"supervisor bug: transition {old} -> {new} is not allowed ({reason})")
-        self._state, self._reason = new, reason
-        if new in STOPPED_STATES:
+        self._state, self._reason, self._code = new, reason, code
+        if new in LATCHED_STATES:
             self._stop_generation += 1
-        log = logger.warning if new in STOPPED_STATES else logger.info
-        log("state %s -> %s (%s)", old.value, new.value, reason)
-        self._events.append(QueuedEvent(EventKind.STATE_CHANGE, new, f"{old.value} -> {new.value}: {reason}"))
+        log = logger.warning if new in LATCHED_STATES or new is S.HOLD else logger.info
+        log("state %s -> %s [%s] (%s)", old.value, new.value, code.value, reason)
+        self._events.append(QueuedEvent(EventKind.STATE_CHANGE, new, f"{old.value} -> {new.value}: {reason}", code))
         self._cond.notify_all()
 
-    def abort(self, reason: str) -> Decision:
-        """Latch ABORTED now (from any thread). Already ABORTED or FAULT: nothing changes."""
+    def _safe(self, latched: DeviceState, reason: str, code: ReasonCode) -> None:
+        if code in self._retract_on and self._state is not S.RETRACTING and S.RETRACTING in TRANSITIONS[self._state]:
+            self._latched_as = latched
+            self._transition(S.RETRACTING, reason, code)
+        else:
+            self._transition(latched, reason, code)
+
+    def abort(self, reason: str, code: ReasonCode = ReasonCode.OPERATOR_ABORT) -> Decision:
+        """Latch ABORTED (or RETRACTING towards it) now, from any thread. Already latched: nothing changes."""
         with self._cond:
-            if self._state in STOPPED_STATES:
+            if self._state in LATCHED_STATES:
                 return Decision(True, self._state, f"already {self._state.value}")
-            self._transition(S.ABORTED, reason)
+            self._safe(S.ABORTED, reason, code)
             return Decision(True, self._state, reason)
 
-    def fault(self, reason: str) -> None:
-        """Latch FAULT now (from any thread), unless already in FAULT."""
+    def fault(self, reason: str, code: ReasonCode) -> None:
+        """Latch FAULT (or RETRACTING towards it) now, from any thread, unless already in FAULT."""
         with self._cond:
-            if self._state is not S.FAULT:
-                self._transition(S.FAULT, reason)
+            if self._state is S.FAULT:
+                return
+            if self._state is S.RETRACTING:  # a fault while retracting: stop where we are
+                self._transition(S.FAULT, reason, code)
+                return
+            self._safe(S.FAULT, reason, code)
 
-    def advance(self, new: DeviceState, reason: str) -> None:
+    def hold(self, reason: str, code: ReasonCode) -> None:
+        """Stop and hold in place (resumable by a new insert), if moving or ready to move."""
+        with self._cond:
+            if self._state in MOVING_STATES:
+                self._transition(S.HOLD, reason, code)
+
+    def advance(self, new: DeviceState, reason: str, code: ReasonCode = ReasonCode.NONE) -> None:
         """A transition decided by the control loop (ARMING -> ARMED, INSERTING -> TARGET_REACHED)."""
         with self._cond:
             if self._state is not new and new in TRANSITIONS[self._state]:
-                self._transition(new, reason)
+                self._transition(new, reason, code)
 
-    def handle_command(self, kind: CommandKind, *, target_depth_m: float | None, issuer: str) -> Decision:
+    def retracted(self, reason: str) -> None:
+        """RETRACTING reached the skin: settle in the latched state it stands for."""
+        with self._cond:
+            if self._state is S.RETRACTING:
+                self._transition(self._latched_as or S.FAULT, reason, ReasonCode.RETRACTED)
+
+    def handle_command(self, kind: CommandKind, *, target_depth_m: float | None, issuer: str,
+                       monitor_present: bool = True) -> Decision:
         """Apply an operator command; refused commands leave the state unchanged."""
         if kind is CommandKind.ABORT:
             return self.abort(f"abort from {issuer}")
@@ -130,36 +181,41 @@ class Supervisor:
             if kind is CommandKind.ARM:
                 if st is not S.IDLE:
                     return Decision(False, st, f"arm needs IDLE, state is {st.value}")
-                self._transition(S.ARMING, f"arm from {issuer}")
+                if not monitor_present:
+                    return Decision(False, st, "arm refused: no monitoring station is connected")
+                self._transition(S.ARMING, f"arm from {issuer}", R.OPERATOR)
             elif kind is CommandKind.INSERT:
-                if st not in (S.ARMED, S.TARGET_REACHED):
-                    return Decision(False, st, f"insert needs ARMED or TARGET_REACHED, state is {st.value}")
+                if st not in (S.ARMED, S.TARGET_REACHED, S.HOLD):
+                    return Decision(False, st, f"insert needs ARMED, HOLD or TARGET_REACHED, state is {st.value}")
                 if target_depth_m is None or not 0.0 < target_depth_m <= self._max_depth_m:
                     return Decision(
                         False, st, f"target depth {target_depth_m!r} m outside (0, {self._max_depth_m}] m"
                     )
+                if not monitor_present:
+                    return Decision(False, st, "insert refused: no monitoring station is connected")
                 self._target_depth_m = target_depth_m
-                self._transition(S.INSERTING, f"insert to {target_depth_m * 1e3:.2f} mm from {issuer}")
+                self._transition(S.INSERTING, f"insert to {target_depth_m * 1e3:.2f} mm from {issuer}", R.OPERATOR)
             elif kind is CommandKind.RESET:
                 if st in (S.ARMING, S.INSERTING):
                     return Decision(False, st, f"reset refused while {st.value}: abort first")
                 self._target_depth_m = None
-                self._transition(S.IDLE, f"reset from {issuer}")
+                self._latched_as = None
+                self._transition(S.IDLE, f"reset from {issuer}", R.OPERATOR)
             return Decision(True, self._state, self._reason)
 
     # --- stop acknowledgement ---------------------------------------------------------------
 
     def stop_sent(self) -> None:
-        """Called by the control loop after it sent the drives a stop in a stopped state."""
+        """Called by the control loop after it sent the drives the safe action of a latched state."""
         with self._cond:
             if self._stop_sent_generation != self._stop_generation:
                 self._stop_sent_generation = self._stop_generation
                 self._cond.notify_all()
 
     def wait_stop_sent(self, timeout_s: float) -> bool:
-        """Wait until the stop for the current stopped state has gone out to the drives."""
+        """Wait until the safe action for the current latched state has gone out to the drives."""
         with self._cond:
             return self._cond.wait_for(
-                lambda: self._state in STOPPED_STATES and self._stop_sent_generation == self._stop_generation,
+                lambda: self._state in LATCHED_STATES and self._stop_sent_generation == self._stop_generation,
                 timeout=timeout_s,
             )

@@ -14,6 +14,7 @@ import logging
 import math
 import queue
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -144,6 +145,7 @@ class RerunViewer:
     def _log(self, key: str, msg: Message | str) -> None:
         if key in ("alarm", "monitor"):
             text, level = (f"ALARM {msg}", "ERROR") if key == "alarm" else (f"[monitor] {msg}", "WARN")
+            self._rec.set_time("device_time", timestamp=time.time_ns() * 1e-9)  # on the same timeline
             self._rec.log("events", rr.TextLog(text, level=level))
             self.logged += 1
             return

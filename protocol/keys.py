@@ -12,6 +12,7 @@ Every key of one robot lives under ``pin/<robot_id>/``, so a monitor can watch o
     pin/<robot_id>/imaging       ImagingTip     imager -> device  at the imaging rate
     pin/<robot_id>/cmd           Command        queryable on the device; reply is CommandAck
     pin/<robot_id>/info          DeviceInfo     queryable on the device: its configuration and versions
+    pin/<robot_id>/sim/inject    SimFault       queryable on the emulated hardware (tests and benches only)
     pin/<robot_id>/alive/device  liveliness token of the device
     pin/<robot_id>/alive/monitor/<monitor_id>  liveliness token of each monitor
 """
@@ -83,6 +84,11 @@ def command_key(robot_id: str) -> str:
 def info_key(robot_id: str) -> str:
     """Key of the device's info queryable (configuration, software version)."""
     return f"{ROOT}/{check_robot_id(robot_id)}/{INFO}"
+
+
+def sim_inject_key(robot_id: str) -> str:
+    """Key of the emulated hardware's fault-injection queryable (never on a robot)."""
+    return f"{ROOT}/{check_robot_id(robot_id)}/sim/inject"
 
 
 def device_alive_key(robot_id: str) -> str:

@@ -66,15 +66,45 @@ class Message(_Model):
 
 
 class DeviceState(StrEnum):
-    """States of the device's supervisor. ABORTED and FAULT are latched until RESET."""
+    """States of the device's supervisor. ABORTED, FAULT and RETRACTING are latched until RESET;
+    HOLD (motion stopped, drives holding) is left by a new insert, an abort or a reset."""
 
     IDLE = "IDLE"
     ARMING = "ARMING"
     ARMED = "ARMED"
     INSERTING = "INSERTING"
+    HOLD = "HOLD"
     TARGET_REACHED = "TARGET_REACHED"
+    RETRACTING = "RETRACTING"
     ABORTED = "ABORTED"
     FAULT = "FAULT"
+
+
+class ReasonCode(StrEnum):
+    """Why the device is in its state: one code per cause, for the risk file's traceability."""
+
+    NONE = "NONE"
+    STARTED = "STARTED"
+    OPERATOR = "OPERATOR"  # a command: arm, insert, reset
+    OPERATOR_ABORT = "OPERATOR_ABORT"
+    LOCAL_SIGNAL = "LOCAL_SIGNAL"  # SIGINT/SIGTERM on the device
+    MONITOR_LOST = "MONITOR_LOST"
+    CAN_TIMEOUT = "CAN_TIMEOUT"  # a node's PDOs missing
+    CAN_BUS_ERROR = "CAN_BUS_ERROR"
+    NODE_HEARTBEAT_LOST = "NODE_HEARTBEAT_LOST"
+    DRIVE_FAULT = "DRIVE_FAULT"  # statusword fault bit or EMCY
+    DRIVES_NOT_ENABLED = "DRIVES_NOT_ENABLED"
+    FT_SATURATED = "FT_SATURATED"
+    FT_FROZEN = "FT_FROZEN"  # the sensor's sample counter stopped following SYNC
+    OVERRUN_STREAK = "OVERRUN_STREAK"
+    CONTROLLER_FAILED = "CONTROLLER_FAILED"
+    LIMIT_DEPTH = "LIMIT_DEPTH"
+    LIMIT_AXIAL_FORCE = "LIMIT_AXIAL_FORCE"
+    LIMIT_LATERAL = "LIMIT_LATERAL"
+    LIMIT_SPEED = "LIMIT_SPEED"
+    LIMIT_BENDING = "LIMIT_BENDING"
+    TARGET_REACHED = "TARGET_REACHED"
+    RETRACTED = "RETRACTED"
 
 
 class CommandKind(StrEnum):
@@ -137,6 +167,7 @@ class DeviceStatus(Message):
     SCHEMA: ClassVar[str] = "pin.DeviceStatus/1"
     state: DeviceState
     reason: str = Field(max_length=200)
+    reason_code: ReasonCode = ReasonCode.NONE
     abort_latched: bool
     depth_m: float
     target_depth_m: float | None = None
@@ -177,6 +208,7 @@ class Event(Message):
     kind: EventKind
     state: DeviceState
     detail: str = Field(max_length=500)
+    reason_code: ReasonCode = ReasonCode.NONE
     command_id: str | None = None
 
 
@@ -188,6 +220,16 @@ class ImagingTip(Message):
     sigma_m: float = Field(ge=0.0, description="1-sigma measurement noise of each axis")
     latency_s: float = Field(ge=0.0, description="age of the measurement when published")
     target_m: Vector3 | None = Field(default=None, description="the target as imaged in the same frame, if seen")
+
+
+class SimFault(Message):
+    """A fault the emulated hardware should show from its next SYNC (test and bench tooling only;
+    sent as a query to ``pin/<robot_id>/sim/inject``, never read by the device)."""
+
+    SCHEMA: ClassVar[str] = "pin.SimFault/1"
+    seq: int = Field(ge=0, default=0)
+    node: int = Field(ge=1, le=127)
+    fault: Literal["silent", "garbage", "fault", "frozen", "clear"]
 
 
 class DeviceInfo(Message):
@@ -257,4 +299,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Command,
     CommandAck,
     DeviceInfo,
+    SimFault,
 )

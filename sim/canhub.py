@@ -17,6 +17,7 @@ On the robot the device opens ``socketcan`` on ``can0`` instead and this hub is 
 from __future__ import annotations
 
 import logging
+import os
 import selectors
 import socket
 import threading
@@ -53,7 +54,9 @@ class CanHub:
             bus = can.Bus(interface="socketcand", host="127.0.0.1", port=hub.port, channel="pin0")
     """
 
-    def __init__(self, *, host: str = "127.0.0.1", port: int = 29536, max_buffer_bytes: int = 256 * 1024) -> None:
+    def __init__(self, *, host: str = "127.0.0.1", port: int = 29536, max_buffer_bytes: int = 256 * 1024,
+                 rt_priority: int | None = None) -> None:
+        self._rt_priority = rt_priority
         self._host = host
         self._requested_port = port
         self._max_buffer = max_buffer_bytes
@@ -105,6 +108,11 @@ class CanHub:
     # --- the loop -----------------------------------------------------------------------------
 
     def _run(self) -> None:
+        if self._rt_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
+            except OSError as exc:
+                logger.warning("CAN hub: SCHED_FIFO not permitted (%s)", exc)
         while not self._stop.is_set():
             for key, mask in self._sel.select(timeout=0.05):
                 if key.data is None:

@@ -22,6 +22,8 @@ def _add_hardware_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", help="a shipped scenario (paper, realistic, stress) or a TOML file")
     p.add_argument("--seed", type=int, help="overrides noise.seed")
     p.add_argument("--forces", type=Path, help="drive the axial tissue forces from a recorded SESSION.mcap")
+    p.add_argument("--rt-priority", type=int, default=20,
+                   help="SCHED_FIFO priority of the bus and hub threads, as drive firmware has (0: off)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -52,7 +54,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     from protocol.messages import ImagingTip
     from sim.canhub import CanHub
     from sim.errors import HubError, SimError
-    from sim.hardware import EmulatedHardware, HardwareConfig
+    from sim.hardware import EmulatedHardware, HardwareConfig, set_realtime
     from sim.replay import forces_from_session
     from sim.scenario import load_scenario
 
@@ -67,7 +69,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     hub = None
     if not ns.no_can_hub:
         try:
-            hub = CanHub(host=ns.can_host, port=ns.can_port).start()
+            hub = CanHub(host=ns.can_host, port=ns.can_port, rt_priority=ns.rt_priority or None).start()
         except HubError as exc:
             logger.error("%s", exc)
             return 3
@@ -89,6 +91,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                           channel=ns.can_channel, tcp_tune=True)
             try:
                 hw = EmulatedHardware(bus, config, publish_imaging=publish, forces_by_depth=forces)
+                set_realtime(ns.rt_priority or None, "hardware bus thread")
                 logger.info("hardware ready: CAN socketcand %s:%d channel %s, %s, imaging %.0f Hz%s",
                             ns.can_host, hub.port if hub else ns.can_port, ns.can_channel,
                             transport.describe(zargs), scenario.imaging.rate_hz,

@@ -74,3 +74,12 @@ def processes_with(text: str) -> list[int]:
         if text in cmdline:
             pids.append(int(entry))
     return pids
+
+
+def rrd_table(store: object, entity: str) -> object:
+    """One entity's non-static rows of an .rrd store (read with Rerun's own reader) as an Arrow table;
+    chunks logged on different sets of timelines are unified."""
+    import pyarrow as pa
+
+    chunks = store.stream().filter(content=entity, is_static=False).to_chunks()  # type: ignore[attr-defined]
+    return pa.concat_tables([pa.Table.from_batches([c.to_record_batch()]) for c in chunks], promote_options="default")

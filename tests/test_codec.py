@@ -29,6 +29,7 @@ from protocol.messages import (
     Message,
     Pose,
     Quaternion,
+    SimFault,
     Time,
     TipPose,
     Vector3,
@@ -59,6 +60,7 @@ def examples() -> list[Message]:
         CommandAck(**base, command_id="abc", command=CommandKind.ABORT, accepted=True, state=DeviceState.ABORTED,
                    detail="abort", drives_stopped=True),
         DeviceInfo(**base, software_version="0.1.0", controller="pid", period_s=0.002, config_json='{"a": 1}'),
+        SimFault(**base, node=3, fault="frozen"),
     ]
 
 

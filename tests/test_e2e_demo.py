@@ -19,7 +19,7 @@ import zenoh
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from tests.conftest import command, free_port, processes_with, zenoh_config
+from tests.conftest import command, free_port, processes_with, rrd_table, zenoh_config
 
 KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging")}
 DEPTH_MM = 60.0
@@ -103,8 +103,7 @@ def test_rrd_matches_the_recording(demo) -> None:  # noqa: ANN001
     _result, out, _ = demo
     _channels, messages, _ = _read(out / "session.mcap")
     store = RrdReader(str(out / "session.rrd")).store()
-    tips = pa.Table.from_batches([c.to_record_batch() for c in
-                                  store.stream().filter(content="/world/r1/tip", is_static=False).to_chunks()])
+    tips = rrd_table(store, "/world/r1/tip")
     assert tips.num_rows > 50  # decimated to 30 Hz over several seconds
     times = tips.column("device_time").cast(pa.int64()).to_pylist()
     positions = tips.column("Points3D:positions").to_pylist()
@@ -112,8 +111,7 @@ def test_rrd_matches_the_recording(demo) -> None:  # noqa: ANN001
     z_mm = positions[last_i][0][2]
     final_depth_mm = messages["pin/r1/tip_pose"][-1][1]["pose"]["position"]["z"] * 1e3
     assert z_mm == pytest.approx(final_depth_mm, abs=0.5)
-    texts = pa.Table.from_batches([c.to_record_batch() for c in
-                                   store.stream().filter(content="/events", is_static=False).to_chunks()])
+    texts = rrd_table(store, "/events")
     joined = " ".join(t[0] for t in texts.column("TextLog:text").to_pylist())
     assert "TARGET_REACHED" in joined
 

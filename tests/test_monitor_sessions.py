@@ -9,7 +9,6 @@ import subprocess
 import time
 from pathlib import Path
 
-import pyarrow as pa
 import pytest
 import zenoh
 from mcap.reader import make_reader
@@ -19,7 +18,7 @@ from monitor.operator import Operator
 from monitor.recorder import SessionRecorder
 from protocol import codec
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, Heading
-from tests.conftest import Procs, Stack, command, free_port, liveliness_present, wait_for
+from tests.conftest import Procs, Stack, command, free_port, liveliness_present, rrd_table, wait_for
 
 
 def _read(path: Path) -> tuple[dict[str, list[tuple[int, int, dict]]], dict[str, dict[str, str]]]:
@@ -153,14 +152,12 @@ def test_converted_rrd_matches_the_mcap(tmp_path: Path, stack: Stack) -> None:
     assert r.returncode == 0, r.stderr
     by_topic, _ = _read(stack.out / "session.mcap")
     store = RrdReader(str(rrd)).store()
-    tips = pa.Table.from_batches([c.to_record_batch() for c in
-                                  store.stream().filter(content="/world/r1/tip", is_static=False).to_chunks()])
+    tips = rrd_table(store, "/world/r1/tip")
     assert tips.num_rows == len(by_topic["pin/r1/tip_pose"])
     z_mm = sorted(p[0][2] for p in tips.column("Points3D:positions").to_pylist())
     expected = sorted(b["pose"]["position"]["z"] * 1e3 for _t, _s, b in by_topic["pin/r1/tip_pose"])
     assert z_mm == pytest.approx(expected, abs=1e-3)
-    states = pa.Table.from_batches([c.to_record_batch() for c in
-                                    store.stream().filter(content="/state/r1", is_static=False).to_chunks()])
+    states = rrd_table(store, "/state/r1")
     seen = [s[0] for s in states.column("StateChange:state").to_pylist()]
     assert seen[:4] == ["IDLE", "ARMING", "ARMED", "INSERTING"]
 
@@ -191,8 +188,7 @@ def test_stale_telemetry_and_a_lost_device_raise_alarms(stack: Stack) -> None:
     assert any("telemetry STALE" in a for a in alarms)
     assert any("LOST" in a for a in alarms)
     store = RrdReader(str(stack.out / "session.rrd")).store()
-    texts = pa.Table.from_batches([c.to_record_batch() for c in
-                                   store.stream().filter(content="/events", is_static=False).to_chunks()])
+    texts = rrd_table(store, "/events")
     assert any("ALARM" in t[0] and "STALE" in t[0] for t in texts.column("TextLog:text").to_pylist())
 
 

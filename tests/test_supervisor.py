@@ -7,9 +7,10 @@ import threading
 import pytest
 
 from device.supervisor import TRANSITIONS, Supervisor
-from protocol.messages import CommandKind, DeviceState, EventKind
+from protocol.messages import CommandKind, DeviceState, EventKind, ReasonCode
 
 S = DeviceState
+R = ReasonCode
 
 
 def _armed() -> Supervisor:
@@ -21,7 +22,8 @@ def _armed() -> Supervisor:
 
 def test_every_state_has_a_row_and_stopped_states_leave_only_by_reset() -> None:
     assert set(TRANSITIONS) == set(DeviceState)
-    assert TRANSITIONS[S.ABORTED] <= {S.IDLE, S.FAULT}
+    assert TRANSITIONS[S.ABORTED] <= {S.IDLE, S.FAULT, S.RETRACTING}
+    assert TRANSITIONS[S.RETRACTING] <= {S.IDLE, S.FAULT, S.ABORTED}
     assert TRANSITIONS[S.FAULT] == {S.IDLE}
     for state, targets in TRANSITIONS.items():
         if state is not S.FAULT:
@@ -67,7 +69,7 @@ def test_refusals_leave_the_state_unchanged() -> None:
 def test_fault_overrides_abort_and_is_latched() -> None:
     sup = _armed()
     sup.abort("x")
-    sup.fault("drive fault")
+    sup.fault("drive fault", R.DRIVE_FAULT)
     assert sup.state is S.FAULT
     sup.abort("y")
     assert sup.state is S.FAULT
@@ -76,7 +78,7 @@ def test_fault_overrides_abort_and_is_latched() -> None:
 def test_illegal_internal_transition_is_a_bug_not_a_silent_change() -> None:
     sup = Supervisor(max_depth_m=0.1)
     with pytest.raises(RuntimeError, match="not allowed"):
-        sup._transition(S.TARGET_REACHED, "bug")  # noqa: SLF001
+        sup._transition(S.TARGET_REACHED, "bug", R.NONE)  # noqa: SLF001
 
 
 def test_wait_stop_sent_waits_for_the_loop() -> None:
@@ -86,3 +88,37 @@ def test_wait_stop_sent_waits_for_the_loop() -> None:
     assert not sup.wait_stop_sent(0.01)  # stopped, but the loop has not sent the stop yet
     threading.Timer(0.02, sup.stop_sent).start()
     assert sup.wait_stop_sent(1.0)
+
+
+def test_hold_is_resumable_and_refuses_nothing_it_should_not() -> None:
+    sup = _armed()
+    sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
+    sup.hold("monitor lost", R.MONITOR_LOST)
+    assert sup.state is S.HOLD and sup.code is R.MONITOR_LOST
+    assert not sup.handle_command(CommandKind.INSERT, target_depth_m=0.07, issuer="t", monitor_present=False).accepted
+    assert sup.handle_command(CommandKind.INSERT, target_depth_m=0.07, issuer="t").state is S.INSERTING
+    sup.hold("again", R.MONITOR_LOST)
+    assert sup.abort("operator").state is S.ABORTED
+    sup.hold("late", R.MONITOR_LOST)  # a latched state is not softened to HOLD
+    assert sup.state is S.ABORTED
+
+
+def test_retract_is_the_safe_action_only_where_configured() -> None:
+    sup = Supervisor(max_depth_m=0.12, retract_on=[R.LIMIT_LATERAL])
+    sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t")
+    sup.advance(S.ARMED, "enabled")
+    sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
+    sup.fault("tip 6 mm off the line", R.LIMIT_LATERAL)
+    assert sup.state is S.RETRACTING
+    assert not sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t").accepted  # latched
+    sup.retracted("at the skin")
+    assert sup.state is S.FAULT and sup.code is R.RETRACTED
+    other = _armed()
+    other.fault("drive", R.DRIVE_FAULT)
+    assert other.state is S.FAULT  # hold in place: the default
+
+
+def test_arm_needs_a_monitor_when_required() -> None:
+    sup = Supervisor(max_depth_m=0.1)
+    d = sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t", monitor_present=False)
+    assert not d.accepted and "monitoring station" in d.detail and sup.state is S.IDLE
