@@ -243,7 +243,9 @@ class CanMaster:
                 logger.error("EMCY from node %d: error code 0x%04x", can_id - cf.EMCY_BASE, code)
         except CanFrameError as exc:
             self.bad_frames += 1
-            logger.warning("dropped bad frame 0x%03x: %s", can_id, exc)
+            if self.bad_frames == 1 or self.bad_frames % 1000 == 0:  # counted always, logged sparingly
+                logger.warning("dropped bad frame 0x%03x (%d so far): %s", can_id, self.bad_frames, exc)
+            return -1  # a malformed PDO does not count as received
         return can_id
 
     def _check_counter(self, node: int, counter: int, meas: Measurements) -> None:

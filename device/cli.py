@@ -88,7 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     estimator = TipEstimator(max_age_s=config.zenoh.imaging_max_age_s)
     controller = PidSteering(config.pid, config.limits)
     loop_stop = threading.Event()
-    with zenoh.open(zconf) as session:
+    try:
+        session_cm = zenoh.open(zconf)
+    except zenoh.ZError as exc:
+        logger.error("cannot reach the Zenoh network (%s): %s", transport.describe(zargs), exc)
+        return 3
+    with session_cm as session:
         master = CanMaster(config.can, period_s=config.loop.period_s)
         try:
             master.open()

@@ -23,7 +23,7 @@ from device.errors import BusError
 from device.estimator import TipEstimate, TipEstimator
 from device.node import DeviceNode
 from device.supervisor import ENABLED_STATES, LATCHED_STATES, STOPPED_STATES, Supervisor
-from protocol.can_frames import FT_NODE, FT_STATUS_SATURATED
+from protocol.can_frames import FT_NODE, FT_STATUS_FAULT, FT_STATUS_SATURATED
 from protocol.cia402 import Controlword, DriveState, Mode
 from protocol.keys import Topic
 from protocol.messages import (
@@ -208,6 +208,8 @@ class ControlLoop:
             for name, drive in (("rail", meas.rail), ("rotation", meas.rotation)):
                 if drive.state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
                     sup.fault(f"{name} drive reports FAULT (statusword 0x{drive.statusword:04x})", R.DRIVE_FAULT)
+            if meas.ft_status & FT_STATUS_FAULT:
+                sup.fault("F/T sensor reports a fault", R.FT_FAULT)
             if meas.ft_status & FT_STATUS_SATURATED:
                 sup.fault("F/T sensor saturated", R.FT_SATURATED)
             lim = cfg.limits

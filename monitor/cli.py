@@ -58,6 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     ab = sub.add_parser("abort", help="send abort to one robot and print its acknowledgement")
     ab.add_argument("--robot", required=True)
     ab.add_argument("--timeout-s", type=float, default=1.0, help="wait this long for the acknowledgement")
+    ab.add_argument("--device-timeout-s", type=float, default=2.0, help="wait this long for the device to be up")
     transport.add_zenoh_arguments(ab)
 
     cmd = sub.add_parser("command", help="send arm, insert or reset to one robot")
@@ -67,6 +68,7 @@ def _parser() -> argparse.ArgumentParser:
     cmd.add_argument("--wait-state", help="after the ack, wait until the device reports this state")
     cmd.add_argument("--wait-timeout-s", type=float, default=60.0)
     cmd.add_argument("--timeout-s", type=float, default=1.0)
+    cmd.add_argument("--device-timeout-s", type=float, default=5.0, help="wait this long for the device to be up")
     transport.add_zenoh_arguments(cmd)
 
     rp = sub.add_parser("replay", help="republish a session on Zenoh with its timing (never commands)")
@@ -186,7 +188,7 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
     return 0
 
 
-def _command(ns: argparse.Namespace, kind_name: str) -> int:
+def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> int:
     from monitor.operator import Operator
     from protocol import keys
     from protocol.codec import Decoder
@@ -210,7 +212,7 @@ def _command(ns: argparse.Namespace, kind_name: str) -> int:
                     states.append(msg)
             sub = session.declare_subscriber(state_key, on_state)
         op = Operator(session, issuer=_monitor_id(), timeout_s=ns.timeout_s)
-        if not op.wait_for_device(ns.robot, timeout_s=5.0):
+        if not op.wait_for_device(ns.robot, timeout_s=ns.device_timeout_s):
             print(f"pin-monitor: device {ns.robot} not reachable (no command queryable)", file=sys.stderr)
             if kind is not CommandKind.ABORT:
                 return 3
@@ -223,6 +225,9 @@ def _command(ns: argparse.Namespace, kind_name: str) -> int:
         if wait_state:
             deadline = time.monotonic() + ns.wait_timeout_s
             while time.monotonic() < deadline:
+                if stop.is_set():
+                    print(f"pin-monitor: interrupted while waiting for {wait_state}", file=sys.stderr)
+                    return 130
                 if states:
                     last = states[-1].state.value
                     if last == wait_state:
@@ -308,9 +313,9 @@ def main(argv: list[str] | None = None) -> int:
         if ns.command == "record":
             return _record(ns, stop)
         if ns.command == "abort":
-            return _command(ns, "abort")
+            return _command(ns, "abort", stop)
         if ns.command == "command":
-            return _command(ns, ns.kind)
+            return _command(ns, ns.kind, stop)
         if ns.command == "replay":
             return _replay(ns, stop)
         if ns.command == "recover":
@@ -319,6 +324,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # bad Zenoh flags
         print(f"pin-monitor: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # zenoh.ZError is only importable once zenoh is: match it by name
+        if type(exc).__name__ != "ZError":
+            raise
+        print(f"pin-monitor: cannot reach the Zenoh network: {exc}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

@@ -64,15 +64,19 @@ class Operator:
         return self._queriers[robot_id]
 
     def wait_for_device(self, robot_id: str, timeout_s: float) -> bool:
-        """Wait until the device's command queryable is reachable (declarations propagate
-        asynchronously: a query sent before that is answered by nobody)."""
+        """Wait until the device is alive (its liveliness token) and its command queryable is reachable
+        (declarations propagate asynchronously: a query sent before that is answered by nobody)."""
         querier = self._querier(robot_id)
         deadline = time.monotonic() + timeout_s
-        while not querier.matching_status:
-            if time.monotonic() > deadline:
+        alive = keys.device_alive_key(robot_id)
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
                 return False
-            time.sleep(0.005)
-        return True
+            present = any(r.ok is not None for r in self._session.liveliness().get(alive, timeout=min(0.5, remaining)))
+            if present and querier.matching_status:
+                return True
+            time.sleep(0.02)
 
     def send(self, robot_id: str, kind: CommandKind, *, target_depth_m: float | None = None) -> CommandResult:
         cmd = Command(robot_id=robot_id, t_ns=time.time_ns(), command=kind, issuer=self._issuer,

@@ -95,6 +95,7 @@ class ReasonCode(StrEnum):
     DRIVE_FAULT = "DRIVE_FAULT"  # statusword fault bit or EMCY
     DRIVES_NOT_ENABLED = "DRIVES_NOT_ENABLED"
     FT_SATURATED = "FT_SATURATED"
+    FT_FAULT = "FT_FAULT"  # the sensor's own fault bit
     FT_FROZEN = "FT_FROZEN"  # the sensor's sample counter stopped following SYNC
     OVERRUN_STREAK = "OVERRUN_STREAK"
     CONTROLLER_FAILED = "CONTROLLER_FAILED"

@@ -25,6 +25,8 @@ TX_QUEUE_SIZE = {"control": 2, "real_time": 4, "interactive_high": 4, "interacti
                  "data_high": 16, "data": 4, "data_low": 2, "background": 2}
 LEASE_MS = 1000
 KEEP_ALIVE = 4
+#: A client keeps trying its endpoints this long at start (a device may boot before the router).
+CONNECT_TIMEOUT_MS = 15_000
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -91,6 +93,8 @@ def session_settings(args: ZenohArgs) -> list[tuple[str, str]]:
             ("listen/endpoints", json.dumps(list(args.listen))),
             ("connect/endpoints", json.dumps(list(args.connect))),
         ]
+        if args.mode == "client":
+            pairs.append(("connect/timeout_ms", str(CONNECT_TIMEOUT_MS)))
     else:
         if args.listen:
             pairs.append(("listen/endpoints", json.dumps(list(args.listen))))

@@ -50,8 +50,9 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     import zenoh
 
     from protocol import keys, transport
-    from protocol.codec import encode
-    from protocol.messages import ImagingTip
+    from protocol.codec import decode, encode
+    from protocol.errors import DecodeError
+    from protocol.messages import ImagingTip, SimFault
     from sim.canhub import CanHub
     from sim.errors import HubError, SimError
     from sim.hardware import EmulatedHardware, HardwareConfig, set_realtime
@@ -77,7 +78,12 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     for path, value in transport.session_settings(zargs):
         zconf.insert_json5(path, value)
     try:
-        with zenoh.open(zconf) as session:
+        try:
+            session_cm = zenoh.open(zconf)
+        except zenoh.ZError as exc:
+            logger.error("cannot reach the Zenoh network (%s): %s", transport.describe(zargs), exc)
+            return 3
+        with session_cm as session:
             imaging_key = keys.topic_key(config.robot_id, keys.Topic.IMAGING)
             pub = session.declare_publisher(imaging_key, encoding=zenoh.Encoding.APPLICATION_JSON,
                                             congestion_control=zenoh.CongestionControl.DROP,
@@ -89,8 +95,25 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
 
             bus = can.Bus(interface="socketcand", host=ns.can_host, port=hub.port if hub else ns.can_port,
                           channel=ns.can_channel, tcp_tune=True)
+            hardware: list[EmulatedHardware] = []
+
+            def on_inject(query: zenoh.Query) -> None:  # tests and benches only: never on a robot
+                with query:
+                    try:
+                        fault = decode(SimFault, query.payload.to_bytes() if query.payload else b"")
+                    except DecodeError as exc:
+                        query.reply_err(f"rejected: {exc}")
+                        return
+                    if not hardware:
+                        query.reply_err("hardware not running yet")
+                        return
+                    hardware[0].inject(fault.node, fault.fault)
+                    query.reply(query.key_expr, b"ok")
+
+            injector = session.declare_queryable(keys.sim_inject_key(config.robot_id), on_inject)
             try:
                 hw = EmulatedHardware(bus, config, publish_imaging=publish, forces_by_depth=forces)
+                hardware.append(hw)
                 set_realtime(ns.rt_priority or None, "hardware bus thread")
                 logger.info("hardware ready: CAN socketcand %s:%d channel %s, %s, imaging %.0f Hz%s",
                             ns.can_host, hub.port if hub else ns.can_port, ns.can_channel,
@@ -101,6 +124,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                 logger.info("hardware stopped after %d SYNCs; true tip x %.3f mm y %.3f mm depth %.3f mm",
                             hw.counters.syncs, truth["tip_x_m"] * 1e3, truth["tip_y_m"] * 1e3, truth["depth_m"] * 1e3)
             finally:
+                injector.undeclare()
                 bus.shutdown()
                 pub.undeclare()
     finally:

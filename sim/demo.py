@@ -99,7 +99,11 @@ class _Stack:
             while proc.poll() is None:
                 if self.stop.is_set() or time.monotonic() > deadline:
                     proc.send_signal(signal.SIGINT)
-                    proc.wait(timeout=5)
+                    try:
+                        proc.wait(timeout=5)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                        proc.wait()
                     if self.stop.is_set():
                         raise KeyboardInterrupt
                     raise DemoError(f"{' '.join(argv[-6:])} timed out after {timeout_s:.0f} s")

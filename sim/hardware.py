@@ -153,6 +153,9 @@ class EmulatedHardware:
         self._next_heartbeat: dict[int, float] = {}
         self.counters = HardwareCounters()
         self._lock = threading.Lock()
+        #: Injected faults by node (tests and benches): silent, garbage, fault, frozen.
+        self.faults: dict[int, str] = {}
+        self._frozen_frames: dict[int, list[tuple[int, bytes]]] = {}
         logger.info("scenario %s (seed %d): k_t %.4f N/mm2, F_b %.3f N, friction %.3f N/mm, bevel %.0f deg, "
                     "template offset (%.3f, %.3f) mm, %d modes, dt %.2f ms x %d per SYNC",
                     sc.name, sc.noise.seed, sc.tissue.stiffness_n_per_mm2, sc.tip.bevel_force_n, sc.friction.n_per_mm,
@@ -161,7 +164,37 @@ class EmulatedHardware:
 
     # --- bus I/O ------------------------------------------------------------------------------
 
+    def inject(self, node: int, fault: str) -> None:
+        """Make ``node`` misbehave from the next SYNC on ("clear" ends it)."""
+        with self._lock:
+            if fault == "clear":
+                self.faults.pop(node, None)
+                self._frozen_frames.pop(node, None)
+            else:
+                self.faults[node] = fault
+                if fault == "fault" and node in self.drives:
+                    self.drives[node].fault(0x5530, "injected fault")
+                    self._send(cf.emcy_id(node), (0x5530).to_bytes(2, "little") + bytes([1]) + bytes(5))
+        logger.warning("injected %s on node %d", fault, node)
+
+    def _node_of(self, can_id: int) -> int | None:
+        for base in (cf.TPDO1_BASE, cf.TPDO2_BASE, cf.HEARTBEAT_BASE):
+            if base < can_id <= base + 0x7F:
+                return can_id - base
+        return None
+
     def _send(self, can_id: int, data: bytes) -> None:
+        node = self._node_of(can_id)
+        fault = self.faults.get(node) if node is not None else None
+        if fault == "silent":
+            return
+        if fault == "garbage" and can_id < cf.HEARTBEAT_BASE:
+            data = bytes((can_id + i) & 0xFF for i in range(3))  # wrong length, wrong content
+        if fault == "frozen" and can_id < cf.HEARTBEAT_BASE:
+            frozen = self._frozen_frames.setdefault(node, [])
+            if len(frozen) < 2:
+                frozen.append((can_id, data))
+            data = next((d for i, d in frozen if i == can_id), data)
         self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
 
     def _make_node(self, node_id: int, eds: str) -> canopen.LocalNode:
@@ -321,6 +354,8 @@ class EmulatedHardware:
         if self.nmt_state(cf.FT_NODE) is cf.NmtState.OPERATIONAL:
             force, torque, status = self.ft.measure(out.base_force_body_n, out.base_torque_body_nm,
                                                     self.config.sync_period_s)
+            if self.faults.get(cf.FT_NODE) == "fault":
+                status |= cf.FT_STATUS_FAULT
             self._send(cf.tpdo1_id(cf.FT_NODE), cf.pack_ft_tpdo(force, cf.FT_FORCE_N_PER_COUNT, status, counter))
             self._send(cf.tpdo2_id(cf.FT_NODE), cf.pack_ft_tpdo(torque, cf.FT_TORQUE_NM_PER_COUNT, status, counter))
         self._imaging(st.time_s, out.tip_m)

@@ -1,0 +1,247 @@
+"""Fault injection against the real processes: every fault ends in its defined safe state, in time."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from monitor.operator import Operator
+from protocol import can_frames as cf
+from protocol import codec, keys
+from protocol.cia402 import Controlword
+from protocol.messages import CommandKind, DeviceState, DeviceStatus, ImagingTip, ReasonCode, SimFault
+from tests.conftest import Procs, Stack, command, free_port, wait_for
+
+
+class Bus:
+    """A bus analyser on the sim's hub: SYNC frames and the drives' RPDO1 with times."""
+
+    def __init__(self, port: int) -> None:
+        self.bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="pin0", tcp_tune=True)
+        self.frames: list[tuple[float, int, bytes]] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            m = self.bus.recv(0.05)
+            if m is not None and (m.arbitration_id == cf.SYNC_ID or m.arbitration_id in (0x201, 0x202)):
+                self.frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
+
+    def syncs_until_quick_stop(self, after: float) -> int | None:
+        """SYNC frames sent after ``after`` up to the first quick-stop RPDO, or None if none came."""
+        syncs = 0
+        for t, can_id, data in list(self.frames):
+            if t < after:
+                continue
+            if can_id == cf.SYNC_ID:
+                syncs += 1
+            elif cf.unpack_drive_rpdo1(data).controlword == Controlword.QUICK_STOP:
+                return syncs
+        return None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join()
+        self.bus.shutdown()
+
+
+class States:
+    def __init__(self, session: zenoh.Session, robot: str = "r1") -> None:
+        self.samples: list[tuple[float, DeviceStatus]] = []
+        self._sub = session.declare_subscriber(keys.topic_key(robot, keys.Topic.STATE), lambda s: self.samples.append(
+            (time.monotonic(), codec.decode(DeviceStatus, s.payload.to_bytes()))))
+
+    @property
+    def last(self) -> DeviceStatus:
+        return self.samples[-1][1]
+
+    def first(self, state: DeviceState, after: float) -> tuple[float, DeviceStatus] | None:
+        return next(((t, m) for t, m in list(self.samples) if t >= after and m.state is state), None)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+@pytest.fixture
+def inserting(stack: Stack) -> Iterator[tuple[Stack, States, Operator]]:
+    states = States(stack.session)
+    op = Operator(stack.session, issuer="fault-injection")
+    assert op.wait_for_device("r1", 10)
+    assert op.send("r1", CommandKind.ARM).ok
+    wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
+    assert op.send("r1", CommandKind.INSERT, target_depth_m=0.09).ok
+    wait_for(lambda: states.last.depth_m > 0.008, 10, "insertion under way")
+    yield stack, states, op
+    op.close()
+    states.close()
+
+
+def _inject(session: zenoh.Session, node: int, fault: str) -> float:
+    payload = codec.encode(SimFault(robot_id="r1", t_ns=time.time_ns(), node=node, fault=fault))
+    replies = list(session.get(keys.sim_inject_key("r1"), timeout=2.0, payload=payload))
+    assert replies and replies[0].ok is not None, "the sim did not take the injection"
+    return time.monotonic()
+
+
+@pytest.mark.parametrize(("node", "fault", "code", "periods"), [
+    (cf.FT_NODE, "silent", ReasonCode.CAN_TIMEOUT, 3),
+    (cf.RAIL_NODE, "garbage", ReasonCode.CAN_TIMEOUT, 3),
+    (cf.ROTATION_NODE, "fault", ReasonCode.DRIVE_FAULT, 3),
+    (cf.FT_NODE, "frozen", ReasonCode.FT_FROZEN, 3),
+    (cf.FT_NODE, "fault", ReasonCode.FT_FAULT, 3),
+])
+def test_can_faults_stop_within_three_control_periods(inserting, node: int, fault: str, code: ReasonCode,
+                                                       periods: int) -> None:  # noqa: ANN001
+    stack, states, _op = inserting
+    analyser = Bus(stack.can_port)
+    try:
+        time.sleep(0.1)
+        t_inj = _inject(stack.session, node, fault)
+        wait_for(lambda: states.first(DeviceState.FAULT, t_inj) is not None, 2, "FAULT")
+        _t, status = states.first(DeviceState.FAULT, t_inj)
+        assert status.reason_code is code, status.reason
+        time.sleep(0.05)
+        syncs = analyser.syncs_until_quick_stop(t_inj)
+        # the sim takes the injection at its next SYNC; from then, at most `periods` periods to the stop
+        assert syncs is not None and syncs <= periods + 1, f"{syncs} SYNCs before the quick stop"
+        depth = states.last.depth_m
+        time.sleep(0.5)
+        assert abs(states.last.depth_m - depth) < 1e-5 and states.last.state is DeviceState.FAULT
+    finally:
+        analyser.close()
+
+
+def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> None:  # noqa: ANN001
+    stack, states, op = inserting
+    monitor = stack.procs.procs["monitor"]
+    t_kill = time.monotonic()
+    monitor.kill()
+    wait_for(lambda: states.first(DeviceState.HOLD, t_kill) is not None, 2, "HOLD")
+    t_hold, status = states.first(DeviceState.HOLD, t_kill)
+    assert status.reason_code is ReasonCode.MONITOR_LOST
+    assert t_hold - t_kill < 0.050
+    depth = states.last.depth_m
+    time.sleep(0.5)
+    assert abs(states.last.depth_m - depth) < 2e-5  # stopped and holding
+    refused = op.send("r1", CommandKind.INSERT, target_depth_m=0.09)
+    assert refused.ack is not None and not refused.ack.accepted and "monitoring station" in refused.ack.detail
+    r = subprocess.run([*command("pin-monitor"), "recover", str(stack.out / "session.mcap"), "--out",
+                        str(stack.out / "fixed.mcap")], capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 0 and "recovered" in r.stdout
+
+
+def test_a_hung_monitor_makes_the_device_hold_within_a_second(inserting) -> None:  # noqa: ANN001
+    stack, states, _op = inserting
+    monitor = stack.procs.procs["monitor"]
+    t_stop = time.monotonic()
+    monitor.send_signal(signal.SIGSTOP)
+    try:
+        wait_for(lambda: states.first(DeviceState.HOLD, t_stop) is not None, 3, "HOLD")
+        t_hold, status = states.first(DeviceState.HOLD, t_stop)
+        assert status.reason_code is ReasonCode.MONITOR_LOST and t_hold - t_stop < 1.0
+    finally:
+        monitor.send_signal(signal.SIGCONT)
+
+
+def test_kill_9_of_the_device_alarms_the_monitor_and_the_drives_stop_by_themselves(inserting) -> None:  # noqa: ANN001
+    stack, _states, _op = inserting
+    tips: list[tuple[float, float]] = []
+    sub = stack.session.declare_subscriber(keys.topic_key("r1", keys.Topic.IMAGING), lambda s: tips.append(
+        (time.monotonic(), codec.decode(ImagingTip, s.payload.to_bytes()).position_m.z)))
+    t_kill = time.monotonic()
+    stack.procs.procs["device"].kill()
+    time.sleep(2.0)
+    sub.undeclare()
+    assert stack.procs.stop("monitor") == 0
+    # The sim's plant advances only on SYNC: without the master the rail stops at once; the drives then
+    # fault on their heartbeat-consumer timeout (0.5 s), as CiA 402 drives do.
+    sim_log = stack.procs.log("sim")
+    assert "master heartbeat lost" in sim_log and "FAULT (heartbeat consumer timeout)" in sim_log
+    with open(stack.out / "session.mcap", "rb") as f:
+        events = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=["monitor/events"])]
+    lost = [e for e in events if e["kind"] == "alarm" and "LOST" in e["detail"]]
+    assert lost, events
+    assert (lost[0]["t_ns"] - time.time_ns()) / 1e9 + (time.monotonic() - t_kill) < 1.0
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True)
+
+
+@pytest.fixture
+def two_hosts() -> Iterator[tuple[str, str]]:
+    """Two network namespaces joined by a veth pair: 10.77.0.1 (robot PC) and 10.77.0.2 (station)."""
+    a, b = f"pinA{free_port()}", f"pinB{free_port()}"
+    try:
+        _ip("netns", "add", a)
+        _ip("netns", "add", b)
+        _ip("link", "add", f"v{a}", "type", "veth", "peer", "name", f"v{b}")
+        _ip("link", "set", f"v{a}", "netns", a)
+        _ip("link", "set", f"v{b}", "netns", b)
+        for ns, dev, addr in ((a, f"v{a}", "10.77.0.1/24"), (b, f"v{b}", "10.77.0.2/24")):
+            _ip("-n", ns, "addr", "add", addr, "dev", dev)
+            _ip("-n", ns, "link", "set", dev, "up")
+            _ip("-n", ns, "link", "set", "lo", "up")
+        yield a, b
+    finally:
+        for ns in (a, b):
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True, check=False)
+
+
+def test_a_network_cut_between_two_hosts_is_detected_on_both_sides_and_recording_resumes(
+        two_hosts: tuple[str, str], tmp_path: Path) -> None:
+    a, b = two_hosts
+    procs = Procs(tmp_path)
+    in_a, in_b = ["ip", "netns", "exec", a], ["ip", "netns", "exec", b]
+    can_port = free_port()
+    out = tmp_path / "station"
+    try:
+        # Robot PC: the sim serves Zenoh as a router on the link and on its loopback; the device is its client.
+        procs.start("sim", [*in_a, *command("pin-sim"), "hardware", "--mode", "router", "--listen",
+                            "tcp/10.77.0.1:7447", "--listen", "tcp/127.0.0.1:7447", "--can-port", str(can_port)])
+        procs.start("monitor", [*in_b, *command("pin-monitor"), "record", "--robot", "r1", "--no-rrd", "--out",
+                                str(out), "--connect", "tcp/10.77.0.1:7447"])
+        time.sleep(1.5)
+        procs.start("device", [*in_a, *command("pin-device"), "--can-port", str(can_port), "--connect",
+                               "tcp/127.0.0.1:7447"])
+        cmd = [*in_a, *command("pin-monitor"), "command"]
+        connect = ["--connect", "tcp/127.0.0.1:7447"]
+        for argv in (["arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "20",
+                      "--device-timeout-s", "30"],
+                     ["insert", "--robot", "r1", "--depth-mm", "80"]):
+            r = subprocess.run([*cmd, *argv, *connect], capture_output=True, text=True, timeout=60, check=False)
+            assert r.returncode == 0, r.stdout + r.stderr
+        time.sleep(1.0)
+        t_cut = time.time_ns()
+        _ip("-n", b, "link", "set", f"v{b}", "down")
+        time.sleep(3.0)
+        _ip("-n", b, "link", "set", f"v{b}", "up")
+        time.sleep(5.0)
+    finally:
+        procs.stop_all()
+    by_topic: dict[str, list[dict]] = {}
+    with open(out / "session.mcap", "rb") as f:
+        for _s, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            by_topic.setdefault(channel.topic, []).append({"log": message.log_time, **json.loads(message.data)})
+    events = by_topic["monitor/events"]
+    lost = [e for e in events if e["kind"] == "alarm" and "LOST" in e["detail"] and e["log"] > t_cut]
+    back = [e for e in events if e["kind"] == "device" and "online" in e["detail"] and e["log"] > t_cut]
+    assert lost and (lost[0]["log"] - t_cut) / 1e9 < 1.5  # the station noticed (lease 1 s)
+    assert back, "the station reconnected"
+    after = [s for s in by_topic["pin/r1/state"] if s["log"] > back[0]["log"]]
+    assert after, "recording resumed in the same file"
+    assert after[-1]["state"] == "HOLD" and after[-1]["reason_code"] == "MONITOR_LOST"  # the device held
+    depths = [s["depth_m"] for s in after]
+    assert max(depths) - min(depths) < 2e-5
