@@ -7,14 +7,19 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
 import zenoh
 
-from protocol import transport
+from protocol import can_frames as cf
+from protocol import codec, keys, transport
+from protocol.cia402 import Controlword
+from protocol.messages import DeviceState, DeviceStatus, SimFault
 
 
 def free_port() -> int:
@@ -107,3 +112,63 @@ def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, 
                            "--period-ms", f"{period_ms:g}", *connect])
     wait_for(lambda: liveliness_present(session, f"pin/{robot}/alive/device"), 30, "the device")
     return can_port
+
+
+class CanAnalyser:
+    """A bus analyser on the sim's hub: SYNC frames and the drives' RPDO1 with times."""
+
+    def __init__(self, port: int) -> None:
+        self.bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="pin0", tcp_tune=True)
+        self.frames: list[tuple[float, int, bytes]] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            m = self.bus.recv(0.05)
+            if m is not None and (m.arbitration_id == cf.SYNC_ID or m.arbitration_id in (0x201, 0x202)):
+                self.frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
+
+    def syncs_until_quick_stop(self, after: float) -> int | None:
+        """SYNC frames sent after ``after`` up to the first quick-stop RPDO, or None if none came."""
+        syncs = 0
+        for t, can_id, data in list(self.frames):
+            if t < after:
+                continue
+            if can_id == cf.SYNC_ID:
+                syncs += 1
+            elif cf.unpack_drive_rpdo1(data).controlword == Controlword.QUICK_STOP:
+                return syncs
+        return None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join()
+        self.bus.shutdown()
+
+
+class States:
+    def __init__(self, session: zenoh.Session, robot: str = "r1") -> None:
+        self.samples: list[tuple[float, DeviceStatus]] = []
+        self._sub = session.declare_subscriber(keys.topic_key(robot, keys.Topic.STATE), lambda s: self.samples.append(
+            (time.monotonic(), codec.decode(DeviceStatus, s.payload.to_bytes()))))
+
+    @property
+    def last(self) -> DeviceStatus:
+        return self.samples[-1][1]
+
+    def first(self, state: DeviceState, after: float) -> tuple[float, DeviceStatus] | None:
+        return next(((t, m) for t, m in list(self.samples) if t >= after and m.state is state), None)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def inject(session: zenoh.Session, node: int, fault: str, robot: str = "r1") -> float:
+    """Ask the emulated hardware to misbehave; returns when it took the injection (monotonic time)."""
+    payload = codec.encode(SimFault(robot_id=robot, t_ns=time.time_ns(), node=node, fault=fault))
+    replies = list(session.get(keys.sim_inject_key(robot), timeout=2.0, payload=payload))
+    if not replies or replies[0].ok is None:
+        raise RuntimeError("the sim did not take the injection")
+    return time.monotonic()

@@ -289,7 +289,10 @@ class EmulatedHardware:
         """Handle one frame from the bus."""
         if can_id == cf.NMT_ID:
             command, node = cf.unpack_nmt(data)
-            self.network.notify(can_id, bytearray(data), now)
+            try:
+                self.network.notify(can_id, bytearray(data), now)
+            except Exception as exc:  # noqa: BLE001 - as for SDO: a library fault must not stop the nodes
+                raise CanFrameError(f"NMT frame rejected: {type(exc).__name__}: {exc}") from exc
             self._after_nmt(command, node)
         elif can_id == cf.SYNC_ID:
             self._on_sync(cf.unpack_sync(data))
@@ -297,7 +300,10 @@ class EmulatedHardware:
             cf.unpack_heartbeat(data)
             self._last_master_heartbeat = now
         elif 0x600 < can_id <= 0x67F:  # SDO requests: the canopen SDO servers answer
-            self.network.notify(can_id, bytearray(data), now)
+            try:
+                self.network.notify(can_id, bytearray(data), now)
+            except Exception as exc:  # noqa: BLE001 - the SOUP's own faults on malformed requests (found by fuzzing)
+                raise CanFrameError(f"SDO request 0x{can_id:03x} rejected: {type(exc).__name__}: {exc}") from exc
         else:
             for node, drive in self.drives.items():
                 if self.nmt_state(node) is not cf.NmtState.OPERATIONAL:

@@ -5,73 +5,19 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import can
 import pytest
-import zenoh
 from mcap.reader import make_reader
 
+from bench.stack import CanAnalyser, States, inject
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
-from protocol.cia402 import Controlword
-from protocol.messages import CommandKind, DeviceState, DeviceStatus, ImagingTip, ReasonCode, SimFault
+from protocol.messages import CommandKind, DeviceState, ImagingTip, ReasonCode
 from tests.conftest import Procs, Stack, command, free_port, wait_for
-
-
-class Bus:
-    """A bus analyser on the sim's hub: SYNC frames and the drives' RPDO1 with times."""
-
-    def __init__(self, port: int) -> None:
-        self.bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="pin0", tcp_tune=True)
-        self.frames: list[tuple[float, int, bytes]] = []
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            m = self.bus.recv(0.05)
-            if m is not None and (m.arbitration_id == cf.SYNC_ID or m.arbitration_id in (0x201, 0x202)):
-                self.frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
-
-    def syncs_until_quick_stop(self, after: float) -> int | None:
-        """SYNC frames sent after ``after`` up to the first quick-stop RPDO, or None if none came."""
-        syncs = 0
-        for t, can_id, data in list(self.frames):
-            if t < after:
-                continue
-            if can_id == cf.SYNC_ID:
-                syncs += 1
-            elif cf.unpack_drive_rpdo1(data).controlword == Controlword.QUICK_STOP:
-                return syncs
-        return None
-
-    def close(self) -> None:
-        self._stop.set()
-        self._t.join()
-        self.bus.shutdown()
-
-
-class States:
-    def __init__(self, session: zenoh.Session, robot: str = "r1") -> None:
-        self.samples: list[tuple[float, DeviceStatus]] = []
-        self._sub = session.declare_subscriber(keys.topic_key(robot, keys.Topic.STATE), lambda s: self.samples.append(
-            (time.monotonic(), codec.decode(DeviceStatus, s.payload.to_bytes()))))
-
-    @property
-    def last(self) -> DeviceStatus:
-        return self.samples[-1][1]
-
-    def first(self, state: DeviceState, after: float) -> tuple[float, DeviceStatus] | None:
-        return next(((t, m) for t, m in list(self.samples) if t >= after and m.state is state), None)
-
-    def close(self) -> None:
-        self._sub.undeclare()
 
 
 @pytest.fixture
@@ -88,13 +34,6 @@ def inserting(stack: Stack) -> Iterator[tuple[Stack, States, Operator]]:
     states.close()
 
 
-def _inject(session: zenoh.Session, node: int, fault: str) -> float:
-    payload = codec.encode(SimFault(robot_id="r1", t_ns=time.time_ns(), node=node, fault=fault))
-    replies = list(session.get(keys.sim_inject_key("r1"), timeout=2.0, payload=payload))
-    assert replies and replies[0].ok is not None, "the sim did not take the injection"
-    return time.monotonic()
-
-
 @pytest.mark.parametrize(("node", "fault", "code", "periods"), [
     (cf.FT_NODE, "silent", ReasonCode.CAN_TIMEOUT, 3),
     (cf.RAIL_NODE, "garbage", ReasonCode.CAN_TIMEOUT, 3),
@@ -105,10 +44,10 @@ def _inject(session: zenoh.Session, node: int, fault: str) -> float:
 def test_can_faults_stop_within_three_control_periods(inserting, node: int, fault: str, code: ReasonCode,
                                                        periods: int) -> None:  # noqa: ANN001
     stack, states, _op = inserting
-    analyser = Bus(stack.can_port)
+    analyser = CanAnalyser(stack.can_port)
     try:
         time.sleep(0.1)
-        t_inj = _inject(stack.session, node, fault)
+        t_inj = inject(stack.session, node, fault)
         wait_for(lambda: states.first(DeviceState.FAULT, t_inj) is not None, 2, "FAULT")
         _t, status = states.first(DeviceState.FAULT, t_inj)
         assert status.reason_code is code, status.reason

@@ -1,0 +1,133 @@
+"""Fault injection figures: detection and safe-state times, repeated, against the real processes.
+
+    python -m bench.fault_injection [--n 5]
+
+For each fault, the whole stack (monitor, sim, device on an embedded router) is started, an insertion
+begun, the fault injected, and the time (and, for CAN faults, the control periods counted on the
+bus) to the device's safe state measured. Prints median and max per fault: the README's safety table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import signal
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from datetime import datetime
+from pathlib import Path
+
+import zenoh
+
+from bench.stack import CanAnalyser, Procs, States, free_port, inject, start_stack, wait_for, zenoh_config
+from monitor.operator import Operator
+from protocol import can_frames as cf
+from protocol.messages import CommandKind, DeviceState
+
+Result = tuple[float, float | None]  # (ms to the safe state, control periods on the bus or None)
+
+
+def _insert(session: zenoh.Session, states: States) -> Operator:
+    op = Operator(session, issuer="bench")
+    op.wait_for_device("r1", 10)
+    op.send("r1", CommandKind.ARM)
+    wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
+    op.send("r1", CommandKind.INSERT, target_depth_m=0.09)
+    wait_for(lambda: states.last.depth_m > 0.005, 10, "insertion under way")
+    return op
+
+
+def run_once(fault: Callable[[Procs, zenoh.Session, int, States], Result]) -> Result:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with tempfile.TemporaryDirectory() as tmp, zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router:
+        procs = Procs(Path(tmp))
+        try:
+            can_port = start_stack(procs, router, endpoint, Path(tmp) / "rec")
+            states = States(router)
+            op = _insert(router, states)
+            try:
+                return fault(procs, router, can_port, states)
+            finally:
+                op.close()
+                states.close()
+        finally:
+            procs.stop_all()
+
+
+def can_fault(node: int, kind: str) -> Callable[[Procs, zenoh.Session, int, States], Result]:
+    def go(_procs: Procs, session: zenoh.Session, can_port: int, states: States) -> Result:
+        analyser = CanAnalyser(can_port)
+        try:
+            time.sleep(0.1)
+            t0 = inject(session, node, kind)
+            wait_for(lambda: states.first(DeviceState.FAULT, t0) is not None, 2, "FAULT")
+            time.sleep(0.05)
+            t_fault = states.first(DeviceState.FAULT, t0)[0]  # type: ignore[index]
+            return (t_fault - t0) * 1e3, analyser.syncs_until_quick_stop(t0)
+        finally:
+            analyser.close()
+    return go
+
+
+def monitor_fault(sig: signal.Signals) -> Callable[[Procs, zenoh.Session, int, States], Result]:
+    def go(procs: Procs, _session: zenoh.Session, _port: int, states: States) -> Result:
+        t0 = time.monotonic()
+        procs.procs["monitor"].send_signal(sig)
+        try:
+            wait_for(lambda: states.first(DeviceState.HOLD, t0) is not None, 3, "HOLD")
+            return (states.first(DeviceState.HOLD, t0)[0] - t0) * 1e3, None  # type: ignore[index]
+        finally:
+            if sig is signal.SIGSTOP:
+                procs.procs["monitor"].send_signal(signal.SIGCONT)
+    return go
+
+
+def device_killed(procs: Procs, session: zenoh.Session, _port: int, _states: States) -> Result:
+    lost: list[float] = []
+    sub = session.liveliness().declare_subscriber("pin/r1/alive/device", lambda s: lost.append(time.monotonic())
+                                                  if s.kind == zenoh.SampleKind.DELETE else None)
+    time.sleep(0.2)
+    t_wall, t0 = time.time(), time.monotonic()
+    procs.procs["device"].kill()
+    wait_for(lambda: bool(lost), 3, "liveliness lost")
+    time.sleep(1.0)
+    sub.undeclare()
+    m = re.search(r"^(\S+ \S+) WARNING sim.hardware: drive \w+: master heartbeat lost", procs.log("sim"), re.M)
+    drives_ms = None
+    if m:
+        t_fault = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+        drives_ms = (t_fault - t_wall) * 1e3
+    return (lost[0] - t0) * 1e3, drives_ms
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=5)
+    ns = p.parse_args()
+    cases: list[tuple[str, Callable[[Procs, zenoh.Session, int, States], Result], str]] = [
+        ("F/T node silent", can_fault(cf.FT_NODE, "silent"), "FAULT CAN_TIMEOUT"),
+        ("rail drive sends garbage", can_fault(cf.RAIL_NODE, "garbage"), "FAULT CAN_TIMEOUT"),
+        ("rotation drive reports a fault", can_fault(cf.ROTATION_NODE, "fault"), "FAULT DRIVE_FAULT"),
+        ("F/T data frozen", can_fault(cf.FT_NODE, "frozen"), "FAULT FT_FROZEN"),
+        ("monitor killed (kill -9)", monitor_fault(signal.SIGKILL), "HOLD MONITOR_LOST"),
+        ("monitor hung (SIGSTOP)", monitor_fault(signal.SIGSTOP), "HOLD MONITOR_LOST"),
+        ("device killed (kill -9)", device_killed, "monitor alarm; drives fault on heartbeat"),
+    ]
+    print(f"fault injection, {ns.n} runs each, device at 500 Hz (2 ms periods):")
+    print(f"  {'fault':<32} {'safe state':<42} {'median ms':>9} {'max ms':>8} {'periods (max)':>14}")
+    for name, case, outcome in cases:
+        runs = [run_once(case) for _ in range(ns.n)]
+        ms = [r[0] for r in runs]
+        extra = [r[1] for r in runs if r[1] is not None]
+        if name.startswith("device killed"):
+            drives = f"drives {statistics.median(extra):.0f} ms" if extra else "drives ?"
+            print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {drives:>14}")
+        else:
+            periods = f"{max(extra):.0f}" if extra else "-"
+            print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {periods:>14}")
+
+
+if __name__ == "__main__":
+    main()
