@@ -7,13 +7,13 @@ start with the field's dotted name.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from device.errors import ConfigError
+from protocol import settings
 from protocol.messages import ReasonCode
 
 
@@ -118,14 +118,6 @@ class DeviceConfig(_Section):
         return self
 
 
-def _format(exc: ValidationError) -> str:
-    lines = []
-    for err in exc.errors():
-        where = ".".join(str(p) for p in err.get("loc", ())) or "<root>"
-        lines.append(f"{where}: {err.get('msg')} (got {err.get('input')!r})")
-    return "; ".join(lines)
-
-
 def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> DeviceConfig:
     """Load a device config from TOML, apply dotted overrides (``{"can.port": 1234}``), validate.
 
@@ -133,21 +125,9 @@ def load_config(path: Path | None = None, overrides: dict[str, Any] | None = Non
         ConfigError: If the file is unreadable or any field is unknown or out of range; the message
             names the field.
     """
-    data: dict[str, Any] = {}
-    if path is not None:
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except OSError as exc:
-            raise ConfigError(f"cannot read config {path}: {exc}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config {path} is not valid TOML: {exc}") from exc
-    for dotted, value in (overrides or {}).items():
-        node = data
-        *parents, leaf = dotted.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[leaf] = value
     try:
-        return DeviceConfig.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(f"invalid device config{f' {path}' if path else ''}: {_format(exc)}") from exc
+        data = settings.read_toml_file(path) if path is not None else {}
+        settings.apply_overrides(data, overrides)
+        return settings.validate(DeviceConfig, data, what=f"device config{f' {path}' if path else ''}")
+    except settings.SettingsError as exc:
+        raise ConfigError(str(exc)) from exc

@@ -73,7 +73,7 @@ class DeviceNode:
         self._monitors_lock = threading.Lock()
         self.monitor_lost_at: float | None = None
         self._monitor_sub = session.liveliness().declare_subscriber(
-            keys.monitors_alive_selector(robot_id), self._on_monitor_liveliness, history=True)
+            keys.monitors_alive_selector(), self._on_monitor_liveliness, history=True)
         self._token: zenoh.LivelinessToken | None = None
         self.imaging_received = 0
 

@@ -3,7 +3,8 @@
     ProtocolError
      ├── DecodeError          a payload that is not a valid message (bad JSON, wrong type, too large)
      ├── UnknownKeyError      a Zenoh key that is not part of the PIN key layout
-     └── CanFrameError        a CAN frame of the wrong length or outside its value range
+     ├── CanFrameError        a CAN frame of the wrong length or outside its value range
+     └── SettingsError        a settings file or field that is invalid (protocol.settings)
 """
 
 from __future__ import annotations

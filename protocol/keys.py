@@ -101,8 +101,9 @@ def monitor_alive_key(robot_id: str, monitor_id: str) -> str:
     return f"{ROOT}/{_robot_chunk(robot_id, wildcard=True)}/{ALIVE}/monitor/{check_robot_id(monitor_id)}"
 
 
-def monitors_alive_selector(robot_id: str) -> str:
-    """Liveliness selector matching every monitor that watches ``robot_id`` or all robots."""
+def monitors_alive_selector() -> str:
+    """Liveliness selector of every monitor; the robot chunk of each key says which robot it watches
+    (``*`` for all), so a device keeps those for its own id or ``*``."""
     return f"{ROOT}/*/{ALIVE}/monitor/*"
 
 

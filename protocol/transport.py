@@ -115,6 +115,3 @@ def describe(args: ZenohArgs) -> str:
         parts.append("connect=" + ",".join(args.connect))
     return "zenoh " + " ".join(parts)
 
-
-def endpoints_csv(endpoints: Sequence[str]) -> str:
-    return ",".join(endpoints)

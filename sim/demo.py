@@ -171,7 +171,7 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
             raise KeyboardInterrupt
         stack.start("monitor", [*_command("pin-monitor"), "record", "--robot", ROBOT_ID, "--out", str(out),
                                 "--note", f"pin-sim demo, insertion to {ns.depth_mm:g} mm", *connect], stdin_tty=True)
-        stack.wait_until("the monitor", lambda: alive(keys.monitors_alive_selector(ROBOT_ID)), 30, "monitor")
+        stack.wait_until("the monitor", lambda: alive(keys.monitors_alive_selector()), 30, "monitor")
         print(f"  monitor recording into {out}", flush=True)
         scenario_args = ["--scenario", ns.scenario] if ns.scenario else []
         seed_args = ["--seed", str(ns.seed)] if ns.seed is not None else []

@@ -18,14 +18,14 @@ writes them); the physics reads the SI properties.
 from __future__ import annotations
 
 import math
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from protocol import settings
 from sim.errors import ScenarioError
 
 SHIPPED = ("paper", "realistic", "stress")
@@ -189,14 +189,6 @@ class Scenario(_Section):
         })
 
 
-def _format(exc: ValidationError) -> str:
-    parts = []
-    for err in exc.errors():
-        where = ".".join(str(p) for p in err.get("loc", ())) or "<root>"
-        parts.append(f"{where}: {err.get('msg')} (got {err.get('input')!r})")
-    return "; ".join(parts)
-
-
 def parse_scenario(data: dict[str, Any], *, source: str = "<dict>") -> Scenario:
     """Validate scenario data.
 
@@ -204,9 +196,9 @@ def parse_scenario(data: dict[str, Any], *, source: str = "<dict>") -> Scenario:
         ScenarioError: Naming every unknown or out-of-range field.
     """
     try:
-        return Scenario.model_validate(data)
-    except ValidationError as exc:
-        raise ScenarioError(f"invalid scenario {source}: {_format(exc)}") from exc
+        return settings.validate(Scenario, data, what=f"scenario {source}")
+    except settings.SettingsError as exc:
+        raise ScenarioError(str(exc)) from exc
 
 
 def load_scenario(name_or_path: str | Path | None, overrides: dict[str, Any] | None = None) -> Scenario:
@@ -232,14 +224,9 @@ def load_scenario(name_or_path: str | Path | None, overrides: dict[str, Any] | N
                 raise ScenarioError(f"cannot read scenario {name_or_path} (shipped: {', '.join(SHIPPED)}): {exc}") \
                     from exc
         try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError(f"scenario {source} is not valid TOML: {exc}") from exc
+            data = settings.read_toml(text, source=f"scenario {source}")
+        except settings.SettingsError as exc:
+            raise ScenarioError(str(exc)) from exc
         data.setdefault("name", Path(str(name_or_path)).stem)
-    for dotted, value in (overrides or {}).items():
-        node = data
-        *parents, leaf = dotted.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[leaf] = value
+    settings.apply_overrides(data, overrides)
     return parse_scenario(data, source=source)
