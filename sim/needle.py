@@ -165,7 +165,7 @@ class NeedleTissue:
         self.st = NeedleState(a=np.zeros(n), b=np.zeros(n), da=np.zeros(n), db=np.zeros(n), dda=np.zeros(n),
                               ddb=np.zeros(n))
         self._forces = (0.0, 0.0)
-        self._idx = np.zeros(0, dtype=int)
+        self._idx = slice(0, 0)
         self._rows = np.zeros((0, n))
         self._out: Outputs | None = None
         two = 2 * n
@@ -292,23 +292,32 @@ class NeedleTissue:
             self._out = self._compute_outputs(self._idx, self._forces[0])
         return self._out
 
-    def _tissue_points(self) -> np.ndarray:
-        """Indices of the world grid inside the tissue the needle occupies now."""
+    def _tissue_points(self) -> slice:
+        """The world grid points inside the tissue the needle occupies now (a slice: no copies)."""
         st = self.st
         depth = st.cut_depth if st.punctured else 0.0
         tip = min(st.s, depth)
-        n_in = int(max(tip, 0.0) / _GRID_M)
-        return np.arange(0, min(n_in, len(self.z)))
+        return slice(0, min(int(max(tip, 0.0) / _GRID_M), len(self.z)))
 
     def _mode_rows(self, z: np.ndarray) -> np.ndarray:
-        """Mode values at world depths z (needle coordinate x = z - s + L)."""
-        u = (z - self.st.s + self.L) / _GRID_M
-        u = np.clip(u, 0.0, len(self.modes.x) - 1.000001)
-        i = u.astype(int)
-        f = (u - i)[:, None]
-        return (1 - f) * self.modes.phi[i] + f * self.modes.phi[i + 1]
+        """Mode values at world depths z (needle coordinate x = z - s + L). The tissue grid and the mode
+        table share their spacing, so the points are one slice of the table, interpolated by one fraction."""
+        if len(z) == 0:
+            return self._no_rows
+        u0 = (z[0] - self.st.s + self.L) / _GRID_M
+        last = len(self.modes.x) - 1
+        if u0 < 0.0 or u0 + len(z) > last:  # off the table (never for a needle inside its own length)
+            u = np.clip((z - self.st.s + self.L) / _GRID_M, 0.0, last - 1e-6)
+            i = u.astype(int)
+            f = (u - i)[:, None]
+            return (1 - f) * self.modes.phi[i] + f * self.modes.phi[i + 1]
+        i0 = int(u0)
+        f = u0 - i0
+        lo = self.modes.phi[i0:i0 + len(z)]
+        hi = self.modes.phi[i0 + 1:i0 + 1 + len(z)]
+        return lo + f * (hi - lo)
 
-    def _advance_cut(self) -> np.ndarray:
+    def _advance_cut(self) -> slice:
         st = self.st
         if st.punctured and st.s > st.cut_depth:
             # The tip cuts new tissue: the path there is where the tip is now.
@@ -326,7 +335,7 @@ class NeedleTissue:
         c, s = math.cos(st.phi), math.sin(st.phi)
         return c * wa - s * wb, s * wa + c * wb
 
-    def _modes_step(self, f_w: float, idx: np.ndarray) -> None:
+    def _modes_step(self, f_w: float, idx: slice) -> None:
         st, n, dt, m3 = self.st, self.n, self.dt, self.m3
         c, s = math.cos(st.phi), math.sin(st.phi)
         rot_t = np.array([[c, s], [-s, c]])  # inertial -> turning frame
@@ -341,10 +350,11 @@ class NeedleTissue:
             k_diag = k_diag + self.k_guide * np.outer(p_g, p_g)
             rhs += self.k_guide * np.outer(p_g, rot_t @ self.guide_offset)
         # Tissue springs to the cut path, and damping, along the inserted length.
-        rows = self._mode_rows(self.z[idx]) if len(idx) else self._no_rows
+        inside = idx.stop > 0
+        rows = self._mode_rows(self.z[idx]) if inside else self._no_rows
         self._idx, self._rows = idx, rows
         c_tis = None
-        if len(idx):
+        if inside:
             weighted = (self.k_factor[idx] * _GRID_M)[:, None] * rows
             gram = rows.T @ weighted
             k_diag = k_diag + self.k_t * gram
@@ -389,12 +399,12 @@ class NeedleTissue:
         st.dda, st.ddb = ddq_new[:n], ddq_new[n:]
         # The cut path relaxes towards the needle (tissue creep, tau_r >> dt: every 4th step).
         self._steps += 1
-        if len(idx) and self.tau_r < 1e5 and self._steps % 4 == 0:
+        if inside and self.tau_r < 1e5 and self._steps % 4 == 0:
             wa, wb = rows @ st.a, rows @ st.b
             w_in = np.column_stack((c * wa - s * wb, s * wa + c * wb))
             self.path[idx] += (w_in - self.path[idx]) * (4 * dt / self.tau_r)
 
-    def _compute_outputs(self, idx: np.ndarray, f_w: float) -> Outputs:
+    def _compute_outputs(self, idx: slice, f_w: float) -> Outputs:
         st, modes = self.st, self.modes
         c, s = math.cos(st.phi), math.sin(st.phi)
         tip_x, tip_y = self._tip_inertial()
@@ -404,7 +414,7 @@ class NeedleTissue:
         # Forces on the needle (body frame) -> what the F/T sensor at the base carries.
         fx = fy = mx = my = 0.0
         energy = 0.0
-        if len(idx):
+        if idx.stop > 0:
             zs = self.z[idx]
             rows = self._rows
             wa, wb = rows @ st.a, rows @ st.b
