@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -76,7 +77,10 @@ class CanMaster:
             master.command(rail=DriveOutput(0x0F, 0.005), rotation=DriveOutput(0x0F, 0.0))
     """
 
-    def __init__(self, config: CanConfig, *, period_s: float, bus: can.BusABC | None = None) -> None:
+    def __init__(self, config: CanConfig, *, period_s: float, bus: can.BusABC | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """``bus``: an already open bus (tests, studies); ``clock``: what heartbeats are timed by."""
+        self._clock = clock
         self._counters: dict[int, int] = {}
         self._previous_counters: dict[int, int] = {}
         self._config = config
@@ -236,7 +240,7 @@ class CanMaster:
                 cf.unpack_heartbeat(data)
                 if node in NODE_NAMES:
                     self._heard.add(node)
-                    self.heartbeat_at[node] = time.monotonic()
+                    self.heartbeat_at[node] = self._clock()
             elif cf.EMCY_BASE < can_id <= cf.EMCY_BASE + 0x7F and len(data) == 8:
                 code = int.from_bytes(data[:2], "little")
                 self.emergencies.append((can_id - cf.EMCY_BASE, code))
@@ -253,7 +257,7 @@ class CanMaster:
 
     def silent_nodes(self, timeout_s: float) -> list[int]:
         """Nodes whose heartbeat has not been heard for ``timeout_s``."""
-        now = time.monotonic()
+        now = self._clock()
         return [n for n in NODE_NAMES if now - self.heartbeat_at.get(n, now) > timeout_s]
 
     def command(self, *, rail: DriveOutput, rotation: DriveOutput, mode: int) -> None:
@@ -269,7 +273,7 @@ class CanMaster:
                 cf.rpdo1_id(node),
                 cf.pack_drive_rpdo1(cf.DriveCommand(out.controlword, 0, round(to_counts(out.velocity)))),
             )
-        now = time.monotonic()
+        now = self._clock()
         if now - self._last_heartbeat_sent >= self._config.heartbeat_period_s:
             self._send(cf.heartbeat_id(cf.MASTER_NODE), cf.pack_heartbeat(cf.NmtState.OPERATIONAL))
             self._last_heartbeat_sent = now

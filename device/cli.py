@@ -28,6 +28,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--can-host", help="overrides can.host (socketcand)")
     p.add_argument("--can-port", type=int, help="overrides can.port (socketcand)")
     p.add_argument("--period-ms", type=float, help="overrides loop.period_s")
+    p.add_argument("--controller", help="overrides controller (pid, open-loop, flip, duty-cycle)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     transport.add_zenoh_arguments(p)
     return p
@@ -38,6 +39,7 @@ def _overrides(ns: argparse.Namespace) -> dict[str, Any]:
         "robot_id": ns.robot_id, "can.interface": ns.can_interface, "can.channel": ns.can_channel,
         "can.host": ns.can_host, "can.port": ns.can_port,
         "loop.period_s": ns.period_ms / 1e3 if ns.period_ms is not None else None,
+        "controller": ns.controller,
     }
     return {k: v for k, v in pairs.items() if v is not None}
 
@@ -61,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from device.canbus import CanMaster
     from device.config import load_config
-    from device.controller import PidSteering
+    from device.controller import make_controller
     from device.errors import BusError, ConfigError
     from device.estimator import TipEstimator
     from device.loop import ControlLoop
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     supervisor = Supervisor(max_depth_m=config.limits.max_depth_m,
                             retract_on=[ReasonCode(c) for c in config.safety.retract_on])
     estimator = TipEstimator(max_age_s=config.zenoh.imaging_max_age_s)
-    controller = PidSteering(config.pid, config.limits)
+    controller = make_controller(config.controller, config.pid, config.limits)
     loop_stop = threading.Event()
     try:
         session_cm = zenoh.open(zconf)

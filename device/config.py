@@ -103,7 +103,7 @@ class ZenohConfig(_Section):
 
 class DeviceConfig(_Section):
     robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    controller: Literal["pid"] = "pid"
+    controller: Literal["pid", "open-loop", "flip", "duty-cycle"] = "pid"
     can: CanConfig = CanConfig()
     loop: LoopConfig = LoopConfig()
     pid: PidConfig = PidConfig()

@@ -50,6 +50,19 @@ def _clamp(value: float, limit: float) -> float:
     return max(-limit, min(limit, value))
 
 
+def insertion_speed(inputs: ControlInputs, g: PidConfig, lim: LimitsConfig) -> float:
+    """The depth loop every controller here shares: proportional with a floor, zero within tolerance."""
+    depth_err = inputs.target_depth_m - inputs.depth_m
+    if abs(depth_err) <= g.depth_tolerance_m:
+        return 0.0
+    speed = math.copysign(max(g.min_speed_m_s, g.depth_gain_per_s * abs(depth_err)), depth_err)
+    return _clamp(speed, lim.max_insertion_speed_m_s)
+
+
+def _turn_to(phi_wanted: float, phi: float, g: PidConfig, lim: LimitsConfig) -> float:
+    return _clamp(g.phi_gain_per_s * math.remainder(phi_wanted - phi, 2.0 * math.pi), lim.max_rotation_speed_rad_s)
+
+
 class PidSteering:
     """PID baseline: lateral error -> rotation, depth error -> insertion speed."""
 
@@ -66,11 +79,7 @@ class PidSteering:
     def step(self, inputs: ControlInputs) -> ControlOutput:
         t0 = time.perf_counter()
         g, lim = self._g, self._limits
-        depth_err = inputs.target_depth_m - inputs.depth_m
-        speed = 0.0
-        if abs(depth_err) > g.depth_tolerance_m:
-            speed = math.copysign(max(g.min_speed_m_s, g.depth_gain_per_s * abs(depth_err)), depth_err)
-        speed = _clamp(speed, lim.max_insertion_speed_m_s)
+        speed = insertion_speed(inputs, g, lim)
         dz = max(0.0, speed * inputs.dt_s)
         ix = self._integral[0] + inputs.tip_x_m * dz
         iy = self._integral[1] + inputs.tip_y_m * dz
@@ -80,7 +89,72 @@ class PidSteering:
         if math.hypot(cx, cy) < g.deadband_m or speed <= 0.0:
             omega = g.spin_rad_s if speed > 0.0 else 0.0
         else:
-            phi_wanted = math.atan2(-cy, -cx)  # turn the bevel so the tip curves back to the line
-            omega = g.phi_gain_per_s * math.remainder(phi_wanted - inputs.phi_rad, 2.0 * math.pi)
+            # turn the bevel so the tip curves back to the line
+            omega = _turn_to(math.atan2(-cy, -cx), inputs.phi_rad, g, lim)
         omega = _clamp(omega, lim.max_rotation_speed_rad_s)
         return ControlOutput(speed, omega, "ok", time.perf_counter() - t0)
+
+
+class OpenLoop:
+    """Straight insertion: the depth loop only, the bevel left where it is (the paper's worst case)."""
+
+    name = "open-loop"
+
+    def __init__(self, gains: PidConfig, limits: LimitsConfig) -> None:
+        self._g, self._limits = gains, limits
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, inputs: ControlInputs) -> ControlOutput:
+        t0 = time.perf_counter()
+        return ControlOutput(insertion_speed(inputs, self._g, self._limits), 0.0, "ok", time.perf_counter() - t0)
+
+
+class FlipAtHalf:
+    """One 180 degree flip of the bevel at half the target depth (physics.md's calibration case)."""
+
+    name = "flip"
+
+    def __init__(self, gains: PidConfig, limits: LimitsConfig) -> None:
+        self._g, self._limits = gains, limits
+        self._phi0: float | None = None
+
+    def reset(self) -> None:
+        self._phi0 = None
+
+    def step(self, inputs: ControlInputs) -> ControlOutput:
+        t0 = time.perf_counter()
+        if self._phi0 is None:
+            self._phi0 = inputs.phi_rad
+        wanted = self._phi0 + (math.pi if inputs.depth_m >= inputs.target_depth_m / 2 else 0.0)
+        omega = _turn_to(wanted, inputs.phi_rad, self._g, self._limits)
+        return ControlOutput(insertion_speed(inputs, self._g, self._limits), omega, "ok", time.perf_counter() - t0)
+
+
+class DutyCycle:
+    """Spin continuously while inserting (duty cycle 1: the bevel's drift averages out, Minhas 2007)."""
+
+    name = "duty-cycle"
+
+    def __init__(self, gains: PidConfig, limits: LimitsConfig) -> None:
+        self._g, self._limits = gains, limits
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, inputs: ControlInputs) -> ControlOutput:
+        t0 = time.perf_counter()
+        speed = insertion_speed(inputs, self._g, self._limits)
+        omega = _clamp(self._g.spin_rad_s, self._limits.max_rotation_speed_rad_s) if speed > 0 else 0.0
+        return ControlOutput(speed, omega, "ok", time.perf_counter() - t0)
+
+
+CONTROLLERS: dict[str, type[PidSteering] | type[OpenLoop] | type[FlipAtHalf] | type[DutyCycle]] = {
+    "pid": PidSteering, "open-loop": OpenLoop, "flip": FlipAtHalf, "duty-cycle": DutyCycle,
+}
+
+
+def make_controller(name: str, gains: PidConfig, limits: LimitsConfig) -> Controller:
+    """The controller the config names (the nonlinear MPC joins this table in issue "controller")."""
+    return CONTROLLERS[name](gains, limits)

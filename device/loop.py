@@ -14,6 +14,7 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from device.canbus import NODE_NAMES, CanMaster, DriveOutput, DriveReading, Measurements
@@ -106,7 +107,10 @@ def set_realtime(priority: int | None, what: str) -> bool:
 
 class ControlLoop:
     def __init__(self, config: DeviceConfig, *, master: CanMaster, supervisor: Supervisor,
-                 controller: Controller, estimator: TipEstimator, node: DeviceNode) -> None:
+                 controller: Controller, estimator: TipEstimator, node: DeviceNode,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """``clock``: monotonic seconds; a lockstep study passes the plant's time."""
+        self._clock = clock
         self._cfg = config
         self._period_s = config.loop.period_s
         self._master = master
@@ -149,7 +153,7 @@ class ControlLoop:
 
     def tick(self) -> None:
         meas = self._master.cycle()
-        now = time.monotonic()
+        now = self._clock()
         self.counters.ticks += 1
         self._check(meas, now)
         tip = self._estimator.estimate(meas.rail.position, now)

@@ -184,6 +184,19 @@ class NeedleTissue:
         st = self.st
         st.a, st.b, st.da, st.db, st.dda, st.ddb = self.q[:n], self.q[n:], self.dq[:n], self.dq[n:], \
             self.ddq[:n], self.ddq[n:]
+        self._settle_in_guide()
+
+    def _settle_in_guide(self) -> None:
+        """Start at rest in static equilibrium: the needle already passes through the (offset) guide hole,
+        as it does once the physician has fitted it, instead of being snapped into it at t = 0."""
+        x_g = self.guide_z - self.st.s + self.L
+        if not 0.0 < x_g < self.L or not self.guide_offset.any():
+            return
+        p_g, _ = self.modes.at(x_g)
+        k = self._k0 + self.k_guide * np.outer(p_g, p_g)
+        n = self.n
+        for plane in range(2):
+            self.q[plane * n:(plane + 1) * n] = np.linalg.solve(k, self.k_guide * self.guide_offset[plane] * p_g)
 
     # --- tissue profile -------------------------------------------------------------------------
 

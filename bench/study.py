@@ -1,0 +1,245 @@
+"""The accuracy study: the device's own controller against the sim, in lockstep, faster than real time.
+
+    python -m bench.study --scenario paper|realistic|stress|FILE [--depths-mm 40,50,...,100]
+        [--controllers pid,open-loop,flip,duty-cycle] [--seeds N] --json OUT.json
+
+The same code as the live loop (``device.loop.ControlLoop`` with its CAN master and supervisor) runs
+against the emulated hardware (``sim.hardware.EmulatedHardware``: the plant, the CANopen nodes, the
+sensors) over python-can's in-process ``virtual`` bus, so frame encoding and quantisation are part
+of it. Lockstep: every SYNC the device sends is handled by the nodes before the device reads the
+bus, and both sides' clocks are the plant's time. Every controller sees the same seeds (the plant
+randomisation of physics.md's protocol). Errors are the true tip minus the (moving) target.
+
+OUT.json holds one record per (controller, depth): controller, depth_mm, seeds, mean_mm and sd_mm
+(x, y, z), mean_abs_lateral_mm, p95_lateral_mm, max_lateral_mm (over seeds' final errors),
+path_max_lateral_mm (largest deviation during the insertion), final_heading_deg, flips (half turns
+of the bevel), peak_force_n, peak_torque_nm, lateral_force_energy_mj, mpc_solve_p99_ms (the
+controller's compute time), faults. The nonlinear MPC joins the controllers in issue "controller".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+import uuid
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from device.canbus import CanMaster
+from device.config import DeviceConfig, load_config
+from device.controller import make_controller
+from device.estimator import TipEstimator
+from device.loop import ControlLoop
+from device.supervisor import Supervisor
+from protocol.codec import Decoder
+from protocol.messages import CommandKind, ControllerStatus, DeviceState, ImagingTip, Message
+from sim.hardware import EmulatedHardware, HardwareConfig
+from sim.scenario import Scenario, load_scenario
+
+PAPER_MM = {"x": -0.09, "y": 0.19, "z": 0.12, "sd": 0.13}
+
+
+class NullNode:
+    """The publishing surface of ``device.node.DeviceNode`` without Zenoh: keeps compute times only."""
+
+    robot_id = "r1"
+
+    def __init__(self) -> None:
+        self.decoder = Decoder()
+        self._seq: dict[str, int] = defaultdict(int)
+        self.compute_s: list[float] = []
+
+    def next_seq(self, topic: str) -> int:
+        self._seq[topic] += 1
+        return self._seq[topic] - 1
+
+    def publish(self, _topic: object, msg: Message) -> None:
+        if isinstance(msg, ControllerStatus) and msg.status == "ok":
+            self.compute_s.append(msg.compute_time_s)
+
+
+class Lockstep:
+    """The device's bus: each frame it sends is handled by the emulated nodes before it reads again."""
+
+    def __init__(self, hw: EmulatedHardware, sim_bus: can.BusABC, dev_bus: can.BusABC) -> None:
+        self.hw, self._sim, self._dev = hw, sim_bus, dev_bus
+        self.channel_info = "lockstep virtual bus"
+
+    def time(self) -> float:
+        return self.hw.plant.st.time_s
+
+    def pump(self) -> None:
+        while (msg := self._sim.recv(0)) is not None:
+            self.hw.handle(msg.arbitration_id, bytes(msg.data), self.time())
+        self.hw._tick_timers(self.time())  # noqa: SLF001 - the nodes' heartbeats on the plant's clock
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._dev.send(msg)
+        self.pump()
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        self.pump()
+        return self._dev.recv(0)
+
+    def shutdown(self) -> None:
+        self._sim.shutdown()
+        self._dev.shutdown()
+
+
+@dataclass
+class Run:
+    controller: str
+    depth_mm: float
+    seed: int
+    error_mm: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    path_max_lateral_mm: float = 0.0
+    final_heading_deg: float = 0.0
+    half_turns: float = 0.0
+    peak_force_n: float = 0.0
+    peak_torque_nm: float = 0.0
+    lateral_energy_mj: float = 0.0
+    compute_s: list[float] = field(default_factory=list)
+    state: str = ""
+    wall_s: float = 0.0
+
+    @property
+    def lateral_mm(self) -> float:
+        return math.hypot(self.error_mm[0], self.error_mm[1])
+
+
+def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
+             device_config: DeviceConfig | None = None) -> Run:
+    """One insertion of ``controller`` to ``depth_m`` in ``scenario`` drawn for ``seed``."""
+    t_wall = time.perf_counter()
+    sc = scenario.model_copy(update={
+        "noise": scenario.noise.model_copy(update={"seed": seed}),
+        "target": scenario.target.model_copy(update={"depth_mm": depth_m * 1e3}),
+    })
+    base = device_config or load_config()
+    config = base.model_copy(update={"controller": controller,
+                                     "loop": base.loop.model_copy(update={"realtime_priority": None})})
+    channel = f"study-{uuid.uuid4().hex}"
+    sim_bus = can.Bus(interface="virtual", channel=channel)
+    dev_bus = can.Bus(interface="virtual", channel=channel)
+    estimator = TipEstimator(max_age_s=config.zenoh.imaging_max_age_s)
+    hw: EmulatedHardware | None = None
+
+    def imaging(msg: ImagingTip) -> None:
+        p = msg.position_m
+        estimator.on_imaging(p.x, p.y, p.z, hw.plant.st.time_s - msg.latency_s)  # type: ignore[union-attr]
+
+    hw = EmulatedHardware(sim_bus, HardwareConfig(sync_period_s=config.loop.period_s, scenario=sc),
+                          publish_imaging=imaging)
+    bus = Lockstep(hw, sim_bus, dev_bus)
+    run = Run(controller, depth_m * 1e3, seed)
+    try:
+        hw.boot()
+        master = CanMaster(config.can, period_s=config.loop.period_s, bus=bus, clock=bus.time)  # type: ignore[arg-type]
+        master.start_nodes()
+        sup = Supervisor(max_depth_m=config.limits.max_depth_m)
+        node = NullNode()
+        loop = ControlLoop(config, master=master, supervisor=sup, controller=make_controller(
+            controller, config.pid, config.limits), estimator=estimator, node=node, clock=bus.time)  # type: ignore[arg-type]
+        sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="study")
+        for _ in range(500):
+            loop.tick()
+            if sup.state is DeviceState.ARMED:
+                break
+        sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="study")
+        limit_s = hw.plant.st.time_s + depth_m / config.limits.max_insertion_speed_m_s * 2 + 5
+        phi_prev = hw.plant.st.phi
+        turned = 0.0
+        while sup.state is DeviceState.INSERTING and hw.plant.st.time_s < limit_s:
+            loop.tick()
+            out, st = hw.plant.outputs, hw.plant.st
+            tx, ty, _tz = hw.plant.target_m(depth_m)
+            run.path_max_lateral_mm = max(run.path_max_lateral_mm,
+                                          math.hypot(out.tip_m[0] - tx, out.tip_m[1] - ty) * 1e3)
+            run.peak_force_n = max(run.peak_force_n, abs(hw.rail_servo.effort))
+            run.peak_torque_nm = max(run.peak_torque_nm, abs(hw.rotation_servo.effort))
+            run.lateral_energy_mj = max(run.lateral_energy_mj, out.lateral_force_energy_j * 1e3)
+            turned += abs(st.phi - phi_prev)
+            phi_prev = st.phi
+        out = hw.plant.outputs
+        tx, ty, tz = hw.plant.target_m(depth_m)
+        run.error_mm = ((out.tip_m[0] - tx) * 1e3, (out.tip_m[1] - ty) * 1e3, (out.tip_m[2] - tz) * 1e3)
+        run.final_heading_deg = math.degrees(math.atan(math.hypot(*out.heading)))
+        run.half_turns = turned / math.pi
+        run.compute_s = node.compute_s
+        run.state = sup.state.value
+    finally:
+        bus.shutdown()
+    run.wall_s = time.perf_counter() - t_wall
+    return run
+
+
+def _pct(values: list[float], q: float) -> float:
+    v = sorted(values)
+    return v[min(len(v) - 1, round(q * (len(v) - 1)))]
+
+
+def aggregate(runs: list[Run]) -> dict[str, object]:
+    """One record per (controller, depth) over its seeds."""
+    errs = [r.error_mm for r in runs]
+    lateral = [r.lateral_mm for r in runs]
+    compute = [c for r in runs for c in r.compute_s]
+
+    def axis(i: int) -> list[float]:
+        return [e[i] for e in errs]
+
+    return {
+        "controller": runs[0].controller, "depth_mm": runs[0].depth_mm, "seeds": len(runs),
+        "mean_mm": {k: statistics.fmean(axis(i)) for i, k in enumerate("xyz")},
+        "sd_mm": {k: statistics.stdev(axis(i)) if len(runs) > 1 else 0.0 for i, k in enumerate("xyz")},
+        "mean_abs_lateral_mm": statistics.fmean(lateral), "p95_lateral_mm": _pct(lateral, 0.95),
+        "max_lateral_mm": max(lateral), "path_max_lateral_mm": max(r.path_max_lateral_mm for r in runs),
+        "final_heading_deg": statistics.fmean(r.final_heading_deg for r in runs),
+        "flips": statistics.fmean(r.half_turns for r in runs),
+        "peak_force_n": max(r.peak_force_n for r in runs), "peak_torque_nm": max(r.peak_torque_nm for r in runs),
+        "lateral_force_energy_mj": statistics.fmean(r.lateral_energy_mj for r in runs),
+        "mpc_solve_p99_ms": _pct(compute, 0.99) * 1e3 if compute else None,
+        "faults": sum(r.state != "TARGET_REACHED" for r in runs),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", required=True, help="paper, realistic, stress or a TOML file")
+    p.add_argument("--depths-mm", default="40,50,60,70,80,90,100")
+    p.add_argument("--controllers", default="pid,open-loop,flip,duty-cycle")
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--json", type=Path, required=True)
+    ns = p.parse_args(argv)
+    scenario = load_scenario(ns.scenario)
+    depths = [float(d) for d in ns.depths_mm.split(",")]
+    controllers = ns.controllers.split(",")
+    records = []
+    t0 = time.perf_counter()
+    for controller in controllers:
+        for depth in depths:
+            runs = [run_once(scenario, controller, depth / 1e3, seed) for seed in range(ns.seeds)]
+            records.append(aggregate(runs))
+            r = records[-1]
+            print(f"{scenario.name:<10} {controller:<11} {depth:5.0f} mm  mean x {r['mean_mm']['x']:+.3f} "  # type: ignore[index]
+                  f"y {r['mean_mm']['y']:+.3f} z {r['mean_mm']['z']:+.3f}  SD x {r['sd_mm']['x']:.3f} "  # type: ignore[index]
+                  f"y {r['sd_mm']['y']:.3f}  |lat| mean {r['mean_abs_lateral_mm']:.3f} p95 "
+                  f"{r['p95_lateral_mm']:.3f} max {r['max_lateral_mm']:.3f} mm  path max {r['path_max_lateral_mm']:.2f}"
+                  f"  heading {r['final_heading_deg']:.2f} deg  half-turns {r['flips']:.1f}  "
+                  f"F_u {r['peak_force_n']:.2f} N  M_u {r['peak_torque_nm'] * 1e3:.1f} N mm  faults {r['faults']}",
+                  flush=True)
+    ns.json.write_text(json.dumps({"scenario": scenario.name, "seeds": ns.seeds, "paper_mm": PAPER_MM,
+                                   "records": records}, indent=2))
+    print(f"paper (Fig. text): mean x {PAPER_MM['x']} y {PAPER_MM['y']} z {PAPER_MM['z']} mm, SD {PAPER_MM['sd']} mm; "
+          f"{len(records)} records in {time.perf_counter() - t0:.0f} s -> {ns.json}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
