@@ -141,7 +141,8 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
     run = Run(controller, depth_m * 1e3, seed)
     try:
         hw.boot()
-        master = CanMaster(config.can, period_s=config.loop.period_s, bus=bus, clock=bus.time)  # type: ignore[arg-type]
+        master = CanMaster(config.can, period_s=config.loop.period_s, bus=bus, clock=bus.time,  # type: ignore[arg-type]
+                           wait_clock=lambda: 0.0)  # every PDO is on the bus when SYNC returns: read until empty
         master.start_nodes()
         sup = Supervisor(max_depth_m=config.limits.max_depth_m)
         node = NullNode()

@@ -78,9 +78,12 @@ class CanMaster:
     """
 
     def __init__(self, config: CanConfig, *, period_s: float, bus: can.BusABC | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        """``bus``: an already open bus (tests, studies); ``clock``: what heartbeats are timed by."""
+                 clock: Callable[[], float] = time.monotonic,
+                 wait_clock: Callable[[], float] = time.monotonic) -> None:
+        """``bus``: an already open bus (tests, studies); ``clock``: what heartbeats are timed by;
+        ``wait_clock``: what the PDO deadline is timed by (a lockstep study stops it: read until empty)."""
         self._clock = clock
+        self._wait_clock = wait_clock
         self._counters: dict[int, int] = {}
         self._previous_counters: dict[int, int] = {}
         self._config = config
@@ -175,7 +178,7 @@ class CanMaster:
         a node whose sample counter repeats the previous cycle's is *stale* (frozen data).
         """
         self._sync_counter = cf.next_sync_counter(self._sync_counter)
-        t_sync = time.monotonic()
+        t_sync = self._wait_clock()
         self._send(cf.SYNC_ID, cf.pack_sync(self._sync_counter))
         deadline = t_sync + self._config.pdo_deadline_fraction * self._period_s
         meas = Measurements(
@@ -189,7 +192,7 @@ class CanMaster:
         got: set[int] = set()
         burst_end = cf.tpdo2_id(cf.FT_NODE)  # the last PDO the nodes send after a SYNC
         while True:
-            remaining = deadline - time.monotonic()
+            remaining = deadline - self._wait_clock()
             if remaining <= 0:
                 break
             msg = self._recv(remaining)

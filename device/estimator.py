@@ -1,16 +1,20 @@
 """Tip estimate from the encoders and the image-based tip tracker (first fidelity).
 
-Depth comes from the rail encoder every period. The lateral tip position comes from the latest
-imaging measurement, carried forward between frames along the estimated tip heading (the slope of
-the last measured positions over depth). Issue "controller" replaces this with a Kalman filter on the
-reduced needle model.
+Depth comes from the rail encoder every period. The lateral tip position and heading come from a
+least-squares line through the tracker's fixes over the last ``window_m`` of depth (a sliding-window
+smoother: over a few millimetres the tip path is straight to well within the tracker's noise), and
+are carried forward along that heading between fixes. Issue "controller" replaces this with a
+Kalman filter on the reduced needle model.
 """
 
 from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 from dataclasses import dataclass
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -30,38 +34,38 @@ class TipEstimate:
 class TipEstimator:
     """Thread-safe: ``on_imaging`` is called from the Zenoh thread, ``estimate`` from the loop."""
 
-    #: Depth travelled between two measurements before their difference is trusted as a slope.
-    MIN_BASELINE_M = 5e-4
-
-    def __init__(self, *, max_age_s: float, slope_smoothing: float = 0.5) -> None:
+    def __init__(self, *, max_age_s: float, window_m: float = 0.004, max_fixes: int = 400) -> None:
         self._max_age_s = max_age_s
-        self._alpha = slope_smoothing
+        self._window_m = window_m
         self._lock = threading.Lock()
-        self._meas: tuple[float, float, float, float] | None = None  # x, y, z, t_monotonic
-        self._anchor: tuple[float, float, float] | None = None
-        self._slope = (0.0, 0.0)
+        self._fixes: deque[tuple[float, float, float]] = deque(maxlen=max_fixes)
+        self._fit: tuple[float, float, float, float, float, float] | None = None  # z0, x0, y0, sx, sy, t
 
     def on_imaging(self, x_m: float, y_m: float, z_m: float, t_monotonic: float) -> None:
+        """A tracker fix imaged at ``t_monotonic`` (already corrected for its latency)."""
         with self._lock:
-            self._meas = (x_m, y_m, z_m, t_monotonic)
-            if self._anchor is None:
-                self._anchor = (x_m, y_m, z_m)
-                return
-            ax, ay, az = self._anchor
-            dz = z_m - az
-            if dz >= self.MIN_BASELINE_M:
-                sx, sy = (x_m - ax) / dz, (y_m - ay) / dz
-                a = self._alpha
-                self._slope = ((1 - a) * self._slope[0] + a * sx, (1 - a) * self._slope[1] + a * sy)
-                self._anchor = (x_m, y_m, z_m)
-            elif dz < 0:  # retracting: restart the baseline
-                self._anchor = (x_m, y_m, z_m)
+            if self._fixes and z_m < self._fixes[-1][2] - 1e-3:  # retracted: the old path no longer applies
+                self._fixes.clear()
+            self._fixes.append((x_m, y_m, z_m))
+            while len(self._fixes) > 2 and self._fixes[-1][2] - self._fixes[0][2] > self._window_m:
+                self._fixes.popleft()
+            pts = np.array(self._fixes)
+            span = pts[-1, 2] - pts[0, 2]
+            if len(pts) >= 3 and span > 0.25 * self._window_m:
+                dz = pts[:, 2] - pts[-1, 2]
+                a = np.column_stack([np.ones_like(dz), dz])
+                (x0, sx), (y0, sy) = np.linalg.lstsq(a, pts[:, :2], rcond=None)[0].T
+            else:
+                prev = self._fit
+                sx, sy = (prev[3], prev[4]) if prev else (0.0, 0.0)
+                x0, y0 = x_m, y_m
+            self._fit = (z_m, float(x0), float(y0), float(sx), float(sy), t_monotonic)
 
     def estimate(self, depth_m: float, now_monotonic: float) -> TipEstimate:
         with self._lock:
-            meas, slope = self._meas, self._slope
-        if meas is None or now_monotonic - meas[3] > self._max_age_s:
+            fit = self._fit
+        if fit is None or now_monotonic - fit[5] > self._max_age_s:
             return TipEstimate(0.0, 0.0, depth_m, 0.0, 0.0, "encoders")
-        x, y, z, _ = meas
-        dz = max(0.0, depth_m - z)
-        return TipEstimate(x + slope[0] * dz, y + slope[1] * dz, depth_m, slope[0], slope[1], "imaging")
+        z0, x0, y0, sx, sy, _t = fit
+        dz = max(0.0, depth_m - z0)
+        return TipEstimate(x0 + sx * dz, y0 + sy * dz, depth_m, sx, sy, "imaging")

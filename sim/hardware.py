@@ -123,7 +123,9 @@ class EmulatedHardware:
         self.config = config
         sc, self.draw = draw_run(config.scenario)
         self.scenario = sc
-        self.plant = NeedleTissue(sc, bevel_angle_rad=self.draw.bevel_angle_rad,
+        # The bevel is keyed to the rotation encoder's zero (a keyed needle holder); the needle starts
+        # turned to a random angle, which the encoder reads.
+        self.plant = NeedleTissue(sc, bevel_angle_rad=0.0, initial_phi_rad=self.draw.bevel_angle_rad,
                                   guide_offset_m=self.draw.guide_offset_m,
                                   target_drift_dir=self.draw.target_drift_dir_rad, forces_by_depth=forces_by_depth)
         self.substeps = max(1, round(config.sync_period_s / self.plant.dt))

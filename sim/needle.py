@@ -128,7 +128,7 @@ class NeedleTissue:
         plant.step(force_u_n=..., torque_u_nm=...)
     """
 
-    def __init__(self, scenario: Scenario, *, bevel_angle_rad: float = 0.0,
+    def __init__(self, scenario: Scenario, *, bevel_angle_rad: float = 0.0, initial_phi_rad: float = 0.0,
                  guide_offset_m: tuple[float, float] = (0.0, 0.0), target_drift_dir: float = 0.0,
                  forces_by_depth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         sc = scenario
@@ -162,8 +162,7 @@ class NeedleTissue:
         self.z = np.arange(0.0, 0.16 + _GRID_M / 2, _GRID_M)
         self.path = np.zeros((len(self.z), 2))
         self.k_factor, self._inclusion_factor = self._stiffness_profile()
-        self.st = NeedleState(a=np.zeros(n), b=np.zeros(n), da=np.zeros(n), db=np.zeros(n), dda=np.zeros(n),
-                              ddb=np.zeros(n))
+        self.st = NeedleState(phi=initial_phi_rad)  # the per-plane arrays become views of q below
         self._forces = (0.0, 0.0)
         self._idx = slice(0, 0)
         self._rows = np.zeros((0, n))
@@ -195,8 +194,10 @@ class NeedleTissue:
         p_g, _ = self.modes.at(x_g)
         k = self._k0 + self.k_guide * np.outer(p_g, p_g)
         n = self.n
+        c, s = math.cos(self.st.phi), math.sin(self.st.phi)
+        offset_body = np.array([[c, s], [-s, c]]) @ self.guide_offset
         for plane in range(2):
-            self.q[plane * n:(plane + 1) * n] = np.linalg.solve(k, self.k_guide * self.guide_offset[plane] * p_g)
+            self.q[plane * n:(plane + 1) * n] = np.linalg.solve(k, self.k_guide * offset_body[plane] * p_g)
 
     # --- tissue profile -------------------------------------------------------------------------
 
