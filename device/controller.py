@@ -95,10 +95,10 @@ class PidSteering:
         return ControlOutput(speed, omega, "ok", time.perf_counter() - t0)
 
 
-class OpenLoop:
-    """Straight insertion: the depth loop only, the bevel left where it is (the paper's worst case)."""
+class _Baseline:
+    """The fixed strategies of the paper's comparison: the shared depth loop, a rotation rule."""
 
-    name = "open-loop"
+    name = "baseline"
 
     def __init__(self, gains: PidConfig, limits: LimitsConfig) -> None:
         self._g, self._limits = gains, limits
@@ -106,18 +106,24 @@ class OpenLoop:
     def reset(self) -> None:
         pass
 
+
+class OpenLoop(_Baseline):
+    """Straight insertion: the depth loop only, the bevel left where it is (the paper's worst case)."""
+
+    name = "open-loop"
+
     def step(self, inputs: ControlInputs) -> ControlOutput:
         t0 = time.perf_counter()
         return ControlOutput(insertion_speed(inputs, self._g, self._limits), 0.0, "ok", time.perf_counter() - t0)
 
 
-class FlipAtHalf:
+class FlipAtHalf(_Baseline):
     """One 180 degree flip of the bevel at half the target depth (physics.md's calibration case)."""
 
     name = "flip"
 
     def __init__(self, gains: PidConfig, limits: LimitsConfig) -> None:
-        self._g, self._limits = gains, limits
+        super().__init__(gains, limits)
         self._phi0: float | None = None
 
     def reset(self) -> None:
@@ -132,16 +138,10 @@ class FlipAtHalf:
         return ControlOutput(insertion_speed(inputs, self._g, self._limits), omega, "ok", time.perf_counter() - t0)
 
 
-class DutyCycle:
+class DutyCycle(_Baseline):
     """Spin continuously while inserting (duty cycle 1: the bevel's drift averages out, Minhas 2007)."""
 
     name = "duty-cycle"
-
-    def __init__(self, gains: PidConfig, limits: LimitsConfig) -> None:
-        self._g, self._limits = gains, limits
-
-    def reset(self) -> None:
-        pass
 
     def step(self, inputs: ControlInputs) -> ControlOutput:
         t0 = time.perf_counter()
@@ -150,7 +150,7 @@ class DutyCycle:
         return ControlOutput(speed, omega, "ok", time.perf_counter() - t0)
 
 
-CONTROLLERS: dict[str, type[PidSteering] | type[OpenLoop] | type[FlipAtHalf] | type[DutyCycle]] = {
+CONTROLLERS: dict[str, type[PidSteering] | type[_Baseline]] = {
     "pid": PidSteering, "open-loop": OpenLoop, "flip": FlipAtHalf, "duty-cycle": DutyCycle,
 }
 

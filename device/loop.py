@@ -11,7 +11,6 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -42,6 +41,7 @@ from protocol.messages import (
     Vector3,
     Wrench,
 )
+from protocol.runtime import set_realtime
 
 logger = logging.getLogger(__name__)
 
@@ -90,19 +90,6 @@ def _tip_quaternion(slope_x: float, slope_y: float, phi: float) -> Quaternion:
         z=aw * bz + ax * by - ay * bx + az * bw,
         w=aw * bw - ax * bx - ay * by - az * bz,
     )
-
-
-def set_realtime(priority: int | None, what: str) -> bool:
-    """Run the calling thread under SCHED_FIFO at ``priority``; logs and carries on if not permitted."""
-    if priority is None:
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError) as exc:
-        logger.warning("%s: SCHED_FIFO %d not permitted (%s); running with normal scheduling", what, priority, exc)
-        return False
-    logger.info("%s: SCHED_FIFO priority %d", what, priority)
-    return True
 
 
 class ControlLoop:

@@ -17,13 +17,13 @@ On the robot the device opens ``socketcan`` on ``can0`` instead and this hub is 
 from __future__ import annotations
 
 import logging
-import os
 import selectors
 import socket
 import threading
 import time
 from dataclasses import dataclass, field
 
+from protocol.runtime import set_realtime
 from sim.errors import HubError
 
 logger = logging.getLogger(__name__)
@@ -108,11 +108,7 @@ class CanHub:
     # --- the loop -----------------------------------------------------------------------------
 
     def _run(self) -> None:
-        if self._rt_priority is not None:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
-            except OSError as exc:
-                logger.warning("CAN hub: SCHED_FIFO not permitted (%s)", exc)
+        set_realtime(self._rt_priority, "CAN hub")
         while not self._stop.is_set():
             for key, mask in self._sel.select(timeout=0.05):
                 if key.data is None:

@@ -53,9 +53,10 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     from protocol.codec import decode, encode
     from protocol.errors import DecodeError
     from protocol.messages import ImagingTip, SimFault
+    from protocol.runtime import set_realtime
     from sim.canhub import CanHub
     from sim.errors import HubError, SimError
-    from sim.hardware import EmulatedHardware, HardwareConfig, set_realtime
+    from sim.hardware import EmulatedHardware, HardwareConfig
     from sim.replay import forces_from_session
     from sim.scenario import load_scenario
 

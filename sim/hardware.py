@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -82,19 +81,6 @@ def draw_run(scenario: Scenario) -> tuple[Scenario, RunDraw]:
     sigma = sc.template.offset_mm * 1e-3
     offset = (float(rng.normal(0.0, sigma)), float(rng.normal(0.0, sigma))) if sigma > 0 else (0.0, 0.0)
     return sc, RunDraw(bevel, offset, float(rng.uniform(-math.pi, math.pi)))
-
-
-def set_realtime(priority: int | None, what: str) -> bool:
-    """Run the calling thread under SCHED_FIFO at ``priority``; logs and carries on if not permitted."""
-    if priority is None:
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError) as exc:
-        logger.warning("%s: SCHED_FIFO %d not permitted (%s)", what, priority, exc)
-        return False
-    logger.info("%s: SCHED_FIFO priority %d", what, priority)
-    return True
 
 
 def eds_path(name: str) -> str:
