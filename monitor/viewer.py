@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -73,6 +74,9 @@ class RerunViewer:
         self.path = Path(rrd_path)
         self._rec = rr.RecordingStream("pin_monitor", recording_id=recording_id)
         sinks: list[object] = [rr.FileSink(str(self.path))]
+        if live == "spawn" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            logger.warning("no display to spawn the Rerun viewer on: saving %s only", self.path)
+            live = None
         if live == "spawn":
             self._rec.spawn(connect=False)
             sinks.append(rr.GrpcSink())
