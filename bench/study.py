@@ -78,11 +78,11 @@ class Lockstep:
     def pump(self) -> None:
         while (msg := self._sim.recv(0)) is not None:
             self.hw.handle(msg.arbitration_id, bytes(msg.data), self.time())
-        self.hw._tick_timers(self.time())  # noqa: SLF001 - the nodes' heartbeats on the plant's clock
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._dev.send(msg)
         self.pump()
+        self.hw._tick_timers(self.time())  # noqa: SLF001 - the nodes' heartbeats on the plant's clock
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         self.pump()

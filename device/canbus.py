@@ -92,7 +92,6 @@ class CanMaster:
         self._owns_bus = bus is None
         self._sync_counter = 0
         self._last = Measurements()
-        self._heard: set[int] = set()
         self._last_heartbeat_sent = 0.0
         self._modes_sent: dict[int, int] = {}
         self.bad_frames = 0
@@ -148,10 +147,11 @@ class CanMaster:
         self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, 0))
         deadline = time.monotonic() + self._config.node_start_timeout_s
         next_nmt = time.monotonic() + 0.5
-        while self._heard != set(NODE_NAMES):
+        while set(self.heartbeat_at) != set(NODE_NAMES):
             now = time.monotonic()
             if now > deadline:
-                missing = ", ".join(f"node {n} ({NODE_NAMES[n]})" for n in sorted(set(NODE_NAMES) - self._heard))
+                silent = sorted(set(NODE_NAMES) - set(self.heartbeat_at))
+                missing = ", ".join(f"node {n} ({NODE_NAMES[n]})" for n in silent)
                 raise NodeMissingError(
                     f"no heartbeat from {missing} within {self._config.node_start_timeout_s:.1f} s on "
                     f"{self._config.interface}:{self._config.channel}: is the robot (or pin-sim hardware) up?"
@@ -163,10 +163,6 @@ class CanMaster:
             if msg is not None:
                 self._dispatch(msg, self._last)
         logger.info("all CAN nodes answered: %s", ", ".join(NODE_NAMES.values()))
-
-    def stop_nodes(self) -> None:
-        """NMT stop: nodes leave OPERATIONAL and stop exchanging process data."""
-        self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.STOP, 0))
 
     # --- the cycle ----------------------------------------------------------------------------
 
@@ -242,7 +238,6 @@ class CanMaster:
                 node = can_id - cf.HEARTBEAT_BASE
                 cf.unpack_heartbeat(data)
                 if node in NODE_NAMES:
-                    self._heard.add(node)
                     self.heartbeat_at[node] = self._clock()
             elif cf.EMCY_BASE < can_id <= cf.EMCY_BASE + 0x7F and len(data) == 8:
                 code = int.from_bytes(data[:2], "little")

@@ -3,8 +3,7 @@
     DeviceError
      ├── ConfigError        the configuration is invalid; the message names the field
      ├── BusError           the CAN bus could not be opened or written (wraps can.CanError)
-     │    └── NodeMissingError   a node did not answer with its heartbeat during start-up
-     └── CommandRejected    an operator command that is not allowed in the current state
+          └── NodeMissingError   a node did not answer with its heartbeat during start-up
 """
 
 from __future__ import annotations
@@ -25,6 +24,3 @@ class BusError(DeviceError):
 class NodeMissingError(BusError):
     """A CANopen node was not heard from in time."""
 
-
-class CommandRejected(DeviceError):
-    """A command not allowed now; the device state is unchanged."""

@@ -1,8 +1,7 @@
 """Errors of the monitoring station.
 
     MonitorError
-     ├── RecordingError     the MCAP or .rrd file cannot be written or read
-     └── CommandError       a command could not be sent (no device, no session)
+     └── RecordingError     the MCAP or .rrd file cannot be written or read
 """
 
 from __future__ import annotations
@@ -15,6 +14,3 @@ class MonitorError(Exception):
 class RecordingError(MonitorError):
     """A recording that cannot be written or read."""
 
-
-class CommandError(MonitorError):
-    """A command that could not be delivered."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 DEMO_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Transmit queue depth per priority, in batches (Zenoh default 2, max 16). Telemetry (DATA_HIGH)
@@ -36,7 +36,6 @@ class ZenohArgs:
     listen: tuple[str, ...] = ()
     config_file: str | None = None
     lease_ms: int = LEASE_MS
-    extra: dict[str, str] = field(default_factory=dict)
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -100,7 +99,6 @@ def session_settings(args: ZenohArgs) -> list[tuple[str, str]]:
             pairs.append(("listen/endpoints", json.dumps(list(args.listen))))
         if args.connect:
             pairs.append(("connect/endpoints", json.dumps(list(args.connect))))
-    pairs += list(args.extra.items())
     return pairs
 
 

@@ -53,9 +53,8 @@ def _free_port() -> int:
 
 
 class _Stack:
-    def __init__(self, out: Path, endpoint: str, stop: threading.Event) -> None:
+    def __init__(self, out: Path, stop: threading.Event) -> None:
         self.out = out
-        self.endpoint = endpoint
         self.stop = stop
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: dict[str, IO[bytes]] = {}
@@ -159,7 +158,7 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         print(f"pin-sim demo: cannot open the Zenoh router on {endpoint}: {exc} (is another demo running? "
               "use --endpoint)", file=sys.stderr)
         return 3
-    stack = _Stack(out, endpoint, stop)
+    stack = _Stack(out, stop)
     t0 = time.monotonic()
     code = 0
     interrupted = False

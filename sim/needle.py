@@ -465,12 +465,3 @@ class NeedleTissue:
         dq = np.concatenate([st.da, st.db])
         k = np.diag(np.concatenate([self.k_modal, self.k_modal]))
         return 0.5 * self.m3 * float(dq @ dq) + 0.5 * float(q @ k @ q)
-
-    def shape_inertial(self, points: int = 41) -> np.ndarray:
-        """The needle's centreline (points, 3) in the inertial frame: x, y lateral, z depth."""
-        x = np.linspace(0.0, self.L, points)
-        u = np.clip(x / _GRID_M, 0, len(self.modes.x) - 1.000001).astype(int)
-        rows = self.modes.phi[u]
-        wa, wb = rows @ self.st.a, rows @ self.st.b
-        c, s = math.cos(self.st.phi), math.sin(self.st.phi)
-        return np.stack([c * wa - s * wb, s * wa + c * wb, x + self.st.s - self.L], axis=1)
