@@ -35,7 +35,7 @@ import can
 from device.canbus import CanMaster
 from device.config import DeviceConfig, load_config
 from device.controller import make_controller
-from device.estimator import TipEstimator
+from device.estimator import NeedleEstimator
 from device.loop import ControlLoop
 from device.supervisor import Supervisor
 from protocol.codec import Decoder
@@ -43,6 +43,7 @@ from protocol.messages import CommandKind, ControllerStatus, DeviceState, Imagin
 from sim.hardware import EmulatedHardware, HardwareConfig
 from sim.scenario import Scenario, load_scenario
 
+SETTLE_S = 0.3  # after the insertion ends, before the tip error is taken
 PAPER_MM = {"x": -0.09, "y": 0.19, "z": 0.12, "sd": 0.13}
 
 
@@ -128,12 +129,13 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
     channel = f"study-{uuid.uuid4().hex}"
     sim_bus = can.Bus(interface="virtual", channel=channel)
     dev_bus = can.Bus(interface="virtual", channel=channel)
-    estimator = TipEstimator(max_age_s=config.zenoh.imaging_max_age_s)
+    estimator = NeedleEstimator(config.needle, config.estimator)
     hw: EmulatedHardware | None = None
 
     def imaging(msg: ImagingTip) -> None:
-        p = msg.position_m
-        estimator.on_imaging(p.x, p.y, p.z, hw.plant.st.time_s - msg.latency_s)  # type: ignore[union-attr]
+        p, t = msg.position_m, msg.target_m
+        estimator.on_imaging(p.x, p.y, p.z, hw.plant.st.time_s - msg.latency_s,  # type: ignore[union-attr]
+                             sigma_m=msg.sigma_m or None, target_m=(t.x, t.y) if t is not None else None)
 
     hw = EmulatedHardware(sim_bus, HardwareConfig(sync_period_s=config.loop.period_s, scenario=sc),
                           publish_imaging=imaging)
@@ -147,7 +149,7 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
         sup = Supervisor(max_depth_m=config.limits.max_depth_m)
         node = NullNode()
         loop = ControlLoop(config, master=master, supervisor=sup, controller=make_controller(
-            controller, config.pid, config.limits), estimator=estimator, node=node, clock=bus.time)  # type: ignore[arg-type]
+            config), estimator=estimator, node=node, clock=bus.time)  # type: ignore[arg-type]
         sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="study")
         for _ in range(500):
             loop.tick()
@@ -168,6 +170,10 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
             run.lateral_energy_mj = max(run.lateral_energy_mj, out.lateral_force_energy_j * 1e3)
             turned += abs(st.phi - phi_prev)
             phi_prev = st.phi
+        # the seed is placed where the tip comes to rest: hold for a while after the insertion ends
+        t_end = hw.plant.st.time_s + SETTLE_S
+        while hw.plant.st.time_s < t_end:
+            loop.tick()
         out = hw.plant.outputs
         tx, ty, tz = hw.plant.target_m(depth_m)
         run.error_mm = ((out.tip_m[0] - tx) * 1e3, (out.tip_m[1] - ty) * 1e3, (out.tip_m[2] - tz) * 1e3)

@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     from device.canbus import CanMaster
     from device.config import load_config
     from device.controller import make_controller
-    from device.errors import BusError, ConfigError
-    from device.estimator import TipEstimator
+    from device.errors import BusError, ConfigError, ControllerError
+    from device.estimator import NeedleEstimator
     from device.loop import ControlLoop
     from device.node import DeviceNode
     from device.supervisor import Supervisor
@@ -87,8 +87,12 @@ def main(argv: list[str] | None = None) -> int:
 
     supervisor = Supervisor(max_depth_m=config.limits.max_depth_m,
                             retract_on=[ReasonCode(c) for c in config.safety.retract_on])
-    estimator = TipEstimator(max_age_s=config.zenoh.imaging_max_age_s)
-    controller = make_controller(config.controller, config.pid, config.limits)
+    estimator = NeedleEstimator(config.needle, config.estimator)
+    try:
+        controller = make_controller(config)  # the MPC compiles its solver here once (then cached)
+    except ControllerError as exc:
+        logger.error("controller %s: %s", config.controller, exc)
+        return 2
     loop_stop = threading.Event()
     try:
         session_cm = zenoh.open(zconf)
@@ -113,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
                           controller=controller.name, period_s=config.loop.period_s,
                           config_json=config.model_dump_json())
         node = DeviceNode(session, robot_id=config.robot_id, supervisor=supervisor, estimator=estimator,
+                          imaging_max_age_s=config.zenoh.imaging_max_age_s,
                           abort_ack_timeout_s=max(0.02, 5 * config.loop.period_s), info=info,
                           on_monitor_lost=config.safety.on_monitor_lost, require_monitor=config.safety.require_monitor)
         loop = ControlLoop(config, master=master, supervisor=supervisor, controller=controller,

@@ -97,17 +97,79 @@ class SafetyConfig(_Section):
         return self
 
 
+class NeedleModelConfig(_Section):
+    """The nominal (calibrated) needle, tissue and robot the estimator and the MPC assume.
+
+    The device never reads the sim's parameters: these are what a calibration of the robot would give
+    (physics.md's nominal values). The plant differs (tissue +-40 %, bevel force +-25 %, layers).
+    """
+
+    modes: int = Field(4, ge=1, le=6, description="assumed modes per bending plane (physics.md: 3-4)")
+    length_m: float = Field(0.2, gt=0.05, le=0.4)
+    bending_stiffness_nm2: float = Field(0.0235, gt=0.0, le=1.0, description="EI, cannula plus stylet")
+    tissue_stiffness_n_per_m2: float = Field(1.0e4, gt=0.0, le=1e6, description="k_t, 0.01 N/mm^2")
+    tissue_relaxation_s: float = Field(10.0, gt=0.0, le=1e6, description="the cut path creeps to the needle")
+    bevel_force_n: float = Field(0.15, ge=0.0, le=2.0, description="lateral bevel force while cutting")
+    cutting_speed_m_s: float = Field(5e-4, gt=0.0, le=0.01, description="the bevel force builds up over this")
+    guide_distance_m: float = Field(0.02, gt=0.0, le=0.1, description="template guide in front of the skin")
+    guide_stiffness_n_per_m: float = Field(2.0e4, gt=0.0, le=1e7)
+    moving_mass_kg: float = Field(0.252, gt=0.0, le=10.0, description="m1 + m2 + m3 on the rail")
+    rotation_inertia_kg_m2: float = Field(2e-6, gt=0.0, le=1.0, description="I2")
+
+
+class EstimatorConfig(_Section):
+    """The Kalman filter on the reduced model (device/estimator.py)."""
+
+    imaging_sigma_m: float = Field(3e-4, gt=0.0, le=0.01, description="used when a fix does not state its own")
+    ft_force_sigma_n: float = Field(0.02, gt=0.0, le=1.0, description="F/T force: noise plus the model's force error")
+    ft_torque_sigma_nm: float = Field(0.002, gt=0.0, le=0.1, description="F/T moment: noise plus model error")
+    ft_bias_walk_n_per_sqrt_s: float = Field(0.004, ge=0.0, le=1.0, description="bias drift (0.03 N/sqrt(min))")
+    ft_bias_prior_n: float = Field(0.02, ge=0.0, le=1.0, description="1-sigma of the bias at the start")
+    ft_update_every: int = Field(10, ge=1, le=1000, description="use every k-th F/T sample (they are 1 kHz)")
+    guide_offset_prior_m: float = Field(3e-4, gt=0.0, le=0.01, description="template hole offset, 1-sigma")
+    bevel_scale_prior: float = Field(0.3, ge=0.0, le=2.0, description="1-sigma of the bevel force factor")
+    path_noise_per_m: float = Field(2e-5, ge=0.0, le=1.0, description="path moments' model error per m cut")
+    max_imaging_gap_s: float = Field(0.5, gt=0.0, le=10.0, description="no fix for longer: encoders only")
+    use_force_torque: bool = Field(True, description="fuse the F/T sensor's lateral forces and moments")
+
+
+class MpcConfig(_Section):
+    """The nonlinear MPC (device/mpc.py): horizon, rate, weights, bounds, solver."""
+
+    rate_hz: float = Field(25.0, ge=5.0, le=1000.0, description="MPC ticks per second; its prediction step is 1/rate")
+    horizon_steps: int = Field(20, ge=2, le=60)
+    # Weights of the scaled residuals (device/mpc.py): a tip error of 0.1 mm, a tissue force of 10 mN, a
+    # speed of 1 mm/s and a rotation speed of 1 rad/s each count as 1 before weighting.
+    weight_tip: float = Field(1.0, ge=0.0, description="lateral tip error at every step")
+    weight_terminal: float = Field(20.0, ge=0.0, description="tip error extrapolated to the target depth")
+    weight_lateral_force: float = Field(1e-3, ge=0.0, description="generalised tissue force k_t (G q - m)")
+    weight_speed: float = Field(0.05, ge=0.0, description="insertion speed below the depth loop's")
+    weight_rate_speed: float = Field(0.1, ge=0.0, description="change of insertion speed per step")
+    weight_rate_rotation: float = Field(0.01, ge=0.0, description="change of rotation speed per step")
+    weight_rotation: float = Field(1e-4, ge=0.0, description="rotation speed (no needless spinning)")
+    drive_response_s: float = Field(0.005, gt=0.0, le=0.1, description="the drives reach a new speed in about this")
+    max_rail_force_n: float = Field(15.0, gt=0.0, le=200.0, description="F_u bound, with the F_w feedforward")
+    max_rotation_torque_nm: float = Field(0.01, gt=0.0, le=10.0, description="M_u bound")
+    allow_rotation: bool = Field(True, description="False: the paper's M_u = 0 comparison (Fig. 4b)")
+    codegen: bool = Field(True, description="generate C and compile it once (cached); False: CasADi's VM")
+    cache_dir: str | None = Field(None, description="compiled solver cache; default ~/.cache/pin-mpc")
+    kkt_tolerance: float = Field(1e-5, gt=0.0, le=1.0, description="QP optimality residual above: failed")
+
+
 class ZenohConfig(_Section):
     imaging_max_age_s: float = Field(0.5, gt=0.0, le=10.0, description="older tip measurements are not used")
 
 
 class DeviceConfig(_Section):
     robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    controller: Literal["pid", "open-loop", "flip", "duty-cycle"] = "pid"
+    controller: Literal["mpc", "mpc-no-rotation", "pid", "open-loop", "flip", "duty-cycle"] = "pid"
     can: CanConfig = CanConfig()
     loop: LoopConfig = LoopConfig()
     pid: PidConfig = PidConfig()
     limits: LimitsConfig = LimitsConfig()
+    needle: NeedleModelConfig = NeedleModelConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
+    mpc: MpcConfig = MpcConfig()
     safety: SafetyConfig = SafetyConfig()
     zenoh: ZenohConfig = ZenohConfig()
 

@@ -1,19 +1,25 @@
 """Controllers behind one interface: ``step(inputs) -> ControlOutput``.
 
-First fidelity has the PID steering baseline of the paper's comparison: lateral error (plus the tip
-heading times a look-ahead, the derivative) chooses the bevel direction, the rotation drive turns the
-bevel there, and inside a dead band the needle spins to go straight; insertion speed follows the depth
-error. The nonlinear MPC of the paper is issue "controller" and plugs in behind the same interface.
+The nonlinear MPC of the paper lives in device/mpc.py (controllers "mpc" and "mpc-no-rotation").
+Here are the baselines of its comparison: the PID steering controller (lateral error plus the tip
+heading times a look-ahead, the derivative, chooses the bevel direction, the rotation drive turns
+the bevel there, and inside a dead band the needle spins to go straight), open-loop straight
+insertion, one 180 degree flip at half depth and duty-cycled spinning. Insertion speed follows the
+depth error in the depth loop every controller shares.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-from device.config import LimitsConfig, PidConfig
+from device.config import DeviceConfig, LimitsConfig, PidConfig
+
+if TYPE_CHECKING:
+    from device.estimator import ModelState
 
 
 @dataclass(frozen=True)
@@ -26,16 +32,27 @@ class ControlInputs:
     slope_y: float
     phi_rad: float
     dt_s: float
+    target_x_m: float = 0.0  # the target's lateral position, as imaged (0: on the planned line)
+    target_y_m: float = 0.0
+    velocity_m_s: float = 0.0
+    omega_rad_s: float = 0.0
+    model: ModelState | None = None  # the estimator's reduced-model state (the MPC's initial state)
 
 
 @dataclass(frozen=True)
 class ControlOutput:
     insertion_velocity_m_s: float
     rotation_velocity_rad_s: float
-    status: str  # "ok" or "failed"
+    status: str  # "ok", or "failed: why"
     compute_time_s: float
     iterations: int = 0
     cost: float | None = None
+    predicted_tip_path_m: tuple[tuple[float, float, float], ...] = ()
+    planned_force_n: float | None = None  # F_u the MPC planned (drives in velocity mode deliver it)
+    planned_torque_nm: float | None = None
+
+    def _replace_time(self, compute_time_s: float) -> ControlOutput:
+        return dataclasses.replace(self, compute_time_s=compute_time_s)
 
 
 class Controller(Protocol):
@@ -81,11 +98,11 @@ class PidSteering:
         g, lim = self._g, self._limits
         speed = insertion_speed(inputs, g, lim)
         dz = max(0.0, speed * inputs.dt_s)
-        ix = self._integral[0] + inputs.tip_x_m * dz
-        iy = self._integral[1] + inputs.tip_y_m * dz
+        ix = self._integral[0] + (inputs.tip_x_m - inputs.target_x_m) * dz
+        iy = self._integral[1] + (inputs.tip_y_m - inputs.target_y_m) * dz
         self._integral = (ix, iy)
-        cx = inputs.tip_x_m + g.lookahead_m * inputs.slope_x + g.integral_per_m * ix
-        cy = inputs.tip_y_m + g.lookahead_m * inputs.slope_y + g.integral_per_m * iy
+        cx = inputs.tip_x_m - inputs.target_x_m + g.lookahead_m * inputs.slope_x + g.integral_per_m * ix
+        cy = inputs.tip_y_m - inputs.target_y_m + g.lookahead_m * inputs.slope_y + g.integral_per_m * iy
         if math.hypot(cx, cy) < g.deadband_m or speed <= 0.0:
             omega = g.spin_rad_s if speed > 0.0 else 0.0
         else:
@@ -150,11 +167,19 @@ class DutyCycle(_Baseline):
         return ControlOutput(speed, omega, "ok", time.perf_counter() - t0)
 
 
-CONTROLLERS: dict[str, type[PidSteering] | type[_Baseline]] = {
+BASELINES: dict[str, type[PidSteering] | type[_Baseline]] = {
     "pid": PidSteering, "open-loop": OpenLoop, "flip": FlipAtHalf, "duty-cycle": DutyCycle,
 }
 
 
-def make_controller(name: str, gains: PidConfig, limits: LimitsConfig) -> Controller:
-    """The controller the config names (the nonlinear MPC joins this table in issue "controller")."""
-    return CONTROLLERS[name](gains, limits)
+def make_controller(config: DeviceConfig) -> Controller:
+    """The controller the config names.
+
+    Raises:
+        ControllerError: If the MPC's solver cannot be built (e.g. no C compiler for its code).
+    """
+    if config.controller in ("mpc", "mpc-no-rotation"):
+        from device.mpc import NonlinearMpc  # casadi only when the MPC is used
+
+        return NonlinearMpc(config, allow_rotation=config.controller == "mpc" and config.mpc.allow_rotation)
+    return BASELINES[config.controller](config.pid, config.limits)

@@ -1,10 +1,28 @@
-"""Tip estimate from the encoders and the image-based tip tracker (first fidelity).
+"""The needle state from what the robot measures: a Kalman filter on the reduced needle model.
 
-Depth comes from the rail encoder every period. The lateral tip position and heading come from a
-least-squares line through the tracker's fixes over the last ``window_m`` of depth (a sliding-window
-smoother: over a few millimetres the tip path is straight to well within the tracker's noise), and
-are carried forward along that heading between fixes. Issue "controller" replaces this with a
-Kalman filter on the reduced needle model.
+Inputs, each period: the encoders (rail ``s``, rotation ``phi`` and their speeds), the 6-axis F/T
+sensor at the needle base, and, when present, the image-based tip tracker (delayed, noisy, slow).
+The device never reads the sim's state.
+
+The filter's state, per bending plane x and y: the cut path's modal moments ``m`` and its first
+moments ``m0``, ``m1`` (device/needle_model.py); shared: the template hole's offset ``g`` (x, y),
+the bevel force factor (the calibrated force times it; it absorbs most of the tissue's stiffness
+mismatch), and the F/T sensor's lateral force and moment biases (its sensor frame, random walks:
+the bias is estimated, not tared away, because the guide already loads the needle at rest). The
+axial force is tared while the needle is at rest at the skin.
+
+Given ``s``, ``phi`` and the speed from the encoders the model is linear in this state, so the
+filter is an exact linear time-varying Kalman filter:
+
+- predict every period: the tip writes the path it cuts (``dm/ds = phi(L) w_tip - H G^-1 m``), the
+  path creeps towards the needle, the biases walk; the newly cut path carries the model's error;
+- update with the F/T sensor (every ``ft_update_every`` periods): lateral forces and moments in the
+  turning sensor frame, which the bevel, the tissue springs and the guide explain;
+- update with each tracker fix when it arrives: its latency is handled by comparing it with the tip
+  the filter predicted at the time it was imaged (kept for the last second), then correcting the
+  current state (a first-order delayed-measurement update).
+
+``update`` returns the tip pose and heading, and the model state the MPC starts its prediction from.
 """
 
 from __future__ import annotations
@@ -16,6 +34,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from device.canbus import Measurements
+from device.config import EstimatorConfig, NeedleModelConfig
+from device.needle_model import NeedleModel, Statics
+
+_STATICS_STEP_M = 5e-5  # recompute the model's maps when the depth moved this much
+_STATICS_FORCE_N = 0.05  # ... or the axial force changed this much
+
+
+@dataclass(frozen=True)
+class ModelState:
+    """What the MPC needs to predict from: the reduced model's state and its estimated parameters."""
+
+    s_m: float
+    phi_rad: float
+    velocity_m_s: float
+    omega_rad_s: float
+    m_x: np.ndarray
+    m_y: np.ndarray
+    guide_offset_m: tuple[float, float]
+    bevel_force_n: float  # calibrated force times the estimated factor
+    axial_force_n: float  # F_w, the measured feedforward (compressive > 0)
+
 
 @dataclass(frozen=True)
 class TipEstimate:
@@ -24,48 +64,271 @@ class TipEstimate:
     z_m: float
     slope_x: float
     slope_y: float
-    source: str  # "imaging" or "encoders"
+    source: str  # "imaging" (recent fixes) or "encoders" (model, encoders and F/T only)
+    target_x_m: float = 0.0
+    target_y_m: float = 0.0
+    sigma_m: float = 0.0  # 1-sigma of the lateral position (the larger axis)
+    model: ModelState | None = None
 
     @property
     def lateral_error_m(self) -> float:
         return math.hypot(self.x_m, self.y_m)
 
 
-class TipEstimator:
-    """Thread-safe: ``on_imaging`` is called from the Zenoh thread, ``estimate`` from the loop."""
+@dataclass(frozen=True)
+class _Fix:
+    x_m: float
+    y_m: float
+    imaged_at_s: float
+    sigma_m: float
 
-    def __init__(self, *, max_age_s: float, window_m: float = 0.004, max_fixes: int = 400) -> None:
-        self._max_age_s = max_age_s
-        self._window_m = window_m
+
+class NeedleEstimator:
+    """Thread-safe: ``on_imaging`` is called from the Zenoh thread, ``update`` from the control loop."""
+
+    def __init__(self, needle: NeedleModelConfig, cfg: EstimatorConfig) -> None:
+        self.model = NeedleModel(needle)
+        self._needle = needle
+        self._cfg = cfg
+        n = self.model.n
+        self.n = n
+        # state layout
+        self._ix = slice(0, n + 2)  # m_x, m0_x, m1_x
+        self._iy = slice(n + 2, 2 * n + 4)
+        self._ig = 2 * n + 4  # g_x, g_y
+        self._ib = 2 * n + 6  # bevel factor
+        self._ibias = 2 * n + 7  # F/T bias: fx, fy, mx, my (sensor frame)
+        self.dim = 2 * n + 11
         self._lock = threading.Lock()
-        self._fixes: deque[tuple[float, float, float]] = deque(maxlen=max_fixes)
-        self._fit: tuple[float, float, float, float, float, float] | None = None  # z0, x0, y0, sx, sy, t
+        self._fixes: deque[_Fix] = deque(maxlen=64)
+        self._history: deque[tuple[float, float, float, np.ndarray, np.ndarray]] = deque(maxlen=1200)
+        self.reset()
 
-    def on_imaging(self, x_m: float, y_m: float, z_m: float, t_monotonic: float) -> None:
-        """A tracker fix imaged at ``t_monotonic`` (already corrected for its latency)."""
+    def reset(self) -> None:
+        """Back to the prior: a fresh needle at the skin (a new insertion)."""
+        cfg, n = self._cfg, self.n
+        self.z = np.zeros(self.dim)
+        self.z[self._ib] = 1.0
+        p = np.zeros(self.dim)
+        p[self._ig:self._ig + 2] = cfg.guide_offset_prior_m**2
+        p[self._ib] = cfg.bevel_scale_prior**2
+        p[self._ibias:self._ibias + 2] = cfg.ft_bias_prior_n**2
+        p[self._ibias + 2:self._ibias + 4] = (cfg.ft_bias_prior_n * 0.02) ** 2
+        p[: 2 * n + 4] = 1e-16
+        self.P = np.diag(p)
+        self._s_prev: float | None = None
+        self._s_cut = 0.0
+        self._t_prev: float | None = None
+        self._tick = 0
+        self._last_fix_s = -math.inf
+        self._target = (0.0, 0.0)
+        self._axial_bias = 0.0
+        self._axial_tared = False
+        self._statics: Statics | None = None
+        self._statics_force = 0.0
+        self._history.clear()
         with self._lock:
-            if self._fixes and z_m < self._fixes[-1][2] - 1e-3:  # retracted: the old path no longer applies
-                self._fixes.clear()
-            self._fixes.append((x_m, y_m, z_m))
-            while len(self._fixes) > 2 and self._fixes[-1][2] - self._fixes[0][2] > self._window_m:
-                self._fixes.popleft()
-            pts = np.array(self._fixes)
-            span = pts[-1, 2] - pts[0, 2]
-            if len(pts) >= 3 and span > 0.25 * self._window_m:
-                dz = pts[:, 2] - pts[-1, 2]
-                a = np.column_stack([np.ones_like(dz), dz])
-                (x0, sx), (y0, sy) = np.linalg.lstsq(a, pts[:, :2], rcond=None)[0].T
-            else:
-                prev = self._fit
-                sx, sy = (prev[3], prev[4]) if prev else (0.0, 0.0)
-                x0, y0 = x_m, y_m
-            self._fit = (z_m, float(x0), float(y0), float(sx), float(sy), t_monotonic)
+            self._fixes.clear()
 
-    def estimate(self, depth_m: float, now_monotonic: float) -> TipEstimate:
+    # --- inputs ---------------------------------------------------------------------------------
+
+    def on_imaging(self, x_m: float, y_m: float, z_m: float, imaged_at_s: float, *, sigma_m: float | None = None,
+                   target_m: tuple[float, float] | None = None) -> None:
+        """A tracker fix imaged at ``imaged_at_s`` (the loop's clock, already corrected for its latency)."""
         with self._lock:
-            fit = self._fit
-        if fit is None or now_monotonic - fit[5] > self._max_age_s:
-            return TipEstimate(0.0, 0.0, depth_m, 0.0, 0.0, "encoders")
-        z0, x0, y0, sx, sy, _t = fit
-        dz = max(0.0, depth_m - z0)
-        return TipEstimate(x0 + sx * dz, y0 + sy * dz, depth_m, sx, sy, "imaging")
+            self._fixes.append(_Fix(x_m, y_m, imaged_at_s, sigma_m if sigma_m else self._cfg.imaging_sigma_m))
+            if target_m is not None:
+                self._target = target_m
+
+    # --- the filter ---------------------------------------------------------------------------
+
+    def _maps(self, s: float, f_w: float) -> Statics:
+        st = self._statics
+        if st is None or abs(st.s_m - s) > _STATICS_STEP_M or abs(self._statics_force - f_w) > _STATICS_FORCE_N:
+            st = self.model.statics(s, f_w)
+            self._statics, self._statics_force = st, f_w
+        return st
+
+    def _tip_rows(self, st: Statics, cos_phi: float, sin_phi: float, fb_eff: float) -> tuple[np.ndarray, np.ndarray]:
+        """Rows mapping the state to the tip x and y (the filter is linear given the encoders)."""
+        n = self.n
+        hx, hy = np.zeros(self.dim), np.zeros(self.dim)
+        hx[0:n] = st.tip_m
+        hy[n + 2:2 * n + 2] = st.tip_m
+        hx[self._ig] = st.tip_g
+        hy[self._ig + 1] = st.tip_g
+        hx[self._ib] = st.tip_b * fb_eff * cos_phi
+        hy[self._ib] = st.tip_b * fb_eff * sin_phi
+        return hx, hy
+
+    def _q_rows(self, st: Statics, plane: int, direction: float, fb_eff: float) -> np.ndarray:
+        """(n, dim): the mode coordinates of one plane as a linear function of the state."""
+        n = self.n
+        rows = np.zeros((n, self.dim))
+        base = 0 if plane == 0 else n + 2
+        rows[:, base:base + n] = st.q_m
+        rows[:, self._ig + plane] = st.q_g
+        rows[:, self._ib] = st.q_b * fb_eff * direction
+        return rows
+
+    def update(self, meas: Measurements, now_s: float) -> TipEstimate:
+        """One period: predict with the encoders, fuse the F/T sensor and any tracker fixes that arrived."""
+        cfg, n, needle = self._cfg, self.n, self._needle
+        s, phi = meas.rail.position, meas.rotation.position
+        v, omega = meas.rail.velocity, meas.rotation.velocity
+        dt = 0.0 if self._t_prev is None else max(0.0, now_s - self._t_prev)
+        self._t_prev = now_s
+        # axial force: tared at rest at the skin (the rail's zero), then the feedforward F_w
+        if abs(v) < 1e-4 and s < 5e-4:
+            self._axial_bias = meas.force_n[2] if not self._axial_tared else \
+                0.9 * self._axial_bias + 0.1 * meas.force_n[2]
+            self._axial_tared = True
+        f_w = max(0.0, -(meas.force_n[2] - self._axial_bias))
+        st = self._maps(max(s, 0.0), f_w)
+        c, sn = math.cos(phi), math.sin(phi)
+        cutting = s > self._s_cut and v > 0.0
+        fb_eff = needle.bevel_force_n * math.tanh(max(v, 0.0) / needle.cutting_speed_m_s) if cutting else 0.0
+        self._predict(st, s, dt, c, sn, fb_eff, cutting)
+        self._tick += 1
+        if cfg.use_force_torque and self._tick % cfg.ft_update_every == 0 and s > 0.0:
+            self._update_ft(st, meas, c, sn, fb_eff)
+        hx, hy = self._tip_rows(st, c, sn, fb_eff)
+        self._history.append((now_s, float(hx @ self.z), float(hy @ self.z), hx, hy))
+        with self._lock:
+            fixes = list(self._fixes)
+            self._fixes.clear()
+            target = self._target
+        for fix in fixes:
+            self._update_fix(fix, hx, hy)
+        if fixes:
+            self._last_fix_s = max(f.imaged_at_s for f in fixes)
+        return self._estimate(st, meas, c, sn, fb_eff, f_w, target, now_s)
+
+    def _predict(self, st: Statics, s: float, dt: float, c: float, sn: float, fb_eff: float, cutting: bool) -> None:
+        n, cfg, length = self.n, self._cfg, self.model.length_m
+        ds = 0.0 if self._s_prev is None else s - self._s_prev
+        self._s_prev = s
+        d_cut = max(0.0, s - self._s_cut) if cutting else 0.0
+        self._s_cut = max(self._s_cut, s)
+        if ds == 0.0 and dt == 0.0:
+            return
+        f = np.eye(self.dim)
+        tau = self._needle.tissue_relaxation_s
+        reg_inv = np.linalg.inv(st.gram + 1e-4 * length * np.eye(n))
+        for plane, direction in ((0, c), (1, sn)):
+            base = 0 if plane == 0 else n + 2
+            q = self._q_rows(st, plane, direction, fb_eff)  # (n, dim)
+            tip = st.phi_l @ q  # (dim,)
+            # where the path at s lies: the tip when it cuts, else the old path
+            old = np.zeros(self.dim)
+            old[base:base + n] = st.phi_l @ reg_inv
+            p_new = tip if d_cut > 0 else old
+            m_rows = np.zeros((n, self.dim))
+            m_rows[:, base:base + n] = np.eye(n)
+            m0 = np.zeros(self.dim)
+            m0[base + n] = 1.0
+            m1 = np.zeros(self.dim)
+            m1[base + n + 1] = 1.0
+            dm = ds * (np.outer(st.phi_l, p_new) - st.advect @ m_rows) + (dt / tau) * (st.gram @ q - m_rows)
+            dm0 = ds * p_new + (dt / tau) * (st.phi_bar @ q - m0)
+            dm1 = ds * (length * p_new - m0) + (dt / tau) * (st.phi_bar1 @ q - m1)
+            f[base:base + n] += dm
+            f[base + n] += dm0
+            f[base + n + 1] += dm1
+        self.z = f @ self.z
+        q_noise = np.zeros((self.dim, self.dim))
+        if d_cut > 0:
+            w = np.concatenate([st.phi_l, [1.0, length]])
+            for base in (0, n + 2):
+                sl = slice(base, base + n + 2)
+                q_noise[sl, sl] += (cfg.path_noise_per_m * d_cut) * np.outer(w, w) * d_cut
+        ib = self._ibias
+        walk = cfg.ft_bias_walk_n_per_sqrt_s**2 * dt
+        q_noise[ib, ib] += walk
+        q_noise[ib + 1, ib + 1] += walk
+        q_noise[ib + 2, ib + 2] += walk * 1e-6
+        q_noise[ib + 3, ib + 3] += walk * 1e-6
+        q_noise[self._ib, self._ib] += 1e-4 * d_cut  # the bevel factor drifts with the tissue it cuts
+        self.P = f @ self.P @ f.T + q_noise
+
+    def _ft_rows(self, st: Statics, c: float, sn: float, fb_eff: float) -> tuple[np.ndarray, np.ndarray]:
+        """(4, dim) rows and (4,) offsets: the sensor-frame lateral forces and moments (fa, fb, ma, mb)."""
+        n = self.n
+        planes = []
+        for plane, direction in ((0, c), (1, sn)):
+            base = 0 if plane == 0 else n + 2
+            q = self._q_rows(st, plane, direction, fb_eff)
+            bevel = np.zeros(self.dim)
+            bevel[self._ib] = fb_eff * direction
+            m0 = np.zeros(self.dim)
+            m0[base + n] = 1.0
+            m1 = np.zeros(self.dim)
+            m1[base + n + 1] = 1.0
+            g = np.zeros(self.dim)
+            g[self._ig + plane] = 1.0
+            guide = -st.k_g * (st.phi_g @ q - g) if st.x_g_m > 0 else np.zeros(self.dim)
+            force = -st.k_t * (st.phi_bar @ q - m0) + guide + bevel
+            moment = -st.k_t * (st.phi_bar1 @ q - m1) + st.x_g_m * guide + st.length_m * bevel
+            planes.append((force, moment))
+        (fx, mx_), (fy, my_) = planes
+        # inertial planes -> the turning sensor frame; sensor moments: (mx, my) = (-M_b, M_a)
+        fa, fb = c * fx + sn * fy, -sn * fx + c * fy
+        ma, mb = c * mx_ + sn * my_, -sn * mx_ + c * my_
+        rows = np.vstack([fa, fb, -mb, ma])
+        ib = self._ibias
+        for i in range(4):
+            rows[i, ib + i] += 1.0
+        return rows, np.zeros(4)
+
+    def _update_ft(self, st: Statics, meas: Measurements, c: float, sn: float, fb_eff: float) -> None:
+        cfg = self._cfg
+        h, _ = self._ft_rows(st, c, sn, fb_eff)
+        y = np.array([meas.force_n[0], meas.force_n[1], meas.torque_nm[0], meas.torque_nm[1]])
+        r = np.diag([cfg.ft_force_sigma_n**2] * 2 + [cfg.ft_torque_sigma_nm**2] * 2) * 1.0
+        self._kalman(h, y - h @ self.z, r)
+
+    def _update_fix(self, fix: _Fix, hx: np.ndarray, hy: np.ndarray) -> None:
+        # the tip the filter predicted when the frame was imaged (the nearest kept period)
+        pred = None
+        for t, px, py, _hx, _hy in reversed(self._history):
+            pred = (px, py)
+            if t <= fix.imaged_at_s:
+                break
+        if pred is None:
+            return
+        innovation = np.array([fix.x_m - pred[0], fix.y_m - pred[1]])
+        h = np.vstack([hx, hy])
+        self._kalman(h, innovation, np.eye(2) * fix.sigma_m**2)
+
+    def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray) -> None:
+        ph = self.P @ h.T
+        s = h @ ph + r
+        try:
+            gain = np.linalg.solve(s, ph.T).T
+        except np.linalg.LinAlgError:
+            return
+        self.z = self.z + gain @ innovation
+        ikh = np.eye(self.dim) - gain @ h
+        self.P = ikh @ self.P @ ikh.T + gain @ r @ gain.T  # Joseph form: stays symmetric positive
+        self.P = 0.5 * (self.P + self.P.T)
+
+    def _estimate(self, st: Statics, meas: Measurements, c: float, sn: float, fb_eff: float, f_w: float,
+                  target: tuple[float, float], now_s: float) -> TipEstimate:
+        n = self.n
+        hx, hy = self._tip_rows(st, c, sn, fb_eff)
+        qx = self._q_rows(st, 0, c, fb_eff) @ self.z
+        qy = self._q_rows(st, 1, sn, fb_eff) @ self.z
+        sigma = math.sqrt(max(float(hx @ self.P @ hx), float(hy @ self.P @ hy), 0.0))
+        s = meas.rail.position
+        source = "imaging" if now_s - self._last_fix_s <= self._cfg.max_imaging_gap_s else "encoders"
+        model = ModelState(
+            s_m=s, phi_rad=meas.rotation.position, velocity_m_s=meas.rail.velocity,
+            omega_rad_s=meas.rotation.velocity, m_x=self.z[0:n].copy(), m_y=self.z[n + 2:2 * n + 2].copy(),
+            guide_offset_m=(float(self.z[self._ig]), float(self.z[self._ig + 1])),
+            bevel_force_n=self._needle.bevel_force_n * float(self.z[self._ib]), axial_force_n=f_w,
+        )
+        return TipEstimate(
+            x_m=float(hx @ self.z), y_m=float(hy @ self.z), z_m=max(s, 0.0),
+            slope_x=float(st.dphi_l @ qx), slope_y=float(st.dphi_l @ qy), source=source,
+            target_x_m=target[0], target_y_m=target[1], sigma_m=sigma, model=model,
+        )

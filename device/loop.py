@@ -20,7 +20,7 @@ from device.canbus import NODE_NAMES, CanMaster, DriveOutput, DriveReading, Meas
 from device.config import DeviceConfig
 from device.controller import ControlInputs, Controller, ControlOutput
 from device.errors import BusError
-from device.estimator import TipEstimate, TipEstimator
+from device.estimator import NeedleEstimator, TipEstimate
 from device.node import DeviceNode
 from device.supervisor import ENABLED_STATES, LATCHED_STATES, STOPPED_STATES, Supervisor
 from protocol.can_frames import FT_NODE, FT_STATUS_FAULT, FT_STATUS_SATURATED
@@ -94,7 +94,7 @@ def _tip_quaternion(slope_x: float, slope_y: float, phi: float) -> Quaternion:
 
 class ControlLoop:
     def __init__(self, config: DeviceConfig, *, master: CanMaster, supervisor: Supervisor,
-                 controller: Controller, estimator: TipEstimator, node: DeviceNode,
+                 controller: Controller, estimator: NeedleEstimator, node: DeviceNode,
                  clock: Callable[[], float] = time.monotonic) -> None:
         """``clock``: monotonic seconds; a lockstep study passes the plant's time."""
         self._clock = clock
@@ -143,13 +143,15 @@ class ControlLoop:
         now = self._clock()
         self.counters.ticks += 1
         self._check(meas, now)
-        tip = self._estimator.estimate(meas.rail.position, now)
+        tip = self._estimator.update(meas, now)
         state, _reason, target = self._sup.snapshot()
         out = _IDLE_OUTPUT
         if state is DeviceState.INSERTING and target is not None:
             out = self._controller.step(ControlInputs(
                 depth_m=meas.rail.position, target_depth_m=target, tip_x_m=tip.x_m, tip_y_m=tip.y_m,
                 slope_x=tip.slope_x, slope_y=tip.slope_y, phi_rad=meas.rotation.position, dt_s=self._period_s,
+                target_x_m=tip.target_x_m, target_y_m=tip.target_y_m, velocity_m_s=meas.rail.velocity,
+                omega_rad_s=meas.rotation.velocity, model=tip.model,
             ))
             if out.status != "ok":
                 self._sup.fault(f"controller {self._controller.name} failed: {out.status}", R.CONTROLLER_FAILED)
@@ -323,4 +325,6 @@ class ControlLoop:
             cost=out.cost, lateral_error_x_m=tip.x_m, lateral_error_y_m=tip.y_m,
             insertion_velocity_cmd_m_s=out.insertion_velocity_m_s,
             rotation_velocity_cmd_rad_s=out.rotation_velocity_rad_s,
+            predicted_tip_path_m=tuple(Vector3(x=x, y=y, z=z) for x, y, z in out.predicted_tip_path_m),
+            planned_force_n=out.planned_force_n, planned_torque_nm=out.planned_torque_nm,
         ))

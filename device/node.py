@@ -14,7 +14,7 @@ from collections import defaultdict
 
 import zenoh
 
-from device.estimator import TipEstimator
+from device.estimator import NeedleEstimator
 from device.supervisor import Supervisor
 from protocol import keys
 from protocol.codec import Decoder, encode
@@ -37,9 +37,11 @@ class DeviceNode:
     """Zenoh I/O of one device. Publishing is done from the control thread only."""
 
     def __init__(self, session: zenoh.Session, *, robot_id: str, supervisor: Supervisor,
-                 estimator: TipEstimator, abort_ack_timeout_s: float, info: DeviceInfo | None = None,
-                 on_monitor_lost: str = "hold", require_monitor: bool = True) -> None:
+                 estimator: NeedleEstimator, abort_ack_timeout_s: float, info: DeviceInfo | None = None,
+                 on_monitor_lost: str = "hold", require_monitor: bool = True, imaging_max_age_s: float = 0.5) -> None:
         self._session = session
+        self._imaging_max_age_s = imaging_max_age_s
+        self.imaging_too_old = 0
         self.robot_id = robot_id
         self._supervisor = supervisor
         self._estimator = estimator
@@ -105,8 +107,12 @@ class DeviceNode:
         if msg is None:
             return
         self.imaging_received += 1
-        p = msg.position_m
-        self._estimator.on_imaging(p.x, p.y, p.z, time.monotonic() - msg.latency_s)
+        if msg.latency_s > self._imaging_max_age_s:
+            self.imaging_too_old += 1
+            return
+        p, t = msg.position_m, msg.target_m
+        self._estimator.on_imaging(p.x, p.y, p.z, time.monotonic() - msg.latency_s, sigma_m=msg.sigma_m or None,
+                                   target_m=(t.x, t.y) if t is not None else None)
 
     @property
     def monitor_present(self) -> bool:

@@ -193,6 +193,8 @@ class ControllerStatus(Message):
     insertion_velocity_cmd_m_s: float
     rotation_velocity_cmd_rad_s: float
     predicted_tip_path_m: tuple[Vector3, ...] = Field(default=(), max_length=200)
+    planned_force_n: float | None = Field(default=None, description="F_u the MPC planned for this step")
+    planned_torque_nm: float | None = Field(default=None, description="M_u the MPC planned for this step")
 
 
 class EventKind(StrEnum):

@@ -164,6 +164,7 @@ class NeedleTissue:
         self.k_factor, self._inclusion_factor = self._stiffness_profile()
         self.st = NeedleState(phi=initial_phi_rad)  # the per-plane arrays become views of q below
         self._forces = (0.0, 0.0)
+        self._tip_force_body = np.zeros(2)  # bevel (and inclusion) force on the tip, turning frame
         self._idx = slice(0, 0)
         self._rows = np.zeros((0, n))
         self._out: Outputs | None = None
@@ -383,6 +384,9 @@ class NeedleTissue:
             if self.scenario.tissue.inclusions:
                 force = force + rot_t @ np.array([self._inclusion_push(st.s, self._tip_inertial()[0]), 0.0])
             rhs += np.outer(self.modes.phi[-1], force)
+            self._tip_force_body = force
+        else:
+            self._tip_force_body = np.zeros(2)
         if self.tip_load_n.any():
             rhs += np.outer(self.modes.phi[-1], rot_t @ self.tip_load_n)
         # The 2n system on q = [a; b]: frame (Euler) terms and tissue damping of the turning frame
@@ -448,6 +452,10 @@ class NeedleTissue:
             gy = -self.k_guide * (float(p_g @ st.b) - g_body[1])
             fx, fy = fx + gx, fy + gy
             mx, my = mx - x_g * gy, my + x_g * gx
+        # The bevel's force acts at the tip (x = L): the holder carries it too.
+        bx, by = float(self._tip_force_body[0]), float(self._tip_force_body[1])
+        fx, fy = fx + bx, fy + by
+        mx, my = mx - self.L * by, my + self.L * bx
         depth = st.s if st.punctured else 0.0
         return Outputs(
             tip_m=(tip_x, tip_y, max(depth, 0.0)), heading=heading, axial_resistance_n=f_w,

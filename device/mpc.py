@@ -1,0 +1,438 @@
+"""The nonlinear MPC of the paper: real-time iteration on the reduced needle model, generated to C.
+
+The model (device/needle_model.py) is the paper's needle with ``n`` assumed modes per plane, quasi-
+static inside the controller, with the measured tip force ``F_w`` as feedforward (the needle's axial
+compression, and the rail's force balance ``F_u = m_rr s'' + F_w``), and the generalised lateral
+forces ``Q_f`` of the bevel (its direction turning with ``phi``) and of the tissue springs to the cut
+path. Its state is ``x = (s, phi, m_x, m_y)``: the rail, the rotation and the cut path's modal moments
+per plane. The inputs are the insertion and rotation speeds the drives' own velocity loops follow
+(cyclic synchronous velocity: a velocity-controlled drive cannot run away the way a torque command
+can); ``F_u`` and ``M_u`` are bounded through the rigid-body equations over the drives' response time.
+
+Cost, eq. (7) of the paper plus the lateral force it minimises, in scaled least squares: the tip's
+lateral error against the straight line to the target at every step; at the horizon's end the error
+of the tip at rest (the bevel loads the tip only while it cuts: about 0.4 mm of elastic deflection
+that springs back when the needle stops) extrapolated along its heading to the target depth (where
+the needle would come to rest if it went straight from there); the generalised tissue force ``k_t (G q - m)``, the insertion speed against the
+shared depth loop's, the input rates ``Delta u`` and the rotation speed (no needless spinning).
+
+Solver: Gauss-Newton real-time iteration. Each MPC tick takes one SQP step from the previous plan
+shifted by one step (primal and dual warm start): single-shooting RK4 rollout, its Jacobian by
+algorithmic differentiation, the condensed QP (``2 N`` variables, input bounds, rate bounds) solved
+by DAQP, then the predicted tip path under the new plan. All of it is one CasADi Function, generated
+to C and compiled once with gcc (cached by the hash of the source), and called through
+``Function.buffer()`` on preallocated arrays (control.md: about 0.4 ms median for this shape).
+The QP's result is checked every tick (finite, KKT residual, bounds); a failed check returns status
+"failed" and the loop takes the safe path, never a stale plan.
+
+The depth dependence of the model's maps (the inserted length, the guide point sliding along the
+needle) is linear interpolation between the maps at the current depth and at the depth the previous
+plan reaches at the horizon's end, computed exactly in numpy each tick.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+import subprocess
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from device.config import DeviceConfig, MpcConfig, NeedleModelConfig
+from device.controller import ControlInputs, ControlOutput, insertion_speed
+from device.errors import ControllerError
+from device.estimator import ModelState
+from device.needle_model import NeedleModel, Statics
+
+logger = logging.getLogger(__name__)
+
+# residual scales: what counts as "one" in the cost
+TIP_SCALE_M = 1e-4
+FORCE_SCALE_N = 1e-2
+SPEED_SCALE_M_S = 1e-3
+ROTATION_SCALE_RAD_S = 1.0
+
+_COMPILE_LOCK = threading.Lock()
+
+
+def _map_size(n: int) -> int:
+    return 4 + 4 * n + 2 * n * n
+
+
+def pack_maps(st: Statics) -> np.ndarray:
+    """The per-depth model maps, in the order the generated function reads them."""
+    gq_b, gq_m, gq_g = st.gram @ st.q_b, st.gram @ st.q_m, st.gram @ st.q_g
+    return np.concatenate([
+        [st.tip_b], st.tip_m, [st.tip_g], [st.heading_b], st.heading_m, [st.heading_g],
+        st.advect.ravel(), gq_b, gq_m.ravel(), gq_g,
+    ])
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Sizes and offsets of the generated function's vectors."""
+
+    n: int
+    horizon: int
+
+    @property
+    def nx(self) -> int:
+        return 2 + 2 * self.n
+
+    @property
+    def nu(self) -> int:
+        return 2 * self.horizon
+
+    @property
+    def n_maps(self) -> int:
+        return _map_size(self.n)
+
+    # parameter vector: maps at s0, maps at s1, then the scalars below
+    SCALARS = ("s0", "s1", "bevel_force", "gx", "gy", "ref_x", "ref_y", "target_depth", "v_ref", "v_prev",
+               "w_prev", "lookahead")
+
+    @property
+    def n_params(self) -> int:
+        return 2 * self.n_maps + len(self.SCALARS)
+
+    def scalar(self, name: str) -> int:
+        return 2 * self.n_maps + self.SCALARS.index(name)
+
+
+def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float, w_max: float) -> ca.Function:
+    """The RTI step as one CasADi Function.
+
+    Inputs: x0 (nx), U (2N, physical: v0, w0, v1, w1, ...), P (params), lbu, ubu (2N, physical),
+    lba, uba (2N, rate bounds on the scaled inputs), lam_x0, lam_a0 (2N each).
+    Outputs: U_new, lam_x, lam_a, cost (at the linearisation point), kkt (max residual), tip_path
+    (2N: x, y after each step, under U_new), depth_path (N).
+    """
+    model = NeedleModel(needle)
+    n, big_n = model.n, mpc.horizon_steps
+    lay = Layout(n, big_n)
+    dt = 1.0 / mpc.rate_hz
+    tau = needle.tissue_relaxation_s
+    v_c = needle.cutting_speed_m_s
+    phi_l = ca.DM(model.phi_l)
+
+    x = ca.SX.sym("x", lay.nx)
+    u = ca.SX.sym("u", 2)
+    p = ca.SX.sym("p", lay.n_params)
+
+    def unpack(vec: ca.SX) -> dict[str, ca.SX]:
+        i = 0
+        out = {}
+        for name, size in (("tip_b", 1), ("tip_m", n), ("tip_g", 1), ("head_b", 1), ("head_m", n), ("head_g", 1),
+                           ("adv", n * n), ("gq_b", n), ("gq_m", n * n), ("gq_g", n)):
+            out[name] = vec[i:i + size]
+            i += size
+        out["adv"] = ca.reshape(out["adv"], n, n).T  # row-major in pack_maps
+        out["gq_m"] = ca.reshape(out["gq_m"], n, n).T
+        return out
+
+    def scal(name: str) -> ca.SX:
+        return p[lay.scalar(name)]
+
+    s0, s1 = scal("s0"), scal("s1")
+    theta = (x[0] - s0) / (s1 - s0)
+    maps = unpack(p[:lay.n_maps] + theta * (p[lay.n_maps:2 * lay.n_maps] - p[:lay.n_maps]))
+    fb = scal("bevel_force") * ca.tanh(ca.fmax(u[0], 0) / v_c)
+    planes = ((x[2:2 + n], ca.cos(x[1]), scal("gx")), (x[2 + n:], ca.sin(x[1]), scal("gy")))
+    dms, tips, heads, forces = [], [], [], []
+    for m, d, g in planes:
+        tip = maps["tip_b"] * fb * d + ca.dot(maps["tip_m"], m) + maps["tip_g"] * g
+        head = maps["head_b"] * fb * d + ca.dot(maps["head_m"], m) + maps["head_g"] * g
+        gq = maps["gq_b"] * fb * d + ca.mtimes(maps["gq_m"], m) + maps["gq_g"] * g
+        dms.append(u[0] * (phi_l * tip - ca.mtimes(maps["adv"], m)) + (gq - m) / tau)
+        tips.append(tip)
+        heads.append(head)
+        forces.append(model.k_t * (gq - m))
+    ode = ca.Function("ode", [x, u, p], [ca.vertcat(u[0], u[1], *dms)])
+    out = ca.Function("out", [x, u, p], [ca.vertcat(*tips), ca.vertcat(*heads), ca.vertcat(*forces)])
+
+    def rk4(xk: ca.SX, uk: ca.SX, pk: ca.SX) -> ca.SX:
+        k1 = ode(xk, uk, pk)
+        k2 = ode(xk + dt / 2 * k1, uk, pk)
+        k3 = ode(xk + dt / 2 * k2, uk, pk)
+        k4 = ode(xk + dt * k3, uk, pk)
+        return xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    # decision variables scaled to O(1)
+    scale = ca.DM(np.tile([v_max, w_max], big_n))
+    x0 = ca.SX.sym("x0", lay.nx)
+    us = ca.SX.sym("us", lay.nu)  # scaled
+    uu = us * scale
+    sw = {k: math.sqrt(getattr(mpc, k)) for k in ("weight_tip", "weight_terminal", "weight_lateral_force",
+                                                  "weight_speed", "weight_rate_speed", "weight_rate_rotation",
+                                                  "weight_rotation")}
+    ref = ca.vertcat(scal("ref_x"), scal("ref_y"))
+    res = []
+    xk = x0
+    tip_path, depth_path = [], []
+    v_prev, w_prev = scal("v_prev"), scal("w_prev")
+    for k in range(big_n):
+        uk = uu[2 * k:2 * k + 2]
+        res += [sw["weight_speed"] * (uk[0] - scal("v_ref")) / SPEED_SCALE_M_S,
+                sw["weight_rate_speed"] * (uk[0] - v_prev) / SPEED_SCALE_M_S,
+                sw["weight_rate_rotation"] * (uk[1] - w_prev) / ROTATION_SCALE_RAD_S,
+                sw["weight_rotation"] * uk[1] / ROTATION_SCALE_RAD_S]
+        v_prev, w_prev = uk[0], uk[1]
+        xk = rk4(xk, uk, p)
+        tip, head, force = out(xk, uk, p)
+        ref_k = ref * ca.fmin(1.0, xk[0] / scal("target_depth"))
+        res.append(sw["weight_tip"] * (tip - ref_k) / TIP_SCALE_M)
+        res.append(sw["weight_lateral_force"] * force / FORCE_SCALE_N)
+        tip_path.append(tip)
+        depth_path.append(xk[0])
+    # where the tip comes to rest: with the insertion stopped the bevel no longer loads it
+    tip_rest, head_rest, _f = out(xk, ca.DM.zeros(2), p)
+    res.append(sw["weight_terminal"] * (tip_rest + scal("lookahead") * head_rest - ref) / TIP_SCALE_M)
+    r = ca.vertcat(*res)
+    jac = ca.jacobian(r, us)
+    lsq = ca.Function("lsq", [x0, us, p], [r, jac, ca.vertcat(*tip_path), ca.vertcat(*depth_path)])
+
+    # the condensed QP in the step of the scaled inputs
+    rate = np.zeros((lay.nu, lay.nu))
+    for k in range(lay.nu):
+        rate[k, k] = 1.0
+        if k >= 2:
+            rate[k, k - 2] = -1.0
+    qp = ca.conic("qp", "daqp", {"h": ca.Sparsity.dense(lay.nu, lay.nu), "a": ca.Sparsity.dense(lay.nu, lay.nu)},
+                  {"error_on_fail": False})
+    mx0, mu, mp = ca.MX.sym("x0", lay.nx), ca.MX.sym("U", lay.nu), ca.MX.sym("P", lay.n_params)
+    mlbu, mubu, mlba, muba = (ca.MX.sym(nm, lay.nu) for nm in ("lbu", "ubu", "lba", "uba"))
+    mlx, mla = ca.MX.sym("lam_x0", lay.nu), ca.MX.sym("lam_a0", lay.nu)
+    mscale = ca.MX(scale)
+    us0 = mu / mscale
+    r0, j0, _tp, _dp = lsq(mx0, us0, mp)
+    h = ca.mtimes(j0.T, j0) + 1e-6 * ca.MX.eye(lay.nu)
+    g = ca.mtimes(j0.T, r0)
+    a = ca.MX(ca.DM(rate))
+    a_us0 = ca.mtimes(a, us0)
+    lbx, ubx = mlbu / mscale - us0, mubu / mscale - us0
+    lba, uba = mlba - a_us0, muba - a_us0
+    sol = qp(h=h, g=g, a=a, lbx=lbx, ubx=ubx, lba=lba, uba=uba, lam_x0=mlx, lam_a0=mla)
+    dus = sol["x"]
+    stationarity = ca.mtimes(h, dus) + g + sol["lam_x"] + ca.mtimes(a.T, sol["lam_a"])
+    ax = ca.mtimes(a, dus)
+    primal = ca.vertcat(ca.fmax(lbx - dus, 0), ca.fmax(dus - ubx, 0), ca.fmax(lba - ax, 0), ca.fmax(ax - uba, 0))
+    kkt = ca.fmax(ca.mmax(ca.fabs(stationarity)) / (1.0 + ca.mmax(ca.fabs(g))), ca.mmax(primal))
+    us_new = us0 + dus
+    _r1, _j1, tip_new, depth_new = lsq(mx0, us_new, mp)
+    cost = 0.5 * ca.dot(r0, r0)
+    return ca.Function(
+        "pin_mpc_rti", [mx0, mu, mp, mlbu, mubu, mlba, muba, mlx, mla],
+        [us_new * mscale, sol["lam_x"], sol["lam_a"], cost, kkt, tip_new, depth_new],
+        ["x0", "U", "P", "lbu", "ubu", "lba", "uba", "lam_x0", "lam_a0"],
+        ["U_new", "lam_x", "lam_a", "cost", "kkt", "tip_path", "depth_path"],
+    )
+
+
+def _cache_dir(mpc: MpcConfig) -> Path:
+    if mpc.cache_dir:
+        return Path(mpc.cache_dir).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "pin-mpc"
+
+
+def compile_function(fn: ca.Function, mpc: MpcConfig) -> tuple[ca.Function, Path]:
+    """Generate C for ``fn``, compile it once (cached by the source's hash), load it.
+
+    Raises:
+        ControllerError: If the compiler is missing or fails.
+    """
+    cas = Path(ca.GlobalOptions.getCasadiPath())
+    inc = Path(ca.GlobalOptions.getCasadiIncludePath())
+    with _COMPILE_LOCK, tempfile.TemporaryDirectory(prefix="pin-mpc-") as tmp:
+        src = Path(tmp) / "pin_mpc_rti.c"
+        gen = ca.CodeGenerator(src.name, {"with_header": False})
+        gen.add(fn)
+        gen.generate(f"{tmp}/")
+        flags = ["-O3", "-march=native", "-fPIC", "-shared"]
+        digest = hashlib.sha256(src.read_bytes() + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()
+        cache = _cache_dir(mpc)
+        lib = cache / f"pin_mpc_rti_{digest[:20]}.so"
+        if not lib.exists():
+            cache.mkdir(parents=True, exist_ok=True)
+            partial = cache / f".{lib.name}.{os.getpid()}.tmp"
+            cmd = ["gcc", *flags, str(src), f"-I{inc}", f"-L{cas}", "-ldaqp", f"-Wl,-rpath,{cas}", "-o", str(partial)]
+            t0 = time.perf_counter()
+            try:
+                subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600)
+            except FileNotFoundError as exc:
+                raise ControllerError("mpc.codegen needs gcc on the PATH (or set mpc.codegen = false)") from exc
+            except subprocess.CalledProcessError as exc:
+                raise ControllerError(f"compiling the MPC failed: {exc.stderr[-2000:]}") from exc
+            os.replace(partial, lib)  # atomic: a concurrent start sees either nothing or the whole library
+            logger.info("compiled the MPC in %.1f s -> %s", time.perf_counter() - t0, lib)
+    return ca.external(fn.name(), str(lib)), lib
+
+
+class RtiSolver:
+    """One RTI step per call, through ``Function.buffer()`` on preallocated arrays."""
+
+    def __init__(self, fn: ca.Function, layout: Layout) -> None:
+        self.fn = fn
+        self.layout = layout
+        nu, nx = layout.nu, layout.nx
+        self.x0 = np.zeros(nx)
+        self.U = np.zeros(nu)
+        self.P = np.zeros(layout.n_params)
+        self.lbu, self.ubu = np.zeros(nu), np.zeros(nu)
+        self.lba, self.uba = np.zeros(nu), np.zeros(nu)
+        self.lam_x, self.lam_a = np.zeros(nu), np.zeros(nu)
+        self.U_new, self.lam_x_new, self.lam_a_new = np.zeros(nu), np.zeros(nu), np.zeros(nu)
+        self.cost, self.kkt = np.zeros(1), np.zeros(1)
+        self.tip_path, self.depth_path = np.zeros(nu), np.zeros(layout.horizon)
+        self._buf, self._run = fn.buffer()
+        for i, arr in enumerate((self.x0, self.U, self.P, self.lbu, self.ubu, self.lba, self.uba, self.lam_x,
+                                 self.lam_a)):
+            self._buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate((self.U_new, self.lam_x_new, self.lam_a_new, self.cost, self.kkt, self.tip_path,
+                                 self.depth_path)):
+            self._buf.set_res(i, memoryview(arr))
+
+    def run(self) -> None:
+        self._run()
+
+
+def make_solver(config: DeviceConfig) -> tuple[RtiSolver, ca.Function]:
+    """The compiled (or, with ``mpc.codegen = false``, interpreted) RTI step, and its symbolic original."""
+    mpc, lim = config.mpc, config.limits
+    fn = build_function(config.needle, mpc, v_max=lim.max_insertion_speed_m_s, w_max=lim.max_rotation_speed_rad_s)
+    if mpc.codegen:
+        compiled, _lib = compile_function(fn, mpc)
+    else:
+        compiled = fn
+    return RtiSolver(compiled, Layout(config.needle.modes, mpc.horizon_steps)), fn
+
+
+class NonlinearMpc:
+    """The controller behind the common interface: one RTI step every ``1 / mpc.rate_hz``.
+
+    Between MPC ticks the first input of the plan is held (the model's zero-order hold). With
+    ``allow_rotation = False`` (controller "mpc-no-rotation") the rotation speed is bounded to zero:
+    the paper's M_u = 0 comparison.
+    """
+
+    def __init__(self, config: DeviceConfig, *, allow_rotation: bool | None = None,
+                 solver: RtiSolver | None = None) -> None:
+        self._cfg = config
+        self._mpc = config.mpc
+        rotation = config.mpc.allow_rotation if allow_rotation is None else allow_rotation
+        self.name = "mpc" if rotation else "mpc-no-rotation"
+        self._rotation = rotation
+        try:
+            self._solver = solver or make_solver(config)[0]
+        except ControllerError:
+            raise
+        except Exception as exc:  # CasADi raises RuntimeError for a bad problem: report it at start
+            raise ControllerError(f"cannot build the MPC: {exc}") from exc
+        self._model = NeedleModel(config.needle)
+        self._layout = self._solver.layout
+        self._dt = 1.0 / self._mpc.rate_hz
+        self._since = math.inf
+        self._held: ControlOutput | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        s = self._solver
+        s.U[:] = 0.0
+        s.lam_x[:] = 0.0
+        s.lam_a[:] = 0.0
+        self._since = math.inf
+        self._held = None
+        self._u_prev = (0.0, 0.0)
+        self.solves = 0
+
+    def _bounds(self, v_ref: float, f_w: float) -> None:
+        s, lay, lim, needle = self._solver, self._layout, self._cfg.limits, self._cfg.needle
+        w_max = lim.max_rotation_speed_rad_s if self._rotation else 0.0
+        big_n = lay.horizon
+        s.lbu[0::2], s.ubu[0::2] = 0.5 * v_ref, v_ref
+        s.lbu[1::2], s.ubu[1::2] = -w_max, w_max
+        # F_u = m_rr dv/dt + F_w and M_u = I dw/dt within their bounds, over the drives' response time
+        tau = self._mpc.drive_response_s
+        dv_lo = (-self._mpc.max_rail_force_n - f_w) * tau / needle.moving_mass_kg / lim.max_insertion_speed_m_s
+        dv_hi = (self._mpc.max_rail_force_n - f_w) * tau / needle.moving_mass_kg / lim.max_insertion_speed_m_s
+        dw = self._mpc.max_rotation_torque_nm * tau / needle.rotation_inertia_kg_m2 / lim.max_rotation_speed_rad_s
+        s.lba[0::2], s.uba[0::2] = dv_lo, dv_hi
+        s.lba[1::2], s.uba[1::2] = -dw, dw
+        # the first step's rate is against the speeds applied now
+        s.lba[0] += self._u_prev[0] / lim.max_insertion_speed_m_s
+        s.uba[0] += self._u_prev[0] / lim.max_insertion_speed_m_s
+        s.lba[1] += self._u_prev[1] / lim.max_rotation_speed_rad_s
+        s.uba[1] += self._u_prev[1] / lim.max_rotation_speed_rad_s
+        del big_n
+
+    def step(self, inputs: ControlInputs) -> ControlOutput:
+        t0 = time.perf_counter()
+        v_ref = insertion_speed(inputs, self._cfg.pid, self._cfg.limits)
+        if v_ref <= 0.0:  # at the target (or asked to go back: not this controller's job)
+            self._held = None
+            return ControlOutput(0.0, 0.0, "ok", time.perf_counter() - t0)
+        self._since += inputs.dt_s
+        if self._held is not None and self._since < self._dt - 1e-9:
+            return self._held._replace_time(time.perf_counter() - t0)
+        self._since = 0.0
+        est = inputs.model
+        if est is None:
+            return ControlOutput(0.0, 0.0, "failed: no model state from the estimator", time.perf_counter() - t0)
+        out = self._solve(inputs, est, v_ref)
+        self._held = out
+        return out._replace_time(time.perf_counter() - t0)
+
+    def _solve(self, inputs: ControlInputs, est: ModelState, v_ref: float) -> ControlOutput:
+        s, lay, n, big_n = self._solver, self._layout, self._layout.n, self._layout.horizon
+        # warm start: the previous plan and its duals shifted by one step
+        if self.solves:
+            s.U[:-2] = s.U_new[2:]
+            s.U[-2:] = s.U_new[-2:]
+            s.lam_x[:-2], s.lam_x[-2:] = s.lam_x_new[2:], 0.0
+            s.lam_a[:-2], s.lam_a[-2:] = s.lam_a_new[2:], 0.0
+        else:
+            s.U[0::2], s.U[1::2] = v_ref, 0.0
+        s.U[0::2] = np.clip(s.U[0::2], 0.5 * v_ref, v_ref)
+        if not self._rotation:
+            s.U[1::2] = 0.0
+        s.x0[0], s.x0[1] = est.s_m, est.phi_rad
+        s.x0[2:2 + n], s.x0[2 + n:] = est.m_x, est.m_y
+        s_end = est.s_m + max(float(np.sum(s.U[0::2])) * self._dt, 1e-4)
+        p = s.P
+        p[:lay.n_maps] = pack_maps(self._model.statics(est.s_m, est.axial_force_n))
+        p[lay.n_maps:2 * lay.n_maps] = pack_maps(self._model.statics(s_end, est.axial_force_n))
+        sc = lay.scalar
+        p[sc("s0")], p[sc("s1")] = est.s_m, s_end
+        p[sc("bevel_force")] = est.bevel_force_n
+        p[sc("gx")], p[sc("gy")] = est.guide_offset_m
+        p[sc("ref_x")], p[sc("ref_y")] = inputs.target_x_m, inputs.target_y_m
+        p[sc("target_depth")] = max(inputs.target_depth_m, 1e-3)
+        p[sc("v_ref")] = v_ref
+        p[sc("v_prev")], p[sc("w_prev")] = self._u_prev
+        p[sc("lookahead")] = max(0.0, inputs.target_depth_m - s_end)
+        self._bounds(v_ref, est.axial_force_n)
+        s.run()
+        self.solves += 1
+        u_new = s.U_new
+        kkt = float(s.kkt[0])
+        if not (np.all(np.isfinite(u_new)) and math.isfinite(kkt)) or kkt > self._mpc.kkt_tolerance:
+            return ControlOutput(0.0, 0.0, f"failed: QP not solved (KKT residual {kkt:.3g})", 0.0)
+        v, w = float(u_new[0]), float(u_new[1])
+        if not (s.lbu[0] - 1e-9 <= v <= s.ubu[0] + 1e-9 and s.lbu[1] - 1e-9 <= w <= s.ubu[1] + 1e-9):
+            return ControlOutput(0.0, 0.0, "failed: QP solution outside the input bounds", 0.0)
+        needle, tau = self._cfg.needle, self._mpc.drive_response_s
+        force = needle.moving_mass_kg * (v - self._u_prev[0]) / tau + est.axial_force_n
+        torque = needle.rotation_inertia_kg_m2 * (w - self._u_prev[1]) / tau
+        self._u_prev = (v, w)
+        path = tuple((float(s.tip_path[2 * k]), float(s.tip_path[2 * k + 1]), float(s.depth_path[k]))
+                     for k in range(big_n))
+        return ControlOutput(v, w, "ok", 0.0, iterations=1, cost=float(s.cost[0]), predicted_tip_path_m=path,
+                             planned_force_n=force, planned_torque_nm=torque)
