@@ -28,7 +28,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--can-host", help="overrides can.host (socketcand)")
     p.add_argument("--can-port", type=int, help="overrides can.port (socketcand)")
     p.add_argument("--period-ms", type=float, help="overrides loop.period_s")
-    p.add_argument("--controller", help="overrides controller (pid, open-loop, flip, duty-cycle)")
+    p.add_argument("--controller", help="overrides controller (mpc, mpc-no-rotation, pid, open-loop, flip, duty-cycle)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     transport.add_zenoh_arguments(p)
     return p

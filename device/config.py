@@ -147,6 +147,7 @@ class MpcConfig(_Section):
     weight_rate_speed: float = Field(0.1, ge=0.0, description="change of insertion speed per step")
     weight_rate_rotation: float = Field(0.01, ge=0.0, description="change of rotation speed per step")
     weight_rotation: float = Field(1e-4, ge=0.0, description="rotation speed (no needless spinning)")
+    step_damping: float = Field(1.0, ge=0.0, le=1e6, description="Levenberg-Marquardt damping of each RTI step")
     drive_response_s: float = Field(0.005, gt=0.0, le=0.1, description="the drives reach a new speed in about this")
     max_rail_force_n: float = Field(15.0, gt=0.0, le=200.0, description="F_u bound, with the F_w feedforward")
     max_rotation_torque_nm: float = Field(0.01, gt=0.0, le=10.0, description="M_u bound")
@@ -162,7 +163,7 @@ class ZenohConfig(_Section):
 
 class DeviceConfig(_Section):
     robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    controller: Literal["mpc", "mpc-no-rotation", "pid", "open-loop", "flip", "duty-cycle"] = "pid"
+    controller: Literal["mpc", "mpc-no-rotation", "pid", "open-loop", "flip", "duty-cycle"] = "mpc"
     can: CanConfig = CanConfig()
     loop: LoopConfig = LoopConfig()
     pid: PidConfig = PidConfig()

@@ -54,6 +54,10 @@ class ControlOutput:
     def _replace_time(self, compute_time_s: float) -> ControlOutput:
         return dataclasses.replace(self, compute_time_s=compute_time_s)
 
+    def held(self, compute_time_s: float) -> ControlOutput:
+        """The same command again, in a period where the controller did not compute (iterations 0)."""
+        return dataclasses.replace(self, compute_time_s=compute_time_s, iterations=0)
+
 
 class Controller(Protocol):
     name: str
@@ -76,8 +80,16 @@ def insertion_speed(inputs: ControlInputs, g: PidConfig, lim: LimitsConfig) -> f
     return _clamp(speed, lim.max_insertion_speed_m_s)
 
 
-def _turn_to(phi_wanted: float, phi: float, g: PidConfig, lim: LimitsConfig) -> float:
-    return _clamp(g.phi_gain_per_s * math.remainder(phi_wanted - phi, 2.0 * math.pi), lim.max_rotation_speed_rad_s)
+def _turn_to(phi_wanted: float, phi: float, g: PidConfig, lim: LimitsConfig, last_sign: float = 0.0) -> float:
+    """Rotation speed that turns the bevel to ``phi_wanted`` the short way round.
+
+    Near half a turn away both ways are as short; the way already taken is kept (``last_sign``),
+    otherwise the command would flip sign every period and the drive would not turn at all.
+    """
+    error = math.remainder(phi_wanted - phi, 2.0 * math.pi)
+    if last_sign and abs(error) > 0.9 * math.pi and error * last_sign < 0:
+        error += math.copysign(2.0 * math.pi, last_sign)
+    return _clamp(g.phi_gain_per_s * error, lim.max_rotation_speed_rad_s)
 
 
 class PidSteering:
@@ -89,9 +101,11 @@ class PidSteering:
         self._g = gains
         self._limits = limits
         self._integral = (0.0, 0.0)
+        self._last_sign = 0.0
 
     def reset(self) -> None:
         self._integral = (0.0, 0.0)
+        self._last_sign = 0.0
 
     def step(self, inputs: ControlInputs) -> ControlOutput:
         t0 = time.perf_counter()
@@ -107,8 +121,9 @@ class PidSteering:
             omega = g.spin_rad_s if speed > 0.0 else 0.0
         else:
             # turn the bevel so the tip curves back to the line
-            omega = _turn_to(math.atan2(-cy, -cx), inputs.phi_rad, g, lim)
+            omega = _turn_to(math.atan2(-cy, -cx), inputs.phi_rad, g, lim, self._last_sign)
         omega = _clamp(omega, lim.max_rotation_speed_rad_s)
+        self._last_sign = math.copysign(1.0, omega) if omega else 0.0
         return ControlOutput(speed, omega, "ok", time.perf_counter() - t0)
 
 

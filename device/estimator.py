@@ -55,6 +55,7 @@ class ModelState:
     guide_offset_m: tuple[float, float]
     bevel_force_n: float  # calibrated force times the estimated factor
     axial_force_n: float  # F_w, the measured feedforward (compressive > 0)
+    statics: Statics | None = None  # the model's maps at s_m under F_w
 
 
 @dataclass(frozen=True)
@@ -325,7 +326,7 @@ class NeedleEstimator:
             s_m=s, phi_rad=meas.rotation.position, velocity_m_s=meas.rail.velocity,
             omega_rad_s=meas.rotation.velocity, m_x=self.z[0:n].copy(), m_y=self.z[n + 2:2 * n + 2].copy(),
             guide_offset_m=(float(self.z[self._ig]), float(self.z[self._ig + 1])),
-            bevel_force_n=self._needle.bevel_force_n * float(self.z[self._ib]), axial_force_n=f_w,
+            bevel_force_n=self._needle.bevel_force_n * float(self.z[self._ib]), axial_force_n=f_w, statics=st,
         )
         return TipEstimate(
             x_m=float(hx @ self.z), y_m=float(hy @ self.z), z_m=max(s, 0.0),

@@ -12,8 +12,8 @@ can); ``F_u`` and ``M_u`` are bounded through the rigid-body equations over the 
 Cost, eq. (7) of the paper plus the lateral force it minimises, in scaled least squares: the tip's
 lateral error against the straight line to the target at every step; at the horizon's end the error
 of the tip at rest (the bevel loads the tip only while it cuts: about 0.4 mm of elastic deflection
-that springs back when the needle stops) extrapolated along its heading to the target depth (where
-the needle would come to rest if it went straight from there); the generalised tissue force ``k_t (G q - m)``, the insertion speed against the
+that springs back when the needle stops), extrapolated along the heading it cuts with to the target
+depth (where the needle would come to rest if it went straight from there); the generalised tissue force ``k_t (G q - m)``, the insertion speed against the
 shared depth loop's, the input rates ``Delta u`` and the rotation speed (no needless spinning).
 
 Solver: Gauss-Newton real-time iteration. Each MPC tick takes one SQP step from the previous plan
@@ -32,6 +32,7 @@ plan reaches at the horizon's end, computed exactly in numpy each tick.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import logging
 import math
@@ -61,6 +62,7 @@ SPEED_SCALE_M_S = 1e-3
 ROTATION_SCALE_RAD_S = 1.0
 
 _COMPILE_LOCK = threading.Lock()
+_SWITCH_MARGIN = 0.05  # a half-turn plan replaces the shifted one only if it costs this much less
 
 
 def _map_size(n: int) -> int:
@@ -97,7 +99,7 @@ class Layout:
 
     # parameter vector: maps at s0, maps at s1, then the scalars below
     SCALARS = ("s0", "s1", "bevel_force", "gx", "gy", "ref_x", "ref_y", "target_depth", "v_ref", "v_prev",
-               "w_prev", "lookahead")
+               "w_prev", "lookahead", "damping")
 
     @property
     def n_params(self) -> int:
@@ -107,8 +109,9 @@ class Layout:
         return 2 * self.n_maps + self.SCALARS.index(name)
 
 
-def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float, w_max: float) -> ca.Function:
-    """The RTI step as one CasADi Function.
+def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
+                   w_max: float) -> tuple[ca.Function, ca.Function]:
+    """The RTI step as one CasADi Function, and the cost of a plan (to choose the linearisation point).
 
     Inputs: x0 (nx), U (2N, physical: v0, w0, v1, w1, ...), P (params), lbu, ubu (2N, physical),
     lba, uba (2N, rate bounds on the scaled inputs), lam_x0, lam_a0 (2N each).
@@ -193,11 +196,15 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float, w
         tip_path.append(tip)
         depth_path.append(xk[0])
     # where the tip comes to rest: with the insertion stopped the bevel no longer loads it
-    tip_rest, head_rest, _f = out(xk, ca.DM.zeros(2), p)
-    res.append(sw["weight_terminal"] * (tip_rest + scal("lookahead") * head_rest - ref) / TIP_SCALE_M)
+    # (the needle keeps cutting along its loaded heading until the target, then springs back)
+    tip_rest, _head_rest, _f = out(xk, ca.DM.zeros(2), p)
+    res.append(sw["weight_terminal"] * (tip_rest + scal("lookahead") * head - ref) / TIP_SCALE_M)
     r = ca.vertcat(*res)
     jac = ca.jacobian(r, us)
     lsq = ca.Function("lsq", [x0, us, p], [r, jac, ca.vertcat(*tip_path), ca.vertcat(*depth_path)])
+    plan = ca.SX.sym("U", lay.nu)
+    cost_fn = ca.Function("pin_mpc_cost", [x0, plan, p], [0.5 * ca.sumsqr(ca.substitute(r, us, plan / scale))],
+                          ["x0", "U", "P"], ["cost"])
 
     # the condensed QP in the step of the scaled inputs
     rate = np.zeros((lay.nu, lay.nu))
@@ -213,7 +220,8 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float, w
     mscale = ca.MX(scale)
     us0 = mu / mscale
     r0, j0, _tp, _dp = lsq(mx0, us0, mp)
-    h = ca.mtimes(j0.T, j0) + 1e-6 * ca.MX.eye(lay.nu)
+    # Levenberg-Marquardt damping of the step (plus the regularisation DAQP needs, control.md)
+    h = ca.mtimes(j0.T, j0) + (1e-6 + mp[lay.scalar("damping")]) * ca.MX.eye(lay.nu)
     g = ca.mtimes(j0.T, r0)
     a = ca.MX(ca.DM(rate))
     a_us0 = ca.mtimes(a, us0)
@@ -228,7 +236,7 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float, w
     us_new = us0 + dus
     _r1, _j1, tip_new, depth_new = lsq(mx0, us_new, mp)
     cost = 0.5 * ca.dot(r0, r0)
-    return ca.Function(
+    return cost_fn, ca.Function(
         "pin_mpc_rti", [mx0, mu, mp, mlbu, mubu, mlba, muba, mlx, mla],
         [us_new * mscale, sol["lam_x"], sol["lam_a"], cost, kkt, tip_new, depth_new],
         ["x0", "U", "P", "lbu", "ubu", "lba", "uba", "lam_x0", "lam_a0"],
@@ -243,8 +251,8 @@ def _cache_dir(mpc: MpcConfig) -> Path:
     return Path(base) / "pin-mpc"
 
 
-def compile_function(fn: ca.Function, mpc: MpcConfig) -> tuple[ca.Function, Path]:
-    """Generate C for ``fn``, compile it once (cached by the source's hash), load it.
+def compile_functions(fns: list[ca.Function], mpc: MpcConfig) -> list[ca.Function]:
+    """Generate C for ``fns`` (one file), compile it once (cached by the source's hash), load them.
 
     Raises:
         ControllerError: If the compiler is missing or fails.
@@ -254,32 +262,42 @@ def compile_function(fn: ca.Function, mpc: MpcConfig) -> tuple[ca.Function, Path
     with _COMPILE_LOCK, tempfile.TemporaryDirectory(prefix="pin-mpc-") as tmp:
         src = Path(tmp) / "pin_mpc_rti.c"
         gen = ca.CodeGenerator(src.name, {"with_header": False})
-        gen.add(fn)
+        for fn in fns:
+            gen.add(fn)
         gen.generate(f"{tmp}/")
         flags = ["-O3", "-march=native", "-fPIC", "-shared"]
         digest = hashlib.sha256(src.read_bytes() + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()
         cache = _cache_dir(mpc)
         lib = cache / f"pin_mpc_rti_{digest[:20]}.so"
-        if not lib.exists():
-            cache.mkdir(parents=True, exist_ok=True)
-            partial = cache / f".{lib.name}.{os.getpid()}.tmp"
-            cmd = ["gcc", *flags, str(src), f"-I{inc}", f"-L{cas}", "-ldaqp", f"-Wl,-rpath,{cas}", "-o", str(partial)]
-            t0 = time.perf_counter()
-            try:
-                subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600)
-            except FileNotFoundError as exc:
-                raise ControllerError("mpc.codegen needs gcc on the PATH (or set mpc.codegen = false)") from exc
-            except subprocess.CalledProcessError as exc:
-                raise ControllerError(f"compiling the MPC failed: {exc.stderr[-2000:]}") from exc
-            os.replace(partial, lib)  # atomic: a concurrent start sees either nothing or the whole library
-            logger.info("compiled the MPC in %.1f s -> %s", time.perf_counter() - t0, lib)
-    return ca.external(fn.name(), str(lib)), lib
+        cache.mkdir(parents=True, exist_ok=True)
+        with open(cache / ".lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # one compile per machine: the others wait, then load it
+            if not lib.exists():
+                _compile(src, lib, flags, inc, cas)
+    return [ca.external(fn.name(), str(lib)) for fn in fns]
+
+
+def _compile(src: Path, lib: Path, flags: list[str], inc: Path, cas: Path) -> None:
+    partial = lib.parent / f".{lib.name}.{os.getpid()}.tmp"
+    cmd = ["gcc", *flags, str(src), f"-I{inc}", f"-L{cas}", "-ldaqp", f"-Wl,-rpath,{cas}", "-o", str(partial)]
+    logger.info("compiling the MPC's generated C once (about a minute) -> %s", lib)
+    t0 = time.perf_counter()
+    try:
+        subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=900)
+    except FileNotFoundError as exc:
+        raise ControllerError("mpc.codegen needs gcc on the PATH (or set mpc.codegen = false)") from exc
+    except subprocess.CalledProcessError as exc:
+        raise ControllerError(f"compiling the MPC failed: {exc.stderr[-2000:]}") from exc
+    except subprocess.TimeoutExpired as exc:
+        raise ControllerError("compiling the MPC took longer than 900 s") from exc
+    os.replace(partial, lib)  # atomic: a reader sees either nothing or the whole library
+    logger.info("compiled the MPC in %.1f s", time.perf_counter() - t0)
 
 
 class RtiSolver:
     """One RTI step per call, through ``Function.buffer()`` on preallocated arrays."""
 
-    def __init__(self, fn: ca.Function, layout: Layout) -> None:
+    def __init__(self, fn: ca.Function, layout: Layout, cost_fn: ca.Function) -> None:
         self.fn = fn
         self.layout = layout
         nu, nx = layout.nu, layout.nx
@@ -299,20 +317,41 @@ class RtiSolver:
         for i, arr in enumerate((self.U_new, self.lam_x_new, self.lam_a_new, self.cost, self.kkt, self.tip_path,
                                  self.depth_path)):
             self._buf.set_res(i, memoryview(arr))
+        self.plan = np.zeros(nu)
+        self.plan_cost = np.zeros(1)
+        self._cost_buf, self._cost_run = cost_fn.buffer()
+        for i, arr in enumerate((self.x0, self.plan, self.P)):
+            self._cost_buf.set_arg(i, memoryview(arr))
+        self._cost_buf.set_res(0, memoryview(self.plan_cost))
 
     def run(self) -> None:
         self._run()
 
+    def cost_of(self, plan: np.ndarray) -> float:
+        """The cost of a plan (physical inputs) from the current x0 and P."""
+        self.plan[:] = plan
+        self._cost_run()
+        return float(self.plan_cost[0])
+
+
+_BUILT: dict[str, tuple[ca.Function, ca.Function, ca.Function]] = {}
+
 
 def make_solver(config: DeviceConfig) -> tuple[RtiSolver, ca.Function]:
-    """The compiled (or, with ``mpc.codegen = false``, interpreted) RTI step, and its symbolic original."""
+    """The compiled (or, with ``mpc.codegen = false``, interpreted) RTI step, and its symbolic original.
+
+    Built once per process and configuration (a study builds many controllers); each call returns a
+    solver with its own buffers.
+    """
     mpc, lim = config.mpc, config.limits
-    fn = build_function(config.needle, mpc, v_max=lim.max_insertion_speed_m_s, w_max=lim.max_rotation_speed_rad_s)
-    if mpc.codegen:
-        compiled, _lib = compile_function(fn, mpc)
-    else:
-        compiled = fn
-    return RtiSolver(compiled, Layout(config.needle.modes, mpc.horizon_steps)), fn
+    key = "|".join(m.model_dump_json() for m in (config.needle, mpc, lim))
+    if key not in _BUILT:
+        cost_fn, fn = build_function(config.needle, mpc, v_max=lim.max_insertion_speed_m_s,
+                                     w_max=lim.max_rotation_speed_rad_s)
+        compiled = compile_functions([fn, cost_fn], mpc) if mpc.codegen else [fn, cost_fn]
+        _BUILT[key] = (compiled[0], compiled[1], fn)
+    rti, cost, fn = _BUILT[key]
+    return RtiSolver(rti, Layout(config.needle.modes, mpc.horizon_steps), cost), fn
 
 
 class NonlinearMpc:
@@ -352,6 +391,7 @@ class NonlinearMpc:
         self._held = None
         self._u_prev = (0.0, 0.0)
         self.solves = 0
+        self.restarts = 0
 
     def _bounds(self, v_ref: float, f_w: float) -> None:
         s, lay, lim, needle = self._solver, self._layout, self._cfg.limits, self._cfg.needle
@@ -373,6 +413,30 @@ class NonlinearMpc:
         s.uba[1] += self._u_prev[1] / lim.max_rotation_speed_rad_s
         del big_n
 
+    def _choose_linearisation_point(self) -> None:
+        """Start the RTI step from the cheapest of the shifted plan and two half turns of the bevel.
+
+        A Gauss-Newton step cannot leave a bevel pointing straight away from where it should: there
+        the cost is at a maximum in phi and its gradient vanishes. Comparing the shifted plan with a
+        half turn either way (their costs by rollout, about 20 us each) gets it out.
+        """
+        s, lim = self._solver, self._cfg.limits
+        best, best_cost = None, s.cost_of(s.U) * (1.0 - _SWITCH_MARGIN)
+        w_max = lim.max_rotation_speed_rad_s
+        turn_steps = max(1, min(self._layout.horizon, math.ceil(math.pi / (w_max * self._dt))))
+        for sign in (1.0, -1.0):
+            cand = s.U.copy()
+            cand[1::2] = 0.0
+            cand[1:2 * turn_steps:2] = sign * math.pi / (turn_steps * self._dt)
+            c = s.cost_of(cand)
+            if c < best_cost:
+                best, best_cost = cand, c
+        if best is not None:
+            s.U[:] = best
+            s.lam_x[:] = 0.0
+            s.lam_a[:] = 0.0
+            self.restarts += 1
+
     def step(self, inputs: ControlInputs) -> ControlOutput:
         t0 = time.perf_counter()
         v_ref = insertion_speed(inputs, self._cfg.pid, self._cfg.limits)
@@ -381,7 +445,7 @@ class NonlinearMpc:
             return ControlOutput(0.0, 0.0, "ok", time.perf_counter() - t0)
         self._since += inputs.dt_s
         if self._held is not None and self._since < self._dt - 1e-9:
-            return self._held._replace_time(time.perf_counter() - t0)
+            return self._held.held(time.perf_counter() - t0)
         self._since = 0.0
         est = inputs.model
         if est is None:
@@ -407,7 +471,7 @@ class NonlinearMpc:
         s.x0[2:2 + n], s.x0[2 + n:] = est.m_x, est.m_y
         s_end = est.s_m + max(float(np.sum(s.U[0::2])) * self._dt, 1e-4)
         p = s.P
-        p[:lay.n_maps] = pack_maps(self._model.statics(est.s_m, est.axial_force_n))
+        p[:lay.n_maps] = pack_maps(est.statics or self._model.statics(est.s_m, est.axial_force_n))
         p[lay.n_maps:2 * lay.n_maps] = pack_maps(self._model.statics(s_end, est.axial_force_n))
         sc = lay.scalar
         p[sc("s0")], p[sc("s1")] = est.s_m, s_end
@@ -418,7 +482,10 @@ class NonlinearMpc:
         p[sc("v_ref")] = v_ref
         p[sc("v_prev")], p[sc("w_prev")] = self._u_prev
         p[sc("lookahead")] = max(0.0, inputs.target_depth_m - s_end)
+        p[sc("damping")] = self._mpc.step_damping
         self._bounds(v_ref, est.axial_force_n)
+        if self._rotation:
+            self._choose_linearisation_point()
         s.run()
         self.solves += 1
         u_new = s.U_new

@@ -36,6 +36,7 @@ import numpy as np
 from device.config import NeedleModelConfig
 
 _GAUSS = np.polynomial.legendre.leggauss(10)
+_GEOMETRY_GRID_M = 1e-5
 
 
 def beta_l(n: int) -> np.ndarray:
@@ -126,6 +127,7 @@ class NeedleModel:
         self.phi_l, self.dphi_l = self.modes(np.array([self.length_m]))
         self.phi_l, self.dphi_l = self.phi_l[0], self.dphi_l[0]
         self.geometric = np.trapezoid(dphi[:, :, None] * dphi[:, None, :], xs, axis=0)
+        self._cache: dict[int, tuple[np.ndarray, ...]] = {}
 
     def modes(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mode values and slopes at needle coordinates ``x`` (m from the holder): (len(x), n) each."""
@@ -142,28 +144,40 @@ class NeedleModel:
         phi, dphi = self.modes(x)
         return x, weights * (s / 2.0), phi, dphi
 
-    def statics(self, s_m: float, axial_force_n: float) -> Statics:
-        """The quasi-static maps at inserted length ``s_m`` under the measured axial force (compressive > 0)."""
+    def _geometry(self, s_m: float) -> tuple[np.ndarray, ...]:
+        """The parts of the maps that depend on the depth only (cached on a 10 um grid)."""
+        key = round(s_m / _GEOMETRY_GRID_M)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
         n, length = self.n, self.length_m
-        x, w, phi, dphi = self._inserted(s_m)
-        inside = s_m > 0.0
+        s_q = key * _GEOMETRY_GRID_M
+        x, w, phi, dphi = self._inserted(s_q)
+        inside = s_q > 0.0
         gram = (phi.T * w) @ phi if inside else np.zeros((n, n))
         h = (dphi.T * w) @ phi if inside else np.zeros((n, n))
         phi_bar = phi.T @ w if inside else np.zeros(n)
         phi_bar1 = phi.T @ (w * x) if inside else np.zeros(n)
-        x_g = length - max(s_m, 0.0) - self.guide_distance_m
+        x_g = length - max(s_q, 0.0) - self.guide_distance_m
         if 0.0 < x_g < length:
             phi_g = self.modes(np.array([x_g]))[0][0]
         else:
             phi_g, x_g = np.zeros(n), 0.0
-        k = np.diag(self.k_modal) - max(axial_force_n, 0.0) * self.geometric + self.k_t * gram \
-            + self.k_g * np.outer(phi_g, phi_g)
-        k_inv = np.linalg.inv(k)
         # G^-1 regularised: with a few millimetres inserted G is nearly singular (and its moments tiny).
-        reg = 1e-4 * length * np.eye(n)
-        advect = h @ np.linalg.inv(gram + reg)
+        advect = h @ np.linalg.inv(gram + 1e-4 * length * np.eye(n))
+        k_no_axial = np.diag(self.k_modal) + self.k_t * gram + self.k_g * np.outer(phi_g, phi_g)
+        hit = (gram, advect, phi_bar, phi_bar1, phi_g, np.array(x_g), k_no_axial)
+        if len(self._cache) > 50_000:
+            self._cache.clear()
+        self._cache[key] = hit
+        return hit
+
+    def statics(self, s_m: float, axial_force_n: float) -> Statics:
+        """The quasi-static maps at inserted length ``s_m`` under the measured axial force (compressive > 0)."""
+        gram, advect, phi_bar, phi_bar1, phi_g, x_g, k_no_axial = self._geometry(s_m)
+        k_inv = np.linalg.inv(k_no_axial - max(axial_force_n, 0.0) * self.geometric)
         return Statics(
             s_m=s_m, q_b=k_inv @ self.phi_l, q_m=self.k_t * k_inv, q_g=self.k_g * (k_inv @ phi_g),
             phi_l=self.phi_l, dphi_l=self.dphi_l, gram=gram, advect=advect, phi_bar=phi_bar, phi_bar1=phi_bar1,
-            phi_g=phi_g, x_g_m=x_g, k_t=self.k_t, k_g=self.k_g, length_m=length,
+            phi_g=phi_g, x_g_m=float(x_g), k_t=self.k_t, k_g=self.k_g, length_m=self.length_m,
         )

@@ -168,7 +168,7 @@ def test_device_info_goes_into_the_session_metadata(stack: Stack) -> None:
     _by_topic, meta = _read(stack.out / "session.mcap")
     info = meta["device/r1"]
     config = json.loads(info["config"])
-    assert info["controller"] == "pid" and config["robot_id"] == "r1" and config["loop"]["period_s"] == 0.002
+    assert info["controller"] == "mpc" and config["robot_id"] == "r1" and config["loop"]["period_s"] == 0.002
 
 
 def test_stale_telemetry_and_a_lost_device_raise_alarms(stack: Stack) -> None:

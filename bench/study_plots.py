@@ -1,0 +1,114 @@
+"""The study's figures, like the paper's Figs 4-7, from representative runs (seed 0) and the records.
+
+- ``fig4_deflection.png``: tip deflection over depth (a) with and (b) without rotation (MPC, M_u = 0)
+- ``fig5_heading.png``: tip heading over depth (MPC and PID)
+- ``fig6_wrench.png``: the forces and torques at the needle base over depth (world axes), MPC
+- ``fig7_mpc_vs_pid.png``: (a) lateral error over depth, (b) the response to a 0.5 mm step of the
+  target at half depth
+- ``accuracy_by_depth.png``: mean |lateral| and p95 per controller and depth (every seed)
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display on a bench machine
+import matplotlib.pyplot as plt  # noqa: E402
+
+from bench.study import Run, run_once  # noqa: E402
+from device.config import DeviceConfig  # noqa: E402
+from sim.scenario import Scenario  # noqa: E402
+
+STEP_M = 5e-4
+_TRACE_EVERY = 10
+
+
+def _lateral(run: Run) -> list[float]:
+    t = run.trace
+    return [math.hypot(x - rx, y - ry) for x, y, rx, ry in zip(t["x_mm"], t["y_mm"], t["ref_x_mm"], t["ref_y_mm"],
+                                                               strict=True)]
+
+
+def plot_study(scenario: Scenario, records: list[dict[str, object]], config: DeviceConfig, out: Path, *,
+               depth_m: float, controllers: list[str], seed: int = 0) -> list[Path]:
+    """Write the figures into ``out``; returns their paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    runs = {c: run_once(scenario, c, depth_m, seed, config, trace_every=_TRACE_EVERY)
+            for c in ("mpc", "mpc-no-rotation", "pid") if c in controllers}
+    written: list[Path] = []
+    title = f"scenario {scenario.name}, seed {seed}, target {depth_m * 1e3:.0f} mm"
+
+    def save(fig: plt.Figure, name: str) -> None:
+        path = out / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+
+    if "mpc" in runs and "mpc-no-rotation" in runs:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+        for ax, name, label in ((axes[0], "mpc", "(a) with rotation (MPC)"),
+                                (axes[1], "mpc-no-rotation", "(b) without rotation (M_u = 0)")):
+            t = runs[name].trace
+            ax.plot(t["depth_mm"], t["x_mm"], label="x")
+            ax.plot(t["depth_mm"], t["y_mm"], label="y")
+            ax.axhline(0.0, color="k", lw=0.5)
+            ax.set(title=label, xlabel="depth (mm)", ylabel="tip deflection (mm)")
+            ax.legend()
+        fig.suptitle(f"Fig. 4: needle deflection, {title}")
+        save(fig, "fig4_deflection.png")
+    if runs:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for name, run in runs.items():
+            t = run.trace
+            ax.plot(t["depth_mm"], [math.hypot(a, b) for a, b in zip(t["heading_x_deg"], t["heading_y_deg"],
+                                                                      strict=True)], label=name)
+        ax.set(title=f"Fig. 5: heading angle, {title}", xlabel="depth (mm)", ylabel="tip heading off the axis (deg)")
+        ax.legend()
+        save(fig, "fig5_heading.png")
+    if "mpc" in runs:
+        t = runs["mpc"].trace
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        for key, label in (("fx_n", "x"), ("fy_n", "y"), ("fz_n", "z")):
+            axes[0].plot(t["depth_mm"], t[key], label=label)
+        for key, label in (("mx_nmm", "x"), ("my_nmm", "y"), ("mz_nmm", "z")):
+            axes[1].plot(t["depth_mm"], t[key], label=label)
+        axes[0].set(title="(a) forces at the needle base", xlabel="depth (mm)", ylabel="N")
+        axes[1].set(title="(b) torques at the needle base", xlabel="depth (mm)", ylabel="N mm")
+        for ax in axes:
+            ax.legend()
+        fig.suptitle(f"Fig. 6: recomputed insertion forces and torques (MPC), {title}")
+        save(fig, "fig6_wrench.png")
+    if "mpc" in runs and "pid" in runs:
+        steps = {c: run_once(scenario, c, depth_m, seed, config, trace_every=_TRACE_EVERY, target_step_m=STEP_M)
+                 for c in ("mpc", "pid")}
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        for name in ("mpc", "pid"):
+            axes[0].plot(runs[name].trace["depth_mm"], _lateral(runs[name]), label=name)
+            t = steps[name].trace
+            axes[1].plot(t["depth_mm"], t["x_mm"], label=name)
+        t = steps["mpc"].trace
+        axes[1].plot(t["depth_mm"], t["ref_x_mm"], "k--", lw=1, label="target")
+        axes[0].set(title="(a) lateral tip error", xlabel="depth (mm)", ylabel="mm")
+        axes[1].set(title=f"(b) step of the target by {STEP_M * 1e3:.1f} mm at half depth", xlabel="depth (mm)",
+                    ylabel="tip x (mm)")
+        for ax in axes:
+            ax.legend()
+        fig.suptitle(f"Fig. 7: MPC and PID, {title}")
+        save(fig, "fig7_mpc_vs_pid.png")
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name in controllers:
+        rows = [r for r in records if r["controller"] == name]
+        depths = [float(r["depth_mm"]) for r in rows]  # type: ignore[arg-type]
+        ax.errorbar(depths, [float(r["mean_abs_lateral_mm"]) for r in rows],  # type: ignore[arg-type]
+                    yerr=[[0.0] * len(rows), [float(r["p95_lateral_mm"]) - float(r["mean_abs_lateral_mm"])  # type: ignore[arg-type]
+                                              for r in rows]], marker="o", capsize=3, label=name)
+    ax.set_yscale("log")
+    ax.set(title=f"Final lateral error by depth (mean, bar to p95), scenario {scenario.name}",
+           xlabel="target depth (mm)", ylabel="mm")
+    ax.legend(fontsize=8)
+    save(fig, "accuracy_by_depth.png")
+    return written
