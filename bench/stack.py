@@ -97,7 +97,8 @@ class Procs:
 
 
 def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, *, robot: str = "r1",
-                period_ms: float = 2.0, monitor: bool = True, scenario: str | None = None) -> int:
+                period_ms: float = 2.0, monitor: bool = True, scenario: str | None = None,
+                sim_args: tuple[str, ...] = (), device_args: tuple[str, ...] = ()) -> int:
     """Monitor (optional), sim hardware and device on ``endpoint``; returns the CAN hub port."""
     can_port = free_port()
     connect = ["--connect", endpoint]
@@ -106,10 +107,10 @@ def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, 
         wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
     scenario_args = ["--scenario", scenario] if scenario else []
     procs.start("sim", [*command("pin-sim"), "hardware", "--robot-id", robot, "--can-port", str(can_port),
-                        "--sync-period-ms", f"{period_ms:g}", *scenario_args, *connect])
+                        "--sync-period-ms", f"{period_ms:g}", *scenario_args, *sim_args, *connect])
     wait_for(lambda: port_open(can_port), 30, "the sim's CAN hub")
     procs.start("device", [*command("pin-device"), "--robot-id", robot, "--can-port", str(can_port),
-                           "--period-ms", f"{period_ms:g}", *connect])
+                           "--period-ms", f"{period_ms:g}", *device_args, *connect])
     wait_for(lambda: liveliness_present(session, f"pin/{robot}/alive/device"), 30, "the device")
     return can_port
 

@@ -124,6 +124,60 @@ class Run:
         return math.hypot(self.error_mm[0], self.error_mm[1])
 
 
+class LockstepRig:
+    """The device's loop (CAN master, supervisor, estimator, controller) and the emulated hardware on
+    one in-process virtual bus, stepped together: what a study run, and a test, drives."""
+
+    def __init__(self, scenario: Scenario, controller: str, depth_m: float, seed: int,
+                 device_config: DeviceConfig | None = None) -> None:
+        sc = scenario.model_copy(update={
+            "noise": scenario.noise.model_copy(update={"seed": seed}),
+            "target": scenario.target.model_copy(update={"depth_mm": depth_m * 1e3}),
+        })
+        base = device_config or load_config()
+        self.config = config = base.model_copy(update={
+            "controller": controller, "loop": base.loop.model_copy(update={"realtime_priority": None})})
+        self.depth_m = depth_m
+        channel = f"study-{uuid.uuid4().hex}"
+        sim_bus = can.Bus(interface="virtual", channel=channel)
+        dev_bus = can.Bus(interface="virtual", channel=channel)
+        self.estimator = NeedleEstimator(config.needle, config.estimator)
+        self.target_step = [0.0]  # x offset of the target the device is told about (a re-plan)
+
+        def imaging(msg: ImagingTip) -> None:
+            p, t = msg.position_m, msg.target_m
+            target = (t.x + self.target_step[0], t.y) if t is not None else None
+            self.estimator.on_imaging(p.x, p.y, p.z, self.hw.plant.st.time_s - msg.latency_s,
+                                      sigma_m=msg.sigma_m or None, target_m=target)
+
+        self.hw = EmulatedHardware(sim_bus, HardwareConfig(sync_period_s=config.loop.period_s, scenario=sc),
+                                   publish_imaging=imaging)
+        self.bus = Lockstep(self.hw, sim_bus, dev_bus)
+        try:
+            self.hw.boot()
+            master = CanMaster(config.can, period_s=config.loop.period_s, bus=self.bus,  # type: ignore[arg-type]
+                               clock=self.bus.time, wait_clock=lambda: 0.0)  # all PDOs are in when SYNC returns
+            master.start_nodes()
+            self.sup = Supervisor(max_depth_m=config.limits.max_depth_m)
+            self.node = NullNode()
+            self.controller = make_controller(config)
+            self.loop = ControlLoop(config, master=master, supervisor=self.sup, controller=self.controller,
+                                    estimator=self.estimator, node=self.node, clock=self.bus.time)  # type: ignore[arg-type]
+        except BaseException:
+            self.bus.shutdown()
+            raise
+
+    def arm(self) -> None:
+        self.sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="study")
+        for _ in range(500):
+            self.loop.tick()
+            if self.sup.state is DeviceState.ARMED:
+                return
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
 TRACE_FIELDS = ("depth_mm", "x_mm", "y_mm", "heading_x_deg", "heading_y_deg", "phi_rad", "fx_n", "fy_n", "fz_n",
                 "mx_nmm", "my_nmm", "mz_nmm", "ref_x_mm", "ref_y_mm")
 
@@ -138,45 +192,11 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
     much, as when the plan is corrected mid-insertion: the step response of the paper's Fig. 7b.
     """
     t_wall = time.perf_counter()
-    sc = scenario.model_copy(update={
-        "noise": scenario.noise.model_copy(update={"seed": seed}),
-        "target": scenario.target.model_copy(update={"depth_mm": depth_m * 1e3}),
-    })
-    base = device_config or load_config()
-    config = base.model_copy(update={"controller": controller,
-                                     "loop": base.loop.model_copy(update={"realtime_priority": None})})
-    channel = f"study-{uuid.uuid4().hex}"
-    sim_bus = can.Bus(interface="virtual", channel=channel)
-    dev_bus = can.Bus(interface="virtual", channel=channel)
-    estimator = NeedleEstimator(config.needle, config.estimator)
-    hw: EmulatedHardware | None = None
-
-    step = [0.0]
-
-    def imaging(msg: ImagingTip) -> None:
-        p, t = msg.position_m, msg.target_m
-        target = (t.x + step[0], t.y) if t is not None else None
-        estimator.on_imaging(p.x, p.y, p.z, hw.plant.st.time_s - msg.latency_s,  # type: ignore[union-attr]
-                             sigma_m=msg.sigma_m or None, target_m=target)
-
-    hw = EmulatedHardware(sim_bus, HardwareConfig(sync_period_s=config.loop.period_s, scenario=sc),
-                          publish_imaging=imaging)
-    bus = Lockstep(hw, sim_bus, dev_bus)
+    rig = LockstepRig(scenario, controller, depth_m, seed, device_config)
+    hw, loop, sup, config, step = rig.hw, rig.loop, rig.sup, rig.config, rig.target_step
     run = Run(controller, depth_m * 1e3, seed)
     try:
-        hw.boot()
-        master = CanMaster(config.can, period_s=config.loop.period_s, bus=bus, clock=bus.time,  # type: ignore[arg-type]
-                           wait_clock=lambda: 0.0)  # every PDO is on the bus when SYNC returns: read until empty
-        master.start_nodes()
-        sup = Supervisor(max_depth_m=config.limits.max_depth_m)
-        node = NullNode()
-        loop = ControlLoop(config, master=master, supervisor=sup, controller=make_controller(
-            config), estimator=estimator, node=node, clock=bus.time)  # type: ignore[arg-type]
-        sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="study")
-        for _ in range(500):
-            loop.tick()
-            if sup.state is DeviceState.ARMED:
-                break
+        rig.arm()
         sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="study")
         limit_s = hw.plant.st.time_s + depth_m / config.limits.max_insertion_speed_m_s * 2 + 5
         phi_prev = hw.plant.st.phi
@@ -218,11 +238,11 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
         run.error_mm = ((out.tip_m[0] - tx) * 1e3, (out.tip_m[1] - ty) * 1e3, (out.tip_m[2] - tz) * 1e3)
         run.final_heading_deg = math.degrees(math.atan(math.hypot(*out.heading)))
         run.half_turns = turned / math.pi
-        run.compute_s = node.compute_s
+        run.compute_s = rig.node.compute_s
         run.state = sup.state.value
         run.reason = sup.snapshot()[1]
     finally:
-        bus.shutdown()
+        rig.close()
     run.wall_s = time.perf_counter() - t_wall
     return run
 

@@ -136,8 +136,8 @@ class EstimatorConfig(_Section):
 class MpcConfig(_Section):
     """The nonlinear MPC (device/mpc.py): horizon, rate, weights, bounds, solver."""
 
-    rate_hz: float = Field(25.0, ge=5.0, le=1000.0, description="MPC ticks per second; its prediction step is 1/rate")
-    horizon_steps: int = Field(20, ge=2, le=60)
+    rate_hz: float = Field(20.0, ge=5.0, le=1000.0, description="MPC ticks per second; its prediction step is 1/rate")
+    horizon_steps: int = Field(15, ge=2, le=60, description="prediction horizon in steps (15 at 20 Hz: 0.75 s)")
     # Weights of the scaled residuals (device/mpc.py): a tip error of 0.1 mm, a tissue force of 10 mN, a
     # speed of 1 mm/s and a rotation speed of 1 rad/s each count as 1 before weighting.
     weight_tip: float = Field(1.0, ge=0.0, description="lateral tip error at every step")

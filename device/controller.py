@@ -55,8 +55,9 @@ class ControlOutput:
         return dataclasses.replace(self, compute_time_s=compute_time_s)
 
     def held(self, compute_time_s: float) -> ControlOutput:
-        """The same command again, in a period where the controller did not compute (iterations 0)."""
-        return dataclasses.replace(self, compute_time_s=compute_time_s, iterations=0)
+        """The same command again, in a period where the controller did not compute (iterations 0; the
+        predicted path is published with the solve that made it, not again every period)."""
+        return dataclasses.replace(self, compute_time_s=compute_time_s, iterations=0, predicted_tip_path_m=())
 
 
 class Controller(Protocol):

@@ -27,6 +27,7 @@ filter is an exact linear time-varying Kalman filter:
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections import deque
@@ -37,6 +38,8 @@ import numpy as np
 from device.canbus import Measurements
 from device.config import EstimatorConfig, NeedleModelConfig
 from device.needle_model import NeedleModel, Statics
+
+logger = logging.getLogger(__name__)
 
 _STATICS_STEP_M = 5e-5  # recompute the model's maps when the depth moved this much
 _STATICS_FORCE_N = 0.05  # ... or the axial force changed this much
@@ -70,6 +73,7 @@ class TipEstimate:
     target_y_m: float = 0.0
     sigma_m: float = 0.0  # 1-sigma of the lateral position (the larger axis)
     model: ModelState | None = None
+    valid: bool = True  # False: the filter diverged this period and was reset (the loop faults)
 
     @property
     def lateral_error_m(self) -> float:
@@ -103,6 +107,7 @@ class NeedleEstimator:
         self._lock = threading.Lock()
         self._fixes: deque[_Fix] = deque(maxlen=64)
         self._history: deque[tuple[float, float, float, np.ndarray, np.ndarray]] = deque(maxlen=1200)
+        self.divergences = 0
         self.reset()
 
     def reset(self) -> None:
@@ -203,6 +208,11 @@ class NeedleEstimator:
             self._update_fix(fix, hx, hy)
         if fixes:
             self._last_fix_s = max(f.imaged_at_s for f in fixes)
+        if not (np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.P))):
+            self.divergences += 1
+            logger.error("the needle-state filter diverged at depth %.2f mm: reset to its prior", s * 1e3)
+            self.reset()
+            return TipEstimate(0.0, 0.0, max(s, 0.0), 0.0, 0.0, "encoders", valid=False)
         return self._estimate(st, meas, c, sn, fb_eff, f_w, target, now_s)
 
     def _predict(self, st: Statics, s: float, dt: float, c: float, sn: float, fb_eff: float, cutting: bool) -> None:

@@ -144,6 +144,8 @@ class ControlLoop:
         self.counters.ticks += 1
         self._check(meas, now)
         tip = self._estimator.update(meas, now)
+        if not tip.valid and self._sup.state in ENABLED_STATES:
+            self._sup.fault("the needle-state estimate diverged", R.ESTIMATOR_DIVERGED)
         state, _reason, target = self._sup.snapshot()
         out = _IDLE_OUTPUT
         if state is DeviceState.INSERTING and target is not None:

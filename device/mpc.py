@@ -109,15 +109,9 @@ class Layout:
         return 2 * self.n_maps + self.SCALARS.index(name)
 
 
-def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
-                   w_max: float) -> tuple[ca.Function, ca.Function]:
-    """The RTI step as one CasADi Function, and the cost of a plan (to choose the linearisation point).
-
-    Inputs: x0 (nx), U (2N, physical: v0, w0, v1, w1, ...), P (params), lbu, ubu (2N, physical),
-    lba, uba (2N, rate bounds on the scaled inputs), lam_x0, lam_a0 (2N each).
-    Outputs: U_new, lam_x, lam_a, cost (at the linearisation point), kkt (max residual), tip_path
-    (2N: x, y after each step, under U_new), depth_path (N).
-    """
+def model_functions(needle: NeedleModelConfig, mpc: MpcConfig) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """The MPC's prediction model: ``ode(x, u, P)``, ``out(x, u, P) -> (tip, heading, tissue force)``
+    and one RK4 step ``step(x, u, P)`` over 1 / rate (P: the parameter vector of :class:`Layout`)."""
     model = NeedleModel(needle)
     n, big_n = model.n, mpc.horizon_steps
     lay = Layout(n, big_n)
@@ -161,12 +155,30 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     ode = ca.Function("ode", [x, u, p], [ca.vertcat(u[0], u[1], *dms)])
     out = ca.Function("out", [x, u, p], [ca.vertcat(*tips), ca.vertcat(*heads), ca.vertcat(*forces)])
 
-    def rk4(xk: ca.SX, uk: ca.SX, pk: ca.SX) -> ca.SX:
-        k1 = ode(xk, uk, pk)
-        k2 = ode(xk + dt / 2 * k1, uk, pk)
-        k3 = ode(xk + dt / 2 * k2, uk, pk)
-        k4 = ode(xk + dt * k3, uk, pk)
-        return xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    k1 = ode(x, u, p)
+    k2 = ode(x + dt / 2 * k1, u, p)
+    k3 = ode(x + dt / 2 * k2, u, p)
+    k4 = ode(x + dt * k3, u, p)
+    step = ca.Function("step", [x, u, p], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    return ode, out, step
+
+
+def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
+                   w_max: float) -> tuple[ca.Function, ca.Function]:
+    """The RTI step as one CasADi Function, and the cost of a plan (to choose the linearisation point).
+
+    Inputs: x0 (nx), U (2N, physical: v0, w0, v1, w1, ...), P (params), lbu, ubu (2N, physical),
+    lba, uba (2N, rate bounds on the scaled inputs), lam_x0, lam_a0 (2N each).
+    Outputs: U_new, lam_x, lam_a, cost (at the linearisation point), kkt (max residual), tip_path
+    (2N: x, y after each step, under U_new), depth_path (N).
+    """
+    n, big_n = needle.modes, mpc.horizon_steps
+    lay = Layout(n, big_n)
+    _ode, out, step = model_functions(needle, mpc)
+    p = ca.SX.sym("p", lay.n_params)
+
+    def scal(name: str) -> ca.SX:
+        return p[lay.scalar(name)]
 
     # decision variables scaled to O(1)
     scale = ca.DM(np.tile([v_max, w_max], big_n))
@@ -188,7 +200,7 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
                 sw["weight_rate_rotation"] * (uk[1] - w_prev) / ROTATION_SCALE_RAD_S,
                 sw["weight_rotation"] * uk[1] / ROTATION_SCALE_RAD_S]
         v_prev, w_prev = uk[0], uk[1]
-        xk = rk4(xk, uk, p)
+        xk = step(xk, uk, p)
         tip, head, force = out(xk, uk, p)
         ref_k = ref * ca.fmin(1.0, xk[0] / scal("target_depth"))
         res.append(sw["weight_tip"] * (tip - ref_k) / TIP_SCALE_M)
@@ -492,7 +504,7 @@ class NonlinearMpc:
         kkt = float(s.kkt[0])
         if not (np.all(np.isfinite(u_new)) and math.isfinite(kkt)) or kkt > self._mpc.kkt_tolerance:
             return ControlOutput(0.0, 0.0, f"failed: QP not solved (KKT residual {kkt:.3g})", 0.0)
-        v, w = float(u_new[0]), float(u_new[1])
+        v, w = float(u_new[0]), float(u_new[1]) if self._rotation else 0.0  # (the QP's zero is ~1e-17)
         if not (s.lbu[0] - 1e-9 <= v <= s.ubu[0] + 1e-9 and s.lbu[1] - 1e-9 <= w <= s.ubu[1] + 1e-9):
             return ControlOutput(0.0, 0.0, "failed: QP solution outside the input bounds", 0.0)
         needle, tau = self._cfg.needle, self._mpc.drive_response_s

@@ -181,6 +181,8 @@ class RerunViewer:
                         rr.Scalars([efforts.get("rail", 0.0), efforts.get("rotation", 0.0) * 1e3]))
             return
         kind = type(msg).__name__
+        if isinstance(msg, ControllerStatus) and msg.predicted_tip_path_m:
+            kind = "plan"  # the MPC's solves (20 Hz) are decimated apart from the periods it held its plan
         if not self._due(robot, kind, msg.t_ns):
             return
         rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
@@ -206,6 +208,9 @@ class RerunViewer:
                                                             colors=[240, 200, 40]))
         elif isinstance(msg, ControllerStatus):
             rec.log(f"telemetry/solve_ms/{robot}", rr.Scalars([msg.compute_time_s * 1e3]))
+            if msg.predicted_tip_path_m:  # the MPC's plan: where it expects the tip over its horizon
+                path = [[p.x * 1e3, p.y * 1e3, p.z * 1e3] for p in msg.predicted_tip_path_m]
+                rec.log(f"world/{robot}/predicted", rr.LineStrips3D([path], radii=0.15, colors=[80, 160, 255]))
         elif isinstance(msg, Heading):
             rec.log(f"telemetry/heading_deg/{robot}", rr.Scalars([math.degrees(msg.deviation_rad),
                                                          math.degrees(msg.heading_x_rad),

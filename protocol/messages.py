@@ -99,6 +99,7 @@ class ReasonCode(StrEnum):
     FT_FROZEN = "FT_FROZEN"  # the sensor's sample counter stopped following SYNC
     OVERRUN_STREAK = "OVERRUN_STREAK"
     CONTROLLER_FAILED = "CONTROLLER_FAILED"
+    ESTIMATOR_DIVERGED = "ESTIMATOR_DIVERGED"  # the needle-state filter produced a non-finite state
     LIMIT_DEPTH = "LIMIT_DEPTH"
     LIMIT_AXIAL_FORCE = "LIMIT_AXIAL_FORCE"
     LIMIT_LATERAL = "LIMIT_LATERAL"

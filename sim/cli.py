@@ -22,6 +22,8 @@ def _add_hardware_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", help="a shipped scenario (paper, realistic, stress) or a TOML file")
     p.add_argument("--seed", type=int, help="overrides noise.seed")
     p.add_argument("--forces", type=Path, help="drive the axial tissue forces from a recorded SESSION.mcap")
+    p.add_argument("--truth-out", type=Path, help="write the plant's true final state here as JSON on exit "
+                   "(tests and benches; the device never sees it)")
     p.add_argument("--rt-priority", type=int, default=20,
                    help="SCHED_FIFO priority of the bus and hub threads, as drive firmware has (0: off)")
 
@@ -122,6 +124,10 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                             f", axial forces replayed from {ns.forces}" if forces else "")
                 hw.run(stop)
                 truth = hw.truth()
+                if ns.truth_out:
+                    import json
+
+                    ns.truth_out.write_text(json.dumps(truth))
                 logger.info("hardware stopped after %d SYNCs; true tip x %.3f mm y %.3f mm depth %.3f mm",
                             hw.counters.syncs, truth["tip_x_m"] * 1e3, truth["tip_y_m"] * 1e3, truth["depth_m"] * 1e3)
             finally:

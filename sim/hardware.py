@@ -374,5 +374,7 @@ class EmulatedHardware:
         """The plant's true state, for the sim's own log (never sent to the device)."""
         with self._lock:
             out, st = self.plant.outputs, self.plant.st
+            tx, ty, tz = self.plant.target_m(self.scenario.target.depth_mm * 1e-3)
             return {"depth_m": out.insertion_depth_m, "rail_m": st.s, "tip_x_m": out.tip_m[0], "tip_y_m": out.tip_m[1],
-                    "phi_rad": math.remainder(st.phi, 2 * math.pi)}
+                    "phi_rad": math.remainder(st.phi, 2 * math.pi), "rail_speed_m_s": st.v,
+                    "target_x_m": tx, "target_y_m": ty, "seed": self.scenario.noise.seed}

@@ -31,12 +31,26 @@ def test_controllers_differ_as_designed() -> None:
     assert spin.lateral_mm < open_loop.lateral_mm  # spinning averages the bevel out
 
 
-def test_the_study_writes_the_record_fields(tmp_path: Path) -> None:
+def test_the_study_writes_the_records_the_table_and_the_figures(tmp_path: Path) -> None:
     out = tmp_path / "study.json"
-    assert main(["--scenario", "paper", "--depths-mm", "30", "--controllers", "pid", "--seeds", "2",
-                 "--json", str(out)]) == 0
+    assert main(["--scenario", "paper", "--depths-mm", "25", "--controllers", "mpc,mpc-no-rotation,pid",
+                 "--seeds", "2", "--jobs", "2", "--json", str(out)]) == 0
     data = json.loads(out.read_text())
-    record = data["records"][0]
-    assert FIELDS <= set(record) and record["seeds"] == 2 and set(record["mean_mm"]) == {"x", "y", "z"}
+    assert [r["controller"] for r in data["records"]] == ["mpc", "mpc-no-rotation", "pid"]
+    for record in data["records"]:
+        assert FIELDS <= set(record) and record["seeds"] == 2 and set(record["mean_mm"]) == {"x", "y", "z"}
+        assert record["faults"] == 0 and record["max_lateral_mm"] >= record["mean_abs_lateral_mm"] > 0
+    mpc, fixed, pid = data["records"]
+    assert mpc["mpc_solve_p99_ms"] > 0 and pid["mpc_solve_p99_ms"] is None  # the MPC's solves are timed
+    assert fixed["flips"] == 0 and mpc["flips"] > 0
     assert data["paper_mm"]["sd"] == 0.13
+    table = out.with_suffix(".md").read_text()
+    assert "| mpc-no-rotation | 25 |" in table and "MPC / PID:" in table
+    figures = sorted(p.name for p in (tmp_path / "study-plots").iterdir())
+    assert figures == ["accuracy_by_depth.png", "fig4_deflection.png", "fig5_heading.png", "fig6_wrench.png",
+                       "fig7_mpc_vs_pid.png"]
+    import matplotlib.image
+
+    image = matplotlib.image.imread(tmp_path / "study-plots" / "fig4_deflection.png")
+    assert image.shape[0] > 300 and image.shape[1] > 600 and image.std() > 0.01  # a picture, not a blank
     assert aggregate([run_once(load_scenario("paper"), "pid", 0.03, seed=0)])["faults"] == 0

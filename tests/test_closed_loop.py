@@ -1,0 +1,63 @@
+"""Closed loop against the real sim process: the realistic scenario, one depth, MPC and PID on the same seeds.
+
+Three processes per run (monitor, emulated hardware, device) on an embedded router, in real time;
+the operator arms and inserts over Zenoh; the error is the plant's true tip at rest (the sim writes
+it on exit, the device never sees it) against the target.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import time
+from pathlib import Path
+
+import zenoh
+
+from bench.stack import Procs, start_stack, wait_for
+from monitor.operator import Operator
+from protocol import codec, keys
+from protocol.messages import CommandKind, DeviceState, DeviceStatus
+
+DEPTH_M = 0.06
+SEEDS = (0, 1, 2)
+# physics.md, scenario B: mean |e| <= 0.3 mm, p95 <= 0.6 mm, max <= 1.0 mm
+MEAN_MM, MAX_MM = 0.3, 1.0
+
+
+def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
+    """One insertion; the final lateral error at rest in mm."""
+    truth = out / f"truth-{controller}-{seed}.json"
+    start_stack(procs, session, endpoint, out / f"{controller}-{seed}", scenario="realistic",
+                sim_args=("--seed", str(seed), "--truth-out", str(truth)), device_args=("--controller", controller))
+    states: list[DeviceStatus] = []
+    sub = session.declare_subscriber(keys.topic_key("r1", keys.Topic.STATE),
+                                     lambda s: states.append(codec.decode(DeviceStatus, s.payload.to_bytes())))
+    op = Operator(session, issuer="test-closed-loop")
+    try:
+        assert op.wait_for_device("r1", timeout_s=20)
+        assert op.send("r1", CommandKind.ARM).ok
+        wait_for(lambda: bool(states) and states[-1].state is DeviceState.ARMED, 10, "ARMED")
+        assert op.send("r1", CommandKind.INSERT, target_depth_m=DEPTH_M).ok
+        wait_for(lambda: states[-1].state is not DeviceState.INSERTING and states[-1].state is not DeviceState.ARMED,
+                 30, "the end of the insertion")
+        assert states[-1].state is DeviceState.TARGET_REACHED, (states[-1].state, states[-1].reason)
+        time.sleep(0.5)  # the tip comes to rest
+    finally:
+        op.close()
+        sub.undeclare()
+        for name in ("device", "monitor", "sim"):
+            procs.stop(name)
+    t = json.loads(truth.read_text())
+    assert t["seed"] == seed and abs(t["depth_m"] - DEPTH_M) < 1e-4 and abs(t["rail_speed_m_s"]) < 1e-5
+    return math.hypot(t["tip_x_m"] - t["target_x_m"], t["tip_y_m"] - t["target_y_m"]) * 1e3
+
+
+def test_mpc_reaches_the_realistic_targets_in_the_real_sim_and_pid_does_worse_on_the_same_seeds(
+        procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    session, endpoint = router
+    mpc = [_insert(procs, session, endpoint, tmp_path, "mpc", seed) for seed in SEEDS]
+    pid = [_insert(procs, session, endpoint, tmp_path, "pid", seed) for seed in SEEDS]
+    assert statistics.fmean(mpc) <= MEAN_MM and max(mpc) <= MAX_MM, mpc
+    assert statistics.fmean(pid) > statistics.fmean(mpc), (mpc, pid)

@@ -1,0 +1,198 @@
+"""The nonlinear MPC: its generated code, its optimisation on its own model, its bounds, its failure path."""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bench.study import LockstepRig
+from device.config import DeviceConfig, load_config
+from device.controller import ControlInputs
+from device.estimator import ModelState
+from device.mpc import Layout, NonlinearMpc, make_solver, model_functions
+from device.needle_model import NeedleModel
+from protocol.messages import CommandKind, DeviceState, ReasonCode
+from sim.scenario import load_scenario
+
+CONFIG = DeviceConfig()
+MODEL = NeedleModel(CONFIG.needle)
+
+
+def _offset_state(s_m: float, offset_m: tuple[float, float], phi_rad: float) -> ModelState:
+    """A needle that has cut a straight path offset sideways by ``offset_m`` down to ``s_m``."""
+    st_ = MODEL.statics(s_m, 0.5)
+    return ModelState(s_m=s_m, phi_rad=phi_rad, velocity_m_s=0.01, omega_rad_s=0.0, m_x=offset_m[0] * st_.phi_bar,
+                      m_y=offset_m[1] * st_.phi_bar, guide_offset_m=offset_m, bevel_force_n=0.15, axial_force_n=0.5,
+                      statics=st_)
+
+
+def _inputs(est: ModelState, target_m: float = 0.08, dt_s: float = 1.0 / CONFIG.mpc.rate_hz) -> ControlInputs:
+    return ControlInputs(depth_m=est.s_m, target_depth_m=target_m, tip_x_m=0.0, tip_y_m=0.0, slope_x=0.0,
+                         slope_y=0.0, phi_rad=est.phi_rad, dt_s=dt_s, velocity_m_s=est.velocity_m_s, model=est)
+
+
+def _rest_tip(est: ModelState) -> np.ndarray:
+    st_ = MODEL.statics(est.s_m, est.axial_force_n)
+    return np.array([st_.tip_m @ est.m_x + st_.tip_g * est.guide_offset_m[0],
+                     st_.tip_m @ est.m_y + st_.tip_g * est.guide_offset_m[1]])
+
+
+def test_the_generated_code_matches_the_symbolic_function() -> None:
+    solver, symbolic = make_solver(CONFIG)
+    mpc = NonlinearMpc(CONFIG, solver=solver)
+    out = mpc.step(_inputs(_offset_state(0.03, (3e-4, -2e-4), 0.4)))  # fills x0, P and the bounds
+    assert out.status == "ok"
+    args = [solver.x0, solver.U, solver.P, solver.lbu, solver.ubu, solver.lba, solver.uba, solver.lam_x, solver.lam_a]
+    reference = [np.array(v).ravel() for v in symbolic(*[ca.DM(a) for a in args])]
+    solver.run()
+    compiled = [solver.U_new, solver.lam_x_new, solver.lam_a_new, solver.cost, solver.kkt, solver.tip_path,
+                solver.depth_path]
+    assert solver.fn.name() == "pin_mpc_rti" and isinstance(solver.fn, ca.Function)
+    for ref, got in zip(reference, compiled, strict=True):
+        np.testing.assert_allclose(got, ref, rtol=1e-7, atol=1e-12)
+    assert np.abs(solver.U_new - solver.U).max() > 0  # the step moved: the comparison is not of zeros
+
+
+def _closed_loop_on_the_model(allow_rotation: bool, offset_m: tuple[float, float] = (4e-4, -3e-4),
+                              depth_m: float = 0.07) -> tuple[np.ndarray, list[tuple[float, float]]]:
+    """The MPC against its own reduced model (RK4 at its rate): the rest tip at the end, the inputs applied."""
+    config = CONFIG.model_copy(update={"controller": "mpc" if allow_rotation else "mpc-no-rotation"})
+    mpc = NonlinearMpc(config, allow_rotation=allow_rotation)
+    _ode, _out, step = model_functions(config.needle, config.mpc)
+    est = _offset_state(0.01, offset_m, phi_rad=1.0)
+    x = np.concatenate([[est.s_m, est.phi_rad], est.m_x, est.m_y])
+    applied = []
+    dt = 1.0 / config.mpc.rate_hz
+    for _ in range(400):
+        st_ = MODEL.statics(float(x[0]), est.axial_force_n)
+        est = ModelState(s_m=float(x[0]), phi_rad=float(x[1]), velocity_m_s=0.01, omega_rad_s=0.0,
+                         m_x=x[2:2 + MODEL.n], m_y=x[2 + MODEL.n:], guide_offset_m=offset_m, bevel_force_n=0.15,
+                         axial_force_n=0.5, statics=st_)
+        out = mpc.step(_inputs(est, target_m=depth_m, dt_s=dt))
+        assert out.status == "ok", out.status
+        if out.insertion_velocity_m_s == 0.0:
+            break
+        applied.append((out.insertion_velocity_m_s, out.rotation_velocity_rad_s))
+        u = np.array(applied[-1])
+        x = np.array(step(x, u, mpc._solver.P)).ravel()  # noqa: SLF001 - the maps of the plan just made
+    return _rest_tip(est), applied
+
+
+def test_the_mpc_drives_its_reduced_model_to_the_reference_and_rotation_is_what_does_it() -> None:
+    offset = np.hypot(4e-4, -3e-4)
+    tip, applied = _closed_loop_on_the_model(allow_rotation=True)
+    tip_fixed, applied_fixed = _closed_loop_on_the_model(allow_rotation=False)
+    assert np.hypot(*tip) < 0.2 * offset  # 0.5 mm off at the start, on the line at the target
+    assert np.hypot(*tip_fixed) > 2 * np.hypot(*tip)  # without rotation it cannot (the paper's Fig. 4b)
+    assert max(abs(w) for _v, w in applied) > 1.0 and all(w == 0.0 for _v, w in applied_fixed)
+
+
+@settings(max_examples=25, deadline=None)
+@given(s_mm=st.floats(2.0, 110.0), ox=st.floats(-1.5e-3, 1.5e-3), oy=st.floats(-1.5e-3, 1.5e-3),
+       phi=st.floats(-math.pi, math.pi), target_mm=st.floats(5.0, 120.0), v_prev=st.floats(0.0, 0.01),
+       w_prev=st.floats(-12.0, 12.0))
+def test_the_plan_never_leaves_the_bounds(s_mm: float, ox: float, oy: float, phi: float, target_mm: float,
+                                          v_prev: float, w_prev: float) -> None:
+    mpc = _BOUNDS_MPC
+    mpc.reset()
+    mpc._u_prev = (v_prev, w_prev)  # noqa: SLF001 - the speeds applied before this tick
+    est = _offset_state(s_mm * 1e-3, (ox, oy), phi)
+    out = mpc.step(_inputs(est, target_m=target_mm * 1e-3))
+    assert out.status == "ok", out.status
+    lim, m = CONFIG.limits, CONFIG.mpc
+    s = mpc._solver  # noqa: SLF001
+    plan_v, plan_w = s.U_new[0::2], s.U_new[1::2]
+    eps = 1e-9
+    assert np.all(plan_v >= -eps) and np.all(plan_v <= lim.max_insertion_speed_m_s + eps)
+    assert np.all(np.abs(plan_w) <= lim.max_rotation_speed_rad_s + eps)
+    if out.insertion_velocity_m_s > 0:
+        assert out.planned_force_n is not None and out.planned_torque_nm is not None
+        assert abs(out.planned_force_n) <= m.max_rail_force_n + 1e-6
+        assert abs(out.planned_torque_nm) <= m.max_rotation_torque_nm + 1e-9
+        # every step's change stays within what F_u and M_u can do over the drives' response time
+        dw = np.diff(np.concatenate([[w_prev], plan_w]))
+        assert np.all(np.abs(dw) * CONFIG.needle.rotation_inertia_kg_m2 / m.drive_response_s
+                      <= m.max_rotation_torque_nm + 1e-9)
+
+
+_BOUNDS_MPC = NonlinearMpc(CONFIG)
+
+
+def test_a_state_it_cannot_solve_for_fails_the_step_instead_of_reusing_the_last_plan() -> None:
+    mpc = NonlinearMpc(CONFIG)
+    good = _offset_state(0.03, (2e-4, 1e-4), 0.3)
+    assert mpc.step(_inputs(good)).status == "ok"
+    bad = ModelState(**{**good.__dict__, "m_x": np.full(MODEL.n, np.nan)})
+    out = mpc.step(_inputs(bad))
+    assert out.status.startswith("failed") and out.insertion_velocity_m_s == 0.0 and out.rotation_velocity_rad_s == 0
+
+
+def _insert_to(rig: LockstepRig, depth_m: float) -> None:
+    rig.arm()
+    rig.sup.handle_command(CommandKind.INSERT, target_depth_m=rig.depth_m, issuer="test")
+    while rig.hw.plant.st.s < depth_m:
+        rig.loop.tick()
+    assert rig.sup.state is DeviceState.INSERTING
+
+
+def _ticks_until_not_inserting(rig: LockstepRig) -> int:
+    ticks = 0
+    while rig.sup.state is DeviceState.INSERTING:
+        rig.loop.tick()
+        ticks += 1
+        assert ticks < 100
+    return ticks
+
+
+def _assert_stopped_and_held(rig: LockstepRig) -> None:
+    depth = rig.hw.plant.st.s
+    for _ in range(200):  # 0.4 s: the drives quick-stop and hold
+        rig.loop.tick()
+    assert abs(rig.hw.plant.st.v) < 1e-5 and rig.hw.plant.st.s - depth < 2e-4
+    assert abs(rig.hw.plant.st.omega) < 1e-3
+
+
+def test_a_solver_failure_in_the_loop_takes_the_safe_path() -> None:
+    rig = LockstepRig(load_scenario("paper"), "mpc", 0.05, seed=2)
+    try:
+        _insert_to(rig, 0.02)
+        solver = rig.controller._solver  # type: ignore[attr-defined]  # noqa: SLF001
+        real_run = solver.run
+
+        def failing_run() -> None:  # the QP comes back unsolved: its optimality residual is not small
+            real_run()
+            solver.kkt[0] = 1.0
+
+        solver.run = failing_run
+        ticks = _ticks_until_not_inserting(rig)
+        assert rig.sup.state is DeviceState.FAULT and rig.sup.code is ReasonCode.CONTROLLER_FAILED
+        assert ticks <= round(1.0 / (CONFIG.loop.period_s * CONFIG.mpc.rate_hz))  # at its next solve
+        _assert_stopped_and_held(rig)
+    finally:
+        rig.close()
+
+
+def test_a_diverged_estimate_faults_the_device_and_publishes_finite_values() -> None:
+    rig = LockstepRig(load_scenario("paper"), "mpc", 0.05, seed=2)
+    try:
+        _insert_to(rig, 0.02)
+        rig.estimator.z[0] = np.nan
+        assert _ticks_until_not_inserting(rig) == 1
+        assert rig.sup.state is DeviceState.FAULT and rig.sup.code is ReasonCode.ESTIMATOR_DIVERGED
+        assert rig.estimator.divergences == 1 and np.all(np.isfinite(rig.estimator.z))
+        _assert_stopped_and_held(rig)
+    finally:
+        rig.close()
+
+
+def test_a_config_naming_a_bad_mpc_field_fails_at_start_naming_it() -> None:
+    from device.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="mpc.horizon_steps"):
+        load_config(None, {"mpc.horizon_steps": 1})
+    assert Layout(4, 20).n_params == 2 * Layout(4, 20).n_maps + len(Layout.SCALARS)
