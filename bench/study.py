@@ -364,8 +364,9 @@ def main(argv: list[str] | None = None) -> int:
         plots = ns.plots or ns.json.parent / f"{ns.json.stem}-plots"
         written = plot_study(scenario, records, config, plots, depth_m=max(depths) / 1e3, controllers=controllers)
         print(f"{len(written)} figures in {plots}", file=sys.stderr)
-    print(f"paper (Sec. 4 text): mean x {PAPER_MM['x']} y {PAPER_MM['y']} z {PAPER_MM['z']} mm, SD {PAPER_MM['sd']} mm; "
-          f"{len(records)} records in {time.perf_counter() - t0:.0f} s -> {ns.json}, {ns.json.with_suffix('.md')}",
+    print(f"paper (Sec. 4 text): mean x {PAPER_MM['x']} y {PAPER_MM['y']} z {PAPER_MM['z']} mm, "
+          f"SD {PAPER_MM['sd']} mm; {len(records)} records in {time.perf_counter() - t0:.0f} s -> {ns.json}, "
+          f"{ns.json.with_suffix('.md')}",
           file=sys.stderr)
     return 0
 

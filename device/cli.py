@@ -29,6 +29,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--can-port", type=int, help="overrides can.port (socketcand)")
     p.add_argument("--period-ms", type=float, help="overrides loop.period_s")
     p.add_argument("--controller", help="overrides controller (mpc, mpc-no-rotation, pid, open-loop, flip, duty-cycle)")
+    p.add_argument("--prepare", action="store_true",
+                   help="build the controller (the MPC compiles its solver once, then it is cached) and exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     transport.add_zenoh_arguments(p)
     return p
@@ -93,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     except ControllerError as exc:
         logger.error("controller %s: %s", config.controller, exc)
         return 2
+    if ns.prepare:
+        logger.info("controller %s ready", controller.name)
+        return 0
     loop_stop = threading.Event()
     try:
         session_cm = zenoh.open(zconf)

@@ -179,9 +179,9 @@ class NeedleEstimator:
 
     def update(self, meas: Measurements, now_s: float) -> TipEstimate:
         """One period: predict with the encoders, fuse the F/T sensor and any tracker fixes that arrived."""
-        cfg, n, needle = self._cfg, self.n, self._needle
+        cfg, needle = self._cfg, self._needle
         s, phi = meas.rail.position, meas.rotation.position
-        v, omega = meas.rail.velocity, meas.rotation.velocity
+        v = meas.rail.velocity
         dt = 0.0 if self._t_prev is None else max(0.0, now_s - self._t_prev)
         self._t_prev = now_s
         # axial force: tared at rest at the skin (the rail's zero), then the feedforward F_w

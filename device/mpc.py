@@ -13,8 +13,9 @@ Cost, eq. (7) of the paper plus the lateral force it minimises, in scaled least 
 lateral error against the straight line to the target at every step; at the horizon's end the error
 of the tip at rest (the bevel loads the tip only while it cuts: about 0.4 mm of elastic deflection
 that springs back when the needle stops), extrapolated along the heading it cuts with to the target
-depth (where the needle would come to rest if it went straight from there); the generalised tissue force ``k_t (G q - m)``, the insertion speed against the
-shared depth loop's, the input rates ``Delta u`` and the rotation speed (no needless spinning).
+depth (where the needle would come to rest if it went straight from there); the generalised tissue
+force ``k_t (G q - m)``, the insertion speed against the shared depth loop's, the input rates
+``Delta u`` and the rotation speed (no needless spinning).
 
 Solver: Gauss-Newton real-time iteration. Each MPC tick takes one SQP step from the previous plan
 shifted by one step (primal and dual warm start): single-shooting RK4 rollout, its Jacobian by

@@ -25,6 +25,16 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
 )
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _mpc_compiled() -> None:
+    """Compile the default MPC once before any test starts a device (the first compile takes about a
+    minute; every process after that loads it from the cache)."""
+    from device.config import load_config
+    from device.mpc import make_solver
+
+    make_solver(load_config())
+
+
 @pytest.fixture
 def procs(tmp_path: Path) -> Iterator[Procs]:
     p = Procs(tmp_path)

@@ -93,7 +93,7 @@ def test_the_tip_reached_the_target(demo) -> None:  # noqa: ANN001
     assert last["target_depth_m"] == pytest.approx(DEPTH_MM / 1e3)
     assert last["pose"]["position"]["z"] == pytest.approx(DEPTH_MM / 1e3, abs=5e-5)
     assert last["source"] == "imaging"
-    # First fidelity (PID, kinematic plant): the tip stays within a millimetre of the line.
+    # The MPC keeps the (estimated) tip within a millimetre of the line all the way.
     assert max(b["lateral_error_m"] for _, b in messages["pin/r1/tip_pose"]) < 1e-3
     events = [b["detail"] for _, b in messages["pin/r1/events"]]
     assert any("INSERTING -> TARGET_REACHED" in e for e in events)
