@@ -5,7 +5,8 @@
 The device sends SYNC at the start of every period (absolute deadlines, SCHED_FIFO where permitted).
 A bus analyser on the sim's hub timestamps the SYNC frames; the period error is |interval - period|.
 Runs during an insertion with the monitor recording everything. Goal (issue 4): at 1 kHz, p99 error
-< 0.2 ms. The hub adds its own forwarding jitter, so these are upper bounds on the loop's.
+< 0.2 ms. The hub adds its own forwarding jitter, so these are upper bounds on the loop's; the
+device also logs the period error on its own clock when it stops, printed below each rate.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def _pct(v: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q * (len(s) - 1)))]
 
 
-def measure(rate_hz: float, seconds: float) -> tuple[list[float], int, int]:
+def measure(rate_hz: float, seconds: float) -> tuple[list[float], int, int, str]:
     period_ms = 1e3 / rate_hz
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory() as tmp, zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router:
@@ -52,7 +53,10 @@ def measure(rate_hz: float, seconds: float) -> tuple[list[float], int, int]:
             last = states.last
             op.close()
             states.close()
-            return errors, last.overruns, last.seq
+            procs.stop("device")  # it logs its own timing figures on the way out
+            own = next((line.split("loop timing: ", 1)[1] for line in procs.log("device").splitlines()
+                        if "loop timing: " in line), "not logged")
+            return errors, last.overruns, last.seq, own
         finally:
             procs.stop_all()
 
@@ -65,10 +69,11 @@ def main() -> None:
     ns = p.parse_args()
     print("control-loop period error on the CAN bus (sim, device and monitor running, insertion under way):")
     for rate in (float(r) for r in ns.rates_hz.split(",")):
-        errors, overruns, periods = measure(rate, ns.seconds)
+        errors, overruns, periods, own = measure(rate, ns.seconds)
         print(f"  {rate:6.0f} Hz: {len(errors)} periods, |interval - period| median "
               f"{statistics.median(errors):.3f} ms, p99 {_pct(errors, 0.99):.3f} ms, max {max(errors):.3f} ms; "
               f"device overruns {overruns} in {periods} periods")
+        print(f"          the loop's own clock (no hub in between): {own}")
 
 
 if __name__ == "__main__":

@@ -51,7 +51,7 @@ class ControlOutput:
     planned_force_n: float | None = None  # F_u the MPC planned (drives in velocity mode deliver it)
     planned_torque_nm: float | None = None
 
-    def _replace_time(self, compute_time_s: float) -> ControlOutput:
+    def with_time(self, compute_time_s: float) -> ControlOutput:
         return dataclasses.replace(self, compute_time_s=compute_time_s)
 
     def held(self, compute_time_s: float) -> ControlOutput:

@@ -13,6 +13,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -46,6 +47,7 @@ from protocol.runtime import set_realtime
 logger = logging.getLogger(__name__)
 
 _IDLE_OUTPUT = ControlOutput(0.0, 0.0, "idle", 0.0)
+_OUT_OF_TISSUE_M = 1e-3  # below this rail position a reset starts a new track (the estimator forgets)
 R = ReasonCode
 
 #: Controlword that moves a drive one step towards OPERATION ENABLED.
@@ -106,6 +108,8 @@ class ControlLoop:
         self._estimator = estimator
         self._node = node
         self.counters = LoopCounters()
+        #: start times of the last periods (monotonic), for the loop's own timing figures
+        self.period_starts: deque[float] = deque(maxlen=200_000)
         self._arming_since: float | None = None
         self._fault_reset_ticks = 0
         self._emcy_seen = 0
@@ -119,24 +123,46 @@ class ControlLoop:
         gc.freeze()  # everything allocated so far is never scanned again: shorter collector pauses
         period = self._period_s
         next_t = time.monotonic()
-        while not stop.is_set():
-            try:
-                self.tick()
-            except BusError as exc:
-                self._sup.fault(f"CAN bus failed: {exc}", R.CAN_BUS_ERROR)
-                self._publish_events()
-                logger.error("control loop stopped: %s", exc)
-                return
-            next_t += period
-            slack = next_t - time.monotonic()
-            if slack < 0:
-                self.counters.overruns += 1
-                self.counters.overrun_streak += 1
-                if slack < -period:  # more than a whole period late: re-phase instead of bursting
-                    next_t = time.monotonic()
-            else:
-                self.counters.overrun_streak = 0
-                time.sleep(slack)
+        starts = self.period_starts
+        try:
+            while not stop.is_set():
+                starts.append(time.monotonic())
+                try:
+                    self.tick()
+                except BusError as exc:
+                    self._sup.fault(f"CAN bus failed: {exc}", R.CAN_BUS_ERROR)
+                    self._publish_events()
+                    logger.error("control loop stopped: %s", exc)
+                    return
+                next_t = self._wait_next(next_t, period)
+        finally:
+            logger.info("loop timing: %s", self.timing_summary())
+
+    def timing_summary(self) -> str:
+        """The period error |start interval - period| over the last periods (the loop's own clock)."""
+        starts = list(self.period_starts)
+        errors = sorted(abs(b - a - self._period_s) for a, b in zip(starts, starts[1:], strict=False))
+        if not errors:
+            return "no periods"
+
+        def pct(q: float) -> float:
+            return errors[min(len(errors) - 1, int(q * (len(errors) - 1)))] * 1e3
+        return (f"{len(errors)} periods, |interval - period| median {pct(0.5):.3f} ms, p99 {pct(0.99):.3f} ms, "
+                f"max {errors[-1] * 1e3:.3f} ms; overruns {self.counters.overruns}")
+
+    def _wait_next(self, next_t: float, period: float) -> float:
+        """Sleep until the next absolute deadline; count a period that ended late as an overrun."""
+        next_t += period
+        slack = next_t - time.monotonic()
+        if slack < 0:
+            self.counters.overruns += 1
+            self.counters.overrun_streak += 1
+            if slack < -period:  # more than a whole period late: re-phase instead of bursting
+                next_t = time.monotonic()
+        else:
+            self.counters.overrun_streak = 0
+            time.sleep(slack)
+        return next_t
 
     def tick(self) -> None:
         meas = self._master.cycle()
@@ -262,6 +288,8 @@ class ControlLoop:
         if state is DeviceState.IDLE and self._last_state is not DeviceState.IDLE:
             self._fault_reset_ticks = 20
             self._controller.reset()
+            if meas.rail.position < _OUT_OF_TISSUE_M:  # a new needle track: forget the old path
+                self._estimator.reset()
         self._last_state = state
         if self._fault_reset_ticks > 0:
             self._fault_reset_ticks -= 1

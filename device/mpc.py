@@ -384,9 +384,7 @@ class NonlinearMpc:
         self._rotation = rotation
         try:
             self._solver = solver or make_solver(config)[0]
-        except ControllerError:
-            raise
-        except Exception as exc:  # CasADi raises RuntimeError for a bad problem: report it at start
+        except RuntimeError as exc:  # CasADi's errors: report them at start, not at the first solve
             raise ControllerError(f"cannot build the MPC: {exc}") from exc
         self._model = NeedleModel(config.needle)
         self._layout = self._solver.layout
@@ -407,9 +405,8 @@ class NonlinearMpc:
         self.restarts = 0
 
     def _bounds(self, v_ref: float, f_w: float) -> None:
-        s, lay, lim, needle = self._solver, self._layout, self._cfg.limits, self._cfg.needle
+        s, lim, needle = self._solver, self._cfg.limits, self._cfg.needle
         w_max = lim.max_rotation_speed_rad_s if self._rotation else 0.0
-        big_n = lay.horizon
         s.lbu[0::2], s.ubu[0::2] = 0.5 * v_ref, v_ref
         s.lbu[1::2], s.ubu[1::2] = -w_max, w_max
         # F_u = m_rr dv/dt + F_w and M_u = I dw/dt within their bounds, over the drives' response time
@@ -424,7 +421,6 @@ class NonlinearMpc:
         s.uba[0] += self._u_prev[0] / lim.max_insertion_speed_m_s
         s.lba[1] += self._u_prev[1] / lim.max_rotation_speed_rad_s
         s.uba[1] += self._u_prev[1] / lim.max_rotation_speed_rad_s
-        del big_n
 
     def _choose_linearisation_point(self) -> None:
         """Start the RTI step from the cheapest of the shifted plan and two half turns of the bevel.
@@ -465,7 +461,7 @@ class NonlinearMpc:
             return ControlOutput(0.0, 0.0, "failed: no model state from the estimator", time.perf_counter() - t0)
         out = self._solve(inputs, est, v_ref)
         self._held = out
-        return out._replace_time(time.perf_counter() - t0)
+        return out.with_time(time.perf_counter() - t0)
 
     def _solve(self, inputs: ControlInputs, est: ModelState, v_ref: float) -> ControlOutput:
         s, lay, n, big_n = self._solver, self._layout, self._layout.n, self._layout.horizon

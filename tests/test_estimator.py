@@ -1,0 +1,86 @@
+"""The Kalman filter on the reduced needle model, against the emulated plant (lockstep, true tip known)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from bench.study import LockstepRig
+from device.canbus import Measurements
+from protocol.messages import CommandKind, DeviceState
+from sim.scenario import load_scenario
+
+
+def _track(scenario: str, controller: str, depth_m: float, seed: int, overrides: dict | None = None,
+           force_bias_n: float = 0.0) -> tuple[np.ndarray, LockstepRig]:
+    """Insert; per period (depth, estimated x, y, true x, y). ``force_bias_n``: added to the sensor's x force."""
+    rig = LockstepRig(load_scenario(scenario, overrides), controller, depth_m, seed)
+    if force_bias_n:
+        master = rig.loop._master  # noqa: SLF001 - a sensor whose zero has drifted, on the device's side of the bus
+        real_cycle = master.cycle
+
+        def biased() -> Measurements:
+            meas = real_cycle()
+            f = meas.force_n
+            return dataclasses.replace(meas, force_n=(f[0] + force_bias_n, f[1], f[2]))
+
+        master.cycle = biased  # type: ignore[method-assign]
+    rows = []
+    estimate = rig.estimator.update
+    seen = []
+
+    def spy(meas: Measurements, now: float):  # noqa: ANN202
+        est = estimate(meas, now)
+        seen.append(est)
+        return est
+
+    rig.estimator.update = spy  # type: ignore[method-assign]
+    try:
+        rig.arm()
+        rig.sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="test")
+        while rig.sup.state is DeviceState.INSERTING:
+            rig.loop.tick()
+            tip = rig.hw.plant.outputs.tip_m
+            est = seen[-1]
+            rows.append((rig.hw.plant.st.s, est.x_m, est.y_m, tip[0], tip[1]))
+    finally:
+        rig.close()
+    return np.array(rows), rig
+
+
+def _error_mm(rows: np.ndarray, after_m: float = 0.005) -> np.ndarray:
+    inside = rows[:, 0] > after_m
+    return np.hypot(rows[inside, 1] - rows[inside, 3], rows[inside, 2] - rows[inside, 4]) * 1e3
+
+
+def test_with_near_ideal_imaging_the_estimate_follows_the_true_tip() -> None:
+    rows, rig = _track("paper", "pid", 0.06, seed=1)
+    err = _error_mm(rows)
+    assert rig.sup.state is DeviceState.TARGET_REACHED
+    assert np.sqrt(np.mean(err**2)) < 0.05 and err[-1] < 0.05  # the tracker's own noise is 0.02 mm
+
+
+def test_with_ultrasound_like_imaging_it_beats_the_tracker_it_reads() -> None:
+    rows, _rig = _track("realistic", "pid", 0.06, seed=1)
+    err = _error_mm(rows)
+    assert np.sqrt(np.mean(err**2)) < 0.2  # the tracker: 0.3 mm per axis (0.42 mm lateral), 20 Hz, 50 ms late
+    assert err[-1] < 0.2
+
+
+def test_without_imaging_the_model_and_the_sensor_still_carry_the_tip() -> None:
+    rows, rig = _track("paper", "open-loop", 0.08, seed=1, overrides={"imaging.rate_hz": 0.0})
+    err = _error_mm(rows)
+    deflection = np.hypot(rows[-1, 3], rows[-1, 4]) * 1e3
+    assert deflection > 0.5 and err[-1] < 0.25 * deflection  # the model predicts most of the drift blind
+    assert rig.estimator.divergences == 0
+
+
+def test_a_force_sensor_bias_is_estimated_not_mistaken_for_needle_load() -> None:
+    bias = 0.03  # N on x, in the sensor frame: ten times the noise, about the load of 0.2 mm deflection
+    rows, rig = _track("paper", "pid", 0.07, seed=3, overrides={"imaging.rate_hz": 0.0}, force_bias_n=bias)
+    clean, _ = _track("paper", "pid", 0.07, seed=3, overrides={"imaging.rate_hz": 0.0})
+    est = rig.estimator
+    assert math.isclose(float(est.z[est._ibias]), bias, abs_tol=0.01)  # noqa: SLF001
+    assert _error_mm(rows)[-1] < _error_mm(clean)[-1] + 0.1  # the tip estimate barely notices the bias
