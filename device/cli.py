@@ -75,8 +75,20 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         config = load_config(ns.config, _overrides(ns))
+    except ConfigError as exc:
+        print(f"pin-device: {exc}", file=sys.stderr)
+        return 2
+    try:
+        controller = make_controller(config)  # the MPC compiles its solver here once (then cached)
+    except ControllerError as exc:
+        logger.error("controller %s: %s", config.controller, exc)
+        return 2
+    if ns.prepare:
+        logger.info("controller %s ready", controller.name)
+        return 0
+    try:
         zargs = transport.zenoh_args_from(ns)
-    except (ConfigError, ValueError) as exc:
+    except ValueError as exc:
         print(f"pin-device: {exc}", file=sys.stderr)
         return 2
     zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
@@ -90,14 +102,6 @@ def main(argv: list[str] | None = None) -> int:
     supervisor = Supervisor(max_depth_m=config.limits.max_depth_m,
                             retract_on=[ReasonCode(c) for c in config.safety.retract_on])
     estimator = NeedleEstimator(config.needle, config.estimator)
-    try:
-        controller = make_controller(config)  # the MPC compiles its solver here once (then cached)
-    except ControllerError as exc:
-        logger.error("controller %s: %s", config.controller, exc)
-        return 2
-    if ns.prepare:
-        logger.info("controller %s ready", controller.name)
-        return 0
     loop_stop = threading.Event()
     try:
         session_cm = zenoh.open(zconf)
