@@ -43,6 +43,7 @@ logger = logging.getLogger(__name__)
 
 _STATICS_STEP_M = 5e-5  # recompute the model's maps when the depth moved this much
 _STATICS_FORCE_N = 0.05  # ... or the axial force changed this much
+_BIAS_ARM_M = 0.02  # the moment biases' prior: the force bias at 20 mm
 
 
 @dataclass(frozen=True)
@@ -97,16 +98,14 @@ class NeedleEstimator:
         self._cfg = cfg
         n = self.model.n
         self.n = n
-        # state layout
-        self._ix = slice(0, n + 2)  # m_x, m0_x, m1_x
-        self._iy = slice(n + 2, 2 * n + 4)
+        # state layout: m_x, m0_x, m1_x | m_y, m0_y, m1_y | g_x, g_y | bevel factor | F/T biases
         self._ig = 2 * n + 4  # g_x, g_y
         self._ib = 2 * n + 6  # bevel factor
         self._ibias = 2 * n + 7  # F/T bias: fx, fy, mx, my (sensor frame)
         self.dim = 2 * n + 11
         self._lock = threading.Lock()
         self._fixes: deque[_Fix] = deque(maxlen=64)
-        self._history: deque[tuple[float, float, float, np.ndarray, np.ndarray]] = deque(maxlen=1200)
+        self._history: deque[tuple[float, float, float]] = deque(maxlen=1200)  # (t, tip x, tip y) predicted
         self.divergences = 0
         self.reset()
 
@@ -119,7 +118,7 @@ class NeedleEstimator:
         p[self._ig:self._ig + 2] = cfg.guide_offset_prior_m**2
         p[self._ib] = cfg.bevel_scale_prior**2
         p[self._ibias:self._ibias + 2] = cfg.ft_bias_prior_n**2
-        p[self._ibias + 2:self._ibias + 4] = (cfg.ft_bias_prior_n * 0.02) ** 2
+        p[self._ibias + 2:self._ibias + 4] = (cfg.ft_bias_prior_n * _BIAS_ARM_M) ** 2
         p[: 2 * n + 4] = 1e-16
         self.P = np.diag(p)
         self._s_prev: float | None = None
@@ -199,7 +198,7 @@ class NeedleEstimator:
         if cfg.use_force_torque and self._tick % cfg.ft_update_every == 0 and s > 0.0:
             self._update_ft(st, meas, c, sn, fb_eff)
         hx, hy = self._tip_rows(st, c, sn, fb_eff)
-        self._history.append((now_s, float(hx @ self.z), float(hy @ self.z), hx, hy))
+        self._history.append((now_s, float(hx @ self.z), float(hy @ self.z)))
         with self._lock:
             fixes = list(self._fixes)
             self._fixes.clear()
@@ -262,8 +261,8 @@ class NeedleEstimator:
         q_noise[self._ib, self._ib] += 1e-4 * d_cut  # the bevel factor drifts with the tissue it cuts
         self.P = f @ self.P @ f.T + q_noise
 
-    def _ft_rows(self, st: Statics, c: float, sn: float, fb_eff: float) -> tuple[np.ndarray, np.ndarray]:
-        """(4, dim) rows and (4,) offsets: the sensor-frame lateral forces and moments (fa, fb, ma, mb)."""
+    def _ft_rows(self, st: Statics, c: float, sn: float, fb_eff: float) -> np.ndarray:
+        """(4, dim) rows: the sensor-frame lateral forces and moments (fx, fy, mx, my) plus their biases."""
         n = self.n
         planes = []
         for plane, direction in ((0, c), (1, sn)):
@@ -289,11 +288,11 @@ class NeedleEstimator:
         ib = self._ibias
         for i in range(4):
             rows[i, ib + i] += 1.0
-        return rows, np.zeros(4)
+        return rows
 
     def _update_ft(self, st: Statics, meas: Measurements, c: float, sn: float, fb_eff: float) -> None:
         cfg = self._cfg
-        h, _ = self._ft_rows(st, c, sn, fb_eff)
+        h = self._ft_rows(st, c, sn, fb_eff)
         y = np.array([meas.force_n[0], meas.force_n[1], meas.torque_nm[0], meas.torque_nm[1]])
         r = np.diag([cfg.ft_force_sigma_n**2] * 2 + [cfg.ft_torque_sigma_nm**2] * 2) * 1.0
         self._kalman(h, y - h @ self.z, r)
@@ -301,7 +300,7 @@ class NeedleEstimator:
     def _update_fix(self, fix: _Fix, hx: np.ndarray, hy: np.ndarray) -> None:
         # the tip the filter predicted when the frame was imaged (the nearest kept period)
         pred = None
-        for t, px, py, _hx, _hy in reversed(self._history):
+        for t, px, py in reversed(self._history):
             pred = (px, py)
             if t <= fix.imaged_at_s:
                 break

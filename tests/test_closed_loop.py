@@ -59,5 +59,6 @@ def test_mpc_reaches_the_realistic_targets_in_the_real_sim_and_pid_does_worse_on
     session, endpoint = router
     mpc = [_insert(procs, session, endpoint, tmp_path, "mpc", seed) for seed in SEEDS]
     pid = [_insert(procs, session, endpoint, tmp_path, "pid", seed) for seed in SEEDS]
+    print(f"final lateral error at rest, mm: mpc {[round(v, 3) for v in mpc]}, pid {[round(v, 3) for v in pid]}")
     assert statistics.fmean(mpc) <= MEAN_MM and max(mpc) <= MAX_MM, mpc
     assert statistics.fmean(pid) > statistics.fmean(mpc), (mpc, pid)
