@@ -43,7 +43,7 @@ def _rti_call_times(n: int) -> list[float]:
     mpc = NonlinearMpc(config, solver=solver)
     model = NeedleModel(config.needle)
     st = model.statics(0.04, 1.0)
-    est = ModelState(s_m=0.04, phi_rad=0.5, velocity_m_s=0.01, omega_rad_s=0.0, m_x=3e-4 * st.phi_bar,
+    est = ModelState(s_m=0.04, phi_rad=0.5, m_x=3e-4 * st.phi_bar,
                      m_y=-2e-4 * st.phi_bar, guide_offset_m=(3e-4, -2e-4), bevel_force_n=0.15, axial_force_n=1.0,
                      statics=st)
     mpc.step(ControlInputs(depth_m=0.04, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,

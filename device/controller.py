@@ -34,8 +34,6 @@ class ControlInputs:
     dt_s: float
     target_x_m: float = 0.0  # the target's lateral position, as imaged (0: on the planned line)
     target_y_m: float = 0.0
-    velocity_m_s: float = 0.0
-    omega_rad_s: float = 0.0
     model: ModelState | None = None  # the estimator's reduced-model state (the MPC's initial state)
 
 

@@ -52,8 +52,6 @@ class ModelState:
 
     s_m: float
     phi_rad: float
-    velocity_m_s: float
-    omega_rad_s: float
     m_x: np.ndarray
     m_y: np.ndarray
     guide_offset_m: tuple[float, float]
@@ -72,7 +70,6 @@ class TipEstimate:
     source: str  # "imaging" (recent fixes) or "encoders" (model, encoders and F/T only)
     target_x_m: float = 0.0
     target_y_m: float = 0.0
-    sigma_m: float = 0.0  # 1-sigma of the lateral position (the larger axis)
     model: ModelState | None = None
     valid: bool = True  # False: the filter diverged this period and was reset (the loop faults)
 
@@ -103,6 +100,14 @@ class NeedleEstimator:
         self._ib = 2 * n + 6  # bevel factor
         self._ibias = 2 * n + 7  # F/T bias: fx, fy, mx, my (sensor frame)
         self.dim = 2 * n + 11
+        # per plane, the rows that pick its path moments m, m0, m1 and its guide offset out of the state
+        self._select = []
+        for plane in (0, 1):
+            base = plane * (n + 2)
+            eye = np.eye(self.dim)
+            self._select.append((eye[base:base + n], eye[base + n], eye[base + n + 1], eye[self._ig + plane]))
+        r = [cfg.ft_force_sigma_n**2] * 2 + [cfg.ft_torque_sigma_nm**2] * 2
+        self._ft_noise = np.diag(r)
         self._lock = threading.Lock()
         self._fixes: deque[_Fix] = deque(maxlen=64)
         self._history: deque[tuple[float, float, float]] = deque(maxlen=1200)  # (t, tip x, tip y) predicted
@@ -212,7 +217,7 @@ class NeedleEstimator:
             logger.error("the needle-state filter diverged at depth %.2f mm: reset to its prior", s * 1e3)
             self.reset()
             return TipEstimate(0.0, 0.0, max(s, 0.0), 0.0, 0.0, "encoders", valid=False)
-        return self._estimate(st, meas, c, sn, fb_eff, f_w, target, now_s)
+        return self._estimate(st, meas, hx, hy, c, sn, fb_eff, f_w, target, now_s)
 
     def _predict(self, st: Statics, s: float, dt: float, c: float, sn: float, fb_eff: float, cutting: bool) -> None:
         n, cfg, length = self.n, self._cfg, self.model.length_m
@@ -224,21 +229,12 @@ class NeedleEstimator:
             return
         f = np.eye(self.dim)
         tau = self._needle.tissue_relaxation_s
-        reg_inv = np.linalg.inv(st.gram + 1e-4 * length * np.eye(n))
         for plane, direction in ((0, c), (1, sn)):
             base = 0 if plane == 0 else n + 2
+            m_rows, m0, m1, _g = self._select[plane]
             q = self._q_rows(st, plane, direction, fb_eff)  # (n, dim)
-            tip = st.phi_l @ q  # (dim,)
             # where the path at s lies: the tip when it cuts, else the old path
-            old = np.zeros(self.dim)
-            old[base:base + n] = st.phi_l @ reg_inv
-            p_new = tip if d_cut > 0 else old
-            m_rows = np.zeros((n, self.dim))
-            m_rows[:, base:base + n] = np.eye(n)
-            m0 = np.zeros(self.dim)
-            m0[base + n] = 1.0
-            m1 = np.zeros(self.dim)
-            m1[base + n + 1] = 1.0
+            p_new = st.phi_l @ q if d_cut > 0 else st.phi_l @ st.gram_inv @ m_rows
             dm = ds * (np.outer(st.phi_l, p_new) - st.advect @ m_rows) + (dt / tau) * (st.gram @ q - m_rows)
             dm0 = ds * p_new + (dt / tau) * (st.phi_bar @ q - m0)
             dm1 = ds * (length * p_new - m0) + (dt / tau) * (st.phi_bar1 @ q - m1)
@@ -263,19 +259,12 @@ class NeedleEstimator:
 
     def _ft_rows(self, st: Statics, c: float, sn: float, fb_eff: float) -> np.ndarray:
         """(4, dim) rows: the sensor-frame lateral forces and moments (fx, fy, mx, my) plus their biases."""
-        n = self.n
         planes = []
         for plane, direction in ((0, c), (1, sn)):
-            base = 0 if plane == 0 else n + 2
+            _m, m0, m1, g = self._select[plane]
             q = self._q_rows(st, plane, direction, fb_eff)
             bevel = np.zeros(self.dim)
             bevel[self._ib] = fb_eff * direction
-            m0 = np.zeros(self.dim)
-            m0[base + n] = 1.0
-            m1 = np.zeros(self.dim)
-            m1[base + n + 1] = 1.0
-            g = np.zeros(self.dim)
-            g[self._ig + plane] = 1.0
             guide = -st.k_g * (st.phi_g @ q - g) if st.x_g_m > 0 else np.zeros(self.dim)
             force = -st.k_t * (st.phi_bar @ q - m0) + guide + bevel
             moment = -st.k_t * (st.phi_bar1 @ q - m1) + st.x_g_m * guide + st.length_m * bevel
@@ -291,11 +280,9 @@ class NeedleEstimator:
         return rows
 
     def _update_ft(self, st: Statics, meas: Measurements, c: float, sn: float, fb_eff: float) -> None:
-        cfg = self._cfg
         h = self._ft_rows(st, c, sn, fb_eff)
         y = np.array([meas.force_n[0], meas.force_n[1], meas.torque_nm[0], meas.torque_nm[1]])
-        r = np.diag([cfg.ft_force_sigma_n**2] * 2 + [cfg.ft_torque_sigma_nm**2] * 2) * 1.0
-        self._kalman(h, y - h @ self.z, r)
+        self._kalman(h, y - h @ self.z, self._ft_noise)
 
     def _update_fix(self, fix: _Fix, hx: np.ndarray, hy: np.ndarray) -> None:
         # the tip the filter predicted when the frame was imaged (the nearest kept period)
@@ -322,23 +309,20 @@ class NeedleEstimator:
         self.P = ikh @ self.P @ ikh.T + gain @ r @ gain.T  # Joseph form: stays symmetric positive
         self.P = 0.5 * (self.P + self.P.T)
 
-    def _estimate(self, st: Statics, meas: Measurements, c: float, sn: float, fb_eff: float, f_w: float,
-                  target: tuple[float, float], now_s: float) -> TipEstimate:
+    def _estimate(self, st: Statics, meas: Measurements, hx: np.ndarray, hy: np.ndarray, c: float, sn: float,
+                  fb_eff: float, f_w: float, target: tuple[float, float], now_s: float) -> TipEstimate:
         n = self.n
-        hx, hy = self._tip_rows(st, c, sn, fb_eff)
         qx = self._q_rows(st, 0, c, fb_eff) @ self.z
         qy = self._q_rows(st, 1, sn, fb_eff) @ self.z
-        sigma = math.sqrt(max(float(hx @ self.P @ hx), float(hy @ self.P @ hy), 0.0))
         s = meas.rail.position
         source = "imaging" if now_s - self._last_fix_s <= self._cfg.max_imaging_gap_s else "encoders"
         model = ModelState(
-            s_m=s, phi_rad=meas.rotation.position, velocity_m_s=meas.rail.velocity,
-            omega_rad_s=meas.rotation.velocity, m_x=self.z[0:n].copy(), m_y=self.z[n + 2:2 * n + 2].copy(),
+            s_m=s, phi_rad=meas.rotation.position, m_x=self.z[0:n].copy(), m_y=self.z[n + 2:2 * n + 2].copy(),
             guide_offset_m=(float(self.z[self._ig]), float(self.z[self._ig + 1])),
             bevel_force_n=self._needle.bevel_force_n * float(self.z[self._ib]), axial_force_n=f_w, statics=st,
         )
         return TipEstimate(
             x_m=float(hx @ self.z), y_m=float(hy @ self.z), z_m=max(s, 0.0),
             slope_x=float(st.dphi_l @ qx), slope_y=float(st.dphi_l @ qy), source=source,
-            target_x_m=target[0], target_y_m=target[1], sigma_m=sigma, model=model,
+            target_x_m=target[0], target_y_m=target[1], model=model,
         )

@@ -178,8 +178,7 @@ class ControlLoop:
             out = self._controller.step(ControlInputs(
                 depth_m=meas.rail.position, target_depth_m=target, tip_x_m=tip.x_m, tip_y_m=tip.y_m,
                 slope_x=tip.slope_x, slope_y=tip.slope_y, phi_rad=meas.rotation.position, dt_s=self._period_s,
-                target_x_m=tip.target_x_m, target_y_m=tip.target_y_m, velocity_m_s=meas.rail.velocity,
-                omega_rad_s=meas.rotation.velocity, model=tip.model,
+                target_x_m=tip.target_x_m, target_y_m=tip.target_y_m, model=tip.model,
             ))
             if out.status != "ok":
                 self._sup.fault(f"controller {self._controller.name} failed: {out.status}", R.CONTROLLER_FAILED)

@@ -67,6 +67,7 @@ class Statics:
     phi_l: np.ndarray  # (n,) mode values at the tip
     dphi_l: np.ndarray  # (n,) mode slopes at the tip
     gram: np.ndarray  # (n, n) G(s) = int phi phi^T over the inserted length
+    gram_inv: np.ndarray  # (n, n) G(s)^-1, regularised: the path's modal coordinates from its moments
     advect: np.ndarray  # (n, n) H(s) G(s)^-1: how the path's moments slide as the needle advances
     phi_bar: np.ndarray  # (n,) int phi dz (for the force on the sensor)
     phi_bar1: np.ndarray  # (n,) int x phi dz (for its moment)
@@ -164,9 +165,10 @@ class NeedleModel:
         else:
             phi_g, x_g = np.zeros(n), 0.0
         # G^-1 regularised: with a few millimetres inserted G is nearly singular (and its moments tiny).
-        advect = h @ np.linalg.inv(gram + 1e-4 * length * np.eye(n))
+        gram_inv = np.linalg.inv(gram + 1e-4 * length * np.eye(n))
+        advect = h @ gram_inv
         k_no_axial = np.diag(self.k_modal) + self.k_t * gram + self.k_g * np.outer(phi_g, phi_g)
-        hit = (gram, advect, phi_bar, phi_bar1, phi_g, np.array(x_g), k_no_axial)
+        hit = (gram, gram_inv, advect, phi_bar, phi_bar1, phi_g, np.array(x_g), k_no_axial)
         if len(self._cache) > 50_000:
             self._cache.clear()
         self._cache[key] = hit
@@ -174,10 +176,11 @@ class NeedleModel:
 
     def statics(self, s_m: float, axial_force_n: float) -> Statics:
         """The quasi-static maps at inserted length ``s_m`` under the measured axial force (compressive > 0)."""
-        gram, advect, phi_bar, phi_bar1, phi_g, x_g, k_no_axial = self._geometry(s_m)
+        gram, gram_inv, advect, phi_bar, phi_bar1, phi_g, x_g, k_no_axial = self._geometry(s_m)
         k_inv = np.linalg.inv(k_no_axial - max(axial_force_n, 0.0) * self.geometric)
         return Statics(
             s_m=s_m, q_b=k_inv @ self.phi_l, q_m=self.k_t * k_inv, q_g=self.k_g * (k_inv @ phi_g),
-            phi_l=self.phi_l, dphi_l=self.dphi_l, gram=gram, advect=advect, phi_bar=phi_bar, phi_bar1=phi_bar1,
+            phi_l=self.phi_l, dphi_l=self.dphi_l, gram=gram, gram_inv=gram_inv, advect=advect, phi_bar=phi_bar,
+            phi_bar1=phi_bar1,
             phi_g=phi_g, x_g_m=float(x_g), k_t=self.k_t, k_g=self.k_g, length_m=self.length_m,
         )

@@ -26,14 +26,14 @@ MODEL = NeedleModel(CONFIG.needle)
 def _offset_state(s_m: float, offset_m: tuple[float, float], phi_rad: float) -> ModelState:
     """A needle that has cut a straight path offset sideways by ``offset_m`` down to ``s_m``."""
     st_ = MODEL.statics(s_m, 0.5)
-    return ModelState(s_m=s_m, phi_rad=phi_rad, velocity_m_s=0.01, omega_rad_s=0.0, m_x=offset_m[0] * st_.phi_bar,
+    return ModelState(s_m=s_m, phi_rad=phi_rad, m_x=offset_m[0] * st_.phi_bar,
                       m_y=offset_m[1] * st_.phi_bar, guide_offset_m=offset_m, bevel_force_n=0.15, axial_force_n=0.5,
                       statics=st_)
 
 
 def _inputs(est: ModelState, target_m: float = 0.08, dt_s: float = 1.0 / CONFIG.mpc.rate_hz) -> ControlInputs:
     return ControlInputs(depth_m=est.s_m, target_depth_m=target_m, tip_x_m=0.0, tip_y_m=0.0, slope_x=0.0,
-                         slope_y=0.0, phi_rad=est.phi_rad, dt_s=dt_s, velocity_m_s=est.velocity_m_s, model=est)
+                         slope_y=0.0, phi_rad=est.phi_rad, dt_s=dt_s, model=est)
 
 
 def _rest_tip(est: ModelState) -> np.ndarray:
@@ -70,9 +70,8 @@ def _closed_loop_on_the_model(allow_rotation: bool, offset_m: tuple[float, float
     dt = 1.0 / config.mpc.rate_hz
     for _ in range(400):
         st_ = MODEL.statics(float(x[0]), est.axial_force_n)
-        est = ModelState(s_m=float(x[0]), phi_rad=float(x[1]), velocity_m_s=0.01, omega_rad_s=0.0,
-                         m_x=x[2:2 + MODEL.n], m_y=x[2 + MODEL.n:], guide_offset_m=offset_m, bevel_force_n=0.15,
-                         axial_force_n=0.5, statics=st_)
+        est = ModelState(s_m=float(x[0]), phi_rad=float(x[1]), m_x=x[2:2 + MODEL.n], m_y=x[2 + MODEL.n:],
+                         guide_offset_m=offset_m, bevel_force_n=0.15, axial_force_n=0.5, statics=st_)
         out = mpc.step(_inputs(est, target_m=depth_m, dt_s=dt))
         assert out.status == "ok", out.status
         if out.insertion_velocity_m_s == 0.0:
