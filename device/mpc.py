@@ -40,7 +40,6 @@ import math
 import os
 import subprocess
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,12 +61,7 @@ FORCE_SCALE_N = 1e-2
 SPEED_SCALE_M_S = 1e-3
 ROTATION_SCALE_RAD_S = 1.0
 
-_COMPILE_LOCK = threading.Lock()
 _SWITCH_MARGIN = 0.05  # a half-turn plan replaces the shifted one only if it costs this much less
-
-
-def _map_size(n: int) -> int:
-    return 4 + 4 * n + 2 * n * n
 
 
 def pack_maps(st: Statics) -> np.ndarray:
@@ -96,7 +90,8 @@ class Layout:
 
     @property
     def n_maps(self) -> int:
-        return _map_size(self.n)
+        """Length of :func:`pack_maps`' vector."""
+        return 4 + 4 * self.n + 2 * self.n * self.n
 
     # parameter vector: maps at s0, maps at s1, then the scalars below
     SCALARS = ("s0", "s1", "bevel_force", "gx", "gy", "ref_x", "ref_y", "target_depth", "v_ref", "v_prev",
@@ -214,7 +209,8 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     res.append(sw["weight_terminal"] * (tip_rest + scal("lookahead") * head - ref) / TIP_SCALE_M)
     r = ca.vertcat(*res)
     jac = ca.jacobian(r, us)
-    lsq = ca.Function("lsq", [x0, us, p], [r, jac, ca.vertcat(*tip_path), ca.vertcat(*depth_path)])
+    lsq = ca.Function("lsq", [x0, us, p], [r, jac])
+    rollout = ca.Function("rollout", [x0, us, p], [ca.vertcat(*tip_path), ca.vertcat(*depth_path)])
     plan = ca.SX.sym("U", lay.nu)
     cost_fn = ca.Function("pin_mpc_cost", [x0, plan, p], [0.5 * ca.sumsqr(ca.substitute(r, us, plan / scale))],
                           ["x0", "U", "P"], ["cost"])
@@ -232,7 +228,7 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     mlx, mla = ca.MX.sym("lam_x0", lay.nu), ca.MX.sym("lam_a0", lay.nu)
     mscale = ca.MX(scale)
     us0 = mu / mscale
-    r0, j0, _tp, _dp = lsq(mx0, us0, mp)
+    r0, j0 = lsq(mx0, us0, mp)
     # Levenberg-Marquardt damping of the step (plus the regularisation DAQP needs, control.md)
     h = ca.mtimes(j0.T, j0) + (1e-6 + mp[lay.scalar("damping")]) * ca.MX.eye(lay.nu)
     g = ca.mtimes(j0.T, r0)
@@ -247,14 +243,14 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     primal = ca.vertcat(ca.fmax(lbx - dus, 0), ca.fmax(dus - ubx, 0), ca.fmax(lba - ax, 0), ca.fmax(ax - uba, 0))
     kkt = ca.fmax(ca.mmax(ca.fabs(stationarity)) / (1.0 + ca.mmax(ca.fabs(g))), ca.mmax(primal))
     us_new = us0 + dus
-    _r1, _j1, tip_new, depth_new = lsq(mx0, us_new, mp)
+    tip_new, depth_new = rollout(mx0, us_new, mp)  # the predicted path under the new plan (no Jacobian)
     cost = 0.5 * ca.dot(r0, r0)
-    return cost_fn, ca.Function(
+    return ca.Function(
         "pin_mpc_rti", [mx0, mu, mp, mlbu, mubu, mlba, muba, mlx, mla],
         [us_new * mscale, sol["lam_x"], sol["lam_a"], cost, kkt, tip_new, depth_new],
         ["x0", "U", "P", "lbu", "ubu", "lba", "uba", "lam_x0", "lam_a0"],
         ["U_new", "lam_x", "lam_a", "cost", "kkt", "tip_path", "depth_path"],
-    )
+    ), cost_fn
 
 
 def _cache_dir(mpc: MpcConfig) -> Path:
@@ -272,7 +268,7 @@ def compile_functions(fns: list[ca.Function], mpc: MpcConfig) -> list[ca.Functio
     """
     cas = Path(ca.GlobalOptions.getCasadiPath())
     inc = Path(ca.GlobalOptions.getCasadiIncludePath())
-    with _COMPILE_LOCK, tempfile.TemporaryDirectory(prefix="pin-mpc-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="pin-mpc-") as tmp:
         src = Path(tmp) / "pin_mpc_rti.c"
         gen = ca.CodeGenerator(src.name, {"with_header": False})
         for fn in fns:
@@ -359,7 +355,7 @@ def make_solver(config: DeviceConfig) -> tuple[RtiSolver, ca.Function]:
     mpc, lim = config.mpc, config.limits
     key = "|".join(m.model_dump_json() for m in (config.needle, mpc, lim))
     if key not in _BUILT:
-        cost_fn, fn = build_function(config.needle, mpc, v_max=lim.max_insertion_speed_m_s,
+        fn, cost_fn = build_function(config.needle, mpc, v_max=lim.max_insertion_speed_m_s,
                                      w_max=lim.max_rotation_speed_rad_s)
         compiled = compile_functions([fn, cost_fn], mpc) if mpc.codegen else [fn, cost_fn]
         _BUILT[key] = (compiled[0], compiled[1], fn)
@@ -402,7 +398,6 @@ class NonlinearMpc:
         self._held = None
         self._u_prev = (0.0, 0.0)
         self.solves = 0
-        self.restarts = 0
 
     def _bounds(self, v_ref: float, f_w: float) -> None:
         s, lim, needle = self._solver, self._cfg.limits, self._cfg.needle
@@ -444,7 +439,6 @@ class NonlinearMpc:
             s.U[:] = best
             s.lam_x[:] = 0.0
             s.lam_a[:] = 0.0
-            self.restarts += 1
 
     def step(self, inputs: ControlInputs) -> ControlOutput:
         t0 = time.perf_counter()
