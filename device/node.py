@@ -41,7 +41,6 @@ class DeviceNode:
                  on_monitor_lost: str = "hold", require_monitor: bool = True, imaging_max_age_s: float = 0.5) -> None:
         self._session = session
         self._imaging_max_age_s = imaging_max_age_s
-        self.imaging_too_old = 0
         self.robot_id = robot_id
         self._supervisor = supervisor
         self._estimator = estimator
@@ -107,8 +106,8 @@ class DeviceNode:
         if msg is None:
             return
         self.imaging_received += 1
-        if msg.latency_s > self._imaging_max_age_s:
-            self.imaging_too_old += 1
+        if msg.latency_s > self._imaging_max_age_s:  # counted and published with the other rejects
+            self.decoder.count_reject(self._imaging_key, "stale", f"fix {msg.latency_s:.3f} s old")
             return
         p, t = msg.position_m, msg.target_m
         self._estimator.on_imaging(p.x, p.y, p.z, time.monotonic() - msg.latency_s, sigma_m=msg.sigma_m or None,
