@@ -22,17 +22,12 @@ from pathlib import Path
 import can
 import zenoh
 
-from bench.stack import Procs, free_port, start_stack, wait_for, zenoh_config
+from bench.stack import Procs, free_port, percentile, start_stack, wait_for, zenoh_config
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
 from protocol.cia402 import Controlword
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
-
-
-def _pct(values: list[float], q: float) -> float:
-    v = sorted(values)
-    return v[min(len(v) - 1, int(q * (len(v) - 1)))]
 
 
 def main() -> None:
@@ -94,7 +89,7 @@ def main() -> None:
     print(f"abort latency, {ns.n} aborts during insertion, device at {1e3 / ns.period_ms:.0f} Hz publishing 5 keys "
           f"per period, monitor recording ({overruns} overruns in {periods} periods):")
     for name, v in (("command -> ack", ack_ms), ("command -> drives' quick stop on CAN", stop_ms)):
-        print(f"  {name:<38} median {statistics.median(v):.2f} ms, p99 {_pct(v, 0.99):.2f} ms, "
+        print(f"  {name:<38} median {statistics.median(v):.2f} ms, p99 {percentile(v, 0.99):.2f} ms, "
               f"max {max(v):.2f} ms (goal p99 < 5 ms)")
 
 

@@ -20,15 +20,10 @@ from pathlib import Path
 
 import zenoh
 
-from bench.stack import CanAnalyser, Procs, States, free_port, start_stack, wait_for, zenoh_config
+from bench.stack import CanAnalyser, Procs, States, free_port, percentile, start_stack, wait_for, zenoh_config
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol.messages import CommandKind, DeviceState
-
-
-def _pct(v: list[float], q: float) -> float:
-    s = sorted(v)
-    return s[min(len(s) - 1, int(q * (len(s) - 1)))]
 
 
 def measure(rate_hz: float, seconds: float) -> tuple[list[float], int, int, str]:
@@ -71,7 +66,7 @@ def main() -> None:
     for rate in (float(r) for r in ns.rates_hz.split(",")):
         errors, overruns, periods, own = measure(rate, ns.seconds)
         print(f"  {rate:6.0f} Hz: {len(errors)} periods, |interval - period| median "
-              f"{statistics.median(errors):.3f} ms, p99 {_pct(errors, 0.99):.3f} ms, max {max(errors):.3f} ms; "
+              f"{statistics.median(errors):.3f} ms, p99 {percentile(errors, 0.99):.3f} ms, max {max(errors):.3f} ms; "
               f"device overruns {overruns} in {periods} periods")
         print(f"          the loop's own clock (no hub in between): {own}")
 

@@ -22,6 +22,12 @@ from protocol.cia402 import Controlword
 from protocol.messages import DeviceState, DeviceStatus, SimFault
 
 
+def percentile(values: list[float], q: float) -> float:
+    """The ``q`` quantile (0..1) of ``values``, the sample at rank floor(q (n - 1)), no interpolation."""
+    v = sorted(values)
+    return v[min(len(v) - 1, int(q * (len(v) - 1)))]
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
