@@ -113,7 +113,6 @@ class NeedleModel:
     """
 
     def __init__(self, cfg: NeedleModelConfig) -> None:
-        self.cfg = cfg
         self.n = cfg.modes
         self.length_m = cfg.length_m
         bl = beta_l(self.n)

@@ -76,7 +76,6 @@ class DeviceNode:
         self._monitor_sub = session.liveliness().declare_subscriber(
             keys.monitors_alive_selector(), self._on_monitor_liveliness, history=True)
         self._token: zenoh.LivelinessToken | None = None
-        self.imaging_received = 0
 
     def announce(self) -> None:
         """Declare the device's liveliness token (once the loop runs)."""
@@ -105,7 +104,6 @@ class DeviceNode:
         msg = self.decoder.decode(self._imaging_key, ImagingTip, sample.payload.to_bytes())
         if msg is None:
             return
-        self.imaging_received += 1
         if msg.latency_s > self._imaging_max_age_s:  # counted and published with the other rejects
             self.decoder.count_reject(self._imaging_key, "stale", f"fix {msg.latency_s:.3f} s old")
             return
