@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim import kernels
 from sim.scenario import Scenario
 
 _GRID_M = 2.5e-4  # spatial grid of the mode tables and of the cut path
@@ -169,13 +170,10 @@ class NeedleTissue:
         self._rows = np.zeros((0, n))
         self._out: Outputs | None = None
         two = 2 * n
-        self._k_full = np.zeros((two, two))
-        self._c_full = np.zeros((two, two))
-        self._eye = np.eye(n)
         self._k0 = np.diag(self.k_modal)
-        self._c0 = np.diag(self.c_modal)
-        self._mass_a0 = self.m3 * 4.0 / self.dt**2 * np.eye(two)
-        self._no_rows = np.zeros((0, n))
+        self._rows_buf = np.zeros((len(self.z), n))  # mode values at the tissue points (kernels fill it)
+        self._zero2 = np.zeros(2)
+        self._tip_row = np.ascontiguousarray(self.modes.phi[-1])
         self._steps = 0
         self.q = np.zeros(two)
         self.dq = np.zeros(two)
@@ -287,9 +285,9 @@ class NeedleTissue:
             if elastic >= self.scenario.tip.puncture_force_n or self.forces_by_depth is not None:
                 st.punctured = True
         # Rotation: the paper's coupling terms (from the last step) and Coulomb shaft friction.
-        a, b, da, db, dda, ddb = st.a, st.b, st.da, st.db, st.dda, st.ddb
-        i_eff = self.i2 + self.m3 * float(a @ a + b @ b)
-        coupling = 2 * self.m3 * float(a @ da + b @ db) * st.omega + self.m3 * float(a @ ddb - b @ dda)
+        aa, ada, cross, _wa, _wb = kernels.modal_sums(self.q, self.dq, self.ddq, self._tip_row)
+        i_eff = self.i2 + self.m3 * aa
+        coupling = 2 * self.m3 * ada * st.omega + self.m3 * cross
         w, m_w = self._coulomb_step(st.omega, torque_u_nm - coupling, self._torque_limit(), i_eff, dt)
         st.alpha = (w - st.omega) / dt
         st.omega = w
@@ -314,24 +312,6 @@ class NeedleTissue:
         tip = min(st.s, depth)
         return slice(0, min(int(max(tip, 0.0) / _GRID_M), len(self.z)))
 
-    def _mode_rows(self, z: np.ndarray) -> np.ndarray:
-        """Mode values at world depths z (needle coordinate x = z - s + L). The tissue grid and the mode
-        table share their spacing, so the points are one slice of the table, interpolated by one fraction."""
-        if len(z) == 0:
-            return self._no_rows
-        u0 = (z[0] - self.st.s + self.L) / _GRID_M
-        last = len(self.modes.x) - 1
-        if u0 < 0.0 or u0 + len(z) > last:  # off the table (never for a needle inside its own length)
-            u = np.clip((z - self.st.s + self.L) / _GRID_M, 0.0, last - 1e-6)
-            i = u.astype(int)
-            f = (u - i)[:, None]
-            return (1 - f) * self.modes.phi[i] + f * self.modes.phi[i + 1]
-        i0 = int(u0)
-        f = u0 - i0
-        lo = self.modes.phi[i0:i0 + len(z)]
-        hi = self.modes.phi[i0 + 1:i0 + 1 + len(z)]
-        return lo + f * (hi - lo)
-
     def _advance_cut(self) -> slice:
         st = self.st
         if st.punctured and st.s > st.cut_depth:
@@ -345,82 +325,33 @@ class NeedleTissue:
 
     def _tip_inertial(self) -> tuple[float, float]:
         st = self.st
-        p_tip = self.modes.phi[-1]
-        wa, wb = float(p_tip @ st.a), float(p_tip @ st.b)
+        _aa, _ada, _cross, wa, wb = kernels.modal_sums(self.q, self.dq, self.ddq, self._tip_row)
         c, s = math.cos(st.phi), math.sin(st.phi)
         return c * wa - s * wb, s * wa + c * wb
 
     def _modes_step(self, f_w: float, idx: slice) -> None:
-        st, n, dt, m3 = self.st, self.n, self.dt, self.m3
-        c, s = math.cos(st.phi), math.sin(st.phi)
-        rot_t = np.array([[c, s], [-s, c]])  # inertial -> turning frame
-        # Bending stiffness with axial compression (geometric stiffness) and centrifugal softening.
-        k_diag = self._k0 - f_w * self.modes.geometric - (m3 * st.omega**2) * self._eye
-        c_diag = self._c0
-        rhs = np.zeros((n, 2))  # generalised forces, columns: planes a and b
-        # Guide spring at the needle point inside the template.
-        x_g = self.guide_z - st.s + self.L
-        if 0.0 < x_g < self.L:
-            p_g, _ = self.modes.at(x_g)
-            k_diag = k_diag + self.k_guide * np.outer(p_g, p_g)
-            rhs += self.k_guide * np.outer(p_g, rot_t @ self.guide_offset)
-        # Tissue springs to the cut path, and damping, along the inserted length.
-        inside = idx.stop > 0
-        rows = self._mode_rows(self.z[idx]) if inside else self._no_rows
-        self._idx, self._rows = idx, rows
-        c_tis = None
-        if inside:
-            weighted = (self.k_factor[idx] * _GRID_M)[:, None] * rows
-            gram = rows.T @ weighted
-            k_diag = k_diag + self.k_t * gram
-            c_tis = self.c_t * gram
-            c_diag = c_diag + c_tis
-            rhs += self.k_t * (weighted.T @ (self.path[idx] @ rot_t.T))
+        """One Newmark step of the bending modes (compiled: ``sim.kernels.modes_step``)."""
+        st = self.st
         # Bevel force at the tip while it cuts, fixed in the turning frame; an inclusion's push.
         if st.punctured and st.v > 0 and st.s >= st.cut_depth - 1e-6:
             i = min(int(max(st.s, 0.0) / _GRID_M), len(self.z) - 1)
             fb = self.scenario.tip.bevel_force_n * self._inclusion_factor[i] * math.tanh(st.v / _V0_M_S)
-            force = fb * np.asarray(self.bevel_body)
+            fa, fb_ = fb * self.bevel_body[0], fb * self.bevel_body[1]
             if self.scenario.tissue.inclusions:
-                force = force + rot_t @ np.array([self._inclusion_push(st.s, self._tip_inertial()[0]), 0.0])
-            rhs += np.outer(self.modes.phi[-1], force)
-            self._tip_force_body = force
+                push = self._inclusion_push(st.s, self._tip_inertial()[0])
+                fa, fb_ = fa + math.cos(st.phi) * push, fb_ - math.sin(st.phi) * push
+            self._tip_force_body = np.array((fa, fb_))
         else:
-            self._tip_force_body = np.zeros(2)
-        if self.tip_load_n.any():
-            rhs += np.outer(self.modes.phi[-1], rot_t @ self.tip_load_n)
-        # The 2n system on q = [a; b]: frame (Euler) terms and tissue damping of the turning frame
-        # couple the planes in stiffness, gyroscopic terms in damping.
-        w, al = st.omega, st.alpha
-        k_full, c_full = self._k_full, self._c_full
-        k_off = (m3 * al) * self._eye if c_tis is None else (m3 * al) * self._eye + w * c_tis
-        k_full[:n, :n] = k_diag
-        k_full[n:, n:] = k_diag
-        k_full[:n, n:] = -k_off
-        k_full[n:, :n] = k_off
-        gyro = (2 * m3 * w) * self._eye
-        c_full[:n, :n] = c_diag
-        c_full[n:, n:] = c_diag
-        c_full[:n, n:] = -gyro
-        c_full[n:, :n] = gyro
-        f = rhs.T.reshape(-1)
-        # Newmark, average acceleration (beta 1/4, gamma 1/2).
-        q, dq, ddq = self.q, self.dq, self.ddq
-        a0, a1 = 4.0 / dt**2, 2.0 / dt
-        k_eff = k_full + a1 * c_full + self._mass_a0
-        f_eff = f + m3 * (a0 * q + (2 * a1) * dq + ddq) + c_full @ (a1 * q + dq)
-        q_new = np.linalg.solve(k_eff, f_eff)
-        ddq_new = a0 * (q_new - q) - (2 * a1) * dq - ddq
-        dq_new = dq + (dt / 2) * (ddq + ddq_new)
-        self.q, self.dq, self.ddq = q_new, dq_new, ddq_new
-        st.a, st.b, st.da, st.db = q_new[:n], q_new[n:], dq_new[:n], dq_new[n:]
-        st.dda, st.ddb = ddq_new[:n], ddq_new[n:]
-        # The cut path relaxes towards the needle (tissue creep, tau_r >> dt: every 4th step).
+            self._tip_force_body = self._zero2
         self._steps += 1
-        if inside and self.tau_r < 1e5 and self._steps % 4 == 0:
-            wa, wb = rows @ st.a, rows @ st.b
-            w_in = np.column_stack((c * wa - s * wb, s * wa + c * wb))
-            self.path[idx] += (w_in - self.path[idx]) * (4 * dt / self.tau_r)
+        stop = idx.stop
+        kernels.modes_step(self.q, self.dq, self.ddq, self.path, self._rows_buf, self.modes.phi, self.z,
+                           self.k_factor, self.k_modal, self.c_modal, self.modes.geometric, self.guide_offset,
+                           self._tip_force_body, self.tip_load_n, stop, st.s, st.phi, st.omega, st.alpha, f_w,
+                           self.m3, self.dt, self.L, _GRID_M, self.guide_z, self.k_guide, self.k_t, self.c_t,
+                           self.tau_r, stop > 0 and self.tau_r < 1e5 and self._steps % 4 == 0)
+        self._idx = idx
+        self._rows = self._rows_buf[:stop]
 
     def _compute_outputs(self, idx: slice, f_w: float) -> Outputs:
         st, modes = self.st, self.modes
@@ -433,17 +364,8 @@ class NeedleTissue:
         fx = fy = mx = my = 0.0
         energy = 0.0
         if idx.stop > 0:
-            zs = self.z[idx]
-            rows = self._rows
-            wa, wb = rows @ st.a, rows @ st.b
-            rot_t = np.array([[c, s], [-s, c]])
-            path_body = self.path[idx] @ rot_t.T
-            kk = self.k_t * self.k_factor[idx] * _GRID_M
-            ga, gb = -kk * (wa - path_body[:, 0]), -kk * (wb - path_body[:, 1])
-            x_local = zs - st.s + self.L
-            fx, fy = float(ga.sum()), float(gb.sum())
-            mx, my = float(-(x_local * gb).sum()), float((x_local * ga).sum())
-            energy = 0.5 * float((kk * ((wa - path_body[:, 0]) ** 2 + (wb - path_body[:, 1]) ** 2)).sum())
+            fx, fy, mx, my, energy = kernels.tissue_loads(self.q, self.path, self._rows_buf, self.z, self.k_factor,
+                                                          idx.stop, st.s, st.phi, self.L, _GRID_M, self.k_t)
         x_g = self.guide_z - st.s + self.L
         if 0.0 < x_g < self.L:
             p_g, _ = modes.at(x_g)
