@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
+import time
 
 logger = logging.getLogger(__name__)
 
@@ -20,3 +22,64 @@ def set_realtime(priority: int | None, what: str) -> bool:
         return False
     logger.info("%s: SCHED_FIFO priority %d", what, priority)
     return True
+
+
+def realtime_other_threads(priority: int | None, what: str) -> int:
+    """Give every thread of this process still under normal scheduling SCHED_FIFO ``priority``.
+
+    The GIL has no priority inheritance: a thread that holds it and is preempted by an ordinary
+    process (a compiler, another program on the core) keeps a SCHED_FIFO thread waiting for a whole
+    timeslice, several milliseconds. Zenoh's runtime threads take the GIL too (Python callbacks, log
+    forwarding), so in a process that drives or emulates hardware they run under SCHED_FIFO as well,
+    below its time-critical threads. Returns how many threads were changed.
+    """
+    if priority is None:
+        return 0
+    changed = 0
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return 0
+    for tid in tids:
+        try:
+            if os.sched_getscheduler(tid) == os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+                changed += 1
+        except (OSError, AttributeError) as exc:
+            logger.warning("%s: SCHED_FIFO %d for thread %d not permitted (%s)", what, priority, tid, exc)
+            return changed
+    logger.info("%s: %d more threads under SCHED_FIFO priority %d", what, changed, priority)
+    return changed
+
+
+class CollectorPacing:
+    """Garbage collection where a real-time process chooses, never in the middle of its work.
+
+    :meth:`freeze` moves everything allocated at start-up (libraries, object dictionaries, compiled
+    code) out of the collector's sight and turns automatic collection off: a full collection of
+    such a heap pauses every thread of the process for milliseconds, and CPython starts one
+    whenever its counters say so. :meth:`maybe_collect`, called at a moment of slack, collects the
+    young generations at most every ``every_s`` (cheap: only objects allocated since; reference
+    cycles are rare here, refcounting frees the rest).
+    """
+
+    def __init__(self, every_s: float = 1.0) -> None:
+        self._every_s = every_s
+        self._next = 0.0
+        self.collections = 0
+        self.longest_s = 0.0
+
+    def freeze(self) -> None:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+
+    def maybe_collect(self, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        if now < self._next:
+            return
+        self._next = now + self._every_s
+        t0 = time.perf_counter()
+        gc.collect(1)
+        self.collections += 1
+        self.longest_s = max(self.longest_s, time.perf_counter() - t0)

@@ -12,6 +12,13 @@ bus). Only the handful of socketcand messages python-can uses are implemented:
 A client that stops reading (a hung process) gets its frames dropped once its output buffer holds
 more than ``max_buffer_bytes``, so it can never stall the bus for the others; drops are counted.
 On the robot the device opens ``socketcan`` on ``can0`` instead and this hub is not used.
+
+The emulated nodes can sit on the hub itself (:meth:`CanHub.attach`): the hub's thread hands them
+every frame of their channel as it arrives and sends what they answer, in the same pass, with one
+write per client for the whole burst (a SYNC's six TPDOs leave together). So the nodes' answer to a
+SYNC costs no second TCP hop, no text encoding by a second client, and no wait for the GIL between
+the hub's thread and theirs (issue 10: that path made PDOs miss their deadline). Everything on the
+TCP side is unchanged: the device still reaches the bus with python-can's stock ``socketcand``.
 """
 
 from __future__ import annotations
@@ -21,7 +28,12 @@ import selectors
 import socket
 import threading
 import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import can
 
 from protocol.runtime import set_realtime
 from sim.errors import HubError
@@ -43,6 +55,54 @@ class _Client:
     inbuf: bytearray = field(default_factory=bytearray)
     outbuf: bytearray = field(default_factory=bytearray)
     dropped: int = 0
+
+
+class PassTimes:
+    """The longest passes of the hub's loop, and how many took longer than 1 ms (a SYNC waited that long)."""
+
+    def __init__(self) -> None:
+        self.longest_s = 0.0
+        self.over_1ms = 0
+        self.passes = 0
+
+    def record(self, seconds: float) -> None:
+        self.passes += 1
+        if seconds > 1e-3:
+            self.over_1ms += 1
+        if seconds > self.longest_s:
+            self.longest_s = seconds
+
+    def __str__(self) -> str:
+        return f"{self.passes} passes, {self.over_1ms} over 1 ms, longest {self.longest_s * 1e3:.3f} ms"
+
+
+class LocalNodes(Protocol):
+    """What sits on the hub itself: the emulated nodes (``sim.hardware.EmulatedHardware``)."""
+
+    def handle(self, can_id: int, data: bytes, now: float) -> None: ...
+
+    def tick_timers(self, now: float) -> None: ...
+
+
+class LocalPort(can.BusABC):
+    """The python-can bus the local nodes send through: frames go straight to the hub's clients.
+
+    Sent from the hub's own thread (the nodes answering a frame), a frame joins the burst the hub
+    writes when the handler returns; sent from any other thread (fault injection, a test), it is
+    queued and the hub's thread is woken to send it.
+    """
+
+    def __init__(self, hub: CanHub, channel: str) -> None:
+        self._hub = hub
+        self.channel_info = f"local port of the CAN hub, channel {channel}"
+        super().__init__(channel=channel)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._hub.send_local(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        time.sleep(timeout or 0.0)  # the hub hands frames to the nodes itself; nothing to receive here
+        return None, False
 
 
 class CanHub:
@@ -68,6 +128,46 @@ class CanHub:
         self.frames_forwarded = 0
         self.frames_dropped = 0
         self.bad_messages = 0
+        #: how long each pass of the hub's loop kept its thread (a frame that arrives meanwhile waits)
+        self.pass_times = PassTimes()
+        self.local_times = PassTimes()  # the local nodes' handling of one frame (physics included)
+        self.wait_times = PassTimes()  # select() returning later than its timeout allows (preempted)
+        self._local: LocalNodes | None = None
+        self._local_channel = ""
+        self._local_errors: Callable[[int, BaseException], None] | None = None
+        self._foreign: deque[tuple[int, bytes, bool]] = deque()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._hub_thread_id: int | None = None
+        self._dirty: list[_Client] = []  # clients whose burst is written when the current pass ends
+
+    def attach_later(self, channel: str = "pin0") -> LocalPort:
+        """The bus local nodes send through on ``channel``, before they are attached (they need it to be built)."""
+        self._local_channel = channel
+        return LocalPort(self, channel)
+
+    def attach(self, nodes: LocalNodes, channel: str = "pin0", *,
+               on_error: Callable[[int, BaseException], None] | None = None) -> None:
+        """Put ``nodes`` on the hub (channel ``channel``): from now on the hub's thread hands them every frame
+        of that channel and runs their timers (they send through :meth:`attach_later`'s bus).
+
+        ``on_error(can_id, exc)`` is told of a frame whose handling raised (counted and dropped there);
+        without it such a frame is logged.
+        """
+        self._local_channel, self._local_errors = channel, on_error
+        self._local = nodes
+
+    def send_local(self, can_id: int, data: bytes, extended: bool = False) -> None:
+        """A frame from the local nodes to every client on their channel."""
+        if threading.get_ident() == self._hub_thread_id:
+            self._broadcast(None, self._local_channel, can_id, data, extended)
+            return
+        self._foreign.append((can_id, data, extended))
+        try:
+            self._wake_w.send(b"x")
+        except (BlockingIOError, OSError):
+            pass  # already woken (or closing)
 
     @property
     def port(self) -> int:
@@ -83,6 +183,7 @@ class CanHub:
         listener.setblocking(False)
         self._listener = listener
         self._sel.register(listener, selectors.EVENT_READ, None)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
         self._thread = threading.Thread(target=self._run, name="can-hub", daemon=True)
         self._thread.start()
         logger.info("CAN hub (socketcand) listening on %s:%d", self._host, self.port)
@@ -98,6 +199,8 @@ class CanHub:
             self._sel.unregister(self._listener)
             self._listener.close()
         self._sel.close()
+        self._wake_r.close()
+        self._wake_w.close()
 
     def __enter__(self) -> CanHub:
         return self.start()
@@ -109,16 +212,59 @@ class CanHub:
 
     def _run(self) -> None:
         set_realtime(self._rt_priority, "CAN hub")
+        self._hub_thread_id = threading.get_ident()
         while not self._stop.is_set():
-            for key, mask in self._sel.select(timeout=0.05):
+            # with local nodes the loop also keeps their timers (heartbeats) running between frames
+            t_sel = time.perf_counter()
+            timeout = 0.005 if self._local is not None else 0.05
+            events = self._sel.select(timeout=timeout)
+            t_pass = time.perf_counter()
+            self.wait_times.record(max(0.0, t_pass - t_sel - timeout))
+            for key, mask in events:
                 if key.data is None:
                     self._accept()
+                    continue
+                if key.data == "wake":
+                    self._drain_foreign()
                     continue
                 client: _Client = key.data
                 if mask & selectors.EVENT_READ:
                     self._read(client)
                 if mask & selectors.EVENT_WRITE and client.sock.fileno() in self._clients:
                     self._flush(client)
+            if self._local is not None:
+                self._local_call(-1, self._local.tick_timers, time.monotonic())
+            self._write_bursts()
+            busy = time.perf_counter() - t_pass
+            self.pass_times.record(busy)
+
+    def _drain_foreign(self) -> None:
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+        while self._foreign:
+            can_id, data, extended = self._foreign.popleft()
+            self._broadcast(None, self._local_channel, can_id, data, extended)
+
+    def _local_call(self, can_id: int, fn: Callable[..., Any], *args: Any) -> None:
+        t0 = time.perf_counter()
+        try:
+            fn(*args)
+            self.local_times.record(time.perf_counter() - t0)
+        except Exception as exc:  # noqa: BLE001 - a node's fault on one frame must not stop the bus
+            self.bad_messages += 1
+            if self._local_errors is not None:
+                self._local_errors(can_id, exc)
+            else:
+                logger.warning("CAN hub: local nodes failed on frame 0x%03x: %s", can_id, exc)
+
+    def _write_bursts(self) -> None:
+        dirty, self._dirty = self._dirty, []
+        for client in dirty:
+            if client.sock.fileno() in self._clients:
+                self._flush(client)
 
     def _accept(self) -> None:
         if self._listener is None:
@@ -198,26 +344,35 @@ class CanHub:
         if len(payload) != dlc or dlc > 8:
             self.bad_messages += 1
             return
-        id_text = f"{can_id:08X}" if len(words[1]) > 3 else f"{can_id:03X}"
-        now = time.time()
-        line = f"< frame {id_text} {now:.6f} {payload.hex().upper()} >".encode()
+        self._broadcast(sender, sender.channel, can_id, payload, len(words[1]) > 3)
+        if self._local is not None and sender.channel == self._local_channel:
+            # the nodes answer in this pass; their frames join the burst written when it ends
+            self._local_call(can_id, self._local.handle, can_id, payload, time.monotonic())
+
+    def _broadcast(self, sender: _Client | None, channel: str, can_id: int, payload: bytes, extended: bool) -> None:
+        """A frame to every raw client on ``channel`` but its sender, queued for this pass's burst."""
+        id_text = f"{can_id:08X}" if extended else f"{can_id:03X}"
+        line = f"< frame {id_text} {time.time():.6f} {payload.hex().upper()} >".encode()
         t = time.monotonic()
-        for client in list(self._clients.values()):
-            if client is sender or client.state != "raw" or client.channel != sender.channel:
+        for client in self._clients.values():
+            if client is sender or client.state != "raw" or client.channel != channel:
                 continue
             if t - client.raw_since < _HANDSHAKE_HOLD_S:
                 continue
-            self._queue(client, line)
+            self._queue(client, line, defer=True)
         self.frames_forwarded += 1
 
-    def _queue(self, client: _Client, line: bytes, *, force: bool = False) -> None:
+    def _queue(self, client: _Client, line: bytes, *, force: bool = False, defer: bool = False) -> None:
         if not force and len(client.outbuf) > self._max_buffer:
             client.dropped += 1
             self.frames_dropped += 1
             return
         was_empty = not client.outbuf
         client.outbuf += line
-        if was_empty:
+        if defer:
+            if was_empty:
+                self._dirty.append(client)
+        elif was_empty:
             self._flush(client)
 
     def _flush(self, client: _Client) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -24,8 +25,11 @@ def _add_hardware_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--forces", type=Path, help="drive the axial tissue forces from a recorded SESSION.mcap")
     p.add_argument("--truth-out", type=Path, help="write the plant's true final state here as JSON on exit "
                    "(tests and benches; the device never sees it)")
-    p.add_argument("--rt-priority", type=int, default=20,
-                   help="SCHED_FIFO priority of the bus and hub threads, as drive firmware has (0: off)")
+    p.add_argument("--gil-switch-interval-ms", type=float, default=0.2,
+                   help="the longest one of the sim's threads waits for the GIL (the hub's forwarding)")
+    p.add_argument("--rt-priority", type=int, default=30,
+                   help="SCHED_FIFO priority of the hub and the nodes (0: off); above the device's loop (20), "
+                   "as drive firmware runs on its own processor and is never starved by the master")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -48,6 +52,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
+    import time
+
     import can
     import zenoh
 
@@ -55,8 +61,8 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     from protocol.codec import decode, encode
     from protocol.errors import DecodeError
     from protocol.messages import ImagingTip, SimFault
-    from protocol.runtime import set_realtime
-    from sim.canhub import CanHub
+    from protocol.runtime import CollectorPacing, realtime_other_threads, set_realtime
+    from sim.canhub import CanHub, PassTimes
     from sim.errors import HubError, SimError
     from sim.hardware import EmulatedHardware, HardwareConfig
     from sim.replay import forces_from_session
@@ -70,13 +76,13 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     except (SimError, ValueError) as exc:
         print(f"pin-sim hardware: {exc}", file=sys.stderr)
         return 2
-    hub = None
-    if not ns.no_can_hub:
-        try:
-            hub = CanHub(host=ns.can_host, port=ns.can_port, rt_priority=ns.rt_priority or None).start()
-        except HubError as exc:
-            logger.error("%s", exc)
-            return 3
+    # The hub's thread forwards every frame while the bus thread runs the physics: a thread waiting
+    # for the GIL gets it after this long at most (Python's default 5 ms is more than two SYNC periods).
+    sys.setswitchinterval(ns.gil_switch_interval_ms / 1e3)
+    # The hub's port opens only once the nodes are on it (below): a device that connected earlier would
+    # send its NMT start past them.
+    hub = CanHub(host=ns.can_host, port=ns.can_port, rt_priority=ns.rt_priority or None) if not ns.no_can_hub \
+        else None
     zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
     for path, value in transport.session_settings(zargs):
         zconf.insert_json5(path, value)
@@ -93,11 +99,17 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                                             priority=zenoh.Priority.DATA_HIGH, express=True)
             encoding = zenoh.Encoding.APPLICATION_JSON.with_schema(ImagingTip.SCHEMA)
 
-            def publish(msg: ImagingTip) -> None:
-                pub.put(encode(msg), encoding=encoding)
+            put_times = PassTimes()
 
-            bus = can.Bus(interface="socketcand", host=ns.can_host, port=hub.port if hub else ns.can_port,
-                          channel=ns.can_channel, tcp_tune=True)
+            def publish(msg: ImagingTip) -> None:
+                t0 = time.perf_counter()
+                pub.put(encode(msg), encoding=encoding)
+                put_times.record(time.perf_counter() - t0)
+
+            # On its own hub the nodes sit on the hub's thread; on another hub they are a socketcand client.
+            bus = (hub.attach_later(ns.can_channel) if hub is not None else
+                   can.Bus(interface="socketcand", host=ns.can_host, port=ns.can_port, channel=ns.can_channel,
+                           tcp_tune=True))
             hardware: list[EmulatedHardware] = []
 
             def on_inject(query: zenoh.Query) -> None:  # tests and benches only: never on a robot
@@ -117,12 +129,44 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
             try:
                 hw = EmulatedHardware(bus, config, publish_imaging=publish, forces_by_depth=forces)
                 hardware.append(hw)
-                set_realtime(ns.rt_priority or None, "hardware bus thread")
-                logger.info("hardware ready: CAN socketcand %s:%d channel %s, %s, imaging %.0f Hz%s",
+                hw.collector = CollectorPacing()
+                hw.collector.freeze()  # start-up's heap out of the collector's sight; collections after physics
+                if hub is not None:
+                    hw.boot()
+                    hub.attach(hw, ns.can_channel, on_error=lambda can_id, exc: hw.count_bad_frame(can_id, exc))
+                    try:
+                        hub.start()
+                    except HubError as exc:
+                        logger.error("%s", exc)
+                        return 3
+                logger.info("hardware ready: CAN socketcand %s:%d channel %s (%s), %s, imaging %.0f Hz%s",
                             ns.can_host, hub.port if hub else ns.can_port, ns.can_channel,
+                            "nodes on the hub's thread" if hub else "nodes as a client of that hub",
                             transport.describe(zargs), scenario.imaging.rate_hz,
                             f", axial forces replayed from {ns.forces}" if forces else "")
-                hw.run(stop)
+                if hub is not None:
+                    # Zenoh's threads (they take the GIL) and this one: never preempted holding it
+                    realtime_other_threads(max(1, ns.rt_priority - 20) if ns.rt_priority else None, "sim")
+                    stop.wait()
+                else:
+                    set_realtime(ns.rt_priority or None, "hardware bus thread")
+                    hw.run(stop)
+                answers = sorted(hw.sync_answer_s)
+                if answers:
+                    def pct(q: float) -> float:
+                        return answers[min(len(answers) - 1, int(q * (len(answers) - 1)))] * 1e3
+                    logger.info("SYNC answer: %d SYNCs, median %.3f ms, p99 %.3f ms, max %.3f ms; "
+                                "periods whose commands came after the next SYNC: %d", len(answers), pct(0.5),
+                                pct(0.99), answers[-1] * 1e3, hw.counters.late_advances)
+                logger.info("imaging puts: %s; physics per period: %s", put_times, hw.advance_times)
+                if hub is not None:
+                    logger.info("CAN hub: %s; %d frames forwarded, %d dropped", hub.pass_times,
+                                hub.frames_forwarded, hub.frames_dropped)
+                    logger.info("CAN hub: the nodes' handling of a frame: %s; select late: %s", hub.local_times,
+                                hub.wait_times)
+                if hw.collector is not None:
+                    logger.info("garbage collection: %d young-generation collections, longest %.3f ms",
+                                hw.collector.collections, hw.collector.longest_s * 1e3)
                 truth = hw.truth()
                 if ns.truth_out:
                     import json
@@ -140,7 +184,16 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     return 0
 
 
+def _single_blas_thread() -> None:
+    """One BLAS thread, set before numpy loads: this process's matrices are small, and a BLAS worker
+    pool spins between calls, which under SCHED_FIFO (``protocol.runtime.realtime_other_threads``)
+    would starve the real-time threads."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
 def main(argv: list[str] | None = None) -> int:
+    _single_blas_thread()
     stop = threading.Event()
 
     def _on_signal(_signum: int, _frame: object) -> None:

@@ -5,12 +5,16 @@ the SDO server (identity, supported modes, rated values, PDO mapping, live proce
 NMT slave are the canopen library's. The process data themselves are packed with
 :mod:`protocol.can_frames`, whose layout the tests check against the EDS PDO mapping.
 
-One thread polls the bus. On every SYNC from the master it advances the plant by the nominal SYNC
-period in fixed steps (lockstep, so a run is a function of its scenario and seed whatever the
-scheduling jitter), the drives' servo loops running at the plant step, and answers with the nodes'
-TPDOs, as cyclic-synchronous CiA 402 drives do. Heartbeats run on wall time. The image-based tip
-tracker publishes on the ``imaging`` Zenoh key at its rate, each frame its latency after it was
-imaged (plant time).
+One thread polls the bus. On every SYNC from the master the nodes answer at once with their TPDOs,
+the values sampled at that SYNC, as cyclic-synchronous CiA 402 drives do. The plant advances by the
+nominal SYNC period in fixed steps (lockstep, so a run is a function of its scenario and seed
+whatever the scheduling jitter), the drives' servo loops running at the plant step, as soon as the
+period's commands are in (the rotation drive's RPDO1, the last frame the master sends in a period);
+if they never come, the next SYNC advances it first with the commands held. So the physics runs in
+the period's slack, never between a SYNC and its answer: the answer's latency is bounded by the
+frames' own handling (issue 10), and the commands are applied over the same intervals as before.
+Heartbeats run on wall time. The image-based tip tracker publishes on the ``imaging`` Zenoh key at
+its rate, each frame its latency after it was imaged (plant time).
 """
 
 from __future__ import annotations
@@ -33,6 +37,9 @@ from protocol import can_frames as cf
 from protocol.cia402 import DriveState
 from protocol.errors import CanFrameError
 from protocol.messages import ImagingTip, Vector3
+from protocol.runtime import CollectorPacing
+from sim import kernels
+from sim.canhub import PassTimes
 from sim.drives import ServoLoop
 from sim.needle import NeedleTissue
 from sim.nodes import HEARTBEAT_ERROR, Cia402Drive
@@ -61,6 +68,7 @@ class HardwareCounters:
     syncs: int = 0
     bad_frames: int = 0
     imaging_published: int = 0
+    late_advances: int = 0  # periods whose commands had not come by the next SYNC (advanced there)
 
 
 @dataclass(frozen=True)
@@ -115,6 +123,7 @@ class EmulatedHardware:
                                   guide_offset_m=self.draw.guide_offset_m,
                                   target_drift_dir=self.draw.target_drift_dir_rad, forces_by_depth=forces_by_depth)
         self.substeps = max(1, round(config.sync_period_s / self.plant.dt))
+        kernels.warm_up()  # compiled (or loaded from the cache) now, not at the first SYNC
         d = sc.drives
         self.rail_servo = ServoLoop(self.plant.m_rail, d.rail_max_force_n, cf.RAIL_RATED_FORCE_N,
                                     d.velocity_bandwidth_hz, quick_stop_decel=5.0)
@@ -144,6 +153,14 @@ class EmulatedHardware:
         #: Injected faults by node (tests and benches): silent, garbage, fault, frozen.
         self.faults: dict[int, str] = {}
         self._frozen_frames: dict[int, list[tuple[int, bytes]]] = {}
+        #: a SYNC has been answered and the plant not yet advanced over the period it opened
+        #: where the process's garbage collection runs (``pin-sim hardware`` sets it; None: Python's own)
+        self.collector: CollectorPacing | None = None
+        self.advance_times = PassTimes()
+        self._period_open = False
+        self._ft_sample: tuple[tuple[float, float, float], tuple[float, float, float], int] | None = None
+        #: the answer time of each SYNC (s, perf_counter), for bench.loop_timing's sim figures
+        self.sync_answer_s: list[float] = []
         logger.info("scenario %s (seed %d): k_t %.4f N/mm2, F_b %.3f N, friction %.3f N/mm, bevel %.0f deg, "
                     "template offset (%.3f, %.3f) mm, %d modes, dt %.2f ms x %d per SYNC",
                     sc.name, sc.noise.seed, sc.tissue.stiffness_n_per_mm2, sc.tip.bevel_force_n, sc.friction.n_per_mm,
@@ -247,7 +264,8 @@ class EmulatedHardware:
             node.nmt.send_command(0x80)
 
     def run(self, stop: threading.Event) -> None:
-        """Serve the bus until ``stop`` is set."""
+        """Serve the bus until ``stop`` is set, polling it (a bus the nodes are not attached to, e.g. a
+        remote hub or python-can's ``virtual``; on the sim's own hub they are attached: ``CanHub.attach``)."""
         self.boot()
         while not stop.is_set():
             msg = self._bus.recv(timeout=0.01)
@@ -256,11 +274,16 @@ class EmulatedHardware:
                 try:
                     self.handle(msg.arbitration_id, bytes(msg.data), now)
                 except CanFrameError as exc:
-                    self.counters.bad_frames += 1
-                    logger.warning("dropped bad frame 0x%03x: %s", msg.arbitration_id, exc)
-            self._tick_timers(now)
+                    self.count_bad_frame(msg.arbitration_id, exc)
+            self.tick_timers(now)
 
-    def _tick_timers(self, now: float) -> None:
+    def count_bad_frame(self, can_id: int, exc: BaseException) -> None:
+        """A frame the nodes could not take: counted, logged, dropped (the nodes carry on)."""
+        self.counters.bad_frames += 1
+        logger.warning("dropped bad frame 0x%03x: %s", can_id, exc)
+
+    def tick_timers(self, now: float) -> None:
+        """The nodes' heartbeats, and the drives' watch on the master's heartbeat (wall time)."""
         for node_id, period in self._heartbeat_s.items():
             if period > 0 and now >= self._next_heartbeat.get(node_id, 0.0):
                 self._next_heartbeat[node_id] = now + period
@@ -306,6 +329,8 @@ class EmulatedHardware:
                     sp = cf.unpack_drive_rpdo2(data)
                     drive.inputs.target_position_counts = sp.target_position_counts
                     drive.inputs.mode = sp.mode
+            if can_id == cf.rpdo1_id(cf.ROTATION_NODE) and self._period_open:
+                self._close_period()  # the period's commands are in: run its physics now
 
     def _after_nmt(self, command: cf.NmtCommand, node: int) -> None:
         targets = list(self.od) if node == 0 else [node] if node in self.od else []
@@ -331,8 +356,32 @@ class EmulatedHardware:
                 torque = self.rotation_servo.effort_for(rot, v_rot, st.omega, plant.dt)
                 plant.step(force_u_n=force, torque_u_nm=torque)
 
-    def _on_sync(self, counter: int) -> None:
+    def _close_period(self) -> None:
+        """Advance the plant over the period the last SYNC opened, then let the imager sample it."""
+        self._period_open = False
+        t0 = time.perf_counter()
         self.advance()
+        self.advance_times.record(time.perf_counter() - t0)
+        st, out = self.plant.st, self.plant.outputs
+        # the F/T sample the coming SYNC reports, drawn now: the answer to a SYNC is only packing
+        self._ft_sample = self.ft.measure(out.base_force_body_n, out.base_torque_body_nm, self.config.sync_period_s)
+        self._imaging(st.time_s, out.tip_m)
+        if self.collector is not None:
+            self.collector.maybe_collect()  # in the period's slack, after its physics
+
+    def _on_sync(self, counter: int) -> None:
+        if self._period_open:  # the master's commands never came: the drives held the last ones
+            self.counters.late_advances += 1
+            self._close_period()
+        t0 = time.perf_counter()
+        self._answer_sync(counter)
+        self.sync_answer_s.append(time.perf_counter() - t0)
+        if len(self.sync_answer_s) > 100_000:
+            del self.sync_answer_s[:50_000]
+        self._period_open = True
+
+    def _answer_sync(self, counter: int) -> None:
+        """The nodes' TPDOs with the values sampled at this SYNC."""
         self.counters.syncs += 1
         st, out = self.plant.st, self.plant.outputs
         for drive, servo, pos, vel in (
@@ -345,14 +394,14 @@ class EmulatedHardware:
             self._send(cf.tpdo1_id(drive.node_id),
                        cf.pack_drive_tpdo1(drive.statusword, pos, 1000.0 * servo.effort / servo.rated_effort))
             self._send(cf.tpdo2_id(drive.node_id), cf.pack_drive_tpdo2(vel, drive.inputs.mode, counter))
+        sample, self._ft_sample = self._ft_sample, None
         if self.nmt_state(cf.FT_NODE) is cf.NmtState.OPERATIONAL:
-            force, torque, status = self.ft.measure(out.base_force_body_n, out.base_torque_body_nm,
-                                                    self.config.sync_period_s)
+            force, torque, status = sample or self.ft.measure(out.base_force_body_n, out.base_torque_body_nm,
+                                                              self.config.sync_period_s)
             if self.faults.get(cf.FT_NODE) == "fault":
                 status |= cf.FT_STATUS_FAULT
             self._send(cf.tpdo1_id(cf.FT_NODE), cf.pack_ft_tpdo(force, cf.FT_FORCE_N_PER_COUNT, status, counter))
             self._send(cf.tpdo2_id(cf.FT_NODE), cf.pack_ft_tpdo(torque, cf.FT_TORQUE_NM_PER_COUNT, status, counter))
-        self._imaging(st.time_s, out.tip_m)
 
     def _imaging(self, now_s: float, tip_m: tuple[float, float, float]) -> None:
         if self._publish_imaging is None:
