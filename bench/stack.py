@@ -28,6 +28,20 @@ def percentile(values: list[float], q: float) -> float:
     return v[min(len(v) - 1, int(q * (len(v) - 1)))]
 
 
+def cpu_model() -> str:
+    """The CPU's model name (every timing figure says which CPU gave it)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown CPU"
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

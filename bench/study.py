@@ -45,6 +45,7 @@ from device.controller import make_controller
 from device.estimator import NeedleEstimator
 from device.loop import ControlLoop
 from device.supervisor import Supervisor
+from device.telemetry import InlineTelemetry, PhaseLog, TelemetryBuilder
 from protocol.codec import Decoder
 from protocol.messages import CommandKind, ControllerStatus, DeviceState, ImagingTip, Message
 from sim.hardware import EmulatedHardware, HardwareConfig
@@ -68,6 +69,10 @@ class NullNode:
         self._seq[topic] += 1
         return self._seq[topic] - 1
 
+    @property
+    def rejected(self) -> int:
+        return self.decoder.rejected
+
     def publish(self, _topic: object, msg: Message) -> None:
         if isinstance(msg, ControllerStatus) and msg.status == "ok" and msg.iterations > 0:
             self.compute_s.append(msg.compute_time_s)  # the MPC's solves (the held periods cost nothing)
@@ -90,7 +95,7 @@ class Lockstep:
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._dev.send(msg)
         self.pump()
-        self.hw._tick_timers(self.time())  # noqa: SLF001 - the nodes' heartbeats on the plant's clock
+        self.hw.tick_timers(self.time())  # the nodes' heartbeats on the plant's clock
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         self.pump()
@@ -161,8 +166,12 @@ class LockstepRig:
             self.sup = Supervisor(max_depth_m=config.limits.max_depth_m)
             self.node = NullNode()
             self.controller = make_controller(config)
+            phases = PhaseLog()
+            telemetry = InlineTelemetry(TelemetryBuilder(self.node, self.sup, controller=self.controller.name,
+                                                         period_s=config.loop.period_s, phases=phases))
             self.loop = ControlLoop(config, master=master, supervisor=self.sup, controller=self.controller,
-                                    estimator=self.estimator, node=self.node, clock=self.bus.time)  # type: ignore[arg-type]
+                                    estimator=self.estimator, telemetry=telemetry, phases=phases,
+                                    clock=self.bus.time)
         except BaseException:
             self.bus.shutdown()
             raise

@@ -97,6 +97,7 @@ class CanMaster:
         self.bad_frames = 0
         self.emergencies: list[tuple[int, int]] = []
         self.heartbeat_at: dict[int, float] = {}
+        self.nmt_states: dict[int, cf.NmtState] = {}  # as each node's last heartbeat reported it
 
     def open(self) -> CanMaster:
         if self._bus is None:
@@ -139,21 +140,33 @@ class CanMaster:
     # --- start-up -----------------------------------------------------------------------------
 
     def start_nodes(self) -> None:
-        """Put every node in OPERATIONAL and wait until each has sent a heartbeat.
+        """Put every node in OPERATIONAL and wait until each one's heartbeat says it is.
+
+        A node that missed the NMT start (it booted later, or the frame was lost) still sends
+        heartbeats, from PRE-OPERATIONAL, and no PDOs: the start is repeated until every node reports
+        OPERATIONAL.
 
         Raises:
-            NodeMissingError: If a node stays silent for ``node_start_timeout_s``.
+            NodeMissingError: If a node is silent, or not OPERATIONAL, after ``node_start_timeout_s``.
         """
         self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, 0))
         deadline = time.monotonic() + self._config.node_start_timeout_s
         next_nmt = time.monotonic() + 0.5
-        while set(self.heartbeat_at) != set(NODE_NAMES):
+
+        def operational() -> set[int]:
+            return {n for n, s in self.nmt_states.items() if s is cf.NmtState.OPERATIONAL}
+
+        while operational() != set(NODE_NAMES):
             now = time.monotonic()
             if now > deadline:
                 silent = sorted(set(NODE_NAMES) - set(self.heartbeat_at))
-                missing = ", ".join(f"node {n} ({NODE_NAMES[n]})" for n in silent)
+                waiting = sorted(set(self.heartbeat_at) - operational())
+                what = "; ".join(filter(None, (
+                    "no heartbeat from " + ", ".join(f"node {n} ({NODE_NAMES[n]})" for n in silent) if silent else "",
+                    ", ".join(f"node {n} ({NODE_NAMES[n]}) in {self.nmt_states[n].name}" for n in waiting)
+                    + " after NMT start" if waiting else "")))
                 raise NodeMissingError(
-                    f"no heartbeat from {missing} within {self._config.node_start_timeout_s:.1f} s on "
+                    f"{what} within {self._config.node_start_timeout_s:.1f} s on "
                     f"{self._config.interface}:{self._config.channel}: is the robot (or pin-sim hardware) up?"
                 )
             if now > next_nmt:  # a node that booted after our first NMT start needs another
@@ -236,9 +249,10 @@ class CanMaster:
                 self._check_counter(cf.FT_NODE, counter, meas)
             elif cf.HEARTBEAT_BASE < can_id <= cf.HEARTBEAT_BASE + 0x7F:
                 node = can_id - cf.HEARTBEAT_BASE
-                cf.unpack_heartbeat(data)
+                state = cf.unpack_heartbeat(data)
                 if node in NODE_NAMES:
                     self.heartbeat_at[node] = self._clock()
+                    self.nmt_states[node] = state
             elif cf.EMCY_BASE < can_id <= cf.EMCY_BASE + 0x7F and len(data) == 8:
                 code = int.from_bytes(data[:2], "little")
                 self.emergencies.append((can_id - cf.EMCY_BASE, code))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -46,7 +47,16 @@ def _overrides(ns: argparse.Namespace) -> dict[str, Any]:
     return {k: v for k, v in pairs.items() if v is not None}
 
 
+def _single_blas_thread() -> None:
+    """One BLAS thread, set before numpy loads: this process's matrices are small, and a BLAS worker
+    pool spins between calls, which under SCHED_FIFO (``protocol.runtime.realtime_other_threads``)
+    would starve the real-time threads."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
 def main(argv: list[str] | None = None) -> int:
+    _single_blas_thread()
     # The signal handlers come first, so a Ctrl-C during start-up is a clean stop too.
     stop_requested = threading.Event()
     why: list[str] = []
@@ -71,15 +81,23 @@ def main(argv: list[str] | None = None) -> int:
     from device.loop import ControlLoop
     from device.node import DeviceNode
     from device.supervisor import Supervisor
+    from device.telemetry import PhaseLog, TelemetryBuilder, ThreadedTelemetry
     from protocol import transport
+    from protocol.runtime import CollectorPacing, realtime_other_threads
 
     try:
         config = load_config(ns.config, _overrides(ns))
     except ConfigError as exc:
         print(f"pin-device: {exc}", file=sys.stderr)
         return 2
+    from device.rtgate import RealtimeGate, SolveWorker
+
+    gate = RealtimeGate()  # closed during each tick: the helper threads run their Python between ticks
+    worker = None
+    if config.controller in ("mpc", "mpc-no-rotation") and config.mpc.solver_thread and not ns.prepare:
+        worker = SolveWorker(gate, realtime_priority=config.mpc.solver_priority)
     try:
-        controller = make_controller(config)  # the MPC compiles its solver here once (then cached)
+        controller = make_controller(config, worker=worker)  # the MPC compiles its solver here once (then cached)
     except ControllerError as exc:
         logger.error("controller %s: %s", config.controller, exc)
         return 2
@@ -129,11 +147,21 @@ def main(argv: list[str] | None = None) -> int:
                           imaging_max_age_s=config.zenoh.imaging_max_age_s,
                           abort_ack_timeout_s=max(0.02, 5 * config.loop.period_s), info=info,
                           on_monitor_lost=config.safety.on_monitor_lost, require_monitor=config.safety.require_monitor)
+        phases = PhaseLog()
+        collector = CollectorPacing()
+        telemetry = ThreadedTelemetry(TelemetryBuilder(node, supervisor, controller=controller.name,
+                                                       period_s=config.loop.period_s, phases=phases), gate,
+                                      realtime_priority=config.loop.telemetry_priority, collector=collector).start()
+        if worker is not None:
+            worker.start()
         loop = ControlLoop(config, master=master, supervisor=supervisor, controller=controller,
-                           estimator=estimator, node=node)
+                           estimator=estimator, telemetry=telemetry, phases=phases, gate=gate, collector=collector)
         thread = threading.Thread(target=loop.run, args=(loop_stop,), name="control-loop")
         thread.start()
         node.announce()
+        # Zenoh's threads (Python callbacks, log forwarding take the GIL) and the main thread: never
+        # preempted by an ordinary process while holding the GIL the control loop needs next
+        realtime_other_threads(config.loop.helper_priority, "device")
         logger.info("device ready: %s", config.robot_id)
         code = 0
         while not stop_requested.wait(0.1):
@@ -147,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
                 logger.error("drives were not sent a stop before shutdown")
         loop_stop.set()
         thread.join(timeout=2.0)
+        telemetry.close()  # the events still queued (the stop, the abort) go out first
+        if worker is not None:
+            worker.close()
         node.close()
         master.close()
         c = loop.counters

@@ -50,6 +50,15 @@ class LoopConfig(_Section):
     arm_timeout_s: float = Field(1.0, gt=0.0, le=10.0)
     realtime_priority: int | None = Field(
         20, ge=1, le=99, description="SCHED_FIFO priority of the control thread (None: normal scheduling)")
+    telemetry_priority: int | None = Field(
+        10, ge=1, le=98, description="SCHED_FIFO priority of the telemetry publisher, below realtime_priority")
+    helper_priority: int | None = Field(
+        5, ge=1, le=98, description="SCHED_FIFO priority of every other thread of the device (Zenoh's, the "
+        "main thread): a thread holding the GIL is never preempted by an ordinary process")
+    gil_switch_interval_s: float = Field(
+        2e-4, ge=1e-5, le=0.005, description="sys.setswitchinterval: the longest the loop waits for the GIL")
+    spin_s: float = Field(0.0, ge=0.0, le=0.002, description="spin this long before each deadline instead of "
+                          "sleeping (sleep overshoots about 0.24 ms at p99 here; 1 kHz needs it)")
 
 
 class PidConfig(_Section):
@@ -152,6 +161,11 @@ class MpcConfig(_Section):
     max_rail_force_n: float = Field(15.0, gt=0.0, le=200.0, description="F_u bound, with the F_w feedforward")
     max_rotation_torque_nm: float = Field(0.01, gt=0.0, le=10.0, description="M_u bound")
     allow_rotation: bool = Field(True, description="False: the paper's M_u = 0 comparison (Fig. 4b)")
+    solve_delay_s: float = Field(0.01, ge=0.0, le=0.05, description="a plan solved from one period's state "
+                                 "takes effect this much later (a whole number of loop periods), inline or not")
+    solver_thread: bool = Field(True, description="the device solves on a worker thread between the loop's "
+                                "ticks (needs solve_delay_s of at least one period); lockstep runs solve inline")
+    solver_priority: int | None = Field(15, ge=1, le=98, description="SCHED_FIFO priority of the solver thread")
     codegen: bool = Field(True, description="generate C and compile it once (cached); False: CasADi's VM")
     cache_dir: str | None = Field(None, description="compiled solver cache; default ~/.cache/pin-mpc")
     kkt_tolerance: float = Field(1e-5, gt=0.0, le=1.0, description="QP optimality residual above: failed")
@@ -178,6 +192,19 @@ class DeviceConfig(_Section):
     def _deadline_fits(self) -> DeviceConfig:
         if self.pid.spin_rad_s > self.limits.max_rotation_speed_rad_s:
             raise ValueError("pid.spin_rad_s exceeds limits.max_rotation_speed_rad_s")
+        periods = self.mpc.solve_delay_s / self.loop.period_s
+        if abs(periods - round(periods)) > 1e-6:
+            raise ValueError(f"mpc.solve_delay_s {self.mpc.solve_delay_s} s is not a whole number of "
+                             f"loop.period_s {self.loop.period_s} s")
+        if self.mpc.solver_thread and round(periods) < 1:
+            raise ValueError("mpc.solver_thread needs mpc.solve_delay_s of at least one loop period")
+        if round(periods) >= round(1.0 / self.mpc.rate_hz / self.loop.period_s):
+            raise ValueError(f"mpc.solve_delay_s {self.mpc.solve_delay_s} s must be shorter than one MPC period")
+        rt, tp = self.loop.realtime_priority, self.loop.telemetry_priority
+        if rt is not None and tp is not None and tp >= rt:
+            raise ValueError(f"loop.telemetry_priority {tp} must be below loop.realtime_priority {rt}")
+        if self.loop.spin_s >= 0.5 * self.loop.period_s:
+            raise ValueError(f"loop.spin_s {self.loop.spin_s} s: at most half of loop.period_s {self.loop.period_s} s")
         return self
 
 

@@ -20,6 +20,7 @@ from device.config import DeviceConfig, LimitsConfig, PidConfig
 
 if TYPE_CHECKING:
     from device.estimator import ModelState
+    from device.rtgate import SolveWorker
 
 
 @dataclass(frozen=True)
@@ -186,8 +187,8 @@ BASELINES: dict[str, type[PidSteering] | type[_Baseline]] = {
 }
 
 
-def make_controller(config: DeviceConfig) -> Controller:
-    """The controller the config names.
+def make_controller(config: DeviceConfig, *, worker: SolveWorker | None = None) -> Controller:
+    """The controller the config names; ``worker``: the thread the MPC solves on (None: inline).
 
     Raises:
         ControllerError: If the MPC's solver cannot be built (e.g. no C compiler for its code).
@@ -195,5 +196,6 @@ def make_controller(config: DeviceConfig) -> Controller:
     if config.controller in ("mpc", "mpc-no-rotation"):
         from device.mpc import NonlinearMpc  # casadi only when the MPC is used
 
-        return NonlinearMpc(config, allow_rotation=config.controller == "mpc" and config.mpc.allow_rotation)
+        return NonlinearMpc(config, allow_rotation=config.controller == "mpc" and config.mpc.allow_rotation,
+                            worker=worker)
     return BASELINES[config.controller](config.pid, config.limits)

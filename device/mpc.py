@@ -52,6 +52,7 @@ from device.controller import ControlInputs, ControlOutput, insertion_speed
 from device.errors import ControllerError
 from device.estimator import ModelState
 from device.needle_model import NeedleModel, Statics
+from device.rtgate import Job, SolveWorker
 
 logger = logging.getLogger(__name__)
 
@@ -159,6 +160,134 @@ def model_functions(needle: NeedleModelConfig, mpc: MpcConfig) -> tuple[ca.Funct
     return ode, out, step
 
 
+def stage_functions(needle: NeedleModelConfig, mpc: MpcConfig) -> tuple[ca.Function, ca.Function, ca.Function,
+                                                                        ca.Function]:
+    """The per-stage pieces of the MPC's least-squares problem, in SX (each becomes one small C function).
+
+    ``stage(x, u, P) -> (x+, e, head, tip)``: one RK4 step, the stage's state-dependent residuals
+    ``e`` (the tip against the reference at the new state, the tissue force), the heading and the tip;
+    ``stage_jac`` adds ``A = dx+/dx``, ``B = dx+/du``, ``Ex``, ``Eu``, ``Hx``, ``Hu``;
+    ``terminal(xN, headN, P) -> t`` is the tip at rest extrapolated to the target depth, and
+    ``terminal_jac`` adds ``dt/dxN`` and ``dt/dheadN``. ``u`` is physical (m/s, rad/s).
+    """
+    n, big_n = needle.modes, mpc.horizon_steps
+    lay = Layout(n, big_n)
+    _ode, out, step = model_functions(needle, mpc)
+    x, u, p = ca.SX.sym("x", lay.nx), ca.SX.sym("u", 2), ca.SX.sym("p", lay.n_params)
+
+    def scal(name: str) -> ca.SX:
+        return p[lay.scalar(name)]
+
+    w_tip, w_force = math.sqrt(mpc.weight_tip), math.sqrt(mpc.weight_lateral_force)
+    ref = ca.vertcat(scal("ref_x"), scal("ref_y"))
+    x1 = step(x, u, p)
+    tip, head, force = out(x1, u, p)
+    ref_k = ref * ca.fmin(1.0, x1[0] / scal("target_depth"))
+    e = ca.vertcat(w_tip * (tip - ref_k) / TIP_SCALE_M, w_force * force / FORCE_SCALE_N)
+    stage = ca.Function("pin_mpc_stage", [x, u, p], [x1, e, head, tip])
+    stage_jac = ca.Function("pin_mpc_stage_jac", [x, u, p], [
+        x1, e, head, ca.jacobian(x1, x), ca.jacobian(x1, u), ca.jacobian(e, x), ca.jacobian(e, u),
+        ca.jacobian(head, x), ca.jacobian(head, u)])
+    # where the tip comes to rest: with the insertion stopped the bevel no longer loads it
+    # (the needle keeps cutting along its loaded heading until the target, then springs back)
+    xn, hn = ca.SX.sym("xN", lay.nx), ca.SX.sym("headN", 2)
+    tip_rest, _head_rest, _f = out(xn, ca.DM.zeros(2), p)
+    t = math.sqrt(mpc.weight_terminal) * (tip_rest + scal("lookahead") * hn - ref) / TIP_SCALE_M
+    terminal = ca.Function("pin_mpc_terminal", [xn, hn, p], [t])
+    terminal_jac = ca.Function("pin_mpc_terminal_jac", [xn, hn, p], [t, ca.jacobian(t, xn), ca.jacobian(t, hn)])
+    return stage, stage_jac, terminal, terminal_jac
+
+
+def _input_residuals(mpc: MpcConfig, big_n: int, uu: ca.MX, v_ref: ca.MX, v_prev: ca.MX,
+                     w_prev: ca.MX) -> list[ca.MX]:
+    """Per stage, the residuals of the inputs alone (linear in them): speed against the depth loop's,
+    the rates of both inputs, the rotation speed."""
+    sw = {k: math.sqrt(getattr(mpc, k)) for k in ("weight_speed", "weight_rate_speed", "weight_rate_rotation",
+                                                  "weight_rotation")}
+    res = []
+    for k in range(big_n):
+        v, w = uu[2 * k], uu[2 * k + 1]
+        res.append(ca.vertcat(sw["weight_speed"] * (v - v_ref) / SPEED_SCALE_M_S,
+                              sw["weight_rate_speed"] * (v - v_prev) / SPEED_SCALE_M_S,
+                              sw["weight_rate_rotation"] * (w - w_prev) / ROTATION_SCALE_RAD_S,
+                              sw["weight_rotation"] * w / ROTATION_SCALE_RAD_S))
+        v_prev, w_prev = v, w
+    return res
+
+
+def _block(mat: ca.MX, k: int, nu: int) -> ca.MX:
+    """``mat`` (rows x 2) placed at the input columns of stage ``k`` of a rows x nu matrix (zeros elsewhere)."""
+    rows = mat.size1()
+    parts = [ca.MX(rows, 2 * k)] if k else []
+    parts.append(mat)
+    if 2 * k + 2 < nu:
+        parts.append(ca.MX(rows, nu - 2 * k - 2))
+    return ca.horzcat(*parts)
+
+
+def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
+                            w_max: float) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """The residuals ``r`` of a plan and their Jacobian in the scaled inputs, condensed in code.
+
+    ``lsq(x0, us, P) -> (r, J)`` with ``us`` the inputs scaled by their bounds; ``cost(x0, U, P)`` is
+    ``|r|^2 / 2`` of a physical plan; ``rollout(x0, U, P) -> (tip path, depth path)``. The Jacobian is
+    built stage by stage from the small per-stage Jacobians (multiple-shooting sensitivities
+    ``S_{k+1} = A_k S_k + B_k``, condensed), so the generated C holds one copy of the stage and its
+    derivatives and a loop's worth of small dense products, instead of an expanded single-shooting
+    Jacobian (10 MB of C that took minutes to compile and fell out of the cache between solves).
+    """
+    n, big_n = needle.modes, mpc.horizon_steps
+    lay = Layout(n, big_n)
+    nx, nu = lay.nx, lay.nu
+    stage, stage_jac, terminal, terminal_jac = stage_functions(needle, mpc)
+    scale = ca.DM(np.tile([v_max, w_max], big_n))
+    x0, us, p = ca.MX.sym("x0", nx), ca.MX.sym("us", nu), ca.MX.sym("P", lay.n_params)
+
+    def scal(name: str) -> ca.MX:
+        return p[lay.scalar(name)]
+
+    uu = us * scale
+    u_res = _input_residuals(mpc, big_n, uu, scal("v_ref"), scal("v_prev"), scal("w_prev"))
+    u_jac = ca.jacobian(ca.vertcat(*u_res), us)  # constant: the input residuals are linear
+    n_u_res = u_res[0].size1()
+    res, jac = [], []
+    col_scale = ca.diag(scale)
+    xk, sens = x0, ca.MX(nx, nu)  # sens = dx_k / d(physical U)
+    head = head_jac = None
+    for k in range(big_n):
+        uk = uu[2 * k:2 * k + 2]
+        x1, e, head, a, b, ex, eu, hx, hu = stage_jac(xk, uk, p)
+        res += [u_res[k], e]
+        # u_jac is in the scaled inputs already; the model's rows are in physical ones until col_scale
+        jac += [u_jac[k * n_u_res:(k + 1) * n_u_res, :], ca.mtimes(ca.mtimes(ex, sens) + _block(eu, k, nu), col_scale)]
+        if k == big_n - 1:
+            head_jac = ca.mtimes(hx, sens) + _block(hu, k, nu)
+        sens = ca.mtimes(a, sens) + _block(b, k, nu)
+        xk = x1
+    t, tx, th = terminal_jac(xk, head, p)
+    res.append(t)
+    jac.append(ca.mtimes(ca.mtimes(tx, sens) + ca.mtimes(th, head_jac), col_scale))
+    lsq = ca.Function("pin_mpc_lsq", [x0, us, p], [ca.vertcat(*res), ca.vertcat(*jac)], ["x0", "us", "P"],
+                      ["r", "J"])
+
+    plan = ca.MX.sym("U", nu)
+    u_res_plan = _input_residuals(mpc, big_n, plan, scal("v_ref"), scal("v_prev"), scal("w_prev"))
+    res_plan, tips, depths = [], [], []
+    xk = x0
+    for k in range(big_n):
+        x1, e, head, tip = stage(xk, plan[2 * k:2 * k + 2], p)
+        res_plan += [u_res_plan[k], e]
+        tips.append(tip)
+        depths.append(x1[0])
+        xk = x1
+    res_plan.append(terminal(xk, head, p))
+    cost_fn = ca.Function("pin_mpc_cost", [x0, plan, p], [0.5 * ca.sumsqr(ca.vertcat(*res_plan))],
+                          ["x0", "U", "P"], ["cost"])
+    rollout = ca.Function("pin_mpc_rollout", [x0, plan, p], [ca.vertcat(*tips), ca.vertcat(*depths)],
+                          ["x0", "U", "P"], ["tip_path", "depth_path"])
+    return lsq, cost_fn, rollout
+
+
 def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
                    w_max: float) -> tuple[ca.Function, ca.Function]:
     """The RTI step as one CasADi Function, and the cost of a plan (to choose the linearisation point).
@@ -170,50 +299,8 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     """
     n, big_n = needle.modes, mpc.horizon_steps
     lay = Layout(n, big_n)
-    _ode, out, step = model_functions(needle, mpc)
-    p = ca.SX.sym("p", lay.n_params)
-
-    def scal(name: str) -> ca.SX:
-        return p[lay.scalar(name)]
-
-    # decision variables scaled to O(1)
+    lsq, cost_fn, rollout = least_squares_functions(needle, mpc, v_max=v_max, w_max=w_max)
     scale = ca.DM(np.tile([v_max, w_max], big_n))
-    x0 = ca.SX.sym("x0", lay.nx)
-    us = ca.SX.sym("us", lay.nu)  # scaled
-    uu = us * scale
-    sw = {k: math.sqrt(getattr(mpc, k)) for k in ("weight_tip", "weight_terminal", "weight_lateral_force",
-                                                  "weight_speed", "weight_rate_speed", "weight_rate_rotation",
-                                                  "weight_rotation")}
-    ref = ca.vertcat(scal("ref_x"), scal("ref_y"))
-    res = []
-    xk = x0
-    tip_path, depth_path = [], []
-    v_prev, w_prev = scal("v_prev"), scal("w_prev")
-    for k in range(big_n):
-        uk = uu[2 * k:2 * k + 2]
-        res += [sw["weight_speed"] * (uk[0] - scal("v_ref")) / SPEED_SCALE_M_S,
-                sw["weight_rate_speed"] * (uk[0] - v_prev) / SPEED_SCALE_M_S,
-                sw["weight_rate_rotation"] * (uk[1] - w_prev) / ROTATION_SCALE_RAD_S,
-                sw["weight_rotation"] * uk[1] / ROTATION_SCALE_RAD_S]
-        v_prev, w_prev = uk[0], uk[1]
-        xk = step(xk, uk, p)
-        tip, head, force = out(xk, uk, p)
-        ref_k = ref * ca.fmin(1.0, xk[0] / scal("target_depth"))
-        res.append(sw["weight_tip"] * (tip - ref_k) / TIP_SCALE_M)
-        res.append(sw["weight_lateral_force"] * force / FORCE_SCALE_N)
-        tip_path.append(tip)
-        depth_path.append(xk[0])
-    # where the tip comes to rest: with the insertion stopped the bevel no longer loads it
-    # (the needle keeps cutting along its loaded heading until the target, then springs back)
-    tip_rest, _head_rest, _f = out(xk, ca.DM.zeros(2), p)
-    res.append(sw["weight_terminal"] * (tip_rest + scal("lookahead") * head - ref) / TIP_SCALE_M)
-    r = ca.vertcat(*res)
-    jac = ca.jacobian(r, us)
-    lsq = ca.Function("lsq", [x0, us, p], [r, jac])
-    rollout = ca.Function("rollout", [x0, us, p], [ca.vertcat(*tip_path), ca.vertcat(*depth_path)])
-    plan = ca.SX.sym("U", lay.nu)
-    cost_fn = ca.Function("pin_mpc_cost", [x0, plan, p], [0.5 * ca.sumsqr(ca.substitute(r, us, plan / scale))],
-                          ["x0", "U", "P"], ["cost"])
 
     # the condensed QP in the step of the scaled inputs
     rate = np.zeros((lay.nu, lay.nu))
@@ -243,7 +330,7 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     primal = ca.vertcat(ca.fmax(lbx - dus, 0), ca.fmax(dus - ubx, 0), ca.fmax(lba - ax, 0), ca.fmax(ax - uba, 0))
     kkt = ca.fmax(ca.mmax(ca.fabs(stationarity)) / (1.0 + ca.mmax(ca.fabs(g))), ca.mmax(primal))
     us_new = us0 + dus
-    tip_new, depth_new = rollout(mx0, us_new, mp)  # the predicted path under the new plan (no Jacobian)
+    tip_new, depth_new = rollout(mx0, us_new * mscale, mp)  # the predicted path under the new plan
     cost = 0.5 * ca.dot(r0, r0)
     return ca.Function(
         "pin_mpc_rti", [mx0, mu, mp, mlbu, mubu, mlba, muba, mlx, mla],
@@ -366,13 +453,18 @@ def make_solver(config: DeviceConfig) -> tuple[RtiSolver, ca.Function]:
 class NonlinearMpc:
     """The controller behind the common interface: one RTI step every ``1 / mpc.rate_hz``.
 
-    Between MPC ticks the first input of the plan is held (the model's zero-order hold). With
-    ``allow_rotation = False`` (controller "mpc-no-rotation") the rotation speed is bounded to zero:
-    the paper's M_u = 0 comparison.
+    A plan solved from the state of period k takes effect at period k + D (``mpc.solve_delay_s``,
+    D periods of the loop), whether it was solved inline (the lockstep study, tests) or on a worker
+    thread (the device: ``worker``), so both run the same controller. The solve starts from the state
+    predicted over that delay under the inputs being applied, and its first rate bound is against
+    them. Between plans the first input of the last plan is held (the model's zero-order hold); a
+    plan that is not done one MPC period after it was due fails the controller (the loop's safe
+    path), and so does a solve whose worker raised. With ``allow_rotation = False`` (controller
+    "mpc-no-rotation") the rotation speed is bounded to zero: the paper's M_u = 0 comparison.
     """
 
     def __init__(self, config: DeviceConfig, *, allow_rotation: bool | None = None,
-                 solver: RtiSolver | None = None) -> None:
+                 solver: RtiSolver | None = None, worker: SolveWorker | None = None) -> None:
         self._cfg = config
         self._mpc = config.mpc
         rotation = config.mpc.allow_rotation if allow_rotation is None else allow_rotation
@@ -385,11 +477,21 @@ class NonlinearMpc:
         self._model = NeedleModel(config.needle)
         self._layout = self._solver.layout
         self._dt = 1.0 / self._mpc.rate_hz
+        self._worker = worker
+        self._delay_periods = round(self._mpc.solve_delay_s / config.loop.period_s)
+        self._mpc_periods = max(1, round(self._dt / config.loop.period_s))
         self._since = math.inf
         self._held: ControlOutput | None = None
+        self._pending: Job[ControlOutput] | None = None
+        self._due = 0
+        self._period = 0
+        self.late_solves = 0  # plans not done when due (held the last plan meanwhile)
         self.reset()
 
     def reset(self) -> None:
+        if self._pending is not None and not self._pending.done:
+            self._pending.wait(1.0)  # the worker is using the buffers: let it finish first
+        self._pending = None
         s = self._solver
         s.U[:] = 0.0
         s.lam_x[:] = 0.0
@@ -397,9 +499,10 @@ class NonlinearMpc:
         self._since = math.inf
         self._held = None
         self._u_prev = (0.0, 0.0)
+        self._period = 0
         self.solves = 0
 
-    def _bounds(self, v_ref: float, f_w: float) -> None:
+    def _bounds(self, v_ref: float, f_w: float, u_now: tuple[float, float]) -> None:
         s, lim, needle = self._solver, self._cfg.limits, self._cfg.needle
         w_max = lim.max_rotation_speed_rad_s if self._rotation else 0.0
         s.lbu[0::2], s.ubu[0::2] = 0.5 * v_ref, v_ref
@@ -412,10 +515,10 @@ class NonlinearMpc:
         s.lba[0::2], s.uba[0::2] = dv_lo, dv_hi
         s.lba[1::2], s.uba[1::2] = -dw, dw
         # the first step's rate is against the speeds applied now
-        s.lba[0] += self._u_prev[0] / lim.max_insertion_speed_m_s
-        s.uba[0] += self._u_prev[0] / lim.max_insertion_speed_m_s
-        s.lba[1] += self._u_prev[1] / lim.max_rotation_speed_rad_s
-        s.uba[1] += self._u_prev[1] / lim.max_rotation_speed_rad_s
+        s.lba[0] += u_now[0] / lim.max_insertion_speed_m_s
+        s.uba[0] += u_now[0] / lim.max_insertion_speed_m_s
+        s.lba[1] += u_now[1] / lim.max_rotation_speed_rad_s
+        s.uba[1] += u_now[1] / lim.max_rotation_speed_rad_s
 
     def _choose_linearisation_point(self) -> None:
         """Start the RTI step from the cheapest of the shifted plan and two half turns of the bevel.
@@ -446,19 +549,75 @@ class NonlinearMpc:
         if v_ref <= 0.0:  # at the target (or asked to go back: not this controller's job)
             self._held = None
             return ControlOutput(0.0, 0.0, "ok", time.perf_counter() - t0)
+        self._period += 1
+        applied = None
+        if self._pending is not None and self._period >= self._due:
+            job = self._pending
+            if job.done:
+                self._pending = None
+                if job.error is not None:
+                    return ControlOutput(0.0, 0.0, f"failed: the solver raised {job.error!r}", 0.0)
+                out = job.result
+                if out is None or out.status != "ok":
+                    return out or ControlOutput(0.0, 0.0, "failed: the solver returned nothing", 0.0)
+                self._held = applied = out
+                self._u_prev = (out.insertion_velocity_m_s, out.rotation_velocity_rad_s)
+            elif self._period >= self._due + self._mpc_periods:
+                return ControlOutput(0.0, 0.0, f"failed: the MPC solve was not done {self._mpc_periods} periods "
+                                     "after it was due", 0.0)
+            elif self._period == self._due:
+                self.late_solves += 1
         self._since += inputs.dt_s
-        if self._held is not None and self._since < self._dt - 1e-9:
-            return self._held.held(time.perf_counter() - t0)
-        self._since = 0.0
-        est = inputs.model
-        if est is None:
-            return ControlOutput(0.0, 0.0, "failed: no model state from the estimator", time.perf_counter() - t0)
-        out = self._solve(inputs, est, v_ref)
-        self._held = out
-        return out.with_time(time.perf_counter() - t0)
+        if self._since >= self._dt - 1e-9 and self._pending is None:
+            self._since = 0.0
+            est = inputs.model
+            if est is None:
+                return ControlOutput(0.0, 0.0, "failed: no model state from the estimator", 0.0)
+            self._submit(inputs, est, v_ref)
+            if self._delay_periods == 0:  # inline and due now: apply it in this period (the old behaviour)
+                return self._apply_now()
+        if applied is not None:
+            return applied
+        if self._held is None:  # the first plan is not in yet: wait at rest
+            return ControlOutput(0.0, 0.0, "ok", time.perf_counter() - t0)
+        return self._held.held(time.perf_counter() - t0)
 
-    def _solve(self, inputs: ControlInputs, est: ModelState, v_ref: float) -> ControlOutput:
+    def _apply_now(self) -> ControlOutput:
+        """Apply a plan solved inline with no delay in the period that asked for it."""
+        job = self._pending
+        self._pending = None
+        if job is None or job.error is not None or job.result is None:
+            return ControlOutput(0.0, 0.0, f"failed: the solver raised {job.error!r}" if job else "failed", 0.0)
+        out = job.result
+        if out.status == "ok":
+            self._held = out
+            self._u_prev = (out.insertion_velocity_m_s, out.rotation_velocity_rad_s)
+        return out
+
+    def _submit(self, inputs: ControlInputs, est: ModelState, v_ref: float) -> None:
+        """Solve from this period's state, for period + delay: on the worker, or here and now."""
+        self._due = self._period + self._delay_periods
+        u_now = self._u_prev
+        delay_s = self._delay_periods * self._cfg.loop.period_s
+
+        def solve() -> ControlOutput:
+            t0 = time.perf_counter()
+            out = self._solve(inputs, est, v_ref, u_now, delay_s)
+            return out.with_time(time.perf_counter() - t0)
+
+        if self._worker is not None:
+            self._pending = self._worker.submit(solve)
+        else:
+            job: Job[ControlOutput] = Job(solve)
+            job.run()
+            self._pending = job
+
+    def _solve(self, inputs: ControlInputs, est: ModelState, v_ref: float, u_now: tuple[float, float],
+               delay_s: float) -> ControlOutput:
+        """One RTI step from ``est`` predicted ``delay_s`` ahead under the inputs ``u_now`` applied meanwhile."""
         s, lay, n, big_n = self._solver, self._layout, self._layout.n, self._layout.horizon
+        gate = self._worker.gate.wait if self._worker is not None else (lambda: None)
+        gate()  # the Python below runs between the control loop's ticks
         # warm start: the previous plan and its duals shifted by one step
         if self.solves:
             s.U[:-2] = s.U_new[2:]
@@ -470,26 +629,29 @@ class NonlinearMpc:
         s.U[0::2] = np.clip(s.U[0::2], 0.5 * v_ref, v_ref)
         if not self._rotation:
             s.U[1::2] = 0.0
-        s.x0[0], s.x0[1] = est.s_m, est.phi_rad
+        s0 = est.s_m + u_now[0] * delay_s
+        s.x0[0], s.x0[1] = s0, est.phi_rad + u_now[1] * delay_s
         s.x0[2:2 + n], s.x0[2 + n:] = est.m_x, est.m_y
-        s_end = est.s_m + max(float(np.sum(s.U[0::2])) * self._dt, 1e-4)
+        s_end = s0 + max(float(np.sum(s.U[0::2])) * self._dt, 1e-4)
         p = s.P
-        p[:lay.n_maps] = pack_maps(est.statics or self._model.statics(est.s_m, est.axial_force_n))
+        statics = est.statics if est.statics is not None and delay_s == 0.0 else None
+        p[:lay.n_maps] = pack_maps(statics or self._model.statics(s0, est.axial_force_n))
         p[lay.n_maps:2 * lay.n_maps] = pack_maps(self._model.statics(s_end, est.axial_force_n))
         sc = lay.scalar
-        p[sc("s0")], p[sc("s1")] = est.s_m, s_end
+        p[sc("s0")], p[sc("s1")] = s0, s_end
         p[sc("bevel_force")] = est.bevel_force_n
         p[sc("gx")], p[sc("gy")] = est.guide_offset_m
         p[sc("ref_x")], p[sc("ref_y")] = inputs.target_x_m, inputs.target_y_m
         p[sc("target_depth")] = max(inputs.target_depth_m, 1e-3)
         p[sc("v_ref")] = v_ref
-        p[sc("v_prev")], p[sc("w_prev")] = self._u_prev
+        p[sc("v_prev")], p[sc("w_prev")] = u_now
         p[sc("lookahead")] = max(0.0, inputs.target_depth_m - s_end)
         p[sc("damping")] = self._mpc.step_damping
-        self._bounds(v_ref, est.axial_force_n)
+        self._bounds(v_ref, est.axial_force_n, u_now)
         if self._rotation:
             self._choose_linearisation_point()
-        s.run()
+        s.run()  # compiled: releases the GIL
+        gate()
         self.solves += 1
         u_new = s.U_new
         kkt = float(s.kkt[0])
@@ -499,9 +661,8 @@ class NonlinearMpc:
         if not (s.lbu[0] - 1e-9 <= v <= s.ubu[0] + 1e-9 and s.lbu[1] - 1e-9 <= w <= s.ubu[1] + 1e-9):
             return ControlOutput(0.0, 0.0, "failed: QP solution outside the input bounds", 0.0)
         needle, tau = self._cfg.needle, self._mpc.drive_response_s
-        force = needle.moving_mass_kg * (v - self._u_prev[0]) / tau + est.axial_force_n
-        torque = needle.rotation_inertia_kg_m2 * (w - self._u_prev[1]) / tau
-        self._u_prev = (v, w)
+        force = needle.moving_mass_kg * (v - u_now[0]) / tau + est.axial_force_n
+        torque = needle.rotation_inertia_kg_m2 * (w - u_now[1]) / tau
         path = tuple((float(s.tip_path[2 * k]), float(s.tip_path[2 * k + 1]), float(s.depth_path[k]))
                      for k in range(big_n))
         return ControlOutput(v, w, "ok", 0.0, iterations=1, cost=float(s.cost[0]), predicted_tip_path_m=path,

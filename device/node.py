@@ -34,7 +34,7 @@ logger = logging.getLogger(__name__)
 
 
 class DeviceNode:
-    """Zenoh I/O of one device. Publishing is done from the control thread only."""
+    """Zenoh I/O of one device. Publishing is done from the telemetry thread only (device/telemetry.py)."""
 
     def __init__(self, session: zenoh.Session, *, robot_id: str, supervisor: Supervisor,
                  estimator: NeedleEstimator, abort_ack_timeout_s: float, info: DeviceInfo | None = None,
@@ -94,6 +94,11 @@ class DeviceNode:
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
         return seq
+
+    @property
+    def rejected(self) -> int:
+        """Malformed or refused payloads counted and dropped so far (published on the state key)."""
+        return self.decoder.rejected
 
     def publish(self, topic: Topic, msg: Message) -> None:
         self._publishers[topic].put(encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(msg.SCHEMA))

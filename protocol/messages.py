@@ -100,6 +100,7 @@ class ReasonCode(StrEnum):
     OVERRUN_STREAK = "OVERRUN_STREAK"
     CONTROLLER_FAILED = "CONTROLLER_FAILED"
     ESTIMATOR_DIVERGED = "ESTIMATOR_DIVERGED"  # the needle-state filter produced a non-finite state
+    TELEMETRY_FAILED = "TELEMETRY_FAILED"  # the device's telemetry publisher stopped: nobody can watch
     LIMIT_DEPTH = "LIMIT_DEPTH"
     LIMIT_AXIAL_FORCE = "LIMIT_AXIAL_FORCE"
     LIMIT_LATERAL = "LIMIT_LATERAL"
@@ -163,6 +164,28 @@ class DriveStatus(_Model):
     effort: float = Field(0.0, description="the drive's actual force (rail, N: F_u) or torque (rotation, N m: M_u)")
 
 
+class LoopTiming(_Model):
+    """Where the control periods' time went: the p99 of each phase over the last ``window_periods``.
+
+    ``sync_to_pdos_s`` is from sending SYNC to the last PDO of its answer (mostly waiting on the bus);
+    ``work_s`` is the device's own work after it (checks, estimate, control, command, hand-off to the
+    telemetry thread); ``tick_s`` both; ``period_error_s`` is |start interval - period| on the loop's
+    clock. Issue 10's budget: ``work_s`` at most half the period at p99.
+    """
+
+    window_periods: int = Field(ge=0)
+    sync_to_pdos_s: float = Field(ge=0.0)
+    checks_s: float = Field(ge=0.0)
+    estimate_s: float = Field(ge=0.0)
+    control_s: float = Field(ge=0.0)
+    command_s: float = Field(ge=0.0)
+    publish_s: float = Field(ge=0.0)
+    work_s: float = Field(ge=0.0)
+    tick_s: float = Field(ge=0.0)
+    period_error_s: float = Field(ge=0.0)
+    late_periods: int = Field(ge=0, description="periods in the window that ended after their deadline")
+
+
 class DeviceStatus(Message):
     """The supervisor's state and why it is in it."""
 
@@ -177,6 +200,8 @@ class DeviceStatus(Message):
     overruns: int = Field(ge=0, description="control periods that ended after their deadline")
     missed_can_cycles: int = Field(ge=0, description="cycles in which a node's PDO did not arrive")
     rejected_messages: int = Field(0, ge=0, description="malformed payloads the device counted and dropped")
+    telemetry_dropped: int = Field(0, ge=0, description="periods whose telemetry a newer period replaced unsent")
+    timing: LoopTiming | None = Field(None, description="phase p99s, refreshed about twice a second")
 
 
 class ControllerStatus(Message):

@@ -1,0 +1,123 @@
+"""Where a control period's time goes, with sim, device and monitor on the same two cores.
+
+    python -m bench.loop_phases [--seconds 10] [--rate-hz 500] [--burner] [--controller mpc] [--runs 1]
+
+Starts the real processes (an embedded router, ``pin-monitor record``, ``pin-sim hardware``,
+``pin-device``), arms, and inserts slowly enough that the insertion lasts the whole measurement. It
+prints, from the device's own state key (``DeviceStatus.timing``, the p99 of each phase over its last
+1000 periods, sampled through the run and the worst window kept), the phases of a period: SYNC to
+the last PDO, checks, estimate, control, command, publish (the hand-off), the device's own work and
+the whole tick; the late periods and CAN misses over the run; the sim's SYNC answer time (its log);
+and each process's CPU share (from /proc). ``--burner`` adds a process that burns one core
+(``python -c 'while True: pass'``), the issue's loaded case. The CPU model is printed first: figures
+from one machine do not hold on another.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import zenoh
+
+from bench.stack import Procs, States, cpu_model, free_port, start_stack, wait_for, zenoh_config
+from monitor.operator import Operator
+from protocol.messages import CommandKind, DeviceState, LoopTiming
+
+_TICK_S = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    """User plus system CPU seconds of a process and all its threads."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / _TICK_S
+
+
+def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) -> dict[str, object]:
+    period_ms = 1e3 / rate_hz
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    burn = None
+    with tempfile.TemporaryDirectory() as tmp, zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router:
+        procs = Procs(Path(tmp))
+        try:
+            if burner:
+                burn = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            start_stack(procs, router, endpoint, Path(tmp) / "rec", period_ms=period_ms,
+                        device_args=("--controller", controller))
+            states = States(router)
+            op = Operator(router, issuer="bench")
+            op.wait_for_device("r1", 10)
+            op.send("r1", CommandKind.ARM)
+            wait_for(lambda: bool(states.samples) and states.last.state in (DeviceState.ARMED, DeviceState.FAULT),
+                     10, "ARMED")
+            start_state = states.last
+            op.send("r1", CommandKind.INSERT, target_depth_m=0.1)
+            pids = {name: p.pid for name, p in procs.procs.items()}
+            cpu0 = {name: _cpu_s(pid) for name, pid in pids.items()}
+            t0 = time.monotonic()
+            worst: LoopTiming | None = None
+            while time.monotonic() - t0 < seconds:
+                time.sleep(0.5)
+                timing = states.last.timing
+                if timing is not None and timing.window_periods >= 500 and (worst is None or
+                                                                             timing.work_s > worst.work_s):
+                    worst = timing
+            elapsed = time.monotonic() - t0
+            cpu = {name: (_cpu_s(pid) - cpu0[name]) / elapsed for name, pid in pids.items()}
+            last = states.last
+            op.close()
+            states.close()
+            procs.stop("device")
+            procs.stop("sim")
+            sim_answer = next((line.split("SYNC answer: ", 1)[1] for line in procs.log("sim").splitlines()
+                               if "SYNC answer: " in line), "not logged")
+            return {"state": last.state.value, "reason": last.reason, "timing": last.timing, "worst": worst,
+                    "overruns": last.overruns - start_state.overruns, "periods": last.seq - start_state.seq,
+                    "missed": last.missed_can_cycles - start_state.missed_can_cycles,
+                    "dropped": last.telemetry_dropped, "cpu": cpu, "sim_answer": sim_answer}
+        finally:
+            if burn is not None:
+                burn.kill()
+                burn.wait()
+            procs.stop_all()
+
+
+def _ms(t: LoopTiming | None) -> str:
+    if t is None:
+        return "no timing published"
+    return (f"SYNC->PDOs {t.sync_to_pdos_s * 1e3:.3f}, checks {t.checks_s * 1e3:.3f}, estimate "
+            f"{t.estimate_s * 1e3:.3f}, control {t.control_s * 1e3:.3f}, command {t.command_s * 1e3:.3f}, publish "
+            f"{t.publish_s * 1e3:.3f}; work {t.work_s * 1e3:.3f}, tick {t.tick_s * 1e3:.3f}, period error "
+            f"{t.period_error_s * 1e3:.3f} ms")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--rate-hz", type=float, default=500.0)
+    p.add_argument("--burner", action="store_true", help="another process burns one core meanwhile")
+    p.add_argument("--controller", default="mpc")
+    p.add_argument("--runs", type=int, default=1)
+    ns = p.parse_args(argv)
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; {ns.rate_hz:.0f} Hz, {ns.controller}, "
+          f"{'one core burnt by another process' if ns.burner else 'no other load'}")
+    for run in range(ns.runs):
+        r = measure(ns.rate_hz, ns.seconds, burner=ns.burner, controller=ns.controller)
+        print(f"run {run + 1}: final state {r['state']} ({r['reason']}); late periods {r['overruns']} of "
+              f"{r['periods']}, incomplete CAN cycles {r['missed']}, telemetry replaced unsent {r['dropped']}")
+        print(f"  p99 per phase, last window:  {_ms(r['timing'])}")  # type: ignore[arg-type]
+        print(f"  p99 per phase, worst window: {_ms(r['worst'])}")  # type: ignore[arg-type]
+        print(f"  sim SYNC answer: {r['sim_answer']}")
+        cpu = r["cpu"]
+        print("  CPU share of one core: " + ", ".join(f"{k} {v * 100:.0f} %" for k, v in cpu.items()))  # type: ignore[union-attr]
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
