@@ -31,9 +31,13 @@ def _track(scenario: str, controller: str, depth_m: float, seed: int, overrides:
     estimate = rig.estimator.update
     seen = []
 
+    truth = []
+
     def spy(meas: Measurements, now: float):  # noqa: ANN202
         est = estimate(meas, now)
         seen.append(est)
+        # the plant as the SYNC sampled it: it advances over the period only once the commands are in
+        truth.append(rig.hw.plant.outputs.tip_m)
         return est
 
     rig.estimator.update = spy  # type: ignore[method-assign]
@@ -42,7 +46,7 @@ def _track(scenario: str, controller: str, depth_m: float, seed: int, overrides:
         rig.sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="test")
         while rig.sup.state is DeviceState.INSERTING:
             rig.loop.tick()
-            tip = rig.hw.plant.outputs.tip_m
+            tip = truth[-1]
             est = seen[-1]
             rows.append((rig.hw.plant.st.s, est.x_m, est.y_m, tip[0], tip[1]))
     finally:

@@ -1,0 +1,306 @@
+"""Issue 10's pieces: the condensed MPC, the compiled plant, the loop's phase timing, the telemetry
+publisher off the control thread, the gate, delayed MPC plans, TARGET_REACHED from the encoder."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from device.config import DeviceConfig
+from device.controller import ControlInputs, ControlOutput
+from device.estimator import ModelState
+from device.mpc import (
+    FORCE_SCALE_N,
+    ROTATION_SCALE_RAD_S,
+    SPEED_SCALE_M_S,
+    TIP_SCALE_M,
+    Layout,
+    NonlinearMpc,
+    least_squares_functions,
+    make_solver,
+    model_functions,
+)
+from device.needle_model import NeedleModel
+from device.rtgate import RealtimeGate, SolveWorker
+from device.telemetry import PHASES, PhaseLog, Snapshot, TelemetryBuilder, ThreadedTelemetry
+from protocol.keys import Topic
+from protocol.messages import CommandKind, DeviceState, EventKind, ReasonCode
+from sim.needle import NeedleTissue
+from sim.scenario import load_scenario
+
+CONFIG = DeviceConfig()
+
+
+def _single_shooting_lsq(cfg: DeviceConfig) -> ca.Function:
+    """An independent oracle: the residuals unrolled in SX and differentiated whole (the old build)."""
+    needle, mpc, lim = cfg.needle, cfg.mpc, cfg.limits
+    lay = Layout(needle.modes, mpc.horizon_steps)
+    _ode, out, step = model_functions(needle, mpc)
+    p = ca.SX.sym("p", lay.n_params)
+    x0, us = ca.SX.sym("x0", lay.nx), ca.SX.sym("us", lay.nu)
+    uu = us * ca.DM(np.tile([lim.max_insertion_speed_m_s, lim.max_rotation_speed_rad_s], mpc.horizon_steps))
+    w = {k: math.sqrt(getattr(mpc, k)) for k in ("weight_tip", "weight_terminal", "weight_lateral_force",
+                                                 "weight_speed", "weight_rate_speed", "weight_rate_rotation",
+                                                 "weight_rotation")}
+
+    def sc(name: str) -> ca.SX:
+        return p[lay.scalar(name)]
+
+    ref = ca.vertcat(sc("ref_x"), sc("ref_y"))
+    res, xk, v_prev, w_prev = [], x0, sc("v_prev"), sc("w_prev")
+    for k in range(mpc.horizon_steps):
+        uk = uu[2 * k:2 * k + 2]
+        res += [w["weight_speed"] * (uk[0] - sc("v_ref")) / SPEED_SCALE_M_S,
+                w["weight_rate_speed"] * (uk[0] - v_prev) / SPEED_SCALE_M_S,
+                w["weight_rate_rotation"] * (uk[1] - w_prev) / ROTATION_SCALE_RAD_S,
+                w["weight_rotation"] * uk[1] / ROTATION_SCALE_RAD_S]
+        v_prev, w_prev = uk[0], uk[1]
+        xk = step(xk, uk, p)
+        tip, head, force = out(xk, uk, p)
+        res.append(w["weight_tip"] * (tip - ref * ca.fmin(1.0, xk[0] / sc("target_depth"))) / TIP_SCALE_M)
+        res.append(w["weight_lateral_force"] * force / FORCE_SCALE_N)
+    tip_rest, _h, _f = out(xk, ca.DM.zeros(2), p)
+    res.append(w["weight_terminal"] * (tip_rest + sc("lookahead") * head - ref) / TIP_SCALE_M)
+    r = ca.vertcat(*res)
+    return ca.Function("oracle", [x0, us, p], [r, ca.jacobian(r, us)])
+
+
+def test_the_condensed_jacobian_equals_the_single_shooting_one() -> None:
+    lim = CONFIG.limits
+    lsq, _cost, _rollout = least_squares_functions(CONFIG.needle, CONFIG.mpc, v_max=lim.max_insertion_speed_m_s,
+                                                   w_max=lim.max_rotation_speed_rad_s)
+    oracle = _single_shooting_lsq(CONFIG)
+    solver, _fn = make_solver(CONFIG)
+    mpc = NonlinearMpc(CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.0,
+                                                                                      "solver_thread": False})}),
+                       solver=solver)
+    model = NeedleModel(CONFIG.needle)
+    rng = np.random.default_rng(7)
+    for _ in range(4):  # states the MPC really linearises at: it fills x0 and P itself
+        s = float(rng.uniform(0.01, 0.09))
+        st = model.statics(s, 1.0)
+        off = rng.normal(0.0, 3e-4, 2)
+        est = ModelState(s_m=s, phi_rad=float(rng.uniform(-3, 3)), m_x=off[0] * st.phi_bar, m_y=off[1] * st.phi_bar,
+                         guide_offset_m=(float(off[0]), float(off[1])), bevel_force_n=0.15, axial_force_n=1.0,
+                         statics=st)
+        out = mpc.step(ControlInputs(depth_m=s, target_depth_m=0.1, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
+                                     phi_rad=est.phi_rad, dt_s=0.05, model=est))
+        assert out.status == "ok"
+        us = rng.uniform(-1, 1, Layout(CONFIG.needle.modes, CONFIG.mpc.horizon_steps).nu)
+        r_new, j_new = (np.array(v) for v in lsq(solver.x0, us, solver.P))
+        r_ref, j_ref = (np.array(v) for v in oracle(solver.x0, us, solver.P))
+        np.testing.assert_allclose(r_new, r_ref, rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(j_new, j_ref, rtol=1e-9, atol=1e-7 * np.abs(j_ref).max())
+        assert np.abs(j_ref).max() > 1.0  # the comparison is not of zeros
+
+
+def _numpy_modes_step(plant: NeedleTissue, f_w: float, idx: slice) -> None:
+    """The plant's modal step as it was in numpy (the reference the compiled kernel must reproduce)."""
+    st, n, dt, m3 = plant.st, plant.n, plant.dt, plant.m3
+    c, s = math.cos(st.phi), math.sin(st.phi)
+    rot_t = np.array([[c, s], [-s, c]])
+    eye = np.eye(n)
+    k_diag = np.diag(plant.k_modal) - f_w * plant.modes.geometric - (m3 * st.omega**2) * eye
+    c_diag = np.diag(plant.c_modal)
+    rhs = np.zeros((n, 2))
+    x_g = plant.guide_z - st.s + plant.L
+    if 0.0 < x_g < plant.L:
+        p_g, _ = plant.modes.at(x_g)
+        k_diag = k_diag + plant.k_guide * np.outer(p_g, p_g)
+        rhs += plant.k_guide * np.outer(p_g, rot_t @ plant.guide_offset)
+    c_tis = np.zeros((n, n))
+    if idx.stop > 0:
+        z = plant.z[idx]
+        u = np.clip((z - st.s + plant.L) / 2.5e-4, 0.0, len(plant.modes.x) - 1 - 1e-6)
+        i = u.astype(int)
+        f = (u - i)[:, None]
+        rows = (1 - f) * plant.modes.phi[i] + f * plant.modes.phi[i + 1]
+        weighted = (plant.k_factor[idx] * 2.5e-4)[:, None] * rows
+        gram = rows.T @ weighted
+        k_diag = k_diag + plant.k_t * gram
+        c_tis = plant.c_t * gram
+        c_diag = c_diag + c_tis
+        rhs += plant.k_t * (weighted.T @ (plant.path[idx] @ rot_t.T))
+    rhs += np.outer(plant.modes.phi[-1], plant._tip_force_body)  # noqa: SLF001 - the same load as the kernel
+    k_off = (m3 * st.alpha) * eye + st.omega * c_tis
+    k_full = np.block([[k_diag, -k_off], [k_off, k_diag]])
+    gyro = (2 * m3 * st.omega) * eye
+    c_full = np.block([[c_diag, -gyro], [gyro, c_diag]])
+    a0, a1 = 4.0 / dt**2, 2.0 / dt
+    q, dq, ddq = plant.q.copy(), plant.dq.copy(), plant.ddq.copy()
+    q_new = np.linalg.solve(k_full + a1 * c_full + m3 * a0 * np.eye(2 * n),
+                            rhs.T.reshape(-1) + m3 * (a0 * q + 2 * a1 * dq + ddq) + c_full @ (a1 * q + dq))
+    ddq_new = a0 * (q_new - q) - 2 * a1 * dq - ddq
+    plant.q[:], plant.ddq[:], plant.dq[:] = q_new, ddq_new, dq + dt / 2 * (ddq + ddq_new)
+
+
+def test_the_compiled_plant_step_reproduces_the_numpy_formulation() -> None:
+    sc = load_scenario("realistic", {"tissue.relaxation_s": 1e6}).randomized()  # no creep: the path is the cut's
+    kw = {"bevel_angle_rad": 0.3, "initial_phi_rad": 1.0, "guide_offset_m": (2e-4, -1e-4)}
+    plant, ref = NeedleTissue(sc, **kw), NeedleTissue(sc, **kw)
+    ref._modes_step = lambda f_w, idx: _reference(ref, f_w, idx)  # noqa: SLF001 - the numpy step instead
+    worst = 0.0
+    for k in range(6000):  # 3 s: through the guide into the tissue, turning
+        force = 3.0 if plant.st.v < 0.01 else 0.5
+        plant.step(force_u_n=force, torque_u_nm=0.002)
+        ref.step(force_u_n=force, torque_u_nm=0.002)
+        if k % 500 == 499:
+            a, b = np.array(plant.outputs.tip_m[:2]), np.array(ref.outputs.tip_m[:2])
+            worst = max(worst, float(np.abs(a - b).max()))
+    assert plant.st.s > 0.02 and np.abs(plant.q).max() > 1e-6  # it went in and bent
+    assert worst < 1e-12  # metres: the same arithmetic, up to the order of summation
+
+
+def _reference(plant: NeedleTissue, f_w: float, idx: slice) -> None:
+    """The plant's own bookkeeping (the bevel's load) with the numpy step instead of the kernel."""
+    st = plant.st
+    if st.punctured and st.v > 0 and st.s >= st.cut_depth - 1e-6:
+        i = min(int(max(st.s, 0.0) / 2.5e-4), len(plant.z) - 1)
+        fb = plant.scenario.tip.bevel_force_n * plant._inclusion_factor[i] * math.tanh(st.v / 5e-4)  # noqa: SLF001
+        plant._tip_force_body = np.array((fb * plant.bevel_body[0], fb * plant.bevel_body[1]))  # noqa: SLF001
+    else:
+        plant._tip_force_body = np.zeros(2)  # noqa: SLF001
+    _numpy_modes_step(plant, f_w, idx)
+    plant._idx = idx  # noqa: SLF001
+
+
+def test_phase_log_gives_the_p99_of_each_phase_and_counts_late_periods() -> None:
+    log = PhaseLog(window=1000)
+    for i in range(1500):  # the first 500 rows are overwritten by the window
+        row = [1e-3 * (i % 100) / 100] * (len(PHASES) - 1) + [1.0 if i % 50 == 0 else 0.0]
+        log.add(tuple(row))
+    t = log.summary()
+    assert t.window_periods == 1000
+    # 0.00 .. 0.99 ms, each value 10 times: 99 % of the samples are at most 0.98 ms (inverted CDF)
+    assert t.work_s == pytest.approx(0.98e-3, abs=1e-9)
+    assert t.late_periods == 20
+
+
+class _Node:
+    robot_id = "r1"
+    rejected = 0
+
+    def __init__(self) -> None:
+        self.published: list[tuple[Topic, object]] = []
+        self._seq: dict[Topic, int] = {}
+
+    def next_seq(self, topic: Topic) -> int:
+        self._seq[topic] = self._seq.get(topic, -1) + 1
+        return self._seq[topic]
+
+    def publish(self, topic: Topic, msg: object) -> None:
+        self.published.append((topic, msg))
+
+
+def _snapshot(depth: float) -> Snapshot:
+    from device.canbus import Measurements
+    from device.estimator import TipEstimate
+
+    meas = Measurements()
+    meas.rail.position = depth
+    meas.t_ns = time.time_ns()
+    return Snapshot(meas, TipEstimate(0.0, 0.0, depth, 0.0, 0.0, "encoders"), ControlOutput(0.0, 0.0, "idle", 0.0),
+                    DeviceState.IDLE, "", ReasonCode.NONE, None, 0, 0)
+
+
+def test_telemetry_is_latest_wins_never_drops_events_and_waits_for_the_gate() -> None:
+    from device.supervisor import Supervisor
+
+    sup = Supervisor(max_depth_m=0.1)
+    node, gate = _Node(), RealtimeGate()
+    telemetry = ThreadedTelemetry(TelemetryBuilder(node, sup, controller="pid", period_s=0.002, phases=PhaseLog()),
+                                  gate)
+    gate.close()  # the control thread is in a tick: nothing is published meanwhile
+    telemetry.start()
+    for k in range(5):
+        sup.note(EventKind.INFO, f"event {k}")
+        telemetry.offer(_snapshot(0.001 * k))
+    time.sleep(0.02)
+    assert node.published == []
+    gate.open()
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and not any(t is Topic.STATE for t, _m in node.published):
+        time.sleep(0.005)
+    telemetry.close()
+    events = [m.detail for t, m in node.published if t is Topic.EVENTS]
+    states = [m for t, m in node.published if t is Topic.STATE]
+    assert events == [f"event {k}" for k in range(5)]  # every event, in order
+    assert len(states) == 1 and states[0].depth_m == pytest.approx(0.004)  # only the newest period
+    assert states[0].telemetry_dropped == 4 and telemetry.builder.dropped == 4
+
+
+def test_a_delayed_plan_takes_effect_exactly_delay_periods_after_its_state() -> None:
+    cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.01})})
+    inline = NonlinearMpc(cfg)
+    gate = RealtimeGate()
+    worker = SolveWorker(gate).start()
+    try:
+        threaded = NonlinearMpc(cfg, worker=worker)
+        model = NeedleModel(cfg.needle)
+        st = model.statics(0.03, 0.5)
+        est = ModelState(s_m=0.03, phi_rad=0.4, m_x=3e-4 * st.phi_bar, m_y=-2e-4 * st.phi_bar,
+                         guide_offset_m=(3e-4, -2e-4), bevel_force_n=0.15, axial_force_n=0.5, statics=st)
+        inputs = ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
+                               phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
+        outs_inline, outs_threaded = [], []
+        for _ in range(8):
+            outs_inline.append(inline.step(inputs))
+            time.sleep(0.01)  # the worker has long finished by the time the plan is due
+            outs_threaded.append(threaded.step(inputs))
+    finally:
+        worker.close()
+    for outs in (outs_inline, outs_threaded):
+        assert [o.iterations for o in outs] == [0, 0, 0, 0, 0, 1, 0, 0]  # due at period 1 + 5
+        assert all(o.insertion_velocity_m_s == 0.0 for o in outs[:5])  # at rest until the first plan
+        assert outs[5].insertion_velocity_m_s > 0.0
+    assert outs_threaded[5].insertion_velocity_m_s == outs_inline[5].insertion_velocity_m_s
+    assert outs_threaded[5].rotation_velocity_rad_s == outs_inline[5].rotation_velocity_rad_s
+
+
+def test_a_solve_that_is_not_done_an_mpc_period_after_it_was_due_fails_the_controller() -> None:
+    cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.01})})
+    gate = RealtimeGate()
+    worker = SolveWorker(gate)  # never started: the solve never runs
+    mpc = NonlinearMpc(cfg, worker=worker)
+    model = NeedleModel(cfg.needle)
+    st = model.statics(0.03, 0.5)
+    est = ModelState(s_m=0.03, phi_rad=0.4, m_x=st.phi_bar * 0, m_y=st.phi_bar * 0, guide_offset_m=(0.0, 0.0),
+                     bevel_force_n=0.15, axial_force_n=0.5, statics=st)
+    inputs = ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
+                           phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
+    statuses = [mpc.step(inputs).status for _ in range(40)]
+    first_fail = next(i for i, s in enumerate(statuses) if s != "ok")
+    assert first_fail == 5 + 25  # due at period 6, failed one MPC period (25 periods) later
+    assert "not done" in statuses[first_fail] and mpc.late_solves == 1
+
+
+def test_the_gate_holds_a_helper_back_only_while_closed() -> None:
+    gate, ran = RealtimeGate(), threading.Event()
+    gate.close()
+    t = threading.Thread(target=lambda: (gate.wait(), ran.set()))
+    t.start()
+    assert not ran.wait(0.02)
+    gate.open()
+    assert ran.wait(1.0)
+    t.join()
+
+
+def test_target_reached_is_decided_from_the_encoder_depth() -> None:
+    from bench.study import LockstepRig
+
+    rig = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=0)
+    try:
+        rig.arm()
+        rig.sup.handle_command(CommandKind.INSERT, target_depth_m=0.02, issuer="test")
+        while rig.sup.state is DeviceState.INSERTING:
+            rig.loop.tick()
+        assert rig.sup.state is DeviceState.TARGET_REACHED
+        assert "(encoder)" in rig.sup.snapshot()[1]
+        assert rig.hw.plant.st.s >= 0.02 - CONFIG.pid.depth_tolerance_m - 1e-6  # the rail is really there
+    finally:
+        rig.close()
