@@ -376,7 +376,7 @@ def compile_functions(fns: list[ca.Function], mpc: MpcConfig) -> list[ca.Functio
 def _compile(src: Path, lib: Path, flags: list[str], inc: Path, cas: Path) -> None:
     partial = lib.parent / f".{lib.name}.{os.getpid()}.tmp"
     cmd = ["gcc", *flags, str(src), f"-I{inc}", f"-L{cas}", "-ldaqp", f"-Wl,-rpath,{cas}", "-o", str(partial)]
-    logger.info("compiling the MPC's generated C once (about a minute) -> %s", lib)
+    logger.info("compiling the MPC's generated C once (a few seconds) -> %s", lib)
     t0 = time.perf_counter()
     try:
         subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=900)

@@ -169,7 +169,7 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         if stop.is_set():
             raise KeyboardInterrupt
         print("  building the device's controller (the MPC's C is compiled once per machine: the first run "
-              "takes about a minute)", flush=True)
+              "takes a few seconds)", flush=True)
         stack.run("device-prepare", [*_command("pin-device"), "--robot-id", ROBOT_ID, "--prepare"], 900)
         stack.start("monitor", [*_command("pin-monitor"), "record", "--robot", ROBOT_ID, "--out", str(out),
                                 "--note", f"pin-sim demo, insertion to {ns.depth_mm:g} mm", *connect], stdin_tty=True)
