@@ -145,8 +145,10 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                             transport.describe(zargs), scenario.imaging.rate_hz,
                             f", axial forces replayed from {ns.forces}" if forces else "")
                 if hub is not None:
-                    # Zenoh's threads (they take the GIL) and this one: never preempted holding it
-                    realtime_other_threads(max(1, ns.rt_priority - 20) if ns.rt_priority else None, "sim")
+                    # Zenoh's threads (they take the GIL) and this one: never preempted holding it, by an
+                    # ordinary process nor by the device's threads (loop 20, solver 15): the sim stands for
+                    # the drives' own processors, so every one of its threads is above the device's
+                    realtime_other_threads(max(1, ns.rt_priority - 5) if ns.rt_priority else None, "sim")
                     stop.wait()
                 else:
                     set_realtime(ns.rt_priority or None, "hardware bus thread")
