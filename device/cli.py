@@ -151,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         collector = CollectorPacing()
         telemetry = ThreadedTelemetry(TelemetryBuilder(node, supervisor, controller=controller.name,
                                                        period_s=config.loop.period_s, phases=phases), gate,
-                                      realtime_priority=config.loop.telemetry_priority, collector=collector).start()
+                                      realtime_priority=config.loop.telemetry_priority, collector=collector,
+                                      between_ticks=(estimator.prefetch,)).start()
         if worker is not None:
             worker.start()
         loop = ControlLoop(config, master=master, supervisor=supervisor, controller=controller,

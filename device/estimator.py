@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from device import filter_kernels
 from device.canbus import Measurements
 from device.config import EstimatorConfig, NeedleModelConfig
 from device.needle_model import NeedleModel, Statics
@@ -112,6 +113,7 @@ class NeedleEstimator:
         self._fixes: deque[_Fix] = deque(maxlen=64)
         self._history: deque[tuple[float, float, float]] = deque(maxlen=1200)  # (t, tip x, tip y) predicted
         self.divergences = 0
+        filter_kernels.warm_up()  # compiled (or loaded from the cache) now, not in the first period
         self.reset()
 
     def reset(self) -> None:
@@ -136,6 +138,8 @@ class NeedleEstimator:
         self._axial_tared = False
         self._statics: Statics | None = None
         self._statics_force = 0.0
+        self._ahead: tuple[Statics, float] | None = None  # prefetch(): maps one step ahead, and their force
+        self._v_last = 0.0
         self._history.clear()
         with self._lock:
             self._fixes.clear()
@@ -155,9 +159,28 @@ class NeedleEstimator:
     def _maps(self, s: float, f_w: float) -> Statics:
         st = self._statics
         if st is None or abs(st.s_m - s) > _STATICS_STEP_M or abs(self._statics_force - f_w) > _STATICS_FORCE_N:
-            st = self.model.statics(s, f_w)
-            self._statics, self._statics_force = st, f_w
+            ahead = self._ahead  # computed between ticks by prefetch(), if it fits
+            if ahead is not None and abs(ahead[0].s_m - s) <= _STATICS_STEP_M and \
+                    abs(ahead[1] - f_w) <= _STATICS_FORCE_N:
+                st, force = ahead
+            else:
+                st, force = self.model.statics(s, f_w), f_w
+            self._statics, self._statics_force = st, force
         return st
+
+    def prefetch(self) -> None:
+        """Compute the model's maps one step ahead of the rail, so the loop finds them ready (a helper
+        thread calls this between ticks; the maps cost about a third of an update otherwise)."""
+        st, v = self._statics, self._v_last
+        if st is None or v == 0.0:
+            return
+        s_next = max(st.s_m + math.copysign(_STATICS_STEP_M, v), 0.0)
+        ahead = self._ahead
+        if ahead is not None and abs(ahead[0].s_m - s_next) < 0.5 * _STATICS_STEP_M and \
+                abs(ahead[1] - self._statics_force) <= 0.5 * _STATICS_FORCE_N:
+            return
+        force = self._statics_force
+        self._ahead = (self.model.statics(s_next, force), force)
 
     def _tip_rows(self, st: Statics, cos_phi: float, sin_phi: float, fb_eff: float) -> tuple[np.ndarray, np.ndarray]:
         """Rows mapping the state to the tip x and y (the filter is linear given the encoders)."""
@@ -186,6 +209,7 @@ class NeedleEstimator:
         cfg, needle = self._cfg, self._needle
         s, phi = meas.rail.position, meas.rotation.position
         v = meas.rail.velocity
+        self._v_last = v
         dt = 0.0 if self._t_prev is None else max(0.0, now_s - self._t_prev)
         self._t_prev = now_s
         # axial force: tared at rest at the skin (the rail's zero), then the feedforward F_w
@@ -227,35 +251,10 @@ class NeedleEstimator:
         self._s_cut = max(self._s_cut, s)
         if ds == 0.0 and dt == 0.0:
             return
-        f = np.eye(self.dim)
-        tau = self._needle.tissue_relaxation_s
-        for plane, direction in ((0, c), (1, sn)):
-            base = 0 if plane == 0 else n + 2
-            m_rows, m0, m1, _g = self._select[plane]
-            q = self._q_rows(st, plane, direction, fb_eff)  # (n, dim)
-            # where the path at s lies: the tip when it cuts, else the old path
-            p_new = st.phi_l @ q if d_cut > 0 else st.phi_l @ st.gram_inv @ m_rows
-            dm = ds * (np.outer(st.phi_l, p_new) - st.advect @ m_rows) + (dt / tau) * (st.gram @ q - m_rows)
-            dm0 = ds * p_new + (dt / tau) * (st.phi_bar @ q - m0)
-            dm1 = ds * (length * p_new - m0) + (dt / tau) * (st.phi_bar1 @ q - m1)
-            f[base:base + n] += dm
-            f[base + n] += dm0
-            f[base + n + 1] += dm1
-        self.z = f @ self.z
-        q_noise = np.zeros((self.dim, self.dim))
-        if d_cut > 0:
-            w = np.concatenate([st.phi_l, [1.0, length]])
-            for base in (0, n + 2):
-                sl = slice(base, base + n + 2)
-                q_noise[sl, sl] += (cfg.path_noise_per_m * d_cut) * np.outer(w, w) * d_cut
-        ib = self._ibias
-        walk = cfg.ft_bias_walk_n_per_sqrt_s**2 * dt
-        q_noise[ib, ib] += walk
-        q_noise[ib + 1, ib + 1] += walk
-        q_noise[ib + 2, ib + 2] += walk * 1e-6
-        q_noise[ib + 3, ib + 3] += walk * 1e-6
-        q_noise[self._ib, self._ib] += 1e-4 * d_cut  # the bevel factor drifts with the tissue it cuts
-        self.P = f @ self.P @ f.T + q_noise
+        self.z, self.P = filter_kernels.predict(
+            self.z, self.P, n, self._ig, self._ib, self._ibias, st.q_m, st.q_g, st.q_b, st.phi_l, st.gram,
+            st.gram_inv, st.advect, st.phi_bar, st.phi_bar1, length, ds, dt, d_cut, c, sn, fb_eff,
+            self._needle.tissue_relaxation_s, cfg.path_noise_per_m, cfg.ft_bias_walk_n_per_sqrt_s**2)
 
     def _ft_rows(self, st: Statics, c: float, sn: float, fb_eff: float) -> np.ndarray:
         """(4, dim) rows: the sensor-frame lateral forces and moments (fx, fy, mx, my) plus their biases."""
@@ -298,16 +297,10 @@ class NeedleEstimator:
         self._kalman(h, innovation, np.eye(2) * fix.sigma_m**2)
 
     def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray) -> None:
-        ph = self.P @ h.T
-        s = h @ ph + r
-        try:
-            gain = np.linalg.solve(s, ph.T).T
-        except np.linalg.LinAlgError:
-            return
-        self.z = self.z + gain @ innovation
-        ikh = np.eye(self.dim) - gain @ h
-        self.P = ikh @ self.P @ ikh.T + gain @ r @ gain.T  # Joseph form: stays symmetric positive
-        self.P = 0.5 * (self.P + self.P.T)
+        # Joseph form, compiled (device/filter_kernels.py); a singular innovation covariance skips the update
+        z, p, done = filter_kernels.kalman(self.z, self.P, np.ascontiguousarray(h), innovation, r)
+        if done:
+            self.z, self.P = z, p
 
     def _estimate(self, st: Statics, meas: Measurements, hx: np.ndarray, hy: np.ndarray, c: float, sn: float,
                   fb_eff: float, f_w: float, target: tuple[float, float], now_s: float) -> TipEstimate:

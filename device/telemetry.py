@@ -246,12 +246,14 @@ class ThreadedTelemetry:
     """
 
     def __init__(self, builder: TelemetryBuilder, gate: RealtimeGate, *,
-                 realtime_priority: int | None = None, collector: CollectorPacing | None = None) -> None:
+                 realtime_priority: int | None = None, collector: CollectorPacing | None = None,
+                 between_ticks: tuple[Callable[[], object], ...] = ()) -> None:
         """``gate``: open while the control thread is between ticks (``device.rtgate``);
         ``realtime_priority``: SCHED_FIFO priority of the publisher (below the control thread's)."""
         self.builder = builder
         self._gate = gate.wait
         self._collector = collector
+        self._between_ticks = between_ticks  # other work that must not run during a tick (prefetching)
         self._priority = realtime_priority
         self._slot: Snapshot | None = None
         self._wake = threading.Event()
@@ -284,6 +286,9 @@ class ThreadedTelemetry:
                 builder.publish_events()
                 if snap is not None:
                     builder.publish_period(snap, self._gate)
+                for work in self._between_ticks:
+                    self._gate()
+                    work()
                 if self._collector is not None:
                     self._gate()
                     self._collector.maybe_collect()  # the process's garbage collection, between ticks

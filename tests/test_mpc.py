@@ -21,6 +21,10 @@ from sim.scenario import load_scenario
 
 CONFIG = DeviceConfig()
 MODEL = NeedleModel(CONFIG.needle)
+#: The MPC stepped on its own (once per MPC period, as the tests below drive it): each plan applies in
+#: the period that asked for it. In the loop it applies mpc.solve_delay_s later (tests/test_realtime.py).
+INLINE = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.0,
+                                                                      "solver_thread": False})})
 
 
 def _offset_state(s_m: float, offset_m: tuple[float, float], phi_rad: float) -> ModelState:
@@ -61,7 +65,7 @@ def test_the_generated_code_matches_the_symbolic_function() -> None:
 def _closed_loop_on_the_model(allow_rotation: bool, offset_m: tuple[float, float] = (4e-4, -3e-4),
                               depth_m: float = 0.07) -> tuple[np.ndarray, list[tuple[float, float]]]:
     """The MPC against its own reduced model (RK4 at its rate): the rest tip at the end, the inputs applied."""
-    config = CONFIG.model_copy(update={"controller": "mpc" if allow_rotation else "mpc-no-rotation"})
+    config = INLINE.model_copy(update={"controller": "mpc" if allow_rotation else "mpc-no-rotation"})
     mpc = NonlinearMpc(config, allow_rotation=allow_rotation)
     _ode, _out, step = model_functions(config.needle, config.mpc)
     est = _offset_state(0.01, offset_m, phi_rad=1.0)
@@ -119,11 +123,11 @@ def test_the_plan_never_leaves_the_bounds(s_mm: float, ox: float, oy: float, phi
                       <= m.max_rotation_torque_nm + 1e-9)
 
 
-_BOUNDS_MPC = NonlinearMpc(CONFIG)
+_BOUNDS_MPC = NonlinearMpc(INLINE)
 
 
 def test_a_state_it_cannot_solve_for_fails_the_step_instead_of_reusing_the_last_plan() -> None:
-    mpc = NonlinearMpc(CONFIG)
+    mpc = NonlinearMpc(INLINE)
     good = _offset_state(0.03, (2e-4, 1e-4), 0.3)
     assert mpc.step(_inputs(good)).status == "ok"
     bad = ModelState(**{**good.__dict__, "m_x": np.full(MODEL.n, np.nan)})
@@ -170,7 +174,8 @@ def test_a_solver_failure_in_the_loop_takes_the_safe_path() -> None:
         solver.run = failing_run
         ticks = _ticks_until_not_inserting(rig)
         assert rig.sup.state is DeviceState.FAULT and rig.sup.code is ReasonCode.CONTROLLER_FAILED
-        assert ticks <= round(1.0 / (CONFIG.loop.period_s * CONFIG.mpc.rate_hz))  # at its next solve
+        # at its next solve, which applies solve_delay_s later
+        assert ticks <= round((1.0 / CONFIG.mpc.rate_hz + CONFIG.mpc.solve_delay_s) / CONFIG.loop.period_s)
         _assert_stopped_and_held(rig)
     finally:
         rig.close()

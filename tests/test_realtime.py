@@ -13,7 +13,7 @@ import pytest
 
 from device.config import DeviceConfig
 from device.controller import ControlInputs, ControlOutput
-from device.estimator import ModelState
+from device.estimator import ModelState, NeedleEstimator
 from device.mpc import (
     FORCE_SCALE_N,
     ROTATION_SCALE_RAD_S,
@@ -304,3 +304,61 @@ def test_target_reached_is_decided_from_the_encoder_depth() -> None:
         assert rig.hw.plant.st.s >= 0.02 - CONFIG.pid.depth_tolerance_m - 1e-6  # the rail is really there
     finally:
         rig.close()
+
+
+def _numpy_predict(est: NeedleEstimator, st: object, s: float, dt: float, c: float, sn: float, fb_eff: float,
+                   cutting: bool) -> None:
+    """The filter's prediction as it was in numpy (the reference the compiled kernel must reproduce)."""
+    n, cfg, length = est.n, est._cfg, est.model.length_m  # noqa: SLF001
+    ds = 0.0 if est._s_prev is None else s - est._s_prev  # noqa: SLF001
+    est._s_prev = s  # noqa: SLF001
+    d_cut = max(0.0, s - est._s_cut) if cutting else 0.0  # noqa: SLF001
+    est._s_cut = max(est._s_cut, s)  # noqa: SLF001
+    if ds == 0.0 and dt == 0.0:
+        return
+    f = np.eye(est.dim)
+    tau = est._needle.tissue_relaxation_s  # noqa: SLF001
+    for plane, direction in ((0, c), (1, sn)):
+        base = 0 if plane == 0 else n + 2
+        m_rows, m0, m1, _g = est._select[plane]  # noqa: SLF001
+        q = est._q_rows(st, plane, direction, fb_eff)  # noqa: SLF001
+        p_new = st.phi_l @ q if d_cut > 0 else st.phi_l @ st.gram_inv @ m_rows
+        f[base:base + n] += ds * (np.outer(st.phi_l, p_new) - st.advect @ m_rows) + (dt / tau) * (st.gram @ q - m_rows)
+        f[base + n] += ds * p_new + (dt / tau) * (st.phi_bar @ q - m0)
+        f[base + n + 1] += ds * (length * p_new - m0) + (dt / tau) * (st.phi_bar1 @ q - m1)
+    est.z = f @ est.z
+    q_noise = np.zeros((est.dim, est.dim))
+    if d_cut > 0:
+        w = np.concatenate([st.phi_l, [1.0, length]])
+        for base in (0, n + 2):
+            sl = slice(base, base + n + 2)
+            q_noise[sl, sl] += (cfg.path_noise_per_m * d_cut) * np.outer(w, w) * d_cut
+    ib, walk = est._ibias, cfg.ft_bias_walk_n_per_sqrt_s**2 * dt  # noqa: SLF001
+    for i, scale in enumerate((1.0, 1.0, 1e-6, 1e-6)):
+        q_noise[ib + i, ib + i] += walk * scale
+    q_noise[est._ib, est._ib] += 1e-4 * d_cut  # noqa: SLF001
+    est.P = f @ est.P @ f.T + q_noise
+
+
+def test_the_compiled_filter_prediction_reproduces_the_numpy_formulation() -> None:
+    from bench.study import LockstepRig
+
+    runs = []
+    for compiled in (True, False):
+        rig = LockstepRig(load_scenario("realistic"), "pid", 0.05, seed=3)
+        if not compiled:
+            rig.estimator._predict = lambda *a, est=rig.estimator: _numpy_predict(est, *a)  # noqa: SLF001
+        trace = []
+        try:
+            rig.arm()
+            rig.sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="test")
+            while rig.sup.state is DeviceState.INSERTING:
+                rig.loop.tick()
+                trace.append(np.concatenate([rig.estimator.z, np.diag(rig.estimator.P)]))
+        finally:
+            rig.close()
+        runs.append(np.array(trace))
+    compiled_run, numpy_run = runs
+    assert compiled_run.shape == numpy_run.shape and len(compiled_run) > 2000
+    scale = np.abs(numpy_run).max(axis=0) + 1e-30
+    assert np.max(np.abs(compiled_run - numpy_run) / scale) < 1e-9  # the same filter, to rounding
