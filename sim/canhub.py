@@ -132,6 +132,9 @@ class CanHub:
         self.pass_times = PassTimes()
         self.local_times = PassTimes()  # the local nodes' handling of one frame (physics included)
         self.wait_times = PassTimes()  # select() returning later than its timeout allows (preempted)
+        #: the five slowest passes: (total, frames in, timers, bursts out, in socket calls, events) in s
+        self.slow_passes: list[tuple[float, float, float, float, float, int]] = []
+        self._io_s = 0.0
         self._local: LocalNodes | None = None
         self._local_channel = ""
         self._local_errors: Callable[[int, BaseException], None] | None = None
@@ -220,6 +223,7 @@ class CanHub:
             events = self._sel.select(timeout=timeout)
             t_pass = time.perf_counter()
             self.wait_times.record(max(0.0, t_pass - t_sel - timeout))
+            self._io_s = 0.0
             for key, mask in events:
                 if key.data is None:
                     self._accept()
@@ -232,11 +236,19 @@ class CanHub:
                     self._read(client)
                 if mask & selectors.EVENT_WRITE and client.sock.fileno() in self._clients:
                     self._flush(client)
+            t_events = time.perf_counter()
             if self._local is not None:
                 self._local_call(-1, self._local.tick_timers, time.monotonic())
+            t_timers = time.perf_counter()
             self._write_bursts()
-            busy = time.perf_counter() - t_pass
+            t_end = time.perf_counter()
+            busy = t_end - t_pass
             self.pass_times.record(busy)
+            if busy > 1e-3:  # where a slow pass went: frames in, timers, bursts out; of it, socket calls
+                self.slow_passes.append((busy, t_events - t_pass, t_timers - t_events, t_end - t_timers,
+                                         self._io_s, len(events)))
+                self.slow_passes.sort(reverse=True)
+                del self.slow_passes[5:]
 
     def _drain_foreign(self) -> None:
         try:
@@ -293,8 +305,10 @@ class CanHub:
         logger.debug("CAN hub: client %s left (%d frames dropped for it)", client.address, client.dropped)
 
     def _read(self, client: _Client) -> None:
+        t0 = time.perf_counter()
         try:
             data = client.sock.recv(65536)
+            self._io_s += time.perf_counter() - t0
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
@@ -376,8 +390,10 @@ class CanHub:
             self._flush(client)
 
     def _flush(self, client: _Client) -> None:
+        t0 = time.perf_counter()
         try:
             sent = client.sock.send(client.outbuf)
+            self._io_s += time.perf_counter() - t0
         except (BlockingIOError, InterruptedError):
             sent = 0
         except OSError:

@@ -166,6 +166,10 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                                 hub.frames_forwarded, hub.frames_dropped)
                     logger.info("CAN hub: the nodes' handling of a frame: %s; select late: %s", hub.local_times,
                                 hub.wait_times)
+                    for total, frames, timers, out, io, n in hub.slow_passes:
+                        logger.info("CAN hub: slow pass %.3f ms: frames in %.3f, timers %.3f, bursts out %.3f "
+                                    "(socket calls %.3f) ms, %d events", total * 1e3, frames * 1e3, timers * 1e3,
+                                    out * 1e3, io * 1e3, n)
                 if hw.collector is not None:
                     logger.info("garbage collection: %d young-generation collections, longest %.3f ms",
                                 hw.collector.collections, hw.collector.longest_s * 1e3)
