@@ -116,8 +116,16 @@ class Procs:
             self.stop(name)
 
 
+#: The period of the real-time simulated stack in tests and benches: 250 Hz. On this project's
+#: machines (VMs whose host takes a vCPU for up to 4-8 ms: ``python -m bench.host_latency``) the
+#: emulated drives answer a SYNC that late now and then, and at 500 Hz the device's CAN watchdog (3
+#: periods, 6 ms) trips on it: 1 of 5 demos passed there, 5 of 5 at 250 Hz. The robot's rate is 500 Hz
+#: (device/configs/robot.toml), and the lockstep study runs at it.
+SIM_STACK_PERIOD_MS = 4.0
+
+
 def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, *, robot: str = "r1",
-                period_ms: float = 2.0, monitor: bool = True, scenario: str | None = None,
+                period_ms: float = SIM_STACK_PERIOD_MS, monitor: bool = True, scenario: str | None = None,
                 sim_args: tuple[str, ...] = (), device_args: tuple[str, ...] = ()) -> int:
     """Monitor (optional), sim hardware and device on ``endpoint``; returns the CAN hub port."""
     can_port = free_port()

@@ -7,6 +7,7 @@ start with the field's dotted name.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -162,13 +163,18 @@ class MpcConfig(_Section):
     max_rotation_torque_nm: float = Field(0.01, gt=0.0, le=10.0, description="M_u bound")
     allow_rotation: bool = Field(True, description="False: the paper's M_u = 0 comparison (Fig. 4b)")
     solve_delay_s: float = Field(0.01, ge=0.0, le=0.05, description="a plan solved from one period's state "
-                                 "takes effect this much later (a whole number of loop periods), inline or not")
+                                 "takes effect this much later (rounded up to whole loop periods), inline or not")
     solver_thread: bool = Field(True, description="the device solves on a worker thread between the loop's "
                                 "ticks (needs solve_delay_s of at least one period); lockstep runs solve inline")
     solver_priority: int | None = Field(15, ge=1, le=98, description="SCHED_FIFO priority of the solver thread")
     codegen: bool = Field(True, description="generate C and compile it once (cached); False: CasADi's VM")
     cache_dir: str | None = Field(None, description="compiled solver cache; default ~/.cache/pin-mpc")
     kkt_tolerance: float = Field(1e-5, gt=0.0, le=1.0, description="QP optimality residual above: failed")
+
+
+    def solve_delay_periods(self, period_s: float) -> int:
+        """``solve_delay_s`` in loop periods, rounded up."""
+        return math.ceil(self.solve_delay_s / period_s - 1e-9)
 
 
 class ZenohConfig(_Section):
@@ -192,13 +198,10 @@ class DeviceConfig(_Section):
     def _deadline_fits(self) -> DeviceConfig:
         if self.pid.spin_rad_s > self.limits.max_rotation_speed_rad_s:
             raise ValueError("pid.spin_rad_s exceeds limits.max_rotation_speed_rad_s")
-        periods = self.mpc.solve_delay_s / self.loop.period_s
-        if abs(periods - round(periods)) > 1e-6:
-            raise ValueError(f"mpc.solve_delay_s {self.mpc.solve_delay_s} s is not a whole number of "
-                             f"loop.period_s {self.loop.period_s} s")
-        if self.mpc.solver_thread and round(periods) < 1:
+        periods = self.mpc.solve_delay_periods(self.loop.period_s)
+        if self.mpc.solver_thread and periods < 1:
             raise ValueError("mpc.solver_thread needs mpc.solve_delay_s of at least one loop period")
-        if round(periods) >= round(1.0 / self.mpc.rate_hz / self.loop.period_s):
+        if periods >= round(1.0 / self.mpc.rate_hz / self.loop.period_s):
             raise ValueError(f"mpc.solve_delay_s {self.mpc.solve_delay_s} s must be shorter than one MPC period")
         rt, tp = self.loop.realtime_priority, self.loop.telemetry_priority
         if rt is not None and tp is not None and tp >= rt:

@@ -478,7 +478,7 @@ class NonlinearMpc:
         self._layout = self._solver.layout
         self._dt = 1.0 / self._mpc.rate_hz
         self._worker = worker
-        self._delay_periods = round(self._mpc.solve_delay_s / config.loop.period_s)
+        self._delay_periods = self._mpc.solve_delay_periods(config.loop.period_s)
         self._mpc_periods = max(1, round(self._dt / config.loop.period_s))
         self._since = math.inf
         self._held: ControlOutput | None = None

@@ -177,8 +177,9 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         print(f"  monitor recording into {out}", flush=True)
         scenario_args = ["--scenario", ns.scenario] if ns.scenario else []
         seed_args = ["--seed", str(ns.seed)] if ns.seed is not None else []
+        period = ["--sync-period-ms", f"{ns.period_ms:g}"]
         stack.start("sim", [*_command("pin-sim"), "hardware", "--robot-id", ROBOT_ID, "--can-port", str(can_port),
-                            *scenario_args, *seed_args, *connect])
+                            *period, *scenario_args, *seed_args, *connect])
 
         def hub_up() -> bool:
             try:
@@ -189,9 +190,10 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
 
         stack.wait_until("the sim's CAN hub", hub_up, 30, "sim")
         print(f"  sim hardware on CAN hub 127.0.0.1:{can_port}", flush=True)
-        stack.start("device", [*_command("pin-device"), "--robot-id", ROBOT_ID, "--can-port", str(can_port), *connect])
+        stack.start("device", [*_command("pin-device"), "--robot-id", ROBOT_ID, "--can-port", str(can_port),
+                               "--period-ms", f"{ns.period_ms:g}", *connect])
         stack.wait_until("the device", lambda: alive(keys.device_alive_key(ROBOT_ID)), 30, "device", "sim")
-        print("  device up: CAN nodes answered, control loop at 500 Hz", flush=True)
+        print(f"  device up: CAN nodes answered, control loop at {1e3 / ns.period_ms:.0f} Hz", flush=True)
         cmd = [*_command("pin-monitor"), "command"]
         print("  " + stack.run("operator", [*cmd, "arm", "--robot", ROBOT_ID, "--wait-state", "ARMED",
                                             "--wait-timeout-s", "5", *connect], 20).replace("\n", "\n  "), flush=True)

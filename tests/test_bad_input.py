@@ -7,6 +7,7 @@ import time
 
 from mcap.reader import make_reader
 
+from bench.stack import SIM_STACK_PERIOD_MS
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus
@@ -59,4 +60,4 @@ def test_garbage_on_every_input_is_counted_and_the_session_goes_on(stack: Stack)
     rogue = sum(n for k, n in rejects.items() if k.startswith("pin/r1/tip_pose|"))
     assert rogue == len(GARBAGE)
     assert any(e["kind"] == "reject" and e["key"] == "pin/r1/tip_pose" for e in monitor_events)
-    assert tip_count > 100  # the good messages around the garbage were recorded
+    assert tip_count > 0.2 / (SIM_STACK_PERIOD_MS / 1e3)  # the good messages around the garbage were recorded

@@ -14,6 +14,7 @@ import zenoh
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
+from bench.stack import SIM_STACK_PERIOD_MS
 from monitor.operator import Operator
 from monitor.recorder import SessionRecorder
 from protocol import codec
@@ -62,7 +63,7 @@ def test_kill_9_of_the_monitor_loses_at_most_the_last_second(stack: Stack, tmp_p
     last = max(m[0] for msgs in by_topic.values() for m in msgs)
     assert (t_kill - last) / 1e9 < 1.2  # flushed every second
     tips = by_topic["pin/r1/tip_pose"]
-    assert len(tips) > 1000
+    assert len(tips) > 2.5 / (SIM_STACK_PERIOD_MS / 1e3)  # 3 s of insertion: one tip pose a period
     seqs = [s for _t, s, _b in tips]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
@@ -168,7 +169,8 @@ def test_device_info_goes_into_the_session_metadata(stack: Stack) -> None:
     _by_topic, meta = _read(stack.out / "session.mcap")
     info = meta["device/r1"]
     config = json.loads(info["config"])
-    assert info["controller"] == "mpc" and config["robot_id"] == "r1" and config["loop"]["period_s"] == 0.002
+    assert info["controller"] == "mpc" and config["robot_id"] == "r1"
+    assert config["loop"]["period_s"] == SIM_STACK_PERIOD_MS / 1e3
 
 
 def test_stale_telemetry_and_a_lost_device_raise_alarms(stack: Stack) -> None:
