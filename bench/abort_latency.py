@@ -1,6 +1,6 @@
 """Abort latency against the three real processes while telemetry streams at 1 kHz.
 
-    python -m bench.abort_latency [--n 40] [--period-ms 1]
+    python -m bench.abort_latency [--n 40] [--period-ms 4]
 
 Each round arms the device, starts an insertion, and after a random 50-150 ms sends abort from this
 process (the monitor's Operator: a REAL_TIME query with BLOCK congestion). It measures
@@ -22,7 +22,7 @@ from pathlib import Path
 import can
 import zenoh
 
-from bench.stack import Procs, free_port, percentile, start_stack, wait_for, zenoh_config
+from bench.stack import SIM_STACK_PERIOD_MS, Procs, free_port, percentile, start_stack, wait_for, zenoh_config
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
@@ -33,7 +33,7 @@ from protocol.messages import CommandKind, DeviceState, DeviceStatus
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=40)
-    p.add_argument("--period-ms", type=float, default=1.0)
+    p.add_argument("--period-ms", type=float, default=SIM_STACK_PERIOD_MS)
     ns = p.parse_args()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     ack_ms: list[float] = []
@@ -54,7 +54,8 @@ def main() -> None:
                         if cf.unpack_drive_rpdo1(bytes(msg.data)).controlword == Controlword.QUICK_STOP:
                             stops.append((time.monotonic(), quick[msg.arbitration_id]))
 
-            threading.Thread(target=sniff, daemon=True).start()
+            sniffer = threading.Thread(target=sniff, daemon=True)
+            sniffer.start()
             last: list[DeviceStatus] = []
             state_key = keys.topic_key("r1", keys.Topic.STATE)
             sub = router.declare_subscriber(state_key, lambda s: last.append(codec.decode(DeviceStatus,
@@ -83,6 +84,7 @@ def main() -> None:
             sub.undeclare()
             op.close()
             done.set()
+            sniffer.join()  # before the bus closes under it
             bus.shutdown()
         finally:
             procs.stop_all()

@@ -21,7 +21,17 @@ from pathlib import Path
 
 import zenoh
 
-from bench.stack import CanAnalyser, Procs, States, free_port, inject, start_stack, wait_for, zenoh_config
+from bench.stack import (
+    SIM_STACK_PERIOD_MS,
+    CanAnalyser,
+    Procs,
+    States,
+    free_port,
+    inject,
+    start_stack,
+    wait_for,
+    zenoh_config,
+)
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol.messages import CommandKind, DeviceState
@@ -115,7 +125,8 @@ def main() -> None:
         ("monitor hung (SIGSTOP)", monitor_fault(signal.SIGSTOP), "HOLD MONITOR_LOST"),
         ("device killed (kill -9)", device_killed, "monitor alarm; drives fault on heartbeat"),
     ]
-    print(f"fault injection, {ns.n} runs each, device at 500 Hz (2 ms periods):")
+    print(f"fault injection, {ns.n} runs each, device at {1e3 / SIM_STACK_PERIOD_MS:.0f} Hz "
+          f"({SIM_STACK_PERIOD_MS:g} ms periods):")
     print(f"  {'fault':<32} {'safe state':<42} {'median ms':>9} {'max ms':>8} {'periods (max)':>14}")
     for name, case, outcome in cases:
         runs = [run_once(case) for _ in range(ns.n)]

@@ -1,6 +1,6 @@
 """Where a control period's time goes, with sim, device and monitor on the same two cores.
 
-    python -m bench.loop_phases [--seconds 10] [--rate-hz 500] [--burner] [--controller mpc] [--runs 1]
+    python -m bench.loop_phases [--seconds 10] [--rate-hz 250] [--burner] [--controller mpc] [--runs 1]
 
 Starts the real processes (an embedded router, ``pin-monitor record``, ``pin-sim hardware``,
 ``pin-device``), arms, and inserts slowly enough that the insertion lasts the whole measurement. It
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import zenoh
 
-from bench.stack import Procs, States, cpu_model, free_port, start_stack, wait_for, zenoh_config
+from bench.stack import SIM_STACK_PERIOD_MS, Procs, States, cpu_model, free_port, start_stack, wait_for, zenoh_config
 from monitor.operator import Operator
 from protocol.messages import CommandKind, DeviceState, LoopTiming
 
@@ -100,7 +100,7 @@ def _ms(t: LoopTiming | None) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=10.0)
-    p.add_argument("--rate-hz", type=float, default=500.0)
+    p.add_argument("--rate-hz", type=float, default=1e3 / SIM_STACK_PERIOD_MS)
     p.add_argument("--burner", action="store_true", help="another process burns one core meanwhile")
     p.add_argument("--controller", default="mpc")
     p.add_argument("--runs", type=int, default=1)
