@@ -483,19 +483,23 @@ class NonlinearMpc:
         self._since = math.inf
         self._held: ControlOutput | None = None
         self._pending: Job[ControlOutput] | None = None
+        self._abandoned: Job[ControlOutput] | None = None  # dropped by reset() while it ran
+        self._needs_clear = False
         self._due = 0
         self._period = 0
         self.late_solves = 0  # plans not done when due (held the last plan meanwhile)
         self.reset()
 
     def reset(self) -> None:
-        if self._pending is not None and not self._pending.done:
-            self._pending.wait(1.0)  # the worker is using the buffers: let it finish first
+        """Forget the plan (a new insertion). Called on the control thread, so it never waits: a solve still
+        running on the worker is dropped, and the solver's buffers are cleared once it has finished."""
+        running = self._pending is not None and not self._pending.done
+        self._abandoned = self._pending if running else None
         self._pending = None
-        s = self._solver
-        s.U[:] = 0.0
-        s.lam_x[:] = 0.0
-        s.lam_a[:] = 0.0
+        if running:
+            self._needs_clear = True
+        else:
+            self._clear()
         self._since = math.inf
         self._held = None
         self._u_prev = (0.0, 0.0)
@@ -543,6 +547,13 @@ class NonlinearMpc:
             s.lam_x[:] = 0.0
             s.lam_a[:] = 0.0
 
+    def _clear(self) -> None:
+        s = self._solver
+        s.U[:] = 0.0
+        s.lam_x[:] = 0.0
+        s.lam_a[:] = 0.0
+        self._needs_clear = False
+
     def step(self, inputs: ControlInputs) -> ControlOutput:
         t0 = time.perf_counter()
         v_ref = insertion_speed(inputs, self._cfg.pid, self._cfg.limits)
@@ -568,6 +579,15 @@ class NonlinearMpc:
             elif self._period == self._due:
                 self.late_solves += 1
         self._since += inputs.dt_s
+        if self._abandoned is not None:  # a solve dropped by reset() may still be using the buffers
+            if not self._abandoned.done:
+                if self._period > self._mpc_periods:
+                    return ControlOutput(0.0, 0.0, "failed: a dropped MPC solve was still running "
+                                         f"{self._mpc_periods} periods after the reset", 0.0)
+                return ControlOutput(0.0, 0.0, "ok", time.perf_counter() - t0)  # at rest until it is out
+            self._abandoned = None
+        if self._needs_clear:
+            self._clear()
         if self._since >= self._dt - 1e-9 and self._pending is None:
             self._since = 0.0
             est = inputs.model

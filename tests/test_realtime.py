@@ -362,3 +362,50 @@ def test_the_compiled_filter_prediction_reproduces_the_numpy_formulation() -> No
     assert compiled_run.shape == numpy_run.shape and len(compiled_run) > 2000
     scale = np.abs(numpy_run).max(axis=0) + 1e-30
     assert np.max(np.abs(compiled_run - numpy_run) / scale) < 1e-9  # the same filter, to rounding
+
+
+def test_a_reset_never_waits_for_a_running_solve_and_its_buffers_are_cleared_only_after_it() -> None:
+    cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.01})})
+    gate = RealtimeGate()
+    gate.close()  # the loop is in a tick: the worker holds its solve at the gate
+    worker = SolveWorker(gate).start()
+    try:
+        mpc = NonlinearMpc(cfg, worker=worker)
+        model = NeedleModel(cfg.needle)
+        st = model.statics(0.03, 0.5)
+        est = ModelState(s_m=0.03, phi_rad=0.4, m_x=3e-4 * st.phi_bar, m_y=-2e-4 * st.phi_bar,
+                         guide_offset_m=(3e-4, -2e-4), bevel_force_n=0.15, axial_force_n=0.5, statics=st)
+        inputs = ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
+                               phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
+        assert mpc.step(inputs).status == "ok"  # submitted; the worker waits at the closed gate
+        t0 = time.perf_counter()
+        mpc.reset()
+        assert time.perf_counter() - t0 < 0.005  # the control thread is not held
+        assert mpc.step(inputs).status == "ok"  # at rest while the dropped solve is out
+        gate.open()
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and mpc._abandoned is not None and not mpc._abandoned.done:  # noqa: SLF001
+            time.sleep(0.005)
+        outs = []
+        for _ in range(8):
+            outs.append(mpc.step(inputs))
+            time.sleep(0.01)  # a period's worth of time for the worker
+        assert all(o.status == "ok" for o in outs) and any(o.iterations == 1 for o in outs)  # a fresh plan came
+    finally:
+        worker.close()
+
+
+def test_a_solve_dropped_by_reset_that_never_ends_fails_the_controller() -> None:
+    cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.01})})
+    worker = SolveWorker(RealtimeGate())  # never started: the submitted solve never runs
+    mpc = NonlinearMpc(cfg, worker=worker)
+    model = NeedleModel(cfg.needle)
+    st = model.statics(0.03, 0.5)
+    est = ModelState(s_m=0.03, phi_rad=0.4, m_x=st.phi_bar * 0, m_y=st.phi_bar * 0, guide_offset_m=(0.0, 0.0),
+                     bevel_force_n=0.15, axial_force_n=0.5, statics=st)
+    inputs = ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
+                           phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
+    mpc.step(inputs)
+    mpc.reset()
+    statuses = [mpc.step(inputs).status for _ in range(30)]
+    assert statuses[:25] == ["ok"] * 25 and statuses[25].startswith("failed: a dropped MPC solve")
