@@ -14,7 +14,7 @@ import zenoh
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from bench.stack import SIM_STACK_PERIOD_MS
+from bench.stack import SIM_STACK_PERIOD_MS, States
 from monitor.operator import Operator
 from monitor.recorder import SessionRecorder
 from protocol import codec
@@ -35,12 +35,17 @@ def _read(path: Path) -> tuple[dict[str, list[tuple[int, int, dict]]], dict[str,
 
 def _drive_insertion(stack: Stack, depth_m: float = 0.04) -> None:
     op = Operator(stack.session, issuer="test")
+    states = States(stack.session)
     try:
         assert op.wait_for_device("r1", 10)
+        # the device's first states go out before Zenoh's routes to the station are up: arm once the
+        # idle device is being seen through the router (so the recording starts in IDLE)
+        wait_for(lambda: any(m.state is DeviceState.IDLE for _t, m in states.samples), 10, "an IDLE state")
         assert op.send("r1", CommandKind.ARM).ok
         time.sleep(0.2)
         assert op.send("r1", CommandKind.INSERT, target_depth_m=depth_m).ok
     finally:
+        states.close()
         op.close()
 
 
