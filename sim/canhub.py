@@ -58,7 +58,8 @@ class _Client:
 
 
 class PassTimes:
-    """The longest passes of the hub's loop, and how many took longer than 1 ms (a SYNC waited that long)."""
+    """Durations of one repeated piece of work (a pass of the hub's loop, a period's physics, a put):
+    how many, how many over 1 ms (a frame that arrived meanwhile waited that long), the longest."""
 
     def __init__(self) -> None:
         self.longest_s = 0.0

@@ -9,6 +9,11 @@ import signal
 import sys
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sim.canhub import CanHub, PassTimes
+    from sim.hardware import EmulatedHardware
 
 logger = logging.getLogger("sim")
 
@@ -157,26 +162,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                 else:
                     set_realtime(ns.rt_priority or None, "hardware bus thread")
                     hw.run(stop)
-                answers = sorted(hw.sync_answer_s)
-                if answers:
-                    def pct(q: float) -> float:
-                        return answers[min(len(answers) - 1, int(q * (len(answers) - 1)))] * 1e3
-                    logger.info("SYNC answer: %d SYNCs, median %.3f ms, p99 %.3f ms, max %.3f ms; "
-                                "periods whose commands came after the next SYNC: %d", len(answers), pct(0.5),
-                                pct(0.99), answers[-1] * 1e3, hw.counters.late_advances)
-                logger.info("imaging puts: %s; physics per period: %s", put_times, hw.advance_times)
-                if hub is not None:
-                    logger.info("CAN hub: %s; %d frames forwarded, %d dropped", hub.pass_times,
-                                hub.frames_forwarded, hub.frames_dropped)
-                    logger.info("CAN hub: the nodes' handling of a frame: %s; select late: %s", hub.local_times,
-                                hub.wait_times)
-                    for total, frames, timers, out, io, n in hub.slow_passes:
-                        logger.info("CAN hub: slow pass %.3f ms: frames in %.3f, timers %.3f, bursts out %.3f "
-                                    "(socket calls %.3f) ms, %d events", total * 1e3, frames * 1e3, timers * 1e3,
-                                    out * 1e3, io * 1e3, n)
-                if hw.collector is not None:
-                    logger.info("garbage collection: %d young-generation collections, longest %.3f ms",
-                                hw.collector.collections, hw.collector.longest_s * 1e3)
+                _log_timing(hw, hub, put_times)
                 truth = hw.truth()
                 if ns.truth_out:
                     import json
@@ -192,6 +178,28 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
         if hub is not None:
             hub.close()
     return 0
+
+
+def _log_timing(hw: EmulatedHardware, hub: CanHub | None, put_times: PassTimes) -> None:
+    """Where the emulated hardware's time went (its answer to SYNC, the physics, the hub's passes), on exit."""
+    answers = sorted(hw.sync_answer_s)
+    if answers:
+        def pct(q: float) -> float:
+            return answers[min(len(answers) - 1, int(q * (len(answers) - 1)))] * 1e3
+        logger.info("SYNC answer: %d SYNCs, median %.3f ms, p99 %.3f ms, max %.3f ms; periods whose commands "
+                    "came after the next SYNC: %d", len(answers), pct(0.5), pct(0.99), answers[-1] * 1e3,
+                    hw.counters.late_advances)
+    logger.info("imaging puts: %s; physics per period: %s", put_times, hw.advance_times)
+    if hub is not None:
+        logger.info("CAN hub: %s; %d frames forwarded, %d dropped", hub.pass_times, hub.frames_forwarded,
+                    hub.frames_dropped)
+        logger.info("CAN hub: the nodes' handling of a frame: %s; select late: %s", hub.local_times, hub.wait_times)
+        for total, frames, timers, out, io, n in hub.slow_passes:
+            logger.info("CAN hub: slow pass %.3f ms: frames in %.3f, timers %.3f, bursts out %.3f (socket calls "
+                        "%.3f) ms, %d events", total * 1e3, frames * 1e3, timers * 1e3, out * 1e3, io * 1e3, n)
+    if hw.collector is not None:
+        logger.info("garbage collection: %d young-generation collections, longest %.3f ms",
+                    hw.collector.collections, hw.collector.longest_s * 1e3)
 
 
 def _single_blas_thread() -> None:

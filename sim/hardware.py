@@ -153,13 +153,15 @@ class EmulatedHardware:
         #: Injected faults by node (tests and benches): silent, garbage, fault, frozen.
         self.faults: dict[int, str] = {}
         self._frozen_frames: dict[int, list[tuple[int, bytes]]] = {}
-        #: a SYNC has been answered and the plant not yet advanced over the period it opened
         #: where the process's garbage collection runs (``pin-sim hardware`` sets it; None: Python's own)
         self.collector: CollectorPacing | None = None
+        #: how long each period's physics took (the sim logs it on exit)
         self.advance_times = PassTimes()
+        #: a SYNC has been answered and the plant not yet advanced over the period it opened
         self._period_open = False
+        #: the F/T sample the next SYNC reports, drawn after the period's physics
         self._ft_sample: tuple[tuple[float, float, float], tuple[float, float, float], int] | None = None
-        #: the answer time of each SYNC (s, perf_counter), for bench.loop_timing's sim figures
+        #: the time each SYNC's answer took (s; the sim logs its percentiles on exit, bench.loop_phases prints them)
         self.sync_answer_s: list[float] = []
         logger.info("scenario %s (seed %d): k_t %.4f N/mm2, F_b %.3f N, friction %.3f N/mm, bevel %.0f deg, "
                     "template offset (%.3f, %.3f) mm, %d modes, dt %.2f ms x %d per SYNC",
