@@ -1,6 +1,6 @@
 """Abort latency against the three real processes while telemetry streams at 1 kHz.
 
-    python -m bench.abort_latency [--n 40] [--period-ms 4]
+    python -m bench.abort_latency [--n 40] [--period-ms 10]
 
 Each round arms the device, starts an insertion, and after a random 50-150 ms sends abort from this
 process (the monitor's Operator: a REAL_TIME query with BLOCK congestion). It measures

@@ -1,6 +1,6 @@
 """Where a control period's time goes, with sim, device and monitor on the same two cores.
 
-    python -m bench.loop_phases [--seconds 10] [--rate-hz 250] [--burner] [--controller mpc] [--runs 1]
+    python -m bench.loop_phases [--seconds 10] [--rate-hz 100] [--burner] [--controller mpc] [--runs 1]
 
 Starts the real processes (an embedded router, ``pin-monitor record``, ``pin-sim hardware``,
 ``pin-device``), arms, and inserts slowly enough that the insertion lasts the whole measurement. It

@@ -116,12 +116,14 @@ class Procs:
             self.stop(name)
 
 
-#: The period of the real-time simulated stack in tests and benches: 250 Hz. On this project's
-#: machines (VMs whose host takes a vCPU for up to 4-8 ms: ``python -m bench.host_latency``) the
-#: emulated drives answer a SYNC that late now and then, and at 500 Hz the device's CAN watchdog (3
-#: periods, 6 ms) trips on it: 1 of 5 demos passed there, 5 of 5 at 250 Hz. The robot's rate is 500 Hz
-#: (device/configs/robot.toml), and the lockstep study runs at it.
-SIM_STACK_PERIOD_MS = 4.0
+#: The period of the real-time simulated stack in tests and benches: 100 Hz. This project's machines
+#: are VMs whose host takes a vCPU away now and then (``python -m bench.host_latency``: a SCHED_FIFO 90
+#: thread on an idle machine woken up to 12 ms late; the hub's longest pass seen 15 ms). The emulated
+#: drives then answer a SYNC that late, and the device's CAN watchdog (3 periods, about 2.6 periods of
+#: silence) trips: at 500 Hz (5.2 ms) 1 of 5 demos passed; at 250 Hz (10.4 ms) 8 of 10, and CI failed
+#: twice in three clean runs. At 100 Hz it tolerates 26 ms, above every stall measured. The robot runs
+#: at 500 Hz (device/configs/robot.toml, the device's default) and so does the lockstep study.
+SIM_STACK_PERIOD_MS = 10.0
 
 
 def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, *, robot: str = "r1",

@@ -53,9 +53,9 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--scenario", help="a shipped scenario (paper, realistic, stress) or a TOML file")
     demo.add_argument("--seed", type=int, help="overrides noise.seed")
     demo.add_argument("--timeout-s", type=float, default=60.0, help="give up if the insertion takes longer")
-    demo.add_argument("--period-ms", type=float, default=4.0,
-                      help="the control and SYNC period (the robot runs 2 ms; on a shared VM the emulated drives "
-                      "can be held up to 4-8 ms by the host, more than the CAN watchdog's 3 periods at 2 ms: "
+    demo.add_argument("--period-ms", type=float, default=10.0,
+                      help="the control and SYNC period (the robot runs 2 ms; on a shared VM the host can hold the "
+                      "emulated drives for up to 15 ms, more than the CAN watchdog's 3 periods at 2 or 4 ms: "
                       "python -m bench.host_latency)")
     return p
 

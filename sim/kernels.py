@@ -48,6 +48,17 @@ def mode_rows(phi: np.ndarray, z: np.ndarray, stop: int, s: float, length: float
 
 
 @njit(cache=True)
+def _deflection(rows: np.ndarray, q: np.ndarray, p: int, n: int) -> tuple[float, float]:
+    """The needle's deflection in both planes (turning frame) at tissue point ``p``."""
+    wa = 0.0
+    wb = 0.0
+    for i in range(n):
+        wa += rows[p, i] * q[i]
+        wb += rows[p, i] * q[n + i]
+    return wa, wb
+
+
+@njit(cache=True)
 def modes_step(q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, path: np.ndarray, rows: np.ndarray,
                phi_table: np.ndarray, z: np.ndarray, k_factor: np.ndarray, k_modal: np.ndarray,
                c_modal: np.ndarray, geometric: np.ndarray, guide_offset: np.ndarray, tip_force_body: np.ndarray,
@@ -152,11 +163,7 @@ def modes_step(q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, path: np.ndarray,
     if inside and relax:
         gain = 4 * dt / tau_r
         for p in range(stop):
-            wa = 0.0
-            wb = 0.0
-            for i in range(n):
-                wa += rows[p, i] * q[i]
-                wb += rows[p, i] * q[n + i]
+            wa, wb = _deflection(rows, q, p, n)
             path[p, 0] += (c * wa - sn * wb - path[p, 0]) * gain
             path[p, 1] += (sn * wa + c * wb - path[p, 1]) * gain
 
@@ -172,11 +179,7 @@ def tissue_loads(q: np.ndarray, path: np.ndarray, rows: np.ndarray, z: np.ndarra
     c, sn = math.cos(phi), math.sin(phi)
     fx = fy = mx = my = energy = 0.0
     for p in range(stop):
-        wa = 0.0
-        wb = 0.0
-        for i in range(n):
-            wa += rows[p, i] * q[i]
-            wb += rows[p, i] * q[n + i]
+        wa, wb = _deflection(rows, q, p, n)
         pa = c * path[p, 0] + sn * path[p, 1]
         pb = -sn * path[p, 0] + c * path[p, 1]
         kk = k_t * k_factor[p] * grid

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from bench.stack import CanAnalyser, States, inject
+from bench.stack import SIM_STACK_PERIOD_MS, CanAnalyser, States, inject
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
@@ -148,13 +148,15 @@ def test_a_network_cut_between_two_hosts_is_detected_on_both_sides_and_recording
     out = tmp_path / "station"
     try:
         # Robot PC: the sim serves Zenoh as a router on the link and on its loopback; the device is its client.
+        period = f"{SIM_STACK_PERIOD_MS:g}"  # the real-time simulated stack's rate on these machines
         procs.start("sim", [*in_a, *command("pin-sim"), "hardware", "--mode", "router", "--listen",
-                            "tcp/10.77.0.1:7447", "--listen", "tcp/127.0.0.1:7447", "--can-port", str(can_port)])
+                            "tcp/10.77.0.1:7447", "--listen", "tcp/127.0.0.1:7447", "--can-port", str(can_port),
+                            "--sync-period-ms", period])
         procs.start("monitor", [*in_b, *command("pin-monitor"), "record", "--robot", "r1", "--no-rrd", "--out",
                                 str(out), "--connect", "tcp/10.77.0.1:7447"])
         time.sleep(1.5)
-        procs.start("device", [*in_a, *command("pin-device"), "--can-port", str(can_port), "--connect",
-                               "tcp/127.0.0.1:7447"])
+        procs.start("device", [*in_a, *command("pin-device"), "--can-port", str(can_port), "--period-ms", period,
+                               "--connect", "tcp/127.0.0.1:7447"])
         cmd = [*in_a, *command("pin-monitor"), "command"]
         connect = ["--connect", "tcp/127.0.0.1:7447"]
         for argv in (["arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "20",

@@ -234,6 +234,15 @@ def test_telemetry_is_latest_wins_never_drops_events_and_waits_for_the_gate() ->
     assert states[0].telemetry_dropped == 4 and telemetry.builder.dropped == 4
 
 
+def _one_period_inputs(cfg: DeviceConfig) -> ControlInputs:
+    """A needle 30 mm in, its path 0.36 mm off the line: the inputs of one loop period."""
+    st = NeedleModel(cfg.needle).statics(0.03, 0.5)
+    est = ModelState(s_m=0.03, phi_rad=0.4, m_x=3e-4 * st.phi_bar, m_y=-2e-4 * st.phi_bar,
+                     guide_offset_m=(3e-4, -2e-4), bevel_force_n=0.15, axial_force_n=0.5, statics=st)
+    return ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
+                         phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
+
+
 def test_a_delayed_plan_takes_effect_exactly_delay_periods_after_its_state() -> None:
     cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.01})})
     inline = NonlinearMpc(cfg)
@@ -241,12 +250,7 @@ def test_a_delayed_plan_takes_effect_exactly_delay_periods_after_its_state() -> 
     worker = SolveWorker(gate).start()
     try:
         threaded = NonlinearMpc(cfg, worker=worker)
-        model = NeedleModel(cfg.needle)
-        st = model.statics(0.03, 0.5)
-        est = ModelState(s_m=0.03, phi_rad=0.4, m_x=3e-4 * st.phi_bar, m_y=-2e-4 * st.phi_bar,
-                         guide_offset_m=(3e-4, -2e-4), bevel_force_n=0.15, axial_force_n=0.5, statics=st)
-        inputs = ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
-                               phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
+        inputs = _one_period_inputs(cfg)
         outs_inline, outs_threaded = [], []
         for _ in range(8):
             outs_inline.append(inline.step(inputs))
@@ -267,12 +271,7 @@ def test_a_solve_that_is_not_done_an_mpc_period_after_it_was_due_fails_the_contr
     gate = RealtimeGate()
     worker = SolveWorker(gate)  # never started: the solve never runs
     mpc = NonlinearMpc(cfg, worker=worker)
-    model = NeedleModel(cfg.needle)
-    st = model.statics(0.03, 0.5)
-    est = ModelState(s_m=0.03, phi_rad=0.4, m_x=st.phi_bar * 0, m_y=st.phi_bar * 0, guide_offset_m=(0.0, 0.0),
-                     bevel_force_n=0.15, axial_force_n=0.5, statics=st)
-    inputs = ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
-                           phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
+    inputs = _one_period_inputs(cfg)
     statuses = [mpc.step(inputs).status for _ in range(40)]
     first_fail = next(i for i, s in enumerate(statuses) if s != "ok")
     assert first_fail == 5 + 25  # due at period 6, failed one MPC period (25 periods) later
@@ -371,12 +370,7 @@ def test_a_reset_never_waits_for_a_running_solve_and_its_buffers_are_cleared_onl
     worker = SolveWorker(gate).start()
     try:
         mpc = NonlinearMpc(cfg, worker=worker)
-        model = NeedleModel(cfg.needle)
-        st = model.statics(0.03, 0.5)
-        est = ModelState(s_m=0.03, phi_rad=0.4, m_x=3e-4 * st.phi_bar, m_y=-2e-4 * st.phi_bar,
-                         guide_offset_m=(3e-4, -2e-4), bevel_force_n=0.15, axial_force_n=0.5, statics=st)
-        inputs = ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
-                               phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
+        inputs = _one_period_inputs(cfg)
         assert mpc.step(inputs).status == "ok"  # submitted; the worker waits at the closed gate
         t0 = time.perf_counter()
         mpc.reset()
@@ -399,12 +393,7 @@ def test_a_solve_dropped_by_reset_that_never_ends_fails_the_controller() -> None
     cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.01})})
     worker = SolveWorker(RealtimeGate())  # never started: the submitted solve never runs
     mpc = NonlinearMpc(cfg, worker=worker)
-    model = NeedleModel(cfg.needle)
-    st = model.statics(0.03, 0.5)
-    est = ModelState(s_m=0.03, phi_rad=0.4, m_x=st.phi_bar * 0, m_y=st.phi_bar * 0, guide_offset_m=(0.0, 0.0),
-                     bevel_force_n=0.15, axial_force_n=0.5, statics=st)
-    inputs = ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
-                           phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
+    inputs = _one_period_inputs(cfg)
     mpc.step(inputs)
     mpc.reset()
     statuses = [mpc.step(inputs).status for _ in range(30)]

@@ -59,7 +59,8 @@ def test_a_real_time_insertion_keeps_its_periods_and_publishes_where_their_time_
     assert late <= MAX_LATE_SHARE * periods, f"{late} of {periods} periods ended late"
     assert end.missed_can_cycles - start.missed_can_cycles <= MAX_LATE_SHARE * periods
     timing = end.timing
-    assert timing is not None and timing.window_periods == 1000
+    # the published window refreshes twice a second: it covers most of the insertion, or its full 1000
+    assert timing is not None and timing.window_periods >= min(1000, periods // 2)
     period_s = SIM_STACK_PERIOD_MS / 1e3
     # issue 10's budget: the device's own work in at most half a period at p99
     assert timing.work_s <= 0.5 * period_s, timing
