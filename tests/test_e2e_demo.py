@@ -19,6 +19,7 @@ import zenoh
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
+from bench.stack import SIM_STACK_PERIOD_MS  # the demo's default period too (sim/cli.py)
 from tests.conftest import command, free_port, processes_with, rrd_table, zenoh_config
 
 KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging")}
@@ -78,7 +79,8 @@ def test_recording_has_every_key_without_gaps_and_valid_messages(demo) -> None: 
         if topic in KEYS:
             assert all(body["seq"] == seq for seq, body in msgs)
     periodic = [len(messages[f"pin/r1/{t}"]) for t in ("tip_pose", "wrench", "heading", "state", "controller")]
-    assert min(periodic) > 1500 and max(periodic) - min(periodic) <= 5  # every key every period
+    # every key every period, over at least 3 s of the session
+    assert min(periodic) > 3.0 / (SIM_STACK_PERIOD_MS / 1e3) and max(periodic) - min(periodic) <= 5
     assert metadata["session"]["robots"] == "r1" and "versions" in metadata["session"]
     assert all(v["gaps"] == 0 for v in json.loads(metadata["summary"]["keys"]).values())
 
