@@ -86,10 +86,14 @@ def test_abort_during_insertion_is_acknowledged_latched_and_stops_the_drives(sta
         t_aborted = watch.first_after(t_cmd, DeviceState.ABORTED)
         assert t_aborted is not None and t_aborted - t_cmd < 0.050
 
-        # On the bus: both drives got a quick stop with zero velocity, within 50 ms of the command.
-        stops = {node: next((t for t, n, c in sniffer.frames if n == node and t >= t_cmd
-                             and c.controlword == Controlword.QUICK_STOP and c.target_velocity_counts_s == 0), None)
-                 for node in cf.DRIVE_NODES}
+        # On the bus: both drives got a quick stop with zero velocity, within 50 ms of the command (the
+        # sniffer's own thread may still be reading them when ABORTED shows on the state key: wait for them).
+        def first_stops() -> dict[int, float | None]:
+            return {node: next((t for t, n, c in list(sniffer.frames) if n == node and t >= t_cmd
+                                and c.controlword == Controlword.QUICK_STOP and c.target_velocity_counts_s == 0),
+                               None) for node in cf.DRIVE_NODES}
+        wait_for(lambda: None not in first_stops().values(), 1, "both drives' quick stop on the bus")
+        stops = first_stops()
         assert all(t is not None and t - t_cmd < 0.050 for t in stops.values()), stops
 
         # Latched: commands to move are refused, nothing on the bus enables the drives, nothing moves.
