@@ -185,11 +185,17 @@ class CanMaster:
         Every frame that arrives is applied in order (a frame of an earlier SYNC that arrives late is
         newer than what we had). The cycle is *complete* when every expected PDO arrived at least once;
         a node whose sample counter repeats the previous cycle's is *stale* (frozen data).
+
+        The deadline judges the nodes, not this thread: if this thread itself was held past it (its
+        CPU taken), the frames already received are read, and those the bus stamped before the
+        deadline count as on time; a node that really answered late still counts as missing.
         """
         self._sync_counter = cf.next_sync_counter(self._sync_counter)
         t_sync = self._wait_clock()
+        window = self._config.pdo_deadline_fraction * self._period_s
+        deadline_wall = time.time() + window  # the bus stamps frames on this clock (kernel or hub)
         self._send(cf.SYNC_ID, cf.pack_sync(self._sync_counter))
-        deadline = t_sync + self._config.pdo_deadline_fraction * self._period_s
+        deadline = t_sync + window
         meas = Measurements(
             rail=DriveReading(**vars(self._last.rail)),
             rotation=DriveReading(**vars(self._last.rotation)),
@@ -203,6 +209,7 @@ class CanMaster:
         while True:
             remaining = deadline - self._wait_clock()
             if remaining <= 0:
+                self._take_in_time(meas, got, deadline_wall)
                 break
             msg = self._recv(remaining)
             if msg is None:
@@ -220,6 +227,16 @@ class CanMaster:
         meas.t_ns = time.time_ns()
         self._last = meas
         return meas
+
+    def _take_in_time(self, meas: Measurements, got: set[int], deadline_wall: float) -> None:
+        """Past the deadline: apply what has been received already; count the PDOs stamped in time."""
+        for _ in range(4 * len(_EXPECTED)):  # bounded: a flooded bus cannot hold the cycle here
+            msg = self._recv(0.0)
+            if msg is None:
+                return
+            can_id = self._dispatch(msg, meas)
+            if can_id in _EXPECTED and msg.timestamp <= deadline_wall:
+                got.add(can_id)
 
     def _dispatch(self, msg: can.Message, meas: Measurements) -> int:
         can_id, data = msg.arbitration_id, bytes(msg.data)

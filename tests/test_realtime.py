@@ -7,6 +7,7 @@ import math
 import threading
 import time
 
+import can
 import casadi as ca
 import numpy as np
 import pytest
@@ -398,3 +399,50 @@ def test_a_solve_dropped_by_reset_that_never_ends_fails_the_controller() -> None
     mpc.reset()
     statuses = [mpc.step(inputs).status for _ in range(30)]
     assert statuses[:25] == ["ok"] * 25 and statuses[25].startswith("failed: a dropped MPC solve")
+
+
+class _HeldBus(can.BusABC):
+    """A bus whose frames are already waiting when the master reads: as after its thread was held."""
+
+    def __init__(self, frames: list[can.Message]) -> None:
+        self._frames = list(frames)
+        self.channel_info = "held"
+        super().__init__(channel="held")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return (self._frames.pop(0) if self._frames else None), False
+
+
+def _tpdo_burst(stamp: float, counter: int) -> list[can.Message]:
+    from protocol import can_frames as cf
+
+    frames = []
+    for node in cf.DRIVE_NODES:
+        frames.append(can.Message(arbitration_id=cf.tpdo1_id(node), data=cf.pack_drive_tpdo1(0x27, 0, 0.0),
+                                  timestamp=stamp, is_extended_id=False))
+        frames.append(can.Message(arbitration_id=cf.tpdo2_id(node), data=cf.pack_drive_tpdo2(0, 9, counter),
+                                  timestamp=stamp, is_extended_id=False))
+    for make in (cf.tpdo1_id, cf.tpdo2_id):
+        frames.append(can.Message(arbitration_id=make(cf.FT_NODE), data=cf.pack_ft_tpdo(
+            (0.0, 0.0, 0.0), cf.FT_FORCE_N_PER_COUNT, 0, counter), timestamp=stamp, is_extended_id=False))
+    return frames
+
+
+@pytest.mark.parametrize(("late_by_s", "complete"), [(-0.001, True), (0.002, False)])
+def test_a_master_held_past_the_deadline_counts_the_pdos_the_bus_stamped_in_time(late_by_s: float,
+                                                                                complete: bool) -> None:
+    from device.canbus import CanMaster
+    from device.config import CanConfig
+
+    period = 0.01
+    t_sync_wall = time.time()
+    deadline_wall = t_sync_wall + 0.6 * period
+    clock = iter([0.0, 1.0, 1.0, 1.0])  # SYNC at 0; then the thread resumes long past the deadline
+    bus = _HeldBus(_tpdo_burst(deadline_wall + late_by_s, counter=1))
+    master = CanMaster(CanConfig(interface="virtual"), period_s=period, bus=bus, wait_clock=lambda: next(clock))
+    meas = master.cycle()
+    assert meas.complete is complete  # in time on the bus: the nodes were fine; after it: they were late
+    assert meas.rail.statusword == 0x27  # the frames were applied either way (they are the newest values)
