@@ -561,23 +561,6 @@ class NonlinearMpc:
             self._held = None
             return ControlOutput(0.0, 0.0, "ok", time.perf_counter() - t0)
         self._period += 1
-        applied = None
-        if self._pending is not None and self._period >= self._due:
-            job = self._pending
-            if job.done:
-                self._pending = None
-                if job.error is not None:
-                    return ControlOutput(0.0, 0.0, f"failed: the solver raised {job.error!r}", 0.0)
-                out = job.result
-                if out is None or out.status != "ok":
-                    return out or ControlOutput(0.0, 0.0, "failed: the solver returned nothing", 0.0)
-                self._held = applied = out
-                self._u_prev = (out.insertion_velocity_m_s, out.rotation_velocity_rad_s)
-            elif self._period >= self._due + self._mpc_periods:
-                return ControlOutput(0.0, 0.0, f"failed: the MPC solve was not done {self._mpc_periods} periods "
-                                     "after it was due", 0.0)
-            elif self._period == self._due:
-                self.late_solves += 1
         self._since += inputs.dt_s
         if self._abandoned is not None:  # a solve dropped by reset() may still be using the buffers
             if not self._abandoned.done:
@@ -593,26 +576,27 @@ class NonlinearMpc:
             est = inputs.model
             if est is None:
                 return ControlOutput(0.0, 0.0, "failed: no model state from the estimator", 0.0)
-            self._submit(inputs, est, v_ref)
-            if self._delay_periods == 0:  # inline and due now: apply it in this period (the old behaviour)
-                return self._apply_now()
-        if applied is not None:
-            return applied
+            self._submit(inputs, est, v_ref)  # due now + delay: with no delay, applied just below
+        if self._pending is not None and self._period >= self._due:
+            job = self._pending
+            if job.done:
+                self._pending = None
+                if job.error is not None:
+                    return ControlOutput(0.0, 0.0, f"failed: the solver raised {job.error!r}", 0.0)
+                out = job.result
+                if out is None or out.status != "ok":
+                    return out or ControlOutput(0.0, 0.0, "failed: the solver returned nothing", 0.0)
+                self._held = out
+                self._u_prev = (out.insertion_velocity_m_s, out.rotation_velocity_rad_s)
+                return out
+            if self._period >= self._due + self._mpc_periods:
+                return ControlOutput(0.0, 0.0, f"failed: the MPC solve was not done {self._mpc_periods} periods "
+                                     "after it was due", 0.0)
+            if self._period == self._due:
+                self.late_solves += 1
         if self._held is None:  # the first plan is not in yet: wait at rest
             return ControlOutput(0.0, 0.0, "ok", time.perf_counter() - t0)
         return self._held.held(time.perf_counter() - t0)
-
-    def _apply_now(self) -> ControlOutput:
-        """Apply a plan solved inline with no delay in the period that asked for it."""
-        job = self._pending
-        self._pending = None
-        if job is None or job.error is not None or job.result is None:
-            return ControlOutput(0.0, 0.0, f"failed: the solver raised {job.error!r}" if job else "failed", 0.0)
-        out = job.result
-        if out.status == "ok":
-            self._held = out
-            self._u_prev = (out.insertion_velocity_m_s, out.rotation_velocity_rad_s)
-        return out
 
     def _submit(self, inputs: ControlInputs, est: ModelState, v_ref: float) -> None:
         """Solve from this period's state, for period + delay: on the worker, or here and now."""
