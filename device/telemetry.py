@@ -292,9 +292,8 @@ class ThreadedTelemetry:
                 if self._collector is not None:
                     self._gate()
                     self._collector.maybe_collect()  # the process's garbage collection, between ticks
-            except Exception as exc:  # noqa: BLE001 - logged once; the loop's watchdogs do not depend on it
-                if self.error is None:
-                    logger.exception("telemetry publisher failed; telemetry stops, control goes on")
+            except Exception as exc:  # noqa: BLE001 - logged once (the thread ends); the loop faults on it
+                logger.exception("telemetry publisher failed; the loop faults (TELEMETRY_FAILED)")
                 self.error = exc
                 return
         builder.publish_events()

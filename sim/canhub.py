@@ -151,15 +151,14 @@ class CanHub:
         self._local_channel = channel
         return LocalPort(self, channel)
 
-    def attach(self, nodes: LocalNodes, channel: str = "pin0", *,
-               on_error: Callable[[int, BaseException], None] | None = None) -> None:
-        """Put ``nodes`` on the hub (channel ``channel``): from now on the hub's thread hands them every frame
-        of that channel and runs their timers (they send through :meth:`attach_later`'s bus).
+    def attach(self, nodes: LocalNodes, *, on_error: Callable[[int, BaseException], None] | None = None) -> None:
+        """Put ``nodes`` on the hub, on the channel of :meth:`attach_later`'s bus (they send through it): from
+        now on the hub's thread hands them every frame of that channel and runs their timers.
 
         ``on_error(can_id, exc)`` is told of a frame whose handling raised (counted and dropped there);
         without it such a frame is logged.
         """
-        self._local_channel, self._local_errors = channel, on_error
+        self._local_errors = on_error
         self._local = nodes
 
     def send_local(self, can_id: int, data: bytes, extended: bool = False) -> None:

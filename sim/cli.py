@@ -142,7 +142,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                 hw.collector.freeze()  # start-up's heap out of the collector's sight; collections after physics
                 if hub is not None:
                     hw.boot()
-                    hub.attach(hw, ns.can_channel, on_error=lambda can_id, exc: hw.count_bad_frame(can_id, exc))
+                    hub.attach(hw, on_error=lambda can_id, exc: hw.count_bad_frame(can_id, exc))
                     try:
                         hub.start()
                     except HubError as exc:

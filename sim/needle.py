@@ -167,7 +167,6 @@ class NeedleTissue:
         self._forces = (0.0, 0.0)
         self._tip_force_body = np.zeros(2)  # bevel (and inclusion) force on the tip, turning frame
         self._idx = slice(0, 0)
-        self._rows = np.zeros((0, n))
         self._out: Outputs | None = None
         two = 2 * n
         self._k0 = np.diag(self.k_modal)
@@ -351,7 +350,6 @@ class NeedleTissue:
                            self.m3, self.dt, self.L, _GRID_M, self.guide_z, self.k_guide, self.k_t, self.c_t,
                            self.tau_r, stop > 0 and self.tau_r < 1e5 and self._steps % 4 == 0)
         self._idx = idx
-        self._rows = self._rows_buf[:stop]
 
     def _compute_outputs(self, idx: slice, f_w: float) -> Outputs:
         st, modes = self.st, self.modes
