@@ -133,9 +133,20 @@ def test_ctrl_c_mid_insertion_stops_all_three_and_leaves_a_readable_recording(tm
             assert time.monotonic() < deadline, "insertion did not start"
         # Any other Zenoh peer that connects to the demo's endpoint sees the session's keys.
         seen: dict[str, int] = {}
+        depth_seen = [0.0]
+
+        def on_sample(s: zenoh.Sample) -> None:
+            seen[str(s.key_expr)] = 1
+            if str(s.key_expr) == "pin/r1/tip_pose":
+                depth_seen[0] = json.loads(s.payload.to_bytes())["depth_m"]
+
         with zenoh.open(zenoh_config(mode="peer", connect=(endpoint,))) as peer:
-            sub = peer.declare_subscriber("pin/r1/*", lambda s: seen.__setitem__(str(s.key_expr), 1))
+            sub = peer.declare_subscriber("pin/r1/*", on_sample)
             time.sleep(1.0)
+            # interrupt part-way, once the needle is in (not after a fixed time: a slower machine is slower)
+            until = time.monotonic() + 30
+            while depth_seen[0] < 0.006 and time.monotonic() < until:
+                time.sleep(0.02)
             sub.undeclare()
         assert {"pin/r1/tip_pose", "pin/r1/wrench", "pin/r1/state", "pin/r1/imaging"} <= set(seen)
         # What a terminal does on Ctrl-C: SIGINT to the whole foreground process group.
