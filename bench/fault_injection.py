@@ -23,6 +23,7 @@ import zenoh
 
 from bench.stack import (
     SIM_STACK_PERIOD_MS,
+    STATION_ID,
     CanAnalyser,
     Procs,
     States,
@@ -40,7 +41,7 @@ Result = tuple[float, float | None]  # (ms to the safe state, control periods on
 
 
 def _insert(session: zenoh.Session, states: States) -> Operator:
-    op = Operator(session, issuer="bench")
+    op = Operator(session, issuer=STATION_ID)
     op.wait_for_device("r1", 10)
     op.send("r1", CommandKind.ARM)
     wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")

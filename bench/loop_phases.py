@@ -25,7 +25,17 @@ from pathlib import Path
 
 import zenoh
 
-from bench.stack import SIM_STACK_PERIOD_MS, Procs, States, cpu_model, free_port, start_stack, wait_for, zenoh_config
+from bench.stack import (
+    SIM_STACK_PERIOD_MS,
+    STATION_ID,
+    Procs,
+    States,
+    cpu_model,
+    free_port,
+    start_stack,
+    wait_for,
+    zenoh_config,
+)
 from monitor.operator import Operator
 from protocol.messages import CommandKind, DeviceState, LoopTiming
 
@@ -51,7 +61,7 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) ->
             start_stack(procs, router, endpoint, Path(tmp) / "rec", period_ms=period_ms,
                         device_args=("--controller", controller))
             states = States(router)
-            op = Operator(router, issuer="bench")
+            op = Operator(router, issuer=STATION_ID)
             op.wait_for_device("r1", 10)
             op.send("r1", CommandKind.ARM)
             wait_for(lambda: bool(states.samples) and states.last.state in (DeviceState.ARMED, DeviceState.FAULT),

@@ -20,7 +20,17 @@ from pathlib import Path
 
 import zenoh
 
-from bench.stack import CanAnalyser, Procs, States, free_port, percentile, start_stack, wait_for, zenoh_config
+from bench.stack import (
+    STATION_ID,
+    CanAnalyser,
+    Procs,
+    States,
+    free_port,
+    percentile,
+    start_stack,
+    wait_for,
+    zenoh_config,
+)
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol.messages import CommandKind, DeviceState
@@ -34,7 +44,7 @@ def measure(rate_hz: float, seconds: float) -> tuple[list[float], int, int, str]
         try:
             can_port = start_stack(procs, router, endpoint, Path(tmp) / "rec", period_ms=period_ms)
             states = States(router)
-            op = Operator(router, issuer="bench")
+            op = Operator(router, issuer=STATION_ID)
             op.wait_for_device("r1", 10)
             op.send("r1", CommandKind.ARM)
             wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")

@@ -124,23 +124,36 @@ class Procs:
 #: twice in three clean runs. At 100 Hz it tolerates 26 ms, above every stall measured. The robot runs
 #: at 500 Hz (device/configs/robot.toml, the device's default) and so does the lockstep study.
 SIM_STACK_PERIOD_MS = 10.0
+#: The station id of the stack's recorder: the device follows the station that armed it by that
+#: station's liveliness token, so whoever commands the stack's robot uses this id.
+STATION_ID = "ci-station"
 
 
 def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, *, robot: str = "r1",
                 period_ms: float = SIM_STACK_PERIOD_MS, monitor: bool = True, scenario: str | None = None,
-                sim_args: tuple[str, ...] = (), device_args: tuple[str, ...] = ()) -> int:
-    """Monitor (optional), sim hardware and device on ``endpoint``; returns the CAN hub port."""
+                sim_args: tuple[str, ...] = (), device_args: tuple[str, ...] = (),
+                connect_as: Callable[[str], list[str]] | None = None) -> int:
+    """Monitor (optional), sim hardware and device on ``endpoint``; returns the CAN hub port.
+
+    ``connect_as(identity)``: the Zenoh flags of each process by its identity (``station.<id>``,
+    ``imager.<robot>``, ``device.<robot>``), e.g. its ``--zenoh-config`` from a PKI; default
+    ``--connect endpoint``, and the station id ``STATION_ID``.
+    """
+    def plain(identity: str) -> list[str]:
+        return ["--connect", endpoint, *(["--station", STATION_ID] if identity.startswith("station.") else [])]
+
+    flags = connect_as or plain
     can_port = free_port()
-    connect = ["--connect", endpoint]
     if monitor:
-        procs.start("monitor", [*command("pin-monitor"), "record", "--robot", robot, "--out", str(out), *connect])
+        procs.start("monitor", [*command("pin-monitor"), "record", "--robot", robot, "--out", str(out),
+                                *flags(f"station.{STATION_ID}")])
         wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
     scenario_args = ["--scenario", scenario] if scenario else []
     procs.start("sim", [*command("pin-sim"), "hardware", "--robot-id", robot, "--can-port", str(can_port),
-                        "--sync-period-ms", f"{period_ms:g}", *scenario_args, *sim_args, *connect])
+                        "--sync-period-ms", f"{period_ms:g}", *scenario_args, *sim_args, *flags(f"imager.{robot}")])
     wait_for(lambda: port_open(can_port), 30, "the sim's CAN hub")
     procs.start("device", [*command("pin-device"), "--robot-id", robot, "--can-port", str(can_port),
-                           "--period-ms", f"{period_ms:g}", *device_args, *connect])
+                           "--period-ms", f"{period_ms:g}", *device_args, *flags(f"device.{robot}")])
     wait_for(lambda: liveliness_present(session, f"pin/{robot}/alive/device"), 30, "the device")
     return can_port
 

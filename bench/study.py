@@ -147,13 +147,11 @@ class LockstepRig:
         sim_bus = can.Bus(interface="virtual", channel=channel)
         dev_bus = can.Bus(interface="virtual", channel=channel)
         self.estimator = NeedleEstimator(config.needle, config.estimator)
-        self.target_step = [0.0]  # x offset of the target the device is told about (a re-plan)
 
-        def imaging(msg: ImagingTip) -> None:
-            p, t = msg.position_m, msg.target_m
-            target = (t.x + self.target_step[0], t.y) if t is not None else None
-            self.estimator.on_imaging(p.x, p.y, p.z, self.hw.plant.st.time_s - msg.latency_s,
-                                      sigma_m=msg.sigma_m or None, target_m=target)
+        def imaging(msg: ImagingTip) -> None:  # as the device's node does: the age from the capture stamp
+            p = msg.position_m
+            age_s = max(0.0, (msg.t_ns - msg.captured_t_ns) / 1e9)
+            self.estimator.on_imaging(p.x, p.y, p.z, self.hw.plant.st.time_s - age_s, quality=msg.quality)
 
         self.hw = EmulatedHardware(sim_bus, HardwareConfig(sync_period_s=config.loop.period_s, scenario=sc),
                                    publish_imaging=imaging)
@@ -163,7 +161,8 @@ class LockstepRig:
             master = CanMaster(config.can, period_s=config.loop.period_s, bus=self.bus,  # type: ignore[arg-type]
                                clock=self.bus.time, wait_clock=lambda: 0.0)  # all PDOs are in when SYNC returns
             master.start_nodes()
-            self.sup = Supervisor(max_depth_m=config.limits.max_depth_m)
+            self.sup = Supervisor(max_depth_m=config.limits.max_depth_m,
+                                  max_target_offset_m=config.safety.max_lateral_m / 2)
             self.node = NullNode()
             self.controller = make_controller(config)
             phases = PhaseLog()
@@ -197,12 +196,13 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
     """One insertion of ``controller`` to ``depth_m`` in ``scenario`` drawn for ``seed``.
 
     ``trace_every``: keep the true tip, heading and base wrench every that many periods (0: none).
-    ``target_step_m``: at half depth the target the device is told about steps sideways (x) by this
-    much, as when the plan is corrected mid-insertion: the step response of the paper's Fig. 7b.
+    ``target_step_m``: at half depth the station re-plans the target sideways (x) by this much, with a
+    new insert command (the only way a target reaches the device): the step response of Fig. 7b.
     """
     t_wall = time.perf_counter()
     rig = LockstepRig(scenario, controller, depth_m, seed, device_config)
-    hw, loop, sup, config, step = rig.hw, rig.loop, rig.sup, rig.config, rig.target_step
+    hw, loop, sup, config = rig.hw, rig.loop, rig.sup, rig.config
+    step = [0.0]
     run = Run(controller, depth_m * 1e3, seed)
     try:
         rig.arm()
@@ -215,8 +215,10 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
         while sup.state is DeviceState.INSERTING and hw.plant.st.time_s < limit_s:
             loop.tick()
             out, st = hw.plant.outputs, hw.plant.st
-            if target_step_m and st.s >= depth_m / 2:
+            if target_step_m and st.s >= depth_m / 2 and not step[0]:
                 step[0] = target_step_m
+                sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="study",
+                                   target_lateral_m=(target_step_m, 0.0))
             tx, ty, _tz = hw.plant.target_m(depth_m)
             tx += step[0]
             ticks += 1

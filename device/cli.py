@@ -30,6 +30,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--can-port", type=int, help="overrides can.port (socketcand)")
     p.add_argument("--period-ms", type=float, help="overrides loop.period_s")
     p.add_argument("--controller", help="overrides controller (mpc, mpc-no-rotation, pid, open-loop, flip, duty-cycle)")
+    p.add_argument("--require-tls", action="store_true", default=None,
+                   help="overrides security.require_tls: refuse to start unless the Zenoh session is mutual TLS")
     p.add_argument("--prepare", action="store_true",
                    help="build the controller (the MPC compiles its solver once, then it is cached) and exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -42,7 +44,7 @@ def _overrides(ns: argparse.Namespace) -> dict[str, Any]:
         "robot_id": ns.robot_id, "can.interface": ns.can_interface, "can.channel": ns.can_channel,
         "can.host": ns.can_host, "can.port": ns.can_port,
         "loop.period_s": ns.period_ms / 1e3 if ns.period_ms is not None else None,
-        "controller": ns.controller,
+        "controller": ns.controller, "security.require_tls": ns.require_tls,
     }
     return {k: v for k, v in pairs.items() if v is not None}
 
@@ -79,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     from device.errors import BusError, ConfigError, ControllerError
     from device.estimator import NeedleEstimator
     from device.loop import ControlLoop
-    from device.node import DeviceNode
+    from device.node import CommandPolicy, DeviceNode
     from device.supervisor import Supervisor
     from device.telemetry import PhaseLog, TelemetryBuilder, ThreadedTelemetry
     from protocol import transport
@@ -109,16 +111,24 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"pin-device: {exc}", file=sys.stderr)
         return 2
-    zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
-    for path, value in transport.session_settings(zargs):
-        zconf.insert_json5(path, value)
+    from protocol.errors import TransportError
+
+    try:
+        zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
+        transport.apply_settings(zconf, zargs)
+        if config.security.require_tls:
+            transport.require_tls(zconf)
+    except (TransportError, zenoh.ZError) as exc:
+        print(f"pin-device: {exc}", file=sys.stderr)
+        return 2
     logger.info("robot %s, %s, CAN %s:%s, period %.1f ms", config.robot_id, transport.describe(zargs),
                 config.can.interface, config.can.channel, config.loop.period_s * 1e3)
 
     from protocol.messages import ReasonCode
 
     supervisor = Supervisor(max_depth_m=config.limits.max_depth_m,
-                            retract_on=[ReasonCode(c) for c in config.safety.retract_on])
+                            retract_on=[ReasonCode(c) for c in config.safety.retract_on],
+                            max_target_offset_m=config.safety.max_lateral_m / 2)
     estimator = NeedleEstimator(config.needle, config.estimator)
     loop_stop = threading.Event()
     try:
@@ -143,8 +153,12 @@ def main(argv: list[str] | None = None) -> int:
         info = DeviceInfo(robot_id=config.robot_id, seq=0, t_ns=time.time_ns(), software_version=__version__,
                           controller=controller.name, period_s=config.loop.period_s,
                           config_json=config.model_dump_json())
+        sec = config.security
         node = DeviceNode(session, robot_id=config.robot_id, supervisor=supervisor, estimator=estimator,
                           imaging_max_age_s=config.zenoh.imaging_max_age_s,
+                          imaging_max_future_s=config.zenoh.imaging_max_future_s,
+                          policy=CommandPolicy(max_age_s=sec.command_max_age_s, max_future_s=sec.command_max_future_s,
+                                               remembered=sec.remembered_commands),
                           abort_ack_timeout_s=max(0.02, 5 * config.loop.period_s), info=info,
                           on_monitor_lost=config.safety.on_monitor_lost, require_monitor=config.safety.require_monitor)
         phases = PhaseLog()

@@ -130,7 +130,12 @@ class NeedleModelConfig(_Section):
 class EstimatorConfig(_Section):
     """The Kalman filter on the reduced model (device/estimator.py)."""
 
-    imaging_sigma_m: float = Field(3e-4, gt=0.0, le=0.01, description="used when a fix does not state its own")
+    imaging_sigma_m: float = Field(3e-4, gt=0.0, le=0.01, description="the tracker's calibrated 1-sigma per axis: "
+                                   "the floor of every fix's noise, whatever a message claims")
+    imaging_gate: float = Field(18.4, gt=0.0, le=1e4, description="a fix whose squared Mahalanobis distance from "
+                                "the prediction exceeds this is rejected (18.4: chi-square, 2 dof, p = 1e-4)")
+    imaging_max_rejects: int = Field(10, ge=1, le=10_000, description="this many gated fixes in a row: the tracker "
+                                     "and the model disagree, HOLD (IMAGING_INCONSISTENT)")
     ft_force_sigma_n: float = Field(0.02, gt=0.0, le=1.0, description="F/T force: noise plus the model's force error")
     ft_torque_sigma_nm: float = Field(0.002, gt=0.0, le=0.1, description="F/T moment: noise plus model error")
     ft_bias_walk_n_per_sqrt_s: float = Field(0.004, ge=0.0, le=1.0, description="bias drift (0.03 N/sqrt(min))")
@@ -178,7 +183,21 @@ class MpcConfig(_Section):
 
 
 class ZenohConfig(_Section):
-    imaging_max_age_s: float = Field(0.5, gt=0.0, le=10.0, description="older tip measurements are not used")
+    imaging_max_age_s: float = Field(0.5, gt=0.0, le=10.0, description="fixes captured longer ago are not used")
+    imaging_max_future_s: float = Field(0.05, ge=0.0, le=1.0, description="fixes stamped further ahead of the "
+                                        "device's clock are refused (the imager's clock is not in step)")
+
+
+class SecurityConfig(_Section):
+    """What the device checks itself, beneath the router's access control (README, deployment)."""
+
+    require_tls: bool = Field(False, description="refuse to start unless every Zenoh link is mutual TLS "
+                              "(true on a robot; false only for the loopback demo)")
+    command_max_age_s: float = Field(2.0, gt=0.0, le=60.0, description="arm, insert and reset stamped longer ago "
+                                     "are refused (a replayed command); abort is never refused for its age")
+    command_max_future_s: float = Field(0.5, ge=0.0, le=60.0, description="... or further ahead of this clock")
+    remembered_commands: int = Field(4096, ge=16, le=1_000_000, description="command ids kept to answer a "
+                                     "repeat with its first acknowledgement instead of running it twice")
 
 
 class DeviceConfig(_Section):
@@ -193,6 +212,7 @@ class DeviceConfig(_Section):
     mpc: MpcConfig = MpcConfig()
     safety: SafetyConfig = SafetyConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    security: SecurityConfig = SecurityConfig()
 
     @model_validator(mode="after")
     def _deadline_fits(self) -> DeviceConfig:

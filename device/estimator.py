@@ -69,8 +69,6 @@ class TipEstimate:
     slope_x: float
     slope_y: float
     source: str  # "imaging" (recent fixes) or "encoders" (model, encoders and F/T only)
-    target_x_m: float = 0.0
-    target_y_m: float = 0.0
     model: ModelState | None = None
     valid: bool = True  # False: the filter diverged this period and was reset (the loop faults)
 
@@ -113,6 +111,8 @@ class NeedleEstimator:
         self._fixes: deque[_Fix] = deque(maxlen=64)
         self._history: deque[tuple[float, float, float]] = deque(maxlen=1200)  # (t, tip x, tip y) predicted
         self.divergences = 0
+        self.fixes_gated = 0  # fixes the outlier gate rejected, ever (published on the state key)
+        self.gated_in_row = 0  # ... since the last fix it accepted
         filter_kernels.warm_up()  # compiled (or loaded from the cache) now, not in the first period
         self.reset()
 
@@ -133,7 +133,7 @@ class NeedleEstimator:
         self._t_prev: float | None = None
         self._tick = 0
         self._last_fix_s = -math.inf
-        self._target = (0.0, 0.0)
+        self.gated_in_row = 0
         self._axial_bias = 0.0
         self._axial_tared = False
         self._statics: Statics | None = None
@@ -146,13 +146,17 @@ class NeedleEstimator:
 
     # --- inputs ---------------------------------------------------------------------------------
 
-    def on_imaging(self, x_m: float, y_m: float, z_m: float, imaged_at_s: float, *, sigma_m: float | None = None,
-                   target_m: tuple[float, float] | None = None) -> None:
-        """A tracker fix imaged at ``imaged_at_s`` (the loop's clock, already corrected for its latency)."""
+    def on_imaging(self, x_m: float, y_m: float, z_m: float, imaged_at_s: float, *,
+                   quality: float | None = None) -> None:
+        """A tracker fix imaged at ``imaged_at_s`` (the loop's clock, from its capture timestamp).
+
+        Its noise is the calibrated ``imaging_sigma_m``, divided by the tracker's ``quality`` (0, 1] if it
+        reports one: a message can widen the noise, never narrow it. The fix is gated in :meth:`update`.
+        """
+        sigma_m = self._cfg.imaging_sigma_m / quality if quality is not None and 0.0 < quality <= 1.0 \
+            else self._cfg.imaging_sigma_m
         with self._lock:
-            self._fixes.append(_Fix(x_m, y_m, imaged_at_s, sigma_m if sigma_m else self._cfg.imaging_sigma_m))
-            if target_m is not None:
-                self._target = target_m
+            self._fixes.append(_Fix(x_m, y_m, imaged_at_s, sigma_m))
 
     # --- the filter ---------------------------------------------------------------------------
 
@@ -231,17 +235,15 @@ class NeedleEstimator:
         with self._lock:
             fixes = list(self._fixes)
             self._fixes.clear()
-            target = self._target
         for fix in fixes:
-            self._update_fix(fix, hx, hy)
-        if fixes:
-            self._last_fix_s = max(f.imaged_at_s for f in fixes)
+            if self._update_fix(fix, hx, hy):
+                self._last_fix_s = max(self._last_fix_s, fix.imaged_at_s)
         if not (np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.P))):
             self.divergences += 1
             logger.error("the needle-state filter diverged at depth %.2f mm: reset to its prior", s * 1e3)
             self.reset()
             return TipEstimate(0.0, 0.0, max(s, 0.0), 0.0, 0.0, "encoders", valid=False)
-        return self._estimate(st, meas, hx, hy, c, sn, fb_eff, f_w, target, now_s)
+        return self._estimate(st, meas, hx, hy, c, sn, fb_eff, f_w, now_s)
 
     def _predict(self, st: Statics, s: float, dt: float, c: float, sn: float, fb_eff: float, cutting: bool) -> None:
         n, cfg, length = self.n, self._cfg, self.model.length_m
@@ -283,7 +285,8 @@ class NeedleEstimator:
         y = np.array([meas.force_n[0], meas.force_n[1], meas.torque_nm[0], meas.torque_nm[1]])
         self._kalman(h, y - h @ self.z, self._ft_noise)
 
-    def _update_fix(self, fix: _Fix, hx: np.ndarray, hy: np.ndarray) -> None:
+    def _update_fix(self, fix: _Fix, hx: np.ndarray, hy: np.ndarray) -> bool:
+        """Fuse one fix unless the gate rejects it; True if it was fused."""
         # the tip the filter predicted when the frame was imaged (the nearest kept period)
         pred = None
         for t, px, py in reversed(self._history):
@@ -291,10 +294,27 @@ class NeedleEstimator:
             if t <= fix.imaged_at_s:
                 break
         if pred is None:
-            return
+            return False
         innovation = np.array([fix.x_m - pred[0], fix.y_m - pred[1]])
         h = np.vstack([hx, hy])
-        self._kalman(h, innovation, np.eye(2) * fix.sigma_m**2)
+        r = np.eye(2) * fix.sigma_m**2
+        # the outlier gate: the squared Mahalanobis distance of the innovation under its covariance
+        s_cov = h @ self.P @ h.T + r
+        try:
+            d2 = float(innovation @ np.linalg.solve(s_cov, innovation))
+        except np.linalg.LinAlgError:
+            d2 = math.inf
+        if not d2 <= self._cfg.imaging_gate:
+            self.fixes_gated += 1
+            self.gated_in_row += 1
+            if self.gated_in_row == 1 or self.gated_in_row % 10 == 0:
+                logger.warning("tracker fix (%.2f, %.2f) mm gated: %.2f mm from the prediction, d^2 %.1f > %.1f "
+                               "(%d in a row)", fix.x_m * 1e3, fix.y_m * 1e3,
+                               math.hypot(*innovation) * 1e3, d2, self._cfg.imaging_gate, self.gated_in_row)
+            return False
+        self.gated_in_row = 0
+        self._kalman(h, innovation, r)
+        return True
 
     def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray) -> None:
         # Joseph form, compiled (device/filter_kernels.py); a singular innovation covariance skips the update
@@ -303,7 +323,7 @@ class NeedleEstimator:
             self.z, self.P = z, p
 
     def _estimate(self, st: Statics, meas: Measurements, hx: np.ndarray, hy: np.ndarray, c: float, sn: float,
-                  fb_eff: float, f_w: float, target: tuple[float, float], now_s: float) -> TipEstimate:
+                  fb_eff: float, f_w: float, now_s: float) -> TipEstimate:
         n = self.n
         qx = self._q_rows(st, 0, c, fb_eff) @ self.z
         qy = self._q_rows(st, 1, sn, fb_eff) @ self.z
@@ -316,6 +336,5 @@ class NeedleEstimator:
         )
         return TipEstimate(
             x_m=float(hx @ self.z), y_m=float(hy @ self.z), z_m=max(s, 0.0),
-            slope_x=float(st.dphi_l @ qx), slope_y=float(st.dphi_l @ qy), source=source,
-            target_x_m=target[0], target_y_m=target[1], model=model,
+            slope_x=float(st.dphi_l @ qx), slope_y=float(st.dphi_l @ qy), source=source, model=model,
         )

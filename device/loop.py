@@ -165,6 +165,9 @@ class ControlLoop:
         tip = self._estimator.update(meas, t1)
         if not tip.valid and self._sup.state in ENABLED_STATES:
             self._sup.fault("the needle-state estimate diverged", R.ESTIMATOR_DIVERGED)
+        if self._estimator.gated_in_row >= self._cfg.estimator.imaging_max_rejects:
+            self._sup.hold(f"{self._estimator.gated_in_row} tracker fixes in a row disagree with the model",
+                           R.IMAGING_INCONSISTENT)
         t3 = clock()
         state, _reason, target = self._sup.snapshot()
         out = self._control(state, target, meas, tip)
@@ -177,7 +180,7 @@ class ControlLoop:
         state, reason, target = self._sup.snapshot()
         c = self.counters
         self._telemetry.offer(Snapshot(meas, tip, out, state, reason, self._sup.code, target, c.overruns,
-                                       c.missed_can_cycles))
+                                       c.missed_can_cycles, self._estimator.fixes_gated))
         t6 = clock()
         self.phases.add((t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t6 - t1, t6 - t0, interval_error,
                          1.0 if self._late else 0.0))
@@ -196,10 +199,11 @@ class ControlLoop:
         if tip.lateral_error_m > self._cfg.safety.max_lateral_m:
             self._sup.fault(f"tip {tip.lateral_error_m * 1e3:.2f} mm off the line", R.LIMIT_LATERAL)
             return _IDLE_OUTPUT
+        lateral = self._sup.lateral_target_m
         out = self._controller.step(ControlInputs(
             depth_m=depth, target_depth_m=target, tip_x_m=tip.x_m, tip_y_m=tip.y_m,
             slope_x=tip.slope_x, slope_y=tip.slope_y, phi_rad=meas.rotation.position, dt_s=self._period_s,
-            target_x_m=tip.target_x_m, target_y_m=tip.target_y_m, model=tip.model,
+            target_x_m=lateral[0], target_y_m=lateral[1], model=tip.model,
         ))
         if out.status != "ok":
             self._sup.fault(f"controller {self._controller.name} failed: {out.status}", R.CONTROLLER_FAILED)

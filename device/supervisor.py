@@ -19,6 +19,7 @@ publication, with its reason code.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections import deque
 from collections.abc import Iterable
@@ -71,8 +72,10 @@ class Decision:
 
 
 class Supervisor:
-    def __init__(self, *, max_depth_m: float, retract_on: Iterable[ReasonCode] = ()) -> None:
+    def __init__(self, *, max_depth_m: float, retract_on: Iterable[ReasonCode] = (),
+                 max_target_offset_m: float = 0.0025) -> None:
         self._max_depth_m = max_depth_m
+        self._max_target_offset_m = max_target_offset_m
         self._retract_on = frozenset(retract_on)
         self._cond = threading.Condition()
         self._state = S.IDLE
@@ -80,6 +83,7 @@ class Supervisor:
         self._code = R.STARTED
         self._latched_as: DeviceState | None = None  # where RETRACTING ends
         self._target_depth_m: float | None = None
+        self._target_lateral_m = (0.0, 0.0)  # the planned target's (x, y), template frame, from the insert
         self._events: deque[QueuedEvent] = deque(maxlen=1000)
         self._stop_generation = 0  # bumped on entering a safe (latched) state
         self._stop_sent_generation = 0  # set by the loop after it sent the safe action
@@ -99,6 +103,12 @@ class Supervisor:
     def snapshot(self) -> tuple[DeviceState, str, float | None]:
         with self._cond:
             return self._state, self._reason, self._target_depth_m
+
+    @property
+    def lateral_target_m(self) -> tuple[float, float]:
+        """The planned target's (x, y) in the template frame, as the station's insert named it."""
+        with self._cond:
+            return self._target_lateral_m
 
     def drain_events(self) -> list[QueuedEvent]:
         with self._cond:
@@ -172,8 +182,14 @@ class Supervisor:
                 self._transition(self._latched_as or S.FAULT, reason, ReasonCode.RETRACTED)
 
     def handle_command(self, kind: CommandKind, *, target_depth_m: float | None, issuer: str,
-                       monitor_present: bool = True) -> Decision:
-        """Apply an operator command; refused commands leave the state unchanged."""
+                       monitor_present: bool = True, target_lateral_m: tuple[float, float] = (0.0, 0.0)) -> Decision:
+        """Apply an operator command; refused commands leave the state unchanged.
+
+        An insert while INSERTING re-plans: the new target replaces the old (a moving target is a station
+        command, never an imaging input). Reset is refused while anything moves (ARMING, INSERTING,
+        RETRACTING): the drives would power off with the needle moving in tissue. A retraction ends by
+        itself in ABORTED or FAULT, and reset is accepted there.
+        """
         if kind is CommandKind.ABORT:
             return self.abort(f"abort from {issuer}")
         with self._cond:
@@ -185,20 +201,36 @@ class Supervisor:
                     return Decision(False, st, "arm refused: no monitoring station is connected")
                 self._transition(S.ARMING, f"arm from {issuer}", R.OPERATOR)
             elif kind is CommandKind.INSERT:
-                if st not in (S.ARMED, S.TARGET_REACHED, S.HOLD):
-                    return Decision(False, st, f"insert needs ARMED, HOLD or TARGET_REACHED, state is {st.value}")
+                if st not in (S.ARMED, S.TARGET_REACHED, S.HOLD, S.INSERTING):
+                    return Decision(False, st, f"insert needs ARMED, HOLD, TARGET_REACHED or INSERTING, "
+                                               f"state is {st.value}")
                 if target_depth_m is None or not 0.0 < target_depth_m <= self._max_depth_m:
                     return Decision(
                         False, st, f"target depth {target_depth_m!r} m outside (0, {self._max_depth_m}] m"
                     )
+                lateral = math.hypot(*target_lateral_m)
+                if not lateral <= self._max_target_offset_m:
+                    return Decision(False, st, f"target {lateral * 1e3:.2f} mm off the planned line, "
+                                               f"beyond {self._max_target_offset_m * 1e3:.2f} mm")
                 if not monitor_present:
                     return Decision(False, st, "insert refused: no monitoring station is connected")
                 self._target_depth_m = target_depth_m
-                self._transition(S.INSERTING, f"insert to {target_depth_m * 1e3:.2f} mm from {issuer}", R.OPERATOR)
+                self._target_lateral_m = (float(target_lateral_m[0]), float(target_lateral_m[1]))
+                x_mm, y_mm = (v * 1e3 for v in self._target_lateral_m)
+                what = f"insert to {target_depth_m * 1e3:.2f} mm ({x_mm:+.2f}, {y_mm:+.2f}) from {issuer}"
+                if st is S.INSERTING:
+                    self._reason = what + " (re-planned)"
+                    self._events.append(QueuedEvent(EventKind.INFO, st, self._reason, R.OPERATOR))
+                else:
+                    self._transition(S.INSERTING, what, R.OPERATOR)
             elif kind is CommandKind.RESET:
                 if st in (S.ARMING, S.INSERTING):
                     return Decision(False, st, f"reset refused while {st.value}: abort first")
+                if st is S.RETRACTING:
+                    return Decision(False, st, "reset refused while RETRACTING: the needle is moving in tissue; "
+                                               "the retraction ends in ABORTED or FAULT, reset then")
                 self._target_depth_m = None
+                self._target_lateral_m = (0.0, 0.0)
                 self._latched_as = None
                 self._transition(S.IDLE, f"reset from {issuer}", R.OPERATOR)
             return Decision(True, self._state, self._reason)

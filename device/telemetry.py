@@ -92,6 +92,7 @@ class Snapshot:
     target_depth_m: float | None
     overruns: int
     missed_can_cycles: int
+    imaging_gated: int = 0
 
 
 class PhaseLog:
@@ -202,7 +203,7 @@ class TelemetryBuilder:
                 for name, d in (("rail", meas.rail), ("rotation", meas.rotation))
             ),
             overruns=snap.overruns, missed_can_cycles=snap.missed_can_cycles, rejected_messages=node.rejected,
-            telemetry_dropped=self.dropped, timing=self._timing,
+            telemetry_dropped=self.dropped, imaging_gated=snap.imaging_gated, timing=self._timing,
         ))
         gate()
         node.publish(Topic.CONTROLLER, ControllerStatus(

@@ -7,6 +7,9 @@
     pin-monitor replay SESSION.mcap [--rate 1] [--loop] [--topics G] [--exclude G] [--start-offset S]
                        [--robot NEW_ID] | --to-rrd OUT.rrd
     pin-monitor recover BROKEN.mcap --out FIXED.mcap  salvage a session whose writer was killed
+    pin-monitor pki init DIR --robot r1 --station s1 [--observer o1] [--imager r1]   a site's identities
+    pin-monitor pki add|renew|revoke DIR ...          enrol, re-issue or remove identities later
+    pin-monitor router --zenoh-config DIR/router.json5  the site's Zenoh router with its access control
 
 Exit codes: 0 done; 1 command refused or wait ended in ABORTED/FAULT; 2 bad arguments;
 3 no acknowledgement / device not reachable / unreadable file.
@@ -29,7 +32,11 @@ from pathlib import Path
 
 logger = logging.getLogger("monitor")
 
-SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover")
+SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover", "pki", "router")
+
+
+_STATION_HELP = ("this station's id (default: the name in its --zenoh-config certificate, else st-<host>); "
+                 "the device follows the station that armed it, by the token its recorder holds")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -45,6 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--no-rrd", action="store_true", help="record MCAP only, no Rerun view")
     rec.add_argument("--view-rate-hz", type=float, default=30.0)
     rec.add_argument("--note", default="", help="operator note stored in the session metadata")
+    rec.add_argument("--station", help=_STATION_HELP)
     rec.add_argument("--duration-s", type=float, help="stop by itself after this long")
     rec.add_argument("--stale-ms", type=float, default=500.0, help="alarm when no tip pose arrives for this long")
     rec.add_argument("--split-mb", type=float, help="start a new session-NNN.mcap at this size")
@@ -58,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     ab = sub.add_parser("abort", help="send abort to one robot and print its acknowledgement")
     ab.add_argument("--robot", required=True)
     ab.add_argument("--timeout-s", type=float, default=1.0, help="wait this long for the acknowledgement")
+    ab.add_argument("--station", help=_STATION_HELP)
     ab.add_argument("--device-timeout-s", type=float, default=2.0, help="wait this long for the device to be up")
     transport.add_zenoh_arguments(ab)
 
@@ -65,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     cmd.add_argument("kind", choices=("arm", "insert", "reset", "abort"))
     cmd.add_argument("--robot", required=True)
     cmd.add_argument("--depth-mm", type=float, help="target depth for insert")
+    cmd.add_argument("--target-mm", type=float, nargs=2, metavar=("X", "Y"),
+                     help="insert: the planned target's lateral position in the template frame (default 0 0)")
+    cmd.add_argument("--station", help=_STATION_HELP)
     cmd.add_argument("--wait-state", help="after the ack, wait until the device reports this state")
     cmd.add_argument("--wait-timeout-s", type=float, default=60.0)
     cmd.add_argument("--timeout-s", type=float, default=1.0)
@@ -86,6 +98,33 @@ def _parser() -> argparse.ArgumentParser:
     rc.add_argument("file", type=Path)
     rc.add_argument("--out", type=Path, required=True)
 
+    pk = sub.add_parser("pki", help="a site's certificates, Zenoh configs and access-control policy")
+    pk_sub = pk.add_subparsers(dest="pki_command", required=True)
+    for name, what in (("init", "create a site's PKI in DIR"), ("add", "enrol more identities in DIR")):
+        a = pk_sub.add_parser(name, help=what)
+        a.add_argument("dir", type=Path)
+        a.add_argument("--robot", action="append", default=[], help="a device.R identity (repeatable)")
+        a.add_argument("--station", action="append", default=[], help="a station.S identity: it may command")
+        a.add_argument("--observer", action="append", default=[], help="an observer.O identity: read-only")
+        a.add_argument("--imager", action="append", default=[], help="an imager.R identity: R's tip fixes")
+        a.add_argument("--days", type=int, default=365, help="certificate validity (default 365)")
+        if name == "init":
+            a.add_argument("--endpoint", action="append", default=[], metavar="tls/HOST:PORT",
+                           help="where the router listens and the clients connect (default tls/127.0.0.1:7447)")
+            a.add_argument("--router-host", action="append", default=[], metavar="HOST",
+                           help="another IP or name clients reach the router by (into its certificate)")
+            a.add_argument("--ca-cert", type=Path, help="use the site's existing CA certificate ...")
+            a.add_argument("--ca-key", type=Path, help="... and its key, instead of a new CA")
+    for name, what in (("renew", "re-issue an identity's certificate"), ("revoke", "remove an identity")):
+        a = pk_sub.add_parser(name, help=what)
+        a.add_argument("dir", type=Path)
+        a.add_argument("identity", help="e.g. station.s1")
+        if name == "renew":
+            a.add_argument("--days", type=int, default=365)
+
+    rt = sub.add_parser("router", help="run the site's Zenoh router (its access control from the config file)")
+    transport.add_zenoh_arguments(rt)
+
     info = sub.add_parser("info", help="summarise a session file")
     info.add_argument("file", type=Path)
     info.add_argument("--json", action="store_true")
@@ -97,18 +136,34 @@ def _session(ns: argparse.Namespace):  # noqa: ANN202 - zenoh is imported lazily
     import zenoh
 
     from protocol import transport
+    from protocol.errors import TransportError
 
     zargs = transport.zenoh_args_from(ns)
-    conf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
-    for path, value in transport.session_settings(zargs):
-        conf.insert_json5(path, value)
+    try:
+        conf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
+    except zenoh.ZError as exc:
+        raise TransportError(f"zenoh config {zargs.config_file}: {exc}") from exc
+    transport.apply_settings(conf, zargs)
     logger.info("%s", transport.describe(zargs))
     return zenoh.open(conf)
 
 
-def _monitor_id() -> str:
+def _station_id(ns: argparse.Namespace) -> str:
+    """This station's id: ``--station``, else the name in its certificate (``station.s1`` -> ``s1``, from
+    ``--zenoh-config``), else one made from the host name. Its recorder's liveliness token and its
+    commands carry it, so ``record`` and ``command`` on one console must agree on it."""
+    from protocol import keys
+
+    if ns.station:
+        return keys.check_robot_id(ns.station)
+    if ns.zenoh_config:
+        from monitor.pki import identity_of_config
+
+        identity = identity_of_config(Path(ns.zenoh_config))
+        if identity is not None:
+            return identity.name
     host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:40]
-    return f"mon-{host}-{os.getpid()}"
+    return f"st-{host}"
 
 
 def _versions() -> dict[str, str]:
@@ -151,7 +206,7 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
     from monitor.station import Station
 
     out = ns.out or Path.cwd() / datetime.now().strftime("pin-session-%Y%m%d-%H%M%S")
-    monitor_id = _monitor_id()
+    monitor_id = _station_id(ns)
     metadata = {
         "session_id": uuid.uuid4().hex, "monitor_id": monitor_id, "robots": ns.robot,
         "started_utc": datetime.now(UTC).isoformat(), "hostname": socket.gethostname(),
@@ -211,12 +266,13 @@ def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> i
                 if msg is not None:
                     states.append(msg)
             sub = session.declare_subscriber(state_key, on_state)
-        op = Operator(session, issuer=_monitor_id(), timeout_s=ns.timeout_s)
+        op = Operator(session, issuer=_station_id(ns), timeout_s=ns.timeout_s)
         if not op.wait_for_device(ns.robot, timeout_s=ns.device_timeout_s):
             print(f"pin-monitor: device {ns.robot} not reachable (no command queryable)", file=sys.stderr)
             if kind is not CommandKind.ABORT:
                 return 3
-        result = op.send(ns.robot, kind, target_depth_m=depth_m)
+        lateral = tuple(v / 1e3 for v in ns.target_mm) if getattr(ns, "target_mm", None) else None
+        result = op.send(ns.robot, kind, target_depth_m=depth_m, target_lateral_m=lateral)
         print(result.describe(), flush=True)
         if result.ack is None:
             return 3
@@ -296,6 +352,52 @@ def _recover(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _pki(ns: argparse.Namespace) -> int:
+    from monitor import pki
+
+    try:
+        if ns.pki_command in ("init", "add"):
+            ids = pki.identities_from(robots=ns.robot, stations=ns.station, observers=ns.observer, imagers=ns.imager)
+            if ns.pki_command == "init":
+                site = pki.init(ns.dir, ids, endpoints=ns.endpoint or [pki.DEFAULT_ENDPOINT],
+                                router_hosts=ns.router_host, ca_cert=ns.ca_cert, ca_key=ns.ca_key, days=ns.days)
+                new = sorted(site.identities)
+            else:
+                site = pki.Site.load(ns.dir)
+                new = pki.add(site, ids, days=ns.days)
+                if new:
+                    print("restart the router to load the new policy (zenoh#2169)")
+        else:
+            site = pki.Site.load(ns.dir)
+            ident = pki.Identity.parse(ns.identity)
+            if ns.pki_command == "renew":
+                pki.renew(site, ident, days=ns.days)
+            else:
+                pki.revoke(site, ident)
+                print(f"revoked {ident.common_name}: restart the router to apply it (zenoh#2169)")
+            new = [ident]
+    except (pki.PkiError, OSError) as exc:
+        print(f"pin-monitor pki: {exc}", file=sys.stderr)
+        return 2
+    for ident in new:
+        cfg = "router.json5" if ident.role == "router" else f"{ident.common_name}.json5"
+        print(f"{ns.pki_command} {ident.common_name}: {ns.dir / (ident.common_name + '.pem')}, {ns.dir / cfg}")
+    return 0
+
+
+def _router(ns: argparse.Namespace, stop: threading.Event) -> int:
+    if ns.zenoh_config is None and not ns.listen:
+        print("pin-monitor router: needs --zenoh-config FILE (a site's router.json5) or --listen ENDPOINT",
+              file=sys.stderr)
+        return 2
+    ns.mode = ns.mode or "router"
+    with _session(ns) as session:
+        print(f"pin-monitor router: up ({session.zid()})", file=sys.stderr, flush=True)
+        while not stop.wait(0.2):
+            pass
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
 
@@ -308,6 +410,8 @@ def main(argv: list[str] | None = None) -> int:
     if not any(a in SUBCOMMANDS for a in args) and "-h" not in args and "--help" not in args:
         args.insert(0, "record")  # `pin-monitor --robot r1` records
     ns = _parser().parse_args(args)
+    from protocol.errors import TransportError
+
     logging.basicConfig(level=ns.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         if ns.command == "record":
@@ -320,8 +424,15 @@ def main(argv: list[str] | None = None) -> int:
             return _replay(ns, stop)
         if ns.command == "recover":
             return _recover(ns)
+        if ns.command == "pki":
+            return _pki(ns)
+        if ns.command == "router":
+            return _router(ns, stop)
         return _info(ns)
     except ValueError as exc:  # bad Zenoh flags
+        print(f"pin-monitor: {exc}", file=sys.stderr)
+        return 2
+    except TransportError as exc:  # an unreadable --zenoh-config
         print(f"pin-monitor: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # zenoh.ZError is only importable once zenoh is: match it by name

@@ -1,9 +1,12 @@
 """Operator commands to a device: a Zenoh query at REAL_TIME priority, answered by an acknowledgement.
 
-A query reaches the device's queryable and returns its :class:`CommandAck` (accepted or refused,
-the state after handling it, whether the drives were stopped). If no reply comes within the
-timeout, the command is sent once more as a plain put on the same key, which the device also obeys;
-the result then says that no acknowledgement was received.
+A query on ``pin/<robot>/cmd/<station>`` (this station's own key: the router lets no other station use
+it) reaches the device's queryable and returns its :class:`CommandAck` (accepted or refused, the state
+after handling it, whether the drives were stopped). If no reply comes to an abort within the timeout,
+the abort is sent once more as a plain put on the same key with the same ``command_id``, which the
+device obeys for abort only (a repeat of an id it has seen is never run twice); the result then says
+that no acknowledgement was received. Arm, insert and reset are never re-sent: without an
+acknowledgement the operator looks at the device's state before trying again.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import zenoh
 from protocol import keys
 from protocol.codec import decode, encode
 from protocol.errors import DecodeError
-from protocol.messages import Command, CommandAck, CommandKind
+from protocol.messages import Command, CommandAck, CommandKind, Vector3
 
 logger = logging.getLogger(__name__)
 
@@ -37,8 +40,8 @@ class CommandResult:
     def describe(self) -> str:
         c = self.command
         if self.ack is None:
-            return (f"{c.command.value} -> {c.robot_id}: NO ACK within timeout ({self.error or 'no reply'}); "
-                    f"sent again as a plain put")
+            again = "; sent again as a plain put" if self.via == "put" else "; not re-sent, check the device's state"
+            return f"{c.command.value} -> {c.robot_id}: NO ACK within timeout ({self.error or 'no reply'}){again}"
         verdict = "accepted" if self.ack.accepted else "REFUSED"
         stopped = ", drives stopped" if self.ack.drives_stopped else ""
         return (f"{c.command.value} -> {c.robot_id}: {verdict}, state {self.ack.state.value}{stopped} "
@@ -50,6 +53,7 @@ class Operator:
     abort path does not wait for a declaration to propagate)."""
 
     def __init__(self, session: zenoh.Session, *, issuer: str, timeout_s: float = 1.0) -> None:
+        """``issuer``: this station's id, the last chunk of its command key and of its liveliness token."""
         self._session = session
         self._issuer = issuer
         self._timeout_s = timeout_s
@@ -58,7 +62,7 @@ class Operator:
     def _querier(self, robot_id: str) -> zenoh.Querier:
         if robot_id not in self._queriers:
             self._queriers[robot_id] = self._session.declare_querier(
-                keys.command_key(robot_id), timeout=self._timeout_s, priority=zenoh.Priority.REAL_TIME,
+                keys.command_key(robot_id, self._issuer), timeout=self._timeout_s, priority=zenoh.Priority.REAL_TIME,
                 congestion_control=zenoh.CongestionControl.BLOCK, consolidation=zenoh.ConsolidationMode.NONE,
             )
         return self._queriers[robot_id]
@@ -78,9 +82,15 @@ class Operator:
                 return True
             time.sleep(0.02)
 
-    def send(self, robot_id: str, kind: CommandKind, *, target_depth_m: float | None = None) -> CommandResult:
+    def send(self, robot_id: str, kind: CommandKind, *, target_depth_m: float | None = None,
+             target_lateral_m: tuple[float, float] | None = None) -> CommandResult:
+        """Send one command and wait for its acknowledgement. An insert's planned target is its depth and,
+        if given, its lateral (x, y) in the template frame (default: on the planned line)."""
+        target = None
+        if kind is CommandKind.INSERT and target_depth_m is not None and target_lateral_m is not None:
+            target = Vector3(x=target_lateral_m[0], y=target_lateral_m[1], z=target_depth_m)
         cmd = Command(robot_id=robot_id, t_ns=time.time_ns(), command=kind, issuer=self._issuer,
-                      target_depth_m=target_depth_m)
+                      target_depth_m=target_depth_m, target_m=target)
         payload = encode(cmd)
         querier = self._querier(robot_id)
         t0 = time.perf_counter()
@@ -96,11 +106,14 @@ class Operator:
                 continue
             if ack.command_id == cmd.command_id:
                 return CommandResult(cmd, ack, time.perf_counter() - t0, "query")
-        if error and "rejected" in error:  # the device answered: it refused the payload, do not resend
+        if (error and "rejected" in error) or kind is not CommandKind.ABORT:  # only abort is sent again
+            if kind is not CommandKind.ABORT:
+                logger.error("no acknowledgement for %s to %s (%s); not re-sent", kind.value, robot_id,
+                             error or "no reply")
             return CommandResult(cmd, None, time.perf_counter() - t0, "query", error)
-        self._session.put(keys.command_key(robot_id), payload, priority=zenoh.Priority.REAL_TIME,
+        self._session.put(keys.command_key(robot_id, self._issuer), payload, priority=zenoh.Priority.REAL_TIME,
                           congestion_control=zenoh.CongestionControl.BLOCK)
-        logger.error("no acknowledgement for %s to %s; sent as a plain put", kind.value, robot_id)
+        logger.error("no acknowledgement for abort to %s; sent again as a plain put", robot_id)
         return CommandResult(cmd, None, time.perf_counter() - t0, "put", error)
 
     def close(self) -> None:

@@ -55,7 +55,8 @@ class RecordingSummary:
 
 def _message_type(key: str) -> type[Message]:
     parts = key.split("/")
-    if len(parts) == 3 and parts[0] == keys.ROOT and parts[2] == keys.COMMAND:
+    if len(parts) == 4 and parts[2] == keys.COMMAND:
+        keys.parse_command_key(key)
         return Command
     _robot, topic = keys.parse_topic_key(key)
     return TOPIC_MESSAGES[topic.value]

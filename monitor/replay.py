@@ -2,7 +2,10 @@
 
 Messages go out in log-time order at ``rate`` times the recorded pace (0: as fast as possible),
 optionally looping, filtered by topic globs, from an offset, and with the robot id remapped (key and
-payload). Command keys are never published: a replay cannot move a robot. Timing is kept against
+payload). A replay never publishes a device input: no command, no imaging fix, no liveliness token, no
+sim fault, so it cannot move a robot. It also refuses to publish under the id of a robot whose device
+is alive on the network (it would mix its record into a live robot's telemetry), before it starts and
+whenever such a device appears; ``--robot`` remaps the id. Timing is kept against
 absolute deadlines (sleep, then a short spin for the last half millisecond), and the error of every
 publish against its deadline is measured and reported.
 """
@@ -34,7 +37,7 @@ _SPIN_S = 0.0005
 @dataclass
 class ReplayReport:
     published: int = 0
-    skipped_commands: int = 0
+    skipped_inputs: int = 0
     filtered: int = 0
     loops: int = 0
     wall_s: float = 0.0
@@ -43,8 +46,8 @@ class ReplayReport:
     def describe(self) -> str:
         rate = self.published / self.wall_s if self.wall_s > 0 else 0.0
         text = (f"replayed {self.published} messages in {self.wall_s:.2f} s ({rate:.0f} msg/s), "
-                f"{self.loops} pass(es), {self.filtered} filtered out, {self.skipped_commands} command messages "
-                f"never sent")
+                f"{self.loops} pass(es), {self.filtered} filtered out, {self.skipped_inputs} device inputs "
+                f"(commands, imaging) never sent")
         if self.errors_s:
             e = sorted(self.errors_s)
             text += (f"; timing error vs recorded: median {statistics.median(e) * 1e3:.3f} ms, "
@@ -52,9 +55,29 @@ class ReplayReport:
         return text
 
 
-def is_command_topic(topic: str) -> bool:
+def is_device_input(topic: str) -> bool:
+    """A key a device reads (commands, imaging, liveliness, sim faults): never republished."""
     parts = topic.split("/")
-    return len(parts) >= 3 and parts[0] == keys.ROOT and parts[2] == keys.COMMAND
+    return len(parts) >= 3 and parts[0] == keys.ROOT and (
+        parts[2] in (keys.COMMAND, keys.ALIVE, "sim") or parts[2] == keys.Topic.IMAGING.value)
+
+
+class ReplayRefused(RecordingError):
+    """The replay would publish under the id of a robot whose device is alive."""
+
+
+def _robots_in(path: Path) -> set[str]:
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except FileNotFoundError as exc:
+        raise RecordingError(f"no such session file: {path}") from exc
+    except McapError as exc:
+        raise RecordingError(f"{path} is not a readable session ({exc}); try pin-monitor recover") from exc
+    if summary is None:
+        return set()
+    return {c.topic.split("/")[1] for c in summary.channels.values()
+            if c.topic.startswith(keys.ROOT + "/") and len(c.topic.split("/")) >= 3 and not is_device_input(c.topic)}
 
 
 def _selected(topic: str, topics: Sequence[str], exclude: Sequence[str]) -> bool:
@@ -103,16 +126,31 @@ def replay(session: zenoh.Session, path: Path, *, rate: float = 1.0, loop: bool 
     stop = stop or threading.Event()
     report = ReplayReport()
     publishers: dict[str, zenoh.Publisher] = {}
+    ids = {robot} if robot is not None else _robots_in(path)
+    live: list[str] = []
+
+    def on_device(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            live.append(str(sample.key_expr).split("/")[1])
+            stop.set()
+
+    watchers = [session.liveliness().declare_subscriber(keys.devices_alive_selector(r), on_device, history=True)
+                for r in sorted(ids)]
+    for r in sorted(ids):  # the history above arrives asynchronously: ask once, synchronously, as well
+        if any(rep.ok is not None for rep in session.liveliness().get(keys.device_alive_key(r), timeout=0.5)):
+            live.append(r)
     t_wall0 = time.monotonic()
     try:
-        while not stop.is_set():
+        while not stop.is_set() and not live:
             t_pass = time.monotonic()
             t_log0: int | None = None
             for topic, meta, log_time, data in _messages(path, start_offset_s):
                 if stop.is_set():
                     break
-                if is_command_topic(topic):
-                    report.skipped_commands += 1
+                if live:
+                    break
+                if is_device_input(topic):
+                    report.skipped_inputs += 1
                     continue
                 if not _selected(topic, topics, exclude):
                     report.filtered += 1
@@ -145,4 +183,9 @@ def replay(session: zenoh.Session, path: Path, *, rate: float = 1.0, loop: bool 
         report.wall_s = time.monotonic() - t_wall0
         for pub in publishers.values():
             pub.undeclare()
+        for w in watchers:
+            w.undeclare()
+    if live:
+        raise ReplayRefused(f"the device of robot {sorted(set(live))[0]} is alive on this network: a replay never "
+                            f"publishes under a live robot's id (remap it with --robot, e.g. --robot replay-r1)")
     return report

@@ -137,7 +137,8 @@ class Station:
 
     def command(self, robot_id: str, kind: CommandKind, *, target_depth_m: float | None = None) -> CommandResult:
         result = self.operator.send(robot_id, kind, target_depth_m=target_depth_m)
-        self.recorder.submit_event(MonitorEventKind.COMMAND, result.describe(), key=keys.command_key(robot_id),
+        self.recorder.submit_event(MonitorEventKind.COMMAND, result.describe(),
+                                   key=keys.command_key(robot_id, self.monitor_id),
                                    latency_s=result.latency_s if result.ack else None)
         return result
 

@@ -9,7 +9,7 @@ other three packages.
 from importlib.metadata import PackageNotFoundError, version
 
 from protocol.codec import MAX_PAYLOAD_BYTES, Decoder, decode, encode, json_schema
-from protocol.errors import CanFrameError, DecodeError, ProtocolError, UnknownKeyError
+from protocol.errors import CanFrameError, DecodeError, ProtocolError, TransportError, UnknownKeyError
 from protocol.keys import Topic
 from protocol.messages import (
     Command,
@@ -51,6 +51,7 @@ __all__ = [
     "ProtocolError",
     "TipPose",
     "Topic",
+    "TransportError",
     "UnknownKeyError",
     "Wrench",
     "__version__",

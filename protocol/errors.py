@@ -4,7 +4,8 @@
      ├── DecodeError          a payload that is not a valid message (bad JSON, wrong type, too large)
      ├── UnknownKeyError      a Zenoh key that is not part of the PIN key layout
      ├── CanFrameError        a CAN frame of the wrong length or outside its value range
-     └── SettingsError        a settings file or field that is invalid (protocol.settings)
+     ├── SettingsError        a settings file or field that is invalid (protocol.settings)
+     └── TransportError       a Zenoh config that cannot be read, or falls short of what is required
 """
 
 from __future__ import annotations
@@ -32,3 +33,7 @@ class UnknownKeyError(ProtocolError):
 
 class CanFrameError(ProtocolError):
     """A CAN frame that does not match the shared layout."""
+
+
+class TransportError(ProtocolError):
+    """A Zenoh session config that cannot be read, or is not what the process requires (e.g. mutual TLS)."""

@@ -10,11 +10,15 @@ Every key of one robot lives under ``pin/<robot_id>/``, so a monitor can watch o
     pin/<robot_id>/controller    ControllerStatus device -> all every control period
     pin/<robot_id>/events        Event          device -> all   on every state change and command
     pin/<robot_id>/imaging       ImagingTip     imager -> device  at the imaging rate
-    pin/<robot_id>/cmd           Command        queryable on the device; reply is CommandAck
+    pin/<robot_id>/cmd/<station> Command        queryable on the device; reply is CommandAck. The last
+                                                chunk names the issuing station: the router lets each
+                                                station use only its own (the issuer, authenticated)
     pin/<robot_id>/info          DeviceInfo     queryable on the device: its configuration and versions
     pin/<robot_id>/sim/inject    SimFault       queryable on the emulated hardware (tests and benches only)
     pin/<robot_id>/alive/device  liveliness token of the device
-    pin/<robot_id>/alive/monitor/<monitor_id>  liveliness token of each monitor
+    pin/<robot_id>/alive/monitor/<station>  liveliness token of each station (or recorder) watching
+
+A device HOLDs when the token of the station that armed it goes, whatever other tokens remain.
 """
 
 from __future__ import annotations
@@ -76,9 +80,40 @@ def topic_key(robot_id: str, topic: Topic) -> str:
     return f"{ROOT}/{check_robot_id(robot_id)}/{topic.value}"
 
 
-def command_key(robot_id: str) -> str:
-    """Key of the device's command queryable."""
-    return f"{ROOT}/{check_robot_id(robot_id)}/{COMMAND}"
+def command_key(robot_id: str, station_id: str) -> str:
+    """Key on which ``station_id`` sends commands to the device of ``robot_id``."""
+    return f"{ROOT}/{check_robot_id(robot_id)}/{COMMAND}/{check_robot_id(station_id)}"
+
+
+def command_selector(robot_id: str) -> str:
+    """Selector of the device's command queryable: every station's command key of ``robot_id``."""
+    return f"{ROOT}/{check_robot_id(robot_id)}/{COMMAND}/*"
+
+
+def parse_command_key(key: str) -> tuple[str, str]:
+    """Split ``pin/<robot_id>/cmd/<station>`` into robot id and station id.
+
+    Raises:
+        UnknownKeyError: If ``key`` is not a command key of the PIN layout.
+    """
+    parts = key.split("/")
+    if len(parts) != 4 or parts[0] != ROOT or parts[2] != COMMAND or not all(
+            _ROBOT_ID.match(p) for p in (parts[1], parts[3])):
+        raise UnknownKeyError(f"not a PIN command key: {key!r}")
+    return parts[1], parts[3]
+
+
+def parse_monitor_alive_key(key: str) -> tuple[str, str]:
+    """Split ``pin/<robot_id|*>/alive/monitor/<station>`` into the watched robot (or ``*``) and station id.
+
+    Raises:
+        UnknownKeyError: If ``key`` is not a monitor liveliness key.
+    """
+    parts = key.split("/")
+    if (len(parts) != 5 or parts[0] != ROOT or parts[2:4] != [ALIVE, "monitor"]
+            or not (parts[1] == "*" or _ROBOT_ID.match(parts[1])) or not _ROBOT_ID.match(parts[4])):
+        raise UnknownKeyError(f"not a PIN monitor liveliness key: {key!r}")
+    return parts[1], parts[4]
 
 
 def info_key(robot_id: str) -> str:

@@ -100,6 +100,7 @@ class ReasonCode(StrEnum):
     OVERRUN_STREAK = "OVERRUN_STREAK"
     CONTROLLER_FAILED = "CONTROLLER_FAILED"
     ESTIMATOR_DIVERGED = "ESTIMATOR_DIVERGED"  # the needle-state filter produced a non-finite state
+    IMAGING_INCONSISTENT = "IMAGING_INCONSISTENT"  # the tracker's fixes failed the filter's gate many times running
     TELEMETRY_FAILED = "TELEMETRY_FAILED"  # the device's telemetry publisher stopped: nobody can watch
     LIMIT_DEPTH = "LIMIT_DEPTH"
     LIMIT_AXIAL_FORCE = "LIMIT_AXIAL_FORCE"
@@ -201,6 +202,7 @@ class DeviceStatus(Message):
     missed_can_cycles: int = Field(ge=0, description="cycles in which a node's PDO did not arrive")
     rejected_messages: int = Field(0, ge=0, description="malformed payloads the device counted and dropped")
     telemetry_dropped: int = Field(0, ge=0, description="periods whose telemetry a newer period replaced unsent")
+    imaging_gated: int = Field(0, ge=0, description="tracker fixes the filter's outlier gate rejected")
     timing: LoopTiming | None = Field(None, description="phase p99s, refreshed about twice a second")
 
 
@@ -242,13 +244,21 @@ class Event(Message):
 
 
 class ImagingTip(Message):
-    """A tip position measured by the image-based tracker (ultrasound-like), in the template frame."""
+    """A tip position measured by the image-based tracker (ultrasound-like), in the template frame.
 
-    SCHEMA: ClassVar[str] = "pin.ImagingTip/1"
+    A measurement, never a command: it carries what a tracker knows (when its frame was captured, where
+    it saw the tip, and optionally its own quality score), not its true noise, its latency or the target.
+    The device takes the noise from its calibration (``estimator.imaging_sigma_m``, which a quality below
+    1 only inflates), the age from ``captured_t_ns`` against its own clock (both CLOCK_REALTIME, kept in
+    step by the site's time service), and gates every fix against its own prediction.
+    """
+
+    SCHEMA: ClassVar[str] = "pin.ImagingTip/2"
+    captured_t_ns: int = Field(ge=0, description="the imager's CLOCK_REALTIME when the frame was captured, ns")
     position_m: Vector3
-    sigma_m: float = Field(ge=0.0, description="1-sigma measurement noise of each axis")
-    latency_s: float = Field(ge=0.0, description="age of the measurement when published")
-    target_m: Vector3 | None = Field(default=None, description="the target as imaged in the same frame, if seen")
+    quality: float | None = Field(default=None, gt=0.0, le=1.0,
+                                  description="the tracker's own score (1: nominal); the device divides its "
+                                              "calibrated sigma by it, so a claim can only widen the noise")
 
 
 class SimFault(Message):
@@ -276,22 +286,37 @@ def _new_command_id() -> str:
 
 
 class Command(Message):
-    """An operator command, sent as a Zenoh query to ``pin/<robot_id>/cmd``."""
+    """An operator command, sent as a Zenoh query to ``pin/<robot_id>/cmd/<issuer>``.
 
-    SCHEMA: ClassVar[str] = "pin.Command/1"
+    ``issuer`` must equal the key's last chunk: the router's access control lets each station use only
+    its own chunk, so the device knows the issuer from the key, not from what the payload claims. An
+    insert carries the planned target: its depth and, in ``target_m``, its position in the template
+    frame (``z`` equal to the depth; x and y the plan's lateral offset, 0 on the planned line).
+    """
+
+    SCHEMA: ClassVar[str] = "pin.Command/2"
     seq: int = Field(ge=0, default=0)
     command: CommandKind
     command_id: str = Field(default_factory=_new_command_id, min_length=1, max_length=64)
-    issuer: str = Field(min_length=1, max_length=64)
+    issuer: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
     target_depth_m: float | None = Field(default=None, gt=0.0, le=0.2)
+    target_m: Vector3 | None = Field(default=None, description="insert: the planned target, template frame")
 
     @model_validator(mode="after")
     def _insert_needs_depth(self) -> Command:
         if self.command is CommandKind.INSERT and self.target_depth_m is None:
             raise ValueError("insert needs target_depth_m")
-        if self.command is not CommandKind.INSERT and self.target_depth_m is not None:
-            raise ValueError(f"{self.command.value} takes no target_depth_m")
+        if self.command is not CommandKind.INSERT and (self.target_depth_m is not None or self.target_m is not None):
+            raise ValueError(f"{self.command.value} takes no target")
+        if self.target_m is not None and self.target_depth_m is not None \
+                and abs(self.target_m.z - self.target_depth_m) > 1e-9:
+            raise ValueError(f"target_m.z {self.target_m.z} differs from target_depth_m {self.target_depth_m}")
         return self
+
+    @property
+    def lateral_target_m(self) -> tuple[float, float]:
+        """The planned target's (x, y) in the template frame (0, 0 when the command names none)."""
+        return (self.target_m.x, self.target_m.y) if self.target_m is not None else (0.0, 0.0)
 
 
 class CommandAck(Message):

@@ -53,6 +53,9 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--scenario", help="a shipped scenario (paper, realistic, stress) or a TOML file")
     demo.add_argument("--seed", type=int, help="overrides noise.seed")
     demo.add_argument("--timeout-s", type=float, default=60.0, help="give up if the insertion takes longer")
+    demo.add_argument("--secure", action="store_true",
+                      help="mutual TLS and the router's access control, with a throwaway PKI in OUT/pki "
+                      "(device.r1, station.demo, observer.demo, imager.r1)")
     demo.add_argument("--period-ms", type=float, default=10.0,
                       help="the control and SYNC period (the robot runs 2 ms; on a shared VM the host can hold the "
                       "emulated drives for up to 15 ms, more than the CAN watchdog's 3 periods at 2 or 4 ms: "
@@ -68,7 +71,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
 
     from protocol import keys, transport
     from protocol.codec import decode, encode
-    from protocol.errors import DecodeError
+    from protocol.errors import DecodeError, TransportError
     from protocol.messages import ImagingTip, SimFault
     from protocol.runtime import CollectorPacing, realtime_other_threads, set_realtime
     from sim.canhub import CanHub, PassTimes
@@ -81,8 +84,10 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
         scenario = load_scenario(ns.scenario, {"noise.seed": ns.seed} if ns.seed is not None else None)
         config = HardwareConfig(robot_id=ns.robot_id, sync_period_s=ns.sync_period_ms / 1e3, scenario=scenario)
         zargs = transport.zenoh_args_from(ns)
+        zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
+        transport.apply_settings(zconf, zargs)
         forces = forces_from_session(ns.forces) if ns.forces else None
-    except (SimError, ValueError) as exc:
+    except (SimError, ValueError, TransportError, zenoh.ZError) as exc:
         print(f"pin-sim hardware: {exc}", file=sys.stderr)
         return 2
     # The hub's thread forwards every frame while the bus thread runs the physics: a thread waiting
@@ -92,9 +97,6 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     # send its NMT start past them.
     hub = CanHub(host=ns.can_host, port=ns.can_port, rt_priority=ns.rt_priority or None) if not ns.no_can_hub \
         else None
-    zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
-    for path, value in transport.session_settings(zargs):
-        zconf.insert_json5(path, value)
     try:
         try:
             session_cm = zenoh.open(zconf)

@@ -411,11 +411,13 @@ class EmulatedHardware:
         self.tracker.sample(now_s, tip_m, self.plant.target_m(self.scenario.target.depth_mm * 1e-3))
         for fix in self.tracker.due(now_s):
             x, y, z = fix.tip_m
-            tx, ty, tz = fix.target_m
+            t_ns = time.time_ns()
+            # what a tracker knows: when its frame was captured (its own clock) and where it saw the tip;
+            # never its true noise, and never the target (that comes with the station's insert)
             msg = ImagingTip(
-                robot_id=self.config.robot_id, seq=self._imaging_seq, t_ns=time.time_ns(),
-                position_m=Vector3(x=x, y=y, z=z), sigma_m=self.scenario.noise.imaging_sigma_mm * 1e-3,
-                latency_s=max(0.0, now_s - fix.imaged_at_s), target_m=Vector3(x=tx, y=ty, z=tz),
+                robot_id=self.config.robot_id, seq=self._imaging_seq, t_ns=t_ns,
+                captured_t_ns=max(0, t_ns - round(max(0.0, now_s - fix.imaged_at_s) * 1e9)),
+                position_m=Vector3(x=x, y=y, z=z),
             )
             self._imaging_seq += 1
             self.counters.imaging_published += 1

@@ -15,6 +15,7 @@ import pytest
 import zenoh
 
 from bench.stack import (  # noqa: F401 - re-exported for the tests
+    STATION_ID,
     Procs,
     command,
     free_port,

@@ -16,7 +16,7 @@ from protocol import keys
 from protocol.cia402 import Controlword
 from protocol.codec import decode
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
-from tests.conftest import Stack, wait_for
+from tests.conftest import STATION_ID, Stack, wait_for
 
 
 class Sniffer:
@@ -63,7 +63,7 @@ class StateWatch:
 
 @pytest.fixture
 def operator(stack: Stack) -> Iterator[Operator]:
-    op = Operator(stack.session, issuer="test-operator")
+    op = Operator(stack.session, issuer=STATION_ID)
     assert op.wait_for_device("r1", timeout_s=10)
     yield op
     op.close()

@@ -7,7 +7,7 @@ import time
 
 from mcap.reader import make_reader
 
-from bench.stack import SIM_STACK_PERIOD_MS
+from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus
@@ -22,25 +22,29 @@ def test_garbage_on_every_input_is_counted_and_the_session_goes_on(stack: Stack)
     states: list[DeviceStatus] = []
     sub = session.declare_subscriber(keys.topic_key("r1", keys.Topic.STATE),
                                      lambda s: states.append(codec.decode(DeviceStatus, s.payload.to_bytes())))
-    op = Operator(session, issuer="fuzzer")
+    op = Operator(session, issuer=STATION_ID)
     try:
         assert op.wait_for_device("r1", 10)
         wait_for(lambda: bool(states), 5, "telemetry")
         errors = []
         for payload in GARBAGE:
             # as a query to the command queryable: answered with an error reply, not a crash
-            for reply in session.get(keys.command_key("r1"), payload=payload, timeout=2.0):
+            for reply in session.get(keys.command_key("r1", STATION_ID), payload=payload, timeout=2.0):
                 if reply.err is not None:
                     errors.append(reply.err.payload.to_string())
-            session.put(keys.command_key("r1"), payload)  # as a plain put
+            session.put(keys.command_key("r1", STATION_ID), payload)  # as a plain put
             session.put(keys.topic_key("r1", keys.Topic.IMAGING), payload)  # as a tip measurement
             session.put(keys.topic_key("r1", keys.Topic.TIP_POSE), payload)  # a rogue publisher, for the monitor
         # A well-formed command for another robot is refused too.
-        wrong = codec.encode(Command(robot_id="r9", t_ns=1, command=CommandKind.ARM, issuer="x"))
-        replies = list(session.get(keys.command_key("r1"), payload=wrong, timeout=2.0))
+        wrong = codec.encode(Command(robot_id="r9", t_ns=time.time_ns(), command=CommandKind.ARM, issuer=STATION_ID))
+        replies = list(session.get(keys.command_key("r1", STATION_ID), payload=wrong, timeout=2.0))
         assert replies and replies[0].err is not None and "r9" in replies[0].err.payload.to_string()
+        # ... and so is one whose issuer is not the station of the key it came on (a forged issuer).
+        forged = codec.encode(Command(robot_id="r1", t_ns=time.time_ns(), command=CommandKind.ARM, issuer="other"))
+        replies = list(session.get(keys.command_key("r1", STATION_ID), payload=forged, timeout=2.0))
+        assert replies and replies[0].err is not None and "issuer" in replies[0].err.payload.to_string()
         assert len(errors) == len(GARBAGE) and all(e.startswith("rejected") for e in errors)
-        expected = 3 * len(GARBAGE) + 1
+        expected = 3 * len(GARBAGE) + 2
         wait_for(lambda: states[-1].rejected_messages >= expected, 5, "the device to count every reject")
         assert states[-1].state is DeviceState.IDLE  # no garbage changed the state
         # The device still obeys real commands.

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import zenoh
 
-from bench.stack import Procs, start_stack, wait_for
+from bench.stack import STATION_ID, Procs, start_stack, wait_for
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
@@ -34,7 +34,7 @@ def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, cont
     states: list[DeviceStatus] = []
     sub = session.declare_subscriber(keys.topic_key("r1", keys.Topic.STATE),
                                      lambda s: states.append(codec.decode(DeviceStatus, s.payload.to_bytes())))
-    op = Operator(session, issuer="test-closed-loop")
+    op = Operator(session, issuer=STATION_ID)
     try:
         assert op.wait_for_device("r1", timeout_s=20)
         assert op.send("r1", CommandKind.ARM).ok

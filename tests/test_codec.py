@@ -55,7 +55,7 @@ def examples() -> list[Message]:
                          lateral_error_x_m=1e-4, lateral_error_y_m=0.0, insertion_velocity_cmd_m_s=0.01,
                          rotation_velocity_cmd_rad_s=3.0, predicted_tip_path_m=(Vector3(z=0.05), Vector3(z=0.051))),
         Event(**base, kind=EventKind.STATE_CHANGE, state=DeviceState.ABORTED, detail="INSERTING -> ABORTED"),
-        ImagingTip(**base, position_m=Vector3(x=1e-4, z=0.04), sigma_m=2e-5, latency_s=0.0),
+        ImagingTip(**base, captured_t_ns=base["t_ns"] - 50_000_000, position_m=Vector3(x=1e-4, z=0.04), quality=0.8),
         Command(**base, command=CommandKind.INSERT, issuer="mon", target_depth_m=0.06),
         CommandAck(**base, command_id="abc", command=CommandKind.ABORT, accepted=True, state=DeviceState.ABORTED,
                    detail="abort", drives_stopped=True),
@@ -118,8 +118,13 @@ def test_oversized_and_empty_payloads_are_rejected_before_parsing() -> None:
 def test_insert_needs_a_depth_and_others_take_none() -> None:
     with pytest.raises(ValueError, match="insert needs target_depth_m"):
         Command(robot_id="r1", t_ns=0, command=CommandKind.INSERT, issuer="x")
-    with pytest.raises(ValueError, match="takes no target_depth_m"):
+    with pytest.raises(ValueError, match="abort takes no target"):
         Command(robot_id="r1", t_ns=0, command=CommandKind.ABORT, issuer="x", target_depth_m=0.05)
+    with pytest.raises(ValueError, match="differs from target_depth_m"):
+        Command(robot_id="r1", t_ns=0, command=CommandKind.INSERT, issuer="x", target_depth_m=0.05,
+                target_m=Vector3(x=0.001, z=0.06))
+    with pytest.raises(ValueError, match="issuer"):
+        Command(robot_id="r1", t_ns=0, command=CommandKind.ARM, issuer="s/1")
 
 
 def test_decoder_counts_rejects_per_key_and_reason_and_keeps_going() -> None:
@@ -159,7 +164,12 @@ def test_fuzz_command_shaped_json_is_decoded_or_rejected(body: dict) -> None:
 def test_key_layout() -> None:
     assert keys.topic_key("r1", keys.Topic.TIP_POSE) == "pin/r1/tip_pose"
     assert keys.data_selector() == "pin/*/*" and keys.data_selector("r2") == "pin/r2/*"
-    assert keys.command_key("r1") == "pin/r1/cmd"
+    assert keys.command_key("r1", "s1") == "pin/r1/cmd/s1" and keys.command_selector("r1") == "pin/r1/cmd/*"
+    assert keys.parse_command_key("pin/r1/cmd/s1") == ("r1", "s1")
+    assert keys.parse_monitor_alive_key("pin/*/alive/monitor/s1") == ("*", "s1")
+    for bad in ("pin/r1/cmd", "pin/r1/cmd/s1/x", "pin/r1/info/s1", "pin/r1/cmd/s 1"):
+        with pytest.raises(UnknownKeyError):
+            keys.parse_command_key(bad)
     assert keys.parse_topic_key("pin/r7/wrench") == ("r7", keys.Topic.WRENCH)
     for bad in ("pin/r1/nope", "pin/r1", "other/r1/wrench", "pin/r 1/wrench"):
         with pytest.raises(UnknownKeyError):

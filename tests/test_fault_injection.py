@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from bench.stack import SIM_STACK_PERIOD_MS, CanAnalyser, States, inject
+from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID, CanAnalyser, States, inject
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
@@ -23,7 +23,7 @@ from tests.conftest import Procs, Stack, command, free_port, wait_for
 @pytest.fixture
 def inserting(stack: Stack) -> Iterator[tuple[Stack, States, Operator]]:
     states = States(stack.session)
-    op = Operator(stack.session, issuer="fault-injection")
+    op = Operator(stack.session, issuer=STATION_ID)
     assert op.wait_for_device("r1", 10)
     assert op.send("r1", CommandKind.ARM).ok
     wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
@@ -75,7 +75,7 @@ def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> 
     time.sleep(0.5)
     assert abs(states.last.depth_m - depth) < 2e-5  # stopped and holding
     refused = op.send("r1", CommandKind.INSERT, target_depth_m=0.09)
-    assert refused.ack is not None and not refused.ack.accepted and "monitoring station" in refused.ack.detail
+    assert refused.ack is not None and not refused.ack.accepted and "is not connected" in refused.ack.detail
     r = subprocess.run([*command("pin-monitor"), "recover", str(stack.out / "session.mcap"), "--out",
                         str(stack.out / "fixed.mcap")], capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 0 and "recovered" in r.stdout
@@ -179,7 +179,7 @@ def test_a_network_cut_between_two_hosts_is_detected_on_both_sides_and_recording
     events = by_topic["monitor/events"]
     lost = [e for e in events if e["kind"] == "alarm" and "LOST" in e["detail"] and e["log"] > t_cut]
     back = [e for e in events if e["kind"] == "device" and "online" in e["detail"] and e["log"] > t_cut]
-    assert lost and (lost[0]["log"] - t_cut) / 1e9 < 1.5  # the station noticed (lease 1 s)
+    assert lost and (lost[0]["log"] - t_cut) / 1e9 < 1.5  # the station noticed (lease 0.75 s)
     assert back, "the station reconnected"
     after = [s for s in by_topic["pin/r1/state"] if s["log"] > back[0]["log"]]
     assert after, "recording resumed in the same file"

@@ -64,7 +64,8 @@ json_values = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(), st
 payloads = st.one_of(st.binary(max_size=200),
                      json_values.map(lambda v: json.dumps(v).encode()),
                      st.dictionaries(st.sampled_from(["robot_id", "seq", "t_ns", "command", "issuer", "target_depth_m",
-                                                      "position_m", "sigma_m", "latency_s"]), json_values, max_size=8)
+                                                      "position_m", "captured_t_ns", "quality"]),
+                                     json_values, max_size=8)
                      .map(lambda d: json.dumps(d).encode()))
 
 
@@ -79,7 +80,7 @@ def test_live_fuzz_of_the_device_and_the_monitor(stack: Stack) -> None:
     @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
     @given(payloads)
     def fuzz(payload: bytes) -> None:
-        for reply in session.get(keys.command_key("r1"), payload=payload, timeout=2.0):
+        for reply in session.get(keys.command_key("r1", "fuzzer"), payload=payload, timeout=2.0):
             if reply.ok is not None:
                 sent["accepted"] += 1  # a payload that happened to be a valid command for r1
         session.put(keys.topic_key("r1", keys.Topic.IMAGING), payload)

@@ -14,11 +14,11 @@ import zenoh
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from bench.stack import SIM_STACK_PERIOD_MS, States
+from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID, States
 from monitor.operator import Operator
 from monitor.recorder import SessionRecorder
 from protocol import codec
-from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, Heading
+from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, Heading, ImagingTip, Vector3
 from tests.conftest import Procs, Stack, command, free_port, liveliness_present, rrd_table, wait_for
 
 
@@ -34,7 +34,7 @@ def _read(path: Path) -> tuple[dict[str, list[tuple[int, int, dict]]], dict[str,
 
 
 def _drive_insertion(stack: Stack, depth_m: float = 0.04) -> None:
-    op = Operator(stack.session, issuer="test")
+    op = Operator(stack.session, issuer=STATION_ID)
     states = States(stack.session)
     try:
         assert op.wait_for_device("r1", 10)
@@ -68,7 +68,8 @@ def test_kill_9_of_the_monitor_loses_at_most_the_last_second(stack: Stack, tmp_p
     last = max(m[0] for msgs in by_topic.values() for m in msgs)
     assert (t_kill - last) / 1e9 < 1.2  # flushed every second
     tips = by_topic["pin/r1/tip_pose"]
-    assert len(tips) > 2.5 / (SIM_STACK_PERIOD_MS / 1e3)  # 3 s of insertion: one tip pose a period
+    # 3 s of insertion, one tip pose a period, less at most the last second that was never flushed
+    assert len(tips) > 2.0 / (SIM_STACK_PERIOD_MS / 1e3)
     seqs = [s for _t, s, _b in tips]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
@@ -85,7 +86,9 @@ def test_replay_reproduces_the_session_in_order_with_its_timing_and_never_sends_
                     deviation_rad=i * 1e-4, bevel_angle_rad=0.0)
         rec.submit_sample("pin/r1/heading", codec.encode(m), t0 + i * 5_000_000)
     abort = codec.encode(Command(robot_id="r1", t_ns=t0, command=CommandKind.ABORT, issuer="recorded"))
-    rec.submit_sample("pin/r1/cmd", abort, t0 + 1_000_000_000)
+    rec.submit_sample("pin/r1/cmd/recorded", abort, t0 + 1_000_000_000)
+    fix = codec.encode(ImagingTip(robot_id="r1", seq=0, t_ns=t0, captured_t_ns=t0, position_m=Vector3(z=0.01)))
+    rec.submit_sample("pin/r1/imaging", fix, t0 + 1_100_000_000)
     rec.close()
 
     # A second monitor records the replay, remapped to robot r7.
@@ -94,7 +97,8 @@ def test_replay_reproduces_the_session_in_order_with_its_timing_and_never_sends_
                              "--connect", endpoint])
     wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the second monitor")
     commands: list[bytes] = []
-    sub = session.declare_subscriber("pin/*/cmd", lambda s: commands.append(s.payload.to_bytes()))
+    sub = session.declare_subscriber("pin/**", lambda s: commands.append(s.payload.to_bytes())
+                                     if "/cmd/" in str(s.key_expr) or str(s.key_expr).endswith("/imaging") else None)
     received: list[tuple[float, dict]] = []
     sub2 = session.declare_subscriber("pin/r7/heading",
                                       lambda s: received.append((time.monotonic(), json.loads(s.payload.to_bytes()))))
@@ -105,8 +109,8 @@ def test_replay_reproduces_the_session_in_order_with_its_timing_and_never_sends_
     sub.undeclare()
     sub2.undeclare()
     assert r.returncode == 0, r.stderr
-    assert "replayed 400 messages" in r.stdout and "1 command messages never sent" in r.stdout
-    assert commands == []  # the recorded abort was not sent
+    assert "replayed 400 messages" in r.stdout and "2 device inputs (commands, imaging) never sent" in r.stdout
+    assert commands == []  # the recorded abort and tip fix were not sent
     assert [b["seq"] for _t, b in received] == list(range(400))  # every message, in order
     assert all(b["robot_id"] == "r7" for _t, b in received)
     span = received[-1][0] - received[0][0]
@@ -114,7 +118,7 @@ def test_replay_reproduces_the_session_in_order_with_its_timing_and_never_sends_
     assert procs.stop("monitor2") == 0
     by_topic, _meta = _read(out / "session.mcap")
     assert [b["seq"] for _t, _s, b in by_topic["pin/r7/heading"]] == list(range(400))
-    assert "pin/r7/cmd" not in by_topic and "pin/r1/cmd" not in by_topic
+    assert not [t for t in by_topic if "/cmd" in t or t.endswith("/imaging")]
 
 
 def test_replay_filters_and_rate(router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
@@ -181,7 +185,7 @@ def test_device_info_goes_into_the_session_metadata(stack: Stack) -> None:
 def test_stale_telemetry_and_a_lost_device_raise_alarms(stack: Stack) -> None:
     time.sleep(0.5)
     device = stack.procs.procs["device"]
-    device.send_signal(signal.SIGSTOP)  # hung: telemetry stops, liveliness ends after the lease (~1 s)
+    device.send_signal(signal.SIGSTOP)  # hung: telemetry stops, liveliness ends after the lease (0.75 s)
     try:
         time.sleep(2.0)
     finally:

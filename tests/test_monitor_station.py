@@ -11,7 +11,7 @@ from pathlib import Path
 
 from protocol import codec, keys
 from protocol.messages import DeviceState, DeviceStatus
-from tests.conftest import Stack, command, liveliness_present, wait_for
+from tests.conftest import STATION_ID, Stack, command, liveliness_present, wait_for
 
 
 def test_a_key_press_in_the_running_monitor_aborts(stack: Stack, tmp_path: Path) -> None:
@@ -20,7 +20,8 @@ def test_a_key_press_in_the_running_monitor_aborts(stack: Stack, tmp_path: Path)
                                            lambda s: states.append(codec.decode(DeviceStatus, s.payload.to_bytes())))
     master, slave = pty.openpty()
     proc = subprocess.Popen([*command("pin-monitor"), "record", "--robot", "r1", "--out", str(tmp_path / "kbd"),
-                             "--no-rrd", "--connect", stack.endpoint], stdin=slave, stdout=subprocess.PIPE,
+                             "--no-rrd", "--station", "kbd-station", "--connect", stack.endpoint], stdin=slave,
+                            stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT)
     os.close(slave)
     try:
@@ -30,7 +31,7 @@ def test_a_key_press_in_the_running_monitor_aborts(stack: Stack, tmp_path: Path)
         wait_for(lambda: bool(states) and states[-1].state is DeviceState.IDLE, 5, "telemetry")
         os.write(master, b"a")
         wait_for(lambda: states[-1].state is DeviceState.ABORTED, 5, "ABORTED after the key press")
-        assert "abort from mon-" in states[-1].reason
+        assert "abort from kbd-station" in states[-1].reason
     finally:
         proc.send_signal(2)
         out, _ = proc.communicate(timeout=20)
@@ -49,6 +50,7 @@ def test_commands_accept_a_zenoh_json5_config_file(stack: Stack, tmp_path: Path)
         "scouting": {"multicast": {"enabled": False}},
     }))
     result = subprocess.run([*command("pin-monitor"), "command", "arm", "--robot", "r1", "--zenoh-config", str(conf),
+                             "--station", STATION_ID,
                              "--wait-state", "ARMED", "--wait-timeout-s", "5"], capture_output=True, text=True,
                             timeout=60, check=False)
     assert result.returncode == 0, result.stdout + result.stderr
@@ -67,13 +69,16 @@ def test_abort_falls_back_to_a_plain_put_when_no_reply_comes(router) -> None:  #
     session, endpoint = router
     got: list[Command] = []
     with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as fake_device:
-        sub = fake_device.declare_subscriber(keys.command_key("r9"),
+        sub = fake_device.declare_subscriber(keys.command_selector("r9"),
                                              lambda s: got.append(codec.decode(Command, s.payload.to_bytes())))
         time.sleep(0.3)
-        op = Operator(session, issuer="test", timeout_s=0.3)
+        op = Operator(session, issuer=STATION_ID, timeout_s=0.3)
+        armed = op.send("r9", CommandKind.ARM)  # no reply: not re-sent, only abort has a fall-back
         result = op.send("r9", CommandKind.ABORT)
         wait_for(lambda: bool(got), 2, "the fallback put")
+        time.sleep(0.2)
         op.close()
         sub.undeclare()
+    assert armed.ack is None and armed.via == "query" and "not re-sent" in armed.describe()
     assert result.ack is None and result.via == "put" and "NO ACK" in result.describe()
-    assert got[0].command is CommandKind.ABORT and got[0].command_id == result.command.command_id
+    assert [c.command for c in got] == [CommandKind.ABORT] and got[0].command_id == result.command.command_id

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import zenoh
 
-from bench.stack import SIM_STACK_PERIOD_MS, Procs, States, command, free_port, start_stack, wait_for
+from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID, Procs, States, command, free_port, start_stack, wait_for
 from monitor.operator import Operator
 from protocol.messages import CommandKind, DeviceState
 
@@ -38,7 +38,7 @@ def test_a_real_time_insertion_keeps_its_periods_and_publishes_where_their_time_
     session, endpoint = router
     start_stack(procs, session, endpoint, tmp_path / "rec", scenario="realistic")
     states = States(session)
-    op = Operator(session, issuer="test-realtime")
+    op = Operator(session, issuer=STATION_ID)
     try:
         assert op.wait_for_device("r1", timeout_s=20)
         assert op.send("r1", CommandKind.ARM).ok
