@@ -8,7 +8,13 @@ router binary to install, multicast scouting off) and starts, as commands::
     pin-device --robot-id r1 --can-port P ...   the controller, over CAN to the sim
 
 then arms the device and inserts to ``--depth-mm`` with ``pin-monitor command``, resets it once the
-target is reached, stops the three, and prints ``pin-monitor info``. Ctrl-C at any moment stops all
+target is reached, stops the three, and prints ``pin-monitor info``.
+
+With ``--secure`` the same runs as a site would: ``pin-monitor pki init DIR/pki`` makes a throwaway CA
+and the identities ``device.r1``, ``station.demo``, ``observer.demo`` and ``imager.r1`` (the sim is the
+robot's imager), the embedded router listens on ``tls/127.0.0.1:PORT`` with the access-control policy
+of ``DIR/pki/router.json5``, every process connects with its own ``--zenoh-config`` file, and the
+device requires mutual TLS. Ctrl-C at any moment stops all
 three (each handles SIGINT itself; the demo forwards it too) and still leaves a readable recording.
 Each process's log is in DIR/<name>.log.
 """
@@ -31,6 +37,8 @@ from typing import IO
 from protocol import keys, transport
 
 ROBOT_ID = "r1"
+#: The throwaway site of ``--secure``: its station (which records and commands) and its observer.
+SECURE_STATION = "demo"
 
 
 class DemoError(Exception):
@@ -147,11 +155,34 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
     out.mkdir(parents=True, exist_ok=True)
     endpoint = ns.endpoint
     can_port = _free_port()
-    connect = ["--connect", endpoint]
-    print(f"PIN demo: Zenoh router on {endpoint} (connect any peer or client there to watch r1)", flush=True)
-    conf = zenoh.Config()
-    for path, value in transport.session_settings(transport.ZenohArgs(mode="router", listen=(endpoint,))):
-        conf.insert_json5(path, value)
+    if ns.secure:
+        endpoint = "tls/" + endpoint.split("/", 1)[-1]
+        pki_dir = out / "pki"
+        made = subprocess.run([*_command("pin-monitor"), "pki", "init", str(pki_dir), "--robot", ROBOT_ID,
+                               "--station", SECURE_STATION, "--observer", SECURE_STATION, "--imager", ROBOT_ID,
+                               "--endpoint", endpoint], capture_output=True, text=True, check=False)
+        if made.returncode != 0:
+            print(f"pin-sim demo: cannot make the demo's PKI in {pki_dir}: {made.stderr.strip()}", file=sys.stderr)
+            return 3
+
+        def connect_as(identity: str) -> list[str]:
+            return ["--zenoh-config", str(pki_dir / f"{identity}.json5")]
+
+        conf = zenoh.Config.from_file(str(pki_dir / "router.json5"))
+        transport.apply_settings(conf, transport.ZenohArgs(config_file=str(pki_dir / "router.json5")))
+        print(f"PIN demo (secure): Zenoh router on {endpoint}, mutual TLS, access control from "
+              f"{pki_dir / 'router.json5'}", flush=True)
+        print(f"  watch it with the observer's identity: pin-monitor record --robot {ROBOT_ID} --zenoh-config "
+              f"{pki_dir / f'observer.{SECURE_STATION}.json5'} --out WATCH_DIR", flush=True)
+    else:
+        def connect_as(identity: str) -> list[str]:  # the plain demo has no identities, only the station's id
+            station_id = ["--station", SECURE_STATION] if identity.startswith("station.") else []
+            return ["--connect", endpoint, *station_id]
+
+        print(f"PIN demo: Zenoh router on {endpoint} (connect any peer or client there to watch r1)", flush=True)
+        conf = zenoh.Config()
+        transport.apply_settings(conf, transport.ZenohArgs(mode="router", listen=(endpoint,)))
+    station = f"station.{SECURE_STATION}"
     try:
         router = zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -172,14 +203,15 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
               "takes a few seconds)", flush=True)
         stack.run("device-prepare", [*_command("pin-device"), "--robot-id", ROBOT_ID, "--prepare"], 900)
         stack.start("monitor", [*_command("pin-monitor"), "record", "--robot", ROBOT_ID, "--out", str(out),
-                                "--note", f"pin-sim demo, insertion to {ns.depth_mm:g} mm", *connect], stdin_tty=True)
+                                "--note", f"pin-sim demo, insertion to {ns.depth_mm:g} mm", *connect_as(station)],
+                    stdin_tty=True)
         stack.wait_until("the monitor", lambda: alive(keys.monitors_alive_selector()), 30, "monitor")
         print(f"  monitor recording into {out}", flush=True)
         scenario_args = ["--scenario", ns.scenario] if ns.scenario else []
         seed_args = ["--seed", str(ns.seed)] if ns.seed is not None else []
         period = ["--sync-period-ms", f"{ns.period_ms:g}"]
         stack.start("sim", [*_command("pin-sim"), "hardware", "--robot-id", ROBOT_ID, "--can-port", str(can_port),
-                            *period, *scenario_args, *seed_args, *connect])
+                            *period, *scenario_args, *seed_args, *connect_as(f"imager.{ROBOT_ID}")])
 
         def hub_up() -> bool:
             try:
@@ -190,20 +222,23 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
 
         stack.wait_until("the sim's CAN hub", hub_up, 30, "sim")
         print(f"  sim hardware on CAN hub 127.0.0.1:{can_port}", flush=True)
+        tls = ["--require-tls"] if ns.secure else []
         stack.start("device", [*_command("pin-device"), "--robot-id", ROBOT_ID, "--can-port", str(can_port),
-                               "--period-ms", f"{ns.period_ms:g}", *connect])
+                               "--period-ms", f"{ns.period_ms:g}", *tls, *connect_as(f"device.{ROBOT_ID}")])
         stack.wait_until("the device", lambda: alive(keys.device_alive_key(ROBOT_ID)), 30, "device", "sim")
         print(f"  device up: CAN nodes answered, control loop at {1e3 / ns.period_ms:.0f} Hz", flush=True)
         cmd = [*_command("pin-monitor"), "command"]
-        print("  " + stack.run("operator", [*cmd, "arm", "--robot", ROBOT_ID, "--wait-state", "ARMED",
-                                            "--wait-timeout-s", "5", *connect], 20).replace("\n", "\n  "), flush=True)
+        armed = stack.run("operator", [*cmd, "arm", "--robot", ROBOT_ID, "--wait-state", "ARMED",
+                                       "--wait-timeout-s", "5", *connect_as(station)], 20)
+        print("  " + armed.replace("\n", "\n  "), flush=True)
         t_insert = time.monotonic()
         print(f"  inserting to {ns.depth_mm:g} mm ...", flush=True)
-        print("  " + stack.run("operator", [*cmd, "insert", "--robot", ROBOT_ID, "--depth-mm", f"{ns.depth_mm:g}",
-                                            "--wait-state", "TARGET_REACHED", "--wait-timeout-s", str(ns.timeout_s),
-                                            *connect], ns.timeout_s + 10).replace("\n", "\n  "), flush=True)
+        inserted = stack.run("operator", [*cmd, "insert", "--robot", ROBOT_ID, "--depth-mm", f"{ns.depth_mm:g}",
+                                          "--wait-state", "TARGET_REACHED", "--wait-timeout-s", str(ns.timeout_s),
+                                          *connect_as(station)], ns.timeout_s + 10)
+        print("  " + inserted.replace("\n", "\n  "), flush=True)
         print(f"  insertion took {time.monotonic() - t_insert:.1f} s", flush=True)
-        stack.run("operator", [*cmd, "reset", "--robot", ROBOT_ID, *connect], 20)
+        stack.run("operator", [*cmd, "reset", "--robot", ROBOT_ID, *connect_as(station)], 20)
         time.sleep(0.3)  # let the monitor receive the last periods
     except KeyboardInterrupt:
         interrupted = True

@@ -1,0 +1,433 @@
+"""A site's PKI for PIN: one X.509 identity per process, a Zenoh config for each, the router's access control.
+
+``pin-monitor pki init DIR --robot r1 --station s1 [--observer o1] [--imager r1]`` writes, for every
+identity NAME (``device.r1``, ``station.s1``, ``observer.o1``, ``imager.r1``, ``router``):
+
+- ``DIR/ca.pem`` (and ``DIR/ca.key`` when this tool made the CA; keep it offline),
+- ``DIR/NAME.pem`` and ``DIR/NAME.key`` (mode 0600), the identity in the certificate's common name,
+- ``DIR/NAME.json5``: a complete Zenoh config for that process (a client of the router over mutual TLS,
+  scouting off, PIN's lease, no listening socket),
+- ``DIR/router.json5``: the router's, with the access-control policy of every identity enrolled,
+- ``DIR/pki.json``: what was enrolled, so ``pin-monitor pki add`` can extend it later.
+
+The policy (default deny, enforced on the router; a subject matches only a client connected to it
+directly, so secure processes are clients and nobody peers around it, zenoh#2137 and #2065):
+
+- ``device.R`` publishes R's telemetry (``pin/R/<topic>``), answers ``pin/R/cmd/*`` and ``pin/R/info``,
+  holds ``pin/R/alive/device``; it receives R's commands, R's imaging, and every station's token.
+  ``device.r2`` can neither publish nor answer under ``pin/r1``.
+- ``station.S`` sends commands only on its own key ``pin/*/cmd/S`` (the device takes the issuer from the
+  key), holds only its own token ``pin/*/alive/monitor/S``, and may do what an observer does.
+- ``observer.O`` subscribes, queries ``info``, watches liveliness; it publishes nothing a device reads.
+  It may replay a recording under a ``replay-*`` robot id only.
+- ``imager.R`` puts ``pin/R/imaging`` only.
+- Abort: every station may abort every robot (a station is an operator console: stopping must never
+  wait for the right console). The device obeys abort from any station and runs every other command
+  only from the station that armed it. A dedicated e-stop role would need its own key, since the ACL
+  cannot look inside a payload: not built.
+
+ACL changes need a router restart (zenoh#2169). To revoke an identity, remove it from ``pki.json`` with
+``pin-monitor pki revoke DIR NAME`` (which rewrites ``router.json5``) and restart the router: a
+certificate whose common name is in no subject connects but every message it sends is denied.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import ipaddress
+import json
+import os
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from monitor.errors import MonitorError
+from protocol import keys, transport
+
+ROLES = ("device", "station", "observer", "imager", "router")
+#: The data topics a device publishes (what observers and stations receive).
+_DEVICE_TOPICS = tuple(t.value for t in (*keys.PERIODIC_TOPICS, keys.Topic.EVENTS))
+_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+DEFAULT_ENDPOINT = "tls/127.0.0.1:7447"
+DEFAULT_DAYS = 365
+
+
+class PkiError(MonitorError):
+    """A PKI directory or identity that cannot be made or used (the path or name is in the message)."""
+
+
+@dataclass(frozen=True, order=True)
+class Identity:
+    role: str
+    name: str = ""  # empty for the router
+
+    @property
+    def common_name(self) -> str:
+        return self.role if self.role == "router" else f"{self.role}.{self.name}"
+
+    @classmethod
+    def parse(cls, common_name: str) -> Identity:
+        role, _, name = common_name.partition(".")
+        if role not in ROLES or (role == "router") != (name == "") or (name and not _NAME.match(name)):
+            raise PkiError(f"{common_name!r} is not a PIN identity (device.R, station.S, observer.O, imager.R, router)")
+        return cls(role, name)
+
+
+# --- certificates ----------------------------------------------------------------------------------
+
+
+def _key() -> ec.EllipticCurvePrivateKey:
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.chmod(path, 0o600)
+
+
+def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def make_ca(directory: Path, *, days: int = 3650, common_name: str = "PIN site CA") -> None:
+    """A new self-signed CA in ``directory/ca.pem`` and ``ca.key`` (0600)."""
+    key = _key()
+    now = dt.datetime.now(dt.UTC)
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
+            .not_valid_after(now + dt.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                         key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+            .sign(key, hashes.SHA256()))
+    (directory / "ca.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    _write_private(directory / "ca.key", _pem_key(key))
+
+
+def _load_ca(directory: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    try:
+        cert = x509.load_pem_x509_certificate((directory / "ca.pem").read_bytes())
+        key = serialization.load_pem_private_key((directory / "ca.key").read_bytes(), password=None)
+    except FileNotFoundError as exc:
+        raise PkiError(f"{exc.filename}: missing (the CA's key is needed to issue identities)") from exc
+    except ValueError as exc:
+        raise PkiError(f"{directory}: unreadable CA certificate or key: {exc}") from exc
+    return cert, key  # type: ignore[return-value]  # any signing key the site's CA uses
+
+
+def _sans(hosts: Iterable[str]) -> list[x509.GeneralName]:
+    out: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            out.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            out.append(x509.DNSName(h))
+    return out
+
+
+def issue(directory: Path, identity: Identity, *, hosts: Sequence[str] = (), days: int = DEFAULT_DAYS,
+          not_before: dt.datetime | None = None, not_after: dt.datetime | None = None) -> Path:
+    """Issue ``identity`` a certificate from the CA in ``directory``; returns the certificate's path.
+
+    ``hosts`` go into the subject alternative names (a router's: every IP and name clients connect by,
+    since Zenoh cannot be told which name to verify when connecting by address, zenoh#2433).
+    """
+    ca_cert, ca_key = _load_ca(directory)
+    key = _key()
+    now = dt.datetime.now(dt.UTC)
+    start = not_before or now - dt.timedelta(minutes=5)
+    end = not_after or now + dt.timedelta(days=days)
+    cn = identity.common_name
+    builder = (x509.CertificateBuilder()
+               .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
+               .issuer_name(ca_cert.subject).public_key(key.public_key())
+               .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
+               .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+               .add_extension(x509.SubjectAlternativeName([x509.DNSName(cn), *_sans(hosts)]), critical=False)
+               .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                                     ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+               .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
+                              critical=False))
+    cert = builder.sign(ca_key, hashes.SHA256())
+    pem = directory / f"{cn}.pem"
+    pem.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    os.chmod(pem, 0o600)
+    _write_private(directory / f"{cn}.key", _pem_key(key))
+    return pem
+
+
+def identity_of_certificate(path: Path) -> Identity | None:
+    """The PIN identity in a certificate's common name, or None if it names none."""
+    try:
+        cert = x509.load_pem_x509_certificate(path.read_bytes())
+    except (OSError, ValueError):
+        return None
+    names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    if not names:
+        return None
+    try:
+        return Identity.parse(str(names[0].value))
+    except PkiError:
+        return None
+
+
+def identity_of_config(path: Path) -> Identity | None:
+    """The identity a Zenoh config file connects as (its ``connect_certificate``), or None."""
+    try:
+        text = path.read_text()
+    except OSError:
+        return None
+    match = re.search(r'"?connect_certificate"?\s*:\s*"([^"]+)"', text)
+    if match is None:
+        return None
+    cert = Path(match.group(1))
+    return identity_of_certificate(cert if cert.is_absolute() else path.parent / cert)
+
+
+# --- the access-control policy ------------------------------------------------------------------
+
+DECLARATIONS = "declarations-out"
+
+
+def _rule(rule_id: str, flows: list[str], messages: list[str], key_exprs: list[str]) -> dict[str, object]:
+    return {"id": rule_id, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": key_exprs}
+
+
+def _watch_rules(prefix: str) -> list[dict[str, object]]:
+    """What every identity that watches may do: subscribe to the data topics and liveliness, query info."""
+    data = [f"pin/*/{t}" for t in (*_DEVICE_TOPICS, keys.Topic.IMAGING.value)]
+    return [
+        _rule(f"{prefix}-subscribe", ["ingress"], ["declare_subscriber"], ["pin/**"]),
+        _rule(f"{prefix}-receive", ["egress"], ["put", "delete"], data),
+        _rule(f"{prefix}-info", ["ingress"], ["query"], ["pin/*/info"]),
+        _rule(f"{prefix}-info-reply", ["egress"], ["reply"], ["pin/*/info"]),
+        _rule(f"{prefix}-liveliness", ["ingress"], ["declare_liveliness_subscriber", "liveliness_query"],
+              ["pin/**"]),
+        _rule(f"{prefix}-liveliness-out", ["egress"], ["liveliness_token", "reply"], ["pin/*/alive/**"]),
+    ]
+
+
+def _replay_rules(prefix: str) -> list[dict[str, object]]:
+    """Publishing a recording under a ``replay-*`` robot id, never a live robot's."""
+    return [_rule(f"{prefix}-replay", ["ingress"], ["put", "delete"], ["pin/replay-$*/*"])]
+
+
+def access_control(identities: Iterable[Identity]) -> dict[str, object]:
+    """The router's ``access_control`` section: default deny, one subject per identity."""
+    rules: list[dict[str, object]] = []
+    subjects: list[dict[str, object]] = []
+    policies: list[dict[str, object]] = []
+    for ident in sorted(set(identities)):
+        if ident.role == "router":
+            continue
+        sid = ident.common_name
+        mine: list[dict[str, object]] = []
+        n = ident.name
+        if ident.role == "device":
+            mine = [
+                _rule(f"{sid}-publish", ["ingress"], ["put", "delete"], [f"pin/{n}/{t}" for t in _DEVICE_TOPICS]),
+                _rule(f"{sid}-serve", ["ingress"], ["declare_queryable"], [f"pin/{n}/cmd/*", f"pin/{n}/info"]),
+                _rule(f"{sid}-queries", ["egress"], ["query"], [f"pin/{n}/cmd/*", f"pin/{n}/info"]),
+                _rule(f"{sid}-answer", ["ingress"], ["reply"], [f"pin/{n}/cmd/*", f"pin/{n}/info"]),
+                _rule(f"{sid}-inputs", ["ingress"], ["declare_subscriber"], [f"pin/{n}/cmd/*", f"pin/{n}/imaging"]),
+                _rule(f"{sid}-input-data", ["egress"], ["put"], [f"pin/{n}/cmd/*", f"pin/{n}/imaging"]),
+                _rule(f"{sid}-token", ["ingress"], ["liveliness_token"], [f"pin/{n}/alive/device"]),
+                _rule(f"{sid}-stations", ["ingress"], ["declare_liveliness_subscriber", "liveliness_query"],
+                      ["pin/*/alive/monitor/*"]),
+                _rule(f"{sid}-stations-out", ["egress"], ["liveliness_token", "reply"],
+                      [f"pin/{n}/alive/monitor/*", "pin/*/alive/monitor/*"]),
+            ]
+        elif ident.role == "station":
+            mine = [
+                *_watch_rules(sid),
+                _rule(f"{sid}-command", ["ingress"], ["query", "put"], [f"pin/*/cmd/{n}"]),
+                _rule(f"{sid}-ack", ["egress"], ["reply"], [f"pin/*/cmd/{n}"]),
+                _rule(f"{sid}-token", ["ingress"], ["liveliness_token"], [f"pin/*/alive/monitor/{n}"]),
+                *_replay_rules(sid),
+            ]
+        elif ident.role == "observer":
+            mine = [*_watch_rules(sid), *_replay_rules(sid)]
+        elif ident.role == "imager":
+            mine = [_rule(f"{sid}-imaging", ["ingress"], ["put"], [f"pin/{n}/imaging"])]
+        rules += mine
+        subjects.append({"id": sid, "cert_common_names": [sid]})
+        policies.append({"id": f"{sid}-policy", "rules": [DECLARATIONS, *(r["id"] for r in mine)], "subjects": [sid]})
+    # Every enrolled identity learns who subscribes and who answers where: a publisher or querier sends
+    # nothing until it knows of a subscriber or queryable (Zenoh's writer-side filtering), and a
+    # declaration arrives with its own, often wider, key (a station's pin/r1/* subscription, the
+    # device's pin/r1/cmd/* queryable). Declarations carry no data.
+    rules.insert(0, _rule(DECLARATIONS, ["egress"], ["declare_subscriber", "declare_queryable"], ["pin/**"]))
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+# --- Zenoh configs -------------------------------------------------------------------------------
+
+
+def _tls(directory: Path, cn: str, *, listen: bool) -> dict[str, object]:
+    d = directory.resolve()
+    tls: dict[str, object] = {"root_ca_certificate": str(d / "ca.pem"), "enable_mtls": True,
+                              "verify_name_on_connect": True, "close_link_on_expiration": True}
+    if listen:
+        tls |= {"listen_certificate": str(d / f"{cn}.pem"), "listen_private_key": str(d / f"{cn}.key")}
+    else:
+        tls |= {"connect_certificate": str(d / f"{cn}.pem"), "connect_private_key": str(d / f"{cn}.key")}
+    return tls
+
+
+def _common(tls: dict[str, object]) -> dict[str, object]:
+    return {
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tls": tls, "tx": {"lease": transport.LEASE_MS, "keep_alive": transport.KEEP_ALIVE,
+                                                  "queue": {"size": transport.TX_QUEUE_SIZE}}}},
+    }
+
+
+def client_config(directory: Path, identity: Identity, endpoints: Sequence[str]) -> dict[str, object]:
+    """A process's Zenoh config: a client of the router(s) at ``endpoints`` over mutual TLS."""
+    return {"mode": "client", "connect": {"endpoints": list(endpoints), "timeout_ms": transport.CONNECT_TIMEOUT_MS},
+            "listen": {"endpoints": []}, **_common(_tls(directory, identity.common_name, listen=False))}
+
+
+def router_config(directory: Path, endpoints: Sequence[str], identities: Iterable[Identity]) -> dict[str, object]:
+    """The router's Zenoh config: listens on ``endpoints`` (mutual TLS) and enforces the policy."""
+    return {"mode": "router", "listen": {"endpoints": list(endpoints)}, "connect": {"endpoints": []},
+            **_common(_tls(directory, "router", listen=True)), "access_control": access_control(identities)}
+
+
+def _write_json5(path: Path, header: str, body: dict[str, object]) -> None:
+    text = "".join(f"// {line}\n" for line in header.splitlines()) + json.dumps(body, indent=2) + "\n"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(text)
+    os.chmod(tmp, 0o600)
+    tmp.replace(path)
+
+
+# --- the directory ---------------------------------------------------------------------------------
+
+
+@dataclass
+class Site:
+    """What ``DIR/pki.json`` holds."""
+
+    directory: Path
+    endpoints: list[str]
+    router_hosts: list[str]
+    identities: set[Identity]
+
+    @classmethod
+    def load(cls, directory: Path) -> Site:
+        try:
+            data = json.loads((directory / "pki.json").read_text())
+            return cls(directory, list(data["endpoints"]), list(data["router_hosts"]),
+                       {Identity.parse(cn) for cn in data["identities"]})
+        except FileNotFoundError as exc:
+            raise PkiError(f"{directory}: no pki.json (run `pin-monitor pki init {directory} ...` first)") from exc
+        except (ValueError, KeyError, TypeError) as exc:
+            raise PkiError(f"{directory / 'pki.json'}: unreadable ({exc})") from exc
+
+    def save(self) -> None:
+        body = {"endpoints": self.endpoints, "router_hosts": self.router_hosts,
+                "identities": sorted(i.common_name for i in self.identities)}
+        tmp = self.directory / "pki.json.tmp"
+        tmp.write_text(json.dumps(body, indent=2) + "\n")
+        tmp.replace(self.directory / "pki.json")
+
+    def write_configs(self) -> None:
+        for ident in sorted(self.identities):
+            if ident.role != "router":
+                _write_json5(self.directory / f"{ident.common_name}.json5",
+                             f"PIN {ident.common_name}: pass this file as --zenoh-config",
+                             client_config(self.directory, ident, self.endpoints))
+        _write_json5(self.directory / "router.json5",
+                     "PIN router: `pin-monitor router --zenoh-config router.json5`; restart it after any change "
+                     "of the policy (zenoh#2169)", router_config(self.directory, self.endpoints, self.identities))
+
+
+def identities_from(*, robots: Sequence[str] = (), stations: Sequence[str] = (), observers: Sequence[str] = (),
+                    imagers: Sequence[str] = ()) -> set[Identity]:
+    out = set()
+    for role, names in (("device", robots), ("station", stations), ("observer", observers), ("imager", imagers)):
+        for name in names:
+            if not _NAME.match(name):
+                raise PkiError(f"{role} name {name!r}: 1-64 characters of [A-Za-z0-9_-]")
+            out.add(Identity(role, name))
+    return out
+
+
+def _router_hosts(endpoints: Sequence[str], extra: Sequence[str]) -> list[str]:
+    hosts = ["localhost", "127.0.0.1", *extra]
+    for e in endpoints:
+        host = e.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+        if host and host not in ("0.0.0.0", "::"):
+            hosts.append(host)
+    return list(dict.fromkeys(hosts))
+
+
+def init(directory: Path, identities: set[Identity], *, endpoints: Sequence[str] = (DEFAULT_ENDPOINT,),
+         router_hosts: Sequence[str] = (), ca_cert: Path | None = None, ca_key: Path | None = None,
+         days: int = DEFAULT_DAYS) -> Site:
+    """A new site in ``directory`` (which must not hold one): the CA (new, or the site's own), the router
+    and every identity, their configs and the policy."""
+    directory.mkdir(parents=True, exist_ok=True)
+    os.chmod(directory, 0o700)
+    if (directory / "pki.json").exists():
+        raise PkiError(f"{directory} already holds a PKI (pki.json); use `pin-monitor pki add`")
+    for e in endpoints:
+        if not e.startswith("tls/"):
+            raise PkiError(f"router endpoint {e!r}: must be tls/HOST:PORT")
+    if (ca_cert is None) != (ca_key is None):
+        raise PkiError("an existing CA needs both --ca-cert and --ca-key")
+    if ca_cert is not None and ca_key is not None:
+        try:
+            (directory / "ca.pem").write_bytes(ca_cert.read_bytes())
+            _write_private(directory / "ca.key", ca_key.read_bytes())
+        except OSError as exc:
+            raise PkiError(f"cannot read the site CA: {exc}") from exc
+        _load_ca(directory)
+    else:
+        make_ca(directory)
+    site = Site(directory, list(endpoints), _router_hosts(endpoints, router_hosts), set())
+    add(site, {Identity("router"), *identities}, days=days)
+    return site
+
+
+def add(site: Site, identities: set[Identity], *, days: int = DEFAULT_DAYS) -> list[Identity]:
+    """Issue the identities not enrolled yet, rewrite every config and the policy; returns the new ones."""
+    new = sorted(identities - site.identities)
+    for ident in new:
+        issue(site.directory, ident, hosts=site.router_hosts if ident.role == "router" else (), days=days)
+    site.identities |= set(new)
+    site.save()
+    site.write_configs()
+    return new
+
+
+def renew(site: Site, identity: Identity, *, days: int = DEFAULT_DAYS) -> None:
+    """A fresh key and certificate for an enrolled identity (same name, so the policy is unchanged)."""
+    if identity not in site.identities:
+        raise PkiError(f"{identity.common_name} is not enrolled in {site.directory}")
+    issue(site.directory, identity, hosts=site.router_hosts if identity.role == "router" else (), days=days)
+
+
+def revoke(site: Site, identity: Identity) -> None:
+    """Remove an identity from the policy and delete its files; the router must be restarted."""
+    if identity.role == "router" or identity not in site.identities:
+        raise PkiError(f"{identity.common_name} is not a revocable identity of {site.directory}")
+    site.identities.discard(identity)
+    for suffix in (".pem", ".key", ".json5"):
+        (site.directory / f"{identity.common_name}{suffix}").unlink(missing_ok=True)
+    site.save()
+    site.write_configs()
