@@ -1,11 +1,12 @@
 """Recorder throughput: live rate with zero loss from a separate publisher process, and offline rate.
 
-    python -m bench.recorder_rate [--rates 5000,10000,20000,30000,40000] [--seconds 3]
+    python -m bench.recorder_rate [--rates 5000,10000,20000,30000,40000] [--seconds 3] [--fsync 1,0]
 
 Live: a real ``pin-monitor record`` process records what a separate publisher process sends at each
 paced aggregate rate (6 keys, the device's QoS), each rate under its own robot id; the MCAP is then
-read back and every key's sequence numbers are checked. Offline: the recorder alone, fed in process.
-Goal (issue 5): >= 20k msg/s live with zero loss.
+read back and every key's sequence numbers are checked. Each ``--fsync`` period (s; 0: never, the
+OS's page cache only) gets its own recorder run. Offline: the recorder alone, fed in process.
+Goal (issues 5 and 12): >= 20k msg/s live with zero loss, with fsync on.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 import zenoh
 from mcap.reader import make_reader
 
-from bench.stack import Procs, command, free_port, liveliness_present, wait_for, zenoh_config
+from bench.stack import Procs, command, cpu_model, free_port, liveliness_present, wait_for, zenoh_config
 from monitor.recorder import SessionRecorder
 from protocol import codec
 from protocol.messages import Heading
@@ -72,13 +73,13 @@ with zenoh.open(conf) as s:
 """
 
 
-def live(rates: list[int], seconds: float) -> None:
+def live(rates: list[int], seconds: float, fsync_s: str) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory() as tmp, zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router:
         procs = Procs(Path(tmp))
         out = Path(tmp) / "rec"
         procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--no-rrd", "--out", str(out),
-                                "--connect", endpoint])
+                                "--fsync-s", fsync_s, "--connect", endpoint])
         try:
             wait_for(lambda: liveliness_present(router, "pin/*/alive/monitor/*"), 30, "the monitor")
             results = []
@@ -94,7 +95,8 @@ def live(rates: list[int], seconds: float) -> None:
         with open(out / "session.mcap", "rb") as f:
             for _s, channel, message in make_reader(f).iter_messages(log_time_order=False):
                 counts.setdefault(channel.topic, []).append(message.sequence)
-    print("live recording (pin-monitor record, publisher in its own process, 6 keys):")
+    fsync = f"fsync every {fsync_s} s" if float(fsync_s) > 0 else "no fsync"
+    print(f"live recording (pin-monitor record, {fsync}, publisher in its own process, 6 keys), CPU {cpu_model()}:")
     print(f"  {'target msg/s':>12} {'sent msg/s':>11} {'received':>9} {'lost':>6} {'gaps':>5}")
     for rate, sent, took in results:
         keys = [k for k in counts if k.startswith(f"pin/b{rate}/")]
@@ -123,9 +125,11 @@ def main() -> None:
     p.add_argument("--rates", default="5000,10000,20000,30000,40000")
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--offline-messages", type=int, default=100_000)
+    p.add_argument("--fsync", default="1,0", help="fsync periods to run the live series with (s; 0: none)")
     ns = p.parse_args()
     offline(ns.offline_messages)
-    live([int(r) for r in ns.rates.split(",")], ns.seconds)
+    for fsync_s in ns.fsync.split(","):
+        live([int(r) for r in ns.rates.split(",")], ns.seconds, fsync_s)
     print(json.dumps({"note": "lost = sent - received; gaps = missing sequence numbers per key"}))
 
 

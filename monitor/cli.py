@@ -12,7 +12,9 @@
     pin-monitor router --zenoh-config DIR/router.json5  the site's Zenoh router with its access control
 
 Exit codes: 0 done; 1 command refused or wait ended in ABORTED/FAULT; 2 bad arguments;
-3 no acknowledgement / device not reachable / unreadable file.
+3 no acknowledgement / device not reachable / unreadable or damaged file; 4 the recording could not
+start or failed (full disk, I/O error, budget), the file and the cause on stderr; 5 `recover` salvaged
+a partial file (damaged chunks skipped, each listed).
 """
 
 from __future__ import annotations
@@ -57,6 +59,12 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--stale-ms", type=float, default=500.0, help="alarm when no tip pose arrives for this long")
     rec.add_argument("--split-mb", type=float, help="start a new session-NNN.mcap at this size")
     rec.add_argument("--split-s", type=float, help="start a new session-NNN.mcap after this long")
+    rec.add_argument("--fsync-s", type=float, default=1.0,
+                     help="fsync the recording at least this often (default 1; 0: leave it to the OS)")
+    rec.add_argument("--min-free-mb", type=float, default=200.0,
+                     help="refuse to start with less free space in --out (default 200: 30 min of one robot)")
+    rec.add_argument("--max-session-mb", type=float, default=4000.0,
+                     help="the session's disk budget: past it the recording fails, as on a full disk")
     live = rec.add_mutually_exclusive_group()
     live.add_argument("--spawn", action="store_true", help="also show the session in a native Rerun viewer")
     live.add_argument("--serve-web", type=int, metavar="PORT",
@@ -92,6 +100,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
     rp.add_argument("--robot", help="publish as this robot id (keys and payloads)")
     rp.add_argument("--to-rrd", type=Path, metavar="OUT.rrd", help="convert to a Rerun recording instead")
+    rp.add_argument("--no-crc", action="store_true", help="skip the chunks' CRC checks (faster)")
     transport.add_zenoh_arguments(rp)
 
     rc = sub.add_parser("recover", help="salvage a session file whose writer was killed")
@@ -129,6 +138,7 @@ def _parser() -> argparse.ArgumentParser:
     info.add_argument("file", type=Path)
     info.add_argument("--json", action="store_true")
     info.add_argument("--events", type=int, default=30, help="how many events to list (0: none)")
+    info.add_argument("--no-crc", action="store_true", help="skip the chunks' CRC checks (faster)")
     return p
 
 
@@ -202,10 +212,36 @@ def _keyboard(station, stop: threading.Event) -> None:  # noqa: ANN001
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
 
 
+def _record_checks(ns: argparse.Namespace, out: Path) -> str | None:
+    """Why this recording may not start (None: it may): its options, and the space left."""
+    import shutil
+
+    if ns.split_mb is not None and ns.split_mb < 0.1:
+        return f"--split-mb {ns.split_mb}: at least 0.1"
+    if ns.split_s is not None and ns.split_s < 1.0:
+        return f"--split-s {ns.split_s}: at least 1"
+    if ns.fsync_s < 0 or ns.min_free_mb < 0 or (ns.max_session_mb is not None and ns.max_session_mb <= 0):
+        return "--fsync-s and --min-free-mb must be >= 0, --max-session-mb > 0"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        free_mb = shutil.disk_usage(out).free / 1e6
+    except OSError as exc:
+        return f"cannot record into {out}: {exc.strerror or exc}"
+    if free_mb < ns.min_free_mb:
+        return (f"{out}: {free_mb:.1f} MB free, below --min-free-mb {ns.min_free_mb:g} (a session takes about "
+                f"0.1 MB/s per robot at 500 Hz: 30 minutes need about 200 MB)")
+    return None
+
+
 def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
+    from monitor.errors import RecordingError
     from monitor.station import Station
 
     out = ns.out or Path.cwd() / datetime.now().strftime("pin-session-%Y%m%d-%H%M%S")
+    refusal = _record_checks(ns, out)
+    if refusal is not None:
+        print(f"pin-monitor record: {refusal}", file=sys.stderr)
+        return 4
     monitor_id = _station_id(ns)
     metadata = {
         "session_id": uuid.uuid4().hex, "monitor_id": monitor_id, "robots": ns.robot,
@@ -221,25 +257,37 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
         live = web.grpc_url
         print(f"pin-monitor: web viewer on {web.url}", file=sys.stderr, flush=True)
     with _session(ns) as session:
-        station = Station(session, robot=ns.robot, out_dir=out, monitor_id=monitor_id, metadata=metadata,
-                          rrd=not ns.no_rrd, view_rate_hz=ns.view_rate_hz, stale_after_s=ns.stale_ms / 1e3,
-                          split_bytes=int(ns.split_mb * 1e6) if ns.split_mb else None, split_s=ns.split_s,
-                          live=live).start()
+        try:
+            station = Station(session, robot=ns.robot, out_dir=out, monitor_id=monitor_id, metadata=metadata,
+                              rrd=not ns.no_rrd, view_rate_hz=ns.view_rate_hz, stale_after_s=ns.stale_ms / 1e3,
+                              split_bytes=int(ns.split_mb * 1e6) if ns.split_mb is not None else None,
+                              split_s=ns.split_s, live=live, fsync_period_s=ns.fsync_s or None,
+                              max_bytes=int(ns.max_session_mb * 1e6) if ns.max_session_mb else None).start()
+        except (RecordingError, OSError) as exc:
+            print(f"pin-monitor record: cannot record into {out}: {exc}", file=sys.stderr)
+            if web is not None:
+                web.close()
+            return 4
         hint = " - press 'a' or space to ABORT" if sys.stdin.isatty() else ""
-        print(f"pin-monitor: recording {ns.robot} into {out}{hint}", file=sys.stderr, flush=True)
+        print(f"pin-monitor: recording {ns.robot} into {station.recorder.path}{hint}", file=sys.stderr, flush=True)
         if sys.stdin.isatty():
             threading.Thread(target=_keyboard, args=(station, stop), name="keyboard", daemon=True).start()
         deadline = time.monotonic() + ns.duration_s if ns.duration_s else None
         while not stop.wait(0.1):
-            if deadline is not None and time.monotonic() > deadline:
+            if station.failed.is_set() or (deadline is not None and time.monotonic() > deadline):
                 break
         summary = station.close()
     if web is not None:
         web.close()
     gaps = sum(s.gaps for s in summary.per_key.values())
     rejects = sum(summary.rejects.values())
-    print(f"pin-monitor: {summary.messages} messages on {len(summary.per_key)} keys, {gaps} missing by sequence, "
-          f"{rejects} rejected -> {summary.path}", file=sys.stderr, flush=True)
+    print(f"pin-monitor: {summary.messages} messages on {len(summary.per_key)} keys, {gaps} missing by sequence "
+          f"({summary.dropped} dropped at the recorder's bound), {rejects} rejected -> {summary.path}",
+          file=sys.stderr, flush=True)
+    if station.failed.is_set():
+        print(f"pin-monitor: RECORDING FAILED: {station.failure}; what was flushed is in {summary.path} "
+              f"(`pin-monitor recover` salvages it if it has no index)", file=sys.stderr, flush=True)
+        return 4
     return 0
 
 
@@ -306,7 +354,7 @@ def _info(ns: argparse.Namespace) -> int:
     from monitor.info import format_session, read_session
 
     try:
-        info = read_session(ns.file)
+        info = read_session(ns.file, validate_crcs=not ns.no_crc)
     except RecordingError as exc:
         print(f"pin-monitor: {exc}", file=sys.stderr)
         return 3
@@ -331,7 +379,8 @@ def _replay(ns: argparse.Namespace, stop: threading.Event) -> int:
             return 2
         with _session(ns) as session:
             report = replay(session, ns.file, rate=ns.rate, loop=ns.loop, topics=ns.topics, exclude=ns.exclude,
-                            start_offset_s=ns.start_offset, robot=ns.robot, stop=stop)
+                            start_offset_s=ns.start_offset, robot=ns.robot, stop=stop,
+                            validate_crcs=not ns.no_crc)
         print(report.describe(), flush=True)
         return 0
     except RecordingError as exc:
@@ -349,7 +398,7 @@ def _recover(ns: argparse.Namespace) -> int:
         print(f"pin-monitor: {exc}", file=sys.stderr)
         return 3
     print(report.describe())
-    return 0
+    return 5 if report.partial else 0
 
 
 def _pki(ns: argparse.Namespace) -> int:

@@ -16,7 +16,7 @@ import numpy as np
 import rerun as rr
 
 from monitor.errors import RecordingError
-from monitor.records import MONITOR_EVENTS_TOPIC
+from monitor.records import MONITOR_EVENTS_TOPIC, open_session_file, where_damaged
 from monitor.viewer import blueprint, needle_points_mm
 
 logger = logging.getLogger(__name__)
@@ -28,7 +28,6 @@ def mcap_to_rrd(source: Path, target: Path) -> dict[str, int]:
     Raises:
         RecordingError: If the source is not a readable session.
     """
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     from protocol.messages import TipPose
@@ -36,8 +35,8 @@ def mcap_to_rrd(source: Path, target: Path) -> dict[str, int]:
     rows: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     texts: list[tuple[int, str, str]] = []
     try:
-        with open(source, "rb") as f:
-            for _schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
+        with open_session_file(source) as f:
+            for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
                 topic = channel.topic
                 body = json.loads(message.data)
                 if topic == MONITOR_EVENTS_TOPIC:
@@ -71,8 +70,9 @@ def mcap_to_rrd(source: Path, target: Path) -> dict[str, int]:
                     r["state"].append(body["state"])
     except FileNotFoundError as exc:
         raise RecordingError(f"no such session file: {source}") from exc
-    except (McapError, ValueError, KeyError) as exc:
-        raise RecordingError(f"{source} is not a readable session: {exc}") from exc
+    except Exception as exc:  # McapError, zstd, CRC, JSON: a damaged file is an error message, never a traceback
+        raise RecordingError(f"{source} is not a readable session{where_damaged(exc)} ({type(exc).__name__}: "
+                             f"{exc}); try pin-monitor recover") from exc
 
     rec = rr.RecordingStream("pin_monitor", recording_id=f"replay-{Path(source).stem}")
     rec.save(str(target), default_blueprint=blueprint())

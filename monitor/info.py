@@ -8,11 +8,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from monitor.errors import RecordingError
-from monitor.records import MONITOR_EVENTS_TOPIC
+from monitor.records import MONITOR_EVENTS_TOPIC, open_session_file, where_damaged
 
 
 @dataclass
@@ -47,15 +46,16 @@ class SessionInfo:
         }
 
 
-def read_session(path: Path) -> SessionInfo:
-    """Summarise a finished session file.
+def read_session(path: Path, *, validate_crcs: bool = True) -> SessionInfo:
+    """Summarise a finished session file, streaming it chunk by chunk (memory bounded by a chunk), each
+    chunk's CRC checked unless ``validate_crcs`` is False.
 
     Raises:
-        RecordingError: If the file is missing or not a readable MCAP.
+        RecordingError: If the file is missing, not a readable MCAP, or damaged (the byte offset named).
     """
     try:
-        with open(path, "rb") as f:
-            reader = make_reader(f)
+        with open_session_file(path) as f:
+            reader = make_reader(f, validate_crcs=validate_crcs)
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             info = SessionInfo(path=Path(path), duration_s=0.0, messages=0, metadata=metadata)
             t_first = t_last = None
@@ -90,9 +90,9 @@ def read_session(path: Path) -> SessionInfo:
                     info.events.append(f"{message.log_time / 1e9:.3f} [{who}] {body.get('kind')}: {body.get('detail')}")
     except FileNotFoundError as exc:
         raise RecordingError(f"no such session file: {path}") from exc
-    except (McapError, OSError, ValueError, KeyError) as exc:
-        raise RecordingError(f"{path} is not a readable PIN session ({type(exc).__name__}: {exc}); "
-                             "try pin-monitor recover") from exc
+    except Exception as exc:  # McapError, zstd, CRC, struct, JSON: a damaged or foreign file, never a traceback
+        raise RecordingError(f"{path} is not a readable PIN session{where_damaged(exc)} ({type(exc).__name__}: "
+                             f"{exc}); try pin-monitor recover") from exc
     if t_first is not None and t_last is not None:
         info.duration_s = (t_last - t_first) / 1e9
     for robot, tip in last_tip.items():

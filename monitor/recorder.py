@@ -2,15 +2,23 @@
 
 Zenoh callbacks only enqueue (a slow callback stalls the whole session: middleware.md); one writer
 thread decodes, checks sequence numbers, writes and flushes at least every ``flush_period_s`` so a
-killed monitor loses at most that much. Channels are made on first sight: one per Zenoh key, with
-the JSON Schema of its message type, so any MCAP reader can validate what it reads. A payload that
-fails to decode is counted, reported on the monitor's events channel, and not written.
+killed monitor loses at most that much, and fsyncs at least every ``fsync_period_s`` so a power loss
+loses at most that much. Channels are made on first sight: one per Zenoh key, with the JSON Schema of
+its message type, so any MCAP reader can validate what it reads. A payload that fails to decode is
+counted, reported on the monitor's events channel, and not written.
+
+Bounded: past ``max_queue`` queued samples a sample is dropped, counted per key and recorded as a gap
+event once the writer catches up (never silently); past ``high_water`` the backlog callback raises an
+alarm. A failure of the writer (a full disk, an I/O error, any exception) calls ``on_failure`` at
+once, then finishes the file as far as the disk allows: the station withdraws its liveliness token
+on it, so the device holds (recording is a precondition of insertion).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -21,6 +29,7 @@ from typing import BinaryIO
 
 from mcap.writer import CompressionType, Writer
 
+from monitor.errors import RecordingError
 from monitor.records import MONITOR_EVENTS_TOPIC, MonitorEvent, MonitorEventKind
 from protocol import keys
 from protocol.codec import Decoder, json_schema
@@ -51,6 +60,14 @@ class RecordingSummary:
     events: int = 0
     max_backlog: int = 0
     parts: list[Path] = field(default_factory=list)
+    dropped: int = 0  # samples dropped at the queue's bound (each recorded as a gap event)
+    error: BaseException | None = None  # why the writer failed, if it did
+
+
+def _cause(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.strerror} (errno {exc.errno})"
+    return f"{type(exc).__name__}: {exc}"
 
 
 def _message_type(key: str) -> type[Message]:
@@ -75,8 +92,31 @@ class SessionRecorder:
     def __init__(self, path: Path, *, metadata: dict[str, str], flush_period_s: float = 1.0,
                  chunk_size: int = 256 * 1024, sink: MessageSink | None = None,
                  split_bytes: int | None = None, split_s: float | None = None,
-                 event_sink: Callable[[MonitorEvent], None] | None = None) -> None:
+                 event_sink: Callable[[MonitorEvent], None] | None = None, max_queue: int = 200_000,
+                 high_water: int | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
+                 on_failure: Callable[[Path, BaseException], None] | None = None,
+                 on_backlog: Callable[[int, bool], None] | None = None) -> None:
+        """``max_queue``: samples queued at most (then dropped and counted); ``high_water``: a backlog
+        above it calls ``on_backlog(size, True)``, and below half of it ``on_backlog(size, False)``
+        (default: half of ``max_queue``); ``fsync_period_s``: fsync at least this often (None: never);
+        ``max_bytes``: the session's disk budget (all parts), past it the recorder fails."""
+        if split_bytes is not None and split_bytes < 100_000:
+            raise RecordingError(f"split size {split_bytes} B: at least 0.1 MB")
+        if split_s is not None and split_s < 1.0:
+            raise RecordingError(f"split period {split_s} s: at least 1 s")
         self.base_path = Path(path)
+        self._max_queue = max_queue
+        self._high_water = high_water if high_water is not None else max_queue // 2
+        self._fsync_period_s = fsync_period_s
+        self._max_bytes = max_bytes
+        self._on_failure = on_failure
+        self._on_backlog = on_backlog
+        self._backlog_alarm = False
+        self._dropped: dict[str, int] = {}
+        self._dropped_total = 0
+        self._drop_lock = threading.Lock()
+        self._bytes_done = 0  # bytes in the parts already closed
+        self.failed = threading.Event()
         self._split_bytes = split_bytes
         self._split_s = split_s
         self._part = 0
@@ -87,6 +127,7 @@ class SessionRecorder:
         self._chunk_size = chunk_size
         self._sink = sink
         self._event_sink = event_sink
+        # unbounded for events and metadata (rare, never dropped); samples are bounded in submit_sample
         self._queue: queue.SimpleQueue[tuple] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._stream: BinaryIO | None = None
@@ -112,7 +153,13 @@ class SessionRecorder:
     def _open_part(self) -> None:
         self.path = self._part_path(self._part)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in _close_part()
+        try:  # never over an earlier file (the very one `recover` may need); not world-readable
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o640)
+        except FileExistsError as exc:
+            raise RecordingError(f"{self.path} exists: a recording is never overwritten") from exc
+        except OSError as exc:
+            raise RecordingError(f"cannot create {self.path}: {exc.strerror or exc}") from exc
+        self._stream = os.fdopen(fd, "wb")
         self._writer = Writer(self._stream, compression=CompressionType.ZSTD, chunk_size=self._chunk_size)
         self._writer.start(profile="", library="pin-monitor")
         self._writer.add_metadata("session", {**self._metadata, "part": str(self._part)})
@@ -125,7 +172,13 @@ class SessionRecorder:
         logger.info("recording to %s", self.path)
 
     def start(self) -> SessionRecorder:
+        """Create the first file and start the writer.
+
+        Raises:
+            RecordingError: If the file exists or cannot be created (the path and cause named).
+        """
         self._extra_metadata: list[tuple[str, dict[str, str]]] = []
+        self._next_fsync = time.monotonic() + (self._fsync_period_s or 0.0)
         self._open_part()
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -138,11 +191,26 @@ class SessionRecorder:
             self._thread.join()
             self._thread = None
         return RecordingSummary(self.path, self._messages, dict(self.stats), self.decoder.rejects(),
-                                self._events, self._max_backlog, list(self.parts))
+                                self._events, self._max_backlog, list(self.parts), self._dropped_total, self.error)
+
+    def set_event_sink(self, sink: Callable[[MonitorEvent], None]) -> None:
+        """Where the writer hands each event it wrote (the view); it must not block."""
+        self._event_sink = sink
+
+    @property
+    def alive(self) -> bool:
+        """The writer thread runs (False before start, after close, and once it died)."""
+        return self._thread is not None and self._thread.is_alive()
 
     # --- producers (any thread) -----------------------------------------------------------------
 
     def submit_sample(self, key: str, payload: bytes, recv_t_ns: int) -> None:
+        """Queue a sample; at the bound (or once the writer failed) it is dropped and counted."""
+        if self._queue.qsize() >= self._max_queue or self.failed.is_set():
+            with self._drop_lock:
+                self._dropped[key] = self._dropped.get(key, 0) + 1
+                self._dropped_total += 1
+            return
         self._queue.put(("sample", key, payload, recv_t_ns))
 
     def submit_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -171,19 +239,79 @@ class SessionRecorder:
                     item = None
                 if item is not None:
                     if item[0] == "stop":
+                        self._record_drops()
                         self._finish(item[1])
                         return
                     self._handle(item)
-                    backlog = self._queue.qsize()
-                    if backlog > self._max_backlog:
-                        self._max_backlog = backlog
+                    self._watch_backlog()
                 if time.monotonic() >= next_flush:
-                    self._require_writer().flush()
+                    self._record_drops()
+                    self._flush()
                     next_flush = time.monotonic() + self._flush_period_s
-        except Exception as exc:  # the recording must end readable whatever went wrong
-            self.error = exc
-            logger.exception("recorder failed; finishing the file with what it has")
-            self._finish({"recorder_error": repr(exc)})
+        except BaseException as exc:  # the recording must end readable whatever went wrong
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        """Tell the station first (it withdraws its token), then salvage what the disk still takes."""
+        self.error = exc
+        self.failed.set()
+        logger.error("recording to %s FAILED: %s", self.path, _cause(exc))
+        if self._on_failure is not None:
+            try:
+                self._on_failure(self.path, exc)
+            except Exception:  # noqa: BLE001 - the salvage below must still run
+                logger.exception("the recorder's failure callback failed")
+        try:
+            self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.ALARM,
+                                           detail=f"recording failed: {_cause(exc)}"[:1000]))
+            self._finish({"recorder_error": repr(exc)[:1000]})
+        except BaseException as again:  # noqa: BLE001 - a full disk fails the salvage too: say so, end
+            logger.error("could not finish %s (%s): `pin-monitor recover` salvages what was flushed",
+                         self.path, _cause(again))
+            try:
+                if self._stream is not None:
+                    self._stream.close()
+            except OSError:
+                pass
+
+    def _flush(self) -> None:
+        self._require_writer().flush()
+        if self._stream is None:
+            return
+        self._stream.flush()
+        now = time.monotonic()
+        if self._fsync_period_s is not None and now >= self._next_fsync:
+            os.fsync(self._stream.fileno())
+            self._next_fsync = now + self._fsync_period_s
+        if self._max_bytes is not None and self._bytes_done + self._stream.tell() > self._max_bytes:
+            raise RecordingError(f"the session's disk budget of {self._max_bytes / 1e6:.1f} MB is used up")
+
+    def _watch_backlog(self) -> None:
+        backlog = self._queue.qsize()
+        self._max_backlog = max(self._max_backlog, backlog)
+        if not self._backlog_alarm and backlog > self._high_water:
+            self._backlog_alarm = True
+            self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.ALARM,
+                                           detail=f"recorder backlog {backlog} samples (high-water mark "
+                                                  f"{self._high_water}): the disk is slower than the data"))
+            if self._on_backlog is not None:
+                self._on_backlog(backlog, True)
+        elif self._backlog_alarm and backlog < self._high_water // 2:
+            self._backlog_alarm = False
+            self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.SESSION,
+                                           detail=f"recorder backlog back to {backlog} samples"))
+            if self._on_backlog is not None:
+                self._on_backlog(backlog, False)
+
+    def _record_drops(self) -> None:
+        with self._drop_lock:
+            dropped, self._dropped = self._dropped, {}
+        for key, n in dropped.items():
+            st = self.stats.setdefault(key, KeyStats())
+            st.gaps += n
+            self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.GAP, key=key,
+                                           detail=f"{n} sample(s) dropped at the recorder's bound "
+                                                  f"({self._max_queue} queued)"))
 
     def _require_writer(self) -> Writer:
         if self._writer is None:
@@ -284,6 +412,7 @@ class SessionRecorder:
             "messages": str(self._messages),
             "events": str(self._events),
             "max_backlog": str(self._max_backlog),
+            "dropped": str(self._dropped_total),
             "keys": json.dumps({k: {"count": s.count, "gaps": s.gaps} for k, s in self.stats.items()}),
             "rejects": json.dumps({f"{k}|{r}": n for (k, r), n in self.decoder.rejects().items()}),
             **extra,
@@ -291,5 +420,9 @@ class SessionRecorder:
         writer.add_metadata("summary", summary)
         writer.finish()
         if self._stream is not None:
+            self._stream.flush()
+            if self._fsync_period_s is not None:
+                os.fsync(self._stream.fileno())
+            self._bytes_done += self._stream.tell()
             self._stream.close()
         logger.info("recording closed: %s, %d messages, %d events", self.path, self._messages, self._events)

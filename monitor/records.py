@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from enum import StrEnum
-from typing import ClassVar
+from pathlib import Path
+from typing import BinaryIO, ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -29,3 +32,21 @@ class MonitorEvent(BaseModel):
     key: str = ""
     detail: str = Field(max_length=1000)
     latency_s: float | None = Field(default=None, ge=0.0, description="command -> ack, for commands")
+
+
+@contextmanager
+def open_session_file(path: Path) -> Iterator[BinaryIO]:
+    """Open a session file to read; an exception raised while reading it carries the byte offset the
+    reader had reached (``damage_offset``), so a damaged file is reported with where."""
+    with open(path, "rb") as f:
+        try:
+            yield f
+        except Exception as exc:
+            exc.damage_offset = f.tell()  # type: ignore[attr-defined]
+            raise
+
+
+def where_damaged(exc: BaseException) -> str:
+    """`` near byte N`` for an exception raised while reading a file of :func:`open_session_file`."""
+    offset = getattr(exc, "damage_offset", None)
+    return f" near byte {offset}" if offset is not None else ""

@@ -23,10 +23,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from monitor.errors import RecordingError
+from monitor.records import open_session_file, where_damaged
 from protocol import keys
 
 logger = logging.getLogger(__name__)
@@ -68,12 +68,13 @@ class ReplayRefused(RecordingError):
 
 def _robots_in(path: Path) -> set[str]:
     try:
-        with open(path, "rb") as f:
+        with open_session_file(path) as f:
             summary = make_reader(f).get_summary()
     except FileNotFoundError as exc:
         raise RecordingError(f"no such session file: {path}") from exc
-    except McapError as exc:
-        raise RecordingError(f"{path} is not a readable session ({exc}); try pin-monitor recover") from exc
+    except Exception as exc:  # McapError, a damaged summary: an error message, never a traceback
+        raise RecordingError(f"{path} is not a readable session{where_damaged(exc)} ({type(exc).__name__}: "
+                             f"{exc}); try pin-monitor recover") from exc
     if summary is None:
         return set()
     return {c.topic.split("/")[1] for c in summary.channels.values()
@@ -98,10 +99,11 @@ def _remap(topic: str, data: bytes, robot: str | None) -> tuple[str, bytes]:
     return "/".join(parts), json.dumps(body, separators=(",", ":")).encode()
 
 
-def _messages(path: Path, start_offset_s: float) -> Iterator[tuple[str, dict[str, str], int, bytes]]:
+def _messages(path: Path, start_offset_s: float,
+              validate_crcs: bool = True) -> Iterator[tuple[str, dict[str, str], int, bytes]]:
     try:
-        with open(path, "rb") as f:
-            reader = make_reader(f)
+        with open_session_file(path) as f:
+            reader = make_reader(f, validate_crcs=validate_crcs)
             summary = reader.get_summary()
             start = summary.statistics.message_start_time if summary and summary.statistics else 0
             begin = start + int(start_offset_s * 1e9)
@@ -109,13 +111,15 @@ def _messages(path: Path, start_offset_s: float) -> Iterator[tuple[str, dict[str
                 yield channel.topic, dict(channel.metadata), message.log_time, message.data
     except FileNotFoundError as exc:
         raise RecordingError(f"no such session file: {path}") from exc
-    except McapError as exc:
-        raise RecordingError(f"{path} is not a readable session ({exc}); try pin-monitor recover") from exc
+    except Exception as exc:  # McapError, zstd, CRC: a damaged file is an error message, never a traceback
+        raise RecordingError(f"{path} is not a readable session{where_damaged(exc)} ({type(exc).__name__}: "
+                             f"{exc}); try pin-monitor recover") from exc
 
 
 def replay(session: zenoh.Session, path: Path, *, rate: float = 1.0, loop: bool = False,
            topics: Sequence[str] = (), exclude: Sequence[str] = (), start_offset_s: float = 0.0,
-           robot: str | None = None, stop: threading.Event | None = None) -> ReplayReport:
+           robot: str | None = None, stop: threading.Event | None = None,
+           validate_crcs: bool = True) -> ReplayReport:
     """Publish the session in ``path`` on ``session``; returns what was sent and how well it kept time.
 
     Raises:
@@ -144,7 +148,7 @@ def replay(session: zenoh.Session, path: Path, *, rate: float = 1.0, loop: bool 
         while not stop.is_set() and not live:
             t_pass = time.monotonic()
             t_log0: int | None = None
-            for topic, meta, log_time, data in _messages(path, start_offset_s):
+            for topic, meta, log_time, data in _messages(path, start_offset_s, validate_crcs):
                 if stop.is_set():
                     break
                 if live:

@@ -21,29 +21,56 @@ from protocol.messages import CommandKind, DeviceInfo, Message
 logger = logging.getLogger(__name__)
 
 
+def free_stem(out_dir: Path, stem: str = "session") -> str:
+    """``session``, or ``session.2``, ``session.3``, ... : the first name no file in ``out_dir`` uses
+    (a recording is never overwritten, and a session's .mcap, its parts and its .rrd share the name)."""
+    def used(name: str) -> bool:
+        return ((out_dir / f"{name}.mcap").exists() or (out_dir / f"{name}.rrd").exists()
+                or any(out_dir.glob(f"{name}-[0-9][0-9][0-9].mcap")))
+
+    if not used(stem):
+        return stem
+    n = 2
+    while used(f"{stem}.{n}"):
+        n += 1
+    return f"{stem}.{n}"
+
+
 class Station:
     """Record ``robot`` (an id, or ``*`` for every robot) into ``out_dir``.
 
     Files: ``session.mcap`` (everything) and ``session.rrd`` (the Rerun view), named so a session
-    folder is self-describing.
+    folder is self-describing; a folder that holds a session already gets ``session.2.*`` and so on.
+
+    Recording is a precondition of insertion: if the recorder fails (a full disk, an I/O error, its
+    thread dying), the station says so at once (an alarm in the log and the view), withdraws its
+    liveliness token (the device HOLDs and refuses arm) and sets :attr:`failed`; the CLI exits
+    non-zero naming the file and the cause.
     """
 
     def __init__(self, session: zenoh.Session, *, robot: str, out_dir: Path, monitor_id: str,
                  metadata: dict[str, str], rrd: bool = True, view_rate_hz: float = 30.0,
                  stale_after_s: float = 0.5, split_bytes: int | None = None, split_s: float | None = None,
-                 live: str | None = None) -> None:
+                 live: str | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
+                 max_queue: int = 200_000) -> None:
         self._session = session
         self.robot = robot
         self.out_dir = Path(out_dir)
         self.monitor_id = monitor_id
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        stem = free_stem(self.out_dir)
+        self.failed = threading.Event()
+        self.failure = ""  # the file and the cause, once failed
+        self.recorder = SessionRecorder(self.out_dir / f"{stem}.mcap", metadata=metadata, sink=self._on_message,
+                                        split_bytes=split_bytes, split_s=split_s, fsync_period_s=fsync_period_s,
+                                        max_bytes=max_bytes, max_queue=max_queue,
+                                        on_failure=self._on_recorder_failure, on_backlog=self._on_backlog)
         self.viewer = (
-            RerunViewer(self.out_dir / "session.rrd", recording_id=metadata.get("session_id", monitor_id),
+            RerunViewer(self.out_dir / f"{stem}.rrd", recording_id=metadata.get("session_id", monitor_id),
                         rate_hz=view_rate_hz, live=live) if rrd else None
         )
-        self.recorder = SessionRecorder(self.out_dir / "session.mcap", metadata=metadata, sink=self._on_message,
-                                        split_bytes=split_bytes, split_s=split_s,
-                                        event_sink=self.viewer.monitor_event if self.viewer else None)
+        if self.viewer is not None:
+            self.recorder.set_event_sink(self.viewer.monitor_event)
         self.stale_after_s = stale_after_s
         self._last_tip: dict[str, float] = {}
         self._stale: set[str] = set()
@@ -80,6 +107,31 @@ class Station:
         if self.viewer is not None:
             self.viewer.submit(key, msg)
 
+    def _on_recorder_failure(self, path: Path, exc: BaseException) -> None:
+        """The recorder's writer failed (its thread, at once): nobody may insert unrecorded."""
+        cause = exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {exc}"
+        self.failure = f"{path}: {cause}"
+        self._withdraw_token()
+        logger.error("ALARM: RECORDING FAILED, %s; liveliness withdrawn: the device holds and refuses arm",
+                     self.failure)
+        if self.viewer is not None:
+            self.viewer.alarm(f"RECORDING FAILED: {self.failure}")
+        self.failed.set()
+
+    def _on_backlog(self, backlog: int, high: bool) -> None:
+        if high:
+            logger.error("ALARM: recorder backlog %d samples: the disk is slower than the data", backlog)
+            if self.viewer is not None:
+                self.viewer.alarm(f"recorder backlog {backlog} samples")
+
+    def _withdraw_token(self) -> None:
+        token, self._token = self._token, None
+        if token is not None:
+            try:
+                token.undeclare()
+            except zenoh.ZError as exc:
+                logger.error("could not withdraw the liveliness token: %s", exc)
+
     def alarm(self, detail: str, *, key: str = "") -> None:
         logger.error("ALARM: %s", detail)
         self.recorder.submit_event(MonitorEventKind.ALARM, detail, key=key)
@@ -88,6 +140,10 @@ class Station:
 
     def _watch(self) -> None:
         while not self._stop.wait(0.05):
+            if not self.recorder.alive and not self.failed.is_set() and not self._stop.is_set():
+                # the writer died without reaching its own failure path (not expected: it catches all)
+                self._on_recorder_failure(self.recorder.path, self.recorder.error or RuntimeError(
+                    "the recorder's writer thread ended"))
             now = time.monotonic()
             for robot in self.devices:
                 seen = self._last_tip.get(robot)
@@ -153,12 +209,12 @@ class Station:
             self._watchdog.join()
         for entity in self._entities:
             entity.undeclare()  # type: ignore[attr-defined]
-        if self._token is not None:
-            self._token.undeclare()
+        self._withdraw_token()
         self.operator.close()
         self.recorder.submit_event(MonitorEventKind.SESSION, "recording stopped")
         summary = self.recorder.close(extra_metadata={
             "viewer_dropped": str(self.viewer.dropped if self.viewer else 0),
+            "viewer_notes_dropped": str(self.viewer.notes_dropped if self.viewer else 0),
         })
         if self.viewer is not None:
             self.viewer.close()

@@ -10,6 +10,7 @@ drops telemetry (counted), never the recording.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import os
@@ -91,18 +92,33 @@ class RerunViewer:
         self._last_tip: dict[str, list[float]] = {}
         self.dropped = 0
         self.logged = 0
+        self._notes: collections.deque[tuple[str, str]] = collections.deque(maxlen=500)
+        self._notes_lock = threading.Lock()
+        self.notes_dropped = 0
         self._robots: set[str] = set()
         self._thread = threading.Thread(target=self._run, name="rerun-viewer", daemon=True)
         self._thread.start()
 
     def alarm(self, text: str) -> None:
-        """An alarm goes into the view at once (from any thread), never dropped."""
-        self._queue.put(("alarm", text))
+        """An alarm goes into the view ahead of the telemetry (from any thread, never blocking: a
+        stalled view must not stall its caller, the recorder; past 500 waiting, the oldest is dropped
+        and counted in ``notes_dropped``)."""
+        self._note(("alarm", text))
 
     def monitor_event(self, event: MonitorEvent) -> None:
         """The monitor's own events (gaps, rejects, commands and their acks) go into the view too."""
         if event.kind.value != "alarm":  # alarms arrive through alarm()
-            self._queue.put(("monitor", f"{event.kind.value}: {event.detail}"))
+            self._note(("monitor", f"{event.kind.value}: {event.detail}"))
+
+    def _note(self, item: tuple[str, str]) -> None:
+        with self._notes_lock:
+            if len(self._notes) == self._notes.maxlen:
+                self.notes_dropped += 1
+            self._notes.append(item)
+        try:
+            self._queue.put_nowait(("", ""))  # wake the view thread
+        except queue.Full:
+            pass  # it has work queued already: it drains the notes first
 
     def submit(self, key: str, msg: Message) -> None:
         """Queue a message for the view; drops (counted) if the view has fallen behind."""
@@ -112,22 +128,38 @@ class RerunViewer:
             self.dropped += 1
 
     def close(self) -> None:
-        self._queue.put(None)
+        try:
+            self._queue.put(None, timeout=2.0)
+        except queue.Full:
+            logger.error("the Rerun view is stalled: %s closes without its last %d queued messages",
+                         self.path, self._queue.qsize())
         self._thread.join(timeout=10.0)
-        self._rec.flush()
-        self._rec.disconnect()
+        try:
+            self._rec.flush()
+            self._rec.disconnect()
+        except RuntimeError as exc:  # e.g. its file sink died on a full disk: the MCAP is the record
+            logger.error("the Rerun view %s could not be finished: %s", self.path, exc)
 
     # --- the view thread ------------------------------------------------------------------------
 
     def _run(self) -> None:
         while True:
             item = self._queue.get()
+            with self._notes_lock:
+                notes = list(self._notes)
+                self._notes.clear()
+            for note in notes:
+                self._safe_log(note)
             if item is None:
                 return
-            try:
-                self._log(*item)
-            except Exception:  # a view problem must never take the monitor down
-                logger.exception("rerun logging failed for %s", item[0])
+            if item[0]:
+                self._safe_log(item)
+
+    def _safe_log(self, item: tuple[str, Message | str]) -> None:
+        try:
+            self._log(*item)
+        except Exception:  # a view problem must never take the monitor down
+            logger.exception("rerun logging failed for %s", item[0])
 
     def _due(self, robot: str, kind: str, t_ns: int) -> bool:
         last = self._last_ns.get((robot, kind))
