@@ -173,33 +173,6 @@ def test_the_station_that_armed_owns_the_robot_and_its_loss_holds_whatever_else_
         t2.undeclare()
 
 
-def test_an_insert_target_beyond_half_the_lateral_limit_is_refused() -> None:
-    sup = Supervisor(max_depth_m=0.1, max_target_offset_m=0.0025)
-    sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="s1")
-    sup.advance(S.ARMED, "test")
-    far = sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="s1", target_lateral_m=(0.002, 0.002))
-    assert not far.accepted and "off the planned line" in far.detail and sup.state is S.ARMED
-    ok = sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="s1", target_lateral_m=(0.001, 0.0))
-    assert ok.accepted and sup.state is S.INSERTING
-    replan = sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="s1", target_lateral_m=(-0.001, 0.0))
-    assert replan.accepted and sup.state is S.INSERTING and sup.snapshot()[2] == 0.06
-    assert sup.lateral_target_m == (-0.001, 0.0)
-
-
-def test_reset_is_refused_while_retracting() -> None:
-    sup = Supervisor(max_depth_m=0.1, retract_on=[ReasonCode.LIMIT_LATERAL])
-    sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="s1")
-    sup.advance(S.ARMED, "test")
-    sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="s1")
-    sup.fault("tip off the line", ReasonCode.LIMIT_LATERAL)
-    assert sup.state is S.RETRACTING
-    refused = sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="s1")
-    assert not refused.accepted and "RETRACTING" in refused.detail and sup.state is S.RETRACTING
-    sup.retracted("at the skin")
-    assert sup.state is S.FAULT
-    assert sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="s1").accepted
-
-
 def _fix(captured_t_ns: int, x_m: float = 0.0, quality: float | None = None) -> bytes:
     return codec.encode(ImagingTip(robot_id="r1", seq=0, t_ns=time.time_ns(), captured_t_ns=captured_t_ns,
                                    position_m=Vector3(x=x_m, z=0.01), quality=quality))

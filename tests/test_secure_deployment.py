@@ -296,6 +296,30 @@ def test_another_robots_device_can_neither_publish_nor_answer_for_r1(site: Site)
     assert forged_tips == [] and answered == []
 
 
+def test_a_station_and_an_imager_reach_only_their_own_keys(site: Site) -> None:
+    seen_tokens: list[str] = []
+    watch = site.observer.liveliness().declare_subscriber("pin/*/alive/monitor/*", lambda s: seen_tokens.append(
+        str(s.key_expr)))
+    forged_tips: list[TipPose] = []
+    sub = site.observer.declare_subscriber(keys.topic_key("r1", keys.Topic.TIP_POSE), lambda s: forged_tips.append(
+        m) if (m := codec.decode(TipPose, s.payload.to_bytes())).depth_m == 0.0666 else None)
+    since = len(site.states)
+    with zenoh.open(client(site.pki_dir, "station.s2")) as s2, zenoh.open(client(site.pki_dir, "imager.r1")) as im:
+        # another station's token (s1's would mask its loss; s9's is new, so an allowed one would show)
+        tokens = [s2.liveliness().declare_token(keys.monitor_alive_key("r1", s)) for s in ("s1", "s9")]
+        cmd = Command(robot_id="r1", t_ns=time.time_ns(), command=CommandKind.ARM, issuer="s1")
+        assert list(s2.get(keys.command_key("r1", "s1"), payload=codec.encode(cmd), timeout=1.0)) == []  # s1's key
+        real = site.tips[-1]
+        im.put(keys.topic_key("r1", keys.Topic.TIP_POSE), codec.encode(real.model_copy(update={"depth_m": 0.0666})))
+        time.sleep(0.5)
+        for t in tokens:
+            t.undeclare()
+    watch.undeclare()
+    sub.undeclare()
+    assert forged_tips == [] and seen_tokens == []
+    _device_unchanged(site, since, DeviceState.IDLE)
+
+
 def test_a_recorded_session_replayed_on_the_live_network_moves_nothing(site: Site) -> None:
     recording = site.out / "station" / "session.mcap"
     since = len(site.states)

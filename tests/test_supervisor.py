@@ -111,6 +111,9 @@ def test_retract_is_the_safe_action_only_where_configured() -> None:
     sup.fault("tip 6 mm off the line", R.LIMIT_LATERAL)
     assert sup.state is S.RETRACTING
     assert not sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t").accepted  # latched
+    # reset would power the drives off with the needle moving in tissue: refused until it has settled
+    refused = sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t")
+    assert not refused.accepted and "RETRACTING" in refused.detail and sup.state is S.RETRACTING
     sup.retracted("at the skin")
     assert sup.state is S.FAULT and sup.code is R.RETRACTED
     other = _armed()
@@ -122,3 +125,16 @@ def test_arm_needs_a_monitor_when_required() -> None:
     sup = Supervisor(max_depth_m=0.1)
     d = sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t", monitor_present=False)
     assert not d.accepted and "monitoring station" in d.detail and sup.state is S.IDLE
+
+
+def test_an_insert_target_beyond_half_the_lateral_limit_is_refused() -> None:
+    sup = Supervisor(max_depth_m=0.1, max_target_offset_m=0.0025)
+    sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="s1")
+    sup.advance(S.ARMED, "test")
+    far = sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="s1", target_lateral_m=(0.002, 0.002))
+    assert not far.accepted and "off the planned line" in far.detail and sup.state is S.ARMED
+    ok = sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="s1", target_lateral_m=(0.001, 0.0))
+    assert ok.accepted and sup.state is S.INSERTING
+    replan = sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="s1", target_lateral_m=(-0.001, 0.0))
+    assert replan.accepted and sup.state is S.INSERTING and sup.snapshot()[2] == 0.06
+    assert sup.lateral_target_m == (-0.001, 0.0)
