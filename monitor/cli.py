@@ -7,6 +7,7 @@
     pin-monitor replay SESSION.mcap [--rate 1] [--loop] [--topics G] [--exclude G] [--start-offset S]
                        [--robot NEW_ID] | --to-rrd OUT.rrd
     pin-monitor recover BROKEN.mcap --out FIXED.mcap  salvage a session whose writer was killed
+    pin-monitor sessions DIR [--json]                 a station's recordings: state, error, alarms, status
     pin-monitor pki init DIR --robot r1 --station s1 [--observer o1] [--imager r1]   a site's identities
     pin-monitor pki add|renew|revoke DIR ...          enrol, re-issue or remove identities later
     pin-monitor router --zenoh-config DIR/router.json5  the site's Zenoh router with its access control
@@ -34,7 +35,7 @@ from pathlib import Path
 
 logger = logging.getLogger("monitor")
 
-SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover", "pki", "router")
+SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover", "sessions", "pki", "router")
 
 
 _STATION_HELP = ("this station's id (default: the name in its --zenoh-config certificate, else st-<host>); "
@@ -106,6 +107,10 @@ def _parser() -> argparse.ArgumentParser:
     rc = sub.add_parser("recover", help="salvage a session file whose writer was killed")
     rc.add_argument("file", type=Path)
     rc.add_argument("--out", type=Path, required=True)
+
+    ss = sub.add_parser("sessions", help="list a station's recordings from their summaries")
+    ss.add_argument("dir", type=Path)
+    ss.add_argument("--json", action="store_true")
 
     pk = sub.add_parser("pki", help="a site's certificates, Zenoh configs and access-control policy")
     pk_sub = pk.add_subparsers(dest="pki_command", required=True)
@@ -281,8 +286,10 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
         web.close()
     gaps = sum(s.gaps for s in summary.per_key.values())
     rejects = sum(summary.rejects.values())
+    viewer = station.viewer
+    view = f"; the view dropped {viewer.dropped} messages and {viewer.notes_dropped} notes" if viewer else ""
     print(f"pin-monitor: {summary.messages} messages on {len(summary.per_key)} keys, {gaps} missing by sequence "
-          f"({summary.dropped} dropped at the recorder's bound), {rejects} rejected -> {summary.path}",
+          f"({summary.dropped} dropped at the recorder's bound), {rejects} rejected -> {summary.path}{view}",
           file=sys.stderr, flush=True)
     if station.failed.is_set():
         print(f"pin-monitor: RECORDING FAILED: {station.failure}; what was flushed is in {summary.path} "
@@ -401,6 +408,17 @@ def _recover(ns: argparse.Namespace) -> int:
     return 5 if report.partial else 0
 
 
+def _sessions(ns: argparse.Namespace) -> int:
+    from monitor.sessions import format_rows, list_sessions
+
+    if not ns.dir.is_dir():
+        print(f"pin-monitor sessions: {ns.dir} is not a folder", file=sys.stderr)
+        return 2
+    rows = list_sessions(ns.dir)
+    print(json.dumps([r.as_dict() for r in rows], indent=2) if ns.json else format_rows(rows, ns.dir))
+    return 0
+
+
 def _pki(ns: argparse.Namespace) -> int:
     from monitor import pki
 
@@ -475,6 +493,8 @@ def main(argv: list[str] | None = None) -> int:
             return _recover(ns)
         if ns.command == "pki":
             return _pki(ns)
+        if ns.command == "sessions":
+            return _sessions(ns)
         if ns.command == "router":
             return _router(ns, stop)
         return _info(ns)

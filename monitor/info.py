@@ -60,7 +60,9 @@ def read_session(path: Path, *, validate_crcs: bool = True) -> SessionInfo:
             info = SessionInfo(path=Path(path), duration_s=0.0, messages=0, metadata=metadata)
             t_first = t_last = None
             last_tip: dict[str, dict[str, Any]] = {}
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            # in log-time order: the reader then opens one chunk at a time (its insertion order decompresses
+            # every chunk before the first message: a 1 GB file took 1.1 GB of memory, bench.info_memory)
+            for _schema, channel, message in reader.iter_messages(log_time_order=True):
                 info.messages += 1
                 t_first = message.log_time if t_first is None else min(t_first, message.log_time)
                 t_last = message.log_time if t_last is None else max(t_last, message.log_time)

@@ -34,7 +34,7 @@ from monitor.records import MONITOR_EVENTS_TOPIC, MonitorEvent, MonitorEventKind
 from protocol import keys
 from protocol.codec import Decoder, json_schema
 from protocol.errors import UnknownKeyError
-from protocol.messages import TOPIC_MESSAGES, Command, Message, TipPose
+from protocol.messages import TOPIC_MESSAGES, Command, DeviceStatus, Event, EventKind, Message, TipPose
 
 logger = logging.getLogger(__name__)
 
@@ -142,6 +142,10 @@ class SessionRecorder:
         self._max_backlog = 0
         self._reported: set[tuple[str, str]] = set()
         self.error: BaseException | None = None
+        # for the summary `pin-monitor sessions` lists without reading every message
+        self._final_state: dict[str, str] = {}
+        self._final_tip_mm: dict[str, list[float]] = {}
+        self._alarms = 0
 
     # --- lifecycle ----------------------------------------------------------------------------
 
@@ -365,6 +369,13 @@ class SessionRecorder:
         self._require_writer().add_message(channel, log_time=recv_t_ns, data=payload, publish_time=msg.t_ns,
                                            sequence=msg.seq & 0xFFFFFFFF)
         self._messages += 1
+        if isinstance(msg, DeviceStatus):
+            self._final_state[msg.robot_id] = msg.state.value
+        elif isinstance(msg, TipPose) and msg.target_depth_m is not None:
+            p = msg.pose.position
+            self._final_tip_mm[msg.robot_id] = [p.x * 1e3, p.y * 1e3, (p.z - msg.target_depth_m) * 1e3]
+        elif isinstance(msg, Event) and msg.kind is EventKind.ALARM:
+            self._alarms += 1
         if self._sink is not None:
             self._sink(key, msg)
 
@@ -403,6 +414,8 @@ class SessionRecorder:
                            data=event.model_dump_json().encode(), sequence=self._event_seq)
         self._event_seq += 1
         self._events += 1
+        if event.kind is MonitorEventKind.ALARM:
+            self._alarms += 1
         if self._event_sink is not None:
             self._event_sink(event)
 
@@ -413,6 +426,9 @@ class SessionRecorder:
             "events": str(self._events),
             "max_backlog": str(self._max_backlog),
             "dropped": str(self._dropped_total),
+            "alarms": str(self._alarms),
+            "final_state": json.dumps(self._final_state),
+            "final_tip_error_mm": json.dumps(self._final_tip_mm),
             "keys": json.dumps({k: {"count": s.count, "gaps": s.gaps} for k, s in self.stats.items()}),
             "rejects": json.dumps({f"{k}|{r}": n for (k, r), n in self.decoder.rejects().items()}),
             **extra,

@@ -285,3 +285,47 @@ def test_recover_into_an_unwritable_place_leaves_nothing(tmp_path: Path) -> None
     r = subprocess.run([*command("pin-monitor"), "recover", str(path), "--out", str(blocker / "fixed.mcap")],
                        capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 3 and "cannot write" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def _finished_session(path: Path, *, state: str, x_mm: float, alarm: bool) -> None:
+    from monitor.recorder import SessionRecorder
+    from protocol.messages import DeviceStatus, Pose, Time, TipPose, Vector3
+
+    rec = SessionRecorder(path, metadata={"robots": "r1", "started_utc": f"2026-12-16T0{path.stem[-1]}:00:00"},
+                          fsync_period_s=None).start()
+    t0 = time.time_ns()
+    for i in range(50):
+        t = t0 + i * 10_000_000
+        rec.submit_sample("pin/r1/state", codec.encode(DeviceStatus(
+            robot_id="r1", seq=i, t_ns=t, state=DeviceState.INSERTING if i < 49 else DeviceState(state),
+            reason="x", abort_latched=False, depth_m=0.05, overruns=0, missed_can_cycles=0)), t)
+        rec.submit_sample("pin/r1/tip_pose", codec.encode(TipPose(
+            robot_id="r1", seq=i, t_ns=t, timestamp=Time.from_ns(t), pose=Pose(position=Vector3(x=x_mm * 1e-3,
+                                                                                                z=0.05)),
+            depth_m=0.05, target_depth_m=0.05, lateral_error_m=abs(x_mm) * 1e-3, source="imaging")), t)
+    if alarm:
+        from monitor.records import MonitorEventKind
+
+        rec.submit_event(MonitorEventKind.ALARM, "r1: telemetry STALE")
+    rec.close()
+
+
+def test_sessions_lists_every_recording_from_its_summary_and_flags_the_ones_to_recover(tmp_path: Path) -> None:
+    _finished_session(tmp_path / "a" / "session1.mcap", state="TARGET_REACHED", x_mm=0.12, alarm=False)
+    _finished_session(tmp_path / "b" / "session2.mcap", state="ABORTED", x_mm=-0.5, alarm=True)
+    whole = (tmp_path / "b" / "session2.mcap").read_bytes()
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "session3.mcap").write_bytes(whole[: len(whole) * 2 // 3])  # a killed writer's file
+    r = subprocess.run([*command("pin-monitor"), "sessions", str(tmp_path), "--json"], capture_output=True, text=True,
+                       timeout=60, check=False)
+    assert r.returncode == 0, r.stderr
+    rows = {Path(row["path"]).name: row for row in json.loads(r.stdout)}
+    assert rows["session1.mcap"]["status"] == "ok" and rows["session1.mcap"]["final_state"] == {"r1": "TARGET_REACHED"}
+    assert rows["session1.mcap"]["final_tip_error_mm"]["r1"][0] == pytest.approx(0.12)
+    assert rows["session1.mcap"]["alarms"] == 0 and rows["session1.mcap"]["gaps"] == 0
+    assert rows["session1.mcap"]["messages"] == 100 and rows["session1.mcap"]["duration_s"] == pytest.approx(0.49)
+    assert rows["session2.mcap"]["final_state"] == {"r1": "ABORTED"} and rows["session2.mcap"]["alarms"] == 1
+    assert rows["session3.mcap"]["status"] == "needs recover"
+    text = subprocess.run([*command("pin-monitor"), "sessions", str(tmp_path)], capture_output=True, text=True,
+                          timeout=60, check=False).stdout
+    assert "3 session file(s)" in text and "needs recover" in text and "r1:TARGET_REACHED" in text
