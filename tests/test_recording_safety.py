@@ -329,3 +329,16 @@ def test_sessions_lists_every_recording_from_its_summary_and_flags_the_ones_to_r
     text = subprocess.run([*command("pin-monitor"), "sessions", str(tmp_path)], capture_output=True, text=True,
                           timeout=60, check=False).stdout
     assert "3 session file(s)" in text and "needs recover" in text and "r1:TARGET_REACHED" in text
+
+
+def test_info_reads_a_large_session_in_bounded_memory(tmp_path: Path) -> None:
+    """300 MB of incompressible messages: info's peak memory stays within a few chunks of the interpreter's
+    own (unbounded, it grew by the file's size: bench.info_memory)."""
+    from bench.info_memory import measure, write
+
+    path = tmp_path / "big.mcap"
+    write(path, 0.3)
+    _took, base_mb, _ = measure([*command("pin-monitor"), "--help"])
+    _took, info_mb, code = measure([*command("pin-monitor"), "info", str(path), "--events", "0"])
+    assert code == 0
+    assert path.stat().st_size > 250e6 and info_mb - base_mb < 60, (base_mb, info_mb)  # a few chunks, not the file
