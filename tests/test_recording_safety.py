@@ -21,14 +21,10 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bench.stack import States
-from monitor.operator import Operator
-from monitor.station import Station
-from protocol import codec
-from protocol.messages import CommandKind, DeviceState, Heading
-from tests.conftest import (
+from bench.stack import (
     STATION_ID,
     Procs,
+    States,
     command,
     free_port,
     liveliness_present,
@@ -36,6 +32,10 @@ from tests.conftest import (
     wait_for,
     zenoh_config,
 )
+from monitor.operator import Operator
+from monitor.station import Station
+from protocol import codec
+from protocol.messages import CommandKind, DeviceState, Heading
 
 
 @pytest.fixture()
