@@ -112,7 +112,6 @@ class NeedleEstimator:
         self._history: deque[tuple[float, float, float]] = deque(maxlen=1200)  # (t, tip x, tip y) predicted
         self.divergences = 0
         self.fixes_gated = 0  # fixes the outlier gate rejected, ever (published on the state key)
-        self.gated_in_row = 0  # ... since the last fix it accepted
         filter_kernels.warm_up()  # compiled (or loaded from the cache) now, not in the first period
         self.reset()
 
@@ -133,7 +132,7 @@ class NeedleEstimator:
         self._t_prev: float | None = None
         self._tick = 0
         self._last_fix_s = -math.inf
-        self.gated_in_row = 0
+        self.gated_in_row = 0  # fixes the gate rejected since the last it accepted
         self._axial_bias = 0.0
         self._axial_tared = False
         self._statics: Statics | None = None
@@ -297,13 +296,8 @@ class NeedleEstimator:
             return False
         innovation = np.array([fix.x_m - pred[0], fix.y_m - pred[1]])
         h = np.vstack([hx, hy])
-        r = np.eye(2) * fix.sigma_m**2
-        # the outlier gate: the squared Mahalanobis distance of the innovation under its covariance
-        s_cov = h @ self.P @ h.T + r
-        try:
-            d2 = float(innovation @ np.linalg.solve(s_cov, innovation))
-        except np.linalg.LinAlgError:
-            d2 = math.inf
+        # the outlier gate: the innovation's squared Mahalanobis distance, in the update itself
+        d2 = self._kalman(h, innovation, np.eye(2) * fix.sigma_m**2, self._cfg.imaging_gate)
         if not d2 <= self._cfg.imaging_gate:
             self.fixes_gated += 1
             self.gated_in_row += 1
@@ -313,14 +307,14 @@ class NeedleEstimator:
                                math.hypot(*innovation) * 1e3, d2, self._cfg.imaging_gate, self.gated_in_row)
             return False
         self.gated_in_row = 0
-        self._kalman(h, innovation, r)
         return True
 
-    def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray) -> None:
+    def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, gate: float = math.inf) -> float:
         # Joseph form, compiled (device/filter_kernels.py); a singular innovation covariance skips the update
-        z, p, done = filter_kernels.kalman(self.z, self.P, np.ascontiguousarray(h), innovation, r)
+        z, p, done, d2 = filter_kernels.kalman(self.z, self.P, np.ascontiguousarray(h), innovation, r, gate)
         if done:
             self.z, self.P = z, p
+        return float(d2)
 
     def _estimate(self, st: Statics, meas: Measurements, hx: np.ndarray, hy: np.ndarray, c: float, sn: float,
                   fb_eff: float, f_w: float, now_s: float) -> TipEstimate:

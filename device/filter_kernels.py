@@ -91,19 +91,23 @@ def predict(z: np.ndarray, p: np.ndarray, n: int, ig: int, ib: int, ibias: int, 
 
 
 @njit(cache=True)
-def kalman(z: np.ndarray, p: np.ndarray, h: np.ndarray, innovation: np.ndarray,
-           r: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-    """A measurement update in Joseph form (stays symmetric positive): (z, P, done). ``done`` is False
-    when the innovation's covariance is singular (the update is skipped)."""
+def kalman(z: np.ndarray, p: np.ndarray, h: np.ndarray, innovation: np.ndarray, r: np.ndarray,
+           gate: float) -> tuple[np.ndarray, np.ndarray, bool, float]:
+    """A measurement update in Joseph form (stays symmetric positive): (z, P, done, d2). ``d2`` is the
+    innovation's squared Mahalanobis distance under its covariance; the update is skipped (``done``
+    False) when that exceeds ``gate`` (an outlier; inf: never) or the covariance is singular (d2 inf)."""
     ph = p @ h.T
     s = h @ ph + r
     if abs(np.linalg.det(s)) < 1e-300:
-        return z, p, False
+        return z, p, False, np.inf
+    d2 = innovation @ np.linalg.solve(s, innovation)
+    if not d2 <= gate:
+        return z, p, False, d2
     gain = np.linalg.solve(s, ph.T).T
     z_new = z + gain @ innovation
     ikh = np.eye(z.shape[0]) - gain @ h
     p_new = ikh @ p @ ikh.T + gain @ r @ gain.T
-    return z_new, 0.5 * (p_new + p_new.T), True
+    return z_new, 0.5 * (p_new + p_new.T), True, d2
 
 
 def warm_up() -> None:
@@ -114,4 +118,4 @@ def warm_up() -> None:
     v = np.ones(n)
     predict(np.zeros(dim), np.eye(dim), n, 2 * n + 4, 2 * n + 6, 2 * n + 7, e, v, v, v, e, e, e, v, v, 0.2, 1e-5,
             2e-3, 1e-5, 1.0, 0.0, 0.1, 10.0, 2e-5, 1.6e-5)
-    kalman(np.zeros(dim), np.eye(dim), np.ones((2, dim)), np.zeros(2), np.eye(2))
+    kalman(np.zeros(dim), np.eye(dim), np.ones((2, dim)), np.zeros(2), np.eye(2), np.inf)
