@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     from device.errors import BusError, ConfigError, ControllerError
     from device.estimator import NeedleEstimator
     from device.loop import ControlLoop
-    from device.node import CommandPolicy, DeviceNode
+    from device.node import DeviceNode
     from device.supervisor import Supervisor
     from device.telemetry import PhaseLog, TelemetryBuilder, ThreadedTelemetry
     from protocol import transport
@@ -153,12 +153,10 @@ def main(argv: list[str] | None = None) -> int:
         info = DeviceInfo(robot_id=config.robot_id, seq=0, t_ns=time.time_ns(), software_version=__version__,
                           controller=controller.name, period_s=config.loop.period_s,
                           config_json=config.model_dump_json())
-        sec = config.security
         node = DeviceNode(session, robot_id=config.robot_id, supervisor=supervisor, estimator=estimator,
                           imaging_max_age_s=config.zenoh.imaging_max_age_s,
                           imaging_max_future_s=config.zenoh.imaging_max_future_s,
-                          policy=CommandPolicy(max_age_s=sec.command_max_age_s, max_future_s=sec.command_max_future_s,
-                                               remembered=sec.remembered_commands),
+                          security=config.security,
                           abort_ack_timeout_s=max(0.02, 5 * config.loop.period_s), info=info,
                           on_monitor_lost=config.safety.on_monitor_lost, require_monitor=config.safety.require_monitor)
         phases = PhaseLog()

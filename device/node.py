@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from device.config import SecurityConfig
 from device.estimator import NeedleEstimator
 from device.supervisor import Supervisor
 from protocol import keys
@@ -57,15 +58,6 @@ logger = logging.getLogger(__name__)
 _ANYONE_RESETS = frozenset({DeviceState.IDLE, DeviceState.ABORTED, DeviceState.FAULT})
 
 
-@dataclass(frozen=True, kw_only=True)
-class CommandPolicy:
-    """The device's own command checks (``security`` in the device config)."""
-
-    max_age_s: float = 2.0
-    max_future_s: float = 0.5
-    remembered: int = 4096
-
-
 @dataclass
 class _Seen:
     """A command id's first handling: its acknowledgement once it is known."""
@@ -80,11 +72,11 @@ class DeviceNode:
     def __init__(self, session: zenoh.Session, *, robot_id: str, supervisor: Supervisor,
                  estimator: NeedleEstimator, abort_ack_timeout_s: float, info: DeviceInfo | None = None,
                  on_monitor_lost: str = "hold", require_monitor: bool = True, imaging_max_age_s: float = 0.5,
-                 imaging_max_future_s: float = 0.05, policy: CommandPolicy | None = None) -> None:
+                 imaging_max_future_s: float = 0.05, security: SecurityConfig | None = None) -> None:
         self._session = session
         self._imaging_max_age_s = imaging_max_age_s
         self._imaging_max_future_s = imaging_max_future_s
-        self._policy = policy or CommandPolicy()
+        self._security = security or SecurityConfig()
         self._seen: OrderedDict[str, _Seen] = OrderedDict()
         self._seen_lock = threading.Lock()
         self._owner: str | None = None  # the station that armed the robot, until a reset
@@ -225,10 +217,11 @@ class DeviceNode:
         if cmd.command is CommandKind.ABORT:
             return None
         age_s = (time.time_ns() - cmd.t_ns) / 1e9
-        if age_s > self._policy.max_age_s:
-            return f"stale: stamped {age_s:.2f} s ago (more than {self._policy.max_age_s:g} s)"
-        if age_s < -self._policy.max_future_s:
-            return f"stamped {-age_s:.2f} s ahead of the device's clock (more than {self._policy.max_future_s:g} s)"
+        sec = self._security
+        if age_s > sec.command_max_age_s:
+            return f"stale: stamped {age_s:.2f} s ago (more than {sec.command_max_age_s:g} s)"
+        if age_s < -sec.command_max_future_s:
+            return f"stamped {-age_s:.2f} s ahead of the device's clock (more than {sec.command_max_future_s:g} s)"
         owner, state = self._owner, self._supervisor.state
         anyone_resets = cmd.command is CommandKind.RESET and state in _ANYONE_RESETS
         if owner is not None and station != owner and not anyone_resets and state is not DeviceState.IDLE:
@@ -256,7 +249,7 @@ class DeviceNode:
             first = self._seen.get(cmd.command_id)
             if first is None:
                 mine = self._seen[cmd.command_id] = _Seen()
-                while len(self._seen) > self._policy.remembered:
+                while len(self._seen) > self._security.remembered_commands:
                     self._seen.popitem(last=False)
         if first is not None:
             if via == "query":

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import pytest
 import zenoh
 
-from device.config import DeviceConfig
+from device.config import DeviceConfig, SecurityConfig
 from device.estimator import NeedleEstimator
-from device.node import CommandPolicy, DeviceNode
+from device.node import DeviceNode
 from device.supervisor import Supervisor
 from monitor.operator import Operator
 from protocol import codec, keys
@@ -47,7 +47,8 @@ def rig() -> Iterator[Rig]:
         sup = Supervisor(max_depth_m=0.1, max_target_offset_m=0.0025)
         estimator = NeedleEstimator(cfg.needle, cfg.estimator)
         node = DeviceNode(device, robot_id="r1", supervisor=sup, estimator=estimator, abort_ack_timeout_s=0.02,
-                          policy=CommandPolicy(max_age_s=2.0, max_future_s=0.5, remembered=64))
+                          security=SecurityConfig(command_max_age_s=2.0, command_max_future_s=0.5,
+                                                   remembered_commands=64))
         node.announce()
         try:
             yield Rig(node, sup, estimator, device, other, endpoint)
