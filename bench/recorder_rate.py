@@ -47,9 +47,7 @@ examples = [
                      rotation_velocity_cmd_rad_s=0.0),
     Event(**base, kind=EventKind.INFO, state=DeviceState.INSERTING, detail="bench"),
 ]
-conf = zenoh.Config()
-for p, v in transport.session_settings(transport.ZenohArgs(mode="client", connect=(endpoint,))):
-    conf.insert_json5(p, v)
+conf = transport.build_config(zenoh.Config, transport.ZenohArgs(mode="client", connect=(endpoint,)))
 topics = ("tip_pose", "wrench", "heading", "state", "controller", "events")
 with zenoh.open(conf) as s:
     pubs = [s.declare_publisher(f"pin/{robot}/{t}", congestion_control=zenoh.CongestionControl.DROP,

@@ -69,15 +69,14 @@ def _run(secure: bool, tmp: Path, ns: argparse.Namespace) -> dict[str, list[floa
         def connect_as(identity: str) -> list[str]:
             return ["--zenoh-config", str(pki_dir / f"{identity}.json5")]
 
-        conf = zenoh.Config.from_file(str(pki_dir / f"station.{STATION_ID}.json5"))
-        transport.apply_settings(conf, transport.ZenohArgs(config_file="station"))
+        conf = transport.build_config(zenoh.Config, transport.ZenohArgs(
+            config_file=str(pki_dir / f"station.{STATION_ID}.json5")))
         device_args: tuple[str, ...] = ("--require-tls",)
     else:
         endpoint = f"tcp/127.0.0.1:{port}"
         router_args = ["--listen", endpoint]
         connect_as = None
-        conf = zenoh.Config()
-        transport.apply_settings(conf, transport.ZenohArgs(mode="client", connect=(endpoint,)))
+        conf = transport.build_config(zenoh.Config, transport.ZenohArgs(mode="client", connect=(endpoint,)))
         device_args = ()
     try:
         procs.start("router", [*command("pin-monitor"), "router", *router_args])

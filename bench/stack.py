@@ -58,10 +58,7 @@ def command(name: str) -> list[str]:
 
 
 def zenoh_config(*, mode: str, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> zenoh.Config:
-    conf = zenoh.Config()
-    for path, value in transport.session_settings(transport.ZenohArgs(mode=mode, listen=listen, connect=connect)):
-        conf.insert_json5(path, value)
-    return conf
+    return transport.build_config(zenoh.Config, transport.ZenohArgs(mode=mode, listen=listen, connect=connect))
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str, interval_s: float = 0.02) -> None:

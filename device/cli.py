@@ -114,8 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     from protocol.errors import TransportError
 
     try:
-        zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
-        transport.apply_settings(zconf, zargs)
+        zconf = transport.build_config(zenoh.Config, zargs)
         if config.security.require_tls:
             transport.require_tls(zconf)
     except (TransportError, zenoh.ZError) as exc:

@@ -155,10 +155,9 @@ def _session(ns: argparse.Namespace):  # noqa: ANN202 - zenoh is imported lazily
 
     zargs = transport.zenoh_args_from(ns)
     try:
-        conf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
+        conf = transport.build_config(zenoh.Config, zargs)
     except zenoh.ZError as exc:
         raise TransportError(f"zenoh config {zargs.config_file}: {exc}") from exc
-    transport.apply_settings(conf, zargs)
     logger.info("%s", transport.describe(zargs))
     return zenoh.open(conf)
 

@@ -1,7 +1,7 @@
 """How every PIN process reaches the Zenoh network: shared CLI flags and session settings.
 
 Kept free of the zenoh import (the contract has no runtime dependencies but pydantic): each process
-makes a ``zenoh.Config`` (from its file, if any) and hands it to :func:`apply_settings`.
+builds its ``zenoh.Config`` with :func:`build_config`, handing in the ``zenoh.Config`` class.
 
 Defaults are the safe ones for a hospital LAN and for CI: multicast scouting off (nothing is
 discovered that was not named), no listening socket unless one is named (a Zenoh peer otherwise
@@ -16,7 +16,7 @@ import argparse
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 from protocol.errors import TransportError
 
@@ -127,6 +127,22 @@ class ZenohConfigLike(Protocol):
     def insert_json5(self, key: str, value: str) -> None: ...
 
 
+C = TypeVar("C", bound=ZenohConfigLike)
+
+
+def build_config(config_type: Callable[[], C], args: ZenohArgs) -> C:
+    """The session's config: ``config_type`` is ``zenoh.Config``; its ``from_file`` reads
+    ``args.config_file`` if there is one, then :func:`apply_settings` puts PIN's settings on top.
+
+    Raises:
+        TransportError: If Zenoh refuses a setting. A config file Zenoh cannot read raises its own
+            ``zenoh.ZError``.
+    """
+    conf = config_type.from_file(args.config_file) if args.config_file else config_type()  # type: ignore[attr-defined]
+    apply_settings(conf, args)
+    return conf
+
+
 def apply_settings(conf: ZenohConfigLike, args: ZenohArgs) -> None:
     """Insert :func:`session_settings` into ``conf`` (a ``zenoh.Config``, fresh or from ``args.config_file``).
 
@@ -157,15 +173,17 @@ def tls_problems(get_json: Callable[[str], str]) -> list[str]:
     """Why a session's config is not mutual TLS, empty if it is; ``get_json`` reads one key as JSON
     (``zenoh.Config.get_json``). Every endpoint must be ``tls/``, mutual TLS enabled, and the CA and
     this process's own certificate and key named."""
-    problems = []
-    for what in ("connect", "listen"):
+    def endpoints(what: str) -> list[str] | None:  # None: Zenoh's per-mode default, not a named list
         raw = json.loads(get_json(f"{what}/endpoints") or "[]")
-        endpoints = raw if isinstance(raw, list) else []
-        plain = [e for e in endpoints if not str(e).startswith("tls/")]
+        return [str(e) for e in raw] if isinstance(raw, list) else None
+
+    problems = []
+    connect, listen = endpoints("connect"), endpoints("listen")
+    for what, named in (("connect", connect), ("listen", listen)):
+        plain = [e for e in named or [] if not e.startswith("tls/")]
         if plain:
             problems.append(f"{what} endpoints {plain} are not tls/")
-    connect = json.loads(get_json("connect/endpoints") or "[]")
-    if not connect and not isinstance(json.loads(get_json("listen/endpoints") or "[]"), list):
+    if not connect and listen is None:
         problems.append("no endpoint named")
     tls = "transport/link/tls/"
     if json.loads(get_json(tls + "enable_mtls") or "null") is not True:

@@ -84,8 +84,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
         scenario = load_scenario(ns.scenario, {"noise.seed": ns.seed} if ns.seed is not None else None)
         config = HardwareConfig(robot_id=ns.robot_id, sync_period_s=ns.sync_period_ms / 1e3, scenario=scenario)
         zargs = transport.zenoh_args_from(ns)
-        zconf = zenoh.Config.from_file(zargs.config_file) if zargs.config_file else zenoh.Config()
-        transport.apply_settings(zconf, zargs)
+        zconf = transport.build_config(zenoh.Config, zargs)
         forces = forces_from_session(ns.forces) if ns.forces else None
     except (SimError, ValueError, TransportError, zenoh.ZError) as exc:
         print(f"pin-sim hardware: {exc}", file=sys.stderr)

@@ -168,8 +168,7 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         def connect_as(identity: str) -> list[str]:
             return ["--zenoh-config", str(pki_dir / f"{identity}.json5")]
 
-        conf = zenoh.Config.from_file(str(pki_dir / "router.json5"))
-        transport.apply_settings(conf, transport.ZenohArgs(config_file=str(pki_dir / "router.json5")))
+        conf = transport.build_config(zenoh.Config, transport.ZenohArgs(config_file=str(pki_dir / "router.json5")))
         print(f"PIN demo (secure): Zenoh router on {endpoint}, mutual TLS, access control from "
               f"{pki_dir / 'router.json5'}", flush=True)
         print(f"  watch it with the observer's identity: pin-monitor record --robot {ROBOT_ID} --zenoh-config "
@@ -180,8 +179,7 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
             return ["--connect", endpoint, *station_id]
 
         print(f"PIN demo: Zenoh router on {endpoint} (connect any peer or client there to watch r1)", flush=True)
-        conf = zenoh.Config()
-        transport.apply_settings(conf, transport.ZenohArgs(mode="router", listen=(endpoint,)))
+        conf = transport.build_config(zenoh.Config, transport.ZenohArgs(mode="router", listen=(endpoint,)))
     station = f"station.{SECURE_STATION}"
     try:
         router = zenoh.open(conf)

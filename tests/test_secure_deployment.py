@@ -32,7 +32,7 @@ from mcap.reader import make_reader
 from monitor import pki
 from protocol import codec, keys, transport
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, ImagingTip, TipPose, Vector3
-from tests.conftest import Procs, command, wait_for
+from tests.conftest import Procs, command, liveliness_present, wait_for
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0, reason="network namespaces need root (CI has it)")
 
@@ -106,22 +106,18 @@ class Site:
         self.procs.start("station", in_ns(self.hosts.station, [
             *command("pin-monitor"), "record", "--robot", "r1", "--out", str(self.out / folder), "--no-rrd",
             "--zenoh-config", str(self.pki_dir / "station.s1.json5"), "--connect", f"tls/{ROBOT_STATION[0]}:7447"]))
-        wait_for(lambda: _alive(self.observer, "pin/r1/alive/monitor/s1"), 30, "the station's token")
+        wait_for(lambda: liveliness_present(self.observer, "pin/r1/alive/monitor/s1"), 30, "the station's token")
 
     @property
     def last(self) -> DeviceStatus:
         return self.states[-1]
 
 
-def _alive(session: zenoh.Session, selector: str) -> bool:
-    return any(r.ok is not None for r in session.liveliness().get(selector, timeout=0.5))
-
-
 def client(pki_dir: Path, name: str, *, connect: str = f"tls/{ROBOT_THIRD[0]}:7447",
            timeout_ms: int | None = None, config: Path | None = None) -> zenoh.Config:
     """A client config from the PKI's file for ``name``, connecting from this host."""
-    conf = zenoh.Config.from_file(str(config or pki_dir / f"{name}.json5"))
-    transport.apply_settings(conf, transport.ZenohArgs(config_file="x", connect=(connect,)))
+    conf = transport.build_config(zenoh.Config, transport.ZenohArgs(
+        config_file=str(config or pki_dir / f"{name}.json5"), connect=(connect,)))
     if timeout_ms is not None:
         conf.insert_json5("connect/timeout_ms", str(timeout_ms))
     return conf
@@ -169,7 +165,7 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
         procs.start("device", in_ns(hosts.robot, [
             *command("pin-device"), "--robot-id", "r1", "--can-port", str(can_port), "--period-ms", f"{PERIOD_MS:g}",
             "--require-tls", "--zenoh-config", str(pki_dir / "device.r1.json5")]))
-        wait_for(lambda: _alive(observer, "pin/r1/alive/device"), 60, "the device, seen by the observer")
+        wait_for(lambda: liveliness_present(observer, "pin/r1/alive/device"), 60, "the device, seen by the observer")
         wait_for(lambda: bool(states), 10, "telemetry at the observer")
         s = Site(hosts, pki_dir, tmp, procs, can_port, observer, states, tips)
         s.start_station("station")
@@ -229,8 +225,8 @@ def _device_unchanged(site: Site, since: int, state: DeviceState) -> None:
 def test_who_is_not_authenticated_cannot_connect_and_changes_nothing(site: Site, tmp_path: Path, who: str) -> None:
     since = len(site.states)
     if who == "plain tcp":
-        conf = zenoh.Config()
-        transport.apply_settings(conf, transport.ZenohArgs(mode="client", connect=(f"tcp/{ROBOT_THIRD[0]}:7447",)))
+        conf = transport.build_config(zenoh.Config, transport.ZenohArgs(mode="client",
+                                                                        connect=(f"tcp/{ROBOT_THIRD[0]}:7447",)))
         conf.insert_json5("connect/timeout_ms", "2000")
     elif who == "another CA":
         other = pki.init(tmp_path / "rogue", pki.identities_from(stations=["s1"]))
@@ -348,11 +344,11 @@ def test_the_station_that_armed_hung_by_sigstop_holds_the_device_within_1_s(site
             held = next(m for m in site.states if m.state is DeviceState.HOLD and m.t_ns > t_stop_ns)
             assert held.reason_code.value == "MONITOR_LOST" and "station s1, which armed r1" in held.reason
             assert (held.t_ns - t_stop_ns) / 1e9 < 1.0  # the lease kept from PIN's defaults over the config file
-            assert _alive(site.observer, "pin/r1/alive/monitor/s2")  # the other station stayed connected
+            assert liveliness_present(site.observer, "pin/r1/alive/monitor/s2")  # the other station stayed connected
         finally:
             os.kill(station.pid, signal.SIGCONT)
         token.undeclare()
-    wait_for(lambda: _alive(site.observer, "pin/r1/alive/monitor/s1"), 10, "the station back")
+    wait_for(lambda: liveliness_present(site.observer, "pin/r1/alive/monitor/s1"), 10, "the station back")
     r = site.station_cmd("command", "reset", "--robot", "r1", "--wait-state", "IDLE")
     assert r.returncode == 0, r.stdout + r.stderr
 
