@@ -185,15 +185,15 @@ def identity_of_certificate(path: Path) -> Identity | None:
 
 def identity_of_config(path: Path) -> Identity | None:
     """The identity a Zenoh config file connects as (its ``connect_certificate``), or None."""
+    import zenoh
+
     try:
-        text = path.read_text()
-    except OSError:
+        cert = json.loads(zenoh.Config.from_file(str(path)).get_json("transport/link/tls/connect_certificate"))
+    except (zenoh.ZError, ValueError):
         return None
-    match = re.search(r'"?connect_certificate"?\s*:\s*"([^"]+)"', text)
-    if match is None:
+    if not isinstance(cert, str):
         return None
-    cert = Path(match.group(1))
-    return identity_of_certificate(cert if cert.is_absolute() else path.parent / cert)
+    return identity_of_certificate(Path(cert) if Path(cert).is_absolute() else path.parent / cert)
 
 
 # --- the access-control policy ------------------------------------------------------------------
