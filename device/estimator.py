@@ -298,7 +298,7 @@ class NeedleEstimator:
         h = np.vstack([hx, hy])
         # the outlier gate: the innovation's squared Mahalanobis distance, in the update itself
         d2 = self._kalman(h, innovation, np.eye(2) * fix.sigma_m**2, self._cfg.imaging_gate)
-        if not d2 <= self._cfg.imaging_gate:
+        if d2 > self._cfg.imaging_gate:  # as the kernel decides (a singular covariance: d2 inf)
             self.fixes_gated += 1
             self.gated_in_row += 1
             if self.gated_in_row == 1 or self.gated_in_row % 10 == 0:

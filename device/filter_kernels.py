@@ -95,15 +95,18 @@ def kalman(z: np.ndarray, p: np.ndarray, h: np.ndarray, innovation: np.ndarray, 
            gate: float) -> tuple[np.ndarray, np.ndarray, bool, float]:
     """A measurement update in Joseph form (stays symmetric positive): (z, P, done, d2). ``d2`` is the
     innovation's squared Mahalanobis distance under its covariance; the update is skipped (``done``
-    False) when that exceeds ``gate`` (an outlier; inf: never) or the covariance is singular (d2 inf)."""
+    False) when that exceeds ``gate`` (an outlier; inf: never) or the covariance is singular (d2 inf).
+    A non-finite innovation is not gated: its update makes the state non-finite, which the estimator
+    detects (ESTIMATOR_DIVERGED)."""
     ph = p @ h.T
     s = h @ ph + r
     if abs(np.linalg.det(s)) < 1e-300:
         return z, p, False, np.inf
-    d2 = innovation @ np.linalg.solve(s, innovation)
-    if not d2 <= gate:
+    s_inv = np.linalg.inv(s)  # s is finite here; the innovation may not be (a diverged state)
+    d2 = innovation @ s_inv @ innovation
+    if d2 > gate:
         return z, p, False, d2
-    gain = np.linalg.solve(s, ph.T).T
+    gain = ph @ s_inv
     z_new = z + gain @ innovation
     ikh = np.eye(z.shape[0]) - gain @ h
     p_new = ikh @ p @ ikh.T + gain @ r @ gain.T
