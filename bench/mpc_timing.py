@@ -1,13 +1,16 @@
-"""MPC step time in closed loop: p50 / p99 / max over at least 10 000 solves.
+"""MPC step time in closed loop: p50 / p99 / max over at least 10 000 solves, and the RTI call alone.
 
     python -m bench.mpc_timing [--solves 10000] [--scenario realistic] [--depth-mm 100] [--jobs 1]
 
-Runs lockstep insertions (bench.study's rig: the device's loop, estimator and MPC against the
-emulated hardware) until enough MPC solves were timed. Each figure is the wall time of the
-controller's step in a period where it solved (model maps, parameters, candidate warm starts, the
-compiled RTI step through ``Function.buffer()``, checks), as the device publishes it in
-``compute_time_s``. Also printed: the compiled RTI call alone, timed on the states of the same runs.
+Runs lockstep insertions (bench.lockstep: the device's loop, estimator and MPC against the emulated
+hardware) until enough MPC solves were timed. Each figure is the wall time of the controller's step
+in a period where it solved (model maps, parameters, candidate warm starts, the compiled RTI step
+through ``Function.buffer()``, checks), as the device publishes it in ``compute_time_s``.
+
+Then the compiled RTI call alone, timed again on the inputs of every solve those runs made (their
+states, warm starts, bounds and duals, recorded as they ran), each replayed once, in run order.
 Run it on an otherwise idle machine with ``--jobs 1`` for the figure; more jobs share the cores.
+Percentiles: protocol.stats (nearest rank).
 """
 
 from __future__ import annotations
@@ -20,36 +23,41 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from bench.study import run_once
+from bench.lockstep import LockstepRig, run_once
+from bench.stack import cpu_model
 from device.config import load_config
-from device.mpc import make_solver
+from device.mpc import NonlinearMpc, make_solver
+from protocol.stats import percentile
 from sim.scenario import load_scenario
 
 
-def _runs(args: tuple[str, float, int]) -> list[float]:
+def _run(args: tuple[str, float, int]) -> tuple[list[float], list[dict[str, np.ndarray]]]:
+    """One insertion: the MPC step times, and the RTI call's inputs of every solve it made."""
     scenario, depth_m, seed = args
-    return run_once(load_scenario(scenario), "mpc", depth_m, seed).compute_s
+    recorded: list[dict[str, np.ndarray]] = []
+
+    def instrument(rig: LockstepRig) -> None:
+        if not isinstance(rig.controller, NonlinearMpc):
+            raise TypeError(f"expected the MPC, got {rig.controller.name}")
+        solver = rig.controller.solver
+        call = solver.run
+
+        def recording() -> None:
+            recorded.append(solver.inputs())
+            call()
+
+        solver.run = recording  # type: ignore[method-assign]
+
+    run = run_once(load_scenario(scenario), "mpc", depth_m, seed, on_rig=instrument)
+    return run.compute_s, recorded
 
 
-def _rti_call_times(n: int) -> list[float]:
-    """The compiled RTI step alone, from one realistic state, warm-started as in the loop."""
-    from device.controller import ControlInputs
-    from device.estimator import ModelState
-    from device.mpc import NonlinearMpc
-    from device.needle_model import NeedleModel
-
-    config = load_config()
-    solver, _fn = make_solver(config)
-    mpc = NonlinearMpc(config, solver=solver)
-    model = NeedleModel(config.needle)
-    st = model.statics(0.04, 1.0)
-    est = ModelState(s_m=0.04, phi_rad=0.5, m_x=3e-4 * st.phi_bar,
-                     m_y=-2e-4 * st.phi_bar, guide_offset_m=(3e-4, -2e-4), bevel_force_n=0.15, axial_force_n=1.0,
-                     statics=st)
-    mpc.step(ControlInputs(depth_m=0.04, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
-                           phi_rad=0.5, dt_s=1.0 / config.mpc.rate_hz, model=est))
+def _replay(states: list[dict[str, np.ndarray]]) -> list[float]:
+    """The compiled RTI call alone on each recorded input, once each."""
+    solver, _fn = make_solver(load_config())
     times = []
-    for _ in range(n):
+    for inputs in states:
+        solver.load(inputs)
         t0 = time.perf_counter()
         solver.run()
         times.append(time.perf_counter() - t0)
@@ -57,9 +65,9 @@ def _rti_call_times(n: int) -> list[float]:
 
 
 def _pcts(values: list[float]) -> str:
-    v = np.array(values) * 1e3
-    return (f"p50 {np.percentile(v, 50):.3f} ms, p90 {np.percentile(v, 90):.3f} ms, p99 {np.percentile(v, 99):.3f} ms, "
-            f"max {v.max():.3f} ms (n = {len(v)})")
+    v = [x * 1e3 for x in values]
+    return (f"p50 {percentile(v, 0.5):.3f} ms, p90 {percentile(v, 0.9):.3f} ms, p99 {percentile(v, 0.99):.3f} ms, "
+            f"max {max(v):.3f} ms (n = {len(v)})")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,19 +78,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=1)
     ns = p.parse_args(argv)
     make_solver(load_config())  # compile (or load) once before timing
-    per_run = max(1, int(ns.depth_mm / 10.0 * load_config().mpc.rate_hz))  # ~10 mm/s
-    seeds = range((ns.solves + per_run - 1) // per_run + 1)
     times: list[float] = []
+    states: list[dict[str, np.ndarray]] = []
     t0 = time.perf_counter()
+    seed = 0
     with ProcessPoolExecutor(max_workers=ns.jobs) as pool:
-        for batch in pool.map(_runs, [(ns.scenario, ns.depth_mm / 1e3, s) for s in seeds]):
-            times.extend(batch)
-    print(f"MPC step in closed loop ({ns.scenario}, {ns.depth_mm:.0f} mm, {len(seeds)} insertions, "
+        while len(times) < ns.solves:
+            batch = range(seed, seed + max(1, ns.jobs))
+            seed += len(batch)
+            for step_times, recorded in pool.map(_run, [(ns.scenario, ns.depth_mm / 1e3, s) for s in batch]):
+                times.extend(step_times)
+                states.extend(recorded)
+    print(f"CPU: {cpu_model()}")
+    print(f"MPC step in closed loop ({ns.scenario}, {ns.depth_mm:.0f} mm, {seed} insertions, seeds 0-{seed - 1}, "
           f"{time.perf_counter() - t0:.0f} s): {_pcts(times)}")
-    rti = _rti_call_times(10_000)
-    print(f"compiled RTI call alone: {_pcts(rti)}")
+    rti = _replay(states)
+    print(f"compiled RTI call alone, replayed on those runs' {len(states)} recorded solves: {_pcts(rti)}")
     print(f"mean MPC step {statistics.fmean(times) * 1e3:.3f} ms; share under 0.5 ms: "
-          f"{100 * np.mean(np.array(times) < 5e-4):.1f} %")
+          f"{100 * sum(t < 5e-4 for t in times) / len(times):.1f} %")
     return 0
 
 

@@ -20,12 +20,7 @@ from protocol import can_frames as cf
 from protocol import codec, keys, transport
 from protocol.cia402 import Controlword
 from protocol.messages import DeviceState, DeviceStatus, SimFault
-
-
-def percentile(values: list[float], q: float) -> float:
-    """The ``q`` quantile (0..1) of ``values``, the sample at rank floor(q (n - 1)), no interpolation."""
-    v = sorted(values)
-    return v[min(len(v) - 1, int(q * (len(v) - 1)))]
+from protocol.stats import percentile  # noqa: F401 (the benches' one definition, re-exported)
 
 
 def cpu_model() -> str:

@@ -1,26 +1,37 @@
-"""The accuracy study: the device's own controller against the sim, in lockstep, faster than real time.
+"""The accuracy study: the device's own controllers against the sim, in lockstep, faster than real time.
 
     python -m bench.study --scenario paper|realistic|stress|FILE [--depths-mm 40,50,...,100]
-        [--controllers mpc,mpc-no-rotation,pid,open-loop,flip,duty-cycle] [--seeds N] [--jobs J]
-        [--device-config FILE] --json OUT.json [--plots DIR]
+        [--controllers mpc,mpc-no-rotation,pid,open-loop,flip,duty-cycle] [--seeds 30]
+        [--seed-base 1000] [--jobs J] [--device-config FILE] --json OUT.json [--plots DIR]
 
-The same code as the live loop (``device.loop.ControlLoop`` with its CAN master, supervisor,
-estimator and controller) runs against the emulated hardware (``sim.hardware.EmulatedHardware``: the
-plant, the CANopen nodes, the sensors) over python-can's in-process ``virtual`` bus, so frame
-encoding and quantisation are part of it. Lockstep: every SYNC the device sends is handled by the
-nodes before the device reads the bus, and both sides' clocks are the plant's time. Every controller
-sees the same seeds (the plant randomisation of physics.md's protocol). Errors are the true tip
-minus the (moving) target, taken once the tip has come to rest after the insertion (SETTLE_S).
+Each run is ``bench.lockstep.run_once``: the device's loop, estimator and controller against the
+emulated hardware, scored from the plant's truth, which the device never sees. Every controller sees
+the same seeds (the plant randomisation of physics.md's protocol), drawn from the evaluation seeds
+(``EVALUATION_SEED_BASE`` on); the controllers' parameters were tuned by bench/tune.py on the tuning
+seeds below it, so no figure here comes from the seeds the parameters were chosen on.
 
-OUT.json holds one record per (controller, depth): controller, depth_mm, seeds, mean_mm and sd_mm
-(x, y, z), mean_abs_lateral_mm, rms_lateral_mm, p95_lateral_mm, max_lateral_mm (over the seeds'
-final errors), path_max_lateral_mm (largest deviation during the insertion), final_heading_deg,
-flips (half turns of the bevel), peak_force_n, peak_torque_nm (the drives' efforts),
-lateral_force_energy_mj (tissue trauma proxy), mpc_solve_p50_ms / mpc_solve_p99_ms (the
-controller's compute time in the periods it solved), faults. Next to it, OUT.md holds the table
-(the paper's figures side by side) and the plots directory figures like the paper's Figs 4-7.
+A run that did not end at the target (a fault, a hold, out of time) is reported apart: its count,
+its reasons and the success rate. The accuracy statistics are over the runs that succeeded.
+
+OUT.json holds one record per (controller, depth):
+- controller, depth_mm, seeds, faults, fault_reasons, success_rate;
+- the error at rest (the true tip ``SETTLE_S`` after the insertion ends, minus the target):
+  mean_mm and sd_mm (x, y, z), mean_abs_lateral_mm with mean_abs_lateral_ci95_mm (bootstrap),
+  rms_lateral_mm, p95_lateral_mm, max_lateral_mm;
+- the path the tip cut over the second half of the insertion (its distance from the straight line to
+  the target): cut_path_rms_lateral_mm and cut_path_max_lateral_mm (each the mean over seeds of the
+  per-seed figure), cut_path_max_ci95_mm, cut_path_max_p95_mm (95th percentile over seeds of the
+  per-seed max), path_max_lateral_mm (the largest over the whole insertion and every seed);
+- revolutions (mean over seeds; revolutions_max), final_heading_deg, peak_force_n, peak_torque_nm
+  (the drives' efforts), peak_sensor_force_n (the F/T sensor's axial reading), lateral_force_energy_mj;
+- estimate_rest_error_mm (the device's estimate at rest against the true tip, mean);
+- mpc_solve_p50_ms / mpc_solve_p99_ms (the controller's compute time in the periods it solved);
+- for every controller but the MPC: p_value_final_vs_mpc and p_value_path_vs_mpc, the one-sided paired
+  Wilcoxon signed-rank test that the controller's error at rest (its cut-path max) is larger than the
+  MPC's on the same seeds, Holm-corrected across the depths of that controller and metric.
+Percentiles: protocol.stats (nearest rank). Next to it, OUT.md holds the table and the plots
+directory figures like the paper's Figs 4-7.
 """
-
 
 from __future__ import annotations
 
@@ -31,300 +42,183 @@ import os
 import statistics
 import sys
 import time
-import uuid
-from collections import defaultdict
+from collections import Counter, defaultdict
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import can
+import numpy as np
+from scipy import stats as sps
 
-from device.canbus import CanMaster
+from bench.lockstep import SETTLE_S, Run, run_once
 from device.config import DeviceConfig, load_config
 from device.controller import make_controller
-from device.estimator import NeedleEstimator
-from device.loop import ControlLoop
-from device.supervisor import Supervisor
-from device.telemetry import InlineTelemetry, PhaseLog, TelemetryBuilder
-from protocol.codec import Decoder
-from protocol.messages import CommandKind, ControllerStatus, DeviceState, ImagingTip, Message
-from sim.hardware import EmulatedHardware, HardwareConfig
+from protocol.stats import percentile
 from sim.scenario import Scenario, load_scenario
 
-SETTLE_S = 0.3  # after the insertion ends, before the tip error is taken
 PAPER_MM = {"x": -0.09, "y": 0.19, "z": 0.12, "sd": 0.13}
+EVALUATION_SEED_BASE = 1000  # evaluation seeds are this and up; tuning seeds (bench/tune.py) are below
+REFERENCE = "mpc"
+BOOTSTRAP_RESAMPLES = 4000
 
 
-class NullNode:
-    """The publishing surface of ``device.node.DeviceNode`` without Zenoh: keeps compute times only."""
-
-    robot_id = "r1"
-
-    def __init__(self) -> None:
-        self.decoder = Decoder()
-        self._seq: dict[str, int] = defaultdict(int)
-        self.compute_s: list[float] = []
-
-    def next_seq(self, topic: str) -> int:
-        self._seq[topic] += 1
-        return self._seq[topic] - 1
-
-    @property
-    def rejected(self) -> int:
-        return self.decoder.rejected
-
-    def publish(self, _topic: object, msg: Message) -> None:
-        if isinstance(msg, ControllerStatus) and msg.status == "ok" and msg.iterations > 0:
-            self.compute_s.append(msg.compute_time_s)  # the MPC's solves (the held periods cost nothing)
+def bootstrap_ci(values: Sequence[float], *, seed: int = 0) -> tuple[float, float]:
+    """The 95 % confidence interval of the mean of ``values`` (percentile bootstrap); NaN for under 2 values."""
+    if len(values) < 2 or len(set(values)) < 2:
+        m = statistics.fmean(values) if values else math.nan
+        return (m, m)
+    res = sps.bootstrap((np.asarray(values),), np.mean, n_resamples=BOOTSTRAP_RESAMPLES, confidence_level=0.95,
+                        method="percentile", rng=np.random.default_rng(seed))
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
-class Lockstep:
-    """The device's bus: each frame it sends is handled by the emulated nodes before it reads again."""
-
-    def __init__(self, hw: EmulatedHardware, sim_bus: can.BusABC, dev_bus: can.BusABC) -> None:
-        self.hw, self._sim, self._dev = hw, sim_bus, dev_bus
-        self.channel_info = "lockstep virtual bus"
-
-    def time(self) -> float:
-        return self.hw.plant.st.time_s
-
-    def pump(self) -> None:
-        while (msg := self._sim.recv(0)) is not None:
-            self.hw.handle(msg.arbitration_id, bytes(msg.data), self.time())
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._dev.send(msg)
-        self.pump()
-        self.hw.tick_timers(self.time())  # the nodes' heartbeats on the plant's clock
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        self.pump()
-        return self._dev.recv(0)
-
-    def shutdown(self) -> None:
-        self._sim.shutdown()
-        self._dev.shutdown()
+def paired_p_value(baseline: Sequence[float], reference: Sequence[float]) -> float:
+    """One-sided paired Wilcoxon signed-rank test that ``baseline`` exceeds ``reference`` (same seeds)."""
+    diff = np.asarray(baseline) - np.asarray(reference)
+    if len(diff) == 0 or not np.any(diff != 0.0):
+        return 1.0
+    return float(sps.wilcoxon(diff, alternative="greater").pvalue)
 
 
-@dataclass
-class Run:
-    controller: str
-    depth_mm: float
-    seed: int
-    error_mm: tuple[float, float, float] = (math.nan, math.nan, math.nan)
-    path_max_lateral_mm: float = 0.0
-    final_heading_deg: float = 0.0
-    half_turns: float = 0.0
-    peak_force_n: float = 0.0
-    peak_torque_nm: float = 0.0
-    lateral_energy_mj: float = 0.0
-    compute_s: list[float] = field(default_factory=list)
-    state: str = ""
-    reason: str = ""
-    wall_s: float = 0.0
-    trace: dict[str, list[float]] = field(default_factory=dict)
-
-    @property
-    def lateral_mm(self) -> float:
-        return math.hypot(self.error_mm[0], self.error_mm[1])
-
-
-class LockstepRig:
-    """The device's loop (CAN master, supervisor, estimator, controller) and the emulated hardware on
-    one in-process virtual bus, stepped together: what a study run, and a test, drives."""
-
-    def __init__(self, scenario: Scenario, controller: str, depth_m: float, seed: int,
-                 device_config: DeviceConfig | None = None) -> None:
-        sc = scenario.model_copy(update={
-            "noise": scenario.noise.model_copy(update={"seed": seed}),
-            "target": scenario.target.model_copy(update={"depth_mm": depth_m * 1e3}),
-        })
-        base = device_config or load_config()
-        self.config = config = base.model_copy(update={
-            "controller": controller, "loop": base.loop.model_copy(update={"realtime_priority": None})})
-        self.depth_m = depth_m
-        channel = f"study-{uuid.uuid4().hex}"
-        sim_bus = can.Bus(interface="virtual", channel=channel)
-        dev_bus = can.Bus(interface="virtual", channel=channel)
-        self.estimator = NeedleEstimator(config.needle, config.estimator)
-
-        def imaging(msg: ImagingTip) -> None:  # as the device's node does: the age from the capture stamp
-            p = msg.position_m
-            age_s = max(0.0, (msg.t_ns - msg.captured_t_ns) / 1e9)
-            self.estimator.on_imaging(p.x, p.y, p.z, self.hw.plant.st.time_s - age_s, quality=msg.quality)
-
-        self.hw = EmulatedHardware(sim_bus, HardwareConfig(sync_period_s=config.loop.period_s, scenario=sc),
-                                   publish_imaging=imaging)
-        self.bus = Lockstep(self.hw, sim_bus, dev_bus)
-        try:
-            self.hw.boot()
-            master = CanMaster(config.can, period_s=config.loop.period_s, bus=self.bus,  # type: ignore[arg-type]
-                               clock=self.bus.time, wait_clock=lambda: 0.0)  # all PDOs are in when SYNC returns
-            master.start_nodes()
-            self.sup = Supervisor(max_depth_m=config.limits.max_depth_m,
-                                  max_target_offset_m=config.safety.max_lateral_m / 2)
-            self.node = NullNode()
-            self.controller = make_controller(config)
-            phases = PhaseLog()
-            telemetry = InlineTelemetry(TelemetryBuilder(self.node, self.sup, controller=self.controller.name,
-                                                         period_s=config.loop.period_s, phases=phases))
-            self.loop = ControlLoop(config, master=master, supervisor=self.sup, controller=self.controller,
-                                    estimator=self.estimator, telemetry=telemetry, phases=phases,
-                                    clock=self.bus.time)
-        except BaseException:
-            self.bus.shutdown()
-            raise
-
-    def arm(self) -> None:
-        self.sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="study")
-        for _ in range(500):
-            self.loop.tick()
-            if self.sup.state is DeviceState.ARMED:
-                return
-
-    def close(self) -> None:
-        self.bus.shutdown()
-
-
-TRACE_FIELDS = ("depth_mm", "x_mm", "y_mm", "heading_x_deg", "heading_y_deg", "phi_rad", "fx_n", "fy_n", "fz_n",
-                "mx_nmm", "my_nmm", "mz_nmm", "ref_x_mm", "ref_y_mm")
-
-
-def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
-             device_config: DeviceConfig | None = None, *, trace_every: int = 0,
-             target_step_m: float = 0.0) -> Run:
-    """One insertion of ``controller`` to ``depth_m`` in ``scenario`` drawn for ``seed``.
-
-    ``trace_every``: keep the true tip, heading and base wrench every that many periods (0: none).
-    ``target_step_m``: at half depth the station re-plans the target sideways (x) by this much, with a
-    new insert command (the only way a target reaches the device): the step response of Fig. 7b.
-    """
-    t_wall = time.perf_counter()
-    rig = LockstepRig(scenario, controller, depth_m, seed, device_config)
-    hw, loop, sup, config = rig.hw, rig.loop, rig.sup, rig.config
-    step = [0.0]
-    run = Run(controller, depth_m * 1e3, seed)
-    try:
-        rig.arm()
-        sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="study")
-        limit_s = hw.plant.st.time_s + depth_m / config.limits.max_insertion_speed_m_s * 2 + 5
-        phi_prev = hw.plant.st.phi
-        turned = 0.0
-        ticks = 0
-        trace: dict[str, list[float]] = {k: [] for k in TRACE_FIELDS} if trace_every else {}
-        while sup.state is DeviceState.INSERTING and hw.plant.st.time_s < limit_s:
-            loop.tick()
-            out, st = hw.plant.outputs, hw.plant.st
-            if target_step_m and st.s >= depth_m / 2 and not step[0]:
-                step[0] = target_step_m
-                sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="study",
-                                   target_lateral_m=(target_step_m, 0.0))
-            tx, ty, _tz = hw.plant.target_m(depth_m)
-            tx += step[0]
-            ticks += 1
-            if trace_every and ticks % trace_every == 0:
-                f, m = out.base_force_body_n, out.base_torque_body_nm
-                c, sn = math.cos(st.phi), math.sin(st.phi)  # the sensor turns with the needle: world axes
-                for k, v in zip(TRACE_FIELDS, (
-                        st.s * 1e3, out.tip_m[0] * 1e3, out.tip_m[1] * 1e3, math.degrees(math.atan(out.heading[0])),
-                        math.degrees(math.atan(out.heading[1])), st.phi, c * f[0] - sn * f[1], sn * f[0] + c * f[1],
-                        f[2], (c * m[0] - sn * m[1]) * 1e3, (sn * m[0] + c * m[1]) * 1e3, m[2] * 1e3,
-                        tx * 1e3, ty * 1e3), strict=True):
-                    trace[k].append(v)
-            run.path_max_lateral_mm = max(run.path_max_lateral_mm,
-                                          math.hypot(out.tip_m[0] - tx, out.tip_m[1] - ty) * 1e3)
-            run.peak_force_n = max(run.peak_force_n, abs(hw.rail_servo.effort))
-            run.peak_torque_nm = max(run.peak_torque_nm, abs(hw.rotation_servo.effort))
-            run.lateral_energy_mj = max(run.lateral_energy_mj, out.lateral_force_energy_j * 1e3)
-            turned += abs(st.phi - phi_prev)
-            phi_prev = st.phi
-        # the seed is placed where the tip comes to rest: hold for a while after the insertion ends
-        t_end = hw.plant.st.time_s + SETTLE_S
-        while hw.plant.st.time_s < t_end:
-            loop.tick()
-        out = hw.plant.outputs
-        tx, ty, tz = hw.plant.target_m(depth_m)
-        tx += step[0]
-        run.trace = trace
-        run.error_mm = ((out.tip_m[0] - tx) * 1e3, (out.tip_m[1] - ty) * 1e3, (out.tip_m[2] - tz) * 1e3)
-        run.final_heading_deg = math.degrees(math.atan(math.hypot(*out.heading)))
-        run.half_turns = turned / math.pi
-        run.compute_s = rig.node.compute_s
-        run.state = sup.state.value
-        run.reason = sup.snapshot()[1]
-    finally:
-        rig.close()
-    run.wall_s = time.perf_counter() - t_wall
-    return run
-
-
-def _pct(values: list[float], q: float) -> float:
-    v = sorted(values)
-    return v[min(len(v) - 1, round(q * (len(v) - 1)))]
+def holm(p_values: Sequence[float]) -> list[float]:
+    """Holm's step-down adjustment of a family of p-values (scipy has Benjamini-Hochberg, not Holm)."""
+    order = sorted(range(len(p_values)), key=lambda i: p_values[i])
+    adjusted = [1.0] * len(p_values)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (len(p_values) - rank) * p_values[i]))
+        adjusted[i] = running
+    return adjusted
 
 
 def aggregate(runs: list[Run]) -> dict[str, object]:
-    """One record per (controller, depth) over its seeds."""
-    errs = [r.error_mm for r in runs]
-    lateral = [r.lateral_mm for r in runs]
+    """One record per (controller, depth): faults apart, the accuracy statistics over the runs that succeeded."""
+    ok = [r for r in runs if not r.faulted]
+    reasons = Counter(r.reason or r.state for r in runs if r.faulted)
+    record: dict[str, object] = {
+        "controller": runs[0].controller, "depth_mm": runs[0].depth_mm, "seeds": len(runs),
+        "seed_list": [r.seed for r in runs],
+        "faults": len(runs) - len(ok), "fault_reasons": dict(sorted(reasons.items())),
+        "success_rate": len(ok) / len(runs),
+    }
     compute = [c for r in runs for c in r.compute_s]
+    record["mpc_solve_p50_ms"] = percentile(compute, 0.5) * 1e3 if compute else None
+    record["mpc_solve_p99_ms"] = percentile(compute, 0.99) * 1e3 if compute else None
+    if not ok:
+        return record
+    lateral = [r.lateral_mm for r in ok]
+    path_rms = [r.cut_path_rms_mm for r in ok]
+    path_max = [r.cut_path_max_mm for r in ok]
 
     def axis(i: int) -> list[float]:
-        return [e[i] for e in errs]
+        return [r.error_mm[i] for r in ok]
 
-    return {
-        "controller": runs[0].controller, "depth_mm": runs[0].depth_mm, "seeds": len(runs),
-        "rms_lateral_mm": math.sqrt(statistics.fmean(v * v for v in lateral)),
+    record.update({
         "mean_mm": {k: statistics.fmean(axis(i)) for i, k in enumerate("xyz")},
-        "sd_mm": {k: statistics.stdev(axis(i)) if len(runs) > 1 else 0.0 for i, k in enumerate("xyz")},
-        "mean_abs_lateral_mm": statistics.fmean(lateral), "p95_lateral_mm": _pct(lateral, 0.95),
-        "max_lateral_mm": max(lateral), "path_max_lateral_mm": max(r.path_max_lateral_mm for r in runs),
-        "final_heading_deg": statistics.fmean(r.final_heading_deg for r in runs),
-        "flips": statistics.fmean(r.half_turns for r in runs),
-        "peak_force_n": max(r.peak_force_n for r in runs), "peak_torque_nm": max(r.peak_torque_nm for r in runs),
-        "lateral_force_energy_mj": statistics.fmean(r.lateral_energy_mj for r in runs),
-        "mpc_solve_p50_ms": _pct(compute, 0.5) * 1e3 if compute else None,
-        "mpc_solve_p99_ms": _pct(compute, 0.99) * 1e3 if compute else None,
-        "fault_reasons": sorted({r.reason for r in runs if r.state != "TARGET_REACHED"}),
-        "faults": sum(r.state != "TARGET_REACHED" for r in runs),
-    }
+        "sd_mm": {k: statistics.stdev(axis(i)) if len(ok) > 1 else 0.0 for i, k in enumerate("xyz")},
+        "mean_abs_lateral_mm": statistics.fmean(lateral), "mean_abs_lateral_ci95_mm": bootstrap_ci(lateral),
+        "rms_lateral_mm": math.sqrt(statistics.fmean(v * v for v in lateral)),
+        "p95_lateral_mm": percentile(lateral, 0.95), "max_lateral_mm": max(lateral),
+        "cut_path_rms_lateral_mm": statistics.fmean(path_rms), "cut_path_max_lateral_mm": statistics.fmean(path_max),
+        "cut_path_max_ci95_mm": bootstrap_ci(path_max), "cut_path_max_p95_mm": percentile(path_max, 0.95),
+        "path_max_lateral_mm": max(r.path_max_lateral_mm for r in ok),
+        "revolutions": statistics.fmean(r.revolutions for r in ok), "revolutions_max": max(r.revolutions for r in ok),
+        "final_heading_deg": statistics.fmean(r.final_heading_deg for r in ok),
+        "peak_force_n": max(r.peak_force_n for r in ok), "peak_torque_nm": max(r.peak_torque_nm for r in ok),
+        "peak_sensor_force_n": max(r.peak_sensor_force_n for r in runs),
+        "lateral_force_energy_mj": statistics.fmean(r.lateral_energy_mj for r in ok),
+        "estimate_rest_error_mm": statistics.fmean(math.hypot(*r.estimate_error_mm) for r in ok),
+    })
+    return record
+
+
+def compare(records: list[dict[str, object]], cells: dict[tuple[str, float], list[Run]]) -> None:
+    """Add each baseline's Holm-corrected p-values against the MPC, paired on the seeds both finished."""
+    metrics: dict[str, Callable[[Run], float]] = {
+        "p_value_final_vs_mpc": lambda r: r.lateral_mm, "p_value_path_vs_mpc": lambda r: r.cut_path_max_mm}
+    by_controller: dict[str, list[dict[str, object]]] = defaultdict(list)
+    for rec in records:
+        if rec["controller"] != REFERENCE and (REFERENCE, rec["depth_mm"]) in cells:
+            by_controller[str(rec["controller"])].append(rec)
+    for controller, recs in by_controller.items():
+        for field, metric in metrics.items():
+            raw, paired_n = [], []
+            for rec in recs:
+                ref = {r.seed: r for r in cells[(REFERENCE, float(rec["depth_mm"]))] if not r.faulted}  # type: ignore[arg-type]
+                mine = {r.seed: r for r in cells[(controller, float(rec["depth_mm"]))] if not r.faulted}  # type: ignore[arg-type]
+                common = sorted(ref.keys() & mine.keys())
+                raw.append(paired_p_value([metric(mine[s]) for s in common], [metric(ref[s]) for s in common]))
+                paired_n.append(len(common))
+            for rec, p, n in zip(recs, holm(raw), paired_n, strict=True):
+                rec[field] = p
+                rec["paired_seeds_vs_mpc"] = n
+
+
+def _fmt(v: object, spec: str = ".3f") -> str:
+    return "-" if v is None else format(v, spec)  # type: ignore[arg-type]
+
+
+def table(records: list[dict[str, object]], scenario: str, seeds: Sequence[int]) -> str:
+    """The study as a Markdown table."""
+    lines = [
+        f"# Accuracy study: scenario {scenario}, {len(seeds)} seeds per cell ({seeds[0]}-{seeds[-1]}, the same "
+        "for every controller)",
+        "",
+        f"Paper (MPC, 4-10 cm, text of Sec. 4): mean x {PAPER_MM['x']:+.2f}, y {PAPER_MM['y']:+.2f}, "
+        f"z {PAPER_MM['z']:+.2f} mm, SD {PAPER_MM['sd']:.2f} mm. Errors in mm, over the runs that succeeded; "
+        "[a, b]: bootstrap 95 % CI of the mean; p: one-sided paired Wilcoxon against the MPC, Holm-corrected "
+        "across depths.",
+        "",
+        "| controller | depth mm | ok | at rest: mean x ± SD | mean y ± SD | mean abs lat [95 % CI] | p95 | max "
+        "| cut path RMS | cut path max [95 % CI] | p95 of max | revs | peak F_u N | peak M_u N mm | solve p50/p99 ms "
+        "| p rest | p path | faults |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        solve = (f"{r['mpc_solve_p50_ms']:.2f} / {r['mpc_solve_p99_ms']:.2f}"
+                 if r["mpc_solve_p99_ms"] is not None else "-")
+        faults = ", ".join(f"{n}x {why}" for why, n in r["fault_reasons"].items()) or "-"  # type: ignore[attr-defined]
+        head = f"| {r['controller']} | {r['depth_mm']:.0f} | {r['seeds'] - r['faults']}/{r['seeds']} |"  # type: ignore[operator]
+        if "mean_mm" not in r:
+            lines.append(head + " - |" * 14 + f" {solve} | - | - | {faults} |")
+            continue
+        m, sd = r["mean_mm"], r["sd_mm"]
+        ci, pci = r["mean_abs_lateral_ci95_mm"], r["cut_path_max_ci95_mm"]
+        lines.append(
+            head + f" {m['x']:+.3f} ± {sd['x']:.3f} | {m['y']:+.3f} ± {sd['y']:.3f} | "  # type: ignore[index]
+            f"{r['mean_abs_lateral_mm']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}] | {r['p95_lateral_mm']:.3f} | "  # type: ignore[index]
+            f"{r['max_lateral_mm']:.3f} | {r['cut_path_rms_lateral_mm']:.3f} | "
+            f"{r['cut_path_max_lateral_mm']:.3f} [{pci[0]:.3f}, {pci[1]:.3f}] | {r['cut_path_max_p95_mm']:.3f} | "  # type: ignore[index]
+            f"{r['revolutions']:.1f} | {r['peak_force_n']:.2f} | {r['peak_torque_nm'] * 1e3:.1f} | {solve} | "  # type: ignore[operator]
+            f"{_fmt(r.get('p_value_final_vs_mpc'), '.2g')} | {_fmt(r.get('p_value_path_vs_mpc'), '.2g')} | {faults} |")
+    return "\n".join(lines) + "\n"
+
+
+def summary_line(scenario: str, r: dict[str, object]) -> str:
+    """One printed line per cell."""
+    head = f"{scenario:<10} {r['controller']:<15} {r['depth_mm']:5.0f} mm  ok {r['seeds'] - r['faults']}/{r['seeds']}"  # type: ignore[operator]
+    if "mean_mm" not in r:
+        return head + f"  faults {r['fault_reasons']}"
+    p = "".join(f"  {k.split('_')[2]} p {r[k]:.2g}" for k in ("p_value_final_vs_mpc", "p_value_path_vs_mpc") if k in r)
+    return (head + f"  rest |lat| mean {r['mean_abs_lateral_mm']:.3f} p95 {r['p95_lateral_mm']:.3f} max "
+            f"{r['max_lateral_mm']:.3f}  cut path rms {r['cut_path_rms_lateral_mm']:.3f} max "
+            f"{r['cut_path_max_lateral_mm']:.3f} (p95 {r['cut_path_max_p95_mm']:.3f}) mm  revs {r['revolutions']:.1f}  "
+            f"F_u {r['peak_force_n']:.2f} N  M_u {r['peak_torque_nm'] * 1e3:.1f} N mm{p}  faults {r['faults']}")  # type: ignore[operator]
 
 
 def _run_task(task: tuple[Scenario, str, float, int, DeviceConfig | None]) -> Run:
     return run_once(*task)
 
 
-def table(records: list[dict[str, object]], scenario: str, seeds: int) -> str:
-    """The study as a Markdown table, the paper's figures first."""
-    lines = [
-        f"# Accuracy study: scenario {scenario}, {seeds} seeds per cell (the same seeds for every controller)",
-        "",
-        f"Paper (MPC, 4-10 cm, text of Sec. 4): mean x {PAPER_MM['x']:+.2f}, y {PAPER_MM['y']:+.2f}, "
-        f"z {PAPER_MM['z']:+.2f} mm, SD {PAPER_MM['sd']:.2f} mm.",
-        "",
-        "| controller | depth mm | mean x ± SD | mean y ± SD | mean z ± SD | mean abs lat | p95 | max | path max "
-        "| heading deg | half-turns | peak F_u N | peak M_u N mm | trauma mJ | solve p50/p99 ms | faults |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in records:
-        m, sd = r["mean_mm"], r["sd_mm"]
-        solve = (f"{r['mpc_solve_p50_ms']:.2f} / {r['mpc_solve_p99_ms']:.2f}"
-                 if r["mpc_solve_p99_ms"] is not None else "-")
-        lines.append(
-            f"| {r['controller']} | {r['depth_mm']:.0f} | {m['x']:+.3f} ± {sd['x']:.3f} | "  # type: ignore[index]
-            f"{m['y']:+.3f} ± {sd['y']:.3f} | {m['z']:+.3f} ± {sd['z']:.3f} | "  # type: ignore[index]
-            f"{r['mean_abs_lateral_mm']:.3f} | {r['p95_lateral_mm']:.3f} | {r['max_lateral_mm']:.3f} | "
-            f"{r['path_max_lateral_mm']:.2f} | {r['final_heading_deg']:.2f} | {r['flips']:.1f} | "
-            f"{r['peak_force_n']:.2f} | {r['peak_torque_nm'] * 1e3:.1f} | {r['lateral_force_energy_mj']:.3f} | "  # type: ignore[operator]
-            f"{solve} | {r['faults']} |")
-    by: dict[str, list[float]] = defaultdict(list)
-    for r in records:
-        by[str(r["controller"])].append(float(r["mean_abs_lateral_mm"]))  # type: ignore[arg-type]
-    lines += ["", "Mean absolute lateral error over all depths (mm): " + ", ".join(
-        f"{c} {statistics.fmean(v):.3f}" for c, v in by.items())]
-    if "mpc" in by and "pid" in by:
-        lines.append(f"MPC / PID: {statistics.fmean(by['mpc']) / statistics.fmean(by['pid']):.2f}")
-    return "\n".join(lines) + "\n"
+def run_cells(scenario: Scenario, controllers: Sequence[str], depths_mm: Sequence[float], seeds: Sequence[int],
+              config: DeviceConfig, jobs: int) -> dict[tuple[str, float], list[Run]]:
+    """Every (controller, depth, seed) run, in parallel worker processes."""
+    tasks = [(scenario, c, d / 1e3, seed, config) for c in controllers for d in depths_mm for seed in seeds]
+    cells: dict[tuple[str, float], list[Run]] = defaultdict(list)
+    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+        for run in pool.map(_run_task, tasks, chunksize=1):
+            cells[(run.controller, run.depth_mm)].append(run)
+    return cells
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -332,7 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", required=True, help="paper, realistic, stress or a TOML file")
     p.add_argument("--depths-mm", default="40,50,60,70,80,90,100")
     p.add_argument("--controllers", default="mpc,mpc-no-rotation,pid,open-loop,flip,duty-cycle")
-    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--seeds", type=int, default=30, help="seeds per cell")
+    p.add_argument("--seed-base", type=int, default=EVALUATION_SEED_BASE,
+                   help=f"first seed (evaluation seeds: {EVALUATION_SEED_BASE} and up, disjoint from the tuning seeds)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
     p.add_argument("--device-config", type=Path, help="device config TOML (default: the shipped defaults)")
     p.add_argument("--json", type=Path, required=True)
@@ -346,39 +242,30 @@ def main(argv: list[str] | None = None) -> int:
         load_config(ns.device_config, {"controller": c})  # an unknown controller fails here, naming it
     if any(c.startswith("mpc") for c in controllers):
         make_controller(config.model_copy(update={"controller": "mpc"}))  # compile once before the workers start
+    if ns.seed_base < EVALUATION_SEED_BASE:
+        print(f"note: seeds from {ns.seed_base} overlap the tuning seeds (below {EVALUATION_SEED_BASE})",
+              file=sys.stderr)
+    seeds = list(range(ns.seed_base, ns.seed_base + ns.seeds))
     t0 = time.perf_counter()
-    tasks = [(scenario, c, d / 1e3, seed, config) for c in controllers for d in depths for seed in range(ns.seeds)]
-    cells: dict[tuple[str, float], list[Run]] = defaultdict(list)
-    with ProcessPoolExecutor(max_workers=max(1, ns.jobs)) as pool:
-        for run in pool.map(_run_task, tasks, chunksize=1):
-            cells[(run.controller, run.depth_mm)].append(run)
-    records = []
-    for c in controllers:
-        for d in depths:
-            r = aggregate(cells[(c, d)])
-            records.append(r)
-            print(f"{scenario.name:<10} {c:<15} {d:5.0f} mm  mean x {r['mean_mm']['x']:+.3f} "  # type: ignore[index]
-                  f"y {r['mean_mm']['y']:+.3f} z {r['mean_mm']['z']:+.3f}  SD x {r['sd_mm']['x']:.3f} "  # type: ignore[index]
-                  f"y {r['sd_mm']['y']:.3f}  |lat| mean {r['mean_abs_lateral_mm']:.3f} p95 "
-                  f"{r['p95_lateral_mm']:.3f} max {r['max_lateral_mm']:.3f} mm  path max {r['path_max_lateral_mm']:.2f}"
-                  f"  heading {r['final_heading_deg']:.2f} deg  half-turns {r['flips']:.1f}  "
-                  f"F_u {r['peak_force_n']:.2f} N  M_u {r['peak_torque_nm'] * 1e3:.1f} N mm  faults {r['faults']}",
-                  flush=True)
+    cells = run_cells(scenario, controllers, depths, seeds, config, ns.jobs)
+    records = [aggregate(cells[(c, d)]) for c in controllers for d in depths]
+    compare(records, cells)
+    for r in records:
+        print(summary_line(scenario.name, r), flush=True)
     ns.json.parent.mkdir(parents=True, exist_ok=True)
-    ns.json.write_text(json.dumps({"scenario": scenario.name, "seeds": ns.seeds, "paper_mm": PAPER_MM,
-                                   "settle_s": SETTLE_S, "wall_s": time.perf_counter() - t0,
+    ns.json.write_text(json.dumps({"scenario": scenario.name, "seeds": len(seeds), "seed_base": ns.seed_base,
+                                   "paper_mm": PAPER_MM, "settle_s": SETTLE_S, "wall_s": time.perf_counter() - t0,
                                    "records": records}, indent=2))
-    ns.json.with_suffix(".md").write_text(table(records, scenario.name, ns.seeds))
+    ns.json.with_suffix(".md").write_text(table(records, scenario.name, seeds))
     if str(ns.plots) != "none":
         from bench.study_plots import plot_study
 
         plots = ns.plots or ns.json.parent / f"{ns.json.stem}-plots"
-        written = plot_study(scenario, records, config, plots, depth_m=max(depths) / 1e3, controllers=controllers)
+        written = plot_study(scenario, records, config, plots, depth_m=max(depths) / 1e3, controllers=controllers,
+                             seed=seeds[0])
         print(f"{len(written)} figures in {plots}", file=sys.stderr)
-    print(f"paper (Sec. 4 text): mean x {PAPER_MM['x']} y {PAPER_MM['y']} z {PAPER_MM['z']} mm, "
-          f"SD {PAPER_MM['sd']} mm; {len(records)} records in {time.perf_counter() - t0:.0f} s -> {ns.json}, "
-          f"{ns.json.with_suffix('.md')}",
-          file=sys.stderr)
+    print(f"{len(records)} records, seeds {seeds[0]}-{seeds[-1]}, in {time.perf_counter() - t0:.0f} s -> {ns.json}, "
+          f"{ns.json.with_suffix('.md')}", file=sys.stderr)
     return 0
 
 

@@ -5,7 +5,8 @@
 - ``fig6_wrench.png``: the forces and torques at the needle base over depth (world axes), MPC
 - ``fig7_mpc_vs_pid.png``: (a) lateral error over depth, (b) the response to a 0.5 mm step of the
   target at half depth
-- ``accuracy_by_depth.png``: mean |lateral| and p95 per controller and depth (every seed)
+- ``accuracy_by_depth.png``: (a) the error at rest, (b) the cut path's max deviation over the second
+  half, per controller and depth: the mean over the runs that succeeded, its bootstrap 95 % CI
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only: no display on a bench machine
 import matplotlib.pyplot as plt  # noqa: E402
 
-from bench.study import Run, run_once  # noqa: E402
+from bench.lockstep import Run, run_once  # noqa: E402
 from device.config import DeviceConfig  # noqa: E402
 from sim.scenario import Scenario  # noqa: E402
 
@@ -99,16 +100,20 @@ def plot_study(scenario: Scenario, records: list[dict[str, object]], config: Dev
             ax.legend()
         fig.suptitle(f"Fig. 7: MPC and PID, {title}")
         save(fig, "fig7_mpc_vs_pid.png")
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for name in controllers:
-        rows = [r for r in records if r["controller"] == name]
-        depths = [float(r["depth_mm"]) for r in rows]  # type: ignore[arg-type]
-        ax.errorbar(depths, [float(r["mean_abs_lateral_mm"]) for r in rows],  # type: ignore[arg-type]
-                    yerr=[[0.0] * len(rows), [float(r["p95_lateral_mm"]) - float(r["mean_abs_lateral_mm"])  # type: ignore[arg-type]
-                                              for r in rows]], marker="o", capsize=3, label=name)
-    ax.set_yscale("log")
-    ax.set(title=f"Final lateral error by depth (mean, bar to p95), scenario {scenario.name}",
-           xlabel="target depth (mm)", ylabel="mm")
-    ax.legend(fontsize=8)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for ax, key, ci_key, label in ((axes[0], "mean_abs_lateral_mm", "mean_abs_lateral_ci95_mm", "(a) error at rest"),
+                                   (axes[1], "cut_path_max_lateral_mm", "cut_path_max_ci95_mm",
+                                    "(b) cut path, max deviation over the second half")):
+        for name in controllers:
+            rows = [r for r in records if r["controller"] == name and key in r]
+            means = [float(r[key]) for r in rows]  # type: ignore[arg-type]
+            lo = [m - float(r[ci_key][0]) for m, r in zip(means, rows, strict=True)]  # type: ignore[index]
+            hi = [float(r[ci_key][1]) - m for m, r in zip(means, rows, strict=True)]  # type: ignore[index]
+            ax.errorbar([float(r["depth_mm"]) for r in rows], means, yerr=[lo, hi], marker="o", capsize=3,  # type: ignore[arg-type]
+                        label=name)
+        ax.set_yscale("log")
+        ax.set(title=label, xlabel="target depth (mm)", ylabel="mm (mean, 95 % CI)")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Accuracy by depth, scenario {scenario.name} (runs that succeeded)")
     save(fig, "accuracy_by_depth.png")
     return written

@@ -71,6 +71,10 @@ class TipEstimate:
     source: str  # "imaging" (recent fixes) or "encoders" (model, encoders and F/T only)
     model: ModelState | None = None
     valid: bool = True  # False: the filter diverged this period and was reset (the loop faults)
+    # the tip at rest: where it springs back to once the insertion stops and the bevel no longer loads it
+    # (None: as x_m, y_m). Every controller aims with it (device/controller.py).
+    rest_x_m: float | None = None
+    rest_y_m: float | None = None
 
     @property
     def lateral_error_m(self) -> float:
@@ -328,7 +332,9 @@ class NeedleEstimator:
             guide_offset_m=(float(self.z[self._ig]), float(self.z[self._ig + 1])),
             bevel_force_n=self._needle.bevel_force_n * float(self.z[self._ib]), axial_force_n=f_w, statics=st,
         )
+        x, y = float(hx @ self.z), float(hy @ self.z)
+        bevel = st.tip_b * fb_eff * float(self.z[self._ib])  # the bevel's share of the tip deflection
         return TipEstimate(
-            x_m=float(hx @ self.z), y_m=float(hy @ self.z), z_m=max(s, 0.0),
-            slope_x=float(st.dphi_l @ qx), slope_y=float(st.dphi_l @ qy), source=source, model=model,
+            x_m=x, y_m=y, z_m=max(s, 0.0), slope_x=float(st.dphi_l @ qx), slope_y=float(st.dphi_l @ qy),
+            source=source, model=model, rest_x_m=x - bevel * c, rest_y_m=y - bevel * sn,
         )

@@ -82,6 +82,7 @@ class ControlLoop:
         self._telemetry = telemetry
         self.phases = phases
         self.counters = LoopCounters()
+        self.last_tip: TipEstimate | None = None  # this period's estimate (the lockstep harness scores it)
         self.watchdogs = Watchdogs(config, supervisor=supervisor, master=master, counters=self.counters)
         self._arming_since: float | None = None
         self._fault_reset_ticks = 0
@@ -163,6 +164,7 @@ class ControlLoop:
             self._sup.fault(f"telemetry publisher failed: {self._telemetry.error}", R.TELEMETRY_FAILED)
         t2 = clock()
         tip = self._estimator.update(meas, t1)
+        self.last_tip = tip
         if not tip.valid and self._sup.state in ENABLED_STATES:
             self._sup.fault("the needle-state estimate diverged", R.ESTIMATOR_DIVERGED)
         if self._estimator.gated_in_row >= self._cfg.estimator.imaging_max_rejects:
@@ -203,7 +205,8 @@ class ControlLoop:
         out = self._controller.step(ControlInputs(
             depth_m=depth, target_depth_m=target, tip_x_m=tip.x_m, tip_y_m=tip.y_m,
             slope_x=tip.slope_x, slope_y=tip.slope_y, phi_rad=meas.rotation.position, dt_s=self._period_s,
-            target_x_m=lateral[0], target_y_m=lateral[1], model=tip.model,
+            target_x_m=lateral[0], target_y_m=lateral[1], model=tip.model, rest_x_m=tip.rest_x_m,
+            rest_y_m=tip.rest_y_m,
         ))
         if out.status != "ok":
             self._sup.fault(f"controller {self._controller.name} failed: {out.status}", R.CONTROLLER_FAILED)

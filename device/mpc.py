@@ -21,7 +21,7 @@ Solver: Gauss-Newton real-time iteration. Each MPC tick takes one SQP step from 
 shifted by one step (primal and dual warm start): single-shooting RK4 rollout, its Jacobian by
 algorithmic differentiation, the condensed QP (``2 N`` variables, input bounds, rate bounds) solved
 by DAQP, then the predicted tip path under the new plan. All of it is one CasADi Function, generated
-to C and compiled once with gcc (cached by the hash of the source), and called through
+to C and compiled once with gcc (device/mpc_codegen.py), and called through
 ``Function.buffer()`` on preallocated arrays (control.md: about 0.4 ms median for this shape).
 The QP's result is checked every tick (finite, KKT residual, bounds); a failed check returns status
 "failed" and the loop takes the safe path, never a stale plan.
@@ -33,361 +33,24 @@ plan reaches at the horizon's end, computed exactly in numpy each tick.
 
 from __future__ import annotations
 
-import fcntl
-import hashlib
 import logging
 import math
-import os
-import subprocess
-import tempfile
 import time
-from dataclasses import dataclass
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from device.config import DeviceConfig, MpcConfig, NeedleModelConfig
+from device.config import DeviceConfig
 from device.controller import ControlInputs, ControlOutput, insertion_speed
 from device.errors import ControllerError
 from device.estimator import ModelState
-from device.needle_model import NeedleModel, Statics
+from device.mpc_codegen import Layout, compiled_rti, pack_maps
+from device.needle_model import NeedleModel
 from device.rtgate import Job, SolveWorker
 
 logger = logging.getLogger(__name__)
 
-# residual scales: what counts as "one" in the cost
-TIP_SCALE_M = 1e-4
-FORCE_SCALE_N = 1e-2
-SPEED_SCALE_M_S = 1e-3
-ROTATION_SCALE_RAD_S = 1.0
-
 _SWITCH_MARGIN = 0.05  # a half-turn plan replaces the shifted one only if it costs this much less
-
-
-def pack_maps(st: Statics) -> np.ndarray:
-    """The per-depth model maps, in the order the generated function reads them."""
-    gq_b, gq_m, gq_g = st.gram @ st.q_b, st.gram @ st.q_m, st.gram @ st.q_g
-    return np.concatenate([
-        [st.tip_b], st.tip_m, [st.tip_g], [st.heading_b], st.heading_m, [st.heading_g],
-        st.advect.ravel(), gq_b, gq_m.ravel(), gq_g,
-    ])
-
-
-@dataclass(frozen=True)
-class Layout:
-    """Sizes and offsets of the generated function's vectors."""
-
-    n: int
-    horizon: int
-
-    @property
-    def nx(self) -> int:
-        return 2 + 2 * self.n
-
-    @property
-    def nu(self) -> int:
-        return 2 * self.horizon
-
-    @property
-    def n_maps(self) -> int:
-        """Length of :func:`pack_maps`' vector."""
-        return 4 + 4 * self.n + 2 * self.n * self.n
-
-    # parameter vector: maps at s0, maps at s1, then the scalars below
-    SCALARS = ("s0", "s1", "bevel_force", "gx", "gy", "ref_x", "ref_y", "target_depth", "v_ref", "v_prev",
-               "w_prev", "lookahead", "damping")
-
-    @property
-    def n_params(self) -> int:
-        return 2 * self.n_maps + len(self.SCALARS)
-
-    def scalar(self, name: str) -> int:
-        return 2 * self.n_maps + self.SCALARS.index(name)
-
-
-def model_functions(needle: NeedleModelConfig, mpc: MpcConfig) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """The MPC's prediction model: ``ode(x, u, P)``, ``out(x, u, P) -> (tip, heading, tissue force)``
-    and one RK4 step ``step(x, u, P)`` over 1 / rate (P: the parameter vector of :class:`Layout`)."""
-    model = NeedleModel(needle)
-    n, big_n = model.n, mpc.horizon_steps
-    lay = Layout(n, big_n)
-    dt = 1.0 / mpc.rate_hz
-    tau = needle.tissue_relaxation_s
-    v_c = needle.cutting_speed_m_s
-    phi_l = ca.DM(model.phi_l)
-
-    x = ca.SX.sym("x", lay.nx)
-    u = ca.SX.sym("u", 2)
-    p = ca.SX.sym("p", lay.n_params)
-
-    def unpack(vec: ca.SX) -> dict[str, ca.SX]:
-        i = 0
-        out = {}
-        for name, size in (("tip_b", 1), ("tip_m", n), ("tip_g", 1), ("head_b", 1), ("head_m", n), ("head_g", 1),
-                           ("adv", n * n), ("gq_b", n), ("gq_m", n * n), ("gq_g", n)):
-            out[name] = vec[i:i + size]
-            i += size
-        out["adv"] = ca.reshape(out["adv"], n, n).T  # row-major in pack_maps
-        out["gq_m"] = ca.reshape(out["gq_m"], n, n).T
-        return out
-
-    def scal(name: str) -> ca.SX:
-        return p[lay.scalar(name)]
-
-    s0, s1 = scal("s0"), scal("s1")
-    theta = (x[0] - s0) / (s1 - s0)
-    maps = unpack(p[:lay.n_maps] + theta * (p[lay.n_maps:2 * lay.n_maps] - p[:lay.n_maps]))
-    fb = scal("bevel_force") * ca.tanh(ca.fmax(u[0], 0) / v_c)
-    planes = ((x[2:2 + n], ca.cos(x[1]), scal("gx")), (x[2 + n:], ca.sin(x[1]), scal("gy")))
-    dms, tips, heads, forces = [], [], [], []
-    for m, d, g in planes:
-        tip = maps["tip_b"] * fb * d + ca.dot(maps["tip_m"], m) + maps["tip_g"] * g
-        head = maps["head_b"] * fb * d + ca.dot(maps["head_m"], m) + maps["head_g"] * g
-        gq = maps["gq_b"] * fb * d + ca.mtimes(maps["gq_m"], m) + maps["gq_g"] * g
-        dms.append(u[0] * (phi_l * tip - ca.mtimes(maps["adv"], m)) + (gq - m) / tau)
-        tips.append(tip)
-        heads.append(head)
-        forces.append(model.k_t * (gq - m))
-    ode = ca.Function("ode", [x, u, p], [ca.vertcat(u[0], u[1], *dms)])
-    out = ca.Function("out", [x, u, p], [ca.vertcat(*tips), ca.vertcat(*heads), ca.vertcat(*forces)])
-
-    k1 = ode(x, u, p)
-    k2 = ode(x + dt / 2 * k1, u, p)
-    k3 = ode(x + dt / 2 * k2, u, p)
-    k4 = ode(x + dt * k3, u, p)
-    step = ca.Function("step", [x, u, p], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
-    return ode, out, step
-
-
-def stage_functions(needle: NeedleModelConfig, mpc: MpcConfig) -> tuple[ca.Function, ca.Function, ca.Function,
-                                                                        ca.Function]:
-    """The per-stage pieces of the MPC's least-squares problem, in SX (each becomes one small C function).
-
-    ``stage(x, u, P) -> (x+, e, head, tip)``: one RK4 step, the stage's state-dependent residuals
-    ``e`` (the tip against the reference at the new state, the tissue force), the heading and the tip;
-    ``stage_jac`` adds ``A = dx+/dx``, ``B = dx+/du``, ``Ex``, ``Eu``, ``Hx``, ``Hu``;
-    ``terminal(xN, headN, P) -> t`` is the tip at rest extrapolated to the target depth, and
-    ``terminal_jac`` adds ``dt/dxN`` and ``dt/dheadN``. ``u`` is physical (m/s, rad/s).
-    """
-    n, big_n = needle.modes, mpc.horizon_steps
-    lay = Layout(n, big_n)
-    _ode, out, step = model_functions(needle, mpc)
-    x, u, p = ca.SX.sym("x", lay.nx), ca.SX.sym("u", 2), ca.SX.sym("p", lay.n_params)
-
-    def scal(name: str) -> ca.SX:
-        return p[lay.scalar(name)]
-
-    w_tip, w_force = math.sqrt(mpc.weight_tip), math.sqrt(mpc.weight_lateral_force)
-    ref = ca.vertcat(scal("ref_x"), scal("ref_y"))
-    x1 = step(x, u, p)
-    tip, head, force = out(x1, u, p)
-    ref_k = ref * ca.fmin(1.0, x1[0] / scal("target_depth"))
-    e = ca.vertcat(w_tip * (tip - ref_k) / TIP_SCALE_M, w_force * force / FORCE_SCALE_N)
-    stage = ca.Function("pin_mpc_stage", [x, u, p], [x1, e, head, tip])
-    stage_jac = ca.Function("pin_mpc_stage_jac", [x, u, p], [
-        x1, e, head, ca.jacobian(x1, x), ca.jacobian(x1, u), ca.jacobian(e, x), ca.jacobian(e, u),
-        ca.jacobian(head, x), ca.jacobian(head, u)])
-    # where the tip comes to rest: with the insertion stopped the bevel no longer loads it
-    # (the needle keeps cutting along its loaded heading until the target, then springs back)
-    xn, hn = ca.SX.sym("xN", lay.nx), ca.SX.sym("headN", 2)
-    tip_rest, _head_rest, _f = out(xn, ca.DM.zeros(2), p)
-    t = math.sqrt(mpc.weight_terminal) * (tip_rest + scal("lookahead") * hn - ref) / TIP_SCALE_M
-    terminal = ca.Function("pin_mpc_terminal", [xn, hn, p], [t])
-    terminal_jac = ca.Function("pin_mpc_terminal_jac", [xn, hn, p], [t, ca.jacobian(t, xn), ca.jacobian(t, hn)])
-    return stage, stage_jac, terminal, terminal_jac
-
-
-def _input_residuals(mpc: MpcConfig, big_n: int, uu: ca.MX, v_ref: ca.MX, v_prev: ca.MX,
-                     w_prev: ca.MX) -> list[ca.MX]:
-    """Per stage, the residuals of the inputs alone (linear in them): speed against the depth loop's,
-    the rates of both inputs, the rotation speed."""
-    sw = {k: math.sqrt(getattr(mpc, k)) for k in ("weight_speed", "weight_rate_speed", "weight_rate_rotation",
-                                                  "weight_rotation")}
-    res = []
-    for k in range(big_n):
-        v, w = uu[2 * k], uu[2 * k + 1]
-        res.append(ca.vertcat(sw["weight_speed"] * (v - v_ref) / SPEED_SCALE_M_S,
-                              sw["weight_rate_speed"] * (v - v_prev) / SPEED_SCALE_M_S,
-                              sw["weight_rate_rotation"] * (w - w_prev) / ROTATION_SCALE_RAD_S,
-                              sw["weight_rotation"] * w / ROTATION_SCALE_RAD_S))
-        v_prev, w_prev = v, w
-    return res
-
-
-def _block(mat: ca.MX, k: int, nu: int) -> ca.MX:
-    """``mat`` (rows x 2) placed at the input columns of stage ``k`` of a rows x nu matrix (zeros elsewhere)."""
-    rows = mat.size1()
-    parts = [ca.MX(rows, 2 * k)] if k else []
-    parts.append(mat)
-    if 2 * k + 2 < nu:
-        parts.append(ca.MX(rows, nu - 2 * k - 2))
-    return ca.horzcat(*parts)
-
-
-def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
-                            w_max: float) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """The residuals ``r`` of a plan and their Jacobian in the scaled inputs, condensed in code.
-
-    ``lsq(x0, us, P) -> (r, J)`` with ``us`` the inputs scaled by their bounds; ``cost(x0, U, P)`` is
-    ``|r|^2 / 2`` of a physical plan; ``rollout(x0, U, P) -> (tip path, depth path)``. The Jacobian is
-    built stage by stage from the small per-stage Jacobians (multiple-shooting sensitivities
-    ``S_{k+1} = A_k S_k + B_k``, condensed), so the generated C holds one copy of the stage and its
-    derivatives and a loop's worth of small dense products, instead of an expanded single-shooting
-    Jacobian (10 MB of C that took minutes to compile and fell out of the cache between solves).
-    """
-    n, big_n = needle.modes, mpc.horizon_steps
-    lay = Layout(n, big_n)
-    nx, nu = lay.nx, lay.nu
-    stage, stage_jac, terminal, terminal_jac = stage_functions(needle, mpc)
-    scale = ca.DM(np.tile([v_max, w_max], big_n))
-    x0, us, p = ca.MX.sym("x0", nx), ca.MX.sym("us", nu), ca.MX.sym("P", lay.n_params)
-
-    def scal(name: str) -> ca.MX:
-        return p[lay.scalar(name)]
-
-    uu = us * scale
-    u_res = _input_residuals(mpc, big_n, uu, scal("v_ref"), scal("v_prev"), scal("w_prev"))
-    u_jac = ca.jacobian(ca.vertcat(*u_res), us)  # constant: the input residuals are linear
-    n_u_res = u_res[0].size1()
-    res, jac = [], []
-    col_scale = ca.diag(scale)
-    xk, sens = x0, ca.MX(nx, nu)  # sens = dx_k / d(physical U)
-    head = head_jac = None
-    for k in range(big_n):
-        uk = uu[2 * k:2 * k + 2]
-        x1, e, head, a, b, ex, eu, hx, hu = stage_jac(xk, uk, p)
-        res += [u_res[k], e]
-        # u_jac is in the scaled inputs already; the model's rows are in physical ones until col_scale
-        jac += [u_jac[k * n_u_res:(k + 1) * n_u_res, :], ca.mtimes(ca.mtimes(ex, sens) + _block(eu, k, nu), col_scale)]
-        if k == big_n - 1:
-            head_jac = ca.mtimes(hx, sens) + _block(hu, k, nu)
-        sens = ca.mtimes(a, sens) + _block(b, k, nu)
-        xk = x1
-    t, tx, th = terminal_jac(xk, head, p)
-    res.append(t)
-    jac.append(ca.mtimes(ca.mtimes(tx, sens) + ca.mtimes(th, head_jac), col_scale))
-    lsq = ca.Function("pin_mpc_lsq", [x0, us, p], [ca.vertcat(*res), ca.vertcat(*jac)], ["x0", "us", "P"],
-                      ["r", "J"])
-
-    plan = ca.MX.sym("U", nu)
-    u_res_plan = _input_residuals(mpc, big_n, plan, scal("v_ref"), scal("v_prev"), scal("w_prev"))
-    res_plan, tips, depths = [], [], []
-    xk = x0
-    for k in range(big_n):
-        x1, e, head, tip = stage(xk, plan[2 * k:2 * k + 2], p)
-        res_plan += [u_res_plan[k], e]
-        tips.append(tip)
-        depths.append(x1[0])
-        xk = x1
-    res_plan.append(terminal(xk, head, p))
-    cost_fn = ca.Function("pin_mpc_cost", [x0, plan, p], [0.5 * ca.sumsqr(ca.vertcat(*res_plan))],
-                          ["x0", "U", "P"], ["cost"])
-    rollout = ca.Function("pin_mpc_rollout", [x0, plan, p], [ca.vertcat(*tips), ca.vertcat(*depths)],
-                          ["x0", "U", "P"], ["tip_path", "depth_path"])
-    return lsq, cost_fn, rollout
-
-
-def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
-                   w_max: float) -> tuple[ca.Function, ca.Function]:
-    """The RTI step as one CasADi Function, and the cost of a plan (to choose the linearisation point).
-
-    Inputs: x0 (nx), U (2N, physical: v0, w0, v1, w1, ...), P (params), lbu, ubu (2N, physical),
-    lba, uba (2N, rate bounds on the scaled inputs), lam_x0, lam_a0 (2N each).
-    Outputs: U_new, lam_x, lam_a, cost (at the linearisation point), kkt (max residual), tip_path
-    (2N: x, y after each step, under U_new), depth_path (N).
-    """
-    n, big_n = needle.modes, mpc.horizon_steps
-    lay = Layout(n, big_n)
-    lsq, cost_fn, rollout = least_squares_functions(needle, mpc, v_max=v_max, w_max=w_max)
-    scale = ca.DM(np.tile([v_max, w_max], big_n))
-
-    # the condensed QP in the step of the scaled inputs
-    rate = np.zeros((lay.nu, lay.nu))
-    for k in range(lay.nu):
-        rate[k, k] = 1.0
-        if k >= 2:
-            rate[k, k - 2] = -1.0
-    qp = ca.conic("qp", "daqp", {"h": ca.Sparsity.dense(lay.nu, lay.nu), "a": ca.Sparsity.dense(lay.nu, lay.nu)},
-                  {"error_on_fail": False})
-    mx0, mu, mp = ca.MX.sym("x0", lay.nx), ca.MX.sym("U", lay.nu), ca.MX.sym("P", lay.n_params)
-    mlbu, mubu, mlba, muba = (ca.MX.sym(nm, lay.nu) for nm in ("lbu", "ubu", "lba", "uba"))
-    mlx, mla = ca.MX.sym("lam_x0", lay.nu), ca.MX.sym("lam_a0", lay.nu)
-    mscale = ca.MX(scale)
-    us0 = mu / mscale
-    r0, j0 = lsq(mx0, us0, mp)
-    # Levenberg-Marquardt damping of the step (plus the regularisation DAQP needs, control.md)
-    h = ca.mtimes(j0.T, j0) + (1e-6 + mp[lay.scalar("damping")]) * ca.MX.eye(lay.nu)
-    g = ca.mtimes(j0.T, r0)
-    a = ca.MX(ca.DM(rate))
-    a_us0 = ca.mtimes(a, us0)
-    lbx, ubx = mlbu / mscale - us0, mubu / mscale - us0
-    lba, uba = mlba - a_us0, muba - a_us0
-    sol = qp(h=h, g=g, a=a, lbx=lbx, ubx=ubx, lba=lba, uba=uba, lam_x0=mlx, lam_a0=mla)
-    dus = sol["x"]
-    stationarity = ca.mtimes(h, dus) + g + sol["lam_x"] + ca.mtimes(a.T, sol["lam_a"])
-    ax = ca.mtimes(a, dus)
-    primal = ca.vertcat(ca.fmax(lbx - dus, 0), ca.fmax(dus - ubx, 0), ca.fmax(lba - ax, 0), ca.fmax(ax - uba, 0))
-    kkt = ca.fmax(ca.mmax(ca.fabs(stationarity)) / (1.0 + ca.mmax(ca.fabs(g))), ca.mmax(primal))
-    us_new = us0 + dus
-    tip_new, depth_new = rollout(mx0, us_new * mscale, mp)  # the predicted path under the new plan
-    cost = 0.5 * ca.dot(r0, r0)
-    return ca.Function(
-        "pin_mpc_rti", [mx0, mu, mp, mlbu, mubu, mlba, muba, mlx, mla],
-        [us_new * mscale, sol["lam_x"], sol["lam_a"], cost, kkt, tip_new, depth_new],
-        ["x0", "U", "P", "lbu", "ubu", "lba", "uba", "lam_x0", "lam_a0"],
-        ["U_new", "lam_x", "lam_a", "cost", "kkt", "tip_path", "depth_path"],
-    ), cost_fn
-
-
-def _cache_dir(mpc: MpcConfig) -> Path:
-    if mpc.cache_dir:
-        return Path(mpc.cache_dir).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "pin-mpc"
-
-
-def compile_functions(fns: list[ca.Function], mpc: MpcConfig) -> list[ca.Function]:
-    """Generate C for ``fns`` (one file), compile it once (cached by the source's hash), load them.
-
-    Raises:
-        ControllerError: If the compiler is missing or fails.
-    """
-    cas = Path(ca.GlobalOptions.getCasadiPath())
-    inc = Path(ca.GlobalOptions.getCasadiIncludePath())
-    with tempfile.TemporaryDirectory(prefix="pin-mpc-") as tmp:
-        src = Path(tmp) / "pin_mpc_rti.c"
-        gen = ca.CodeGenerator(src.name, {"with_header": False})
-        for fn in fns:
-            gen.add(fn)
-        gen.generate(f"{tmp}/")
-        flags = ["-O3", "-march=native", "-fPIC", "-shared"]
-        digest = hashlib.sha256(src.read_bytes() + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()
-        cache = _cache_dir(mpc)
-        lib = cache / f"pin_mpc_rti_{digest[:20]}.so"
-        cache.mkdir(parents=True, exist_ok=True)
-        with open(cache / ".lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # one compile per machine: the others wait, then load it
-            if not lib.exists():
-                _compile(src, lib, flags, inc, cas)
-    return [ca.external(fn.name(), str(lib)) for fn in fns]
-
-
-def _compile(src: Path, lib: Path, flags: list[str], inc: Path, cas: Path) -> None:
-    partial = lib.parent / f".{lib.name}.{os.getpid()}.tmp"
-    cmd = ["gcc", *flags, str(src), f"-I{inc}", f"-L{cas}", "-ldaqp", f"-Wl,-rpath,{cas}", "-o", str(partial)]
-    logger.info("compiling the MPC's generated C once (a few seconds) -> %s", lib)
-    t0 = time.perf_counter()
-    try:
-        subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=900)
-    except FileNotFoundError as exc:
-        raise ControllerError("mpc.codegen needs gcc on the PATH (or set mpc.codegen = false)") from exc
-    except subprocess.CalledProcessError as exc:
-        raise ControllerError(f"compiling the MPC failed: {exc.stderr[-2000:]}") from exc
-    except subprocess.TimeoutExpired as exc:
-        raise ControllerError("compiling the MPC took longer than 900 s") from exc
-    os.replace(partial, lib)  # atomic: a reader sees either nothing or the whole library
-    logger.info("compiled the MPC in %.1f s", time.perf_counter() - t0)
 
 
 class RtiSolver:
@@ -423,6 +86,17 @@ class RtiSolver:
     def run(self) -> None:
         self._run()
 
+    _INPUTS = ("x0", "U", "P", "lbu", "ubu", "lba", "uba", "lam_x", "lam_a")
+
+    def inputs(self) -> dict[str, np.ndarray]:
+        """A copy of everything the next :meth:`run` reads (benches replay real solves with it)."""
+        return {k: getattr(self, k).copy() for k in self._INPUTS}
+
+    def load(self, inputs: dict[str, np.ndarray]) -> None:
+        """Set the next :meth:`run`'s inputs from :meth:`inputs` of this layout."""
+        for k in self._INPUTS:
+            getattr(self, k)[:] = inputs[k]
+
     def cost_of(self, plan: np.ndarray) -> float:
         """The cost of a plan (physical inputs) from the current x0 and P."""
         self.plan[:] = plan
@@ -430,24 +104,10 @@ class RtiSolver:
         return float(self.plan_cost[0])
 
 
-_BUILT: dict[str, tuple[ca.Function, ca.Function, ca.Function]] = {}
-
-
 def make_solver(config: DeviceConfig) -> tuple[RtiSolver, ca.Function]:
-    """The compiled (or, with ``mpc.codegen = false``, interpreted) RTI step, and its symbolic original.
-
-    Built once per process and configuration (a study builds many controllers); each call returns a
-    solver with its own buffers.
-    """
-    mpc, lim = config.mpc, config.limits
-    key = "|".join(m.model_dump_json() for m in (config.needle, mpc, lim))
-    if key not in _BUILT:
-        fn, cost_fn = build_function(config.needle, mpc, v_max=lim.max_insertion_speed_m_s,
-                                     w_max=lim.max_rotation_speed_rad_s)
-        compiled = compile_functions([fn, cost_fn], mpc) if mpc.codegen else [fn, cost_fn]
-        _BUILT[key] = (compiled[0], compiled[1], fn)
-    rti, cost, fn = _BUILT[key]
-    return RtiSolver(rti, Layout(config.needle.modes, mpc.horizon_steps), cost), fn
+    """A solver with its own buffers around the compiled RTI step, and the step's symbolic original."""
+    rti, cost, fn = compiled_rti(config)
+    return RtiSolver(rti, Layout(config.needle.modes, config.mpc.horizon_steps), cost), fn
 
 
 class NonlinearMpc:
@@ -489,6 +149,11 @@ class NonlinearMpc:
         self._period = 0
         self.late_solves = 0  # plans not done when due (held the last plan meanwhile)
         self.reset()
+
+    @property
+    def solver(self) -> RtiSolver:
+        """The RTI solver and its buffers (benches time its calls on the states of real runs)."""
+        return self._solver
 
     def reset(self) -> None:
         """Forget the plan (a new insertion). Called on the control thread, so it never waits: a solve still
@@ -671,3 +336,13 @@ class NonlinearMpc:
                      for k in range(big_n))
         return ControlOutput(v, w, "ok", 0.0, iterations=1, cost=float(s.cost[0]), predicted_tip_path_m=path,
                              planned_force_n=force, planned_torque_nm=torque)
+
+
+def make_mpc(config: DeviceConfig, *, worker: SolveWorker | None = None) -> NonlinearMpc:
+    """The registry's "mpc": rotation as the config allows it."""
+    return NonlinearMpc(config, allow_rotation=config.mpc.allow_rotation, worker=worker)
+
+
+def make_mpc_no_rotation(config: DeviceConfig, *, worker: SolveWorker | None = None) -> NonlinearMpc:
+    """The registry's "mpc-no-rotation": the paper's M_u = 0 comparison."""
+    return NonlinearMpc(config, allow_rotation=False, worker=worker)

@@ -111,7 +111,7 @@ class PhaseLog:
         if n == 0:
             return LoopTiming(window_periods=0, **{k: 0.0 for k in PHASES[:-1]}, late_periods=0)
         rows = self.rows[:n].copy()  # a row being written meanwhile only moves a percentile by one sample
-        p99 = np.percentile(rows[:, :-1], 99, axis=0, method="inverted_cdf")
+        p99 = np.percentile(rows[:, :-1], 99, axis=0, method="inverted_cdf")  # protocol.stats' definition
         return LoopTiming(window_periods=n, **{k: float(v) for k, v in zip(PHASES[:-1], p99, strict=True)},
                           late_periods=int(rows[:, -1].sum()))
 

@@ -11,6 +11,8 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from protocol.stats import percentile
+
 if TYPE_CHECKING:
     from sim.canhub import CanHub, PassTimes
     from sim.hardware import EmulatedHardware
@@ -186,7 +188,7 @@ def _log_timing(hw: EmulatedHardware, hub: CanHub | None, put_times: PassTimes) 
     answers = sorted(hw.sync_answer_s)
     if answers:
         def pct(q: float) -> float:
-            return answers[min(len(answers) - 1, int(q * (len(answers) - 1)))] * 1e3
+            return percentile(answers, q) * 1e3
         logger.info("SYNC answer: %d SYNCs, median %.3f ms, p99 %.3f ms, max %.3f ms; periods whose commands "
                     "came after the next SYNC: %d", len(answers), pct(0.5), pct(0.99), answers[-1] * 1e3,
                     hw.counters.late_advances)

@@ -197,7 +197,7 @@ def test_imaging_age_comes_from_the_capture_stamp_and_is_bounded_both_ways(rig: 
 
 def test_the_estimator_gates_4_mm_outliers_during_an_insertion_and_keeps_tracking() -> None:
     """Lockstep, realistic scenario: the sim's tracker fixes plus a forged one 4 mm off every 5th period."""
-    from bench.study import LockstepRig
+    from bench.lockstep import LockstepRig
     from sim.scenario import load_scenario
 
     rig = LockstepRig(load_scenario("realistic"), "mpc", 0.04, seed=2)
@@ -225,7 +225,7 @@ def test_the_estimator_gates_4_mm_outliers_during_an_insertion_and_keeps_trackin
 
 
 def test_a_stream_of_outliers_holds_the_insertion() -> None:
-    from bench.study import LockstepRig
+    from bench.lockstep import LockstepRig
     from sim.scenario import load_scenario
 
     rig = LockstepRig(load_scenario("realistic", {"imaging.rate_hz": 0.0}), "mpc", 0.04, seed=2)  # no real fixes

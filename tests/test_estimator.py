@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from bench.study import LockstepRig
+from bench.lockstep import LockstepRig
 from device.canbus import Measurements
 from protocol.messages import CommandKind, DeviceState
 from sim.scenario import load_scenario

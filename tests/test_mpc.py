@@ -10,11 +10,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bench.study import LockstepRig
+from bench.lockstep import LockstepRig
 from device.config import DeviceConfig, load_config
 from device.controller import ControlInputs
 from device.estimator import ModelState
-from device.mpc import Layout, NonlinearMpc, make_solver, model_functions
+from device.mpc import NonlinearMpc, make_solver
+from device.mpc_codegen import Layout, model_functions
 from device.needle_model import NeedleModel
 from protocol.messages import CommandKind, DeviceState, ReasonCode
 from sim.scenario import load_scenario

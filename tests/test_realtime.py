@@ -15,15 +15,14 @@ import pytest
 from device.config import DeviceConfig
 from device.controller import ControlInputs, ControlOutput
 from device.estimator import ModelState, NeedleEstimator
-from device.mpc import (
+from device.mpc import NonlinearMpc, make_solver
+from device.mpc_codegen import (
     FORCE_SCALE_N,
     ROTATION_SCALE_RAD_S,
     SPEED_SCALE_M_S,
     TIP_SCALE_M,
     Layout,
-    NonlinearMpc,
     least_squares_functions,
-    make_solver,
     model_functions,
 )
 from device.needle_model import NeedleModel
@@ -291,7 +290,7 @@ def test_the_gate_holds_a_helper_back_only_while_closed() -> None:
 
 
 def test_target_reached_is_decided_from_the_encoder_depth() -> None:
-    from bench.study import LockstepRig
+    from bench.lockstep import LockstepRig
 
     rig = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=0)
     try:
@@ -341,7 +340,7 @@ def _numpy_predict(est: NeedleEstimator, st: object, s: float, dt: float, c: flo
 
 
 def test_the_compiled_filter_prediction_reproduces_the_numpy_formulation() -> None:
-    from bench.study import LockstepRig
+    from bench.lockstep import LockstepRig
 
     runs = []
     for compiled in (True, False):

@@ -1,22 +1,35 @@
-"""The lockstep study harness: the device's own loop against the emulated hardware, deterministic per seed."""
+"""The lockstep study harness and the study's statistics: deterministic per seed, faults apart, paired tests."""
 
 from __future__ import annotations
 
 import json
+import math
+import random
 from pathlib import Path
 
-from bench.study import aggregate, main, run_once
+import pytest
+
+from bench.lockstep import Run, run_once
+from bench.study import EVALUATION_SEED_BASE, aggregate, bootstrap_ci, holm, main, paired_p_value
+from protocol.stats import percentile
 from sim.scenario import load_scenario
 
-FIELDS = {"controller", "depth_mm", "seeds", "mean_mm", "sd_mm", "mean_abs_lateral_mm", "p95_lateral_mm",
-          "max_lateral_mm", "final_heading_deg", "flips", "peak_force_n", "peak_torque_nm", "mpc_solve_p99_ms"}
+FIELDS = {"controller", "depth_mm", "seeds", "seed_list", "mean_mm", "sd_mm", "mean_abs_lateral_mm",
+          "mean_abs_lateral_ci95_mm", "p95_lateral_mm", "max_lateral_mm", "cut_path_rms_lateral_mm",
+          "cut_path_max_lateral_mm", "cut_path_max_ci95_mm", "cut_path_max_p95_mm", "revolutions", "faults",
+          "fault_reasons", "success_rate", "final_heading_deg", "peak_force_n", "peak_torque_nm", "mpc_solve_p99_ms",
+          "estimate_rest_error_mm"}
 
 
 def test_a_lockstep_run_is_a_function_of_its_seed_and_reaches_the_depth() -> None:
     sc = load_scenario("paper")
     a, b = run_once(sc, "pid", 0.03, seed=3), run_once(sc, "pid", 0.03, seed=3)
-    assert a.error_mm == b.error_mm and a.half_turns == b.half_turns  # deterministic, whatever the scheduling
+    assert a.error_mm == b.error_mm and a.turned_rad == b.turned_rad  # deterministic, whatever the scheduling
+    assert a.cut_path_mm == b.cut_path_mm
     assert a.state == "TARGET_REACHED" and abs(a.error_mm[2]) < 0.05
+    # the cut path: one sample per 0.5 mm over the second half (15 mm), each the tip's distance from the line
+    assert 28 <= len(a.cut_path_mm) <= 31 and a.cut_path_max_mm >= a.cut_path_rms_mm > 0
+    assert a.cut_path_max_mm <= a.path_max_lateral_mm
     c = run_once(sc, "pid", 0.03, seed=4)
     assert c.error_mm != a.error_mm
 
@@ -26,9 +39,63 @@ def test_controllers_differ_as_designed() -> None:
     open_loop = run_once(sc, "open-loop", 0.05, seed=1)
     flip = run_once(sc, "flip", 0.05, seed=1)
     spin = run_once(sc, "duty-cycle", 0.05, seed=1)
-    assert open_loop.half_turns == 0 and 0.9 < flip.half_turns < 1.2 and spin.half_turns > 20
+    assert open_loop.revolutions == 0 and 0.45 < flip.revolutions < 0.6 and spin.revolutions > 10
     assert abs(flip.error_mm[0]) < abs(open_loop.error_mm[0])  # one flip at half depth halves the drift
     assert spin.lateral_mm < open_loop.lateral_mm  # spinning averages the bevel out
+
+
+def _run(seed: int, lateral: float, *, state: str = "TARGET_REACHED", reason: str = "") -> Run:
+    r = Run("pid", 50.0, seed, error_mm=(lateral, 0.0, 0.0), cut_path_mm=[lateral, 2 * lateral], state=state,
+            reason=reason, estimate_error_mm=(0.01, 0.0))
+    return r
+
+
+def test_faulted_runs_are_counted_apart_and_left_out_of_the_accuracy_statistics() -> None:
+    runs = [_run(s, 0.1 * (s + 1)) for s in range(4)] + [_run(9, 7.0, state="FAULT", reason="tip off the line")]
+    rec = aggregate(runs)
+    assert rec["seeds"] == 5 and rec["faults"] == 1 and rec["success_rate"] == pytest.approx(0.8)
+    assert rec["fault_reasons"] == {"tip off the line": 1}
+    assert rec["max_lateral_mm"] == pytest.approx(0.4)  # the faulted run's 7 mm is not in it
+    assert rec["mean_abs_lateral_mm"] == pytest.approx(0.25)
+    assert rec["cut_path_max_lateral_mm"] == pytest.approx(0.5)  # mean of the per-seed max 0.2 .. 0.8
+    lo, hi = rec["mean_abs_lateral_ci95_mm"]  # type: ignore[misc]
+    assert 0.1 <= lo < 0.25 < hi <= 0.4
+    only_faults = aggregate([_run(1, 3.0, state="HOLD", reason="x")])
+    assert only_faults["success_rate"] == 0.0 and "mean_abs_lateral_mm" not in only_faults
+
+
+def test_the_paired_test_sees_a_consistent_difference_and_not_noise() -> None:
+    rng = random.Random(5)
+    ref = [rng.uniform(0.02, 0.1) for _ in range(30)]
+    worse = [r + 0.05 + rng.gauss(0, 0.01) for r in ref]
+    same = [r + rng.gauss(0, 0.02) for r in ref]
+    assert paired_p_value(worse, ref) < 1e-6
+    assert paired_p_value(same, ref) > 0.01
+    assert paired_p_value(ref, worse) > 0.99  # one-sided: better is not "worse"
+    assert paired_p_value(ref, ref) == 1.0
+
+
+def test_holm_adjusts_step_down_and_keeps_the_order() -> None:
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert holm([0.5, 0.001]) == pytest.approx([0.5, 0.002])
+    assert holm([0.3, 0.2]) == pytest.approx([0.4, 0.4])  # monotone: never below a smaller p's adjustment
+    assert holm([0.9, 0.8]) == [1.0, 1.0]  # capped at 1
+
+
+def test_bootstrap_interval_covers_the_mean_and_shrinks_with_more_seeds() -> None:
+    rng = random.Random(1)
+    few = [rng.gauss(1.0, 0.3) for _ in range(10)]
+    many = [rng.gauss(1.0, 0.3) for _ in range(200)]
+    lo_f, hi_f = bootstrap_ci(few)
+    lo_m, hi_m = bootstrap_ci(many)
+    assert lo_f < sum(few) / 10 < hi_f and lo_m < sum(many) / 200 < hi_m
+    assert hi_m - lo_m < (hi_f - lo_f) * 0.5
+
+
+def test_percentile_is_nearest_rank() -> None:
+    values = list(range(1, 101))
+    assert percentile(values, 0.99) == 99 and percentile(values, 0.5) == 50 and percentile(values, 1.0) == 100
+    assert percentile([3.0], 0.95) == 3.0 and percentile(values, 0.0) == 1
 
 
 def test_the_study_writes_the_records_the_table_and_the_figures(tmp_path: Path) -> None:
@@ -36,16 +103,21 @@ def test_the_study_writes_the_records_the_table_and_the_figures(tmp_path: Path) 
     assert main(["--scenario", "paper", "--depths-mm", "25", "--controllers", "mpc,mpc-no-rotation,pid",
                  "--seeds", "2", "--jobs", "2", "--json", str(out)]) == 0
     data = json.loads(out.read_text())
+    assert data["seed_base"] == EVALUATION_SEED_BASE and data["seeds"] == 2
     assert [r["controller"] for r in data["records"]] == ["mpc", "mpc-no-rotation", "pid"]
     for record in data["records"]:
         assert FIELDS <= set(record) and record["seeds"] == 2 and set(record["mean_mm"]) == {"x", "y", "z"}
+        assert record["seed_list"] == [EVALUATION_SEED_BASE, EVALUATION_SEED_BASE + 1]
         assert record["faults"] == 0 and record["max_lateral_mm"] >= record["mean_abs_lateral_mm"] > 0
+        assert record["success_rate"] == 1.0
     mpc, fixed, pid = data["records"]
     assert mpc["mpc_solve_p99_ms"] > 0 and pid["mpc_solve_p99_ms"] is None  # the MPC's solves are timed
-    assert fixed["flips"] == 0 and mpc["flips"] > 0
-    assert data["paper_mm"]["sd"] == 0.13
+    assert fixed["revolutions"] == 0 and mpc["revolutions"] > 0
+    for baseline in (fixed, pid):
+        assert 0.0 < baseline["p_value_final_vs_mpc"] <= 1.0 and 0.0 < baseline["p_value_path_vs_mpc"] <= 1.0
+    assert "p_value_final_vs_mpc" not in mpc
     table = out.with_suffix(".md").read_text()
-    assert "| mpc-no-rotation | 25 |" in table and "MPC / PID:" in table
+    assert "| mpc-no-rotation | 25 | 2/2 |" in table
     figures = sorted(p.name for p in (tmp_path / "study-plots").iterdir())
     assert figures == ["accuracy_by_depth.png", "fig4_deflection.png", "fig5_heading.png", "fig6_wrench.png",
                        "fig7_mpc_vs_pid.png"]
@@ -53,4 +125,4 @@ def test_the_study_writes_the_records_the_table_and_the_figures(tmp_path: Path) 
 
     image = matplotlib.image.imread(tmp_path / "study-plots" / "fig4_deflection.png")
     assert image.shape[0] > 300 and image.shape[1] > 600 and image.std() > 0.01  # a picture, not a blank
-    assert aggregate([run_once(load_scenario("paper"), "pid", 0.03, seed=0)])["faults"] == 0
+    assert not math.isnan(mpc["estimate_rest_error_mm"])

@@ -1,0 +1,89 @@
+"""One contract for every registered controller: what the loop may rely on, whatever the controller."""
+
+from __future__ import annotations
+
+import math
+import typing
+
+import pytest
+
+from device.config import DeviceConfig
+from device.controller import REGISTRY, ControlInputs, ControlOutput, make_controller
+from device.errors import ControllerError
+from device.estimator import ModelState
+from device.needle_model import NeedleModel
+
+CONFIG = DeviceConfig()
+MODEL = NeedleModel(CONFIG.needle)
+PERIOD_S = CONFIG.loop.period_s
+#: enough periods for the first MPC plan to be solved and to take effect (mpc.solve_delay_s)
+WARM_PERIODS = 2 * round(1.0 / CONFIG.mpc.rate_hz / PERIOD_S)
+
+
+def _state(s_m: float, offset_m: float, phi_rad: float) -> ModelState:
+    st = MODEL.statics(s_m, 0.5)
+    return ModelState(s_m=s_m, phi_rad=phi_rad, m_x=offset_m * st.phi_bar, m_y=0.0 * st.phi_bar,
+                      guide_offset_m=(offset_m, 0.0), bevel_force_n=0.15, axial_force_n=0.5, statics=st)
+
+
+def _inputs(depth_m: float, target_m: float, offset_m: float = 3e-4, phi_rad: float = 0.3) -> ControlInputs:
+    return ControlInputs(depth_m=depth_m, target_depth_m=target_m, tip_x_m=offset_m, tip_y_m=0.0, slope_x=0.0,
+                         slope_y=0.0, phi_rad=phi_rad, dt_s=PERIOD_S, model=_state(depth_m, offset_m, phi_rad),
+                         rest_x_m=offset_m * 0.9, rest_y_m=0.0)
+
+
+def _drive(name: str, inputs: ControlInputs, periods: int = WARM_PERIODS) -> list[ControlOutput]:
+    ctl = make_controller(CONFIG.model_copy(update={"controller": name}))
+    assert ctl.name == name
+    return [ctl.step(inputs) for _ in range(periods)]
+
+
+def test_the_registry_is_what_the_config_accepts() -> None:
+    accepted = typing.get_args(DeviceConfig.model_fields["controller"].annotation)
+    assert set(accepted) == set(REGISTRY)
+
+
+def test_an_unregistered_controller_is_refused_by_name() -> None:
+    bad = DeviceConfig.model_construct(**{**dict(CONFIG), "controller": "magic"})
+    with pytest.raises(ControllerError, match="'magic' is not registered"):
+        make_controller(bad)
+
+
+@pytest.mark.parametrize("name", sorted(REGISTRY))
+def test_inserting_below_the_target_moves_forward_within_the_limits(name: str) -> None:
+    outs = _drive(name, _inputs(0.03, 0.06))
+    lim = CONFIG.limits
+    for out in outs:
+        assert out.status == "ok", out.status
+        assert math.isfinite(out.insertion_velocity_m_s) and math.isfinite(out.rotation_velocity_rad_s)
+        assert 0.0 <= out.insertion_velocity_m_s <= lim.max_insertion_speed_m_s + 1e-12
+        assert abs(out.rotation_velocity_rad_s) <= lim.max_rotation_speed_rad_s + 1e-9
+        assert out.compute_time_s >= 0.0
+    assert outs[-1].insertion_velocity_m_s > 0.0  # it does insert (the MPC once its first plan is in)
+
+
+@pytest.mark.parametrize("name", sorted(REGISTRY))
+def test_at_the_target_every_controller_stops_both_drives(name: str) -> None:
+    for out in _drive(name, _inputs(0.06, 0.06)):
+        assert out.status == "ok"
+        assert out.insertion_velocity_m_s == 0.0 and out.rotation_velocity_rad_s == 0.0
+
+
+@pytest.mark.parametrize("name", sorted(REGISTRY))
+def test_reset_forgets_the_insertion(name: str) -> None:
+    ctl = make_controller(CONFIG.model_copy(update={"controller": name}))
+    fresh = [ctl.step(_inputs(0.02 + 1e-5 * k, 0.06)) for k in range(WARM_PERIODS)]
+    for k in range(WARM_PERIODS):
+        ctl.step(_inputs(0.04, 0.06, offset_m=-5e-4, phi_rad=2.0 + 0.01 * k))
+    ctl.reset()
+    again = [ctl.step(_inputs(0.02 + 1e-5 * k, 0.06)) for k in range(WARM_PERIODS)]
+    for a, b in zip(fresh, again, strict=True):
+        assert a.insertion_velocity_m_s == pytest.approx(b.insertion_velocity_m_s, abs=1e-9)
+        assert a.rotation_velocity_rad_s == pytest.approx(b.rotation_velocity_rad_s, abs=1e-6)
+
+
+@pytest.mark.parametrize("name", ["pid", "mpc"])
+def test_the_steering_controllers_turn_the_bevel_towards_the_line(name: str) -> None:
+    """Tip 0.5 mm to +x at rest, bevel pointing +x (phi 0): both turn the bevel away from it, either way."""
+    outs = _drive(name, _inputs(0.03, 0.06, offset_m=5e-4, phi_rad=0.0))
+    assert abs(outs[-1].rotation_velocity_rad_s) > 1.0
