@@ -35,6 +35,9 @@ class SessionInfo:
     #: per robot: final tip error (x, y, z) vs the target in m, and the largest lateral error in m
     final_error_m: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     max_lateral_m: dict[str, float] = field(default_factory=dict)
+    #: per robot, sim sessions only: the plant's true tip at the end against the true target, (x, y, z) in m
+    #: (z against the device's target depth); the device never saw it
+    final_true_error_m: dict[str, tuple[float, float, float]] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -43,6 +46,7 @@ class SessionInfo:
             "events": self.events, "final_state": self.final_state, "states_visited": self.states_visited,
             "final_error_mm": {r: [v * 1e3 for v in e] for r, e in self.final_error_m.items()},
             "max_lateral_mm": {r: v * 1e3 for r, v in self.max_lateral_m.items()},
+            "final_true_error_mm": {r: [v * 1e3 for v in e] for r, e in self.final_true_error_m.items()},
         }
 
 
@@ -60,6 +64,7 @@ def read_session(path: Path, *, validate_crcs: bool = True) -> SessionInfo:
             info = SessionInfo(path=Path(path), duration_s=0.0, messages=0, metadata=metadata)
             t_first = t_last = None
             last_tip: dict[str, dict[str, Any]] = {}
+            last_truth: dict[str, dict[str, Any]] = {}
             # in log-time order: the reader then opens one chunk at a time (its insertion order decompresses
             # every chunk before the first message: a 1 GB file took 1.1 GB of memory, bench.info_memory)
             for _schema, channel, message in reader.iter_messages(log_time_order=True):
@@ -79,6 +84,9 @@ def read_session(path: Path, *, validate_crcs: bool = True) -> SessionInfo:
                     info.max_lateral_m[robot] = max(info.max_lateral_m.get(robot, 0.0), body["lateral_error_m"])
                     if body.get("target_depth_m") is not None:  # the last pose while a target was set
                         last_tip[robot] = body
+                elif topic.endswith("/sim_truth"):
+                    body = json.loads(message.data)
+                    last_truth[body["robot_id"]] = body
                 elif topic.endswith("/state"):
                     body = json.loads(message.data)
                     robot, state = body["robot_id"], body["state"]
@@ -102,6 +110,11 @@ def read_session(path: Path, *, validate_crcs: bool = True) -> SessionInfo:
         p = tip["pose"]["position"]
         if target is not None:
             info.final_error_m[robot] = (p["x"], p["y"], p["z"] - target)
+    for robot, truth in last_truth.items():
+        tip, goal = truth["tip_m"], truth["target_m"]
+        depth = last_tip.get(robot, {}).get("target_depth_m")
+        info.final_true_error_m[robot] = (tip["x"] - goal["x"], tip["y"] - goal["y"],
+                                          tip["z"] - (depth if depth is not None else goal["z"]))
     return info
 
 
@@ -119,8 +132,12 @@ def format_session(info: SessionInfo, *, max_events: int = 30) -> str:
         parts = [f"  robot {robot}: states {' > '.join(info.states_visited.get(robot, ['?']))}"]
         if err is not None:
             lateral = math.hypot(err[0], err[1])
-            parts.append(f"final tip error x {err[0] * 1e3:+.3f} y {err[1] * 1e3:+.3f} z {err[2] * 1e3:+.3f} mm "
-                         f"(lateral {lateral * 1e3:.3f} mm)")
+            parts.append(f"final tip error (device estimate) x {err[0] * 1e3:+.3f} y {err[1] * 1e3:+.3f} "
+                         f"z {err[2] * 1e3:+.3f} mm (lateral {lateral * 1e3:.3f} mm)")
+        true = info.final_true_error_m.get(robot)
+        if true is not None:
+            parts.append(f"true tip error (sim truth) x {true[0] * 1e3:+.3f} y {true[1] * 1e3:+.3f} "
+                         f"z {true[2] * 1e3:+.3f} mm (lateral {math.hypot(true[0], true[1]) * 1e3:.3f} mm)")
         parts.append(f"largest lateral error {info.max_lateral_m.get(robot, 0.0) * 1e3:.3f} mm")
         lines.append(", ".join(parts))
     if info.events and max_events > 0:

@@ -24,7 +24,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from monitor.records import MonitorEvent
-from protocol.messages import ControllerStatus, DeviceStatus, Event, Heading, Message, TipPose, Wrench
+from protocol.messages import ControllerStatus, DeviceStatus, Event, Heading, Message, SimTruth, TipPose, Wrench
 
 logger = logging.getLogger(__name__)
 
@@ -247,6 +247,12 @@ class RerunViewer:
             rec.log(f"telemetry/heading_deg/{robot}", rr.Scalars([math.degrees(msg.deviation_rad),
                                                          math.degrees(msg.heading_x_rad),
                                                          math.degrees(msg.heading_y_rad)]))
+        elif isinstance(msg, SimTruth):  # sim only: the true tip beside the device's estimate, labelled
+            t = msg.tip_m
+            rec.log(f"world/{robot}/true_tip", rr.Points3D([[t.x * 1e3, t.y * 1e3, t.z * 1e3]], radii=0.5,
+                                                           colors=[255, 255, 255], labels=["true tip (sim)"]))
+            rec.log(f"telemetry/true_lateral_error_mm/{robot}",
+                    rr.Scalars([(t.x - msg.target_m.x) * 1e3, (t.y - msg.target_m.y) * 1e3]))
         else:
             return
         self.logged += 1

@@ -10,6 +10,8 @@ Every key of one robot lives under ``pin/<robot_id>/``, so a monitor can watch o
     pin/<robot_id>/controller    ControllerStatus device -> all every control period
     pin/<robot_id>/events        Event          device -> all   on every state change and command
     pin/<robot_id>/imaging       ImagingTip     imager -> device  at the imaging rate
+    pin/<robot_id>/sim_truth     SimTruth       sim -> monitor    the plant's truth (sim only; the device
+                                                never subscribes to it)
     pin/<robot_id>/cmd/<station> Command        queryable on the device; reply is CommandAck. The last
                                                 chunk names the issuing station: the router lets each
                                                 station use only its own (the issuer, authenticated)
@@ -42,6 +44,7 @@ class Topic(StrEnum):
     CONTROLLER = "controller"
     EVENTS = "events"
     IMAGING = "imaging"
+    SIM_TRUTH = "sim_truth"
 
 
 #: The topics the device publishes every control period.

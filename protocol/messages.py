@@ -261,6 +261,25 @@ class ImagingTip(Message):
                                               "calibrated sigma by it, so a claim can only widen the noise")
 
 
+class SimTruth(Message):
+    """The emulated plant's ground truth, published by the sim for recording and tests (never on a robot).
+
+    What no robot knows: the true tip, heading and target. The device never subscribes to it (the
+    contract tests check that); the monitor records it beside the device's estimate, and the demo and
+    the end-to-end test score the true tip error with it.
+    """
+
+    SCHEMA: ClassVar[str] = "pin.SimTruth/1"
+    sim_time_s: float = Field(ge=0.0, description="the plant's time")
+    tip_m: Vector3 = Field(description="the true tip (x, y lateral, z depth along the rail)")
+    heading: tuple[float, float] = Field(description="the true tip slope dx/dz, dy/dz")
+    target_m: Vector3 = Field(description="the true target (it moves in a scenario with target motion)")
+    rail_m: float
+    rail_speed_m_s: float
+    phi_rad: float
+    seed: int = Field(ge=0, description="the scenario's seed")
+
+
 class SimFault(Message):
     """A fault the emulated hardware should show from its next SYNC (test and bench tooling only;
     sent as a query to ``pin/<robot_id>/sim/inject``, never read by the device)."""
@@ -340,6 +359,7 @@ TOPIC_MESSAGES: dict[str, type[Message]] = {
     "controller": ControllerStatus,
     "events": Event,
     "imaging": ImagingTip,
+    "sim_truth": SimTruth,
 }
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
@@ -354,4 +374,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     CommandAck,
     DeviceInfo,
     SimFault,
+    SimTruth,
 )

@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING
 from protocol.stats import percentile
 
 if TYPE_CHECKING:
+    import zenoh
+
     from sim.canhub import CanHub, PassTimes
     from sim.hardware import EmulatedHardware
 
@@ -32,6 +34,9 @@ def _add_hardware_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--forces", type=Path, help="drive the axial tissue forces from a recorded SESSION.mcap")
     p.add_argument("--truth-out", type=Path, help="write the plant's true final state here as JSON on exit "
                    "(tests and benches; the device never sees it)")
+    p.add_argument("--truth-rate-hz", type=float, default=20.0,
+                   help="publish the plant's truth on pin/<robot>/sim_truth this often (0: never); the device "
+                   "never subscribes to it, the monitor records it")
     p.add_argument("--gil-switch-interval-ms", type=float, default=0.2,
                    help="the longest one of the sim's threads waits for the GIL (the hub's forwarding)")
     p.add_argument("--rt-priority", type=int, default=30,
@@ -138,9 +143,16 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                     query.reply(query.key_expr, b"ok")
 
             injector = session.declare_queryable(keys.sim_inject_key(config.robot_id), on_inject)
+            truth_stop = threading.Event()
+            truth_thread: threading.Thread | None = None
             try:
                 hw = EmulatedHardware(bus, config, publish_imaging=publish, forces_by_depth=forces)
                 hardware.append(hw)
+                if ns.truth_rate_hz > 0:
+                    truth_thread = threading.Thread(
+                        target=_publish_truth, args=(session, hw, 1.0 / ns.truth_rate_hz, truth_stop),
+                        name="sim-truth", daemon=True)
+                    truth_thread.start()
                 hw.collector = CollectorPacing()
                 hw.collector.freeze()  # start-up's heap out of the collector's sight; collections after physics
                 if hub is not None:
@@ -174,6 +186,9 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                 logger.info("hardware stopped after %d SYNCs; true tip x %.3f mm y %.3f mm depth %.3f mm",
                             hw.counters.syncs, truth["tip_x_m"] * 1e3, truth["tip_y_m"] * 1e3, truth["depth_m"] * 1e3)
             finally:
+                truth_stop.set()
+                if truth_thread is not None:
+                    truth_thread.join(timeout=2.0)
                 injector.undeclare()
                 bus.shutdown()
                 pub.undeclare()
@@ -181,6 +196,28 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
         if hub is not None:
             hub.close()
     return 0
+
+
+def _publish_truth(session: zenoh.Session, hw: EmulatedHardware, period_s: float, stop: threading.Event) -> None:
+    """The plant's truth on ``pin/<robot>/sim_truth``, off the SYNC path, until ``stop``."""
+    import zenoh
+
+    from protocol import keys
+    from protocol.codec import encode
+    from protocol.messages import SimTruth
+
+    pub = session.declare_publisher(keys.topic_key(hw.config.robot_id, keys.Topic.SIM_TRUTH),
+                                    encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SimTruth.SCHEMA),
+                                    congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_LOW)
+    seq = 0
+    try:
+        while not stop.wait(period_s):
+            pub.put(encode(hw.truth_message(seq)))
+            seq += 1
+    except zenoh.ZError as exc:  # the session closing under it: the sim is stopping
+        logger.debug("truth publisher stopped: %s", exc)
+    finally:
+        pub.undeclare()
 
 
 def _log_timing(hw: EmulatedHardware, hub: CanHub | None, put_times: PassTimes) -> None:

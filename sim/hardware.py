@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from protocol import can_frames as cf
 from protocol.cia402 import DriveState
 from protocol.errors import CanFrameError
-from protocol.messages import ImagingTip, Vector3
+from protocol.messages import ImagingTip, SimTruth, Vector3
 from protocol.runtime import CollectorPacing
 from sim import kernels
 from sim.canhub import PassTimes
@@ -429,5 +429,17 @@ class EmulatedHardware:
             out, st = self.plant.outputs, self.plant.st
             tx, ty, tz = self.plant.target_m(self.scenario.target.depth_mm * 1e-3)
             return {"depth_m": out.insertion_depth_m, "rail_m": st.s, "tip_x_m": out.tip_m[0], "tip_y_m": out.tip_m[1],
+                    "tip_z_m": out.tip_m[2], "heading_x": out.heading[0], "heading_y": out.heading[1],
                     "phi_rad": math.remainder(st.phi, 2 * math.pi), "rail_speed_m_s": st.v,
-                    "target_x_m": tx, "target_y_m": ty, "seed": self.scenario.noise.seed}
+                    "target_x_m": tx, "target_y_m": ty, "target_z_m": tz, "sim_time_s": st.time_s,
+                    "seed": self.scenario.noise.seed}
+
+    def truth_message(self, seq: int) -> SimTruth:
+        """:meth:`truth` as the sim-only message on ``pin/<robot>/sim_truth`` (for recording and tests)."""
+        t = self.truth()
+        return SimTruth(robot_id=self.config.robot_id, seq=seq, t_ns=time.time_ns(), sim_time_s=t["sim_time_s"],
+                        tip_m=Vector3(x=t["tip_x_m"], y=t["tip_y_m"], z=t["tip_z_m"]),
+                        heading=(t["heading_x"], t["heading_y"]),
+                        target_m=Vector3(x=t["target_x_m"], y=t["target_y_m"], z=t["target_z_m"]),
+                        rail_m=t["rail_m"], rail_speed_m_s=t["rail_speed_m_s"], phi_rad=t["phi_rad"],
+                        seed=int(t["seed"]))

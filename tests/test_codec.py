@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import time
+from datetime import UTC, datetime
 
 import jsonschema
 import pytest
@@ -30,6 +30,7 @@ from protocol.messages import (
     Pose,
     Quaternion,
     SimFault,
+    SimTruth,
     Time,
     TipPose,
     Vector3,
@@ -61,6 +62,8 @@ def examples() -> list[Message]:
                    detail="abort", drives_stopped=True),
         DeviceInfo(**base, software_version="0.1.0", controller="pid", period_s=0.002, config_json='{"a": 1}'),
         SimFault(**base, node=3, fault="frozen"),
+        SimTruth(**base, sim_time_s=4.2, tip_m=Vector3(x=1e-4, y=-3e-5, z=0.06), heading=(1e-3, -2e-3),
+                 target_m=Vector3(z=0.06), rail_m=0.06, rail_speed_m_s=0.0, phi_rad=1.5, seed=1003),
     ]
 
 
@@ -178,7 +181,8 @@ def test_key_layout() -> None:
         keys.topic_key("r/1", keys.Topic.STATE)
     assert set(codec_topic for codec_topic in keys.Topic) == {keys.Topic(t) for t in
                                                               ("tip_pose", "wrench", "heading", "state",
-                                                               "controller", "events", "imaging")}
+                                                               "controller", "events", "imaging",
+                                                              "sim_truth")}
 
 
 def test_tip_pose_reads_as_a_foxglove_pose_in_frame() -> None:
@@ -189,4 +193,6 @@ def test_tip_pose_reads_as_a_foxglove_pose_in_frame() -> None:
     assert set(body["pose"]["orientation"]) == {"x", "y", "z", "w"}
     assert TipPose.FOXGLOVE_SCHEMA == "foxglove.PoseInFrame"
     assert body["timestamp"]["sec"] * 1_000_000_000 + body["timestamp"]["nsec"] == T
-    assert abs(time.time_ns() - T) < 10**19
+    # Foxglove's time is seconds since the Unix epoch (UTC), as the standard library reads it
+    assert datetime.fromtimestamp(body["timestamp"]["sec"], tz=UTC) == datetime(2026, 12, 11, 14, 40, tzinfo=UTC)
+    assert body["timestamp"]["nsec"] == 123_456_789

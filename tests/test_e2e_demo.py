@@ -22,7 +22,8 @@ from rerun.chunk import RrdReader
 from bench.stack import SIM_STACK_PERIOD_MS  # the demo's default period too (sim/cli.py)
 from tests.conftest import command, free_port, processes_with, rrd_table, zenoh_config
 
-KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging")}
+KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging",
+                                 "sim_truth")}
 DEPTH_MM = 60.0
 
 
@@ -41,7 +42,8 @@ def test_demo_exits_zero_and_prints_the_summary(demo) -> None:  # noqa: ANN001
     assert result.returncode == 0, result.stdout + result.stderr
     assert f"Zenoh router on {endpoint}" in result.stdout
     assert "TARGET_REACHED" in result.stdout
-    assert "final tip error" in result.stdout and "largest lateral error" in result.stdout
+    assert "final tip error (device estimate)" in result.stdout and "largest lateral error" in result.stdout
+    assert "true tip error (sim truth)" in result.stdout
     for key in KEYS:
         assert key in result.stdout
     assert str(out) in result.stdout
@@ -95,8 +97,19 @@ def test_the_tip_reached_the_target(demo) -> None:  # noqa: ANN001
     assert last["target_depth_m"] == pytest.approx(DEPTH_MM / 1e3)
     assert last["pose"]["position"]["z"] == pytest.approx(DEPTH_MM / 1e3, abs=5e-5)
     assert last["source"] == "imaging"
-    # The MPC keeps the (estimated) tip within a millimetre of the line all the way.
-    assert max(b["lateral_error_m"] for _, b in messages["pin/r1/tip_pose"]) < 1e-3
+    # Scored against the plant's truth, which the sim records and the device never sees (measured on this
+    # machine kind: 0.007 mm at rest, 0.59 mm at most on the way, seed 0 of the default scenario).
+    truth = [b for _, b in messages["pin/r1/sim_truth"]]
+    assert truth[-1]["rail_speed_m_s"] == 0.0 and truth[-1]["tip_m"]["z"] == pytest.approx(DEPTH_MM / 1e3, abs=5e-5)
+
+    def lateral_mm(t: dict) -> float:
+        return math.hypot(t["tip_m"]["x"] - t["target_m"]["x"], t["tip_m"]["y"] - t["target_m"]["y"]) * 1e3
+
+    assert lateral_mm(truth[-1]) < 0.03
+    assert max(lateral_mm(t) for t in truth) < 1.0
+    # the device's estimate at rest agrees with the truth
+    p = last["pose"]["position"]
+    assert math.hypot(p["x"] - truth[-1]["tip_m"]["x"], p["y"] - truth[-1]["tip_m"]["y"]) * 1e3 < 0.03
     events = [b["detail"] for _, b in messages["pin/r1/events"]]
     assert any("INSERTING -> TARGET_REACHED" in e for e in events)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 import uuid
 
@@ -30,13 +31,25 @@ frames = st.tuples(st.one_of(st.sampled_from(KNOWN_IDS), st.integers(0, 0x7FF)),
 def test_the_device_survives_any_can_frames_and_counts_the_bad_ones(batch: list[tuple[int, bytes]]) -> None:
     master = CanMaster(CanConfig(interface="virtual"), period_s=0.002)
     meas = Measurements()
+    refused = 0
     for can_id, data in batch:
         before = master.bad_frames
         result = master._dispatch(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), meas)  # noqa: SLF001
         if result == -1:
+            refused += 1
             assert master.bad_frames == before + 1
-    for value in (*meas.force_n, *meas.torque_nm, meas.rail.position, meas.rotation.velocity):
-        assert value == value  # never NaN: every decoded number is finite by construction
+        else:
+            assert master.bad_frames == before  # a frame it used or ignored is not counted as bad
+        if can_id in (0x181, 0x182) and len(data) != 8:
+            assert result == -1  # a drive's TPDO1 of the wrong length is refused, never half-read
+    assert master.bad_frames == refused
+    for value in (*meas.force_n, *meas.torque_nm, meas.rail.position, meas.rail.velocity, meas.rotation.position,
+                  meas.rotation.velocity):
+        assert math.isfinite(value)  # every decoded number is finite by construction
+
+
+#: the COB-IDs the emulated nodes answer to: NMT, SYNC, the master's heartbeat, SDO requests, the drives' RPDOs
+_NODE_IDS = {0x000, 0x080, 0x77F, *range(0x601, 0x680), 0x201, 0x202, 0x301, 0x302}
 
 
 @settings(max_examples=300, deadline=None)
@@ -45,13 +58,17 @@ def test_the_emulated_nodes_survive_any_can_frames(batch: list[tuple[int, bytes]
     bus = can.Bus(interface="virtual", channel=f"fz-{uuid.uuid4().hex}")
     try:
         hw = EmulatedHardware(bus, HardwareConfig(scenario=load_scenario(None, {"imaging.rate_hz": 0})))
-        rejected = 0
+        hw.boot()
         for can_id, data in batch:
             try:
                 hw.handle(can_id, data, time.monotonic())
-            except CanFrameError:
-                rejected += 1  # what run() counts and drops
-        assert rejected <= len(batch)
+            except CanFrameError:  # what run() counts and drops
+                assert can_id in _NODE_IDS, f"0x{can_id:03x} is nobody's frame, yet it was refused"
+        # whatever came before, the nodes still answer a valid SYNC and the plant is still a plant
+        hw.handle(0x000, bytes([0x01, 0x00]), time.monotonic())  # NMT start, all nodes
+        hw.handle(0x080, bytes([1]), time.monotonic())
+        st_ = hw.plant.st
+        assert math.isfinite(st_.s) and math.isfinite(st_.phi) and abs(st_.s) < 0.2
     finally:
         bus.shutdown()
 
