@@ -117,8 +117,9 @@ class NeedleModelConfig(_Section):
     modes: int = Field(4, ge=1, le=6, description="assumed modes per bending plane (physics.md: 3-4)")
     length_m: float = Field(0.2, gt=0.05, le=0.4)
     bending_stiffness_nm2: float = Field(0.0235, gt=0.0, le=1.0, description="EI, cannula plus stylet")
-    tissue_stiffness_n_per_m2: float = Field(1.0e4, gt=0.0, le=1e6, description="k_t, 0.01 N/mm^2")
-    tissue_relaxation_s: float = Field(10.0, gt=0.0, le=1e6, description="the cut path creeps to the needle")
+    tissue_stiffness_n_per_m2: float = Field(1.5e4, gt=0.0, le=1e6, description="k_t, 0.015 N/mm^2: the value "
+                                             "that calibrates the deflection (README, the sim's calibration)")
+    tissue_relaxation_s: float = Field(20.0, gt=0.0, le=1e6, description="the cut path creeps to the needle")
     bevel_force_n: float = Field(0.15, ge=0.0, le=2.0, description="lateral bevel force while cutting")
     cutting_speed_m_s: float = Field(5e-4, gt=0.0, le=0.01, description="the bevel force builds up over this")
     guide_distance_m: float = Field(0.02, gt=0.0, le=0.1, description="template guide in front of the skin")

@@ -132,7 +132,10 @@ class EmulatedHardware:
         self.ft = ForceTorqueSensor(sigma_n=sc.noise.ft_sigma_n, drift_n_per_min=sc.noise.ft_drift_n,
                                     seed=sc.noise.seed)
         self.tracker = TipTracker(rate_hz=sc.imaging.rate_hz, latency_s=sc.imaging.latency_ms * 1e-3,
-                                  sigma_m=sc.noise.imaging_sigma_mm * 1e-3, seed=sc.noise.seed)
+                                  sigma_m=sc.noise.imaging_sigma_mm * 1e-3, seed=sc.noise.seed,
+                                  jitter_s=sc.imaging.latency_jitter_ms * 1e-3,
+                                  outlier_rate=sc.noise.imaging_outlier_rate,
+                                  outlier_sigma_m=sc.noise.imaging_outlier_mm * 1e-3)
         self.rail = Cia402Drive(cf.RAIL_NODE, "rail", heartbeat_consumer_s=config.heartbeat_consumer_s)
         self.rotation = Cia402Drive(cf.ROTATION_NODE, "rotation", heartbeat_consumer_s=config.heartbeat_consumer_s)
         self.drives = {cf.RAIL_NODE: self.rail, cf.ROTATION_NODE: self.rotation}
@@ -412,11 +415,12 @@ class EmulatedHardware:
         for fix in self.tracker.due(now_s):
             x, y, z = fix.tip_m
             t_ns = time.time_ns()
-            # what a tracker knows: when its frame was captured (its own clock) and where it saw the tip;
-            # never its true noise, and never the target (that comes with the station's insert)
+            # what a tracker knows: when it believes its frame was captured (its own clock, its calibrated
+            # latency: not the frame's jitter) and where it saw the tip; never its true noise, and never the
+            # target (that comes with the station's insert)
             msg = ImagingTip(
                 robot_id=self.config.robot_id, seq=self._imaging_seq, t_ns=t_ns,
-                captured_t_ns=max(0, t_ns - round(max(0.0, now_s - fix.imaged_at_s) * 1e9)),
+                captured_t_ns=max(0, t_ns - round(self.tracker.latency_s * 1e9)),
                 position_m=Vector3(x=x, y=y, z=z),
             )
             self._imaging_seq += 1

@@ -36,7 +36,6 @@ from sim import kernels
 from sim.scenario import Scenario
 
 _GRID_M = 2.5e-4  # spatial grid of the mode tables and of the cut path
-_V0_M_S = 5e-4  # the bevel force builds up over this insertion speed
 
 
 def _beta_l(n: int) -> np.ndarray:
@@ -334,7 +333,7 @@ class NeedleTissue:
         # Bevel force at the tip while it cuts, fixed in the turning frame; an inclusion's push.
         if st.punctured and st.v > 0 and st.s >= st.cut_depth - 1e-6:
             i = min(int(max(st.s, 0.0) / _GRID_M), len(self.z) - 1)
-            fb = self.scenario.tip.bevel_force_n * self._inclusion_factor[i] * math.tanh(st.v / _V0_M_S)
+            fb = self.scenario.tip.bevel_force_n * self._inclusion_factor[i] * math.tanh(st.v / (self.scenario.tip.cutting_speed_mm_s * 1e-3))
             fa, fb_ = fb * self.bevel_body[0], fb * self.bevel_body[1]
             if self.scenario.tissue.inclusions:
                 push = self._inclusion_push(st.s, self._tip_inertial()[0])

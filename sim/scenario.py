@@ -87,9 +87,11 @@ class Inclusion(_Section):
 
 
 class Tissue(_Section):
-    stiffness_n_per_mm2: float = Field(0.01, gt=0.0, le=1.0, description="k_t, physics.md 0.0026-0.015")
+    stiffness_n_per_mm2: float = Field(0.015, gt=0.0, le=1.0, description="k_t, physics.md 0.0026-0.015; the "
+                                       "default calibrates the deflection (README, the sim's calibration)")
     damping_n_s_per_mm2: float = Field(1e-5, ge=0.0, le=1.0)
-    relaxation_s: float = Field(10.0, gt=0.0, le=1e6, description="the cut path relaxes towards the needle")
+    relaxation_s: float = Field(20.0, gt=0.0, le=1e6, description="the cut path relaxes towards the needle "
+                                "(physics.md 5-30 s)")
     layers: tuple[Layer, ...] = (Layer(depth_mm=0.0, stiffness_factor=2.0), Layer(depth_mm=10.0, stiffness_factor=1.0))
     inclusions: tuple[Inclusion, ...] = ()
 
@@ -107,6 +109,8 @@ class Tip(_Section):
     puncture_force_n: float = Field(1.5, ge=0.0, le=20.0, description="Okamura 2004: 1-3 N")
     prepuncture_stiffness_n_per_mm: float = Field(0.25, gt=0.0, le=100.0)
     cutting_force_n: float = Field(0.6, ge=0.0, le=10.0, description="0.3-1 N")
+    cutting_speed_mm_s: float = Field(0.5, gt=0.0, le=10.0, description="the bevel force builds up over this "
+                                      "insertion speed (F_b tanh(v / v_c))")
 
 
 class Friction(_Section):
@@ -122,12 +126,16 @@ class Noise(_Section):
     ft_sigma_n: float = Field(0.004, ge=0.0, le=1.0, description="F/T force noise per sample (torque: x mm)")
     ft_drift_n: float = Field(0.02, ge=0.0, le=1.0, description="F/T bias random walk, per minute")
     imaging_sigma_mm: float = Field(0.02, ge=0.0, le=5.0)
+    imaging_outlier_rate: float = Field(0.0, ge=0.0, le=0.5, description="share of frames the tracker misdetects")
+    imaging_outlier_mm: float = Field(2.0, ge=0.0, le=20.0, description="1-sigma lateral error of a misdetection")
     seed: int = Field(0, ge=0)
 
 
 class Imaging(_Section):
     rate_hz: float = Field(50.0, ge=0.0, le=1000.0, description="0 turns the tip tracker off")
-    latency_ms: float = Field(0.0, ge=0.0, le=1000.0)
+    latency_ms: float = Field(0.0, ge=0.0, le=1000.0, description="the tracker's latency, as its stamps assume it")
+    latency_jitter_ms: float = Field(0.0, ge=0.0, le=1000.0, description="each frame is later by U(0, this) than "
+                                     "its stamp says (the stamp's error the device cannot see)")
 
 
 class Template(_Section):

@@ -54,16 +54,24 @@ class TipFix:
 
 
 class TipTracker:
-    """Ultrasound-like tip tracking: a frame every 1/rate, published ``latency`` after it was imaged,
-    with Gaussian noise on each axis. Times are the plant's (lockstep) time."""
+    """Ultrasound-like tip tracking: a frame every 1/rate, published ``latency`` (plus a jitter of
+    U(0, ``jitter``)) after it was imaged, with Gaussian noise on each axis, and now and then a
+    misdetection (``outlier_rate``: a lateral error of ``outlier_sigma`` instead). Times are the
+    plant's (lockstep) time. Each frame's stamp says it was imaged ``latency`` before it was published:
+    the jitter is the stamp's error, which the tracker does not know."""
 
-    def __init__(self, *, rate_hz: float, latency_s: float, sigma_m: float, seed: int) -> None:
+    def __init__(self, *, rate_hz: float, latency_s: float, sigma_m: float, seed: int, jitter_s: float = 0.0,
+                 outlier_rate: float = 0.0, outlier_sigma_m: float = 0.0) -> None:
         self._period = 1.0 / rate_hz if rate_hz > 0 else math.inf
-        self._latency = latency_s
+        self.latency_s = latency_s
+        self._jitter = jitter_s
         self._sigma = sigma_m
+        self._outlier_rate, self._outlier_sigma = outlier_rate, outlier_sigma_m
         self._rng = np.random.default_rng([seed, 0x1A6])
+        self._faults = np.random.default_rng([seed, 0x1A7])  # jitter and outliers: the noise stream unchanged
         self._next_frame = 0.0
-        self._pending: deque[TipFix] = deque()
+        self._pending: deque[tuple[float, TipFix]] = deque()  # (due, fix)
+        self.outliers = 0
 
     def sample(self, time_s: float, tip_m: tuple[float, float, float], target_m: tuple[float, float, float]) -> None:
         """Offer the true state at plant time ``time_s``; a frame is imaged when one is due."""
@@ -71,12 +79,17 @@ class TipTracker:
             return
         self._next_frame += self._period
         noise = self._rng.normal(0.0, self._sigma, 3) if self._sigma > 0 else np.zeros(3)
-        self._pending.append(TipFix(time_s, (tip_m[0] + noise[0], tip_m[1] + noise[1], tip_m[2] + noise[2]),
-                                    target_m))
+        if self._outlier_rate and self._faults.random() < self._outlier_rate:
+            noise[:2] = self._faults.normal(0.0, self._outlier_sigma, 2)
+            self.outliers += 1
+        delay = self.latency_s + (self._faults.uniform(0.0, self._jitter) if self._jitter else 0.0)
+        due = max(time_s + delay, self._pending[-1][0] if self._pending else 0.0)  # frames leave in order
+        self._pending.append((due, TipFix(time_s, (tip_m[0] + noise[0], tip_m[1] + noise[1], tip_m[2] + noise[2]),
+                                          target_m)))
 
     def due(self, time_s: float) -> list[TipFix]:
         """Frames whose latency has passed by ``time_s``, oldest first."""
         out = []
-        while self._pending and self._pending[0].imaged_at_s + self._latency <= time_s + 1e-12:
-            out.append(self._pending.popleft())
+        while self._pending and self._pending[0][0] <= time_s + 1e-12:
+            out.append(self._pending.popleft()[1])
         return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import time
 from pathlib import Path
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
+from device.config import DeviceConfig
 from sim.errors import ScenarioError
 from sim.needle import NeedleTissue
 from sim.replay import forces_from_session
@@ -33,9 +35,32 @@ def test_every_field_a_study_varies_exists_with_a_default() -> None:
 def test_shipped_scenarios_load_and_differ_as_physics_md_says() -> None:
     paper, realistic, stress = (load_scenario(n) for n in SHIPPED)
     assert paper.noise.imaging_sigma_mm == 0.02 and paper.imaging.latency_ms == 0 and paper.noise.ft_sigma_n == 0
-    assert (realistic.imaging.rate_hz, realistic.noise.imaging_sigma_mm, realistic.imaging.latency_ms) == (20, 0.3, 50)
+    assert (realistic.imaging.rate_hz, realistic.imaging.latency_ms) == (20, 50)
     assert stress.target.motion_mm == 2.0 and stress.tissue.inclusions
     assert all(s.randomize.enabled for s in (paper, realistic, stress))
+
+
+@pytest.mark.parametrize("name", ["realistic", "stress"])
+def test_the_realistic_worlds_differ_from_the_devices_calibration(name: str) -> None:
+    """The amounts realistic.toml documents: every one the device could have wrong, it has wrong."""
+    world, device = load_scenario(name), DeviceConfig()
+    assert world.noise.imaging_sigma_mm * 1e-3 == pytest.approx(1.17 * device.estimator.imaging_sigma_m, rel=0.01)
+    assert world.imaging.latency_jitter_ms == 20 and world.noise.imaging_outlier_rate == 0.01
+    walk_per_sqrt_min = device.estimator.ft_bias_walk_n_per_sqrt_s * math.sqrt(60.0)
+    assert world.noise.ft_drift_n == pytest.approx(1.45 * walk_per_sqrt_min, rel=0.02)
+    assert world.tip.cutting_speed_mm_s * 1e-3 == pytest.approx(1.6 * device.needle.cutting_speed_m_s)
+    assert world.tip.bevel_force_n == pytest.approx(1.13 * device.needle.bevel_force_n, rel=0.01)
+    assert world.tissue.stiffness_n_per_mm2 * 1e6 == pytest.approx(0.87 * device.needle.tissue_stiffness_n_per_m2,
+                                                                   rel=0.01)
+    assert world.tissue.relaxation_s == 0.75 * device.needle.tissue_relaxation_s
+
+
+def test_the_default_world_is_the_devices_calibration() -> None:
+    """The sim's nominal tissue is what the device is calibrated to (both calibrated to physics.md)."""
+    world, device = load_scenario(None), DeviceConfig()
+    assert world.tissue.stiffness_n_per_mm2 * 1e6 == device.needle.tissue_stiffness_n_per_m2
+    assert world.tissue.relaxation_s == device.needle.tissue_relaxation_s
+    assert world.tip.cutting_speed_mm_s * 1e-3 == device.needle.cutting_speed_m_s
 
 
 def test_a_scenario_names_only_what_it_changes(tmp_path: Path) -> None:

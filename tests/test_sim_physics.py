@@ -228,3 +228,24 @@ def test_tip_tracker_rate_latency_and_noise() -> None:
     assert all(abs(pub_t - fix.imaged_at_s - 0.05) < 0.0021 for pub_t, fix in published)
     xs = np.array([fix.tip_m[0] for _, fix in published])
     assert xs.mean() == pytest.approx(1e-3, abs=1e-4) and xs.std() == pytest.approx(3e-4, rel=0.15)
+
+
+def test_tip_tracker_jitter_and_misdetections() -> None:
+    """Each frame is later than the nominal latency by U(0, jitter), in order; about the outlier share is
+    misdetected."""
+    tracker = TipTracker(rate_hz=20.0, latency_s=0.05, sigma_m=1e-5, seed=4, jitter_s=0.02, outlier_rate=0.05,
+                         outlier_sigma_m=1.5e-3)
+    published = []
+    t = 0.0
+    while t < 60.0:
+        tracker.sample(t, (0.0, 0.0, 0.05), (0.0, 0.0, 0.06))
+        published += [(t, fix) for fix in tracker.due(t)]
+        t = round(t + 0.002, 6)
+    delays = np.array([pub_t - fix.imaged_at_s for pub_t, fix in published])
+    assert delays.min() >= 0.05 - 1e-9 and delays.max() <= 0.07 + 0.0021
+    assert np.median(delays) == pytest.approx(0.06, abs=0.003)  # uniform over 0-20 ms on top of 50 ms
+    imaged = [fix.imaged_at_s for _, fix in published]
+    assert imaged == sorted(imaged)  # frames leave in the order they were imaged
+    far = sum(math.hypot(fix.tip_m[0], fix.tip_m[1]) > 2e-4 for _, fix in published)
+    # (a misdetection can land near the tip by chance, and the last few frames are still in flight)
+    assert 0.9 * tracker.outliers <= far <= tracker.outliers and 0.03 * len(published) < far < 0.07 * len(published)
