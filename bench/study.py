@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import statistics
@@ -212,7 +213,9 @@ def _run_task(task: tuple[Scenario, str, float, int, DeviceConfig | None]) -> Ru
 
 def run_cells(scenario: Scenario, controllers: Sequence[str], depths_mm: Sequence[float], seeds: Sequence[int],
               config: DeviceConfig, jobs: int) -> dict[tuple[str, float], list[Run]]:
-    """Every (controller, depth, seed) run, in parallel worker processes."""
+    """Every (controller, depth, seed) run, in parallel worker processes (the device's warnings, e.g. each
+    gated tracker fix, counted in the runs instead of printed)."""
+    logging.getLogger("device").setLevel(logging.ERROR)
     tasks = [(scenario, c, d / 1e3, seed, config) for c in controllers for d in depths_mm for seed in seeds]
     cells: dict[tuple[str, float], list[Run]] = defaultdict(list)
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:

@@ -5,6 +5,9 @@
 - ``fig6_wrench.png``: the forces and torques at the needle base over depth (world axes), MPC
 - ``fig7_mpc_vs_pid.png``: (a) lateral error over depth, (b) the response to a 0.5 mm step of the
   target at half depth
+- ``fig8_swing.png``: why the tip swings in flight: the true tip (x), the device's estimate of it,
+  and the bevel's direction (cos phi, scaled by the elastic share of the deflection it loads the tip
+  with while cutting), over depth, MPC and PID
 - ``accuracy_by_depth.png``: (a) the error at rest, (b) the cut path's max deviation over the second
   half, per controller and depth: the mean over the runs that succeeded, its bootstrap 95 % CI
 """
@@ -24,6 +27,9 @@ from device.config import DeviceConfig  # noqa: E402
 from sim.scenario import Scenario  # noqa: E402
 
 STEP_M = 5e-4
+#: the tip's elastic deflection per newton of bevel force while cutting at 100 mm (bench.calibration:
+#: 2.75 mm cutting against 2.48 mm at rest at 0.1 N)
+ELASTIC_SHARE_MM_PER_N = 2.7
 _TRACE_EVERY = 10
 
 
@@ -100,6 +106,22 @@ def plot_study(scenario: Scenario, records: list[dict[str, object]], config: Dev
             ax.legend()
         fig.suptitle(f"Fig. 7: MPC and PID, {title}")
         save(fig, "fig7_mpc_vs_pid.png")
+    swing = [c for c in ("mpc", "pid") if c in runs]
+    if swing:
+        fig, axes = plt.subplots(len(swing), 1, figsize=(11, 3.2 * len(swing)), sharex=True, squeeze=False)
+        share_mm = ELASTIC_SHARE_MM_PER_N * scenario.tip.bevel_force_n
+        for ax, name in zip(axes[:, 0], swing, strict=True):
+            t = runs[name].trace
+            ax.plot(t["depth_mm"], t["x_mm"], label="true tip x")
+            ax.plot(t["depth_mm"], t["est_x_mm"], lw=0.8, label="estimated tip x")
+            ax.plot(t["depth_mm"], [share_mm * math.cos(p) for p in t["phi_rad"]], lw=0.8, color="grey",
+                    label=f"bevel direction x {share_mm:.2f} mm (elastic share)")
+            ax.axhline(0.0, color="k", lw=0.5)
+            ax.set(title=f"{name}: {runs[name].revolutions:.1f} revolutions", ylabel="mm")
+            ax.legend(fontsize=8, loc="upper right")
+        axes[-1, 0].set(xlabel="depth (mm)")
+        fig.suptitle(f"Fig. 8: the swing in flight, {title}")
+        save(fig, "fig8_swing.png")
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for ax, key, ci_key, label in ((axes[0], "mean_abs_lateral_mm", "mean_abs_lateral_ci95_mm", "(a) error at rest"),
                                    (axes[1], "cut_path_max_lateral_mm", "cut_path_max_ci95_mm",

@@ -80,6 +80,24 @@ class LimitsConfig(_Section):
     max_insertion_speed_m_s: float = Field(0.01, gt=0.0, le=0.05, description="robots run 1-10 mm/s")
     max_rotation_speed_rad_s: float = Field(12.566, gt=0.0, le=63.0, description="2 rev/s")
     max_axial_force_n: float = Field(10.0, gt=0.0, le=20.0)
+    # Force-aware insertion speed (every controller's depth loop, and the MPC's speed bound): the robot
+    # slows down as the F/T sensor's reading approaches its range, instead of saturating it and faulting.
+    ft_range_n: tuple[float, float, float] = Field((12.0, 12.0, 17.0), description="the F/T sensor's rated "
+                                                   "force range per axis (Nano17 SI-12-0.12)")
+    ft_range_nm: tuple[float, float, float] = Field((0.12, 0.12, 0.12), description="... and moment range")
+    slow_from_ft_fraction: float = Field(0.5, gt=0.0, lt=1.0, description="insertion slows once any F/T channel "
+                                         "reads more than this fraction of its range ...")
+    creep_at_ft_fraction: float = Field(0.85, gt=0.0, lt=1.0, description="... down to creep_speed_m_s here")
+    creep_speed_m_s: float = Field(2e-4, gt=0.0, le=0.005, description="the slowest insertion (below the bevel's "
+                                   "cutting speed: its lateral force fades too)")
+
+    @model_validator(mode="after")
+    def _slowdown(self) -> LimitsConfig:
+        if self.slow_from_ft_fraction >= self.creep_at_ft_fraction:
+            raise ValueError("limits.slow_from_ft_fraction must be below limits.creep_at_ft_fraction")
+        if min(*self.ft_range_n, *self.ft_range_nm) <= 0.0:
+            raise ValueError("limits.ft_range_n and limits.ft_range_nm must be positive")
+        return self
 
 
 class SafetyConfig(_Section):

@@ -42,6 +42,7 @@ class ControlInputs:
     model: ModelState | None = None  # the estimator's reduced-model state (the MPC's initial state)
     rest_x_m: float | None = None  # the estimated tip at rest (None: tip_x_m): the aim of every controller
     rest_y_m: float | None = None
+    ft_utilisation: float = 0.0  # the F/T sensor's most loaded channel, as a fraction of its range
 
     @property
     def rest_error_m(self) -> tuple[float, float]:
@@ -84,12 +85,30 @@ def clamp(value: float, limit: float) -> float:
     return max(-limit, min(limit, value))
 
 
+def force_speed_limit(ft_utilisation: float, lim: LimitsConfig) -> float:
+    """The fastest insertion the F/T sensor's load allows: full speed below ``slow_from_ft_fraction`` of its
+    range, then linearly down to ``creep_speed_m_s`` at ``creep_at_ft_fraction`` and beyond."""
+    lo, hi = lim.slow_from_ft_fraction, lim.creep_at_ft_fraction
+    share = min(1.0, max(0.0, (hi - ft_utilisation) / (hi - lo)))
+    return lim.creep_speed_m_s + share * (lim.max_insertion_speed_m_s - lim.creep_speed_m_s)
+
+
+def ft_utilisation(force_n: tuple[float, float, float], torque_nm: tuple[float, float, float],
+                   lim: LimitsConfig) -> float:
+    """The most loaded F/T channel as a fraction of its rated range."""
+    return max(max(abs(v) / r for v, r in zip(force_n, lim.ft_range_n, strict=True)),
+               max(abs(v) / r for v, r in zip(torque_nm, lim.ft_range_nm, strict=True)))
+
+
 def insertion_speed(inputs: ControlInputs, g: PidConfig, lim: LimitsConfig) -> float:
-    """The depth loop every controller here shares: proportional with a floor, zero within tolerance."""
+    """The depth loop every controller here shares: proportional with a floor, zero within tolerance, and
+    forward no faster than the F/T sensor's load allows (:func:`force_speed_limit`)."""
     depth_err = inputs.target_depth_m - inputs.depth_m
     if abs(depth_err) <= g.depth_tolerance_m:
         return 0.0
     speed = math.copysign(max(g.min_speed_m_s, g.depth_gain_per_s * abs(depth_err)), depth_err)
+    if speed > 0.0:
+        speed = min(speed, force_speed_limit(inputs.ft_utilisation, lim))
     return clamp(speed, lim.max_insertion_speed_m_s)
 
 

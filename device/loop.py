@@ -23,7 +23,7 @@ from typing import Protocol
 
 from device.canbus import CanMaster, DriveOutput, DriveReading, Measurements
 from device.config import DeviceConfig
-from device.controller import ControlInputs, Controller, ControlOutput
+from device.controller import ControlInputs, Controller, ControlOutput, ft_utilisation
 from device.errors import BusError
 from device.estimator import NeedleEstimator, TipEstimate
 from device.rtgate import RealtimeGate
@@ -206,7 +206,7 @@ class ControlLoop:
             depth_m=depth, target_depth_m=target, tip_x_m=tip.x_m, tip_y_m=tip.y_m,
             slope_x=tip.slope_x, slope_y=tip.slope_y, phi_rad=meas.rotation.position, dt_s=self._period_s,
             target_x_m=lateral[0], target_y_m=lateral[1], model=tip.model, rest_x_m=tip.rest_x_m,
-            rest_y_m=tip.rest_y_m,
+            rest_y_m=tip.rest_y_m, ft_utilisation=ft_utilisation(meas.force_n, meas.torque_nm, self._cfg.limits),
         ))
         if out.status != "ok":
             self._sup.fault(f"controller {self._controller.name} failed: {out.status}", R.CONTROLLER_FAILED)

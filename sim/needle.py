@@ -206,17 +206,18 @@ class NeedleTissue:
             factor[z_mm >= layer.depth_mm] = layer.stiffness_factor
         inclusion = np.ones_like(z_mm)
         for inc in self.scenario.tissue.inclusions:
-            inside = (z_mm >= inc.depth_mm) & (z_mm < inc.depth_mm + inc.length_mm)
-            inclusion[inside] *= inc.stiffness_factor
+            weight = np.array([inc.weight(z) for z in z_mm])
+            inclusion *= 1.0 + (inc.stiffness_factor - 1.0) * weight
         return factor * inclusion, inclusion
 
     def _inclusion_push(self, tip_depth: float, tip_x: float) -> float:
         """Lateral force (x) an inclusion off the line puts on the tip passing it: away from its centre."""
         push = 0.0
         for inc in self.scenario.tissue.inclusions:
-            if inc.depth_mm * 1e-3 <= tip_depth < (inc.depth_mm + inc.length_mm) * 1e-3:
+            weight = inc.weight(tip_depth * 1e3)
+            if weight > 0.0:
                 dx = tip_x - inc.offset_mm * 1e-3
-                push += (inc.stiffness_factor - 1.0) * self.scenario.tip.bevel_force_n * math.copysign(
+                push += weight * (inc.stiffness_factor - 1.0) * self.scenario.tip.bevel_force_n * math.copysign(
                     math.exp(-((dx / 2e-3) ** 2)), dx if dx != 0 else -inc.offset_mm or 1.0)
         return push
 
@@ -333,10 +334,11 @@ class NeedleTissue:
         # Bevel force at the tip while it cuts, fixed in the turning frame; an inclusion's push.
         if st.punctured and st.v > 0 and st.s >= st.cut_depth - 1e-6:
             i = min(int(max(st.s, 0.0) / _GRID_M), len(self.z) - 1)
-            fb = self.scenario.tip.bevel_force_n * self._inclusion_factor[i] * math.tanh(st.v / (self.scenario.tip.cutting_speed_mm_s * 1e-3))
+            cutting = math.tanh(st.v / (self.scenario.tip.cutting_speed_mm_s * 1e-3))  # builds up with the speed
+            fb = self.scenario.tip.bevel_force_n * self._inclusion_factor[i] * cutting
             fa, fb_ = fb * self.bevel_body[0], fb * self.bevel_body[1]
-            if self.scenario.tissue.inclusions:
-                push = self._inclusion_push(st.s, self._tip_inertial()[0])
+            if self.scenario.tissue.inclusions:  # the tip deflected as it cuts into the hard tissue
+                push = self._inclusion_push(st.s, self._tip_inertial()[0]) * cutting
                 fa, fb_ = fa + math.cos(st.phi) * push, fb_ - math.sin(st.phi) * push
             self._tip_force_body = np.array((fa, fb_))
         else:

@@ -78,12 +78,25 @@ class Layer(_Section):
 
 class Inclusion(_Section):
     """A stiffer segment (a calcification) the tip passes: stiffer support, larger cutting and bevel forces,
-    and a lateral push away from its centre when it sits off the planned line."""
+    and, while the tip cuts into it, a lateral push away from its centre when it sits off the planned line.
+    Its boundary is not a step: the stiffness rises (and falls) over ``edge_mm`` (raised cosine)."""
 
-    depth_mm: float = Field(ge=0.0, le=300.0)
+    depth_mm: float = Field(ge=0.0, le=300.0, description="where its edge begins")
     length_mm: float = Field(gt=0.0, le=100.0)
     offset_mm: float = Field(0.0, ge=-20.0, le=20.0, description="lateral (x) offset of its centre from the line")
     stiffness_factor: float = Field(gt=0.0, le=100.0)
+    edge_mm: float = Field(1.0, ge=0.0, le=10.0, description="the boundary's width (0: a step)")
+
+    def weight(self, depth_mm: float) -> float:
+        """0 outside, 1 inside, a raised cosine over the edges (each within the inclusion's length)."""
+        start, end = self.depth_mm, self.depth_mm + self.length_mm
+        if depth_mm < start or depth_mm >= end:
+            return 0.0
+        edge = min(self.edge_mm, self.length_mm / 2)
+        if edge <= 0.0:
+            return 1.0
+        into = min(depth_mm - start, end - depth_mm)
+        return 1.0 if into >= edge else 0.5 - 0.5 * math.cos(math.pi * into / edge)
 
 
 class Tissue(_Section):

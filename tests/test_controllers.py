@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import typing
 
@@ -87,3 +88,30 @@ def test_the_steering_controllers_turn_the_bevel_towards_the_line(name: str) -> 
     """Tip 0.5 mm to +x at rest, bevel pointing +x (phi 0): both turn the bevel away from it, either way."""
     outs = _drive(name, _inputs(0.03, 0.06, offset_m=5e-4, phi_rad=0.0))
     assert abs(outs[-1].rotation_velocity_rad_s) > 1.0
+
+
+def test_the_depth_loop_slows_as_the_ft_sensor_nears_its_range() -> None:
+    from device.controller import force_speed_limit, ft_utilisation, insertion_speed
+
+    lim, g = CONFIG.limits, CONFIG.pid
+    assert force_speed_limit(0.0, lim) == lim.max_insertion_speed_m_s
+    assert force_speed_limit(lim.slow_from_ft_fraction, lim) == pytest.approx(lim.max_insertion_speed_m_s)
+    mid = (lim.slow_from_ft_fraction + lim.creep_at_ft_fraction) / 2
+    assert force_speed_limit(mid, lim) == pytest.approx((lim.max_insertion_speed_m_s + lim.creep_speed_m_s) / 2)
+    assert force_speed_limit(0.99, lim) == lim.creep_speed_m_s  # never zero: it creeps, the bevel force fades
+    # the most loaded channel decides: 60 N mm of 120 is half the moment range
+    assert ft_utilisation((1.0, 0.0, -3.0), (0.06, 0.0, 0.0), lim) == pytest.approx(0.5)
+    far = _inputs(0.02, 0.06)
+    loaded = dataclasses.replace(far, ft_utilisation=0.95)
+    assert insertion_speed(far, g, lim) == lim.max_insertion_speed_m_s
+    assert insertion_speed(loaded, g, lim) == lim.creep_speed_m_s
+    back = dataclasses.replace(loaded, depth_m=0.07)  # a retraction is never slowed by the load
+    assert insertion_speed(back, g, lim) < -lim.creep_speed_m_s
+
+
+@pytest.mark.parametrize("name", sorted(REGISTRY))
+def test_every_controller_creeps_when_the_ft_sensor_is_nearly_full(name: str) -> None:
+    loaded = dataclasses.replace(_inputs(0.03, 0.06), ft_utilisation=0.9)
+    outs = _drive(name, loaded)
+    assert all(out.insertion_velocity_m_s <= CONFIG.limits.creep_speed_m_s + 1e-9 for out in outs)
+    assert outs[-1].insertion_velocity_m_s > 0.0

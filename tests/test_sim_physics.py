@@ -249,3 +249,13 @@ def test_tip_tracker_jitter_and_misdetections() -> None:
     far = sum(math.hypot(fix.tip_m[0], fix.tip_m[1]) > 2e-4 for _, fix in published)
     # (a misdetection can land near the tip by chance, and the last few frames are still in flight)
     assert 0.9 * tracker.outliers <= far <= tracker.outliers and 0.03 * len(published) < far < 0.07 * len(published)
+
+
+def test_an_inclusion_has_an_edge_not_a_step() -> None:
+    from sim.scenario import Inclusion
+
+    inc = Inclusion(depth_mm=45, length_mm=5, stiffness_factor=4.0, edge_mm=1.0)
+    assert inc.weight(44.99) == 0.0 and inc.weight(45.5) == pytest.approx(0.5) and inc.weight(47.0) == 1.0
+    assert inc.weight(49.5) == pytest.approx(0.5) and inc.weight(50.0) == 0.0
+    step = Inclusion(depth_mm=45, length_mm=5, stiffness_factor=4.0, edge_mm=0.0)
+    assert step.weight(45.0) == 1.0

@@ -120,7 +120,7 @@ def test_the_study_writes_the_records_the_table_and_the_figures(tmp_path: Path) 
     assert "| mpc-no-rotation | 25 | 2/2 |" in table
     figures = sorted(p.name for p in (tmp_path / "study-plots").iterdir())
     assert figures == ["accuracy_by_depth.png", "fig4_deflection.png", "fig5_heading.png", "fig6_wrench.png",
-                       "fig7_mpc_vs_pid.png"]
+                       "fig7_mpc_vs_pid.png", "fig8_swing.png"]
     import matplotlib.image
 
     image = matplotlib.image.imread(tmp_path / "study-plots" / "fig4_deflection.png")
