@@ -8,7 +8,9 @@ controller: the depth loop only, the bevel held at 0) into the default scenario'
 randomised, the template hole on the line, through the lockstep harness; the device's lateral
 safety limit is lifted so the bevel can bend the needle as far as it will. Printed: the tip's
 deflection while it cuts at the depth (the bevel loaded) and at rest after the insertion stops
-(the bevel's elastic share sprung back), against the published range.
+(the bevel's elastic share sprung back), against the published range; and that elastic share per
+newton of bevel force, the floor of any cut path that is steered while cutting: the loaded tip sits
+that far from the shaft, in the bevel's direction, whichever way the bevel points.
 """
 
 from __future__ import annotations
@@ -47,10 +49,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"tissue k_t {sc.tissue.stiffness_n_per_mm2} N/mm2 (layers x {layers}), "
           f"relaxation {sc.tissue.relaxation_s} s, "
           f"guide at {sc.template.guide_distance_mm} mm, {sc.needle.modes} modes")
+    shares = []
     for force, (lo, hi) in PUBLISHED_MM.items():
         cutting, rest = deflection_mm(force, ns.depth_mm / 1e3, overrides)
+        shares.append((cutting - rest) / force)
         print(f"F_b {force:.1f} N at {ns.depth_mm:.0f} mm: while cutting {cutting:.2f} mm, at rest {rest:.2f} mm; "
               f"physics.md {lo}-{hi} mm")
+    share = sum(shares) / len(shares)
+    print(f"elastic share of the loaded tip: {share:.2f} mm per N of bevel force")
+    for name in ("realistic", "stress"):
+        world = load_scenario(name)
+        f_hi = world.tip.bevel_force_n * (1 + world.randomize.bevel_force_pct / 100)
+        print(f"  {name}: F_b {world.tip.bevel_force_n} N nominal: {share * world.tip.bevel_force_n:.2f} mm; "
+              f"at the randomisation's top ({f_hi:.3f} N): {share * f_hi:.2f} mm")
     return 0
 
 

@@ -116,12 +116,13 @@ class FlipAtHalf(_Baseline):
 
 
 class DutyCycle(_Baseline):
-    """Spin continuously while inserting (duty cycle 1: the bevel's drift averages out, Minhas 2007)."""
+    """Spin continuously while inserting, at the rotation drive's limit (2 rev/s by default: duty cycle 1, the
+    bevel's drift averages out, Minhas 2007)."""
 
     name = "duty-cycle"
 
     def step(self, inputs: ControlInputs) -> ControlOutput:
         t0 = time.perf_counter()
         speed = insertion_speed(inputs, self._g, self._limits)
-        omega = clamp(self._g.spin_rad_s, self._limits.max_rotation_speed_rad_s) if speed > 0 else 0.0
+        omega = self._limits.max_rotation_speed_rad_s if speed > 0 else 0.0  # not the PID's tuned spin
         return ControlOutput(speed, omega, "ok", time.perf_counter() - t0)

@@ -63,13 +63,19 @@ class LoopConfig(_Section):
 
 
 class PidConfig(_Section):
-    """The skeleton's steering controller: lateral error -> bevel direction, depth error -> speed."""
+    """The PID steering baseline (device/baselines.py): lateral error at rest -> bevel direction; and the
+    depth loop every controller shares (depth error -> speed).
 
-    lookahead_m: float = Field(0.01, ge=0.0, le=0.1, description="weight of the tip heading (derivative)")
-    integral_per_m: float = Field(0.0, ge=0.0, le=1000.0)
-    deadband_m: float = Field(2e-5, ge=0.0, le=1e-3, description="below it the needle spins to go straight")
-    spin_rad_s: float = Field(12.566, ge=0.0, le=100.0, description="spin rate inside the deadband")
-    phi_gain_per_s: float = Field(25.0, gt=0.0, le=1000.0)
+    The steering gains are bench.tune's best for "pid" (``python -m bench.tune --controller pid``, the
+    realistic scenario, 50/80/100 mm, tuning seeds 0-5, 17 candidates; docs/tuning/pid.json): the same
+    procedure, objective and budget as the MPC's weights.
+    """
+
+    lookahead_m: float = Field(0.004508, ge=0.0, le=0.1, description="weight of the tip heading (derivative)")
+    integral_per_m: float = Field(90.07, ge=0.0, le=1000.0)
+    deadband_m: float = Field(1.501e-4, ge=0.0, le=1e-3, description="below it the needle spins to go straight")
+    spin_rad_s: float = Field(2.898, ge=0.0, le=100.0, description="spin rate inside the deadband")
+    phi_gain_per_s: float = Field(5.636, gt=0.0, le=1000.0)
     depth_gain_per_s: float = Field(5.0, gt=0.0, le=100.0)
     min_speed_m_s: float = Field(5e-4, gt=0.0, le=0.01)
     depth_tolerance_m: float = Field(1e-5, gt=0.0, le=1e-3)
@@ -173,14 +179,16 @@ class MpcConfig(_Section):
     rate_hz: float = Field(20.0, ge=5.0, le=1000.0, description="MPC ticks per second; its prediction step is 1/rate")
     horizon_steps: int = Field(15, ge=2, le=60, description="prediction horizon in steps (15 at 20 Hz: 0.75 s)")
     # Weights of the scaled residuals (device/mpc.py): a tip error of 0.1 mm, a tissue force of 10 mN, a
-    # speed of 1 mm/s and a rotation speed of 1 rad/s each count as 1 before weighting.
-    weight_tip: float = Field(1.0, ge=0.0, description="lateral tip error at every step")
-    weight_terminal: float = Field(20.0, ge=0.0, description="tip error extrapolated to the target depth")
-    weight_lateral_force: float = Field(1e-3, ge=0.0, description="generalised tissue force k_t (G q - m)")
+    # speed of 1 mm/s and a rotation speed of 1 rad/s each count as 1 before weighting. The five searched
+    # are bench.tune's best for "mpc" (``python -m bench.tune --controller mpc``, the same procedure,
+    # objective and budget as the PID's; docs/tuning/mpc.json); "mpc-no-rotation" uses them too.
+    weight_tip: float = Field(0.6443, ge=0.0, description="lateral tip error at every step")
+    weight_terminal: float = Field(2.863, ge=0.0, description="tip error at rest extrapolated to the target depth")
+    weight_lateral_force: float = Field(1.872e-4, ge=0.0, description="generalised tissue force k_t (G q - m)")
     weight_speed: float = Field(0.05, ge=0.0, description="insertion speed below the depth loop's")
     weight_rate_speed: float = Field(0.1, ge=0.0, description="change of insertion speed per step")
-    weight_rate_rotation: float = Field(0.01, ge=0.0, description="change of rotation speed per step")
-    weight_rotation: float = Field(1e-4, ge=0.0, description="rotation speed (no needless spinning)")
+    weight_rate_rotation: float = Field(0.05508, ge=0.0, description="change of rotation speed per step")
+    weight_rotation: float = Field(7.872e-4, ge=0.0, description="rotation speed (no needless spinning)")
     step_damping: float = Field(1.0, ge=0.0, le=1e6, description="Levenberg-Marquardt damping of each RTI step")
     drive_response_s: float = Field(0.005, gt=0.0, le=0.1, description="the drives reach a new speed in about this")
     max_rail_force_n: float = Field(15.0, gt=0.0, le=200.0, description="F_u bound, with the F_w feedforward")

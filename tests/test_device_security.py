@@ -220,7 +220,8 @@ def test_the_estimator_gates_4_mm_outliers_during_an_insertion_and_keeps_trackin
     finally:
         rig.close()
     assert state is S.TARGET_REACHED  # never held: the good fixes between kept the streak short
-    assert injected > 100 and rig.estimator.fixes_gated >= injected
+    # every forged fix the filter took in was gated (the last one may still be queued when the insertion ends)
+    assert injected > 100 and rig.estimator.fixes_gated >= injected - 1
     assert max(errors_mm) < 0.6, max(errors_mm)  # the estimate never followed the forged fixes
 
 
