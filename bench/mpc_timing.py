@@ -16,6 +16,7 @@ Percentiles: protocol.stats (nearest rank).
 from __future__ import annotations
 
 import argparse
+import logging
 import statistics
 import sys
 import time
@@ -34,6 +35,7 @@ from sim.scenario import load_scenario
 def _run(args: tuple[str, float, int]) -> tuple[list[float], list[dict[str, np.ndarray]]]:
     """One insertion: the MPC step times, and the RTI call's inputs of every solve it made."""
     scenario, depth_m, seed = args
+    logging.getLogger("device").setLevel(logging.ERROR)  # the gated tracker fixes: counted, not printed
     recorded: list[dict[str, np.ndarray]] = []
 
     def instrument(rig: LockstepRig) -> None:

@@ -22,8 +22,10 @@ from protocol.messages import CommandKind, DeviceState, DeviceStatus
 
 DEPTH_M = 0.06
 SEEDS = (0, 1, 2)
-# physics.md, scenario B: mean |e| <= 0.3 mm, p95 <= 0.6 mm, max <= 1.0 mm
-MEAN_MM, MAX_MM = 0.3, 1.0
+# Measured here (Intel Xeon, KVM, 2 cores; the stack at 100 Hz), twice: MPC 0.053 / 0.021 / 0.197 and
+# 0.048 / 0.023 / 0.197 mm, PID 0.093 / 0.341 / 0.382 and 0.093 / 0.349 / 0.379 mm. A 2x regression fails.
+MPC_MEAN_MM, MPC_MAX_MM = 0.18, 0.40
+PID_MEAN_MM = 0.55
 
 
 def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
@@ -54,11 +56,12 @@ def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, cont
     return math.hypot(t["tip_x_m"] - t["target_x_m"], t["tip_y_m"] - t["target_y_m"]) * 1e3
 
 
-def test_mpc_reaches_the_realistic_targets_in_the_real_sim_and_pid_does_worse_on_the_same_seeds(
+def test_mpc_and_pid_hold_their_measured_accuracy_in_the_real_sim_on_the_same_seeds(
         procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
     session, endpoint = router
     mpc = [_insert(procs, session, endpoint, tmp_path, "mpc", seed) for seed in SEEDS]
     pid = [_insert(procs, session, endpoint, tmp_path, "pid", seed) for seed in SEEDS]
     print(f"final lateral error at rest, mm: mpc {[round(v, 3) for v in mpc]}, pid {[round(v, 3) for v in pid]}")
-    assert statistics.fmean(mpc) <= MEAN_MM and max(mpc) <= MAX_MM, mpc
-    assert statistics.fmean(pid) > statistics.fmean(mpc), (mpc, pid)
+    assert statistics.fmean(mpc) <= MPC_MEAN_MM and max(mpc) <= MPC_MAX_MM, mpc
+    assert statistics.fmean(pid) <= PID_MEAN_MM, pid
+    assert statistics.fmean(pid) > statistics.fmean(mpc), (mpc, pid)  # measured: 3x apart
