@@ -22,8 +22,9 @@ OUT.json holds one record per (controller, depth):
   the target): cut_path_rms_lateral_mm and cut_path_max_lateral_mm (each the mean over seeds of the
   per-seed figure), cut_path_max_ci95_mm, cut_path_max_p95_mm (95th percentile over seeds of the
   per-seed max), path_max_lateral_mm (the largest over the whole insertion and every seed);
-- revolutions (mean over seeds; revolutions_max), final_heading_deg, peak_force_n, peak_torque_nm
-  (the drives' efforts), peak_sensor_force_n (the F/T sensor's axial reading), lateral_force_energy_mj;
+- revolutions (mean over seeds; revolutions_max; flips: the mean half turns), final_heading_deg,
+  peak_force_n, peak_torque_nm (the drives' efforts), peak_sensor_force_n (the F/T sensor's axial
+  reading), lateral_force_energy_mj;
 - estimate_rest_error_mm (the device's estimate at rest against the true tip, mean);
 - mpc_solve_p50_ms / mpc_solve_p99_ms (the controller's compute time in the periods it solved);
 - for every controller but the MPC: p_value_final_vs_mpc and p_value_path_vs_mpc, the one-sided paired
@@ -124,6 +125,7 @@ def aggregate(runs: list[Run]) -> dict[str, object]:
         "cut_path_max_ci95_mm": bootstrap_ci(path_max), "cut_path_max_p95_mm": percentile(path_max, 0.95),
         "path_max_lateral_mm": max(r.path_max_lateral_mm for r in ok),
         "revolutions": statistics.fmean(r.revolutions for r in ok), "revolutions_max": max(r.revolutions for r in ok),
+        "flips": statistics.fmean(2.0 * r.revolutions for r in ok),  # half turns, as the field was before
         "final_heading_deg": statistics.fmean(r.final_heading_deg for r in ok),
         "peak_force_n": max(r.peak_force_n for r in ok), "peak_torque_nm": max(r.peak_torque_nm for r in ok),
         "peak_sensor_force_n": max(r.peak_sensor_force_n for r in runs),

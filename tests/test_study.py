@@ -17,8 +17,8 @@ from sim.scenario import load_scenario
 FIELDS = {"controller", "depth_mm", "seeds", "seed_list", "mean_mm", "sd_mm", "mean_abs_lateral_mm",
           "mean_abs_lateral_ci95_mm", "p95_lateral_mm", "max_lateral_mm", "cut_path_rms_lateral_mm",
           "cut_path_max_lateral_mm", "cut_path_max_ci95_mm", "cut_path_max_p95_mm", "revolutions", "faults",
-          "fault_reasons", "success_rate", "final_heading_deg", "peak_force_n", "peak_torque_nm", "mpc_solve_p99_ms",
-          "estimate_rest_error_mm"}
+          "fault_reasons", "success_rate", "flips", "final_heading_deg", "peak_force_n", "peak_torque_nm",
+          "mpc_solve_p99_ms", "estimate_rest_error_mm"}
 
 
 def test_a_lockstep_run_is_a_function_of_its_seed_and_reaches_the_depth() -> None:
