@@ -101,6 +101,7 @@ def aggregate(runs: list[Run]) -> dict[str, object]:
         "controller": runs[0].controller, "depth_mm": runs[0].depth_mm, "seeds": len(runs),
         "seed_list": [r.seed for r in runs],
         "faults": len(runs) - len(ok), "fault_reasons": dict(sorted(reasons.items())),
+        "faulted_seeds": [r.seed for r in runs if r.faulted],
         "success_rate": len(ok) / len(runs),
     }
     compute = [c for r in runs for c in r.compute_s]

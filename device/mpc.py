@@ -327,8 +327,17 @@ class NonlinearMpc:
         if not (np.all(np.isfinite(u_new)) and math.isfinite(kkt)) or kkt > self._mpc.kkt_tolerance:
             return ControlOutput(0.0, 0.0, f"failed: QP not solved (KKT residual {kkt:.3g})", 0.0)
         v, w = float(u_new[0]), float(u_new[1]) if self._rotation else 0.0  # (the QP's zero is ~1e-17)
-        if not (s.lbu[0] - 1e-9 <= v <= s.ubu[0] + 1e-9 and s.lbu[1] - 1e-9 <= w <= s.ubu[1] + 1e-9):
-            return ControlOutput(0.0, 0.0, "failed: QP solution outside the input bounds", 0.0)
+        # The KKT check above admits a primal residual of kkt_tolerance in the scaled inputs: the bounds'
+        # tolerance is the same in physical units (a fixed 1e-9 m/s refused solutions the KKT check had
+        # passed: one insertion of 210 in the study faulted on it). Within it, the command is clipped.
+        lim = self._cfg.limits
+        tol_v = self._mpc.kkt_tolerance * lim.max_insertion_speed_m_s
+        tol_w = self._mpc.kkt_tolerance * lim.max_rotation_speed_rad_s
+        if not (s.lbu[0] - tol_v <= v <= s.ubu[0] + tol_v and s.lbu[1] - tol_w <= w <= s.ubu[1] + tol_w):
+            return ControlOutput(0.0, 0.0, f"failed: QP solution outside the input bounds (v {v:.6g} m/s in "
+                                 f"[{s.lbu[0]:.6g}, {s.ubu[0]:.6g}], w {w:.6g} rad/s in [{s.lbu[1]:.6g}, "
+                                 f"{s.ubu[1]:.6g}])", 0.0)
+        v, w = min(max(v, float(s.lbu[0])), float(s.ubu[0])), min(max(w, float(s.lbu[1])), float(s.ubu[1]))
         needle, tau = self._cfg.needle, self._mpc.drive_response_s
         force = needle.moving_mass_kg * (v - u_now[0]) / tau + est.axial_force_n
         torque = needle.rotation_inertia_kg_m2 * (w - u_now[1]) / tau

@@ -201,3 +201,25 @@ def test_a_config_naming_a_bad_mpc_field_fails_at_start_naming_it() -> None:
     with pytest.raises(ConfigError, match="mpc.horizon_steps"):
         load_config(None, {"mpc.horizon_steps": 1})
     assert Layout(4, 20).n_params == 2 * Layout(4, 20).n_maps + len(Layout.SCALARS)
+
+
+@pytest.mark.parametrize(("below_m_s", "ok"), [(5e-9, True), (5e-8, True), (1e-6, False)])
+def test_a_solution_within_the_kkt_tolerance_of_a_bound_is_clipped_and_one_beyond_fails(below_m_s: float,
+                                                                                          ok: bool) -> None:
+    """The bounds check uses the KKT check's tolerance in physical units (kkt_tolerance x the speed limit,
+    1e-7 m/s): a QP answer that far below the speed's lower bound is clipped onto it, further fails."""
+    solver, _fn = make_solver(INLINE)
+    mpc = NonlinearMpc(INLINE, solver=solver)
+    run = solver.run
+
+    def perturbed() -> None:
+        run()
+        solver.U_new[0] = solver.lbu[0] - below_m_s  # the first insertion speed just under its bound
+
+    solver.run = perturbed  # type: ignore[method-assign]
+    out = mpc.step(_inputs(_offset_state(0.03, (1e-4, 0.0), 0.4)))
+    if ok:
+        assert out.status == "ok" and out.insertion_velocity_m_s == solver.lbu[0]
+    else:
+        assert out.status.startswith("failed: QP solution outside the input bounds (v ")
+        assert out.insertion_velocity_m_s == 0.0 and out.rotation_velocity_rad_s == 0.0
