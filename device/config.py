@@ -159,6 +159,9 @@ class EstimatorConfig(_Section):
                                    "the floor of every fix's noise, whatever a message claims")
     imaging_gate: float = Field(18.4, gt=0.0, le=1e4, description="a fix whose squared Mahalanobis distance from "
                                 "the prediction exceeds this is rejected (18.4: chi-square, 2 dof, p = 1e-4)")
+    imaging_gate_floor_m: float = Field(3e-4, ge=0.0, le=0.01, description="the gate allows for at least this "
+                                        "much noise per axis: the model's own error, which a tracker more accurate "
+                                        "than it (0.02 mm) would otherwise have every fix refused for")
     imaging_max_rejects: int = Field(10, ge=1, le=10_000, description="this many gated fixes in a row: the tracker "
                                      "and the model disagree, HOLD (IMAGING_INCONSISTENT)")
     ft_force_sigma_n: float = Field(0.02, gt=0.0, le=1.0, description="F/T force: noise plus the model's force error")

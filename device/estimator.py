@@ -301,7 +301,9 @@ class NeedleEstimator:
         innovation = np.array([fix.x_m - pred[0], fix.y_m - pred[1]])
         h = np.vstack([hx, hy])
         # the outlier gate: the innovation's squared Mahalanobis distance, in the update itself
-        d2 = self._kalman(h, innovation, np.eye(2) * fix.sigma_m**2, self._cfg.imaging_gate)
+        r = np.eye(2) * fix.sigma_m**2
+        r_gate = np.eye(2) * max(fix.sigma_m, self._cfg.imaging_gate_floor_m) ** 2
+        d2 = self._kalman(h, innovation, r, self._cfg.imaging_gate, r_gate)
         if d2 > self._cfg.imaging_gate:  # as the kernel decides (a singular covariance: d2 inf)
             self.fixes_gated += 1
             self.gated_in_row += 1
@@ -313,9 +315,11 @@ class NeedleEstimator:
         self.gated_in_row = 0
         return True
 
-    def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, gate: float = math.inf) -> float:
+    def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, gate: float = math.inf,
+                r_gate: np.ndarray | None = None) -> float:
         # Joseph form, compiled (device/filter_kernels.py); a singular innovation covariance skips the update
-        z, p, done, d2 = filter_kernels.kalman(self.z, self.P, np.ascontiguousarray(h), innovation, r, gate)
+        z, p, done, d2 = filter_kernels.kalman(self.z, self.P, np.ascontiguousarray(h), innovation, r, gate,
+                                               r if r_gate is None else r_gate)
         if done:
             self.z, self.P = z, p
         return float(d2)

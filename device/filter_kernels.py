@@ -92,18 +92,21 @@ def predict(z: np.ndarray, p: np.ndarray, n: int, ig: int, ib: int, ibias: int, 
 
 @njit(cache=True)
 def kalman(z: np.ndarray, p: np.ndarray, h: np.ndarray, innovation: np.ndarray, r: np.ndarray,
-           gate: float) -> tuple[np.ndarray, np.ndarray, bool, float]:
+           gate: float, r_gate: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, float]:
     """A measurement update in Joseph form (stays symmetric positive): (z, P, done, d2). ``d2`` is the
-    innovation's squared Mahalanobis distance under its covariance; the update is skipped (``done``
-    False) when that exceeds ``gate`` (an outlier; inf: never) or the covariance is singular (d2 inf).
-    A non-finite innovation is not gated: its update makes the state non-finite, which the estimator
-    detects (ESTIMATOR_DIVERGED)."""
+    innovation's squared Mahalanobis distance under ``H P H' + r_gate``; the update is skipped (``done``
+    False) when that exceeds ``gate`` (an outlier; inf: never) or a covariance is singular (d2 inf).
+    ``r_gate`` is the measurement covariance the gate allows for: at least ``r``, more where the model's
+    own error exceeds an accurate sensor's noise (else a good fix is refused). A non-finite innovation is
+    not gated: its update makes the state non-finite, which the estimator detects (ESTIMATOR_DIVERGED)."""
     ph = p @ h.T
-    s = h @ ph + r
-    if abs(np.linalg.det(s)) < 1e-300:
+    hph = h @ ph
+    s = hph + r
+    s_gate = hph + r_gate
+    if abs(np.linalg.det(s)) < 1e-300 or abs(np.linalg.det(s_gate)) < 1e-300:
         return z, p, False, np.inf
     s_inv = np.linalg.inv(s)  # s is finite here; the innovation may not be (a diverged state)
-    d2 = innovation @ s_inv @ innovation
+    d2 = innovation @ np.linalg.inv(s_gate) @ innovation
     if d2 > gate:
         return z, p, False, d2
     gain = ph @ s_inv
@@ -121,4 +124,4 @@ def warm_up() -> None:
     v = np.ones(n)
     predict(np.zeros(dim), np.eye(dim), n, 2 * n + 4, 2 * n + 6, 2 * n + 7, e, v, v, v, e, e, e, v, v, 0.2, 1e-5,
             2e-3, 1e-5, 1.0, 0.0, 0.1, 10.0, 2e-5, 1.6e-5)
-    kalman(np.zeros(dim), np.eye(dim), np.ones((2, dim)), np.zeros(2), np.eye(2), np.inf)
+    kalman(np.zeros(dim), np.eye(dim), np.ones((2, dim)), np.zeros(2), np.eye(2), np.inf, np.eye(2))

@@ -88,3 +88,21 @@ def test_a_force_sensor_bias_is_estimated_not_mistaken_for_needle_load() -> None
     est = rig.estimator
     assert math.isclose(float(est.z[est._ibias]), bias, abs_tol=0.01)  # noqa: SLF001
     assert _error_mm(rows)[-1] < _error_mm(clean)[-1] + 0.1  # the tip estimate barely notices the bias
+
+
+def test_an_accurate_tracker_is_not_gated_for_the_models_own_error() -> None:
+    """The paper's 0.02 mm tracker with a device calibrated to it: the model's own error (0.1-0.3 mm) is
+    many of the tracker's sigmas, and a gate on that sigma alone refused every fix and held every run;
+    the gate's floor (estimator.imaging_gate_floor_m) lets the fixes in, and the estimate follows them."""
+    from pathlib import Path
+
+    from bench.lockstep import run_once
+    from device.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "device" / "configs" / "paper-tracker.toml")
+    run = run_once(load_scenario("paper"), "mpc", 0.04, 1000, cfg)
+    assert run.state == "TARGET_REACHED", run.reason
+    assert math.hypot(*run.estimate_error_mm) < 0.02  # measured 0.005 mm
+    unfloored = cfg.model_copy(update={"estimator": cfg.estimator.model_copy(update={"imaging_gate_floor_m": 0.0})})
+    held = run_once(load_scenario("paper"), "mpc", 0.04, 1000, unfloored)
+    assert held.state == "HOLD" and "disagree with the model" in held.reason
