@@ -5,9 +5,9 @@
 
 At half depth the station re-plans the target sideways (x) by ``--step-mm`` with a new insert
 command. Scored from the plant's truth, after the step: the line is the straight one from the entry
-to the new target; the tip's error to it starts at about minus half the step. Overshoot: the largest
-error beyond the line after the step, in percent of that starting error (the loaded tip, as it
-cuts: the bevel's elastic share included); also the error at rest at the end against the new
+to the new target. Overshoot: the largest error beyond that line after the step, in percent of the
+step (the loaded tip, as it cuts: the bevel's elastic share included; the tip's error when the step
+comes is too small and too variable to divide by); also the error at rest at the end against the new
 target. Printed per controller over the seeds: p50 and p95. Percentiles: protocol.stats.
 """
 
@@ -28,15 +28,14 @@ from sim.scenario import Scenario, load_scenario
 _TRACE_EVERY = 5
 
 
-def overshoot_pct(run: Run) -> float:
-    """The largest error beyond the new line after the step, in % of the error when the step came."""
+def overshoot_pct(run: Run, step_m: float) -> float:
+    """The largest error beyond the new line after the step, in % of the step."""
     t = run.trace
     after = [i for i, r in enumerate(t["ref_x_mm"]) if r > 0.0]
     if not after:
         return math.nan
-    err = [t["x_mm"][i] - t["ref_x_mm"][i] for i in after]
-    start = abs(err[0])
-    return 100.0 * max(0.0, max(err)) / start if start > 0 else math.nan
+    beyond = max(t["x_mm"][i] - t["ref_x_mm"][i] for i in after)
+    return 100.0 * max(0.0, beyond) / (step_m * 1e3)
 
 
 def _task(args: tuple[Scenario, str, float, int, float]) -> Run:
@@ -63,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         for controller in ns.controllers.split(","):
             runs = [r for r in pool.map(_task, [(scenario, controller, ns.depth_mm / 1e3, s, ns.step_mm / 1e3)
                                                 for s in seeds]) if not r.faulted]
-            over = [v for v in (overshoot_pct(r) for r in runs) if not math.isnan(v)]
+            over = [v for v in (overshoot_pct(r, ns.step_mm / 1e3) for r in runs) if not math.isnan(v)]
             rest = [r.lateral_mm for r in runs]
             print(f"  {controller:<6} overshoot p50 {percentile(over, 0.5):.0f} %  p95 {percentile(over, 0.95):.0f} %;"
                   f"  error at rest p50 {percentile(rest, 0.5):.3f}  p95 {percentile(rest, 0.95):.3f} mm "
