@@ -37,7 +37,7 @@ class ControlInputs:
     slope_y: float
     phi_rad: float
     dt_s: float
-    target_x_m: float = 0.0  # the target's lateral position, as imaged (0: on the planned line)
+    target_x_m: float = 0.0  # the target's lateral position, from the station's insert (0: on the line)
     target_y_m: float = 0.0
     model: ModelState | None = None  # the estimator's reduced-model state (the MPC's initial state)
     rest_x_m: float | None = None  # the estimated tip at rest (None: tip_x_m): the aim of every controller
@@ -110,7 +110,6 @@ def insertion_speed(inputs: ControlInputs, g: PidConfig, lim: LimitsConfig) -> f
     if speed > 0.0:
         speed = min(speed, force_speed_limit(inputs.ft_utilisation, lim))
     return clamp(speed, lim.max_insertion_speed_m_s)
-
 
 
 #: controller name -> "module:factory"; a factory is called as ``factory(config, worker=worker)``
