@@ -12,24 +12,16 @@ own RMS in flight, p50 and max over the runs. Percentiles: protocol.stats (neare
 from __future__ import annotations
 
 import argparse
-import logging
 import math
 import os
 import statistics
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from bench.lockstep import Run, run_once
-from bench.study import EVALUATION_SEED_BASE
-from device.config import DeviceConfig, load_config
+from bench.study import EVALUATION_SEED_BASE, run_cells
+from device.config import load_config
 from protocol.stats import percentile
-from sim.scenario import Scenario, load_scenario
-
-
-def _task(args: tuple[Scenario, str, float, int, DeviceConfig]) -> Run:
-    logging.getLogger("device").setLevel(logging.ERROR)
-    return run_once(*args)
+from sim.scenario import load_scenario
 
 
 def _line(label: str, values: list[float]) -> str:
@@ -49,11 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ns = p.parse_args(argv)
     scenario, config = load_scenario(ns.scenario), load_config(ns.device_config)
-    depths = [float(d) / 1e3 for d in ns.depths_mm.split(",")]
     seeds = range(ns.seed_base, ns.seed_base + ns.seeds)
-    tasks = [(scenario, ns.controller, d, s, config) for d in depths for s in seeds]
-    with ProcessPoolExecutor(max_workers=ns.jobs) as pool:
-        runs = list(pool.map(_task, tasks))
+    cells = run_cells(scenario, [ns.controller], [float(d) for d in ns.depths_mm.split(",")], seeds, config, ns.jobs)
+    runs = [r for cell in cells.values() for r in cell]
     ok = [r for r in runs if not r.faulted]
     flight = [v for r in ok for v in r.estimate_track_mm]
     rest = [math.hypot(*r.estimate_error_mm) for r in ok]

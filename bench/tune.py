@@ -20,20 +20,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import math
 import statistics
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from bench.lockstep import Run, run_once
+from bench.lockstep import Run
 from bench.stack import cpu_model
+from bench.study import run_cells
 from device.config import DeviceConfig, load_config
-from sim.scenario import Scenario, load_scenario
+from sim.scenario import load_scenario
 
 #: controller -> config field -> (low, high, log scale)
 SPACES: dict[str, dict[str, tuple[float, float, bool]]] = {
@@ -85,13 +84,6 @@ def candidates(controller: str, n: int, base: DeviceConfig) -> list[dict[str, fl
     return out
 
 
-def _task(args: tuple[Scenario, str, float, int, dict[str, float]]) -> tuple[int, Run]:
-    scenario, controller, depth_m, seed, params = args
-    logging.getLogger("device").setLevel(logging.ERROR)
-    config = load_config(None, params)
-    return seed, run_once(scenario, controller, depth_m, seed, config)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--controller", required=True, choices=sorted(SPACES))
@@ -107,16 +99,14 @@ def main(argv: list[str] | None = None) -> int:
     cands = candidates(ns.controller, ns.candidates, load_config())
     t0 = time.perf_counter()
     results = []
-    with ProcessPoolExecutor(max_workers=ns.jobs) as pool:
-        for i, params in enumerate(cands):
-            load_config(None, params)  # a bad draw fails here, naming the field
-            tasks = [(scenario, ns.controller, d, s, params) for d in depths for s in range(ns.seeds)]
-            runs = [run for _seed, run in pool.map(_task, tasks)]
-            score = objective(runs)
-            results.append({"candidate": i, "params": params, **score})
-            print(f"candidate {i:2d}: J {score['J']:.3f}  rest {score['rest_mm']:.3f}  path max "
-                  f"{score['path_max_mm']:.3f} mm  revs {score['revolutions']:.1f}  faults {score['fault_share']:.2f}  "
-                  + "  ".join(f"{k.split('.')[1]}={v:.4g}" for k, v in params.items()), flush=True)
+    for i, params in enumerate(cands):
+        config = load_config(None, params)  # a bad draw fails here, naming the field
+        cells = run_cells(scenario, [ns.controller], [d * 1e3 for d in depths], range(ns.seeds), config, ns.jobs)
+        score = objective([r for cell in cells.values() for r in cell])
+        results.append({"candidate": i, "params": params, **score})
+        print(f"candidate {i:2d}: J {score['J']:.3f}  rest {score['rest_mm']:.3f}  path max "
+              f"{score['path_max_mm']:.3f} mm  revs {score['revolutions']:.1f}  faults {score['fault_share']:.2f}  "
+              + "  ".join(f"{k.split('.')[1]}={v:.4g}" for k, v in params.items()), flush=True)
     results.sort(key=lambda r: r["J"])
     best = results[0]
     print(f"\n{ns.controller} on {ns.scenario}, {len(depths)} depths x seeds 0-{ns.seeds - 1}, {len(cands)} "
