@@ -188,7 +188,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
             finally:
                 truth_stop.set()
                 if truth_thread is not None:
-                    truth_thread.join(timeout=2.0)
+                    truth_thread.join(timeout=5.0)
                 injector.undeclare()
                 bus.shutdown()
                 pub.undeclare()
@@ -216,8 +216,8 @@ def _publish_truth(session: zenoh.Session, hw: EmulatedHardware, period_s: float
             seq += 1
     except zenoh.ZError as exc:  # the session closing under it: the sim is stopping
         logger.debug("truth publisher stopped: %s", exc)
-    finally:
-        pub.undeclare()
+    # no undeclare here: the session's close drops the publisher. Undeclaring from this thread while the
+    # main thread undeclared its own raised "Already borrowed" and the sim exited 1 (CI, secure test)
 
 
 def _log_timing(hw: EmulatedHardware, hub: CanHub | None, put_times: PassTimes) -> None:
