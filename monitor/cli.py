@@ -53,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--robot", default="*", help="robot id, or * for every robot (default)")
     rec.add_argument("--out", type=Path, help="session folder (default: ./pin-session-YYYYmmdd-HHMMSS)")
     rec.add_argument("--no-rrd", action="store_true", help="record MCAP only, no Rerun view")
+    rec.add_argument("--no-foxglove", action="store_true",
+                     help="leave Foxglove's scene, transforms and log out of the MCAP (and the live server)")
     rec.add_argument("--view-rate-hz", type=float, default=30.0)
     rec.add_argument("--note", default="", help="operator note stored in the session metadata")
     rec.add_argument("--station", help=_STATION_HELP)
@@ -266,7 +268,8 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
                               rrd=not ns.no_rrd, view_rate_hz=ns.view_rate_hz, stale_after_s=ns.stale_ms / 1e3,
                               split_bytes=int(ns.split_mb * 1e6) if ns.split_mb is not None else None,
                               split_s=ns.split_s, live=live, fsync_period_s=ns.fsync_s or None,
-                              max_bytes=int(ns.max_session_mb * 1e6) if ns.max_session_mb else None).start()
+                              max_bytes=int(ns.max_session_mb * 1e6) if ns.max_session_mb else None,
+                              foxglove=not ns.no_foxglove).start()
         except (RecordingError, OSError) as exc:
             print(f"pin-monitor record: cannot record into {out}: {exc}", file=sys.stderr)
             if web is not None:

@@ -18,6 +18,7 @@ import rerun as rr
 from monitor.errors import RecordingError
 from monitor.records import MONITOR_EVENTS_TOPIC, open_session_file, where_damaged
 from monitor.viewer import blueprint, needle_points_mm
+from protocol import keys
 
 logger = logging.getLogger(__name__)
 
@@ -38,6 +39,8 @@ def mcap_to_rrd(source: Path, target: Path) -> dict[str, int]:
         with open_session_file(source) as f:
             for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
                 topic = channel.topic
+                if topic != MONITOR_EVENTS_TOPIC and not topic.startswith(keys.ROOT + "/"):
+                    continue  # derived channels (Foxglove's): the view is drawn from their sources
                 body = json.loads(message.data)
                 if topic == MONITOR_EVENTS_TOPIC:
                     texts.append((body["t_ns"], f"[monitor] {body['kind']}: {body['detail']}", "WARN"

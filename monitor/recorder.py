@@ -30,6 +30,7 @@ from typing import BinaryIO
 from mcap.writer import CompressionType, Writer
 
 from monitor.errors import RecordingError
+from monitor.foxglove import Derived, FoxgloveScene, schema_bytes
 from monitor.records import MONITOR_EVENTS_TOPIC, MonitorEvent, MonitorEventKind
 from protocol import keys
 from protocol.codec import Decoder, json_schema
@@ -40,6 +41,8 @@ logger = logging.getLogger(__name__)
 
 #: Called by the writer thread with every decoded message (the live view); must not block.
 MessageSink = Callable[[str, Message], None]
+#: Called by the writer thread with every Foxglove message it wrote (the live server); must not block.
+DerivedSink = Callable[[Derived], None]
 
 
 @dataclass
@@ -95,11 +98,13 @@ class SessionRecorder:
                  event_sink: Callable[[MonitorEvent], None] | None = None, max_queue: int = 200_000,
                  high_water: int | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
                  on_failure: Callable[[Path, BaseException], None] | None = None,
-                 on_backlog: Callable[[int, bool], None] | None = None) -> None:
-        """``max_queue``: samples queued at most (then dropped and counted); ``high_water``: a backlog
-        above it calls ``on_backlog(size, True)``, and below half of it ``on_backlog(size, False)``
-        (default: half of ``max_queue``); ``fsync_period_s``: fsync at least this often (None: never);
-        ``max_bytes``: the session's disk budget (all parts), past it the recorder fails."""
+                 on_backlog: Callable[[int, bool], None] | None = None,
+                 foxglove: FoxgloveScene | None = None) -> None:
+        """``foxglove``: also write Foxglove's well-known messages derived from what is recorded
+        (:mod:`monitor.foxglove`); ``max_queue``: samples queued at most (then dropped and counted);
+        ``high_water``: a backlog above it calls ``on_backlog(size, True)``, and below half of it
+        ``on_backlog(size, False)`` (default: half of ``max_queue``); ``fsync_period_s``: fsync at least
+        this often (None: never); ``max_bytes``: the session's disk budget (all parts), past it the recorder fails."""
         if split_bytes is not None and split_bytes < 100_000:
             raise RecordingError(f"split size {split_bytes} B: at least 0.1 MB")
         if split_s is not None and split_s < 1.0:
@@ -146,6 +151,9 @@ class SessionRecorder:
         self._final_state: dict[str, str] = {}
         self._final_tip_mm: dict[str, list[float]] = {}
         self._alarms = 0
+        self._foxglove = foxglove
+        self._derived_sinks: list[DerivedSink] = []
+        self._derived_seq: dict[str, int] = {}
 
     # --- lifecycle ----------------------------------------------------------------------------
 
@@ -200,6 +208,10 @@ class SessionRecorder:
     def set_event_sink(self, sink: Callable[[MonitorEvent], None]) -> None:
         """Where the writer hands each event it wrote (the view); it must not block."""
         self._event_sink = sink
+
+    def add_derived_sink(self, sink: DerivedSink) -> None:
+        """Where the writer hands each Foxglove message it wrote (the live server); must not block."""
+        self._derived_sinks.append(sink)
 
     @property
     def alive(self) -> bool:
@@ -378,6 +390,9 @@ class SessionRecorder:
             self._alarms += 1
         if self._sink is not None:
             self._sink(key, msg)
+        if self._foxglove is not None:
+            for derived in self._foxglove.feed(msg):
+                self._write_derived(derived, recv_t_ns)
 
     def _report_reject(self, key: str, reason: str, detail: str) -> None:
         count = sum(n for (k, _r), n in self.decoder.rejects().items() if k == key)
@@ -418,6 +433,22 @@ class SessionRecorder:
             self._alarms += 1
         if self._event_sink is not None:
             self._event_sink(event)
+        if self._foxglove is not None:
+            for derived in self._foxglove.feed_monitor_event(event):
+                self._write_derived(derived, event.t_ns)
+
+    def _write_derived(self, derived: Derived, log_time_ns: int) -> None:
+        writer = self._require_writer()
+        if derived.topic not in self._channels:
+            sid = self._schema(derived.schema_name, schema_bytes(derived.model))
+            self._channels[derived.topic] = writer.register_channel(
+                topic=derived.topic, message_encoding="json", schema_id=sid, metadata={"derived": "foxglove"})
+        seq = self._derived_seq.get(derived.topic, 0)
+        self._derived_seq[derived.topic] = seq + 1
+        writer.add_message(self._channels[derived.topic], log_time=log_time_ns, publish_time=derived.t_ns,
+                           data=derived.data, sequence=seq & 0xFFFFFFFF)
+        for sink in self._derived_sinks:
+            sink(derived)
 
     def _finish(self, extra: dict[str, str]) -> None:
         writer = self._require_writer()

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import zenoh
 
+from monitor.foxglove import FoxgloveScene
 from monitor.operator import CommandResult, Operator
 from monitor.recorder import RecordingSummary, SessionRecorder
 from monitor.records import MonitorEventKind
@@ -39,7 +40,8 @@ def free_stem(out_dir: Path, stem: str = "session") -> str:
 class Station:
     """Record ``robot`` (an id, or ``*`` for every robot) into ``out_dir``.
 
-    Files: ``session.mcap`` (everything) and ``session.rrd`` (the Rerun view), named so a session
+    Files: ``session.mcap`` (everything, and Foxglove's well-known messages derived from it unless
+    ``foxglove`` is False: :mod:`monitor.foxglove`) and ``session.rrd`` (the Rerun view), named so a session
     folder is self-describing; a folder that holds a session already gets ``session.2.*`` and so on.
 
     Recording is a precondition of insertion: if the recorder fails (a full disk, an I/O error, its
@@ -52,7 +54,7 @@ class Station:
                  metadata: dict[str, str], rrd: bool = True, view_rate_hz: float = 30.0,
                  stale_after_s: float = 0.5, split_bytes: int | None = None, split_s: float | None = None,
                  live: str | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
-                 max_queue: int = 200_000) -> None:
+                 max_queue: int = 200_000, foxglove: bool = True) -> None:
         self._session = session
         self.robot = robot
         self.out_dir = Path(out_dir)
@@ -64,7 +66,8 @@ class Station:
         self.recorder = SessionRecorder(self.out_dir / f"{stem}.mcap", metadata=metadata, sink=self._on_message,
                                         split_bytes=split_bytes, split_s=split_s, fsync_period_s=fsync_period_s,
                                         max_bytes=max_bytes, max_queue=max_queue,
-                                        on_failure=self._on_recorder_failure, on_backlog=self._on_backlog)
+                                        on_failure=self._on_recorder_failure, on_backlog=self._on_backlog,
+                                        foxglove=FoxgloveScene(rate_hz=view_rate_hz) if foxglove else None)
         self.viewer = (
             RerunViewer(self.out_dir / f"{stem}.rrd", recording_id=metadata.get("session_id", monitor_id),
                         rate_hz=view_rate_hz, live=live) if rrd else None

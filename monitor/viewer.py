@@ -24,6 +24,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from monitor.records import MonitorEvent
+from monitor.scene import needle_points_m
 from protocol.messages import ControllerStatus, DeviceStatus, Event, Heading, Message, SimTruth, TipPose, Wrench
 
 logger = logging.getLogger(__name__)
@@ -56,13 +57,8 @@ def blueprint() -> rrb.Blueprint:
 
 
 def needle_points_mm(tip: TipPose, n: int = 20) -> np.ndarray:
-    """Points along the needle from the skin to the tip: a curve leaving the entry point along the
-    planned axis and meeting the tip position (the device reports only the tip and its heading)."""
-    p = tip.pose.position
-    depth = max(p.z, 0.0)
-    s = np.linspace(0.0, 1.0, n)
-    pts = np.stack([p.x * s**2, p.y * s**2, depth * s], axis=1)
-    return pts * 1e3
+    """The drawn needle (:func:`monitor.scene.needle_points_m`) in millimetres, Rerun's unit here."""
+    return needle_points_m(tip, n) * 1e3
 
 
 class RerunViewer:

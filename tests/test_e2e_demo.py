@@ -21,6 +21,7 @@ from rerun.chunk import RrdReader
 
 from bench.stack import SIM_STACK_PERIOD_MS  # the demo's default period too (sim/cli.py)
 from tests.conftest import command, free_port, processes_with, rrd_table, zenoh_config
+from tests.peers import foxglove_schemas
 
 KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging",
                                  "sim_truth")}
@@ -112,6 +113,42 @@ def test_the_tip_reached_the_target(demo) -> None:  # noqa: ANN001
     assert math.hypot(p["x"] - truth[-1]["tip_m"]["x"], p["y"] - truth[-1]["tip_m"]["y"]) * 1e3 < 0.03
     events = [b["detail"] for _, b in messages["pin/r1/events"]]
     assert any("INSERTING -> TARGET_REACHED" in e for e in events)
+
+
+def test_foxglove_channels_match_foxglove_schemas_and_the_recording(demo) -> None:  # noqa: ANN001
+    """Foxglove opens the session with the needle in 3D: its well-known messages are in the file under
+    Foxglove's names, valid against Foxglove's own published schemas, and say what the telemetry says."""
+    _result, out, _ = demo
+    channels, messages, _ = _read(out / "session.mcap")
+    official = foxglove_schemas()
+    expected = {"foxglove/r1/scene": "foxglove.SceneUpdate", "foxglove/tf": "foxglove.FrameTransforms",
+                "foxglove/log": "foxglove.Log"}
+    assert {t: channels[t]["name"] for t in expected} == expected
+    for topic, name in expected.items():
+        validator = jsonschema.Draft7Validator(official[name])
+        for _seq, body in messages[topic]:
+            validator.validate(body)
+    tips = [b for _, b in messages["pin/r1/tip_pose"]]
+    scenes = [b["entities"][0] for _, b in messages["foxglove/r1/scene"]]
+    duration_s = (tips[-1]["t_ns"] - tips[0]["t_ns"]) / 1e9
+    assert 20 * duration_s < len(scenes) < 31 * duration_s + 2  # decimated to the view rate (30 Hz)
+    by_time = {b["t_ns"]: b for b in tips}
+    for entity in scenes[:: max(1, len(scenes) // 20)]:  # the tip sphere is the tip pose of that instant
+        stamp = entity["timestamp"]["sec"] * 1_000_000_000 + entity["timestamp"]["nsec"]
+        tip = by_time[stamp]["pose"]["position"]
+        sphere = entity["spheres"][0]["pose"]["position"]
+        assert (sphere["x"], sphere["y"], sphere["z"]) == (tip["x"], tip["y"], tip["z"])
+        assert entity["lines"][0]["points"][-1] == {"x": tip["x"], "y": tip["y"], "z": max(tip["z"], 0.0)}
+        assert entity["frame_id"] == "r1/template"
+    last = scenes[-1]
+    assert last["spheres"][1]["pose"]["position"]["z"] == pytest.approx(DEPTH_MM / 1e3)  # the target
+    assert {"key": "white_sphere", "value": "true tip (sim truth)"} in last["metadata"]
+    transforms = [t for _, b in messages["foxglove/tf"] for t in b["transforms"]]
+    assert {(t["parent_frame_id"], t["child_frame_id"]) for t in transforms} == {("world", "r1/template")}
+    assert len(transforms) >= duration_s  # repeated every second, so a seek finds one
+    logs = [b for _, b in messages["foxglove/log"]]
+    assert any("state TARGET_REACHED" in b["message"] and b["level"] == 2 for b in logs)
+    assert any(b["name"] == "pin.monitor" and "recording" in b["message"] for b in logs)
 
 
 def test_rrd_matches_the_recording(demo) -> None:  # noqa: ANN001

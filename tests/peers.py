@@ -1,0 +1,54 @@
+"""Independent implementations the tests check PIN against, fetched from the package registries on first
+use and cached (``PIN_TEST_CACHE``, default ``~/.cache/pin-tests``): nothing here is PIN's own code.
+
+- Foxglove's published JSON Schemas: the npm package ``@foxglove/schemas`` (MIT, generated from the
+  foxglove-sdk repository's ``schemas/``), read with Node.js.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import tarfile
+from pathlib import Path
+
+FOXGLOVE_SCHEMAS_NPM = "@foxglove/schemas@2.1.0"
+
+
+class PeerUnavailable(RuntimeError):
+    """A peer implementation could not be fetched or run: the test fails with this, it does not skip."""
+
+
+def cache_dir() -> Path:
+    path = Path(os.environ.get("PIN_TEST_CACHE", Path.home() / ".cache" / "pin-tests"))
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _run(args: list[str], cwd: Path, what: str) -> str:
+    if shutil.which(args[0]) is None:
+        raise PeerUnavailable(f"{what}: `{args[0]}` is not installed (Node.js and npm are on this machine kind)")
+    done = subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=180, check=False)
+    if done.returncode != 0:
+        raise PeerUnavailable(f"{what}: {' '.join(args)} exited {done.returncode}: {done.stderr[-800:]}")
+    return done.stdout
+
+
+def foxglove_schemas() -> dict[str, dict]:
+    """Foxglove's JSON Schemas by name (``foxglove.SceneUpdate`` ...), from ``@foxglove/schemas``."""
+    root = cache_dir() / "foxglove-schemas"
+    out = root / "schemas.json"
+    if not out.exists():
+        root.mkdir(parents=True, exist_ok=True)
+        tgz = _run(["npm", "pack", "--silent", FOXGLOVE_SCHEMAS_NPM], root, "fetching Foxglove's schemas").strip()
+        with tarfile.open(root / tgz.splitlines()[-1]) as tar:
+            tar.extractall(root, filter="data")
+        script = "process.stdout.write(JSON.stringify(require('./package/dist/jsonschema/index.js')))"
+        dumped = _run(["node", "-e", script], root, "reading Foxglove's schemas")
+        tmp = out.with_suffix(".tmp")
+        tmp.write_text(dumped)
+        tmp.replace(out)
+    schemas = json.loads(out.read_text())
+    return {s["title"]: s for s in schemas.values()}
