@@ -123,7 +123,7 @@ STATION_ID = "ci-station"
 
 def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, *, robot: str = "r1",
                 period_ms: float = SIM_STACK_PERIOD_MS, monitor: bool = True, scenario: str | None = None,
-                sim_args: tuple[str, ...] = (), device_args: tuple[str, ...] = (),
+                sim_args: tuple[str, ...] = (), device_args: tuple[str, ...] = (), monitor_args: tuple[str, ...] = (),
                 connect_as: Callable[[str], list[str]] | None = None) -> int:
     """Monitor (optional), sim hardware and device on ``endpoint``; returns the CAN hub port.
 
@@ -138,7 +138,7 @@ def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, 
     can_port = free_port()
     if monitor:
         procs.start("monitor", [*command("pin-monitor"), "record", "--robot", robot, "--out", str(out),
-                                *flags(f"station.{STATION_ID}")])
+                                *monitor_args, *flags(f"station.{STATION_ID}")])
         wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
     scenario_args = ["--scenario", scenario] if scenario else []
     procs.start("sim", [*command("pin-sim"), "hardware", "--robot-id", robot, "--can-port", str(can_port),

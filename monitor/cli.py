@@ -55,6 +55,12 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--no-rrd", action="store_true", help="record MCAP only, no Rerun view")
     rec.add_argument("--no-foxglove", action="store_true",
                      help="leave Foxglove's scene, transforms and log out of the MCAP (and the live server)")
+    rec.add_argument("--foxglove-port", type=int, metavar="PORT",
+                     help="serve the session's channels live to Foxglove (ws://HOST:PORT, read-only)")
+    rec.add_argument("--foxglove-host", default="127.0.0.1",
+                     help="the live Foxglove server's address (default 127.0.0.1; any other needs TLS)")
+    rec.add_argument("--foxglove-tls-cert", type=Path, help="PEM certificate of the live Foxglove server")
+    rec.add_argument("--foxglove-tls-key", type=Path, help="PEM key of the live Foxglove server")
     rec.add_argument("--view-rate-hz", type=float, default=30.0)
     rec.add_argument("--note", default="", help="operator note stored in the session metadata")
     rec.add_argument("--station", help=_STATION_HELP)
@@ -240,7 +246,7 @@ def _record_checks(ns: argparse.Namespace, out: Path) -> str | None:
 
 
 def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
-    from monitor.errors import RecordingError
+    from monitor.errors import MonitorError, RecordingError
     from monitor.station import Station
 
     out = ns.out or Path.cwd() / datetime.now().strftime("pin-session-%Y%m%d-%H%M%S")
@@ -254,7 +260,17 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
         "started_utc": datetime.now(UTC).isoformat(), "hostname": socket.gethostname(),
         "note": ns.note, "argv": json.dumps(sys.argv), "versions": json.dumps(_versions()),
     }
-    web = None
+    web = fox = None
+    if ns.foxglove_port is not None:
+        from monitor.foxglove_live import FoxgloveLive
+
+        try:
+            fox = FoxgloveLive(host=ns.foxglove_host, port=ns.foxglove_port, tls_cert=ns.foxglove_tls_cert,
+                               tls_key=ns.foxglove_tls_key)
+        except MonitorError as exc:
+            print(f"pin-monitor record: {exc}", file=sys.stderr)
+            return 2
+        print(f"pin-monitor: Foxglove live on {fox.url}", file=sys.stderr, flush=True)
     live = "spawn" if ns.spawn else None
     if ns.serve_web is not None:
         from monitor.webviewer import WebViewer
@@ -269,11 +285,13 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
                               split_bytes=int(ns.split_mb * 1e6) if ns.split_mb is not None else None,
                               split_s=ns.split_s, live=live, fsync_period_s=ns.fsync_s or None,
                               max_bytes=int(ns.max_session_mb * 1e6) if ns.max_session_mb else None,
-                              foxglove=not ns.no_foxglove).start()
+                              foxglove=not ns.no_foxglove, channel_sink=fox.submit if fox else None).start()
         except (RecordingError, OSError) as exc:
             print(f"pin-monitor record: cannot record into {out}: {exc}", file=sys.stderr)
             if web is not None:
                 web.close()
+            if fox is not None:
+                fox.close()
             return 4
         hint = " - press 'a' or space to ABORT" if sys.stdin.isatty() else ""
         print(f"pin-monitor: recording {ns.robot} into {station.recorder.path}{hint}", file=sys.stderr, flush=True)
@@ -286,6 +304,8 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
         summary = station.close()
     if web is not None:
         web.close()
+    if fox is not None:
+        fox.close()
     gaps = sum(s.gaps for s in summary.per_key.values())
     rejects = sum(summary.rejects.values())
     viewer = station.viewer

@@ -41,8 +41,9 @@ logger = logging.getLogger(__name__)
 
 #: Called by the writer thread with every decoded message (the live view); must not block.
 MessageSink = Callable[[str, Message], None]
-#: Called by the writer thread with every Foxglove message it wrote (the live server); must not block.
-DerivedSink = Callable[[Derived], None]
+#: Called by the writer thread with every message it wrote, on any channel (the live Foxglove server):
+#: ``(topic, schema_name, schema_data, data, log_time_ns)``; must not block.
+ChannelSink = Callable[[str, str, bytes, bytes, int], None]
 
 
 @dataclass
@@ -152,7 +153,8 @@ class SessionRecorder:
         self._final_tip_mm: dict[str, list[float]] = {}
         self._alarms = 0
         self._foxglove = foxglove
-        self._derived_sinks: list[DerivedSink] = []
+        self._channel_sinks: list[ChannelSink] = []
+        self._channel_schema: dict[str, tuple[str, bytes]] = {}  # topic -> its schema's name and data
         self._derived_seq: dict[str, int] = {}
 
     # --- lifecycle ----------------------------------------------------------------------------
@@ -209,9 +211,22 @@ class SessionRecorder:
         """Where the writer hands each event it wrote (the view); it must not block."""
         self._event_sink = sink
 
-    def add_derived_sink(self, sink: DerivedSink) -> None:
-        """Where the writer hands each Foxglove message it wrote (the live server); must not block."""
-        self._derived_sinks.append(sink)
+    def add_channel_sink(self, sink: ChannelSink) -> None:
+        """Where the writer hands every message it wrote, as written (the live Foxglove server): the
+        same channels, schemas and bytes as the file. It must not block; an exception it raises is
+        logged once and the sink removed, never the recording's failure."""
+        self._channel_sinks.append(sink)
+
+    def _emit(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        if not self._channel_sinks:
+            return
+        name, schema = self._channel_schema[topic]
+        for sink in list(self._channel_sinks):
+            try:
+                sink(topic, name, schema, data, log_time_ns)
+            except Exception:  # noqa: BLE001 - a live view must never stop the recording
+                logger.exception("a live sink failed on %s: it is removed, the recording goes on", topic)
+                self._channel_sinks.remove(sink)
 
     @property
     def alive(self) -> bool:
@@ -380,6 +395,7 @@ class SessionRecorder:
         channel = self._channel(key, cls, msg.robot_id)
         self._require_writer().add_message(channel, log_time=recv_t_ns, data=payload, publish_time=msg.t_ns,
                                            sequence=msg.seq & 0xFFFFFFFF)
+        self._emit(key, payload, recv_t_ns)
         self._messages += 1
         if isinstance(msg, DeviceStatus):
             self._final_state[msg.robot_id] = msg.state.value
@@ -402,7 +418,8 @@ class SessionRecorder:
             self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.REJECT, key=key,
                                            detail=detail[:1000]))
 
-    def _schema(self, name: str, schema: bytes) -> int:
+    def _schema(self, name: str, schema: bytes, topic: str) -> int:
+        self._channel_schema[topic] = (name, schema)
         if name not in self._schemas:
             self._schemas[name] = self._require_writer().register_schema(name=name, encoding="jsonschema", data=schema)
         return self._schemas[name]
@@ -411,7 +428,7 @@ class SessionRecorder:
         if key not in self._channels:
             # Foxglove recognises a tip pose by its well-known schema name; the body is ours (a superset).
             name = TipPose.FOXGLOVE_SCHEMA if cls is TipPose else cls.SCHEMA
-            sid = self._schema(name, json_schema(cls))
+            sid = self._schema(name, json_schema(cls), key)
             self._channels[key] = self._require_writer().register_channel(
                 topic=key, message_encoding="json", schema_id=sid,
                 metadata={"zenoh_key": key, "pin_schema": cls.SCHEMA, "robot_id": robot_id},
@@ -422,11 +439,13 @@ class SessionRecorder:
         writer = self._require_writer()
         if MONITOR_EVENTS_TOPIC not in self._channels:
             schema = dict(MonitorEvent.model_json_schema(), **{"$id": MonitorEvent.SCHEMA})
-            sid = self._schema(MonitorEvent.SCHEMA, json.dumps(schema, sort_keys=True).encode())
+            sid = self._schema(MonitorEvent.SCHEMA, json.dumps(schema, sort_keys=True).encode(), MONITOR_EVENTS_TOPIC)
             self._channels[MONITOR_EVENTS_TOPIC] = writer.register_channel(
                 topic=MONITOR_EVENTS_TOPIC, message_encoding="json", schema_id=sid, metadata={})
+        data = event.model_dump_json().encode()
         writer.add_message(self._channels[MONITOR_EVENTS_TOPIC], log_time=event.t_ns, publish_time=event.t_ns,
-                           data=event.model_dump_json().encode(), sequence=self._event_seq)
+                           data=data, sequence=self._event_seq)
+        self._emit(MONITOR_EVENTS_TOPIC, data, event.t_ns)
         self._event_seq += 1
         self._events += 1
         if event.kind is MonitorEventKind.ALARM:
@@ -440,15 +459,14 @@ class SessionRecorder:
     def _write_derived(self, derived: Derived, log_time_ns: int) -> None:
         writer = self._require_writer()
         if derived.topic not in self._channels:
-            sid = self._schema(derived.schema_name, schema_bytes(derived.model))
+            sid = self._schema(derived.schema_name, schema_bytes(derived.model), derived.topic)
             self._channels[derived.topic] = writer.register_channel(
                 topic=derived.topic, message_encoding="json", schema_id=sid, metadata={"derived": "foxglove"})
         seq = self._derived_seq.get(derived.topic, 0)
         self._derived_seq[derived.topic] = seq + 1
         writer.add_message(self._channels[derived.topic], log_time=log_time_ns, publish_time=derived.t_ns,
                            data=derived.data, sequence=seq & 0xFFFFFFFF)
-        for sink in self._derived_sinks:
-            sink(derived)
+        self._emit(derived.topic, derived.data, log_time_ns)
 
     def _finish(self, extra: dict[str, str]) -> None:
         writer = self._require_writer()

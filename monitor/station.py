@@ -11,7 +11,7 @@ import zenoh
 
 from monitor.foxglove import FoxgloveScene
 from monitor.operator import CommandResult, Operator
-from monitor.recorder import RecordingSummary, SessionRecorder
+from monitor.recorder import ChannelSink, RecordingSummary, SessionRecorder
 from monitor.records import MonitorEventKind
 from monitor.viewer import RerunViewer
 from protocol import keys
@@ -54,7 +54,9 @@ class Station:
                  metadata: dict[str, str], rrd: bool = True, view_rate_hz: float = 30.0,
                  stale_after_s: float = 0.5, split_bytes: int | None = None, split_s: float | None = None,
                  live: str | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
-                 max_queue: int = 200_000, foxglove: bool = True) -> None:
+                 max_queue: int = 200_000, foxglove: bool = True,
+                 channel_sink: ChannelSink | None = None) -> None:
+        """``channel_sink``: also handed every message as written (the live Foxglove server)."""
         self._session = session
         self.robot = robot
         self.out_dir = Path(out_dir)
@@ -68,6 +70,8 @@ class Station:
                                         max_bytes=max_bytes, max_queue=max_queue,
                                         on_failure=self._on_recorder_failure, on_backlog=self._on_backlog,
                                         foxglove=FoxgloveScene(rate_hz=view_rate_hz) if foxglove else None)
+        if channel_sink is not None:
+            self.recorder.add_channel_sink(channel_sink)
         self.viewer = (
             RerunViewer(self.out_dir / f"{stem}.rrd", recording_id=metadata.get("session_id", monitor_id),
                         rate_hz=view_rate_hz, live=live) if rrd else None
