@@ -182,7 +182,7 @@ class ControlLoop:
         state, reason, target = self._sup.snapshot()
         c = self.counters
         self._telemetry.offer(Snapshot(meas, tip, out, state, reason, self._sup.code, target, c.overruns,
-                                       c.missed_can_cycles, self._estimator.fixes_gated))
+                                       c.missed_can_cycles, self._estimator.fixes_gated, self._sup.lateral_target_m))
         t6 = clock()
         self.phases.add((t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t6 - t1, t6 - t0, interval_error,
                          1.0 if self._late else 0.0))

@@ -93,6 +93,7 @@ class Snapshot:
     overruns: int
     missed_can_cycles: int
     imaging_gated: int = 0
+    target_lateral_m: tuple[float, float] = (0.0, 0.0)  # the planned target's (x, y), template frame
 
 
 class PhaseLog:
@@ -196,6 +197,8 @@ class TelemetryBuilder:
             robot_id=rid, seq=node.next_seq(Topic.STATE), t_ns=t_ns, state=state, reason=snap.reason[:200],
             reason_code=snap.reason_code, abort_latched=state in LATCHED_STATES, depth_m=meas.rail.position,
             target_depth_m=target,
+            target_m=(Vector3(x=snap.target_lateral_m[0], y=snap.target_lateral_m[1], z=target)
+                      if target is not None else None),
             drives=tuple(
                 DriveStatus(name=name, statusword=d.statusword, enabled=d.state is DriveState.OPERATION_ENABLED,
                             fault=d.state is DriveState.FAULT, position=d.position, velocity=d.velocity,

@@ -11,6 +11,8 @@
     pin-monitor pki init DIR --robot r1 --station s1 [--observer o1] [--imager r1]   a site's identities
     pin-monitor pki add|renew|revoke DIR ...          enrol, re-issue or remove identities later
     pin-monitor router --zenoh-config DIR/router.json5  the site's Zenoh router with its access control
+    pin-monitor igtl --robot r1 [--port 18944] [--registration FILE] [--polydata]
+                                                      3D Slicer bridge (OpenIGTLink on 127.0.0.1)
 
 Exit codes: 0 done; 1 command refused or wait ended in ABORTED/FAULT; 2 bad arguments;
 3 no acknowledgement / device not reachable / unreadable or damaged file; 4 the recording could not
@@ -35,7 +37,7 @@ from pathlib import Path
 
 logger = logging.getLogger("monitor")
 
-SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover", "sessions", "pki", "router")
+SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover", "sessions", "pki", "router", "igtl")
 
 
 _STATION_HELP = ("this station's id (default: the name in its --zenoh-config certificate, else st-<host>); "
@@ -143,6 +145,17 @@ def _parser() -> argparse.ArgumentParser:
         a.add_argument("identity", help="e.g. station.s1")
         if name == "renew":
             a.add_argument("--days", type=int, default=365)
+
+    ig = sub.add_parser("igtl", help="bridge one robot's telemetry to 3D Slicer over OpenIGTLink")
+    ig.add_argument("--robot", required=True)
+    ig.add_argument("--port", type=int, default=18944, help="OpenIGTLink port on 127.0.0.1 (Slicer's default 18944)")
+    ig.add_argument("--registration", type=Path, metavar="FILE",
+                    help="template-to-RAS 4x4 in mm: JSON {\"template_to_ras\": [[...]...]} or 4 text rows "
+                         "(default identity)")
+    ig.add_argument("--rate-hz", type=float, default=30.0, help="pose messages per second (at most 60)")
+    ig.add_argument("--polydata", action="store_true", help="also send the needle's drawn shape as POLYDATA")
+    ig.add_argument("--station", help=_STATION_HELP)
+    transport.add_zenoh_arguments(ig)
 
     rt = sub.add_parser("router", help="run the site's Zenoh router (its access control from the config file)")
     transport.add_zenoh_arguments(rt)
@@ -474,6 +487,82 @@ def _pki(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _igtl(ns: argparse.Namespace, stop: threading.Event) -> int:
+    """The Slicer bridge. A PlannedTarget from Slicer is shown; only the operator's "y" on this console
+    (a terminal) sends it, as an insert through the station's command path."""
+    from monitor.errors import MonitorError
+    from monitor.igtl import IgtlBridge, Proposal, load_registration
+    from monitor.operator import Operator
+    from protocol import keys
+    from protocol.codec import Decoder
+    from protocol.messages import CommandKind, DeviceStatus, TipPose
+
+    interactive = sys.stdin.isatty()
+
+    def announce(p: Proposal) -> None:
+        how = ("type y and Enter to insert to it (the device must be ARMED)" if interactive else
+               f"no console here to confirm it: `pin-monitor command insert --robot {ns.robot} --depth-mm "
+               f"{p.depth_m * 1e3:.2f} --target-mm {p.x_m * 1e3:.2f} {p.y_m * 1e3:.2f}` sends it")
+        print(f"\nSlicer proposes a target: {p.describe()}; {how}", file=sys.stderr, flush=True)
+
+    try:
+        keys.check_robot_id(ns.robot)
+        bridge = IgtlBridge(robot=ns.robot, port=ns.port, registration=load_registration(ns.registration),
+                            rate_hz=ns.rate_hz, polydata=ns.polydata, on_proposal=announce)
+    except (MonitorError, ValueError) as exc:
+        print(f"pin-monitor igtl: {exc}", file=sys.stderr)
+        return 2
+    decoder = Decoder()
+    tip_key, state_key = keys.topic_key(ns.robot, keys.Topic.TIP_POSE), keys.topic_key(ns.robot, keys.Topic.STATE)
+
+    def on_tip(sample) -> None:  # noqa: ANN001
+        msg = decoder.decode(tip_key, TipPose, sample.payload.to_bytes())
+        if msg is not None:
+            bridge.on_tip_pose(msg)
+
+    def on_state(sample) -> None:  # noqa: ANN001
+        msg = decoder.decode(state_key, DeviceStatus, sample.payload.to_bytes())
+        if msg is not None:
+            bridge.on_state(msg)
+
+    with _session(ns) as session:
+        subs = [session.declare_subscriber(tip_key, on_tip), session.declare_subscriber(state_key, on_state)]
+        bridge.start()
+        op = Operator(session, issuer=_station_id(ns)) if interactive else None
+        print(f"pin-monitor igtl: OpenIGTLink on 127.0.0.1:{bridge.server.port} for {ns.robot}"
+              + (" - Slicer's PlannedTarget is confirmed here with y" if interactive else ""),
+              file=sys.stderr, flush=True)
+
+        def console() -> None:
+            for line in sys.stdin:
+                if line.strip().lower() not in ("y", "yes") or op is None:
+                    continue
+                proposal, why = bridge.confirmable()
+                if proposal is None:
+                    print(f"not sent: {why}", file=sys.stderr, flush=True)
+                    continue
+                result = op.send(ns.robot, CommandKind.INSERT, target_depth_m=proposal.depth_m,
+                                 target_lateral_m=(proposal.x_m, proposal.y_m))
+                print(result.describe(), file=sys.stderr, flush=True)
+                if result.ok:
+                    bridge.proposal = None  # sent once; a new proposal needs a new confirmation
+
+        if interactive:
+            threading.Thread(target=console, name="igtl-console", daemon=True).start()
+        while not stop.wait(0.2):
+            pass
+        for sub in subs:
+            sub.undeclare()
+        bridge.close()
+        if op is not None:
+            op.close()
+    rejected = sum(decoder.rejects().values())
+    print(f"pin-monitor igtl: sent {dict(bridge.sent)}; {bridge.server.rejected} OpenIGTLink message(s) "
+          f"refused, {bridge.refused_proposals} proposal(s) refused, {rejected} telemetry payload(s) rejected",
+          file=sys.stderr, flush=True)
+    return 0
+
+
 def _router(ns: argparse.Namespace, stop: threading.Event) -> int:
     if ns.zenoh_config is None and not ns.listen:
         print("pin-monitor router: needs --zenoh-config FILE (a site's router.json5) or --listen ENDPOINT",
@@ -519,6 +608,8 @@ def main(argv: list[str] | None = None) -> int:
             return _sessions(ns)
         if ns.command == "router":
             return _router(ns, stop)
+        if ns.command == "igtl":
+            return _igtl(ns, stop)
         return _info(ns)
     except ValueError as exc:  # bad Zenoh flags
         print(f"pin-monitor: {exc}", file=sys.stderr)

@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from monitor.errors import ConfigError
 from monitor.records import MonitorEvent, MonitorEventKind
-from monitor.scene import needle_points_m, target_point_m
+from monitor.scene import Point, needle_points_m, status_target_m, target_point_m
 from protocol.messages import DeviceState, DeviceStatus, Event, EventKind, Message, SimTruth, TipPose
 
 #: The display frame the 3D panel follows.
@@ -252,7 +252,7 @@ class FoxgloveScene:
         self._min_dt_ns = int(1e9 / rate_hz)
         self._last_scene_ns: dict[str, int] = {}
         self._last_tf_ns: dict[str, int] = {}
-        self._targets: dict[str, float] = {}
+        self._targets: dict[str, Point] = {}
         self._truth: dict[str, tuple[float, float, float]] = {}
         self._states: dict[str, DeviceState] = {}
 
@@ -274,8 +274,9 @@ class FoxgloveScene:
                 self._last_scene_ns[robot] = msg.t_ns
                 out.append(self._scene(msg))
         elif isinstance(msg, DeviceStatus):
-            if msg.target_depth_m is not None:
-                self._targets[robot] = msg.target_depth_m
+            target = status_target_m(msg)
+            if target is not None:
+                self._targets[robot] = target
             if self._states.get(robot) is not msg.state:
                 self._states[robot] = msg.state
                 level = LogLevel.ERROR if msg.state in _STOPPED else LogLevel.INFO

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.messages import TipPose
+from protocol.messages import DeviceStatus, TipPose
 
 
 def needle_points_m(tip: TipPose, n: int = 20) -> np.ndarray:
@@ -21,7 +21,19 @@ def needle_points_m(tip: TipPose, n: int = 20) -> np.ndarray:
     return np.stack([p.x * s**2, p.y * s**2, depth * s], axis=1)
 
 
-def target_point_m(tip: TipPose, target_depth_m: float | None) -> tuple[float, float, float] | None:
-    """The target on the planned line (0, 0, depth) in metres, or None before an insert names one."""
-    depth = tip.target_depth_m if tip.target_depth_m is not None else target_depth_m
-    return None if depth is None else (0.0, 0.0, depth)
+Point = tuple[float, float, float]
+
+
+def status_target_m(status: DeviceStatus) -> Point | None:
+    """The planned target the device reports it steers to (metres, template frame), or None."""
+    if status.target_m is not None:
+        return (status.target_m.x, status.target_m.y, status.target_m.z)
+    return None if status.target_depth_m is None else (0.0, 0.0, status.target_depth_m)
+
+
+def target_point_m(tip: TipPose, status_target: Point | None) -> Point | None:
+    """Where to draw the target: the device's reported target (:func:`status_target_m`), else the tip
+    pose's target depth on the planned axis, else None (no insert under way)."""
+    if status_target is not None and (tip.target_depth_m is None or status_target[2] == tip.target_depth_m):
+        return status_target
+    return None if tip.target_depth_m is None else (0.0, 0.0, tip.target_depth_m)

@@ -190,13 +190,14 @@ class LoopTiming(_Model):
 class DeviceStatus(Message):
     """The supervisor's state and why it is in it."""
 
-    SCHEMA: ClassVar[str] = "pin.DeviceStatus/1"
+    SCHEMA: ClassVar[str] = "pin.DeviceStatus/2"
     state: DeviceState
     reason: str = Field(max_length=200)
     reason_code: ReasonCode = ReasonCode.NONE
     abort_latched: bool
     depth_m: float
     target_depth_m: float | None = None
+    target_m: Vector3 | None = Field(None, description="the planned target the device steers to, template frame")
     drives: tuple[DriveStatus, ...] = ()
     overruns: int = Field(ge=0, description="control periods that ended after their deadline")
     missed_can_cycles: int = Field(ge=0, description="cycles in which a node's PDO did not arrive")

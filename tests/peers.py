@@ -3,10 +3,13 @@ use and cached (``PIN_TEST_CACHE``, default ``~/.cache/pin-tests``): nothing her
 
 - Foxglove's published JSON Schemas: the npm package ``@foxglove/schemas`` (MIT, generated from the
   foxglove-sdk repository's ``schemas/``), read with Node.js.
+- An OpenIGTLink peer on the reference C++ library (``tests/igtl_peer.cxx``, compiled here against
+  Debian's ``libopenigtlink-dev``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -52,3 +55,21 @@ def foxglove_schemas() -> dict[str, dict]:
         tmp.replace(out)
     schemas = json.loads(out.read_text())
     return {s["title"]: s for s in schemas.values()}
+
+
+def igtl_peer() -> Path:
+    """``tests/igtl_peer.cxx`` compiled against the reference OpenIGTLink library (Debian's
+    ``libopenigtlink-dev``, which ``.ci/run`` installs); rebuilt when the source changes."""
+    source = Path(__file__).with_name("igtl_peer.cxx")
+    include = Path("/usr/include/openigtlink")
+    if not include.is_dir():
+        raise PeerUnavailable("the reference OpenIGTLink library is not installed: "
+                              "apt-get install libopenigtlink-dev (as .ci/run does)")
+    digest = hashlib.sha256(source.read_bytes()).hexdigest()[:12]
+    binary = cache_dir() / f"igtl_peer-{digest}"
+    if not binary.exists():
+        tmp = binary.with_suffix(".tmp")
+        _run(["g++", "-O1", "-std=c++17", f"-I{include}", str(source), "-lOpenIGTLink", "-o", str(tmp)],
+             cache_dir(), "compiling the OpenIGTLink peer")
+        tmp.replace(binary)
+    return binary
