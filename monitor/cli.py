@@ -8,6 +8,8 @@
                        [--robot NEW_ID] | --to-rrd OUT.rrd
     pin-monitor recover BROKEN.mcap --out FIXED.mcap  salvage a session whose writer was killed
     pin-monitor sessions DIR [--json]                 a station's recordings: state, error, alarms, status
+    pin-monitor report SESSION.mcap|DIR [--out FILE.html] [--tolerance-mm 1]
+                                                      one self-contained HTML report (a table for a DIR)
     pin-monitor pki init DIR --robot r1 --station s1 [--observer o1] [--imager r1]   a site's identities
     pin-monitor pki add|renew|revoke DIR ...          enrol, re-issue or remove identities later
     pin-monitor router --zenoh-config DIR/router.json5  the site's Zenoh router with its access control
@@ -37,7 +39,8 @@ from pathlib import Path
 
 logger = logging.getLogger("monitor")
 
-SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover", "sessions", "pki", "router", "igtl")
+SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover", "sessions", "pki", "router", "igtl",
+               "report")
 
 
 _STATION_HELP = ("this station's id (default: the name in its --zenoh-config certificate, else st-<host>); "
@@ -117,6 +120,11 @@ def _parser() -> argparse.ArgumentParser:
     rc = sub.add_parser("recover", help="salvage a session file whose writer was killed")
     rc.add_argument("file", type=Path)
     rc.add_argument("--out", type=Path, required=True)
+
+    rp_ = sub.add_parser("report", help="a session (or every session in a folder) as a self-contained HTML report")
+    rp_.add_argument("path", type=Path, help="a session .mcap, or a folder of sessions")
+    rp_.add_argument("--out", type=Path, help="the report (default: beside the session, .html; DIR/index.html)")
+    rp_.add_argument("--tolerance-mm", type=float, default=1.0, help="the lateral tip error the outcome is held to")
 
     ss = sub.add_parser("sessions", help="list a station's recordings from their summaries")
     ss.add_argument("dir", type=Path)
@@ -443,6 +451,25 @@ def _recover(ns: argparse.Namespace) -> int:
     return 5 if report.partial else 0
 
 
+def _report(ns: argparse.Namespace) -> int:
+    from monitor.errors import RecordingError
+    from monitor.report import write_index, write_report
+
+    if not ns.tolerance_mm > 0:
+        print(f"pin-monitor report: --tolerance-mm {ns.tolerance_mm}: must be > 0", file=sys.stderr)
+        return 2
+    try:
+        if ns.path.is_dir():
+            out = write_index(ns.path, ns.out, tolerance_mm=ns.tolerance_mm)
+        else:
+            out = write_report(ns.path, ns.out, tolerance_mm=ns.tolerance_mm)
+    except RecordingError as exc:
+        print(f"pin-monitor report: {exc}", file=sys.stderr)
+        return 3
+    print(out)
+    return 0
+
+
 def _sessions(ns: argparse.Namespace) -> int:
     from monitor.sessions import format_rows, list_sessions
 
@@ -610,6 +637,8 @@ def main(argv: list[str] | None = None) -> int:
             return _router(ns, stop)
         if ns.command == "igtl":
             return _igtl(ns, stop)
+        if ns.command == "report":
+            return _report(ns)
         return _info(ns)
     except ValueError as exc:  # bad Zenoh flags
         print(f"pin-monitor: {exc}", file=sys.stderr)

@@ -5,6 +5,7 @@ use and cached (``PIN_TEST_CACHE``, default ``~/.cache/pin-tests``): nothing her
   foxglove-sdk repository's ``schemas/``), read with Node.js.
 - An OpenIGTLink peer on the reference C++ library (``tests/igtl_peer.cxx``, compiled here against
   Debian's ``libopenigtlink-dev``).
+- A real browser: Debian's Chromium, driven by Playwright.
 """
 
 from __future__ import annotations
@@ -73,3 +74,18 @@ def igtl_peer() -> Path:
              cache_dir(), "compiling the OpenIGTLink peer")
         tmp.replace(binary)
     return binary
+
+
+#: Chromium's flags on these machines: no sandbox (root), no GPU, and none of its background traffic
+#: (the closed network refuses it, many connections at a time: env/machines/python.md).
+CHROMIUM_ARGS = ("--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync")
+
+
+def chromium() -> str:
+    """Debian's Chromium, which the README's test command installs (a test tool's own browser
+    download cannot reach the network here)."""
+    path = shutil.which("chromium") or shutil.which("chromium-browser")
+    if path is None:
+        raise PeerUnavailable("Chromium is not installed: apt-get install chromium (as tests/install-peers.sh does)")
+    return path

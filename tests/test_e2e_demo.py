@@ -21,7 +21,7 @@ from rerun.chunk import RrdReader
 
 from bench.stack import SIM_STACK_PERIOD_MS  # the demo's default period too (sim/cli.py)
 from tests.conftest import command, free_port, processes_with, rrd_table, zenoh_config
-from tests.peers import foxglove_schemas
+from tests.peers import CHROMIUM_ARGS, chromium, foxglove_schemas
 
 KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging",
                                  "sim_truth")}
@@ -149,6 +149,78 @@ def test_foxglove_channels_match_foxglove_schemas_and_the_recording(demo) -> Non
     logs = [b for _, b in messages["foxglove/log"]]
     assert any("state TARGET_REACHED" in b["message"] and b["level"] == 2 for b in logs)
     assert any(b["name"] == "pin.monitor" and "recording" in b["message"] for b in logs)
+
+
+def test_the_session_report_opens_in_chromium_and_states_what_the_mcap_holds(demo, tmp_path: Path) -> None:  # noqa: ANN001
+    """``pin-monitor report``: one self-contained HTML file, opened in a real headless Chromium with no
+    network; no console errors, a screenshot, and the headline figures equal to what the mcap reader
+    finds in the file (computed here, not by the report's code)."""
+    from playwright.sync_api import sync_playwright
+
+    _result, out, _ = demo
+    html_path = tmp_path / "report.html"
+    done = subprocess.run([*command("pin-monitor"), "report", str(out / "session.mcap"), "--out", str(html_path)],
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    page_html = html_path.read_text()
+    assert not any(ref in page_html for ref in ('src="http', "src='http", 'href="http', "url(http", "@import"))
+    _channels, messages, _ = _read(out / "session.mcap")
+    tips = [b for _, b in messages["pin/r1/tip_pose"] if b["target_depth_m"] is not None]
+    status = [b for _, b in messages["pin/r1/state"] if b.get("target_m")][-1]
+    goal = status["target_m"]
+    last = tips[-1]["pose"]["position"]
+    final_mm = math.hypot(last["x"] - goal["x"], last["y"] - goal["y"]) * 1e3
+    truth = messages["pin/r1/sim_truth"][-1][1]
+    true_mm = math.hypot(truth["tip_m"]["x"] - truth["target_m"]["x"],
+                         truth["tip_m"]["y"] - truth["target_m"]["y"]) * 1e3
+    solves = sorted(b["compute_time_s"] * 1e3 for _, b in messages["pin/r1/controller"] if b["status"] == "ok")
+    p99 = solves[math.ceil(0.99 * len(solves)) - 1]
+    events = len(messages["pin/r1/events"]) + len(messages["monitor/events"])
+    alarms = sum(1 for _, b in messages["pin/r1/events"] if b["kind"] == "alarm") + sum(
+        1 for _, b in messages["monitor/events"] if b["kind"] in ("alarm", "gap", "reject"))
+    problems: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium(), args=list(CHROMIUM_ARGS))
+        try:
+            page = browser.new_page(viewport={"width": 1200, "height": 900})
+            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type in (
+                "error", "warning") else None)
+            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+            page.on("request", lambda r: None if r.url.startswith("file:") else problems.append(f"request: {r.url}"))
+            page.goto(html_path.as_uri())
+            shot = tmp_path / "report.png"
+            page.screenshot(path=str(shot), full_page=True)
+
+            def text(element_id: str) -> str:
+                return page.inner_text(f"#{element_id}")
+
+            assert float(text("final-lateral-mm-r1")) == pytest.approx(final_mm, abs=0.0006)
+            assert float(text("true-final-lateral-mm-r1")) == pytest.approx(true_mm, abs=0.0006)
+            assert "within tolerance" in text("outcome-r1")
+            assert float(text("solve-p99-ms-r1")) == pytest.approx(p99, abs=0.0006)
+            assert text("states-visited-r1").startswith("IDLE > ARMING > ARMED > INSERTING > TARGET_REACHED")
+            assert int(text("events-count")) == events and int(text("alarms-count")) == alarms
+            assert int(text("messages")) == sum(len(v) for k, v in messages.items() if not k.startswith("foxglove/"))
+            for fig in ("lateral", "path", "heading", "wrench", "effort", "solve", "states"):
+                box = page.locator(f"#fig-{fig}-r1 svg").bounding_box()
+                assert box is not None and box["width"] > 200 and box["height"] > 50, fig
+            assert page.locator("#events tr").count() == events + 1
+        finally:
+            browser.close()
+    assert problems == []
+    assert shot.stat().st_size > 50_000  # a full page of figures, not a blank one
+
+    # A folder of sessions: one table, a link to each session's own report.
+    folder = tmp_path / "station"
+    folder.mkdir()
+    (folder / "a.mcap").write_bytes((out / "session.mcap").read_bytes())
+    (folder / "broken.mcap").write_bytes((out / "session.mcap").read_bytes()[:5000])
+    done = subprocess.run([*command("pin-monitor"), "report", str(folder)], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    index = (folder / "index.html").read_text()
+    assert 'href="a.html"' in index and (folder / "a.html").exists() and "needs recover" in index
+    assert '<span id="session-count">2</span>' in index
 
 
 def test_rrd_matches_the_recording(demo) -> None:  # noqa: ANN001
