@@ -8,7 +8,8 @@ router binary to install, multicast scouting off) and starts, as commands::
     pin-device --robot-id r1 --can-port P ...   the controller, over CAN to the sim
 
 then arms the device and inserts to ``--depth-mm`` with ``pin-monitor command``, resets it once the
-target is reached, stops the three, and prints ``pin-monitor info``.
+target is reached, stops the three, prints ``pin-monitor info`` and writes ``pin-monitor report``'s
+``session.html``.
 
 With ``--secure`` the same runs as a site would: ``pin-monitor pki init DIR/pki`` makes a throwaway CA
 and the identities ``device.r1``, ``station.demo``, ``observer.demo`` and ``imager.r1`` (the sim is the
@@ -265,6 +266,10 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         print(info.stdout.rstrip() or info.stderr.rstrip(), flush=True)
         if info.returncode != 0:
             code = code or 1
+        report = subprocess.run([*_command("pin-monitor"), "report", str(mcap_path)], capture_output=True, text=True,
+                                check=False)
+        print(f"  report: {report.stdout.strip()}" if report.returncode == 0 else
+              f"  no report: {report.stderr.strip()}", flush=True)
     if interrupted:
         return 130
     return code

@@ -48,6 +48,7 @@ def test_demo_exits_zero_and_prints_the_summary(demo) -> None:  # noqa: ANN001
     for key in KEYS:
         assert key in result.stdout
     assert str(out) in result.stdout
+    assert f"report: {out / 'session.html'}" in result.stdout and (out / "session.html").stat().st_size > 50_000
     assert processes_with(endpoint) == [], "a demo process was left running"
 
 
