@@ -1,6 +1,6 @@
 """The station's bridges: OpenIGTLink latency, and the station's CPU with the bridges on against off.
 
-    python -m bench.station_bridges [--seconds 20] [--rate-hz 500]
+    python -m bench.station_bridges [--seconds 20] [--rate-hz 500] [--repeats 3]
 
 The load is an emulated device (``bench.recorder_rate``'s publisher, its own process): the six
 telemetry keys at ``--rate-hz`` each (3000 msg/s at 500 Hz), real PIN messages stamped when they are
@@ -11,10 +11,11 @@ robot's 500 Hz is emulated here; the emulator's CPU is not counted.
    OpenIGTLink C++ library (tests/igtl_peer.cxx) stamps each NeedleTip when its header arrives. The
    latency is that stamp minus the pose's own time (the device's publish), so it covers Zenoh, the
    bridge and the TCP hop. Goal (issue 14): p99 < 5 ms.
-2. Station CPU: ``pin-monitor record`` (MCAP, .rrd and the derived Foxglove channels, as by
-   default) alone; then with ``--foxglove-port`` and a WebSocket client subscribed to every channel,
-   plus ``pin-monitor igtl`` with the C++ peer connected. CPU is user + system time of the station's
-   processes over the publishing window, from /proc, as a share of one core.
+2. Station CPU, three ways: ``pin-monitor record --no-foxglove`` (MCAP and .rrd: Foxglove off);
+   ``pin-monitor record`` as by default (the derived Foxglove channels in the file too); and that
+   with ``--foxglove-port`` and a WebSocket client subscribed to every channel, plus ``pin-monitor
+   igtl`` with the C++ peer connected. CPU is user + system time of each station process over the
+   publishing window, from /proc, as a share of one core.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -113,59 +115,80 @@ def _foxglove_client(port: int, stop: threading.Event, counts: dict[str, int]) -
                 counts["messages"] = counts.get("messages", 0) + 1
 
 
-def station_cpu(seconds: float, rate_hz: float) -> None:
+LABELS = {"off": "record --no-foxglove (MCAP + .rrd)", "file": "record (+ Foxglove channels in the MCAP)",
+          "live": "record --foxglove-port (1 client) + igtl (1 peer)"}
+
+
+def _cpu_run(config: str, seconds: float, rate_hz: float, peer: Path) -> tuple[dict[str, float], str]:
+    """One station configuration under the load: each station process's share of one core."""
+    bridges = config == "live"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with tempfile.TemporaryDirectory() as tmp, zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as r:
+        procs = Procs(Path(tmp))
+        fox_port, igtl_port = free_port(), free_port()
+        extra = {"off": ["--no-foxglove"], "file": [], "live": ["--foxglove-port", str(fox_port)]}[config]
+        procs.start("monitor", [*command("pin-monitor"), "record", "--robot", ROBOT, "--out", str(Path(tmp) / "s"),
+                                "--connect", endpoint, "--station", "bench", *extra])
+        stop = threading.Event()
+        counts: dict[str, int] = {}
+        receiver = None
+        try:
+            wait_for(lambda: liveliness_present(r, "pin/*/alive/monitor/*"), 30, "the monitor")
+            if bridges:
+                _bridge(procs, endpoint, igtl_port)
+                with open(Path(tmp) / "peer.jsonl", "w") as out:
+                    receiver = subprocess.Popen([str(peer), "receive", "127.0.0.1", str(igtl_port),
+                                                 str(seconds + 10)], stdout=out)
+                threading.Thread(target=_foxglove_client, args=(fox_port, stop, counts), daemon=True).start()
+            pub = _publish(endpoint, rate_hz, seconds)
+            time.sleep(1.5)  # the publisher's own start (1 s) and the first messages
+            pids = {name: p.pid for name, p in procs.procs.items()}
+            cpu0, t0 = {n: _cpu_s(p) for n, p in pids.items()}, time.monotonic()
+            time.sleep(max(1.0, seconds - 1.0))
+            cpu1, t1 = {n: _cpu_s(p) for n, p in pids.items()}, time.monotonic()
+            pub.communicate(timeout=60)
+        finally:
+            stop.set()
+            if receiver is not None:
+                receiver.terminate()
+                receiver.wait(timeout=10)
+            procs.stop_all()
+        igtl_lines = (Path(tmp) / "peer.jsonl").read_text().count("\n") if bridges else 0
+    detail = f"Foxglove client got {counts.get('messages', 0)} msgs, IGTL peer {igtl_lines}" if bridges else ""
+    return {n: (cpu1[n] - cpu0[n]) / (t1 - t0) for n in pids}, detail
+
+
+def station_cpu(seconds: float, rate_hz: float, repeats: int) -> None:
+    """The three configurations, interleaved ``repeats`` times (the machine's own noise is of the size of
+    the differences), then each one's median."""
     peer = igtl_peer()
-    results: list[tuple[str, float, float, str]] = []
-    for bridges in (False, True):
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        with tempfile.TemporaryDirectory() as tmp, zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as r:
-            procs = Procs(Path(tmp))
-            fox_port, igtl_port = free_port(), free_port()
-            extra = ["--foxglove-port", str(fox_port)] if bridges else []
-            procs.start("monitor", [*command("pin-monitor"), "record", "--robot", ROBOT, "--out", str(Path(tmp) / "s"),
-                                    "--connect", endpoint, "--station", "bench", *extra])
-            stop = threading.Event()
-            counts: dict[str, int] = {}
-            receiver = None
-            try:
-                wait_for(lambda: liveliness_present(r, "pin/*/alive/monitor/*"), 30, "the monitor")
-                if bridges:
-                    _bridge(procs, endpoint, igtl_port)
-                    with open(Path(tmp) / "peer.jsonl", "w") as out:
-                        receiver = subprocess.Popen([str(peer), "receive", "127.0.0.1", str(igtl_port),
-                                                     str(seconds + 10)], stdout=out)
-                    threading.Thread(target=_foxglove_client, args=(fox_port, stop, counts), daemon=True).start()
-                pub = _publish(endpoint, rate_hz, seconds)
-                time.sleep(1.5)  # the publisher's own start (1 s) and the first messages
-                pids = [p.pid for p in procs.procs.values()]
-                cpu0, t0 = sum(_cpu_s(p) for p in pids), time.monotonic()
-                time.sleep(max(1.0, seconds - 1.0))
-                cpu1, t1 = sum(_cpu_s(p) for p in pids), time.monotonic()
-                pub.communicate(timeout=60)
-            finally:
-                stop.set()
-                if receiver is not None:
-                    receiver.terminate()
-                    receiver.wait(timeout=10)
-                procs.stop_all()
-            igtl_lines = (Path(tmp) / "peer.jsonl").read_text().count("\n") if bridges else 0
-        label = ("record + Foxglove live (1 client) + OpenIGTLink bridge (1 peer)" if bridges else
-                 "record only (MCAP + .rrd + Foxglove channels in the file)")
-        detail = f"Foxglove client got {counts.get('messages', 0)} msgs, IGTL peer {igtl_lines}" if bridges else ""
-        results.append((label, (cpu1 - cpu0) / (t1 - t0), t1 - t0, detail))
-    print(f"station CPU during a {rate_hz:g} Hz emulated insertion ({rate_hz * KEYS:.0f} msg/s), CPU {cpu_model()}:")
-    for label, share, window, detail in results:
-        print(f"  {label:<66} {share * 100:6.1f} % of one core over {window:.1f} s  {detail}")
-    print(f"  the bridges cost {(results[1][1] - results[0][1]) * 100:+.1f} % of one core")
+    totals: dict[str, list[float]] = {c: [] for c in LABELS}
+    print(f"station CPU during a {rate_hz:g} Hz emulated insertion ({rate_hz * KEYS:.0f} msg/s), CPU {cpu_model()}, "
+          f"% of one core over {seconds - 1:.0f} s windows:")
+    for run in range(repeats):
+        for config in LABELS:
+            shares, detail = _cpu_run(config, seconds, rate_hz, peer)
+            totals[config].append(sum(shares.values()))
+            parts = ", ".join(f"{n} {v * 100:.1f}" for n, v in shares.items())
+            print(f"  run {run + 1} {LABELS[config]:<52} total {sum(shares.values()) * 100:5.1f} ({parts})  {detail}",
+                  flush=True)
+    med = {c: statistics.median(v) for c, v in totals.items()}
+    for config, label in LABELS.items():
+        v = totals[config]
+        print(f"  median {label:<52} {med[config] * 100:5.1f}  (min {min(v) * 100:.1f}, max {max(v) * 100:.1f})")
+    print(f"  medians: Foxglove channels in the file {100 * (med['file'] - med['off']):+.1f}; live server and bridge "
+          f"{100 * (med['live'] - med['file']):+.1f}; all on against off {100 * (med['live'] - med['off']):+.1f} "
+          "% of one core")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate-hz", type=float, default=500.0)
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each station configuration")
     ns = ap.parse_args()
     latency(ns.seconds, ns.rate_hz)
-    station_cpu(ns.seconds, ns.rate_hz)
+    station_cpu(ns.seconds, ns.rate_hz, ns.repeats)
 
 
 if __name__ == "__main__":

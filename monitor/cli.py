@@ -543,6 +543,8 @@ def _igtl(ns: argparse.Namespace, stop: threading.Event) -> int:
     tip_key, state_key = keys.topic_key(ns.robot, keys.Topic.TIP_POSE), keys.topic_key(ns.robot, keys.Topic.STATE)
 
     def on_tip(sample) -> None:  # noqa: ANN001
+        if not bridge.pose_wanted():
+            return  # decimated before decoding: most of the 500 Hz is not sent
         msg = decoder.decode(tip_key, TipPose, sample.payload.to_bytes())
         if msg is not None:
             bridge.on_tip_pose(msg)
@@ -585,7 +587,8 @@ def _igtl(ns: argparse.Namespace, stop: threading.Event) -> int:
             op.close()
     rejected = sum(decoder.rejects().values())
     print(f"pin-monitor igtl: sent {dict(bridge.sent)}; {bridge.server.rejected} OpenIGTLink message(s) "
-          f"refused, {bridge.refused_proposals} proposal(s) refused, {rejected} telemetry payload(s) rejected",
+          f"refused, {bridge.ignored} ignored (not a PlannedTarget), {bridge.refused_proposals} proposal(s) refused, "
+          f"{rejected} telemetry payload(s) rejected",
           file=sys.stderr, flush=True)
     return 0
 

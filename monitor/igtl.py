@@ -325,6 +325,7 @@ class IgtlBridge:
         self._thread = threading.Thread(target=self._run, name="igtl-sender", daemon=True)
         self.proposal: Proposal | None = None
         self.refused_proposals = 0
+        self.ignored = 0  # messages from Slicer that are not a PlannedTarget
         self.sent: collections.Counter[str] = collections.Counter()
 
     def start(self) -> IgtlBridge:
@@ -340,6 +341,11 @@ class IgtlBridge:
         self.server.close()
 
     # --- telemetry in (Zenoh callbacks: store and notify, never block) ----------------------------
+
+    def pose_wanted(self) -> bool:
+        """Whether a tip pose arriving now would be sent: the caller may skip decoding one that would
+        not (the telemetry comes at 500 Hz, the bridge sends at most 60)."""
+        return time.monotonic() >= self._next_pose_at
 
     def on_tip_pose(self, tip: TipPose) -> None:
         """Taken when a pose is due (decimated on arrival, so what goes out is never an older sample
@@ -418,6 +424,7 @@ class IgtlBridge:
     def _on_igtl(self, message: pyigtl.MessageBase) -> None:
         """A message from Slicer (a client's thread). Only PlannedTarget means anything; it is a proposal."""
         if message.device_name != "PlannedTarget":
+            self.ignored += 1
             logger.debug("ignored OpenIGTLink %s %r", message.message_type, message.device_name)
             return
         if isinstance(message, pyigtl.TransformMessage):

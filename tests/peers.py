@@ -3,8 +3,9 @@ use and cached (``PIN_TEST_CACHE``, default ``~/.cache/pin-tests``): nothing her
 
 - Foxglove's published JSON Schemas: the npm package ``@foxglove/schemas`` (MIT, generated from the
   foxglove-sdk repository's ``schemas/``), read with Node.js.
-- An OpenIGTLink peer on the reference C++ library (``tests/igtl_peer.cxx``, compiled here against
-  Debian's ``libopenigtlink-dev``).
+- OpenIGTLink peers on the reference C++ library (Debian's ``libopenigtlink-dev``): the library's own
+  example programs (``openigtlink-examples``), unmodified, and ``tests/igtl_peer.cxx``, which prints
+  what the library decoded as JSON; both compiled here.
 - A real browser: Debian's Chromium, driven by Playwright.
 """
 
@@ -58,20 +59,37 @@ def foxglove_schemas() -> dict[str, dict]:
     return {s["title"]: s for s in schemas.values()}
 
 
+IGTL_EXAMPLES = Path("/usr/share/doc/openigtlink-examples/examples")
+
+
+def igtl_example(program: str) -> Path:
+    """One of the reference library's own example programs, unmodified (Debian's
+    ``openigtlink-examples``), compiled here: ``Receiver/ReceiveClient``, ``Tracker/TrackerClient``."""
+    source = IGTL_EXAMPLES / f"{program}.cxx"
+    if not source.exists():
+        raise PeerUnavailable(f"{source} is missing: apt-get install openigtlink-examples (as "
+                              "tests/install-peers.sh does)")
+    return _compile(source, program.replace("/", "-"))
+
+
 def igtl_peer() -> Path:
     """``tests/igtl_peer.cxx`` compiled against the reference OpenIGTLink library (Debian's
-    ``libopenigtlink-dev``, which ``.ci/run`` installs); rebuilt when the source changes."""
-    source = Path(__file__).with_name("igtl_peer.cxx")
+    ``libopenigtlink-dev``); rebuilt when the source changes."""
+    return _compile(Path(__file__).with_name("igtl_peer.cxx"), "igtl_peer")
+
+
+def _compile(source: Path, name: str) -> Path:
+    """``source`` built against the reference OpenIGTLink library, cached by its content."""
     include = Path("/usr/include/openigtlink")
     if not include.is_dir():
         raise PeerUnavailable("the reference OpenIGTLink library is not installed: "
-                              "apt-get install libopenigtlink-dev (as .ci/run does)")
+                              "apt-get install libopenigtlink-dev (as tests/install-peers.sh does)")
     digest = hashlib.sha256(source.read_bytes()).hexdigest()[:12]
-    binary = cache_dir() / f"igtl_peer-{digest}"
+    binary = cache_dir() / f"{name}-{digest}"
     if not binary.exists():
         tmp = binary.with_suffix(".tmp")
         _run(["g++", "-O1", "-std=c++17", f"-I{include}", str(source), "-lOpenIGTLink", "-o", str(tmp)],
-             cache_dir(), "compiling the OpenIGTLink peer")
+             cache_dir(), f"compiling {source.name}")
         tmp.replace(binary)
     return binary
 

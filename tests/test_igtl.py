@@ -8,6 +8,7 @@ import json
 import math
 import os
 import pty
+import re
 import socket
 import struct
 import subprocess
@@ -27,7 +28,7 @@ from monitor.operator import Operator
 from protocol import codec
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
 from tests.conftest import STATION_ID, Procs, command, free_port, start_stack, wait_for
-from tests.peers import igtl_peer
+from tests.peers import igtl_example, igtl_peer
 
 DEPTH_M = 0.05
 #: A registration with a rotation (90 degrees about z) and a translation, so that a transposed or
@@ -80,6 +81,10 @@ def test_slicer_peers_receive_the_recorded_tip_live_and_in_replay(procs: Procs, 
     live_out = tmp_path / "reference-live.jsonl"
     with open(live_out, "w") as out:
         receiver = subprocess.Popen([str(peer), "receive", "127.0.0.1", str(port), "60"], stdout=out)
+    example_out = tmp_path / "example-receive-client.txt"
+    with open(example_out, "w") as out:  # the library's own example client, unmodified
+        example = subprocess.Popen([str(igtl_example("Receiver/ReceiveClient")), "127.0.0.1", str(port)], stdout=out,
+                                   stderr=subprocess.STDOUT)
     op = Operator(session, issuer=STATION_ID)
     states: list[DeviceStatus] = []
     sub = session.declare_subscriber("pin/r1/state", lambda s: states.append(codec.decode(DeviceStatus,
@@ -94,8 +99,9 @@ def test_slicer_peers_receive_the_recorded_tip_live_and_in_replay(procs: Procs, 
     finally:
         sub.undeclare()
         op.close()
-        receiver.terminate()
-        receiver.wait(timeout=10)
+        for p in (receiver, example):
+            p.terminate()
+            p.wait(timeout=10)
     procs.stop("device")
     procs.stop("sim")
     procs.stop("monitor")
@@ -128,6 +134,15 @@ def test_slicer_peers_receive_the_recorded_tip_live_and_in_replay(procs: Procs, 
     tip = _match(shape["sec"] + shape["nsec"] * 1e-9, tips)
     assert shape["lines"] == 1 and np.allclose(shape["points"][-1], _expected_ras(tip), atol=1e-3)
     assert np.allclose(shape["points"][0], REGISTRATION[:3, 3], atol=1e-3)  # from the entry point
+
+    # The example ReceiveClient prints each message's stamp and, for a TRANSFORM whose CRC held, its
+    # matrix (6 significant digits): every stamp carrying a tip pose shows that pose, registered.
+    by_stamp = _example_transforms(example_out.read_text())
+    assert len(by_stamp) > 20
+    for stamp, matrices in by_stamp.items():
+        expected = _expected_ras(_match(stamp, tips))
+        assert any(np.allclose(m[:3, 3], expected, atol=2e-3) for m in matrices), stamp
+    assert "String: TARGET_REACHED" in example_out.read_text()
 
     # The same bridge during `pin-monitor replay` of that recording, read by pyigtl's client.
     client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
@@ -177,7 +192,19 @@ def test_a_slicer_target_moves_nothing_until_the_operator_confirms_it(
         assert "x +1.50 mm, y -0.50 mm, depth 45.00 mm" in log and "no console here" in log
         time.sleep(1.5)
         assert states[-1].state is DeviceState.ARMED and states[-1].target_depth_m is None
+        # The library's example tracker client streams its own TRANSFORM ("Tracker") at 20 Hz: not a
+        # target, so nothing is proposed, let alone sent.
+        proposals = procs.log("igtl").count("Slicer proposes a target")
+        tracker = subprocess.Popen([str(igtl_example("Tracker/TrackerClient")), "127.0.0.1", str(port), "20"],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(2.0)
+        tracker.kill()
+        tracker.wait(timeout=10)
+        assert procs.log("igtl").count("Slicer proposes a target") == proposals
+        assert states[-1].state is DeviceState.ARMED and states[-1].target_depth_m is None
         procs.stop("igtl")
+        ignored = re.search(r"(\d+) ignored \(not a PlannedTarget\)", procs.log("igtl"))
+        assert ignored is not None and int(ignored.group(1)) >= 20  # the tracker's stream did arrive
 
         # 2. A bridge on a terminal: "y" too soon after the proposal is refused; "y" later inserts.
         master, slave = pty.openpty()
@@ -218,6 +245,17 @@ def test_a_slicer_target_moves_nothing_until_the_operator_confirms_it(
     finally:
         sub.undeclare()
         op.close()
+
+
+def _example_transforms(text: str) -> dict[float, list[np.ndarray]]:
+    """The TRANSFORM matrices the example ReceiveClient printed, by the stamp printed before each."""
+    out: dict[float, list[np.ndarray]] = {}
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        if line.startswith("Time stamp: ") and i + 6 < len(lines) and lines[i + 1] == "Receiving TRANSFORM data type.":
+            rows = [[float(v) for v in lines[i + 3 + k].split(",")] for k in range(4)]
+            out.setdefault(float(line.split(": ")[1]), []).append(np.array(rows))
+    return out
 
 
 def _port_open(port: int) -> bool:
