@@ -212,6 +212,35 @@ class NonlinearMpc:
             s.lam_x[:] = 0.0
             s.lam_a[:] = 0.0
 
+    def _globalise(self) -> float | None:
+        """Backtrack the RTI step when the full Gauss-Newton step raises the true cost; the fraction kept
+        (None: a cost is not finite, and the step fails rather than apply a plan it cannot rate).
+
+        Real-time iteration takes the QP's full step. Far from the optimum in phi (a bevel to be turned
+        half a turn) the linearised bevel direction is poor and the full step can overshoot to a plan
+        that costs more than the one it was linearised at: then the half-turn start wins again at the
+        next solve, the QP jumps past it again, and the first input stays near zero. The bevel stayed put
+        for 45 mm of one paper insertion (seed 1028 at 70 mm ended 1.91 mm off). A plan between the
+        linearisation point and the QP's solution meets every bound both meet (the bounds are linear),
+        so the step is halved until the rollout cost is no higher than at the start (at most four
+        rollouts, about 20 us each), else the start itself is kept.
+        """
+        s = self._solver
+        start = s.U.copy()
+        cost_start, cost_full = s.cost_of(start), s.cost_of(s.U_new)
+        if not (math.isfinite(cost_start) and math.isfinite(cost_full)):
+            return None
+        if cost_full <= cost_start:
+            return 1.0
+        delta = s.U_new - start
+        for fraction in (0.5, 0.25, 0.125):
+            plan = start + fraction * delta
+            if s.cost_of(plan) <= cost_start:
+                s.U_new[:] = plan
+                return fraction
+        s.U_new[:] = start
+        return 0.0
+
     def _clear(self) -> None:
         s = self._solver
         s.U[:] = 0.0
@@ -326,6 +355,9 @@ class NonlinearMpc:
         kkt = float(s.kkt[0])
         if not (np.all(np.isfinite(u_new)) and math.isfinite(kkt)) or kkt > self._mpc.kkt_tolerance:
             return ControlOutput(0.0, 0.0, f"failed: QP not solved (KKT residual {kkt:.3g})", 0.0)
+        step = self._globalise()
+        if step is None:
+            return ControlOutput(0.0, 0.0, "failed: the plan's predicted cost is not finite", 0.0)
         v, w = float(u_new[0]), float(u_new[1]) if self._rotation else 0.0  # (the QP's zero is ~1e-17)
         # The KKT check above admits a primal residual of kkt_tolerance in the scaled inputs: the bounds'
         # tolerance is the same in physical units (a fixed 1e-9 m/s refused solutions the KKT check had
@@ -341,8 +373,9 @@ class NonlinearMpc:
         needle, tau = self._cfg.needle, self._mpc.drive_response_s
         force = needle.moving_mass_kg * (v - u_now[0]) / tau + est.axial_force_n
         torque = needle.rotation_inertia_kg_m2 * (w - u_now[1]) / tau
+        # the predicted path is the QP's plan's: shown only when that plan is the one applied
         path = tuple((float(s.tip_path[2 * k]), float(s.tip_path[2 * k + 1]), float(s.depth_path[k]))
-                     for k in range(big_n))
+                     for k in range(big_n)) if step == 1.0 else ()
         return ControlOutput(v, w, "ok", 0.0, iterations=1, cost=float(s.cost[0]), predicted_tip_path_m=path,
                              planned_force_n=force, planned_torque_nm=torque)
 

@@ -223,3 +223,18 @@ def test_a_solution_within_the_kkt_tolerance_of_a_bound_is_clipped_and_one_beyon
     else:
         assert out.status.startswith("failed: QP solution outside the input bounds (v ")
         assert out.insertion_velocity_m_s == 0.0 and out.rotation_velocity_rad_s == 0.0
+
+
+def test_the_bevel_is_turned_when_the_full_gauss_newton_step_would_overshoot() -> None:
+    """Paper scenario, seed 1028, 70 mm: the half-turn start won every solve and the QP's full step went
+    past it to a dearer plan, so the bevel stayed put for 45 mm and the tip ended 1.91 mm off (truth,
+    before the step was backtracked). Now it is turned and the tip ends on the target."""
+    from pathlib import Path
+
+    from bench.lockstep import run_once
+
+    paper = load_config(Path(__file__).parents[1] / "device" / "configs" / "paper-tracker.toml")
+    run = run_once(load_scenario("paper"), "mpc", 0.07, 1028, paper)
+    assert run.state == "TARGET_REACHED"
+    assert run.lateral_mm < 0.1  # measured 0.017 mm
+    assert run.path_max_lateral_mm < 1.5  # it was 2.39 mm on the way
