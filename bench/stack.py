@@ -124,12 +124,13 @@ STATION_ID = "ci-station"
 def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, *, robot: str = "r1",
                 period_ms: float = SIM_STACK_PERIOD_MS, monitor: bool = True, scenario: str | None = None,
                 sim_args: tuple[str, ...] = (), device_args: tuple[str, ...] = (), monitor_args: tuple[str, ...] = (),
-                connect_as: Callable[[str], list[str]] | None = None) -> int:
+                connect_as: Callable[[str], list[str]] | None = None, tag: str = "") -> int:
     """Monitor (optional), sim hardware and device on ``endpoint``; returns the CAN hub port.
 
     ``connect_as(identity)``: the Zenoh flags of each process by its identity (``station.<id>``,
     ``imager.<robot>``, ``device.<robot>``), e.g. its ``--zenoh-config`` from a PKI; default
-    ``--connect endpoint``, and the station id ``STATION_ID``.
+    ``--connect endpoint``, and the station id ``STATION_ID``. ``tag``: appended to the processes'
+    names in ``procs`` (``sim-r2``), so that several stacks share one ``Procs``.
     """
     def plain(identity: str) -> list[str]:
         return ["--connect", endpoint, *(["--station", STATION_ID] if identity.startswith("station.") else [])]
@@ -137,14 +138,14 @@ def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, 
     flags = connect_as or plain
     can_port = free_port()
     if monitor:
-        procs.start("monitor", [*command("pin-monitor"), "record", "--robot", robot, "--out", str(out),
+        procs.start(f"monitor{tag}", [*command("pin-monitor"), "record", "--robot", robot, "--out", str(out),
                                 *monitor_args, *flags(f"station.{STATION_ID}")])
         wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
     scenario_args = ["--scenario", scenario] if scenario else []
-    procs.start("sim", [*command("pin-sim"), "hardware", "--robot-id", robot, "--can-port", str(can_port),
+    procs.start(f"sim{tag}", [*command("pin-sim"), "hardware", "--robot-id", robot, "--can-port", str(can_port),
                         "--sync-period-ms", f"{period_ms:g}", *scenario_args, *sim_args, *flags(f"imager.{robot}")])
     wait_for(lambda: port_open(can_port), 30, "the sim's CAN hub")
-    procs.start("device", [*command("pin-device"), "--robot-id", robot, "--can-port", str(can_port),
+    procs.start(f"device{tag}", [*command("pin-device"), "--robot-id", robot, "--can-port", str(can_port),
                            "--period-ms", f"{period_ms:g}", *device_args, *flags(f"device.{robot}")])
     wait_for(lambda: liveliness_present(session, f"pin/{robot}/alive/device"), 30, "the device")
     return can_port

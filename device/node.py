@@ -327,8 +327,9 @@ class DeviceNode:
             if self._info is None:
                 query.reply_err("no device info")
                 return
-            query.reply(query.key_expr, encode(self._info),
-                        encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(self._info.SCHEMA))
+            # stamped now: a station measures its clock's offset from the device's with it
+            info = self._info.model_copy(update={"t_ns": time.time_ns()})
+            query.reply(query.key_expr, encode(info), encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(info.SCHEMA))
 
     def _on_command_put(self, sample: zenoh.Sample) -> None:
         decoded = self._decode_command(str(sample.key_expr), sample.payload.to_bytes())

@@ -85,8 +85,8 @@ def _parser() -> argparse.ArgumentParser:
                       help="also serve the web viewer on http://127.0.0.1:PORT (bound to loopback only)")
     transport.add_zenoh_arguments(rec)
 
-    ab = sub.add_parser("abort", help="send abort to one robot and print its acknowledgement")
-    ab.add_argument("--robot", required=True)
+    ab = sub.add_parser("abort", help="send abort to one robot (or '*': every live one) and print each ack")
+    ab.add_argument("--robot", required=True, help="a robot id, or '*' for every robot whose device is alive")
     ab.add_argument("--timeout-s", type=float, default=1.0, help="wait this long for the acknowledgement")
     ab.add_argument("--station", help=_STATION_HELP)
     ab.add_argument("--device-timeout-s", type=float, default=2.0, help="wait this long for the device to be up")
@@ -222,7 +222,8 @@ def _versions() -> dict[str, str]:
 
 
 def _keyboard(station, stop: threading.Event) -> None:  # noqa: ANN001
-    """'a' or space aborts every watched robot; runs only when stdin is a terminal."""
+    """Space aborts every watched robot; 'a' the focused one (every one when none is); Tab or 'f'
+    moves the focus to the next robot, then to all. Runs only when stdin is a terminal."""
     import termios
     import tty
 
@@ -234,9 +235,14 @@ def _keyboard(station, stop: threading.Event) -> None:  # noqa: ANN001
             ch = os.read(fd, 1)
             if not ch:
                 return
+            if ch in (b"\t", b"f", b"F"):
+                focus = station.cycle_focus()
+                print(f"\nfocus: {focus or 'every robot'}", file=sys.stderr, flush=True)
+                continue
             if ch in (b"a", b"A", b" "):
-                print("\nABORT requested from the keyboard", file=sys.stderr, flush=True)
-                results = station.abort_all()
+                who = "every robot" if ch == b" " or station.focus is None else station.focus
+                print(f"\nABORT requested from the keyboard: {who}", file=sys.stderr, flush=True)
+                results = station.abort_all() if ch == b" " else station.abort_focused()
                 if not results:
                     print("  no device online to abort", file=sys.stderr, flush=True)
                 for r in results:
@@ -314,7 +320,7 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
             if fox is not None:
                 fox.close()
             return 4
-        hint = " - press 'a' or space to ABORT" if sys.stdin.isatty() else ""
+        hint = (" - space ABORTS every robot, 'a' the focused one, Tab moves the focus" if sys.stdin.isatty() else "")
         print(f"pin-monitor: recording {ns.robot} into {station.recorder.path}{hint}", file=sys.stderr, flush=True)
         if sys.stdin.isatty():
             threading.Thread(target=_keyboard, args=(station, stop), name="keyboard", daemon=True).start()
@@ -348,6 +354,11 @@ def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> i
     from protocol.messages import CommandKind, DeviceStatus
 
     kind = CommandKind(kind_name)
+    if ns.robot == "*":
+        if kind is not CommandKind.ABORT:
+            print("pin-monitor: only abort goes to every robot (--robot '*')", file=sys.stderr)
+            return 2
+        return _abort_every_robot(ns)
     depth_m = ns.depth_mm / 1e3 if getattr(ns, "depth_mm", None) is not None else None
     if kind is CommandKind.INSERT and depth_m is None:
         print("pin-monitor: insert needs --depth-mm", file=sys.stderr)
@@ -397,6 +408,32 @@ def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> i
             sub.undeclare()
         op.close()
     return 0
+
+
+def _abort_every_robot(ns: argparse.Namespace) -> int:
+    """Abort every robot whose device is alive, each confirmed by its own acknowledgement (one line
+    each); 0 only when every one acknowledged ABORTED."""
+    from monitor.operator import Operator
+    from protocol import keys
+    from protocol.messages import CommandKind
+
+    with _session(ns) as session:
+        deadline = time.monotonic() + ns.device_timeout_s
+        robots: set[str] = set()
+        while not robots and time.monotonic() < deadline:
+            robots = {str(r.ok.key_expr).split("/")[1] for r in session.liveliness().get(
+                keys.devices_alive_selector("*"), timeout=min(1.0, ns.device_timeout_s)) if r.ok is not None}
+        if not robots:
+            print("pin-monitor: no device is alive to abort", file=sys.stderr)
+            return 3
+        op = Operator(session, issuer=_station_id(ns), timeout_s=ns.timeout_s)
+        results = [op.send(robot, CommandKind.ABORT) for robot in sorted(robots)]
+        op.close()
+    for result in results:
+        print(result.describe(), flush=True)
+    confirmed = sum(1 for r in results if r.ack is not None and r.ack.accepted)
+    print(f"aborted {confirmed} of {len(results)} robots (each confirmed by its own acknowledgement)", flush=True)
+    return 0 if confirmed == len(results) else 3
 
 
 def _info(ns: argparse.Namespace) -> int:

@@ -38,6 +38,8 @@ class SessionInfo:
     #: per robot, sim sessions only: the plant's true tip at the end against the true target, (x, y, z) in m
     #: (z against the device's target depth); the device never saw it
     final_true_error_m: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    #: per robot: the station's last link figures (monitor/<robot>/link), as recorded
+    link: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -47,6 +49,7 @@ class SessionInfo:
             "final_error_mm": {r: [v * 1e3 for v in e] for r, e in self.final_error_m.items()},
             "max_lateral_mm": {r: v * 1e3 for r, v in self.max_lateral_m.items()},
             "final_true_error_mm": {r: [v * 1e3 for v in e] for r, e in self.final_true_error_m.items()},
+            "link": self.link,
         }
 
 
@@ -94,6 +97,9 @@ def read_session(path: Path, *, validate_crcs: bool = True) -> SessionInfo:
                     visited = info.states_visited.setdefault(robot, [])
                     if not visited or visited[-1] != state:
                         visited.append(state)
+                elif topic.startswith("monitor/") and topic.endswith("/link"):
+                    body = json.loads(message.data)
+                    info.link[body["robot_id"]] = body
                 elif topic.endswith("/events") or topic == MONITOR_EVENTS_TOPIC:
                     body = json.loads(message.data)
                     who = body.get("robot_id", "monitor")
@@ -140,6 +146,16 @@ def format_session(info: SessionInfo, *, max_events: int = 30) -> str:
                          f"z {true[2] * 1e3:+.3f} mm (lateral {math.hypot(true[0], true[1]) * 1e3:.3f} mm)")
         parts.append(f"largest lateral error {info.max_lateral_m.get(robot, 0.0) * 1e3:.3f} mm")
         lines.append(", ".join(parts))
+    for robot in sorted(info.link):
+        k = info.link[robot]
+
+        def ms(v: float | None) -> str:
+            return "-" if v is None else f"{v:.2f}"
+
+        lines.append(f"  link {robot} (the station's last figures): latency p50 {ms(k['latency_p50_ms'])} p99 "
+                     f"{ms(k['latency_p99_ms'])} ms over {k['window_s']:g} s, clock offset {ms(k['clock_offset_ms'])} "
+                     f"± {ms(k['clock_uncertainty_ms'])} ms, {k['messages']} messages, {k['gaps']} missing, "
+                     f"backlog {k['backlog']}")
     if info.events and max_events > 0:
         lines.append(f"  events ({len(info.events)}):")
         shown = info.events if len(info.events) <= max_events else info.events[:max_events // 2] + ["..."] + \

@@ -31,7 +31,7 @@ from mcap.writer import CompressionType, Writer
 
 from monitor.errors import RecordingError
 from monitor.foxglove import Derived, FoxgloveScene, schema_bytes
-from monitor.records import MONITOR_EVENTS_TOPIC, MonitorEvent, MonitorEventKind
+from monitor.records import MONITOR_EVENTS_TOPIC, LinkStats, MonitorEvent, MonitorEventKind, link_topic
 from protocol import keys
 from protocol.codec import Decoder, json_schema
 from protocol.errors import UnknownKeyError
@@ -74,6 +74,12 @@ def _cause(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+def _robot_of(key: str) -> str:
+    """The robot chunk of a PIN key (``pin/<robot>/...``), or the key itself if it has none."""
+    parts = key.split("/", 2)
+    return parts[1] if len(parts) > 2 else key
+
+
 def _message_type(key: str) -> type[Message]:
     parts = key.split("/")
     if len(parts) == 4 and parts[2] == keys.COMMAND:
@@ -100,12 +106,15 @@ class SessionRecorder:
                  high_water: int | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
                  on_failure: Callable[[Path, BaseException], None] | None = None,
                  on_backlog: Callable[[int, bool], None] | None = None,
-                 foxglove: FoxgloveScene | None = None) -> None:
+                 foxglove: FoxgloveScene | None = None,
+                 on_latency: Callable[[str, int], None] | None = None) -> None:
         """``foxglove``: also write Foxglove's well-known messages derived from what is recorded
-        (:mod:`monitor.foxglove`); ``max_queue``: samples queued at most (then dropped and counted);
-        ``high_water``: a backlog above it calls ``on_backlog(size, True)``, and below half of it
-        ``on_backlog(size, False)`` (default: half of ``max_queue``); ``fsync_period_s``: fsync at least
-        this often (None: never); ``max_bytes``: the session's disk budget (all parts), past it the recorder fails."""
+        (:mod:`monitor.foxglove`); ``on_latency(robot, arrival - t_ns)``: called by the writer with
+        every tip pose's raw latency (ns, the two clocks' offset not removed); ``max_queue``: samples
+        queued at most (then dropped and counted); ``high_water``: a backlog above it calls
+        ``on_backlog(size, True)``, and below half of it ``on_backlog(size, False)`` (default: half of
+        ``max_queue``); ``fsync_period_s``: fsync at least this often (None: never); ``max_bytes``: the
+        session's disk budget (all parts), past it the recorder fails."""
         if split_bytes is not None and split_bytes < 100_000:
             raise RecordingError(f"split size {split_bytes} B: at least 0.1 MB")
         if split_s is not None and split_s < 1.0:
@@ -156,6 +165,11 @@ class SessionRecorder:
         self._channel_sinks: list[ChannelSink] = []
         self._channel_schema: dict[str, tuple[str, bytes]] = {}  # topic -> its schema's name and data
         self._derived_seq: dict[str, int] = {}
+        self._on_latency = on_latency
+        self._queued: dict[str, int] = {}  # per robot: samples submitted, not yet handled
+        self._queued_lock = threading.Lock()
+        self.robot_messages: dict[str, int] = {}  # per robot: recorded (written by the writer only)
+        self.robot_gaps: dict[str, int] = {}  # per robot: missing by sequence, dropped ones included
 
     # --- lifecycle ----------------------------------------------------------------------------
 
@@ -242,7 +256,19 @@ class SessionRecorder:
                 self._dropped[key] = self._dropped.get(key, 0) + 1
                 self._dropped_total += 1
             return
+        robot = _robot_of(key)
+        with self._queued_lock:
+            self._queued[robot] = self._queued.get(robot, 0) + 1
         self._queue.put(("sample", key, payload, recv_t_ns))
+
+    def robot_backlog(self, robot: str) -> int:
+        """This robot's samples queued for the writer now."""
+        with self._queued_lock:
+            return self._queued.get(robot, 0)
+
+    def submit_link_stats(self, stats: LinkStats) -> None:
+        """A robot's link figures, recorded on ``monitor/<robot>/link``."""
+        self._queue.put(("record", link_topic(stats.robot_id), stats))
 
     def submit_metadata(self, name: str, data: dict[str, str]) -> None:
         """A metadata record (e.g. a device's configuration); repeated in every split part."""
@@ -340,6 +366,8 @@ class SessionRecorder:
         for key, n in dropped.items():
             st = self.stats.setdefault(key, KeyStats())
             st.gaps += n
+            robot = _robot_of(key)
+            self.robot_gaps[robot] = self.robot_gaps.get(robot, 0) + n
             self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.GAP, key=key,
                                            detail=f"{n} sample(s) dropped at the recorder's bound "
                                                   f"({self._max_queue} queued)"))
@@ -367,8 +395,14 @@ class SessionRecorder:
             self._extra_metadata.append((item[1], item[2]))
             self._require_writer().add_metadata(item[1], item[2])
             return
+        if item[0] == "record":
+            self._write_record(item[1], item[2])
+            return
         self._maybe_split()
         _kind, key, payload, recv_t_ns = item
+        robot = _robot_of(key)
+        with self._queued_lock:
+            self._queued[robot] = self._queued.get(robot, 1) - 1
         try:
             cls = _message_type(key)
         except UnknownKeyError as exc:
@@ -384,6 +418,7 @@ class SessionRecorder:
             missing = msg.seq - st.last_seq - 1
             if missing > 0:
                 st.gaps += missing
+                self.robot_gaps[msg.robot_id] = self.robot_gaps.get(msg.robot_id, 0) + missing
                 self._write_event(MonitorEvent(t_ns=recv_t_ns, kind=MonitorEventKind.GAP, key=key,
                                                detail=f"{missing} message(s) missing before seq {msg.seq}"))
             else:
@@ -397,11 +432,15 @@ class SessionRecorder:
                                            sequence=msg.seq & 0xFFFFFFFF)
         self._emit(key, payload, recv_t_ns)
         self._messages += 1
+        self.robot_messages[msg.robot_id] = self.robot_messages.get(msg.robot_id, 0) + 1
         if isinstance(msg, DeviceStatus):
             self._final_state[msg.robot_id] = msg.state.value
-        elif isinstance(msg, TipPose) and msg.target_depth_m is not None:
-            p = msg.pose.position
-            self._final_tip_mm[msg.robot_id] = [p.x * 1e3, p.y * 1e3, (p.z - msg.target_depth_m) * 1e3]
+        elif isinstance(msg, TipPose):
+            if msg.target_depth_m is not None:
+                p = msg.pose.position
+                self._final_tip_mm[msg.robot_id] = [p.x * 1e3, p.y * 1e3, (p.z - msg.target_depth_m) * 1e3]
+            if self._on_latency is not None:
+                self._on_latency(msg.robot_id, recv_t_ns - msg.t_ns)
         elif isinstance(msg, Event) and msg.kind is EventKind.ALARM:
             self._alarms += 1
         if self._sink is not None:
@@ -455,6 +494,21 @@ class SessionRecorder:
         if self._foxglove is not None:
             for derived in self._foxglove.feed_monitor_event(event):
                 self._write_derived(derived, event.t_ns)
+
+    def _write_record(self, topic: str, record: LinkStats) -> None:
+        """A monitor record of its own model (one channel per topic, its JSON Schema stored)."""
+        writer = self._require_writer()
+        if topic not in self._channels:
+            schema = dict(type(record).model_json_schema(), **{"$id": record.SCHEMA})
+            sid = self._schema(record.SCHEMA, json.dumps(schema, sort_keys=True).encode(), topic)
+            self._channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=sid,
+                                                            metadata={"robot_id": record.robot_id})
+        seq = self._derived_seq.get(topic, 0)
+        self._derived_seq[topic] = seq + 1
+        data = record.model_dump_json().encode()
+        writer.add_message(self._channels[topic], log_time=record.t_ns, publish_time=record.t_ns, data=data,
+                           sequence=seq & 0xFFFFFFFF)
+        self._emit(topic, data, record.t_ns)
 
     def _write_derived(self, derived: Derived, log_time_ns: int) -> None:
         writer = self._require_writer()

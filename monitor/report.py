@@ -51,6 +51,7 @@ class RobotData:
     states: list[tuple[int, str, str]] = field(default_factory=list)  # transitions only
     target: tuple[float, float, float] | None = None  # the last target the device reported (m)
     timing: dict[str, Any] | None = None  # the last LoopTiming
+    link: dict[str, Any] | None = None  # the station's last LinkStats for this robot
 
 
 @dataclass
@@ -77,7 +78,8 @@ def read_session_data(path: Path) -> SessionData:
             data.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             for _schema, channel, message in reader.iter_messages(log_time_order=True):
                 topic = channel.topic
-                if topic != MONITOR_EVENTS_TOPIC and not topic.startswith(keys.ROOT + "/"):
+                if topic != MONITOR_EVENTS_TOPIC and not topic.startswith(keys.ROOT + "/") and not (
+                        topic.startswith("monitor/") and topic.endswith("/link")):
                     continue  # derived channels (Foxglove's) repeat what their sources say
                 data.messages += 1
                 data.t0_ns = message.log_time if data.t0_ns is None else min(data.t0_ns, message.log_time)
@@ -103,6 +105,9 @@ def _take(data: SessionData, topic: str, body: dict[str, Any]) -> None:
     if robot is None:
         return
     r, t = data.robots[robot], body.get("t_ns", 0)
+    if topic.startswith("monitor/"):  # the station's link figures (monitor/<robot>/link)
+        r.link = body
+        return
     if kind == "tip_pose":
         p = body["pose"]["position"]
         r.tip.append((t, p["x"], p["y"], p["z"], body["depth_m"], body.get("target_depth_m"), body["lateral_error_m"]))
@@ -338,6 +343,12 @@ def _robot_section(robot: str, r: RobotData, figs: dict[str, Any], tolerance_mm:
                                   f'<span id="solve-p99-ms-{_e(robot)}">{_num(figs.get("solve_p99_ms"))}</span> / '
                                   f'{_num(figs.get("solve_max_ms"))} over {figs.get("solve_count", 0)} periods')),
     ]
+    if r.link is not None:
+        k = r.link
+        link = (f'{_num(k.get("latency_p50_ms"), 2)} / {_num(k.get("latency_p99_ms"), 2)}, '
+                f'{_num(k.get("clock_offset_ms"), 2)} ± {_num(k.get("clock_uncertainty_ms"), 2)}, {k.get("gaps", "-")}')
+        rows.append(("link to the station: latency p50 / p99 (ms), clock offset ± bound (ms), missing",
+                     _cell(robot, "link", link)))
     table = "".join(f"<tr><th>{_e(k)}</th>{v}</tr>" for k, v in rows)
     pictures = _figures(r, t0_ns)
     order = ("lateral", "path", "heading", "wrench", "effort", "solve", "states")

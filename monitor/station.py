@@ -10,6 +10,7 @@ from pathlib import Path
 import zenoh
 
 from monitor.foxglove import FoxgloveScene
+from monitor.links import LinkMonitor
 from monitor.operator import CommandResult, Operator
 from monitor.recorder import ChannelSink, RecordingSummary, SessionRecorder
 from monitor.records import MonitorEventKind
@@ -65,11 +66,14 @@ class Station:
         stem = free_stem(self.out_dir)
         self.failed = threading.Event()
         self.failure = ""  # the file and the cause, once failed
+        self.links = LinkMonitor(self._probe_clock)
+        self.link_period_s = 1.0
         self.recorder = SessionRecorder(self.out_dir / f"{stem}.mcap", metadata=metadata, sink=self._on_message,
                                         split_bytes=split_bytes, split_s=split_s, fsync_period_s=fsync_period_s,
                                         max_bytes=max_bytes, max_queue=max_queue,
                                         on_failure=self._on_recorder_failure, on_backlog=self._on_backlog,
-                                        foxglove=FoxgloveScene(rate_hz=view_rate_hz) if foxglove else None)
+                                        foxglove=FoxgloveScene(rate_hz=view_rate_hz) if foxglove else None,
+                                        on_latency=self.links.on_latency)
         if channel_sink is not None:
             self.recorder.add_channel_sink(channel_sink)
         self.viewer = (
@@ -88,6 +92,7 @@ class Station:
         self._online_since: dict[str, float] = {}
         self._lock = threading.Lock()
         self._entities: list[object] = []
+        self.focus: str | None = None  # the robot the view and the 'a' key are on (None: every robot)
         self._token: zenoh.LivelinessToken | None = None
 
     def start(self) -> Station:
@@ -103,6 +108,7 @@ class Station:
         self._token = self._session.liveliness().declare_token(keys.monitor_alive_key(self.robot, self.monitor_id))
         rec.submit_event(MonitorEventKind.SESSION, f"recording {keys.data_selector(self.robot)} as {self.monitor_id}")
         self._watchdog.start()
+        self.links.start()
         return self
 
     # --- alarms ---------------------------------------------------------------------------------
@@ -145,8 +151,34 @@ class Station:
         if self.viewer is not None:
             self.viewer.alarm(detail)
 
+    def _probe_clock(self, robot: str) -> tuple[int, int, int] | None:
+        """One clock probe: the device's ``info``, stamped by the device when it answered."""
+        t_send = time.time_ns()
+        try:
+            for reply in self._session.get(keys.info_key(robot), timeout=1.0):
+                if reply.ok is not None:
+                    t_receive = time.time_ns()
+                    return t_send, decode(DeviceInfo, reply.ok.payload.to_bytes()).t_ns, t_receive
+        except (zenoh.ZError, DecodeError) as exc:
+            logger.warning("clock probe of %s failed: %s", robot, exc)
+        return None
+
+    def _publish_links(self) -> None:
+        """Each robot's link figures: into the recording and the view."""
+        rec = self.recorder
+        for robot in sorted(set(rec.robot_messages) | set(self.devices)):
+            stats = self.links.stats(robot, messages=rec.robot_messages.get(robot, 0),
+                                     gaps=rec.robot_gaps.get(robot, 0), backlog=rec.robot_backlog(robot))
+            rec.submit_link_stats(stats)
+            if self.viewer is not None:
+                self.viewer.link(stats)
+
     def _watch(self) -> None:
+        next_links = time.monotonic() + self.link_period_s
         while not self._stop.wait(0.05):
+            if time.monotonic() >= next_links:
+                next_links += self.link_period_s
+                self._publish_links()
             if not self.recorder.alive and not self.failed.is_set() and not self._stop.is_set():
                 # the writer died without reaching its own failure path (not expected: it catches all)
                 self._on_recorder_failure(self.recorder.path, self.recorder.error or RuntimeError(
@@ -186,6 +218,7 @@ class Station:
                 self._online_since[robot] = time.monotonic()
             self.recorder.submit_event(MonitorEventKind.DEVICE, f"device {robot} online", key=key)
             logger.info("device %s online", robot)
+            self.links.watch(robot)
             threading.Thread(target=self._fetch_info, args=(robot,), daemon=True).start()
         else:
             with self._lock:
@@ -206,14 +239,28 @@ class Station:
         return result
 
     def abort_all(self) -> list[CommandResult]:
-        """Abort every robot this station watches that is online (the key-press abort)."""
+        """Abort every robot this station watches that is online, each confirmed by its own ack (the
+        space bar)."""
         targets = self.devices if self.robot == "*" else [self.robot]
         return [self.command(r, CommandKind.ABORT) for r in targets]
+
+    def abort_focused(self) -> list[CommandResult]:
+        """Abort the focused robot (the 'a' key); with no focus, every robot, as :meth:`abort_all`."""
+        return [self.command(self.focus, CommandKind.ABORT)] if self.focus else self.abort_all()
+
+    def cycle_focus(self) -> str | None:
+        """Focus the next online robot in order, then none (every robot), and round again."""
+        order: list[str | None] = [*self.devices, None]
+        self.focus = order[(order.index(self.focus) + 1) % len(order)] if self.focus in order else order[0]
+        if self.viewer is not None:
+            self.viewer.set_focus(self.focus)
+        return self.focus
 
     def close(self) -> RecordingSummary:
         self._stop.set()
         if self._watchdog.is_alive():
             self._watchdog.join()
+        self.links.close()
         for entity in self._entities:
             entity.undeclare()  # type: ignore[attr-defined]
         self._withdraw_token()

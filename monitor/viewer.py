@@ -17,13 +17,14 @@ import os
 import queue
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from monitor.records import MonitorEvent
+from monitor.records import LinkStats, MonitorEvent
 from monitor.scene import needle_points_m
 from protocol.messages import ControllerStatus, DeviceStatus, Event, Heading, Message, SimTruth, TipPose, Wrench
 
@@ -33,27 +34,59 @@ _LEVEL = {"alarm": "ERROR", "state_change": "INFO", "command": "INFO", "info": "
 _STOPPED = ("ABORTED", "FAULT")
 
 
-def blueprint() -> rrb.Blueprint:
+def blueprint(focus: str | None = None) -> rrb.Blueprint:
+    """The layout: every robot, or only ``focus`` (the fleet table always lists them all)."""
+    sub = f"/{focus}" if focus else ""
+    who = f" - {focus}" if focus else ""
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin="/world", name="Needle (mm)"),
-                rrb.StateTimelineView(origin="/state", name="Device state"),
+                rrb.TextDocumentView(origin="/fleet", name="Fleet"),
+                rrb.Spatial3DView(origin=f"/world{sub}", name=f"Needle (mm){who}"),
+                rrb.StateTimelineView(origin=f"/state{sub}", name="Device state"),
                 rrb.TextLogView(origin="/events", name="Events and alarms"),
-                row_shares=[5, 1, 2],
+                row_shares=[1, 4, 1, 2],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/telemetry/lateral_error_mm", name="Lateral tip error (mm)"),
-                rrb.TimeSeriesView(origin="/telemetry/depth_mm", name="Depth (mm)"),
-                rrb.TimeSeriesView(origin="/telemetry/heading_deg", name="Tip heading (deg)"),
-                rrb.TimeSeriesView(origin="/telemetry/force_n", name="Wrench at the needle base (N)"),
-                rrb.TimeSeriesView(origin="/telemetry/drive_effort", name="Drives: F_u (N), M_u (N mm)"),
-                rrb.TimeSeriesView(origin="/telemetry/solve_ms", name="Controller compute (ms)"),
+                rrb.TimeSeriesView(origin=f"/telemetry/lateral_error_mm{sub}", name=f"Lateral tip error (mm){who}"),
+                rrb.TimeSeriesView(origin=f"/telemetry/depth_mm{sub}", name="Depth (mm)"),
+                rrb.TimeSeriesView(origin=f"/telemetry/heading_deg{sub}", name="Tip heading (deg)"),
+                rrb.TimeSeriesView(origin=f"/telemetry/force_n{sub}", name="Wrench at the needle base (N)"),
+                rrb.TimeSeriesView(origin=f"/telemetry/drive_effort{sub}", name="Drives: F_u (N), M_u (N mm)"),
+                rrb.TimeSeriesView(origin=f"/telemetry/solve_ms{sub}", name="Controller compute (ms)"),
+                rrb.TimeSeriesView(origin=f"/telemetry/latency_ms{sub}", name="Link latency to the station (ms)"),
             ),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
     )
+
+
+@dataclass
+class FleetRow:
+    state: str = "-"
+    depth_mm: float | None = None
+    lateral_mm: float | None = None
+    alarms: int = 0
+    latency_p99_ms: float | None = None
+    gaps: int = 0
+    backlog: int = 0
+
+
+def fleet_markdown(rows: dict[str, FleetRow], focus: str | None) -> str:
+    """The fleet table: one row per robot, the focused one marked."""
+    def num(v: float | None, spec: str) -> str:
+        return "-" if v is None else format(v, spec)
+
+    lines = ["| robot | state | depth (mm) | lateral error (mm) | alarms | link p99 (ms) | gaps | backlog |",
+             "|---|---|---|---|---|---|---|---|"]
+    for robot in sorted(rows):
+        r = rows[robot]
+        name = f"**{robot}** (focus)" if robot == focus else robot
+        state = f"**{r.state}**" if r.state in _STOPPED else r.state
+        lines.append(f"| {name} | {state} | {num(r.depth_mm, '.1f')} | {num(r.lateral_mm, '.3f')} | {r.alarms} | "
+                     f"{num(r.latency_p99_ms, '.2f')} | {r.gaps} | {r.backlog} |")
+    return "\n".join(lines)
 
 
 def needle_points_mm(tip: TipPose, n: int = 20) -> np.ndarray:
@@ -81,7 +114,7 @@ class RerunViewer:
             sinks.append(rr.GrpcSink(url=live))
         self._rec.set_sinks(*sinks, default_blueprint=blueprint())
         self._min_dt_ns = int(1e9 / rate_hz)
-        self._queue: queue.Queue[tuple[str, Message | str] | None] = queue.Queue(maxsize=max_queue)
+        self._queue: queue.Queue[tuple[str, Message | LinkStats | str] | None] = queue.Queue(maxsize=max_queue)
         self._last_ns: dict[tuple[str, str], int] = {}
         self._last_state: dict[str, str] = {}
         self._targets: dict[str, float] = {}
@@ -92,6 +125,9 @@ class RerunViewer:
         self._notes_lock = threading.Lock()
         self.notes_dropped = 0
         self._robots: set[str] = set()
+        self.fleet: dict[str, FleetRow] = {}
+        self.focus: str | None = None
+        self._fleet_drawn = 0.0
         self._thread = threading.Thread(target=self._run, name="rerun-viewer", daemon=True)
         self._thread.start()
 
@@ -115,6 +151,20 @@ class RerunViewer:
             self._queue.put_nowait(("", ""))  # wake the view thread
         except queue.Full:
             pass  # it has work queued already: it drains the notes first
+
+    def link(self, stats: LinkStats) -> None:
+        """A robot's link figures (the station's thread, once a second): non-blocking, as submit."""
+        try:
+            self._queue.put_nowait(("link", stats))
+        except queue.Full:
+            self.dropped += 1
+
+    def set_focus(self, robot: str | None) -> None:
+        """Show only ``robot``'s plots and 3D view (None: every robot); the fleet table stays whole."""
+        try:
+            self._queue.put_nowait(("focus", robot or ""))
+        except queue.Full:
+            self.dropped += 1
 
     def submit(self, key: str, msg: Message) -> None:
         """Queue a message for the view; drops (counted) if the view has fallen behind."""
@@ -164,6 +214,15 @@ class RerunViewer:
         self._last_ns[(robot, kind)] = t_ns
         return True
 
+    def _draw_fleet(self, *, force: bool = False) -> None:
+        """The fleet table, at most twice a second unless something a clinician must see changed."""
+        now = time.monotonic()
+        if not force and now - self._fleet_drawn < 0.5:
+            return
+        self._fleet_drawn = now
+        table = rr.TextDocument(fleet_markdown(self.fleet, self.focus), media_type=rr.MediaType.MARKDOWN)
+        self._rec.log("fleet", table, static=True)
+
     def _static(self, robot: str) -> None:
         rec = self._rec
         rec.log(f"telemetry/lateral_error_mm/{robot}", rr.SeriesLines(names=["x", "y"]), static=True)
@@ -172,10 +231,32 @@ class RerunViewer:
         rec.log(f"telemetry/heading_deg/{robot}", rr.SeriesLines(names=["deviation", "x", "y"]), static=True)
         rec.log(f"telemetry/drive_effort/{robot}", rr.SeriesLines(names=["F_u rail (N)", "M_u rotation (N mm)"]),
                 static=True)
+        rec.log(f"telemetry/latency_ms/{robot}", rr.SeriesLines(names=["p50", "p99"]), static=True)
         self._robots.add(robot)
 
-    def _log(self, key: str, msg: Message | str) -> None:
+    def _log(self, key: str, msg: Message | LinkStats | str) -> None:
+        if key == "focus":
+            self.focus = str(msg) or None
+            self._rec.send_blueprint(blueprint(self.focus))
+            self._draw_fleet(force=True)
+            return
+        if isinstance(msg, LinkStats):
+            row = self.fleet.setdefault(msg.robot_id, FleetRow())
+            row.latency_p99_ms, row.gaps, row.backlog = msg.latency_p99_ms, msg.gaps, msg.backlog
+            if msg.robot_id not in self._robots:
+                self._static(msg.robot_id)
+            if msg.latency_p50_ms is not None and msg.latency_p99_ms is not None:
+                self._rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
+                self._rec.log(f"telemetry/latency_ms/{msg.robot_id}", rr.Scalars([msg.latency_p50_ms,
+                                                                                  msg.latency_p99_ms]))
+            self._draw_fleet()
+            return
         if key in ("alarm", "monitor"):
+            if key == "alarm":
+                for robot, row in self.fleet.items():  # the station's alarms name their robot
+                    if robot in str(msg).replace(":", " ").split():
+                        row.alarms += 1
+                self._draw_fleet(force=True)
             text, level = (f"ALARM {msg}", "ERROR") if key == "alarm" else (f"[monitor] {msg}", "WARN")
             self._rec.set_time("device_time", timestamp=time.time_ns() * 1e-9)  # on the same timeline
             self._rec.log("events", rr.TextLog(text, level=level))
@@ -186,7 +267,11 @@ class RerunViewer:
         rec, robot = self._rec, msg.robot_id
         if robot not in self._robots:
             self._static(robot)
+        row = self.fleet.setdefault(robot, FleetRow())
         if isinstance(msg, Event):
+            if msg.kind.value == "alarm":
+                row.alarms += 1
+                self._draw_fleet(force=True)
             rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
             rec.log("events", rr.TextLog(f"[{robot}] {msg.kind.value}: {msg.detail}",
                                          level=_LEVEL.get(msg.kind.value, "INFO")))
@@ -195,8 +280,10 @@ class RerunViewer:
         if isinstance(msg, DeviceStatus):
             if msg.target_depth_m is not None:
                 self._targets[robot] = msg.target_depth_m
+            row.state, row.depth_mm = msg.state.value, msg.depth_m * 1e3
             if self._last_state.get(robot) != msg.state.value:
                 self._last_state[robot] = msg.state.value
+                self._draw_fleet(force=True)
                 rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
                 level = "ERROR" if msg.state.value in _STOPPED else "INFO"
                 rec.log("events", rr.TextLog(f"[{robot}] state {msg.state.value}: {msg.reason}", level=level))
@@ -215,6 +302,7 @@ class RerunViewer:
             return
         rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
         if isinstance(msg, TipPose):
+            row.lateral_mm = msg.lateral_error_m * 1e3
             p = msg.pose.position
             target = msg.target_depth_m if msg.target_depth_m is not None else self._targets.get(robot)
             base = f"world/{robot}"

@@ -292,7 +292,9 @@ class SimFault(Message):
 
 
 class DeviceInfo(Message):
-    """What a device is: answered by its ``info`` queryable, stored in every session's metadata."""
+    """What a device is: answered by its ``info`` queryable, stored in every session's metadata. Its
+    ``t_ns`` is the device's clock when it answered: a station measures the two clocks' offset with it
+    (half the round trip is the bound)."""
 
     SCHEMA: ClassVar[str] = "pin.DeviceInfo/1"
     software_version: str = Field(max_length=64)

@@ -1,0 +1,203 @@
+"""A fleet into one station: N robots at 500 Hz through one Zenoh router and through a chain of two.
+
+    python -m bench.fleet [--robots N] [--seconds 10] [--rate-hz 500]
+
+Without ``--robots`` the whole series, N = 1, 2, 4, 8, 16, each through one router and through two.
+
+The robots are emulated devices (``EMULATOR`` below, at most four robots a process): each publishes
+the device's six telemetry keys at ``--rate-hz`` with the device's QoS, stamped with ``t_ns`` when
+published, holds the device's liveliness token and answers its ``info`` queryable (which the
+station's clock probe uses). They are not the control loop: their CPU is theirs and is left out of
+the station's figure. The routers are ``pin-monitor router`` processes (a Python session in router
+mode: zenohd is not installable here); the emulators connect to the first, the station
+(``pin-monitor record --robot '*'``, MCAP, .rrd and the Foxglove channels, as by default) to the
+last. Everything shares the two cores.
+
+For each N: loss (messages sent that the recording lacks, from each key's sequence numbers),
+device-to-station latency p50/p99 (each recorded message's arrival minus its ``t_ns``: one host, one
+clock; the station's own clock probe is printed beside it), the station's CPU per robot (the monitor
+process, user + system, over the publishing window), and the recorder's largest backlog. Goals
+(issue 15): 8 robots (about 24k msg/s) with 0 lost and p99 < 5 ms; the point where it breaks named.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from mcap.reader import make_reader
+
+from bench.stack import Procs, command, cpu_model, free_port, wait_for
+from protocol.stats import percentile
+
+KEYS = ("tip_pose", "wrench", "heading", "state", "controller", "events")
+ROBOTS_PER_EMULATOR = 4
+
+EMULATOR = r"""
+import json, sys, time, zenoh
+from protocol import codec, keys, transport
+from protocol.messages import *
+endpoint, robots, rate, seconds = sys.argv[1], sys.argv[2].split(","), float(sys.argv[3]), float(sys.argv[4])
+T = time.time_ns()
+def examples(robot):
+    base = dict(robot_id=robot, seq=0, t_ns=T)
+    return [
+        TipPose(**base, timestamp=Time.from_ns(T), pose=Pose(), depth_m=0.05, lateral_error_m=1e-4, source="imaging"),
+        Wrench(**base, force_n=Vector3(z=-1.5), torque_nm=Vector3()),
+        Heading(**base, heading_x_rad=0.01, heading_y_rad=0.0, deviation_rad=0.01, bevel_angle_rad=1.0),
+        DeviceStatus(**base, state=DeviceState.INSERTING, reason="insert", abort_latched=False, depth_m=0.05,
+                     overruns=0, missed_can_cycles=0),
+        ControllerStatus(**base, controller="mpc", status="ok", compute_time_s=1e-4, period_s=1 / rate,
+                         lateral_error_x_m=0.0, lateral_error_y_m=0.0, insertion_velocity_cmd_m_s=0.01,
+                         rotation_velocity_cmd_rad_s=0.0),
+        Event(**base, kind=EventKind.INFO, state=DeviceState.INSERTING, detail="fleet bench"),
+    ]
+conf = transport.build_config(zenoh.Config, transport.ZenohArgs(mode="client", connect=(endpoint,)))
+with zenoh.open(conf) as s:
+    pubs, infos, tokens, queryables = {}, {}, [], []
+    for r in robots:
+        pubs[r] = [s.declare_publisher(f"pin/{r}/{t}", congestion_control=zenoh.CongestionControl.DROP,
+                                       priority=zenoh.Priority.DATA_HIGH) for t in
+                   ("tip_pose", "wrench", "heading", "state", "controller", "events")]
+        infos[r] = DeviceInfo(robot_id=r, seq=0, t_ns=T, software_version="emulated", controller="mpc",
+                              period_s=1 / rate, config_json="{}")
+        def on_info(q, r=r):
+            with q:
+                q.reply(q.key_expr, codec.encode(infos[r].model_copy(update={"t_ns": time.time_ns()})))
+        queryables.append(s.declare_queryable(keys.info_key(r), on_info))
+        tokens.append(s.liveliness().declare_token(f"pin/{r}/alive/device"))
+    ex = {r: examples(r) for r in robots}
+    time.sleep(1.5)  # the station sees the tokens and its subscriptions are in place
+    n = int(rate * seconds)
+    t0 = time.monotonic()
+    for i in range(n):
+        for r in robots:
+            now = time.time_ns()
+            for p, e in zip(pubs[r], ex[r]):
+                p.put(codec.encode(e.model_copy(update={"seq": i, "t_ns": now})))
+        delay = t0 + (i + 1) / rate - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    took = time.monotonic() - t0
+    print(json.dumps({"sent_per_key": n, "robots": robots, "took_s": took}), flush=True)
+    time.sleep(1.0)
+"""
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, object]:
+    robots = [f"f{i:02d}" for i in range(n_robots)]
+    with tempfile.TemporaryDirectory() as tmp:
+        procs = Procs(Path(tmp))
+        ports = [free_port() for _ in range(hops)]
+        try:
+            for i, port in enumerate(ports):  # router i listens; each after the first joins the previous
+                join = ["--connect", f"tcp/127.0.0.1:{ports[i - 1]}"] if i else []
+                procs.start(f"router{i}", [*command("pin-monitor"), "router", "--mode", "router", "--listen",
+                                           f"tcp/127.0.0.1:{port}", *join])
+                wait_for(lambda port=port: _open(port), 30, f"router {i}")
+            out = Path(tmp) / "rec"
+            procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out),
+                                    "--connect", f"tcp/127.0.0.1:{ports[-1]}", "--station", "fleet"])
+            wait_for(lambda: "recording" in procs.log("monitor"), 60, "the station")
+            time.sleep(1.0)
+            emulators = []
+            for k in range(0, n_robots, ROBOTS_PER_EMULATOR):
+                group = robots[k:k + ROBOTS_PER_EMULATOR]
+                emulators.append(subprocess.Popen(
+                    [sys.executable, "-c", EMULATOR, f"tcp/127.0.0.1:{ports[0]}", ",".join(group), str(rate_hz),
+                     str(seconds)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+            time.sleep(2.0)  # the emulators' own start (1.5 s) and the first messages
+            station = procs.procs["monitor"].pid
+            routers = [procs.procs[f"router{i}"].pid for i in range(hops)]
+            c0, r0, t0 = _cpu_s(station), sum(_cpu_s(p) for p in routers), time.monotonic()
+            time.sleep(max(1.0, seconds - 1.5))
+            c1, r1, t1 = _cpu_s(station), sum(_cpu_s(p) for p in routers), time.monotonic()
+            sent: dict[str, int] = {}
+            for e in emulators:
+                stdout, stderr = e.communicate(timeout=seconds + 120)
+                if e.returncode != 0:
+                    raise RuntimeError(f"an emulator failed: {stderr[-800:]}")
+                report = json.loads(stdout.strip().splitlines()[-1])
+                sent.update({r: report["sent_per_key"] for r in report["robots"]})
+            time.sleep(1.0)
+        finally:
+            procs.stop_all()
+        received: dict[str, int] = {}
+        latencies_ms: list[float] = []
+        offsets: dict[str, float] = {}
+        with open(out / "session.mcap", "rb") as f:
+            reader = make_reader(f)
+            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            for _s, channel, message in reader.iter_messages(log_time_order=False):
+                topic = channel.topic
+                if topic.startswith("pin/") and topic.rsplit("/", 1)[-1] in KEYS:
+                    received[topic] = received.get(topic, 0) + 1
+                    latencies_ms.append((message.log_time - message.publish_time) / 1e6)
+                elif topic.endswith("/link"):
+                    body = json.loads(message.data)
+                    if body["clock_offset_ms"] is not None:
+                        offsets[body["robot_id"]] = body["clock_offset_ms"]
+    expected = sum(sent.values()) * len(KEYS)
+    got = sum(received.values())
+    return {
+        "robots": n_robots, "hops": hops, "msg_per_s": n_robots * len(KEYS) * rate_hz, "sent": expected,
+        "received": got, "lost": expected - got,
+        "latency_p50_ms": percentile(latencies_ms, 0.5) if latencies_ms else None,
+        "latency_p99_ms": percentile(latencies_ms, 0.99) if latencies_ms else None,
+        "station_cpu_per_robot": (c1 - c0) / (t1 - t0) / n_robots,
+        "station_cpu": (c1 - c0) / (t1 - t0), "routers_cpu": (r1 - r0) / (t1 - t0),
+        "max_backlog": int(meta.get("summary", {}).get("max_backlog", "-1")),
+        "clock_offset_ms_max_abs": max((abs(v) for v in offsets.values()), default=None),
+    }
+
+
+def _open(port: int) -> bool:
+    import socket
+
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+        return True
+    except OSError:
+        return False
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--robots", type=int, help="one fleet size (default: 1, 2, 4, 8, 16)")
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--rate-hz", type=float, default=500.0)
+    ap.add_argument("--hops", default="1,2", help="routers between the robots and the station, e.g. 1,2")
+    ns = ap.parse_args()
+    sizes = [ns.robots] if ns.robots else [1, 2, 4, 8, 16]
+    print(f"fleet into one station, {ns.rate_hz:g} Hz per robot, 6 keys, {ns.seconds:g} s, CPU {cpu_model()} "
+          f"({os.cpu_count()} cores shared by everything):")
+    print(f"  {'robots':>6} {'routers':>7} {'msg/s':>7} {'sent':>8} {'lost':>7} {'p50 ms':>7} {'p99 ms':>8} "
+          f"{'station CPU/robot':>17} {'station':>8} {'routers':>8} {'max backlog':>11} {'|clock offset| ms':>17}")
+    for n in sizes:
+        for hops in (int(h) for h in ns.hops.split(",")):
+            r = run(n, hops, ns.seconds, ns.rate_hz)
+
+            def f(v: object, spec: str) -> str:
+                return "-" if v is None else format(v, spec)
+
+            print(f"  {n:>6} {hops:>7} {r['msg_per_s']:>7.0f} {r['sent']:>8} {r['lost']:>7} "
+                  f"{f(r['latency_p50_ms'], '.2f'):>7} {f(r['latency_p99_ms'], '.2f'):>8} "
+                  f"{r['station_cpu_per_robot'] * 100:>16.1f}% {r['station_cpu'] * 100:>7.0f}% "
+                  f"{r['routers_cpu'] * 100:>7.0f}% {r['max_backlog']:>11} "
+                  f"{f(r['clock_offset_ms_max_abs'], '.3f'):>17}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""One station, several robots (issue 15, on one host): the fleet view, each robot's link figures with
+its clock offset measured, and aborts that reach one robot or every robot, each confirmed by its own
+acknowledgement. Real processes over real Zenoh; the recording read back with the mcap reader and the
+view with Rerun's own reader."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow as pa
+import zenoh
+from mcap.reader import make_reader
+from rerun.chunk import RrdReader
+
+from bench.fleet import EMULATOR
+from monitor.operator import Operator
+from protocol import codec
+from protocol.messages import CommandKind, DeviceState, DeviceStatus
+from tests.conftest import STATION_ID, Procs, command, liveliness_present, start_stack, wait_for
+
+
+def _read(path: Path) -> tuple[dict[str, list[tuple[int, dict]]], dict[str, dict[str, str]]]:
+    messages: dict[str, list[tuple[int, dict]]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        for _s, channel, message in reader.iter_messages(log_time_order=True):
+            messages.setdefault(channel.topic, []).append((message.sequence, json.loads(message.data)))
+    return messages, meta
+
+
+def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router: tuple[zenoh.Session, str],
+                                                           tmp_path: Path) -> None:
+    session, endpoint = router
+    out = tmp_path / "fleet"
+    procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out), "--connect",
+                            endpoint, "--station", "fleet"])
+    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
+    first = subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "e1", "200", "6"], stdout=subprocess.PIPE,
+                             text=True)
+    time.sleep(3.0)  # a second robot appears mid-session: it joins the view and the recording
+    second = subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "e2", "200", "3"], stdout=subprocess.PIPE,
+                              text=True)
+    sent = {}
+    for p in (first, second):
+        stdout, _ = p.communicate(timeout=60)
+        report = json.loads(stdout.strip().splitlines()[-1])
+        sent.update({r: report["sent_per_key"] for r in report["robots"]})
+    time.sleep(1.5)  # one more round of link figures
+    procs.stop("monitor")
+    messages, meta = _read(out / "session.mcap")
+    for robot, n in sent.items():
+        for key in ("tip_pose", "wrench", "heading", "state", "controller", "events"):
+            seqs = [s for s, _ in messages[f"pin/{robot}/{key}"]]
+            assert seqs == list(range(n)), f"{robot}/{key}: {len(seqs)} of {n}, gaps"
+        links = [b for _, b in messages[f"monitor/{robot}/link"]]
+        assert len(links) >= 2 and all(b["robot_id"] == robot for b in links)
+        last = [b for b in links if b["latency_p50_ms"] is not None][-1]
+        assert 0.0 < last["latency_p50_ms"] <= last["latency_p99_ms"] < 100.0
+        assert last["clock_offset_ms"] is not None and abs(last["clock_offset_ms"]) < 5.0  # one host: one clock
+        assert last["clock_uncertainty_ms"] is not None and last["gaps"] == 0
+        assert links[-1]["messages"] == 6 * n
+    assert json.loads(meta["summary"]["keys"])["pin/e2/tip_pose"]["gaps"] == 0
+    # the fleet table in the Rerun view lists both robots, read back with Rerun's reader
+    store = RrdReader(str(out / "session.rrd")).store()
+    chunks = store.stream().filter(content="/fleet", is_static=True).to_chunks()
+    table = pa.concat_tables([pa.Table.from_batches([c.to_record_batch()]) for c in chunks],
+                             promote_options="default")
+    text = " ".join(str(t) for t in table.column("TextDocument:text").to_pylist())
+    assert "| e1 |" in text and "| e2 |" in text and "INSERTING" in text
+    info = subprocess.run([*command("pin-monitor"), "info", str(out / "session.mcap"), "--events", "0"],
+                          capture_output=True, text=True, timeout=60, check=True)
+    assert "link e1 (the station's last figures): latency p50" in info.stdout and "link e2" in info.stdout
+
+
+def test_aborting_one_robot_leaves_the_other_inserting_and_abort_all_confirms_each(
+        procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    session, endpoint = router
+    out = tmp_path / "two"
+    procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out), "--no-rrd",
+                            "--connect", endpoint, "--station", STATION_ID])
+    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the fleet station")
+    for robot in ("r1", "r2"):
+        start_stack(procs, session, endpoint, out, robot=robot, monitor=False, tag=f"-{robot}")
+    states: dict[str, list[DeviceStatus]] = {"r1": [], "r2": []}
+    subs = [session.declare_subscriber(f"pin/{r}/state", lambda s, r=r: states[r].append(
+        codec.decode(DeviceStatus, s.payload.to_bytes()))) for r in states]
+    op = Operator(session, issuer=STATION_ID)
+    try:
+        for robot in states:
+            assert op.wait_for_device(robot, timeout_s=10)
+            assert op.send(robot, CommandKind.ARM).ok
+        wait_for(lambda: all(s and s[-1].state is DeviceState.ARMED for s in states.values()), 10, "both ARMED")
+        for robot in states:
+            assert op.send(robot, CommandKind.INSERT, target_depth_m=0.06).ok
+        wait_for(lambda: all(s[-1].depth_m > 0.005 for s in states.values()), 20, "both inserting")
+        one = subprocess.run([*command("pin-monitor"), "abort", "--robot", "r1", "--connect", endpoint, "--station",
+                              STATION_ID], capture_output=True, text=True, timeout=60, check=False)
+        assert one.returncode == 0 and "abort -> r1: accepted" in one.stdout
+        wait_for(lambda: states["r1"][-1].state is DeviceState.ABORTED, 5, "r1 ABORTED")
+        depth_r2 = states["r2"][-1].depth_m
+        time.sleep(1.0)
+        assert states["r2"][-1].state is DeviceState.INSERTING and states["r2"][-1].depth_m > depth_r2 + 1e-3
+        every = subprocess.run([*command("pin-monitor"), "abort", "--robot", "*", "--connect", endpoint, "--station",
+                                STATION_ID], capture_output=True, text=True, timeout=60, check=False)
+        assert every.returncode == 0, every.stdout + every.stderr
+        assert "abort -> r1: accepted" in every.stdout and "abort -> r2: accepted" in every.stdout
+        assert "aborted 2 of 2 robots" in every.stdout
+        wait_for(lambda: states["r2"][-1].state is DeviceState.ABORTED, 5, "r2 ABORTED")
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        op.close()
