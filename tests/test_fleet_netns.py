@@ -1,0 +1,106 @@
+"""A fleet across hosts: two robot hosts and a station host as network namespaces, each robot behind a
+Zenoh router on its own host, the robot routers joined to the station's router (issue 15's topology).
+Real sim and device processes on each robot host, the station recording both; the test itself joins
+the station's router over a cable of its own, as a console would."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import zenoh
+from mcap.reader import make_reader
+
+from monitor.operator import Operator
+from protocol import codec
+from protocol.messages import CommandKind, DeviceState, DeviceStatus
+from tests.conftest import STATION_ID, Procs, command, liveliness_present, wait_for, zenoh_config
+from tests.netns import Hosts
+
+ROBOTS = {"r1": "h1", "r2": "h2"}
+PORT = 7447
+CAN_PORT = 29536
+DEPTH_M = 0.08
+
+
+def _start_robot(procs: Procs, net: Hosts, robot: str, host: str) -> None:
+    local = f"tcp/127.0.0.1:{PORT}"
+    procs.start(f"sim-{robot}", [*net.run(host), *command("pin-sim"), "hardware", "--robot-id", robot, "--can-port",
+                                 str(CAN_PORT), "--sync-period-ms", "10", "--connect", local])
+    wait_for(lambda: "hardware ready" in procs.log(f"sim-{robot}"), 60, f"{robot}'s sim")
+    procs.start(f"device-{robot}", [*net.run(host), *command("pin-device"), "--robot-id", robot, "--can-port",
+                                    str(CAN_PORT), "--period-ms", "10", "--connect", local])
+
+
+def test_two_robot_hosts_one_station_host_abort_one_and_cut_one(procs: Procs, tmp_path: Path) -> None:
+    out = tmp_path / "station"
+    with Hosts(("st", "h1", "h2")) as net:
+        to_station = {host: net.link("st", host)[0] for host in ROBOTS.values()}
+        _, console_st = net.link("root", "st")  # the test is the console, on its own cable to the station
+        try:
+            procs.start("router-st", [*net.run("st"), *command("pin-monitor"), "router", "--mode", "router",
+                                      "--listen", f"tcp/0.0.0.0:{PORT}"])
+            for host, station_addr in to_station.items():
+                procs.start(f"router-{host}", [*net.run(host), *command("pin-monitor"), "router", "--mode", "router",
+                                               "--listen", f"tcp/127.0.0.1:{PORT}", "--connect",
+                                               f"tcp/{station_addr}:{PORT}"])
+            procs.start("monitor", [*net.run("st"), *command("pin-monitor"), "record", "--robot", "*", "--out",
+                                    str(out), "--no-rrd", "--connect", f"tcp/127.0.0.1:{PORT}", "--station",
+                                    STATION_ID])
+            with zenoh.open(zenoh_config(mode="client", connect=(f"tcp/{console_st}:{PORT}",))) as session:
+                wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 60, "the station")
+                for robot, host in ROBOTS.items():
+                    _start_robot(procs, net, robot, host)
+                for robot in ROBOTS:
+                    wait_for(lambda robot=robot: liveliness_present(session, f"pin/{robot}/alive/device"), 60,
+                             f"{robot}'s device, through two routers")
+                states: dict[str, list[DeviceStatus]] = {r: [] for r in ROBOTS}
+                subs = [session.declare_subscriber(f"pin/{r}/state", lambda s, r=r: states[r].append(
+                    codec.decode(DeviceStatus, s.payload.to_bytes()))) for r in ROBOTS]
+                op = Operator(session, issuer=STATION_ID)
+                try:
+                    for robot in ROBOTS:
+                        assert op.send(robot, CommandKind.ARM).ok
+                    wait_for(lambda: all(s and s[-1].state is DeviceState.ARMED for s in states.values()), 15,
+                             "both ARMED")
+                    for robot in ROBOTS:
+                        assert op.send(robot, CommandKind.INSERT, target_depth_m=DEPTH_M).ok
+                    wait_for(lambda: all(s[-1].depth_m > 0.008 for s in states.values()), 30, "both inserting")
+
+                    # aborting one robot leaves the other inserting
+                    assert op.send("r1", CommandKind.ABORT).ok
+                    wait_for(lambda: states["r1"][-1].state is DeviceState.ABORTED, 5, "r1 ABORTED")
+                    depth_r2 = states["r2"][-1].depth_m
+                    time.sleep(0.5)
+                    assert states["r2"][-1].state is DeviceState.INSERTING
+                    assert states["r2"][-1].depth_m > depth_r2 + 5e-4
+
+                    # cutting robot host h1's cable raises r1's alarm, and r1's alone
+                    net.cut("st", "h1")
+                    wait_for(lambda: "device r1 LOST" in procs.log("monitor"), 15, "the station's alarm for r1")
+                    wait_for(lambda: states["r2"][-1].state is DeviceState.TARGET_REACHED, 60, "r2 at its target")
+                finally:
+                    for sub in subs:
+                        sub.undeclare()
+                    op.close()
+            procs.stop("monitor")
+        finally:
+            procs.stop_all()
+    log = procs.log("monitor")
+    alarms = [line for line in log.splitlines() if "ALARM" in line]
+    assert alarms and all("r1" in line and "r2" not in line for line in alarms), alarms
+    with open(out / "session.mcap", "rb") as f:
+        reader = make_reader(f)
+        seqs: dict[str, list[int]] = {}
+        events: list[dict] = []
+        for _s, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.topic.startswith("pin/r2/"):
+                seqs.setdefault(channel.topic, []).append(message.sequence)
+            if channel.topic == "monitor/events":
+                events.append(json.loads(message.data))
+    for topic in ("pin/r2/tip_pose", "pin/r2/state", "pin/r2/wrench"):
+        s = sorted(seqs[topic])
+        assert s == list(range(s[0], s[0] + len(s))), f"a gap on {topic} while r1's host was cut off"
+    assert any(e["kind"] == "alarm" and "r1" in e["detail"] for e in events)
+    assert not any(e["kind"] == "alarm" and "r2" in e["detail"] for e in events)
