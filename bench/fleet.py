@@ -44,6 +44,7 @@ import json, sys, time, zenoh
 from protocol import codec, keys, transport
 from protocol.messages import *
 endpoint, robots, rate, seconds = sys.argv[1], sys.argv[2].split(","), float(sys.argv[3]), float(sys.argv[4])
+namespace = sys.argv[5] if len(sys.argv) > 5 else ""  # Zenoh's namespace: every key prefixed on the wire
 T = time.time_ns()
 def examples(robot):
     base = dict(robot_id=robot, seq=0, t_ns=T)
@@ -59,6 +60,8 @@ def examples(robot):
         Event(**base, kind=EventKind.INFO, state=DeviceState.INSERTING, detail="fleet bench"),
     ]
 conf = transport.build_config(zenoh.Config, transport.ZenohArgs(mode="client", connect=(endpoint,)))
+if namespace:
+    conf.insert_json5("namespace", json.dumps(namespace))
 with zenoh.open(conf) as s:
     pubs, infos, tokens, queryables = {}, {}, [], []
     for r in robots:

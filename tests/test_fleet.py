@@ -115,3 +115,36 @@ def test_aborting_one_robot_leaves_the_other_inserting_and_abort_all_confirms_ea
         for sub in subs:
             sub.undeclare()
         op.close()
+
+
+def test_zenoh_namespaces_keep_two_wards_apart_under_pin_key_layout(procs: Procs, router: tuple[zenoh.Session, str],
+                                                                   tmp_path: Path) -> None:
+    """Zenoh's ``namespace`` prefixes every key of a session on the wire (``ward-a/pin/r1/...``) while the
+    application keeps PIN's layout: two wards on one router, each with a robot called r1 and a station
+    recording '*', see only their own ward's r1."""
+    _session, endpoint = router
+    rates = {"ward-a": 200, "ward-b": 100}
+    for ward in rates:
+        conf = tmp_path / f"{ward}.json5"
+        conf.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]}, "namespace": ward,
+                                    "scouting": {"multicast": {"enabled": False}}}))
+        procs.start(f"station-{ward}", [*command("pin-monitor"), "record", "--robot", "*", "--out",
+                                        str(tmp_path / ward), "--no-rrd", "--zenoh-config", str(conf), "--station",
+                                        f"st-{ward}"])
+    for ward in rates:
+        wait_for(lambda ward=ward: "recording" in procs.log(f"station-{ward}"), 30, f"the station of {ward}")
+    time.sleep(1.0)
+    emulators = {ward: subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "r1", str(rate), "3", ward],
+                                        stdout=subprocess.PIPE, text=True) for ward, rate in rates.items()}
+    for p in emulators.values():
+        p.communicate(timeout=60)
+        assert p.returncode == 0
+    time.sleep(1.0)
+    for ward, rate in rates.items():
+        procs.stop(f"station-{ward}")
+        messages, _meta = _read(tmp_path / ward / "session.mcap")
+        assert {t for t in messages if t.startswith("pin/")} == {f"pin/r1/{k}" for k in (
+            "tip_pose", "wrench", "heading", "state", "controller", "events")}  # PIN's keys, unprefixed
+        assert [s for s, _ in messages["pin/r1/tip_pose"]] == list(range(3 * rate))  # its own ward's r1 alone
+        assert any("device r1 online" in b["detail"] for _, b in messages["monitor/events"])  # liveliness too
+        assert [b for _, b in messages["monitor/r1/link"]][-1]["clock_offset_ms"] is not None  # and queries
