@@ -446,8 +446,7 @@ class SessionRecorder:
         if self._sink is not None:
             self._sink(key, msg)
         if self._foxglove is not None:
-            for derived in self._foxglove.feed(msg):
-                self._write_derived(derived, recv_t_ns)
+            self._derive(lambda scene: scene.feed(msg), recv_t_ns)
 
     def _report_reject(self, key: str, reason: str, detail: str) -> None:
         count = sum(n for (k, _r), n in self.decoder.rejects().items() if k == key)
@@ -492,8 +491,22 @@ class SessionRecorder:
         if self._event_sink is not None:
             self._event_sink(event)
         if self._foxglove is not None:
-            for derived in self._foxglove.feed_monitor_event(event):
-                self._write_derived(derived, event.t_ns)
+            self._derive(lambda scene: scene.feed_monitor_event(event), event.t_ns)
+
+    def _derive(self, make: Callable[[FoxgloveScene], list[Derived]], log_time_ns: int) -> None:
+        """Foxglove's messages from one recorded message; a failure to derive them stops the derivation
+        (logged once), never the recording of PIN's own messages."""
+        scene = self._foxglove
+        if scene is None:
+            return
+        try:
+            derived = make(scene)
+        except Exception:  # noqa: BLE001 - the derived channels are a convenience; the telemetry is the record
+            logger.exception("deriving Foxglove's messages failed: the file keeps PIN's own channels only from now")
+            self._foxglove = None
+            return
+        for d in derived:
+            self._write_derived(d, log_time_ns)
 
     def _write_record(self, topic: str, record: LinkStats) -> None:
         """A monitor record of its own model (one channel per topic, its JSON Schema stored)."""
