@@ -9,9 +9,14 @@ largest sideways correction a bevel of that seed's force can make over the tissu
 with one ideal flip (bang-bang from the entry heading to a straight tip at the target):
 ``kappa (D - d0)^2 / 4``, with ``kappa = 2 delta / L^2`` from bench.calibration's deflection at rest
 (``delta`` over ``L`` = 100 mm per newton of bevel force) and ``d0`` the puncture depth. Printed per
-depth, over the seeds: the mean of max(0, entry offset - correction), a lower bound on any
-controller's mean error at rest that steers with the bevel alone (a rough one: the entry heading and
-the tissue's spread are left out).
+depth, over the seeds: the mean of max(0, entry offset - correction).
+
+It was meant as a lower bound on any bevel-steered controller's mean error at rest, and it is not one:
+since the MPC's real-time iteration backtracks its step (issue 13) the MPC's mean at 40 mm in the
+paper scenario (0.089 mm) is below this figure (0.14 mm). The curvature here comes from the
+deflection at rest, while the path is cut under the bevel's full load, and the elastic share that
+springs back when the needle stops (which the MPC's terminal cost aims with) is left out; so are the
+entry heading and the tissue's spread. Kept as what it computes, a rough estimate.
 """
 
 from __future__ import annotations
