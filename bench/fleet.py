@@ -33,7 +33,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from bench.stack import Procs, command, cpu_model, free_port, wait_for
+from bench.stack import Procs, command, cpu_model, cpu_seconds, free_port, port_open, wait_for
 from protocol.stats import percentile
 
 KEYS = ("tip_pose", "wrench", "heading", "state", "controller", "events")
@@ -93,12 +93,6 @@ with zenoh.open(conf) as s:
 """
 
 
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, object]:
     robots = [f"f{i:02d}" for i in range(n_robots)]
     with tempfile.TemporaryDirectory() as tmp:
@@ -109,7 +103,7 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, o
                 join = ["--connect", f"tcp/127.0.0.1:{ports[i - 1]}"] if i else []
                 procs.start(f"router{i}", [*command("pin-monitor"), "router", "--mode", "router", "--listen",
                                            f"tcp/127.0.0.1:{port}", *join])
-                wait_for(lambda port=port: _open(port), 30, f"router {i}")
+                wait_for(lambda port=port: port_open(port), 30, f"router {i}")
             out = Path(tmp) / "rec"
             procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out),
                                     "--connect", f"tcp/127.0.0.1:{ports[-1]}", "--station", "fleet"])
@@ -124,9 +118,9 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, o
             time.sleep(2.0)  # the emulators' own start (1.5 s) and the first messages
             station = procs.procs["monitor"].pid
             routers = [procs.procs[f"router{i}"].pid for i in range(hops)]
-            c0, r0, t0 = _cpu_s(station), sum(_cpu_s(p) for p in routers), time.monotonic()
+            c0, r0, t0 = cpu_seconds(station), sum(cpu_seconds(p) for p in routers), time.monotonic()
             time.sleep(max(1.0, seconds - 1.5))
-            c1, r1, t1 = _cpu_s(station), sum(_cpu_s(p) for p in routers), time.monotonic()
+            c1, r1, t1 = cpu_seconds(station), sum(cpu_seconds(p) for p in routers), time.monotonic()
             sent: dict[str, int] = {}
             for e in emulators:
                 stdout, stderr = e.communicate(timeout=seconds + 120)
@@ -164,16 +158,6 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, o
         "max_backlog": int(meta.get("summary", {}).get("max_backlog", "-1")),
         "clock_offset_ms_max_abs": max((abs(v) for v in offsets.values()), default=None),
     }
-
-
-def _open(port: int) -> bool:
-    import socket
-
-    try:
-        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-        return True
-    except OSError:
-        return False
 
 
 def main() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import signal
 import socket
@@ -66,6 +67,13 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str, interva
 
 def liveliness_present(session: zenoh.Session, selector: str) -> bool:
     return any(r.ok is not None for r in session.liveliness().get(selector, timeout=0.5))
+
+
+def cpu_seconds(pid: int) -> float:
+    """A process's user + system CPU time so far (from /proc), in seconds."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def port_open(port: int) -> bool:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -34,7 +33,17 @@ from pathlib import Path
 import zenoh
 
 from bench.recorder_rate import PUBLISHER
-from bench.stack import Procs, command, cpu_model, free_port, liveliness_present, wait_for, zenoh_config
+from bench.stack import (
+    Procs,
+    command,
+    cpu_model,
+    cpu_seconds,
+    free_port,
+    liveliness_present,
+    port_open,
+    wait_for,
+    zenoh_config,
+)
 from protocol.stats import percentile
 from tests.peers import igtl_peer
 
@@ -42,31 +51,15 @@ ROBOT = "b1"
 KEYS = 6
 
 
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _publish(endpoint: str, rate_hz: float, seconds: float) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, "-c", PUBLISHER, endpoint, ROBOT, str(rate_hz * KEYS), str(seconds)],
                             stdout=subprocess.PIPE, text=True)
 
 
-def _port_open(port: int) -> bool:
-    import socket
-
-    try:
-        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-        return True
-    except OSError:
-        return False
-
-
 def _bridge(procs: Procs, endpoint: str, port: int) -> None:
     procs.start("igtl", [*command("pin-monitor"), "igtl", "--robot", ROBOT, "--port", str(port), "--rate-hz", "60",
                          "--connect", endpoint])
-    wait_for(lambda: _port_open(port), 30, "the OpenIGTLink bridge")
+    wait_for(lambda: port_open(port), 30, "the OpenIGTLink bridge")
 
 
 def latency(seconds: float, rate_hz: float) -> None:
@@ -143,9 +136,9 @@ def _cpu_run(config: str, seconds: float, rate_hz: float, peer: Path) -> tuple[d
             pub = _publish(endpoint, rate_hz, seconds)
             time.sleep(1.5)  # the publisher's own start (1 s) and the first messages
             pids = {name: p.pid for name, p in procs.procs.items()}
-            cpu0, t0 = {n: _cpu_s(p) for n, p in pids.items()}, time.monotonic()
+            cpu0, t0 = {n: cpu_seconds(p) for n, p in pids.items()}, time.monotonic()
             time.sleep(max(1.0, seconds - 1.0))
-            cpu1, t1 = {n: _cpu_s(p) for n, p in pids.items()}, time.monotonic()
+            cpu1, t1 = {n: cpu_seconds(p) for n, p in pids.items()}, time.monotonic()
             pub.communicate(timeout=60)
         finally:
             stop.set()

@@ -166,6 +166,20 @@ def _figure(title: str, xlabel: str, ylabel: str, size: tuple[float, float] = (7
     return fig, ax
 
 
+def _time_series(rows: list[tuple], t0_ns: int, title: str, ylabel: str,
+                 columns: tuple[tuple[int, str, float], ...], *, style: str = "-") -> str:
+    """One time-series figure: each column (its index in the rows, its label, a scale) over time."""
+    rows = _decimate(rows)
+    ts = (np.array([row[0] for row in rows]) - t0_ns) / 1e9
+    fig, ax = _figure(title, "time (s)", ylabel)
+    for i, name, scale in columns:
+        ax.plot(ts, np.array([row[i] for row in rows], dtype=float) * scale, style, label=name or None, lw=1,
+                ms=1.5)
+    if any(name for _i, name, _s in columns):
+        ax.legend(fontsize=8)
+    return _svg(fig)
+
+
 def _figures(r: RobotData, t0_ns: int) -> dict[str, str]:
     out: dict[str, str] = {}
     target = r.target or (0.0, 0.0, 0.0)
@@ -189,14 +203,10 @@ def _figures(r: RobotData, t0_ns: int) -> dict[str, str]:
         ax.set_aspect("equal", adjustable="datalim")
         ax.legend(fontsize=8)
         out["path"] = _svg(fig)
+    deg = 180.0 / math.pi
     if r.heading:
-        h = _decimate(r.heading)
-        ts = (np.array([row[0] for row in h]) - t0_ns) / 1e9
-        fig, ax = _figure("Tip heading", "time (s)", "angle (deg)")
-        for i, name in ((1, "deviation from the axis"), (2, "x-z"), (3, "y-z")):
-            ax.plot(ts, np.degrees([row[i] for row in h]), label=name, lw=1)
-        ax.legend(fontsize=8)
-        out["heading"] = _svg(fig)
+        out["heading"] = _time_series(r.heading, t0_ns, "Tip heading", "angle (deg)",
+                                      ((1, "deviation from the axis", deg), (2, "x-z", deg), (3, "y-z", deg)))
     if r.wrench:
         w = _decimate(r.wrench)
         ts = (np.array([row[0] for row in w]) - t0_ns) / 1e9
@@ -215,19 +225,11 @@ def _figures(r: RobotData, t0_ns: int) -> dict[str, str]:
             a.legend(fontsize=8)
         out["wrench"] = _svg(fig)
     if r.effort:
-        e = _decimate(r.effort)
-        ts = (np.array([row[0] for row in e]) - t0_ns) / 1e9
-        fig, ax = _figure("Drives' effort", "time (s)", "F_u (N) / M_u (N mm)")
-        ax.plot(ts, [row[1] for row in e], label="rail F_u (N)", lw=1)
-        ax.plot(ts, np.array([row[2] for row in e]) * 1e3, label="rotation M_u (N mm)", lw=1)
-        ax.legend(fontsize=8)
-        out["effort"] = _svg(fig)
+        out["effort"] = _time_series(r.effort, t0_ns, "Drives' effort", "F_u (N) / M_u (N mm)",
+                                     ((1, "rail F_u (N)", 1.0), (2, "rotation M_u (N mm)", 1e3)))
     if r.solve:
-        s = _decimate(r.solve)
-        ts = (np.array([row[0] for row in s]) - t0_ns) / 1e9
-        fig, ax = _figure("Controller compute time per period", "time (s)", "compute (ms)")
-        ax.plot(ts, np.array([row[1] for row in s]) * 1e3, ".", ms=1.5)
-        out["solve"] = _svg(fig)
+        out["solve"] = _time_series(r.solve, t0_ns, "Controller compute time per period", "compute (ms)",
+                                    ((1, "", 1e3),), style=".")
     if r.states:
         end = max(r.states[-1][0], r.tip[-1][0] if r.tip else r.states[-1][0]) + 1
         fig = Figure(figsize=(7.0, 1.3))

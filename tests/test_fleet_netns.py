@@ -95,12 +95,15 @@ def test_two_robot_hosts_one_station_host_abort_one_and_cut_one(procs: Procs, tm
         seqs: dict[str, list[int]] = {}
         events: list[dict] = []
         for _s, channel, message in reader.iter_messages(log_time_order=False):
-            if channel.topic.startswith("pin/r2/"):
+            if channel.topic.startswith(("pin/r1/", "pin/r2/")):
                 seqs.setdefault(channel.topic, []).append(message.sequence)
             if channel.topic == "monitor/events":
                 events.append(json.loads(message.data))
     for topic in ("pin/r2/tip_pose", "pin/r2/state", "pin/r2/wrench"):
         s = sorted(seqs[topic])
         assert s == list(range(s[0], s[0] + len(s))), f"a gap on {topic} while r1's host was cut off"
+    for topic in ("pin/r1/tip_pose", "pin/r1/state"):  # r1's recording ends at the cut, with no gap before it
+        s = sorted(seqs[topic])
+        assert len(s) > 300 and s == list(range(s[0], s[0] + len(s))), f"a gap on {topic}"
     assert any(e["kind"] == "alarm" and "r1" in e["detail"] for e in events)
     assert not any(e["kind"] == "alarm" and "r2" in e["detail"] for e in events)

@@ -22,6 +22,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from bench.stack import port_open
 from monitor.errors import ConfigError
 from monitor.igtl import load_registration
 from monitor.operator import Operator
@@ -221,7 +222,7 @@ def test_a_slicer_target_moves_nothing_until_the_operator_confirms_it(
             return any(text in line.decode(errors="replace") for line in list(lines))
 
         try:
-            wait_for(lambda: _port_open(port), 30, "the console bridge")
+            wait_for(lambda: port_open(port), 30, "the console bridge")
             sender = subprocess.Popen([str(peer), "target", "127.0.0.1", str(port), *map(str, ras), "point"])
             wait_for(lambda: said("Slicer proposes a target"), 10, "the proposal shown")
             os.write(master, b"y\n")  # within CONFIRM_SETTLE_S of the proposal: refused
@@ -256,14 +257,6 @@ def _example_transforms(text: str) -> dict[float, list[np.ndarray]]:
             rows = [[float(v) for v in lines[i + 3 + k].split(",")] for k in range(4)]
             out.setdefault(float(line.split(": ")[1]), []).append(np.array(rows))
     return out
-
-
-def _port_open(port: int) -> bool:
-    try:
-        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-        return True
-    except OSError:
-        return False
 
 
 def test_a_corrupt_message_is_refused_and_the_bridge_serves_on(procs: Procs, router: tuple[zenoh.Session, str],
