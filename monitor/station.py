@@ -42,8 +42,8 @@ class Station:
     """Record ``robot`` (an id, or ``*`` for every robot) into ``out_dir``.
 
     Files: ``session.mcap`` (everything, and Foxglove's well-known messages derived from it unless
-    ``foxglove`` is False: :mod:`monitor.foxglove`) and ``session.rrd`` (the Rerun view), named so a session
-    folder is self-describing; a folder that holds a session already gets ``session.2.*`` and so on.
+    ``foxglove`` is False: :mod:`monitor.foxglove`) and ``session.rrd`` (the Rerun view), named so a
+    session folder is self-describing; a folder that holds a session already gets ``session.2.*`` and so on.
 
     Recording is a precondition of insertion: if the recorder fails (a full disk, an I/O error, its
     thread dying), the station says so at once (an alarm in the log and the view), withdraws its
@@ -178,7 +178,10 @@ class Station:
         while not self._stop.wait(0.05):
             if time.monotonic() >= next_links:
                 next_links += self.link_period_s
-                self._publish_links()
+                try:
+                    self._publish_links()
+                except Exception:  # noqa: BLE001 - the figures must never stop the stale and recorder alarms
+                    logger.exception("the link figures failed; the watchdog goes on")
             if not self.recorder.alive and not self.failed.is_set() and not self._stop.is_set():
                 # the writer died without reaching its own failure path (not expected: it catches all)
                 self._on_recorder_failure(self.recorder.path, self.recorder.error or RuntimeError(
