@@ -94,9 +94,12 @@ def test_two_robot_hosts_one_station_host_abort_one_and_cut_one(procs: Procs, tm
         reader = make_reader(f)
         seqs: dict[str, list[int]] = {}
         events: list[dict] = []
+        r1_states: set[str] = set()
         for _s, channel, message in reader.iter_messages(log_time_order=False):
             if channel.topic.startswith(("pin/r1/", "pin/r2/")):
                 seqs.setdefault(channel.topic, []).append(message.sequence)
+            if channel.topic == "pin/r1/state":
+                r1_states.add(json.loads(message.data)["state"])
             if channel.topic == "monitor/events":
                 events.append(json.loads(message.data))
     for topic in ("pin/r2/tip_pose", "pin/r2/state", "pin/r2/wrench"):
@@ -104,6 +107,7 @@ def test_two_robot_hosts_one_station_host_abort_one_and_cut_one(procs: Procs, tm
         assert s == list(range(s[0], s[0] + len(s))), f"a gap on {topic} while r1's host was cut off"
     for topic in ("pin/r1/tip_pose", "pin/r1/state"):  # r1's recording ends at the cut, with no gap before it
         s = sorted(seqs[topic])
-        assert len(s) > 300 and s == list(range(s[0], s[0] + len(s))), f"a gap on {topic}"
+        assert s == list(range(s[0], s[0] + len(s))), f"a gap on {topic}"
+    assert {"INSERTING", "ABORTED"} <= r1_states  # it holds the insertion and the abort
     assert any(e["kind"] == "alarm" and "r1" in e["detail"] for e in events)
     assert not any(e["kind"] == "alarm" and "r2" in e["detail"] for e in events)
