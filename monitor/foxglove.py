@@ -34,7 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from monitor.errors import ConfigError
 from monitor.records import MonitorEvent, MonitorEventKind
 from monitor.scene import Point, needle_points_m, status_target_m, target_point_m
-from protocol.messages import DeviceState, DeviceStatus, Event, EventKind, Message, SimTruth, TipPose
+from protocol.messages import DeviceState, DeviceStatus, Event, EventKind, Message, SimTruth, Time, TipPose
 
 #: The display frame the 3D panel follows.
 DISPLAY_FRAME = "world"
@@ -49,16 +49,6 @@ _TEMPLATE_IN_WORLD = {"x": 1.0, "y": 0.0, "z": 0.0, "w": 0.0}
 
 class _Fg(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
-
-
-class FgTime(_Fg):
-    model_config = ConfigDict(title="time")
-    sec: int = Field(ge=0)
-    nsec: int = Field(ge=0, le=999_999_999)
-
-    @classmethod
-    def of(cls, t_ns: int) -> FgTime:
-        return cls(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
 
 
 class FgDuration(_Fg):
@@ -130,7 +120,7 @@ class FgLinePrimitive(_Fg):
 class FgSceneEntity(_Fg):
     """Foxglove requires every field, the eight primitive arrays included (empty where unused)."""
     model_config = ConfigDict(title="foxglove.SceneEntity")
-    timestamp: FgTime
+    timestamp: Time
     frame_id: str
     id: str
     lifetime: FgDuration = FgDuration()
@@ -155,7 +145,7 @@ class FgSceneUpdate(_Fg):
 
 class FgFrameTransform(_Fg):
     model_config = ConfigDict(title="foxglove.FrameTransform")
-    timestamp: FgTime
+    timestamp: Time
     parent_frame_id: str
     child_frame_id: str
     translation: FgVector3
@@ -180,7 +170,7 @@ class LogLevel(IntEnum):
 class FgLog(_Fg):
     model_config = ConfigDict(title="foxglove.Log")
     SCHEMA: ClassVar[str] = "foxglove.Log"
-    timestamp: FgTime
+    timestamp: Time
     level: LogLevel
     message: str
     name: str
@@ -297,7 +287,7 @@ class FoxgloveScene:
     # --- builders -------------------------------------------------------------------------------
 
     def _transforms(self, t_ns: int) -> Derived:
-        stamp = FgTime.of(t_ns)
+        stamp = Time.from_ns(t_ns)
         msg = FgFrameTransforms(transforms=[
             FgFrameTransform(timestamp=stamp, parent_frame_id=DISPLAY_FRAME, child_frame_id=self.frame(robot),
                              translation=FgVector3(x=0.0, y=0.0, z=0.0), rotation=FgQuaternion(**_TEMPLATE_IN_WORLD))
@@ -320,12 +310,12 @@ class FoxgloveScene:
         if truth is not None:  # sim only: the true tip beside the estimate, and said so
             spheres.append(_sphere(truth, 1.0e-3, _WHITE))
             metadata.append(FgKeyValuePair(key="white_sphere", value="true tip (sim truth)"))
-        entity = FgSceneEntity(timestamp=FgTime.of(tip.t_ns), frame_id=self.frame(robot), id=f"{robot}/needle",
+        entity = FgSceneEntity(timestamp=Time.from_ns(tip.t_ns), frame_id=self.frame(robot), id=f"{robot}/needle",
                                metadata=metadata, spheres=spheres, lines=lines)
         return Derived(SCENE_TOPIC.format(robot=robot), FgSceneUpdate,
                        FgSceneUpdate(entities=[entity]).model_dump_json().encode(), tip.t_ns)
 
     @staticmethod
     def _log(t_ns: int, level: LogLevel, text: str, name: str) -> Derived:
-        msg = FgLog(timestamp=FgTime.of(t_ns), level=level, message=text, name=name)
+        msg = FgLog(timestamp=Time.from_ns(t_ns), level=level, message=text, name=name)
         return Derived(LOG_TOPIC, FgLog, msg.model_dump_json().encode(), t_ns)
