@@ -151,17 +151,22 @@ class Station:
         if self.viewer is not None:
             self.viewer.alarm(detail)
 
-    def _probe_clock(self, robot: str) -> tuple[int, int, int] | None:
-        """One clock probe: the device's ``info``, stamped by the device when it answered."""
+    def _query_info(self, robot: str, timeout_s: float) -> tuple[int, DeviceInfo, int] | None:
+        """The device's ``info`` with the station's clock before the query and at the reply."""
         t_send = time.time_ns()
         try:
-            for reply in self._session.get(keys.info_key(robot), timeout=1.0):
+            for reply in self._session.get(keys.info_key(robot), timeout=timeout_s):
                 if reply.ok is not None:
                     t_receive = time.time_ns()
-                    return t_send, decode(DeviceInfo, reply.ok.payload.to_bytes()).t_ns, t_receive
+                    return t_send, decode(DeviceInfo, reply.ok.payload.to_bytes()), t_receive
         except (zenoh.ZError, DecodeError) as exc:
-            logger.warning("clock probe of %s failed: %s", robot, exc)
+            logger.warning("no device info from %s: %s", robot, exc)
         return None
+
+    def _probe_clock(self, robot: str) -> tuple[int, int, int] | None:
+        """One clock probe: the device's ``info``, stamped by the device when it answered."""
+        got = self._query_info(robot, 1.0)
+        return None if got is None else (got[0], got[1].t_ns, got[2])
 
     def _publish_links(self) -> None:
         """Each robot's link figures: into the recording and the view."""
@@ -201,16 +206,13 @@ class Station:
                     self.recorder.submit_event(MonitorEventKind.DEVICE, f"{robot}: telemetry resumed")
 
     def _fetch_info(self, robot: str) -> None:
-        try:
-            for reply in self._session.get(keys.info_key(robot), timeout=2.0):
-                if reply.ok is not None:
-                    info = decode(DeviceInfo, reply.ok.payload.to_bytes())
-                    self.recorder.submit_metadata(f"device/{robot}", {
-                        "software_version": info.software_version, "controller": info.controller,
-                        "period_s": repr(info.period_s), "config": info.config_json})
-                    return
-        except (zenoh.ZError, DecodeError) as exc:
-            logger.warning("no device info from %s: %s", robot, exc)
+        got = self._query_info(robot, 2.0)
+        if got is not None:
+            t_send, info, t_receive = got
+            self.links.add_probe(robot, t_send, info.t_ns, t_receive)  # the first clock probe, too
+            self.recorder.submit_metadata(f"device/{robot}", {
+                "software_version": info.software_version, "controller": info.controller,
+                "period_s": repr(info.period_s), "config": info.config_json})
 
     def _on_device_liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
