@@ -1,12 +1,15 @@
 """A fleet into one station: N robots at 500 Hz through one Zenoh router and through a chain of two.
 
-    python -m bench.fleet [--robots N] [--seconds 10] [--rate-hz 500]
+    python -m bench.fleet [--robots N] [--seconds 10] [--rate-hz 500] [--events-hz 2] [--hops 1,2]
 
-Without ``--robots`` the whole series, N = 1, 2, 4, 8, 16, each through one router and through two.
+Without ``--robots`` the whole series, N = 1, 2, 4, 8, 10, 16, each through one router and through two.
 
-The robots are emulated devices (``EMULATOR`` below, at most four robots a process): each publishes
-the device's six telemetry keys at ``--rate-hz`` with the device's QoS, stamped with ``t_ns`` when
-published, holds the device's liveliness token and answers its ``info`` queryable (which the
+The robots are emulated devices (``EMULATOR`` below, at most four robots a process). Each publishes
+what ``device.telemetry`` publishes: the five period keys (tip pose, wrench, heading, state,
+controller) at ``--rate-hz``, and events as they happen, which is a handful per insertion (state
+changes, commands, alarms); the emulator sends one every 1/``--events-hz`` s (default 2 Hz, above
+any real insertion's). All go with the device's QoS, stamped with ``t_ns`` when published. Each
+emulated robot holds the device's liveliness token and answers its ``info`` queryable (which the
 station's clock probe uses). They are not the control loop: their CPU is theirs and is left out of
 the station's figure. The routers are ``pin-monitor router`` processes (a Python session in router
 mode: zenohd is not installable here); the emulators connect to the first, the station
@@ -17,7 +20,9 @@ For each N: loss (messages sent that the recording lacks, from each key's sequen
 device-to-station latency p50/p99 (each recorded message's arrival minus its ``t_ns``: one host, one
 clock; the station's own clock probe is printed beside it), the station's CPU per robot (the monitor
 process, user + system, over the publishing window), and the recorder's largest backlog. Goals
-(issue 15): 8 robots (about 24k msg/s) with 0 lost and p99 < 5 ms; the point where it breaks named.
+(issue 15): 8 robots with 0 lost and p99 < 5 ms; the point where it breaks named. The issue counted
+8 robots as about 24k msg/s (six keys at 500 Hz); the device publishes five, so 8 robots are 20k msg/s
+here and the series has 10 robots (25k msg/s) for the issue's rate.
 """
 
 from __future__ import annotations
@@ -44,7 +49,8 @@ import json, sys, time, zenoh
 from protocol import codec, keys, transport
 from protocol.messages import *
 endpoint, robots, rate, seconds = sys.argv[1], sys.argv[2].split(","), float(sys.argv[3]), float(sys.argv[4])
-namespace = sys.argv[5] if len(sys.argv) > 5 else ""  # Zenoh's namespace: every key prefixed on the wire
+events_every = max(1, round(rate / float(sys.argv[5])))  # periods between two events
+namespace = sys.argv[6] if len(sys.argv) > 6 else ""  # Zenoh's namespace: every key prefixed on the wire
 T = time.time_ns()
 def examples(robot):
     base = dict(robot_id=robot, seq=0, t_ns=T)
@@ -75,25 +81,40 @@ with zenoh.open(conf) as s:
                 q.reply(q.key_expr, codec.encode(infos[r].model_copy(update={"t_ns": time.time_ns()})))
         queryables.append(s.declare_queryable(keys.info_key(r), on_info))
         tokens.append(s.liveliness().declare_token(f"pin/{r}/alive/device"))
-    ex = {r: examples(r) for r in robots}
+    # each message encoded once, its seq and t_ns then written into the bytes: the emulator's own CPU
+    # stays small beside the station's, on the same two cores
+    SEQ, T_NS = 987654321987, 123456789123456789
+    def template(e):
+        body = codec.encode(e.model_copy(update={"seq": SEQ, "t_ns": T_NS})).decode()
+        if body.count(str(SEQ)) != 1 or body.count(str(T_NS)) != 1:
+            raise SystemExit("an emulated message's template is ambiguous")
+        return body
+    def fill(body, seq, t_ns):
+        return body.replace(str(SEQ), str(seq), 1).replace(str(T_NS), str(t_ns), 1).encode()
+    ex = {r: [template(e) for e in examples(r)] for r in robots}
     time.sleep(1.5)  # the station sees the tokens and its subscriptions are in place
     n = int(rate * seconds)
     t0 = time.monotonic()
     for i in range(n):
         for r in robots:
             now = time.time_ns()
-            for p, e in zip(pubs[r], ex[r]):
-                p.put(codec.encode(e.model_copy(update={"seq": i, "t_ns": now})))
+            for p, e in zip(pubs[r][:5], ex[r][:5]):
+                p.put(fill(e, i, now))
+            if i % events_every == 0:
+                pubs[r][5].put(fill(ex[r][5], i // events_every, now))
         delay = t0 + (i + 1) / rate - time.monotonic()
         if delay > 0:
             time.sleep(delay)
     took = time.monotonic() - t0
-    print(json.dumps({"sent_per_key": n, "robots": robots, "took_s": took}), flush=True)
+    sent = {k: n for k in ("tip_pose", "wrench", "heading", "state", "controller")}
+    sent["events"] = len(range(0, n, events_every))
+    print(json.dumps({"sent_per_key": sent, "robots": robots, "took_s": took}), flush=True)
     time.sleep(1.0)
 """
 
 
-def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, object]:
+def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: float,
+        station_args: tuple[str, ...] = ()) -> dict[str, object]:
     robots = [f"f{i:02d}" for i in range(n_robots)]
     with tempfile.TemporaryDirectory() as tmp:
         procs = Procs(Path(tmp))
@@ -106,7 +127,7 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, o
                 wait_for(lambda port=port: port_open(port), 30, f"router {i}")
             out = Path(tmp) / "rec"
             procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out),
-                                    "--connect", f"tcp/127.0.0.1:{ports[-1]}", "--station", "fleet"])
+                                    "--connect", f"tcp/127.0.0.1:{ports[-1]}", "--station", "fleet", *station_args])
             wait_for(lambda: "recording" in procs.log("monitor"), 60, "the station")
             time.sleep(1.0)
             emulators = []
@@ -114,20 +135,22 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, o
                 group = robots[k:k + ROBOTS_PER_EMULATOR]
                 emulators.append(subprocess.Popen(
                     [sys.executable, "-c", EMULATOR, f"tcp/127.0.0.1:{ports[0]}", ",".join(group), str(rate_hz),
-                     str(seconds)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+                     str(seconds), str(events_hz)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
             time.sleep(2.0)  # the emulators' own start (1.5 s) and the first messages
             station = procs.procs["monitor"].pid
             routers = [procs.procs[f"router{i}"].pid for i in range(hops)]
             c0, r0, t0 = cpu_seconds(station), sum(cpu_seconds(p) for p in routers), time.monotonic()
+            e0 = sum(cpu_seconds(e.pid) for e in emulators)
             time.sleep(max(1.0, seconds - 1.5))
             c1, r1, t1 = cpu_seconds(station), sum(cpu_seconds(p) for p in routers), time.monotonic()
-            sent: dict[str, int] = {}
+            e1 = sum(cpu_seconds(e.pid) for e in emulators)
+            sent: dict[str, int] = {}  # per robot, all keys
             for e in emulators:
                 stdout, stderr = e.communicate(timeout=seconds + 120)
                 if e.returncode != 0:
                     raise RuntimeError(f"an emulator failed: {stderr[-800:]}")
                 report = json.loads(stdout.strip().splitlines()[-1])
-                sent.update({r: report["sent_per_key"] for r in report["robots"]})
+                sent.update({r: sum(report["sent_per_key"].values()) for r in report["robots"]})
             time.sleep(1.0)
         finally:
             procs.stop_all()
@@ -146,15 +169,16 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, o
                     body = json.loads(message.data)
                     if body["clock_offset_ms"] is not None:
                         offsets[body["robot_id"]] = body["clock_offset_ms"]
-    expected = sum(sent.values()) * len(KEYS)
+    expected = sum(sent.values())
     got = sum(received.values())
     return {
-        "robots": n_robots, "hops": hops, "msg_per_s": n_robots * len(KEYS) * rate_hz, "sent": expected,
+        "robots": n_robots, "hops": hops, "msg_per_s": expected / seconds, "sent": expected,
         "received": got, "lost": expected - got,
         "latency_p50_ms": percentile(latencies_ms, 0.5) if latencies_ms else None,
         "latency_p99_ms": percentile(latencies_ms, 0.99) if latencies_ms else None,
         "station_cpu_per_robot": (c1 - c0) / (t1 - t0) / n_robots,
         "station_cpu": (c1 - c0) / (t1 - t0), "routers_cpu": (r1 - r0) / (t1 - t0),
+        "emulators_cpu": (e1 - e0) / (t1 - t0),
         "max_backlog": int(meta.get("summary", {}).get("max_backlog", "-1")),
         "clock_offset_ms_max_abs": max((abs(v) for v in offsets.values()), default=None),
     }
@@ -162,19 +186,24 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float) -> dict[str, o
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--robots", type=int, help="one fleet size (default: 1, 2, 4, 8, 16)")
+    ap.add_argument("--robots", type=int, help="one fleet size (default: 1, 2, 4, 8, 10, 16)")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--rate-hz", type=float, default=500.0)
+    ap.add_argument("--events-hz", type=float, default=2.0, help="events per robot per second (the device's are rarer)")
     ap.add_argument("--hops", default="1,2", help="routers between the robots and the station, e.g. 1,2")
+    ap.add_argument("--station-arg", action="append", default=[], metavar="ARG",
+                    help="passed to `pin-monitor record` (repeatable), e.g. --station-arg=--no-rrd")
     ns = ap.parse_args()
-    sizes = [ns.robots] if ns.robots else [1, 2, 4, 8, 16]
-    print(f"fleet into one station, {ns.rate_hz:g} Hz per robot, 6 keys, {ns.seconds:g} s, CPU {cpu_model()} "
+    sizes = [ns.robots] if ns.robots else [1, 2, 4, 8, 10, 16]
+    print(f"fleet into one station, 5 keys at {ns.rate_hz:g} Hz and events at {ns.events_hz:g} Hz per robot, "
+          f"{ns.seconds:g} s, CPU {cpu_model()} "
           f"({os.cpu_count()} cores shared by everything):")
     print(f"  {'robots':>6} {'routers':>7} {'msg/s':>7} {'sent':>8} {'lost':>7} {'p50 ms':>7} {'p99 ms':>8} "
-          f"{'station CPU/robot':>17} {'station':>8} {'routers':>8} {'max backlog':>11} {'|clock offset| ms':>17}")
+          f"{'station CPU/robot':>17} {'station':>8} {'routers':>8} {'robots':>7} {'max backlog':>11} "
+          f"{'|clock offset| ms':>17}")
     for n in sizes:
         for hops in (int(h) for h in ns.hops.split(",")):
-            r = run(n, hops, ns.seconds, ns.rate_hz)
+            r = run(n, hops, ns.seconds, ns.rate_hz, ns.events_hz, tuple(ns.station_arg))
 
             def f(v: object, spec: str) -> str:
                 return "-" if v is None else format(v, spec)
@@ -182,7 +211,7 @@ def main() -> None:
             print(f"  {n:>6} {hops:>7} {r['msg_per_s']:>7.0f} {r['sent']:>8} {r['lost']:>7} "
                   f"{f(r['latency_p50_ms'], '.2f'):>7} {f(r['latency_p99_ms'], '.2f'):>8} "
                   f"{r['station_cpu_per_robot'] * 100:>16.1f}% {r['station_cpu'] * 100:>7.0f}% "
-                  f"{r['routers_cpu'] * 100:>7.0f}% {r['max_backlog']:>11} "
+                  f"{r['routers_cpu'] * 100:>7.0f}% {r['emulators_cpu'] * 100:>6.0f}% {r['max_backlog']:>11} "
                   f"{f(r['clock_offset_ms_max_abs'], '.3f'):>17}", flush=True)
 
 

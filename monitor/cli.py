@@ -67,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--foxglove-tls-cert", type=Path, help="PEM certificate of the live Foxglove server")
     rec.add_argument("--foxglove-tls-key", type=Path, help="PEM key of the live Foxglove server")
     rec.add_argument("--view-rate-hz", type=float, default=30.0)
+    rec.add_argument("--gil-switch-interval-ms", type=float, default=1.0,
+                     help="the longest the station's intake waits for the GIL while the recorder writes (Python's "
+                          "default is 5 ms; each wait is latency of every sample behind it)")
     rec.add_argument("--note", default="", help="operator note stored in the session metadata")
     rec.add_argument("--station", help=_STATION_HELP)
     rec.add_argument("--duration-s", type=float, help="stop by itself after this long")
@@ -305,6 +308,17 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
         web = WebViewer(web_port=ns.serve_web).start()
         live = web.grpc_url
         print(f"pin-monitor: web viewer on {web.url}", file=sys.stderr, flush=True)
+    if not 0.05 <= ns.gil_switch_interval_ms <= 5.0:
+        print(f"pin-monitor record: --gil-switch-interval-ms {ns.gil_switch_interval_ms:g}: from 0.05 to 5",
+              file=sys.stderr)
+        return 2
+    sys.setswitchinterval(ns.gil_switch_interval_ms / 1e3)
+    # A full collection of this heap (zenoh, rerun, pydantic, numpy: ~75k objects) holds every thread
+    # for ~30 ms, and at a fleet's 20k messages a second CPython starts one every few seconds: the
+    # start-up heap is frozen out of its sight and the young generations are collected once a second.
+    from protocol.runtime import CollectorPacing
+
+    gc_pacing = CollectorPacing(every_s=1.0)
     with _session(ns) as session:
         try:
             station = Station(session, robot=ns.robot, out_dir=out, monitor_id=monitor_id, metadata=metadata,
@@ -312,7 +326,9 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
                               split_bytes=int(ns.split_mb * 1e6) if ns.split_mb is not None else None,
                               split_s=ns.split_s, live=live, fsync_period_s=ns.fsync_s or None,
                               max_bytes=int(ns.max_session_mb * 1e6) if ns.max_session_mb else None,
-                              foxglove=not ns.no_foxglove, channel_sink=fox.submit if fox else None).start()
+                              foxglove=not ns.no_foxglove, channel_sink=fox.submit if fox else None,
+                              gc_pacing=gc_pacing).start()
+            gc_pacing.freeze()
         except (RecordingError, OSError) as exc:
             print(f"pin-monitor record: cannot record into {out}: {exc}", file=sys.stderr)
             if web is not None:

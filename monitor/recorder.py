@@ -16,6 +16,7 @@ on it, so the device holds (recording is a precondition of insertion).
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -80,7 +81,10 @@ def _robot_of(key: str) -> str:
     return parts[1] if len(parts) > 2 else key
 
 
+@functools.lru_cache(maxsize=4096)
 def _message_type(key: str) -> type[Message]:
+    """The message type a key carries (cached: a fleet has a few dozen keys; an unknown key raises
+    every time, so a flood of them is counted as such)."""
     parts = key.split("/")
     if len(parts) == 4 and parts[2] == keys.COMMAND:
         keys.parse_command_key(key)
@@ -142,7 +146,7 @@ class SessionRecorder:
         self._chunk_size = chunk_size
         self._sink = sink
         self._event_sink = event_sink
-        # unbounded for events and metadata (rare, never dropped); samples are bounded in submit_sample
+        # unbounded for events and metadata (rare, never dropped); samples are bounded in submit_samples
         self._queue: queue.SimpleQueue[tuple] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._stream: BinaryIO | None = None
@@ -167,6 +171,7 @@ class SessionRecorder:
         self._derived_seq: dict[str, int] = {}
         self._on_latency = on_latency
         self._queued: dict[str, int] = {}  # per robot: samples submitted, not yet handled
+        self._pending = 0  # all robots: samples submitted, not yet handled
         self._queued_lock = threading.Lock()
         self.robot_messages: dict[str, int] = {}  # per robot: recorded (written by the writer only)
         self.robot_gaps: dict[str, int] = {}  # per robot: missing by sequence, dropped ones included
@@ -251,15 +256,30 @@ class SessionRecorder:
 
     def submit_sample(self, key: str, payload: bytes, recv_t_ns: int) -> None:
         """Queue a sample; at the bound (or once the writer failed) it is dropped and counted."""
-        if self._queue.qsize() >= self._max_queue or self.failed.is_set():
-            with self._drop_lock:
-                self._dropped[key] = self._dropped.get(key, 0) + 1
-                self._dropped_total += 1
+        self.submit_samples([(key, payload, recv_t_ns)])
+
+    def submit_samples(self, samples: list[tuple[str, bytes, int]]) -> None:
+        """Queue ``(key, payload, recv_t_ns)`` samples as one item (the station's intake hands them over
+        in batches: one queue operation and one lock for many samples). Those past the bound (all of
+        them once the writer failed) are dropped and counted per key."""
+        if not samples:
             return
-        robot = _robot_of(key)
+        robots: dict[str, int] = {}
         with self._queued_lock:
-            self._queued[robot] = self._queued.get(robot, 0) + 1
-        self._queue.put(("sample", key, payload, recv_t_ns))
+            room = 0 if self.failed.is_set() else self._max_queue - self._pending
+            kept = samples if room >= len(samples) else samples[:max(room, 0)]
+            for key, _payload, _t in kept:
+                robot = _robot_of(key)
+                robots[robot] = robots.get(robot, 0) + 1
+                self._queued[robot] = self._queued.get(robot, 0) + 1
+            self._pending += len(kept)
+        if len(kept) < len(samples):
+            with self._drop_lock:
+                for key, _payload, _t in samples[len(kept):]:
+                    self._dropped[key] = self._dropped.get(key, 0) + 1
+                    self._dropped_total += 1
+        if kept:
+            self._queue.put(("samples", kept, robots))
 
     def robot_backlog(self, robot: str) -> int:
         """This robot's samples queued for the writer now."""
@@ -281,7 +301,8 @@ class SessionRecorder:
 
     @property
     def backlog(self) -> int:
-        return self._queue.qsize()
+        """Samples queued for the writer now."""
+        return self._pending
 
     # --- the writer thread --------------------------------------------------------------------
 
@@ -299,8 +320,8 @@ class SessionRecorder:
                         self._record_drops()
                         self._finish(item[1])
                         return
-                    self._handle(item)
                     self._watch_backlog()
+                    self._handle(item)
                 if time.monotonic() >= next_flush:
                     self._record_drops()
                     self._flush()
@@ -344,7 +365,7 @@ class SessionRecorder:
             raise RecordingError(f"the session's disk budget of {self._max_bytes / 1e6:.1f} MB is used up")
 
     def _watch_backlog(self) -> None:
-        backlog = self._queue.qsize()
+        backlog = self._pending
         self._max_backlog = max(self._max_backlog, backlog)
         if not self._backlog_alarm and backlog > self._high_water:
             self._backlog_alarm = True
@@ -398,11 +419,18 @@ class SessionRecorder:
         if item[0] == "record":
             self._write_record(item[1], item[2])
             return
-        self._maybe_split()
-        _kind, key, payload, recv_t_ns = item
-        robot = _robot_of(key)
-        with self._queued_lock:
-            self._queued[robot] = self._queued.get(robot, 1) - 1
+        _kind, samples, robots = item
+        try:
+            for key, payload, recv_t_ns in samples:
+                self._maybe_split()
+                self._handle_sample(key, payload, recv_t_ns)
+        finally:
+            with self._queued_lock:
+                self._pending -= len(samples)
+                for robot, n in robots.items():
+                    self._queued[robot] -= n
+
+    def _handle_sample(self, key: str, payload: bytes, recv_t_ns: int) -> None:
         try:
             cls = _message_type(key)
         except UnknownKeyError as exc:

@@ -19,8 +19,15 @@ from protocol import keys
 from protocol.codec import decode
 from protocol.errors import DecodeError
 from protocol.messages import CommandKind, DeviceInfo, Message
+from protocol.runtime import CollectorPacing
 
 logger = logging.getLogger(__name__)
+
+#: Samples the subscriber's ring holds for the intake (about 3 s of a 8-robot fleet); past it Zenoh
+#: drops the oldest, which the recorder sees and records as a gap in that key's sequence numbers.
+INTAKE_RING = 65_536
+#: Samples the intake hands the recorder at most in one batch.
+INTAKE_BATCH = 2_048
 
 
 def free_stem(out_dir: Path, stem: str = "session") -> str:
@@ -56,8 +63,10 @@ class Station:
                  stale_after_s: float = 0.5, split_bytes: int | None = None, split_s: float | None = None,
                  live: str | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
                  max_queue: int = 200_000, foxglove: bool = True,
-                 channel_sink: ChannelSink | None = None) -> None:
-        """``channel_sink``: also handed every message as written (the live Foxglove server)."""
+                 channel_sink: ChannelSink | None = None, gc_pacing: CollectorPacing | None = None) -> None:
+        """``channel_sink``: also handed every message as written (the live Foxglove server);
+        ``gc_pacing``: the process's garbage collection, frozen by the caller, collected from the
+        station's watchdog (``protocol.runtime.CollectorPacing``)."""
         self._session = session
         self.robot = robot
         self.out_dir = Path(out_dir)
@@ -94,14 +103,17 @@ class Station:
         self._entities: list[object] = []
         self.focus: str | None = None  # the robot the view and the 'a' key are on (None: every robot)
         self._token: zenoh.LivelinessToken | None = None
+        self._intake_thread: threading.Thread | None = None
+        self._gc_pacing = gc_pacing
 
     def start(self) -> Station:
         self.recorder.start()
         rec = self.recorder
-        self._entities.append(self._session.declare_subscriber(
-            keys.data_selector(self.robot),
-            lambda s: rec.submit_sample(str(s.key_expr), s.payload.to_bytes(), time.time_ns()),
-        ))
+        sub = self._session.declare_subscriber(keys.data_selector(self.robot), zenoh.handlers.RingChannel(INTAKE_RING))
+        self._entities.append(sub)
+        self._intake_thread = threading.Thread(target=self._intake, args=(sub.handler,), name="zenoh-intake",
+                                               daemon=True)
+        self._intake_thread.start()
         self._entities.append(self._session.liveliness().declare_subscriber(
             keys.devices_alive_selector(self.robot), self._on_device_liveliness, history=True,
         ))
@@ -110,6 +122,30 @@ class Station:
         self._watchdog.start()
         self.links.start()
         return self
+
+    def _intake(self, ring: zenoh.Handler) -> None:
+        """Drain the subscriber's ring into the recorder, in batches. Zenoh's receive path fills the
+        ring without Python (a callback subscriber takes the GIL for every sample, and behind a busy
+        writer it gets it once per switch interval: samples then queue up in Zenoh's own receive path
+        and everything on the session is late). This thread waits with the GIL released and takes
+        what has arrived since in one go; each sample is stamped when it is taken (its arrival at the
+        station, the ring's wait included). It ends when the subscriber is undeclared."""
+        rec = self.recorder
+        try:
+            while True:
+                s = ring.recv()
+                batch = [(str(s.key_expr), s.payload.to_bytes(), time.time_ns())]
+                while len(batch) < INTAKE_BATCH and (s := ring.try_recv()) is not None:
+                    batch.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
+                rec.submit_samples(batch)
+        except zenoh.ZError as exc:
+            if self._stop.is_set():
+                return  # closed: the undeclared subscriber's channel ends
+            error: BaseException = exc
+        except Exception as exc:  # noqa: BLE001 - whatever stops the intake stops the recording: say so
+            error = exc
+        logger.error("the station's intake failed: %s", error)
+        self._on_recorder_failure(self.recorder.path, error)
 
     # --- alarms ---------------------------------------------------------------------------------
 
@@ -181,6 +217,8 @@ class Station:
     def _watch(self) -> None:
         next_links = time.monotonic() + self.link_period_s
         while not self._stop.wait(0.05):
+            if self._gc_pacing is not None:
+                self._gc_pacing.maybe_collect()
             if time.monotonic() >= next_links:
                 next_links += self.link_period_s
                 try:
@@ -268,6 +306,8 @@ class Station:
         self.links.close()
         for entity in self._entities:
             entity.undeclare()  # type: ignore[attr-defined]
+        if self._intake_thread is not None:
+            self._intake_thread.join(timeout=5.0)
         self._withdraw_token()
         self.operator.close()
         self.recorder.submit_event(MonitorEventKind.SESSION, "recording stopped")

@@ -115,7 +115,9 @@ class RerunViewer:
         self._rec.set_sinks(*sinks, default_blueprint=blueprint())
         self._min_dt_ns = int(1e9 / rate_hz)
         self._queue: queue.Queue[tuple[str, Message | LinkStats | str] | None] = queue.Queue(maxsize=max_queue)
-        self._last_ns: dict[tuple[str, str], int] = {}
+        self._last_ns: dict[tuple[str, str], int] = {}  # the view thread's (drive efforts)
+        self._last_submitted: dict[tuple[str, str], int] = {}  # submit's gate (the caller's thread)
+        self._submitted_state: dict[str, str] = {}
         self._last_state: dict[str, str] = {}
         self._targets: dict[str, float] = {}
         self._last_tip: dict[str, list[float]] = {}
@@ -167,7 +169,13 @@ class RerunViewer:
             self.dropped += 1
 
     def submit(self, key: str, msg: Message) -> None:
-        """Queue a message for the view; drops (counted) if the view has fallen behind."""
+        """Queue a message for the view; drops (counted) if the view has fallen behind.
+
+        Telemetry past the view's rate is left out here, before the queue: the caller (the recorder's
+        thread) pays one comparison for it instead of a queue operation, and the view's thread never
+        sees it. Events, state changes and the MPC's plans always go (each at its own rate)."""
+        if not self._wanted(msg):
+            return
         try:
             self._queue.put_nowait((key, msg))
         except queue.Full:
@@ -207,12 +215,29 @@ class RerunViewer:
         except Exception:  # a view problem must never take the monitor down
             logger.exception("rerun logging failed for %s", item[0])
 
-    def _due(self, robot: str, kind: str, t_ns: int) -> bool:
-        last = self._last_ns.get((robot, kind))
-        if last is not None and t_ns - last < self._min_dt_ns:
+    def _due(self, robot: str, kind: str, t_ns: int, last_ns: dict[tuple[str, str], int] | None = None) -> bool:
+        """Whether ``kind`` of ``robot`` is due at ``t_ns`` at the view's rate (and note it if so)."""
+        book = self._last_ns if last_ns is None else last_ns
+        last = book.get((robot, kind))
+        if last is not None and 0 <= t_ns - last < self._min_dt_ns:
             return False
-        self._last_ns[(robot, kind)] = t_ns
+        book[(robot, kind)] = t_ns
         return True
+
+    def _wanted(self, msg: Message) -> bool:
+        """The gate of :meth:`submit` (the caller's thread; its own book of times)."""
+        robot = msg.robot_id
+        if isinstance(msg, DeviceStatus):
+            state = msg.state.value
+            if self._submitted_state.get(robot) != state:
+                self._submitted_state[robot] = state
+                self._last_submitted[(robot, "status")] = msg.t_ns
+                return True
+            return self._due(robot, "status", msg.t_ns, self._last_submitted)
+        if isinstance(msg, TipPose | Wrench | Heading | ControllerStatus | SimTruth):
+            kind = "plan" if isinstance(msg, ControllerStatus) and msg.predicted_tip_path_m else type(msg).__name__
+            return self._due(robot, kind, msg.t_ns, self._last_submitted)
+        return True  # events, and anything the view does not know: it decides
 
     def _draw_fleet(self, *, force: bool = False) -> None:
         """The fleet table, at most twice a second unless something a clinician must see changed."""
@@ -295,11 +320,7 @@ class RerunViewer:
                 rec.log(f"telemetry/drive_effort/{robot}",
                         rr.Scalars([efforts.get("rail", 0.0), efforts.get("rotation", 0.0) * 1e3]))
             return
-        kind = type(msg).__name__
-        if isinstance(msg, ControllerStatus) and msg.predicted_tip_path_m:
-            kind = "plan"  # the MPC's solves (20 Hz) are decimated apart from the periods it held its plan
-        if not self._due(robot, kind, msg.t_ns):
-            return
+        # telemetry arrives decimated to the view's rate (submit's gate; the MPC's 20 Hz plans apart)
         rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
         if isinstance(msg, TipPose):
             row.lateral_mm = msg.lateral_error_m * 1e3

@@ -40,11 +40,11 @@ def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router:
     procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out), "--connect",
                             endpoint, "--station", "fleet"])
     wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
-    first = subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "e1", "200", "6"], stdout=subprocess.PIPE,
-                             text=True)
+    first = subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "e1", "200", "6", "20"],
+                             stdout=subprocess.PIPE, text=True)
     time.sleep(3.0)  # a second robot appears mid-session: it joins the view and the recording
-    second = subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "e2", "200", "3"], stdout=subprocess.PIPE,
-                              text=True)
+    second = subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "e2", "200", "3", "20"],
+                              stdout=subprocess.PIPE, text=True)
     sent = {}
     for p in (first, second):
         stdout, _ = p.communicate(timeout=60)
@@ -53,8 +53,8 @@ def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router:
     time.sleep(1.5)  # one more round of link figures
     procs.stop("monitor")
     messages, meta = _read(out / "session.mcap")
-    for robot, n in sent.items():
-        for key in ("tip_pose", "wrench", "heading", "state", "controller", "events"):
+    for robot, per_key in sent.items():
+        for key, n in per_key.items():
             seqs = [s for s, _ in messages[f"pin/{robot}/{key}"]]
             assert seqs == list(range(n)), f"{robot}/{key}: {len(seqs)} of {n}, gaps"
         links = [b for _, b in messages[f"monitor/{robot}/link"]]
@@ -63,7 +63,7 @@ def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router:
         assert 0.0 < last["latency_p50_ms"] <= last["latency_p99_ms"] < 100.0
         assert last["clock_offset_ms"] is not None and abs(last["clock_offset_ms"]) < 5.0  # one host: one clock
         assert last["clock_uncertainty_ms"] is not None and last["gaps"] == 0
-        assert links[-1]["messages"] == 6 * n
+        assert links[-1]["messages"] == sum(per_key.values())
     assert json.loads(meta["summary"]["keys"])["pin/e2/tip_pose"]["gaps"] == 0
     # the fleet table in the Rerun view lists both robots, read back with Rerun's reader
     store = RrdReader(str(out / "session.rrd")).store()
@@ -134,7 +134,7 @@ def test_zenoh_namespaces_keep_two_wards_apart_under_pin_key_layout(procs: Procs
     for ward in rates:
         wait_for(lambda ward=ward: "recording" in procs.log(f"station-{ward}"), 30, f"the station of {ward}")
     time.sleep(1.0)
-    emulators = {ward: subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "r1", str(rate), "3", ward],
+    emulators = {ward: subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "r1", str(rate), "3", "10", ward],
                                         stdout=subprocess.PIPE, text=True) for ward, rate in rates.items()}
     for p in emulators.values():
         p.communicate(timeout=60)

@@ -108,8 +108,8 @@ def router() -> Iterator[tuple[zenoh.Session, str]]:
         yield session, endpoint
 
 
-def _heading(seq: int, t0: int) -> bytes:
-    return codec.encode(Heading(robot_id="r1", seq=seq, t_ns=t0 + seq * 1_000_000, heading_x_rad=0.0,
+def _heading(seq: int, t0: int, step_ns: int = 1_000_000) -> bytes:
+    return codec.encode(Heading(robot_id="r1", seq=seq, t_ns=t0 + seq * step_ns, heading_x_rad=0.0,
                                 heading_y_rad=0.0, deviation_rad=0.0, bevel_angle_rad=0.0))
 
 
@@ -164,7 +164,7 @@ def test_a_viewer_that_never_reads_costs_the_recording_nothing(router: tuple[zen
         t0 = time.time_ns()
         n = 5000
         for i in range(n):
-            pub.put(_heading(i, t0))
+            pub.put(_heading(i, t0, step_ns=40_000_000))  # each one due at the view's 30 Hz: none left out
             if i % 50 == 0:
                 station.alarm(f"alarm {i}")  # alarms and events, too, reach a stalled view without blocking
                 time.sleep(0.002)

@@ -1,0 +1,99 @@
+"""The station's hot path: samples handed over in batches, bounded per sample, and the view's gate.
+
+Real parts: the recorder writes a real MCAP file read back with the mcap reader; the view writes a
+real .rrd read back with Rerun's reader; the intake test goes through a real Zenoh session.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import zenoh
+from mcap.reader import make_reader
+from rerun.chunk import RrdReader
+
+from bench.stack import zenoh_config
+from monitor.recorder import SessionRecorder
+from monitor.station import Station
+from monitor.viewer import RerunViewer
+from protocol import codec
+from protocol.messages import DeviceState, DeviceStatus, Event, EventKind, Heading
+from tests.conftest import liveliness_present, rrd_table, wait_for
+
+
+def _heading(robot: str, seq: int, t_ns: int) -> bytes:
+    return codec.encode(Heading(robot_id=robot, seq=seq, t_ns=t_ns, heading_x_rad=0.0, heading_y_rad=0.0,
+                                deviation_rad=0.0, bevel_angle_rad=0.0))
+
+
+def test_a_batch_past_the_bound_keeps_what_fits_and_counts_the_rest_per_key(tmp_path: Path) -> None:
+    rec = SessionRecorder(tmp_path / "s.mcap", metadata={}, max_queue=100)
+    t0 = time.time_ns()
+    # not started: nothing drains, so the bound is exact
+    rec.submit_samples([("pin/r1/heading", _heading("r1", i, t0 + i), t0) for i in range(60)])
+    rec.submit_samples([("pin/r2/heading", _heading("r2", i, t0 + i), t0) for i in range(60)])
+    assert rec.backlog == 100 and rec.robot_backlog("r1") == 60 and rec.robot_backlog("r2") == 40
+    rec.start()
+    summary = rec.close()
+    assert summary.per_key["pin/r1/heading"].count == 60
+    assert summary.per_key["pin/r2/heading"].count == 40 and summary.dropped == 20
+    assert summary.per_key["pin/r2/heading"].gaps == 20  # the dropped ones are gaps of their key
+    assert rec.backlog == 0 and rec.robot_backlog("r1") == 0 and rec.robot_backlog("r2") == 0
+    with open(summary.path, "rb") as f:
+        gaps = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=["monitor/events"])
+                if json.loads(m.data)["kind"] == "gap"]
+    assert [(g["key"], g["detail"].split()[0]) for g in gaps] == [("pin/r2/heading", "20")]
+
+
+def test_the_view_leaves_out_telemetry_past_its_rate_but_never_a_state_change_or_an_event(tmp_path: Path) -> None:
+    viewer = RerunViewer(tmp_path / "v.rrd", recording_id="t", rate_hz=10.0)  # one every 100 ms per robot
+    t0 = time.time_ns()
+    for i in range(500):  # 1 s of 500 Hz headings: 10 are due
+        t = t0 + i * 2_000_000
+        viewer.submit("pin/r1/heading", Heading(robot_id="r1", seq=i, t_ns=t, heading_x_rad=0.0, heading_y_rad=0.0,
+                                                deviation_rad=0.01 * i, bevel_angle_rad=0.0))
+    for i in range(500):
+        t = t0 + i * 2_000_000
+        state = DeviceState.INSERTING if i < 250 else DeviceState.ABORTED  # one change, at 0.5 s
+        viewer.submit("pin/r1/state", DeviceStatus(robot_id="r1", seq=i, t_ns=t, state=state, reason="x",
+                                                   abort_latched=state is DeviceState.ABORTED, depth_m=0.05,
+                                                   overruns=0, missed_can_cycles=0))
+    for i in range(3):  # events a few ms apart: each one shown
+        viewer.submit("pin/r1/events", Event(robot_id="r1", seq=i, t_ns=t0 + i * 1_000_000, kind=EventKind.INFO,
+                                             state=DeviceState.INSERTING, detail=f"event {i}"))
+    viewer.close()
+    assert viewer.dropped == 0
+    store = RrdReader(str(tmp_path / "v.rrd")).store()
+    headings = rrd_table(store, "/telemetry/heading_deg/r1")
+    assert headings.num_rows == 10
+    states = rrd_table(store, "/state/r1").column("StateChange:state").to_pylist()
+    assert [s for s in states if s] == [["INSERTING"], ["ABORTED"]]
+    texts = " ".join(str(t) for t in rrd_table(store, "/events").column("TextLog:text").to_pylist())
+    assert all(f"event {i}" in texts for i in range(3))
+
+
+def test_the_intake_records_a_burst_in_order_and_its_arrival_after_its_sending(router: tuple[zenoh.Session, str],
+                                                                                tmp_path: Path) -> None:
+    session, endpoint = router
+    with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as client:
+        station = Station(client, robot="*", out_dir=tmp_path, monitor_id="s1", metadata={}, rrd=False,
+                          foxglove=False).start()
+        wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/s1"), 10, "the station's token")
+        time.sleep(0.5)  # the subscription reaches the router
+        pubs = {r: session.declare_publisher(f"pin/{r}/heading") for r in ("a", "b")}
+        n = 3000
+        for i in range(n):  # as fast as Zenoh takes them: the intake gets them in batches
+            for r, pub in pubs.items():
+                pub.put(_heading(r, i, time.time_ns()))
+        wait_for(lambda: all(station.recorder.stats.get(f"pin/{r}/heading") is not None
+                             and station.recorder.stats[f"pin/{r}/heading"].count == n for r in pubs),
+                 30, "every sample recorded")
+        summary = station.close()
+    assert all(summary.per_key[f"pin/{r}/heading"].gaps == 0 for r in ("a", "b"))
+    with open(summary.path, "rb") as f:
+        for _s, channel, m in make_reader(f).iter_messages(topics=["pin/a/heading", "pin/b/heading"],
+                                                           log_time_order=False):
+            assert m.log_time >= m.publish_time, channel.topic  # stamped on arrival, after its t_ns
+    assert station.recorder.backlog == 0
