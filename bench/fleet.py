@@ -11,10 +11,10 @@ changes, commands, alarms); the emulator sends one every 1/``--events-hz`` s (de
 any real insertion's). All go with the device's QoS, stamped with ``t_ns`` when published. Each
 emulated robot holds the device's liveliness token and answers its ``info`` queryable (which the
 station's clock probe uses). They are not the control loop: their CPU is theirs and is left out of
-the station's figure. The routers are ``pin-monitor router`` processes (a Python session in router
-mode: zenohd is not installable here); the emulators connect to the first, the station
-(``pin-monitor record --robot '*'``, MCAP, .rrd and the Foxglove channels, as by default) to the
-last. Everything shares the two cores.
+the station's figure, which counts the station's view process too. The routers are ``pin-monitor
+router`` processes (a Python session in router mode: zenohd is not installable here); the emulators
+connect to the first, the station (``pin-monitor record --robot '*'``, MCAP, .rrd and the Foxglove
+channels, as by default) to the last. Everything shares the two cores.
 
 For each N: loss (messages sent that the recording lacks, from each key's sequence numbers),
 device-to-station latency p50/p99 (each recorded message's arrival minus its ``t_ns``: one host, one
@@ -139,10 +139,10 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
             time.sleep(2.0)  # the emulators' own start (1.5 s) and the first messages
             station = procs.procs["monitor"].pid
             routers = [procs.procs[f"router{i}"].pid for i in range(hops)]
-            c0, r0, t0 = cpu_seconds(station), sum(cpu_seconds(p) for p in routers), time.monotonic()
+            c0, r0, t0 = cpu_seconds(station, children=True), sum(cpu_seconds(p) for p in routers), time.monotonic()
             e0 = sum(cpu_seconds(e.pid) for e in emulators)
             time.sleep(max(1.0, seconds - 1.5))
-            c1, r1, t1 = cpu_seconds(station), sum(cpu_seconds(p) for p in routers), time.monotonic()
+            c1, r1, t1 = cpu_seconds(station, children=True), sum(cpu_seconds(p) for p in routers), time.monotonic()
             e1 = sum(cpu_seconds(e.pid) for e in emulators)
             sent: dict[str, int] = {}  # per robot, all keys
             for e in emulators:

@@ -69,11 +69,21 @@ def liveliness_present(session: zenoh.Session, selector: str) -> bool:
     return any(r.ok is not None for r in session.liveliness().get(selector, timeout=0.5))
 
 
-def cpu_seconds(pid: int) -> float:
-    """A process's user + system CPU time so far (from /proc), in seconds."""
+def cpu_seconds(pid: int, *, children: bool = False) -> float:
+    """A process's user + system CPU time so far (from /proc), in seconds; with ``children``, its live
+    child processes' too (the station's view runs in one)."""
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    total = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    if children:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            try:
+                with open(f"/proc/{pid}/task/{task}/children") as f:
+                    kids = [int(c) for c in f.read().split()]
+            except OSError:
+                continue
+            total += sum(cpu_seconds(k, children=True) for k in kids)
+    return total
 
 
 def port_open(port: int) -> bool:

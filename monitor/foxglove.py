@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any, ClassVar
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from monitor.errors import ConfigError
@@ -220,9 +221,10 @@ def _sphere(xyz: Iterable[float], diameter_m: float, color: FgColor) -> FgSphere
                              size=FgVector3(x=diameter_m, y=diameter_m, z=diameter_m), color=color)
 
 
-def _line(points: Iterable[Iterable[float]], thickness_m: float, color: FgColor) -> FgLinePrimitive:
+def _line(points: np.ndarray | Iterable[Iterable[float]], thickness_m: float, color: FgColor) -> FgLinePrimitive:
+    rows = points.tolist() if isinstance(points, np.ndarray) else points  # plain floats: validated in one pass
     return FgLinePrimitive(type=LineType.LINE_STRIP, pose=_ORIGIN, thickness=thickness_m, scale_invariant=False,
-                           points=[FgVector3(x=float(x), y=float(y), z=float(z)) for x, y, z in points], color=color)
+                           points=[{"x": x, "y": y, "z": z} for x, y, z in rows], color=color)
 
 
 class FoxgloveScene:

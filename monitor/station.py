@@ -14,7 +14,7 @@ from monitor.links import LinkMonitor
 from monitor.operator import CommandResult, Operator
 from monitor.recorder import ChannelSink, RecordingSummary, SessionRecorder
 from monitor.records import MonitorEventKind
-from monitor.viewer import RerunViewer
+from monitor.viewproc import ViewProcess
 from protocol import keys
 from protocol.codec import decode
 from protocol.errors import DecodeError
@@ -86,7 +86,7 @@ class Station:
         if channel_sink is not None:
             self.recorder.add_channel_sink(channel_sink)
         self.viewer = (
-            RerunViewer(self.out_dir / f"{stem}.rrd", recording_id=metadata.get("session_id", monitor_id),
+            ViewProcess(self.out_dir / f"{stem}.rrd", recording_id=metadata.get("session_id", monitor_id),
                         rate_hz=view_rate_hz, live=live) if rrd else None
         )
         if self.viewer is not None:

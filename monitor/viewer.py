@@ -3,9 +3,11 @@
 Left, the 3D scene in millimetres: the planned line, the target, the needle (drawn from the tip
 pose and heading) and its tip. Right, over device time: lateral tip error (x, y), depth vs target,
 the F/T force, tip heading, and the device's events. Logging costs about 0.6 ms per full frame
-(middleware.md), so telemetry is decimated to ``rate_hz`` per robot; events and state changes are
-logged every time. The view runs on its own thread behind a bounded queue: if it falls behind it
-drops telemetry (counted), never the recording.
+(middleware.md), so telemetry is decimated to ``rate_hz`` per robot (:class:`ViewGate`); events and
+state changes are logged every time, the plots' rows are buffered and sent in columns every
+:data:`SERIES_FLUSH_S`, and the target is drawn when it changes. The view runs on its own thread
+behind a bounded queue: if it falls behind it drops telemetry (counted), never the recording. The
+station runs it in a process of its own (:mod:`monitor.viewproc`).
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from protocol.messages import ControllerStatus, DeviceStatus, Event, Heading, Me
 
 logger = logging.getLogger(__name__)
 
+#: The plots' rows are sent this often, in columns (the 3D scene and the events at once).
+SERIES_FLUSH_S = 0.25
 _LEVEL = {"alarm": "ERROR", "state_change": "INFO", "command": "INFO", "info": "DEBUG"}
 _STOPPED = ("ABORTED", "FAULT")
 
@@ -94,13 +98,50 @@ def needle_points_mm(tip: TipPose, n: int = 20) -> np.ndarray:
     return needle_points_m(tip, n) * 1e3
 
 
+def _due(book: dict[tuple[str, str], int], min_dt_ns: int, robot: str, kind: str, t_ns: int) -> bool:
+    """Whether ``kind`` of ``robot`` is due at ``t_ns``, at most one per ``min_dt_ns`` (noted if so; a
+    clock that went back, a restarted device or a looped replay, is due at once)."""
+    last = book.get((robot, kind))
+    if last is not None and 0 <= t_ns - last < min_dt_ns:
+        return False
+    book[(robot, kind)] = t_ns
+    return True
+
+
+class ViewGate:
+    """Which messages the view shows: telemetry at most ``rate_hz`` per robot and kind, the MPC's plans
+    apart from its periods; every state change and every event. Checked by the sender, before any
+    queue: the recorder's thread pays one comparison for a message the view would not draw, instead of
+    a queue operation (not thread-safe: one caller)."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self._min_dt_ns = int(1e9 / rate_hz)
+        self._last_ns: dict[tuple[str, str], int] = {}
+        self._state: dict[str, str] = {}
+
+    def wanted(self, msg: Message) -> bool:
+        robot = msg.robot_id
+        if isinstance(msg, DeviceStatus):
+            state = msg.state.value
+            if self._state.get(robot) != state:
+                self._state[robot] = state
+                self._last_ns[(robot, "status")] = msg.t_ns
+                return True
+            return _due(self._last_ns, self._min_dt_ns, robot, "status", msg.t_ns)
+        if isinstance(msg, TipPose | Wrench | Heading | ControllerStatus | SimTruth):
+            kind = "plan" if isinstance(msg, ControllerStatus) and msg.predicted_tip_path_m else type(msg).__name__
+            return _due(self._last_ns, self._min_dt_ns, robot, kind, msg.t_ns)
+        return True  # events, and anything the view does not know: it decides
+
+
 class RerunViewer:
     """Feed decoded messages with :meth:`submit` (non-blocking, from the recorder thread)."""
 
     def __init__(self, rrd_path: Path, *, recording_id: str, rate_hz: float = 30.0, max_queue: int = 2000,
-                 live: str | None = None) -> None:
+                 live: str | None = None, gated: bool = True) -> None:
         """``live``: None (only the .rrd), ``"spawn"`` (the native viewer too) or a gRPC URL of a viewer
-        or of ``rerun --serve-web --bind 127.0.0.1`` to stream to as well."""
+        or of ``rerun --serve-web --bind 127.0.0.1`` to stream to as well; ``gated``: apply the
+        :class:`ViewGate` in :meth:`submit` (False: the sender did already)."""
         self.path = Path(rrd_path)
         self._rec = rr.RecordingStream("pin_monitor", recording_id=recording_id)
         sinks: list[object] = [rr.FileSink(str(self.path))]
@@ -116,8 +157,10 @@ class RerunViewer:
         self._min_dt_ns = int(1e9 / rate_hz)
         self._queue: queue.Queue[tuple[str, Message | LinkStats | str] | None] = queue.Queue(maxsize=max_queue)
         self._last_ns: dict[tuple[str, str], int] = {}  # the view thread's (drive efforts)
-        self._last_submitted: dict[tuple[str, str], int] = {}  # submit's gate (the caller's thread)
-        self._submitted_state: dict[str, str] = {}
+        self._series: dict[str, tuple[list[int], list[list[float]]]] = {}  # entity -> times (ns), rows
+        self._series_flushed = time.monotonic()
+        self._drawn_target: dict[str, float] = {}
+        self._gate = ViewGate(rate_hz) if gated else None
         self._last_state: dict[str, str] = {}
         self._targets: dict[str, float] = {}
         self._last_tip: dict[str, list[float]] = {}
@@ -174,7 +217,7 @@ class RerunViewer:
         Telemetry past the view's rate is left out here, before the queue: the caller (the recorder's
         thread) pays one comparison for it instead of a queue operation, and the view's thread never
         sees it. Events, state changes and the MPC's plans always go (each at its own rate)."""
-        if not self._wanted(msg):
+        if self._gate is not None and not self._gate.wanted(msg):
             return
         try:
             self._queue.put_nowait((key, msg))
@@ -196,15 +239,40 @@ class RerunViewer:
 
     # --- the view thread ------------------------------------------------------------------------
 
+    def _scalars(self, entity: str, t_ns: int, values: list[float]) -> None:
+        """A row of a time series, sent with the entity's other rows by :meth:`_flush_series`."""
+        times, rows = self._series.setdefault(entity, ([], []))
+        times.append(t_ns)
+        rows.append(values)
+
+    def _flush_series(self) -> None:
+        """Every buffered time series in one ``send_columns`` per entity: about 0.4 µs a row against
+        36 µs for a ``log`` of one (middleware.md), the difference between a fifth of a core and
+        nothing for a fleet."""
+        series, self._series = self._series, {}
+        self._series_flushed = time.monotonic()
+        for entity, (times, rows) in series.items():
+            try:
+                self._rec.send_columns(entity, indexes=[rr.TimeColumn("device_time", timestamp=np.array(
+                    times, dtype="datetime64[ns]"))], columns=rr.Scalars.columns(scalars=np.array(rows, dtype=float)))
+            except Exception:  # a view problem must never take the monitor down
+                logger.exception("rerun send_columns failed for %s", entity)
+
     def _run(self) -> None:
         while True:
-            item = self._queue.get()
+            if self._series and time.monotonic() - self._series_flushed >= SERIES_FLUSH_S:
+                self._flush_series()
+            try:
+                item = self._queue.get(timeout=SERIES_FLUSH_S)
+            except queue.Empty:
+                continue
             with self._notes_lock:
                 notes = list(self._notes)
                 self._notes.clear()
             for note in notes:
                 self._safe_log(note)
             if item is None:
+                self._flush_series()
                 return
             if item[0]:
                 self._safe_log(item)
@@ -215,29 +283,8 @@ class RerunViewer:
         except Exception:  # a view problem must never take the monitor down
             logger.exception("rerun logging failed for %s", item[0])
 
-    def _due(self, robot: str, kind: str, t_ns: int, last_ns: dict[tuple[str, str], int] | None = None) -> bool:
-        """Whether ``kind`` of ``robot`` is due at ``t_ns`` at the view's rate (and note it if so)."""
-        book = self._last_ns if last_ns is None else last_ns
-        last = book.get((robot, kind))
-        if last is not None and 0 <= t_ns - last < self._min_dt_ns:
-            return False
-        book[(robot, kind)] = t_ns
-        return True
-
-    def _wanted(self, msg: Message) -> bool:
-        """The gate of :meth:`submit` (the caller's thread; its own book of times)."""
-        robot = msg.robot_id
-        if isinstance(msg, DeviceStatus):
-            state = msg.state.value
-            if self._submitted_state.get(robot) != state:
-                self._submitted_state[robot] = state
-                self._last_submitted[(robot, "status")] = msg.t_ns
-                return True
-            return self._due(robot, "status", msg.t_ns, self._last_submitted)
-        if isinstance(msg, TipPose | Wrench | Heading | ControllerStatus | SimTruth):
-            kind = "plan" if isinstance(msg, ControllerStatus) and msg.predicted_tip_path_m else type(msg).__name__
-            return self._due(robot, kind, msg.t_ns, self._last_submitted)
-        return True  # events, and anything the view does not know: it decides
+    def _due(self, robot: str, kind: str, t_ns: int) -> bool:
+        return _due(self._last_ns, self._min_dt_ns, robot, kind, t_ns)
 
     def _draw_fleet(self, *, force: bool = False) -> None:
         """The fleet table, at most twice a second unless something a clinician must see changed."""
@@ -257,6 +304,15 @@ class RerunViewer:
         rec.log(f"telemetry/drive_effort/{robot}", rr.SeriesLines(names=["F_u rail (N)", "M_u rotation (N mm)"]),
                 static=True)
         rec.log(f"telemetry/latency_ms/{robot}", rr.SeriesLines(names=["p50", "p99"]), static=True)
+        # the 3D entities' style, once: each frame then logs only where things are (Rerun keeps the
+        # components it is not given, and converting colours and radii was a third of the view's cost)
+        base = f"world/{robot}"
+        rec.log(f"{base}/needle", rr.LineStrips3D.from_fields(radii=0.3, colors=[180, 180, 190]), static=True)
+        rec.log(f"{base}/tip", rr.Points3D.from_fields(radii=0.6, colors=[230, 80, 60]), static=True)
+        rec.log(f"{base}/force", rr.Arrows3D.from_fields(colors=[240, 200, 40]), static=True)
+        rec.log(f"{base}/predicted", rr.LineStrips3D.from_fields(radii=0.15, colors=[80, 160, 255]), static=True)
+        rec.log(f"{base}/true_tip", rr.Points3D.from_fields(radii=0.5, colors=[255, 255, 255],
+                                                            labels=["true tip (sim)"]), static=True)
         self._robots.add(robot)
 
     def _log(self, key: str, msg: Message | LinkStats | str) -> None:
@@ -271,9 +327,8 @@ class RerunViewer:
             if msg.robot_id not in self._robots:
                 self._static(msg.robot_id)
             if msg.latency_p50_ms is not None and msg.latency_p99_ms is not None:
-                self._rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
-                self._rec.log(f"telemetry/latency_ms/{msg.robot_id}", rr.Scalars([msg.latency_p50_ms,
-                                                                                  msg.latency_p99_ms]))
+                self._scalars(f"telemetry/latency_ms/{msg.robot_id}", msg.t_ns,
+                              [msg.latency_p50_ms, msg.latency_p99_ms])
             self._draw_fleet()
             return
         if key in ("alarm", "monitor"):
@@ -315,10 +370,9 @@ class RerunViewer:
                 rec.log(f"state/{robot}", rr.StateChange(state=msg.state.value))
                 self.logged += 1
             if msg.drives and self._due(robot, "drives", msg.t_ns):
-                rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
                 efforts = {d.name: d.effort for d in msg.drives}
-                rec.log(f"telemetry/drive_effort/{robot}",
-                        rr.Scalars([efforts.get("rail", 0.0), efforts.get("rotation", 0.0) * 1e3]))
+                self._scalars(f"telemetry/drive_effort/{robot}", msg.t_ns,
+                              [efforts.get("rail", 0.0), efforts.get("rotation", 0.0) * 1e3])
             return
         # telemetry arrives decimated to the view's rate (submit's gate; the MPC's 20 Hz plans apart)
         rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
@@ -327,37 +381,36 @@ class RerunViewer:
             p = msg.pose.position
             target = msg.target_depth_m if msg.target_depth_m is not None else self._targets.get(robot)
             base = f"world/{robot}"
-            rec.log(f"{base}/needle", rr.LineStrips3D([needle_points_mm(msg)], radii=0.3, colors=[180, 180, 190]))
+            rec.log(f"{base}/needle", rr.LineStrips3D([needle_points_mm(msg)]))  # styled once, static
             self._last_tip[robot] = [p.x * 1e3, p.y * 1e3, p.z * 1e3]
-            rec.log(f"{base}/tip", rr.Points3D([self._last_tip[robot]], radii=0.6, colors=[230, 80, 60]))
-            if target is not None:
+            rec.log(f"{base}/tip", rr.Points3D([self._last_tip[robot]]))
+            if target is not None and self._drawn_target.get(robot) != target:  # drawn again when it moves
+                self._drawn_target[robot] = target
                 rec.log(f"{base}/target", rr.Points3D([[0.0, 0.0, target * 1e3]], radii=0.8, colors=[60, 200, 90]))
                 rec.log(f"{base}/planned", rr.LineStrips3D([[[0, 0, 0], [0, 0, target * 1e3]]], radii=0.1,
                                                            colors=[60, 200, 90]))
-            rec.log(f"telemetry/lateral_error_mm/{robot}", rr.Scalars([p.x * 1e3, p.y * 1e3]))
-            rec.log(f"telemetry/depth_mm/{robot}", rr.Scalars([msg.depth_m * 1e3, (target or 0.0) * 1e3]))
+            self._scalars(f"telemetry/lateral_error_mm/{robot}", msg.t_ns, [p.x * 1e3, p.y * 1e3])
+            self._scalars(f"telemetry/depth_mm/{robot}", msg.t_ns, [msg.depth_m * 1e3, (target or 0.0) * 1e3])
         elif isinstance(msg, Wrench):
             f = msg.force_n
-            rec.log(f"telemetry/force_n/{robot}", rr.Scalars([f.x, f.y, f.z]))
+            self._scalars(f"telemetry/force_n/{robot}", msg.t_ns, [f.x, f.y, f.z])
             tip = self._last_tip.get(robot)
             if tip is not None:  # lateral force at the base, drawn at the tip (10 mm per 0.1 N)
-                rec.log(f"world/{robot}/force", rr.Arrows3D(origins=[tip], vectors=[[f.x * 100, f.y * 100, 0.0]],
-                                                            colors=[240, 200, 40]))
+                rec.log(f"world/{robot}/force", rr.Arrows3D(origins=[tip], vectors=[[f.x * 100, f.y * 100, 0.0]]))
         elif isinstance(msg, ControllerStatus):
-            rec.log(f"telemetry/solve_ms/{robot}", rr.Scalars([msg.compute_time_s * 1e3]))
+            self._scalars(f"telemetry/solve_ms/{robot}", msg.t_ns, [msg.compute_time_s * 1e3])
             if msg.predicted_tip_path_m:  # the MPC's plan: where it expects the tip over its horizon
                 path = [[p.x * 1e3, p.y * 1e3, p.z * 1e3] for p in msg.predicted_tip_path_m]
-                rec.log(f"world/{robot}/predicted", rr.LineStrips3D([path], radii=0.15, colors=[80, 160, 255]))
+                rec.log(f"world/{robot}/predicted", rr.LineStrips3D([path]))
         elif isinstance(msg, Heading):
-            rec.log(f"telemetry/heading_deg/{robot}", rr.Scalars([math.degrees(msg.deviation_rad),
-                                                         math.degrees(msg.heading_x_rad),
-                                                         math.degrees(msg.heading_y_rad)]))
+            self._scalars(f"telemetry/heading_deg/{robot}", msg.t_ns, [math.degrees(msg.deviation_rad),
+                                                                        math.degrees(msg.heading_x_rad),
+                                                                        math.degrees(msg.heading_y_rad)])
         elif isinstance(msg, SimTruth):  # sim only: the true tip beside the device's estimate, labelled
             t = msg.tip_m
-            rec.log(f"world/{robot}/true_tip", rr.Points3D([[t.x * 1e3, t.y * 1e3, t.z * 1e3]], radii=0.5,
-                                                           colors=[255, 255, 255], labels=["true tip (sim)"]))
-            rec.log(f"telemetry/true_lateral_error_mm/{robot}",
-                    rr.Scalars([(t.x - msg.target_m.x) * 1e3, (t.y - msg.target_m.y) * 1e3]))
+            rec.log(f"world/{robot}/true_tip", rr.Points3D([[t.x * 1e3, t.y * 1e3, t.z * 1e3]]))
+            self._scalars(f"telemetry/true_lateral_error_mm/{robot}", msg.t_ns,
+                          [(t.x - msg.target_m.x) * 1e3, (t.y - msg.target_m.y) * 1e3])
         else:
             return
         self.logged += 1

@@ -49,12 +49,27 @@ def _drive_insertion(stack: Stack, depth_m: float = 0.04) -> None:
         op.close()
 
 
+def _children(pid: int) -> list[int]:
+    kids: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        kids += [int(c) for c in (task / "children").read_text().split()]
+    return kids
+
+
 def test_kill_9_of_the_monitor_loses_at_most_the_last_second(stack: Stack, tmp_path: Path) -> None:
     _drive_insertion(stack)
     time.sleep(3.0)
-    stack.procs.procs["monitor"].kill()  # SIGKILL: no chance to finish the file
-    stack.procs.procs["monitor"].wait()
+    monitor = stack.procs.procs["monitor"]
+    views = [c for c in _children(monitor.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+    assert len(views) == 1  # the Rerun view's own process
+    monitor.kill()  # SIGKILL: no chance to finish the file
+    monitor.wait()
     t_kill = time.time_ns()
+    # the view's process does not outlive the station: it finishes its .rrd and ends
+    wait_for(lambda: not Path(f"/proc/{views[0]}").exists() or "Z" in Path(f"/proc/{views[0]}/stat").read_text()
+             .rsplit(")", 1)[1].split()[0], 10, "the view's process to end")
+    tips_in_view = rrd_table(RrdReader(str(stack.out / "session.rrd")).store(), "/world/r1/tip")
+    assert tips_in_view.num_rows > 2.0 * 10  # seconds of the view's 30 Hz, read back with Rerun's reader
     broken = stack.out / "session.mcap"
     with open(broken, "rb") as f, pytest.raises(Exception):  # noqa: B017 - no footer: the reader refuses it
         make_reader(f).get_summary()

@@ -10,8 +10,8 @@ import hashlib
 import json
 import os
 import re
+import signal
 import subprocess
-import threading
 import time
 from collections.abc import Iterator
 from datetime import datetime
@@ -153,11 +153,10 @@ def test_a_writer_killed_by_an_injected_exception_withdraws_the_token_and_leaves
 def test_a_viewer_that_never_reads_costs_the_recording_nothing(router: tuple[zenoh.Session, str],
                                                               tmp_path: Path) -> None:
     session, endpoint = router
-    release = threading.Event()
     with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as client:
         station = Station(client, robot="r1", out_dir=tmp_path, monitor_id="s1", metadata={}, rrd=True)
-        assert station.viewer is not None
-        station.viewer._log = lambda *_a: release.wait()  # type: ignore[method-assign]  # stalled for good
+        assert station.viewer is not None and station.viewer.pid is not None
+        os.kill(station.viewer.pid, signal.SIGSTOP)  # the view's process stalled for good
         station.start()
         wait_for(lambda: liveliness_present(session, "pin/r1/alive/monitor/s1"), 10, "the station's token")
         pub = session.declare_publisher("pin/r1/heading")
@@ -170,7 +169,7 @@ def test_a_viewer_that_never_reads_costs_the_recording_nothing(router: tuple[zen
                 time.sleep(0.002)
         wait_for(lambda: station.recorder.stats.get("pin/r1/heading") is not None
                  and station.recorder.stats["pin/r1/heading"].count == n, 20, "every sample recorded")
-        release.set()
+        os.kill(station.viewer.pid, signal.SIGCONT)
         summary = station.close()
     assert summary.per_key["pin/r1/heading"].count == n and summary.per_key["pin/r1/heading"].gaps == 0
     assert summary.dropped == 0 and station.viewer.dropped > 0  # the view dropped (counted), the record did not
