@@ -10,7 +10,8 @@
     pin-monitor sessions DIR [--json]                 a station's recordings: state, error, alarms, status
     pin-monitor report SESSION.mcap|DIR [--out FILE.html] [--tolerance-mm 1]
                                                       one self-contained HTML report (a table for a DIR)
-    pin-monitor pki init DIR --robot r1 --station s1 [--observer o1] [--imager r1]   a site's identities
+    pin-monitor pki init DIR --robot r1 --station s1 [--observer o1] [--imager r1] [--edge h1=r1]
+                                                      a site's identities (and edge routers)
     pin-monitor pki add|renew|revoke DIR ...          enrol, re-issue or remove identities later
     pin-monitor router --zenoh-config DIR/router.json5  the site's Zenoh router with its access control
     pin-monitor igtl --robot r1 [--port 18944] [--registration FILE] [--polydata]
@@ -142,6 +143,9 @@ def _parser() -> argparse.ArgumentParser:
         a.add_argument("--station", action="append", default=[], help="a station.S identity: it may command")
         a.add_argument("--observer", action="append", default=[], help="an observer.O identity: read-only")
         a.add_argument("--imager", action="append", default=[], help="an imager.R identity: R's tip fixes")
+        a.add_argument("--edge", action="append", default=[], metavar="EDGE=ROBOT[,ROBOT...]",
+                       help="an edge router router.EDGE on those robots' PC, joined to the site router; their "
+                            "devices and imagers connect to it (repeatable)")
         a.add_argument("--days", type=int, default=365, help="certificate validity (default 365)")
         if name == "init":
             a.add_argument("--endpoint", action="append", default=[], metavar="tls/HOST:PORT",
@@ -540,13 +544,15 @@ def _pki(ns: argparse.Namespace) -> int:
     try:
         if ns.pki_command in ("init", "add"):
             ids = pki.identities_from(robots=ns.robot, stations=ns.station, observers=ns.observer, imagers=ns.imager)
+            edges = pki.parse_edges(ns.edge)
             if ns.pki_command == "init":
                 site = pki.init(ns.dir, ids, endpoints=ns.endpoint or [pki.DEFAULT_ENDPOINT],
-                                router_hosts=ns.router_host, ca_cert=ns.ca_cert, ca_key=ns.ca_key, days=ns.days)
+                                router_hosts=ns.router_host, ca_cert=ns.ca_cert, ca_key=ns.ca_key, days=ns.days,
+                                edges=edges)
                 new = sorted(site.identities)
             else:
                 site = pki.Site.load(ns.dir)
-                new = pki.add(site, ids, days=ns.days)
+                new = pki.add(site, ids, days=ns.days, edges=edges)
                 if new:
                     print("restart the router to load the new policy (zenoh#2169)")
         else:
@@ -562,7 +568,7 @@ def _pki(ns: argparse.Namespace) -> int:
         print(f"pin-monitor pki: {exc}", file=sys.stderr)
         return 2
     for ident in new:
-        cfg = "router.json5" if ident.role == "router" else f"{ident.common_name}.json5"
+        cfg = "router.json5" if ident == pki.Identity("router") else f"{ident.common_name}.json5"
         print(f"{ns.pki_command} {ident.common_name}: {ns.dir / (ident.common_name + '.pem')}, {ns.dir / cfg}")
     return 0
 

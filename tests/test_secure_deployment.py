@@ -386,3 +386,44 @@ def test_an_authorised_imager_sending_4_mm_outliers_is_gated_and_the_target_is_s
     truth = json.loads((site.out / "truth.json").read_text())
     error_mm = math.hypot(truth["tip_x_m"] - truth["target_x_m"], truth["tip_y_m"] - truth["target_y_m"]) * 1e3
     assert error_mm <= 1.0, error_mm  # physics.md scenario B: max 1 mm
+
+
+def test_edge_routers_in_the_pki_hold_their_robots_and_are_revocable(tmp_path: Path) -> None:
+    d = tmp_path / "pki"
+
+    def pki_cmd(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*command("pin-monitor"), "pki", *args], capture_output=True, text=True, timeout=60,
+                              check=False)
+
+    assert pki_cmd("init", str(d), "--robot", "r3", "--station", "s1", "--imager", "r1", "--edge", "h1=r1",
+                   "--endpoint", "tls/10.0.0.1:7447").returncode == 0
+
+    def conf(name: str) -> zenoh.Config:
+        return zenoh.Config.from_file(str(d / f"{name}.json5"))
+
+    def subjects(name: str) -> list[str]:
+        return [s["id"] for s in json.loads(conf(name).get_json("access_control"))["subjects"]]
+
+    # r1's processes join their robot PC's edge router, which joins the site router as router.h1
+    assert json.loads(conf("device.r1").get_json("connect/endpoints")) == [pki.EDGE_ENDPOINT]
+    assert json.loads(conf("imager.r1").get_json("connect/endpoints")) == [pki.EDGE_ENDPOINT]
+    assert json.loads(conf("device.r3").get_json("connect/endpoints")) == ["tls/10.0.0.1:7447"]
+    edge = conf("router.h1")
+    assert json.loads(edge.get_json("connect/endpoints")) == ["tls/10.0.0.1:7447"]
+    assert json.loads(edge.get_json("listen/endpoints")) == [pki.EDGE_ENDPOINT]
+    assert json.loads(edge.get_json("transport/link/tls/connect_certificate")).endswith("router.h1.pem")
+    assert pki.identity_of_certificate(d / "router.h1.pem") == pki.Identity("router", "h1")
+    assert sorted(subjects("router.h1")) == ["device.r1", "imager.r1", "router"]
+    assert sorted(subjects("router")) == ["device.r3", "router.h1", "station.s1"]  # r1 only through h1
+    rules = {r["id"]: r for r in json.loads(conf("router").get_json("access_control"))["rules"]}
+    assert rules["router.h1-r1-publish"]["key_exprs"] == [f"pin/r1/{t}" for t in pki._DEVICE_TOPICS]
+    # a robot is behind one edge; a malformed --edge is refused, naming itself
+    again = pki_cmd("add", str(d), "--edge", "h2=r1")
+    assert again.returncode == 2 and "r1 is behind edge router h1" in again.stderr
+    bad = pki_cmd("add", str(d), "--edge", "h2")
+    assert bad.returncode == 2 and "--edge 'h2'" in bad.stderr
+    # revoking the edge: gone from the site's policy, and r1's device joins the site router again
+    assert pki_cmd("revoke", str(d), "router.h1").returncode == 0
+    assert not (d / "router.h1.json5").exists() and "router.h1" not in subjects("router")
+    assert json.loads(conf("device.r1").get_json("connect/endpoints")) == ["tls/10.0.0.1:7447"]
+    assert "device.r1" in subjects("router")
