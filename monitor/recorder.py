@@ -40,8 +40,9 @@ from protocol.messages import TOPIC_MESSAGES, Command, DeviceStatus, Event, Even
 
 logger = logging.getLogger(__name__)
 
-#: Called by the writer thread with every decoded message (the live view); must not block.
-MessageSink = Callable[[str, Message], None]
+#: Called by the writer thread with every decoded message and its payload as received (the live view);
+#: must not block.
+MessageSink = Callable[[str, Message, bytes], None]
 #: Called by the writer thread with every message it wrote, on any channel (the live Foxglove server):
 #: ``(topic, schema_name, schema_data, data, log_time_ns)``; must not block.
 ChannelSink = Callable[[str, str, bytes, bytes, int], None]
@@ -472,7 +473,7 @@ class SessionRecorder:
         elif isinstance(msg, Event) and msg.kind is EventKind.ALARM:
             self._alarms += 1
         if self._sink is not None:
-            self._sink(key, msg)
+            self._sink(key, msg, payload)
         if self._foxglove is not None:
             self._derive(lambda scene: scene.feed(msg), recv_t_ns)
 

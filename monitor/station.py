@@ -105,6 +105,7 @@ class Station:
         self._token: zenoh.LivelinessToken | None = None
         self._intake_thread: threading.Thread | None = None
         self._gc_pacing = gc_pacing
+        self._view_lost = False
 
     def start(self) -> Station:
         self.recorder.start()
@@ -149,12 +150,12 @@ class Station:
 
     # --- alarms ---------------------------------------------------------------------------------
 
-    def _on_message(self, key: str, msg: Message) -> None:
+    def _on_message(self, key: str, msg: Message, payload: bytes) -> None:
         """Every decoded message (recorder thread): feed the view, note when the tip pose was seen."""
         if key.endswith("/tip_pose"):
             self._last_tip[msg.robot_id] = time.monotonic()
         if self.viewer is not None:
-            self.viewer.submit(key, msg)
+            self.viewer.submit(key, msg, payload)
 
     def _on_recorder_failure(self, path: Path, exc: BaseException) -> None:
         """The recorder's writer failed (its thread, at once): nobody may insert unrecorded."""
@@ -225,6 +226,10 @@ class Station:
                     self._publish_links()
                 except Exception:  # noqa: BLE001 - the figures must never stop the stale and recorder alarms
                     logger.exception("the link figures failed; the watchdog goes on")
+            if self.viewer is not None and not self.viewer.alive and not self._view_lost and not self._stop.is_set():
+                self._view_lost = True  # the MCAP is the record: say so once, and go on recording
+                self.alarm(f"the Rerun view's process ended (exit code {self.viewer.exitcode}): the live view "
+                           f"is frozen, the recording goes on")
             if not self.recorder.alive and not self.failed.is_set() and not self._stop.is_set():
                 # the writer died without reaching its own failure path (not expected: it catches all)
                 self._on_recorder_failure(self.recorder.path, self.recorder.error or RuntimeError(

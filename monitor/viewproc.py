@@ -5,8 +5,8 @@ an 8-robot fleet at 30 Hz per robot; in the station's process it shared one GIL 
 the Zenoh intake, and every millisecond it held the GIL was latency of the samples behind it
 (``python -m bench.fleet --station-arg=--no-rrd`` shows the difference). :class:`ViewProcess` has
 :class:`~monitor.viewer.RerunViewer`'s interface; the sender applies the view's gate
-(:class:`~monitor.viewer.ViewGate`) and hands what passes to a spawned child (``fork`` after
-``zenoh.open`` hangs the child: middleware.md) through two bounded queues:
+(:class:`~monitor.viewer.ViewGate`) and hands what passes, as the bytes it arrived in, to a spawned
+child (``fork`` after ``zenoh.open`` hangs the child: middleware.md) through two bounded queues:
 
 - telemetry: dropped and counted when the view falls behind, never blocking the recorder;
 - notes (alarms, the monitor's events, link figures, focus): drained first by the child, so an
@@ -14,7 +14,8 @@ the Zenoh intake, and every millisecond it held the GIL was latency of the sampl
 
 The child ends when it is told to (:meth:`ViewProcess.close`, which finishes the .rrd), and also when
 the station dies however it dies: the kernel sends it SIGTERM (``PR_SET_PDEATHSIG``), on which it
-finishes the .rrd with what it has.
+finishes the .rrd with what it has. If the child itself dies, the station raises one alarm (the live
+view is frozen) and records on.
 """
 
 from __future__ import annotations
@@ -31,7 +32,11 @@ from typing import Any
 
 from monitor.records import LinkStats, MonitorEvent
 from monitor.viewer import ViewGate
-from protocol.messages import Message
+from protocol.codec import Decoder, encode
+from protocol.messages import TOPIC_MESSAGES, Message, TipPose
+
+#: Every message type the view is sent, by class name (the child decodes the payload again).
+TOPIC_TYPES: dict[str, type[Message]] = {cls.__name__: cls for cls in (*TOPIC_MESSAGES.values(), TipPose)}
 
 logger = logging.getLogger(__name__)
 
@@ -62,6 +67,7 @@ def _serve(rrd_path: str, recording_id: str, rate_hz: float, live: str | None, m
 
     viewer = RerunViewer(Path(rrd_path), recording_id=recording_id, rate_hz=rate_hz, live=live,
                          max_queue=max_queue, gated=False)
+    decoder = Decoder()
     try:
         while True:
             while True:  # notes first: an alarm is never behind telemetry
@@ -76,7 +82,10 @@ def _serve(rrd_path: str, recording_id: str, rate_hz: float, live: str | None, m
                 continue
             if item is None:
                 break
-            viewer.submit(*item)
+            key, type_name, payload = item
+            msg = decoder.decode(key, TOPIC_TYPES[type_name], payload)  # validated by the recorder already
+            if msg is not None:
+                viewer.submit(key, msg)
         while True:  # the notes sent before close
             try:
                 _dispatch(viewer, notes.get_nowait())
@@ -138,11 +147,16 @@ class ViewProcess:
     def alive(self) -> bool:
         return self._proc.is_alive()
 
-    def submit(self, key: str, msg: Message) -> None:
+    @property
+    def exitcode(self) -> int | None:
+        return self._proc.exitcode
+
+    def submit(self, key: str, msg: Message, payload: bytes | None = None) -> None:
+        """``payload``: ``msg`` as received (sent as it is: pickling the model costs 20 times more)."""
         if not self._gate.wanted(msg):
             return
         try:
-            self._telemetry.put_nowait((key, msg))
+            self._telemetry.put_nowait((key, type(msg).__name__, payload if payload is not None else encode(msg)))
         except queue.Full:
             self.dropped += 1
 
@@ -169,6 +183,10 @@ class ViewProcess:
         if self._closed:
             return
         self._closed = True
+        if not self._proc.is_alive():
+            logger.error("the Rerun view's process had ended (exit code %s): %s is as it left it",
+                         self._proc.exitcode, self.path)
+            return
         try:
             self._telemetry.put(None, timeout=2.0)
         except queue.Full:

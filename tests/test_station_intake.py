@@ -7,6 +7,8 @@ real .rrd read back with Rerun's reader; the intake test goes through a real Zen
 from __future__ import annotations
 
 import json
+import os
+import signal
 import time
 from pathlib import Path
 
@@ -97,3 +99,30 @@ def test_the_intake_records_a_burst_in_order_and_its_arrival_after_its_sending(r
                                                            log_time_order=False):
             assert m.log_time >= m.publish_time, channel.topic  # stamped on arrival, after its t_ns
     assert station.recorder.backlog == 0
+
+
+def test_a_view_process_that_dies_raises_one_alarm_and_the_recording_goes_on(router: tuple[zenoh.Session, str],
+                                                                             tmp_path: Path) -> None:
+    session, endpoint = router
+    with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as client:
+        station = Station(client, robot="r1", out_dir=tmp_path, monitor_id="s1", metadata={}, rrd=True,
+                          foxglove=False).start()
+        wait_for(lambda: liveliness_present(session, "pin/r1/alive/monitor/s1"), 10, "the station's token")
+        time.sleep(0.5)
+        pub = session.declare_publisher("pin/r1/heading")
+        assert station.viewer is not None and station.viewer.pid is not None
+        os.kill(station.viewer.pid, signal.SIGKILL)
+        for i in range(200):
+            pub.put(_heading("r1", i, time.time_ns()))
+            time.sleep(0.005)
+        wait_for(lambda: station.recorder.stats.get("pin/r1/heading") is not None
+                 and station.recorder.stats["pin/r1/heading"].count == 200, 10, "every sample recorded")
+        time.sleep(0.3)  # the watchdog's round
+        t0 = time.monotonic()
+        summary = station.close()
+        assert time.monotonic() - t0 < 5.0  # no wait for a view that is gone
+    assert summary.per_key["pin/r1/heading"].count == 200 and summary.per_key["pin/r1/heading"].gaps == 0
+    with open(summary.path, "rb") as f:
+        alarms = [json.loads(m.data)["detail"] for _s, _c, m in make_reader(f).iter_messages(topics=["monitor/events"])
+                  if json.loads(m.data)["kind"] == "alarm"]
+    assert len(alarms) == 1 and "Rerun view's process ended" in alarms[0] and "-9" in alarms[0]
