@@ -5,7 +5,8 @@
 Live: a real ``pin-monitor record`` process records what a separate publisher process sends at each
 paced aggregate rate (6 keys, the device's QoS), each rate under its own robot id; the MCAP is then
 read back and every key's sequence numbers are checked. Each ``--fsync`` period (s; 0: never, the
-OS's page cache only) gets its own recorder run. Offline: the recorder alone, fed in process.
+OS's page cache only) gets its own recorder run. Offline: the recorder alone, fed in process in the
+batches the station's intake hands it.
 Goal (issues 5 and 12): >= 20k msg/s live with zero loss, with fsync on.
 """
 
@@ -24,6 +25,7 @@ from mcap.reader import make_reader
 
 from bench.stack import Procs, command, cpu_model, free_port, liveliness_present, wait_for, zenoh_config
 from monitor.recorder import SessionRecorder
+from monitor.station import INTAKE_BATCH
 from protocol import codec
 from protocol.messages import Heading
 
@@ -109,12 +111,14 @@ def offline(n: int) -> None:
                                          heading_y_rad=0.0, deviation_rad=0.0, bevel_angle_rad=0.0)) for i in range(n)]
         rec = SessionRecorder(Path(tmp) / "s.mcap", metadata={}).start()
         t0 = time.perf_counter()
-        for p in payloads:
-            rec.submit_sample("pin/r1/heading", p, time.time_ns())
+        for k in range(0, n, INTAKE_BATCH):  # in the station intake's batches
+            now = time.time_ns()
+            rec.submit_samples([("pin/r1/heading", p, now) for p in payloads[k:k + INTAKE_BATCH]])
         summary = rec.close()
         took = time.perf_counter() - t0
         size = (Path(tmp) / "s.mcap").stat().st_size
-    print(f"offline recorder (decode + validate + sequence check + zstd MCAP): {summary.messages} messages in "
+    print(f"offline recorder (decode + validate + sequence check + zstd MCAP, batches of {INTAKE_BATCH}): "
+          f"{summary.messages} messages in "
           f"{took:.2f} s = {summary.messages / took:.0f} msg/s, {size / summary.messages:.0f} B/message on disk")
 
 
