@@ -189,15 +189,17 @@ class NonlinearMpc:
         s.lba[1] += u_now[1] / lim.max_rotation_speed_rad_s
         s.uba[1] += u_now[1] / lim.max_rotation_speed_rad_s
 
-    def _choose_linearisation_point(self) -> None:
-        """Start the RTI step from the cheapest of the shifted plan and two half turns of the bevel.
+    def _choose_linearisation_point(self) -> float:
+        """Start the RTI step from the cheapest of the shifted plan and two half turns of the bevel;
+        returns the chosen start's cost (which :meth:`_globalise` compares against).
 
         A Gauss-Newton step cannot leave a bevel pointing straight away from where it should: there
         the cost is at a maximum in phi and its gradient vanishes. Comparing the shifted plan with a
         half turn either way (their costs by rollout, about 20 us each) gets it out.
         """
         s, lim = self._solver, self._cfg.limits
-        best, best_cost = None, s.cost_of(s.U) * (1.0 - _SWITCH_MARGIN)
+        shifted_cost = s.cost_of(s.U)
+        best, best_cost = None, shifted_cost * (1.0 - _SWITCH_MARGIN)
         w_max = lim.max_rotation_speed_rad_s
         turn_steps = max(1, min(self._layout.horizon, math.ceil(math.pi / (w_max * self._dt))))
         for sign in (1.0, -1.0):
@@ -207,12 +209,14 @@ class NonlinearMpc:
             c = s.cost_of(cand)
             if c < best_cost:
                 best, best_cost = cand, c
-        if best is not None:
-            s.U[:] = best
-            s.lam_x[:] = 0.0
-            s.lam_a[:] = 0.0
+        if best is None:
+            return shifted_cost
+        s.U[:] = best
+        s.lam_x[:] = 0.0
+        s.lam_a[:] = 0.0
+        return best_cost
 
-    def _globalise(self) -> float | None:
+    def _globalise(self, cost_start: float | None = None) -> float | None:
         """Backtrack the RTI step when the full Gauss-Newton step raises the true cost; the fraction kept
         (None: a cost is not finite, and the step fails rather than apply a plan it cannot rate).
 
@@ -223,11 +227,14 @@ class NonlinearMpc:
         for 45 mm of one paper insertion (seed 1028 at 70 mm ended 1.91 mm off). A plan between the
         linearisation point and the QP's solution meets every bound both meet (the bounds are linear),
         so the step is halved until the rollout cost is no higher than at the start (at most four
-        rollouts, about 20 us each), else the start itself is kept.
+        rollouts, about 20 us each), else the start itself is kept. ``cost_start``: the start's cost,
+        when the caller has it already (from the same x0 and P).
         """
         s = self._solver
         start = s.U.copy()
-        cost_start, cost_full = s.cost_of(start), s.cost_of(s.U_new)
+        if cost_start is None:
+            cost_start = s.cost_of(start)
+        cost_full = s.cost_of(s.U_new)
         if not (math.isfinite(cost_start) and math.isfinite(cost_full)):
             return None
         if cost_full <= cost_start:
@@ -346,8 +353,7 @@ class NonlinearMpc:
         p[sc("lookahead")] = max(0.0, inputs.target_depth_m - s_end)
         p[sc("damping")] = self._mpc.step_damping
         self._bounds(v_ref, est.axial_force_n, u_now)
-        if self._rotation:
-            self._choose_linearisation_point()
+        cost_start = self._choose_linearisation_point() if self._rotation else None
         s.run()  # compiled: releases the GIL
         gate()
         self.solves += 1
@@ -355,7 +361,7 @@ class NonlinearMpc:
         kkt = float(s.kkt[0])
         if not (np.all(np.isfinite(u_new)) and math.isfinite(kkt)) or kkt > self._mpc.kkt_tolerance:
             return ControlOutput(0.0, 0.0, f"failed: QP not solved (KKT residual {kkt:.3g})", 0.0)
-        step = self._globalise()
+        step = self._globalise(cost_start)
         if step is None:
             return ControlOutput(0.0, 0.0, "failed: the plan's predicted cost is not finite", 0.0)
         v, w = float(u_new[0]), float(u_new[1]) if self._rotation else 0.0  # (the QP's zero is ~1e-17)
