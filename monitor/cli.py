@@ -68,6 +68,9 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--foxglove-tls-cert", type=Path, help="PEM certificate of the live Foxglove server")
     rec.add_argument("--foxglove-tls-key", type=Path, help="PEM key of the live Foxglove server")
     rec.add_argument("--view-rate-hz", type=float, default=30.0)
+    rec.add_argument("--intake-rt-priority", type=int, default=10, metavar="PRIO",
+                     help="SCHED_FIFO priority of the thread that takes the samples off Zenoh and stamps their "
+                          "arrival, where permitted (default 10, below the device's; 0: normal scheduling)")
     rec.add_argument("--gil-switch-interval-ms", type=float, default=1.0,
                      help="the longest the station's intake waits for the GIL while the recorder writes (Python's "
                           "default is 5 ms; each wait is latency of every sample behind it)")
@@ -268,6 +271,10 @@ def _record_checks(ns: argparse.Namespace, out: Path) -> str | None:
         return f"--split-s {ns.split_s}: at least 1"
     if ns.fsync_s < 0 or ns.min_free_mb < 0 or (ns.max_session_mb is not None and ns.max_session_mb <= 0):
         return "--fsync-s and --min-free-mb must be >= 0, --max-session-mb > 0"
+    if not 0 <= ns.intake_rt_priority <= 99:
+        return f"--intake-rt-priority {ns.intake_rt_priority}: from 0 to 99"
+    if not 0.05 <= ns.gil_switch_interval_ms <= 5.0:
+        return f"--gil-switch-interval-ms {ns.gil_switch_interval_ms:g}: from 0.05 to 5"
     try:
         out.mkdir(parents=True, exist_ok=True)
         free_mb = shutil.disk_usage(out).free / 1e6
@@ -312,10 +319,6 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
         web = WebViewer(web_port=ns.serve_web).start()
         live = web.grpc_url
         print(f"pin-monitor: web viewer on {web.url}", file=sys.stderr, flush=True)
-    if not 0.05 <= ns.gil_switch_interval_ms <= 5.0:
-        print(f"pin-monitor record: --gil-switch-interval-ms {ns.gil_switch_interval_ms:g}: from 0.05 to 5",
-              file=sys.stderr)
-        return 2
     sys.setswitchinterval(ns.gil_switch_interval_ms / 1e3)
     # A full collection of this heap (zenoh, rerun, pydantic, numpy: ~75k objects) holds every thread
     # for ~30 ms, and at a fleet's 20k messages a second CPython starts one every few seconds: the
@@ -331,7 +334,7 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
                               split_s=ns.split_s, live=live, fsync_period_s=ns.fsync_s or None,
                               max_bytes=int(ns.max_session_mb * 1e6) if ns.max_session_mb else None,
                               foxglove=not ns.no_foxglove, channel_sink=fox.submit if fox else None,
-                              gc_pacing=gc_pacing).start()
+                              gc_pacing=gc_pacing, intake_priority=ns.intake_rt_priority or None).start()
             gc_pacing.freeze()
         except (RecordingError, OSError) as exc:
             print(f"pin-monitor record: cannot record into {out}: {exc}", file=sys.stderr)

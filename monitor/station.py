@@ -19,7 +19,7 @@ from protocol import keys
 from protocol.codec import decode
 from protocol.errors import DecodeError
 from protocol.messages import CommandKind, DeviceInfo, Message
-from protocol.runtime import CollectorPacing
+from protocol.runtime import CollectorPacing, set_realtime
 
 logger = logging.getLogger(__name__)
 
@@ -63,10 +63,13 @@ class Station:
                  stale_after_s: float = 0.5, split_bytes: int | None = None, split_s: float | None = None,
                  live: str | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
                  max_queue: int = 200_000, foxglove: bool = True,
-                 channel_sink: ChannelSink | None = None, gc_pacing: CollectorPacing | None = None) -> None:
+                 channel_sink: ChannelSink | None = None, gc_pacing: CollectorPacing | None = None,
+                 intake_priority: int | None = None) -> None:
         """``channel_sink``: also handed every message as written (the live Foxglove server);
         ``gc_pacing``: the process's garbage collection, frozen by the caller, collected from the
-        station's watchdog (``protocol.runtime.CollectorPacing``)."""
+        station's watchdog (``protocol.runtime.CollectorPacing``); ``intake_priority``: SCHED_FIFO
+        priority of the intake thread where permitted (it stamps each sample's arrival: a thread
+        waiting for a core behind other processes is latency of every sample; None: normal)."""
         self._session = session
         self.robot = robot
         self.out_dir = Path(out_dir)
@@ -106,6 +109,7 @@ class Station:
         self._intake_thread: threading.Thread | None = None
         self._gc_pacing = gc_pacing
         self._view_lost = False
+        self._intake_priority = intake_priority
 
     def start(self) -> Station:
         self.recorder.start()
@@ -132,6 +136,7 @@ class Station:
         what has arrived since in one go; each sample is stamped when it is taken (its arrival at the
         station, the ring's wait included). It ends when the subscriber is undeclared."""
         rec = self.recorder
+        set_realtime(self._intake_priority, "station intake")
         try:
             while True:
                 s = ring.recv()

@@ -194,6 +194,8 @@ def test_recording_twice_into_one_folder_never_touches_the_first_file(router: tu
     (["--split-s", "0"], "--split-s 0.0: at least 1"),
     (["--split-mb", "-1"], "--split-mb -1.0: at least 0.1"),
     (["--min-free-mb", "1e12"], "below --min-free-mb"),
+    (["--intake-rt-priority", "120"], "--intake-rt-priority 120: from 0 to 99"),
+    (["--gil-switch-interval-ms", "50"], "--gil-switch-interval-ms 50: from 0.05 to 5"),
 ])
 def test_bad_recording_options_fail_at_start_with_the_option_named(tmp_path: Path, flags: list[str],
                                                                    message: str) -> None:
