@@ -30,6 +30,15 @@ def _heading(robot: str, seq: int, t_ns: int) -> bytes:
                                 deviation_rad=0.0, bevel_angle_rad=0.0))
 
 
+def _started(client: zenoh.Session, session: zenoh.Session, out: Path, *, robot: str, rrd: bool) -> Station:
+    """A station on ``client`` (no Foxglove channels), once ``session`` sees its token and its
+    subscription had time to reach the router."""
+    station = Station(client, robot=robot, out_dir=out, monitor_id="s1", metadata={}, rrd=rrd, foxglove=False).start()
+    wait_for(lambda: liveliness_present(session, f"pin/{robot}/alive/monitor/s1"), 10, "the station's token")
+    time.sleep(0.5)
+    return station
+
+
 def test_a_batch_past_the_bound_keeps_what_fits_and_counts_the_rest_per_key(tmp_path: Path) -> None:
     rec = SessionRecorder(tmp_path / "s.mcap", metadata={}, max_queue=100)
     t0 = time.time_ns()
@@ -80,10 +89,7 @@ def test_the_intake_records_a_burst_in_order_and_its_arrival_after_its_sending(r
                                                                                 tmp_path: Path) -> None:
     session, endpoint = router
     with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as client:
-        station = Station(client, robot="*", out_dir=tmp_path, monitor_id="s1", metadata={}, rrd=False,
-                          foxglove=False).start()
-        wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/s1"), 10, "the station's token")
-        time.sleep(0.5)  # the subscription reaches the router
+        station = _started(client, session, tmp_path, robot="*", rrd=False)
         pubs = {r: session.declare_publisher(f"pin/{r}/heading") for r in ("a", "b")}
         n = 3000
         for i in range(n):  # as fast as Zenoh takes them: the intake gets them in batches
@@ -105,10 +111,7 @@ def test_a_view_process_that_dies_raises_one_alarm_and_the_recording_goes_on(rou
                                                                              tmp_path: Path) -> None:
     session, endpoint = router
     with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as client:
-        station = Station(client, robot="r1", out_dir=tmp_path, monitor_id="s1", metadata={}, rrd=True,
-                          foxglove=False).start()
-        wait_for(lambda: liveliness_present(session, "pin/r1/alive/monitor/s1"), 10, "the station's token")
-        time.sleep(0.5)
+        station = _started(client, session, tmp_path, robot="r1", rrd=True)
         pub = session.declare_publisher("pin/r1/heading")
         assert station.viewer is not None and station.viewer.pid is not None
         os.kill(station.viewer.pid, signal.SIGKILL)
