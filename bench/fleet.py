@@ -140,9 +140,11 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
             station = procs.procs["monitor"].pid
             routers = [procs.procs[f"router{i}"].pid for i in range(hops)]
             c0, r0, t0 = cpu_seconds(station, children=True), sum(cpu_seconds(p) for p in routers), time.monotonic()
+            v0 = c0 - cpu_seconds(station)  # the station's child processes: its view
             e0 = sum(cpu_seconds(e.pid) for e in emulators)
             time.sleep(max(1.0, seconds - 1.5))
             c1, r1, t1 = cpu_seconds(station, children=True), sum(cpu_seconds(p) for p in routers), time.monotonic()
+            v1 = c1 - cpu_seconds(station)
             e1 = sum(cpu_seconds(e.pid) for e in emulators)
             sent: dict[str, int] = {}  # per robot, all keys
             for e in emulators:
@@ -177,7 +179,8 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
         "latency_p50_ms": percentile(latencies_ms, 0.5) if latencies_ms else None,
         "latency_p99_ms": percentile(latencies_ms, 0.99) if latencies_ms else None,
         "station_cpu_per_robot": (c1 - c0) / (t1 - t0) / n_robots,
-        "station_cpu": (c1 - c0) / (t1 - t0), "routers_cpu": (r1 - r0) / (t1 - t0),
+        "station_cpu": (c1 - c0) / (t1 - t0), "view_cpu": (v1 - v0) / (t1 - t0),
+        "routers_cpu": (r1 - r0) / (t1 - t0),
         "emulators_cpu": (e1 - e0) / (t1 - t0),
         "max_backlog": int(meta.get("summary", {}).get("max_backlog", "-1")),
         "clock_offset_ms_max_abs": max((abs(v) for v in offsets.values()), default=None),
@@ -199,7 +202,7 @@ def main() -> None:
           f"{ns.seconds:g} s, CPU {cpu_model()} "
           f"({os.cpu_count()} cores shared by everything):")
     print(f"  {'robots':>6} {'routers':>7} {'msg/s':>7} {'sent':>8} {'lost':>7} {'p50 ms':>7} {'p99 ms':>8} "
-          f"{'station CPU/robot':>17} {'station':>8} {'routers':>8} {'robots':>7} {'max backlog':>11} "
+          f"{'station CPU/robot':>17} {'station':>8} {'its view':>8} {'routers':>8} {'robots':>7} {'max backlog':>11} "
           f"{'|clock offset| ms':>17}")
     for n in sizes:
         for hops in (int(h) for h in ns.hops.split(",")):
@@ -211,6 +214,7 @@ def main() -> None:
             print(f"  {n:>6} {hops:>7} {r['msg_per_s']:>7.0f} {r['sent']:>8} {r['lost']:>7} "
                   f"{f(r['latency_p50_ms'], '.2f'):>7} {f(r['latency_p99_ms'], '.2f'):>8} "
                   f"{r['station_cpu_per_robot'] * 100:>16.1f}% {r['station_cpu'] * 100:>7.0f}% "
+                  f"{r['view_cpu'] * 100:>7.0f}% "
                   f"{r['routers_cpu'] * 100:>7.0f}% {r['emulators_cpu'] * 100:>6.0f}% {r['max_backlog']:>11} "
                   f"{f(r['clock_offset_ms_max_abs'], '.3f'):>17}", flush=True)
 

@@ -67,7 +67,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="the live Foxglove server's address (default 127.0.0.1; any other needs TLS)")
     rec.add_argument("--foxglove-tls-cert", type=Path, help="PEM certificate of the live Foxglove server")
     rec.add_argument("--foxglove-tls-key", type=Path, help="PEM key of the live Foxglove server")
-    rec.add_argument("--view-rate-hz", type=float, default=30.0)
+    rec.add_argument("--view-rate-hz", type=float, default=30.0, help="the view's plots, rows per robot per second")
+    rec.add_argument("--view-3d-rate-hz", type=float,
+                     help="the view's 3D scene (needle, tip, force, plan), frames per robot per second (default: "
+                          "--view-rate-hz for one robot, at most 15 with --robot '*'; the plots keep every row)")
     rec.add_argument("--intake-rt-priority", type=int, default=10, metavar="PRIO",
                      help="SCHED_FIFO priority of the thread that takes the samples off Zenoh and stamps their "
                           "arrival, where permitted (default 10, below the device's; 0: normal scheduling)")
@@ -261,6 +264,17 @@ def _keyboard(station, stop: threading.Event) -> None:  # noqa: ANN001
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
 
 
+#: The 3D scene's default rate per robot in a fleet view (``--robot '*'``): its 3D logs were a third of
+#: the view process's CPU, and the view a third of the station's, at 8 robots (bench.fleet).
+FLEET_SCENE_RATE_HZ = 15.0
+
+
+def _scene_rate_hz(ns: argparse.Namespace) -> float:
+    if ns.view_3d_rate_hz is not None:
+        return float(ns.view_3d_rate_hz)
+    return min(ns.view_rate_hz, FLEET_SCENE_RATE_HZ) if ns.robot == "*" else float(ns.view_rate_hz)
+
+
 def _record_checks(ns: argparse.Namespace, out: Path) -> str | None:
     """Why this recording may not start (None: it may): its options, and the space left."""
     import shutil
@@ -271,6 +285,8 @@ def _record_checks(ns: argparse.Namespace, out: Path) -> str | None:
         return f"--split-s {ns.split_s}: at least 1"
     if ns.fsync_s < 0 or ns.min_free_mb < 0 or (ns.max_session_mb is not None and ns.max_session_mb <= 0):
         return "--fsync-s and --min-free-mb must be >= 0, --max-session-mb > 0"
+    if not (0.0 < ns.view_rate_hz <= 500.0 and 0.0 < _scene_rate_hz(ns) <= 500.0):
+        return "--view-rate-hz and --view-3d-rate-hz: above 0, at most 500"
     if not 0 <= ns.intake_rt_priority <= 99:
         return f"--intake-rt-priority {ns.intake_rt_priority}: from 0 to 99"
     if not 0.05 <= ns.gil_switch_interval_ms <= 5.0:
@@ -334,7 +350,8 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
                               split_s=ns.split_s, live=live, fsync_period_s=ns.fsync_s or None,
                               max_bytes=int(ns.max_session_mb * 1e6) if ns.max_session_mb else None,
                               foxglove=not ns.no_foxglove, channel_sink=fox.submit if fox else None,
-                              gc_pacing=gc_pacing, intake_priority=ns.intake_rt_priority or None).start()
+                              gc_pacing=gc_pacing, intake_priority=ns.intake_rt_priority or None,
+                              view_scene_rate_hz=_scene_rate_hz(ns)).start()
             gc_pacing.freeze()
         except (RecordingError, OSError) as exc:
             print(f"pin-monitor record: cannot record into {out}: {exc}", file=sys.stderr)

@@ -64,12 +64,13 @@ class Station:
                  live: str | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
                  max_queue: int = 200_000, foxglove: bool = True,
                  channel_sink: ChannelSink | None = None, gc_pacing: CollectorPacing | None = None,
-                 intake_priority: int | None = None) -> None:
+                 intake_priority: int | None = None, view_scene_rate_hz: float | None = None) -> None:
         """``channel_sink``: also handed every message as written (the live Foxglove server);
         ``gc_pacing``: the process's garbage collection, frozen by the caller, collected from the
         station's watchdog (``protocol.runtime.CollectorPacing``); ``intake_priority``: SCHED_FIFO
         priority of the intake thread where permitted (it stamps each sample's arrival: a thread
-        waiting for a core behind other processes is latency of every sample; None: normal)."""
+        waiting for a core behind other processes is latency of every sample; None: normal);
+        ``view_scene_rate_hz``: the view's 3D scene per robot (default ``view_rate_hz``)."""
         self._session = session
         self.robot = robot
         self.out_dir = Path(out_dir)
@@ -90,7 +91,7 @@ class Station:
             self.recorder.add_channel_sink(channel_sink)
         self.viewer = (
             ViewProcess(self.out_dir / f"{stem}.rrd", recording_id=metadata.get("session_id", monitor_id),
-                        rate_hz=view_rate_hz, live=live) if rrd else None
+                        rate_hz=view_rate_hz, live=live, scene_rate_hz=view_scene_rate_hz) if rrd else None
         )
         if self.viewer is not None:
             self.recorder.set_event_sink(self.viewer.monitor_event)

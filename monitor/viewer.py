@@ -138,10 +138,11 @@ class RerunViewer:
     """Feed decoded messages with :meth:`submit` (non-blocking, from the recorder thread)."""
 
     def __init__(self, rrd_path: Path, *, recording_id: str, rate_hz: float = 30.0, max_queue: int = 2000,
-                 live: str | None = None, gated: bool = True) -> None:
+                 live: str | None = None, gated: bool = True, scene_rate_hz: float | None = None) -> None:
         """``live``: None (only the .rrd), ``"spawn"`` (the native viewer too) or a gRPC URL of a viewer
         or of ``rerun --serve-web --bind 127.0.0.1`` to stream to as well; ``gated``: apply the
-        :class:`ViewGate` in :meth:`submit` (False: the sender did already)."""
+        :class:`ViewGate` in :meth:`submit` (False: the sender did already); ``scene_rate_hz``: the
+        3D scene's rate per robot (default ``rate_hz``; the plots keep every row at ``rate_hz``)."""
         self.path = Path(rrd_path)
         self._rec = rr.RecordingStream("pin_monitor", recording_id=recording_id)
         sinks: list[object] = [rr.FileSink(str(self.path))]
@@ -157,6 +158,8 @@ class RerunViewer:
         self._min_dt_ns = int(1e9 / rate_hz)
         self._queue: queue.Queue[tuple[str, Message | LinkStats | str] | None] = queue.Queue(maxsize=max_queue)
         self._last_ns: dict[tuple[str, str], int] = {}  # the view thread's (drive efforts)
+        self._last_3d_ns: dict[tuple[str, str], int] = {}
+        self._min_dt_3d_ns = int(1e9 / (scene_rate_hz or rate_hz))
         self._series: dict[str, tuple[list[int], list[list[float]]]] = {}  # entity -> times (ns), rows
         self._series_flushed = time.monotonic()
         self._drawn_target: dict[str, float] = {}
@@ -286,6 +289,14 @@ class RerunViewer:
     def _due(self, robot: str, kind: str, t_ns: int) -> bool:
         return _due(self._last_ns, self._min_dt_ns, robot, kind, t_ns)
 
+    def _draw(self, robot: str, kind: str, t_ns: int) -> bool:
+        """Whether the 3D scene's ``kind`` of ``robot`` is due at the scene's rate; if so, the 3D logs
+        that follow are on ``t_ns``."""
+        if not _due(self._last_3d_ns, self._min_dt_3d_ns, robot, kind, t_ns):
+            return False
+        self._rec.set_time("device_time", timestamp=t_ns * 1e-9)
+        return True
+
     def _draw_fleet(self, *, force: bool = False) -> None:
         """The fleet table, at most twice a second unless something a clinician must see changed."""
         now = time.monotonic()
@@ -374,32 +385,36 @@ class RerunViewer:
                 self._scalars(f"telemetry/drive_effort/{robot}", msg.t_ns,
                               [efforts.get("rail", 0.0), efforts.get("rotation", 0.0) * 1e3])
             return
-        # telemetry arrives decimated to the view's rate (submit's gate; the MPC's 20 Hz plans apart)
-        rec.set_time("device_time", timestamp=msg.t_ns * 1e-9)
+        # telemetry arrives decimated to the view's rate (submit's gate; the MPC's 20 Hz plans apart); the
+        # plots take every row, the 3D scene is drawn at most scene_rate_hz per robot
         if isinstance(msg, TipPose):
             row.lateral_mm = msg.lateral_error_m * 1e3
             p = msg.pose.position
             target = msg.target_depth_m if msg.target_depth_m is not None else self._targets.get(robot)
-            base = f"world/{robot}"
-            rec.log(f"{base}/needle", rr.LineStrips3D([needle_points_mm(msg)]))  # styled once, static
             self._last_tip[robot] = [p.x * 1e3, p.y * 1e3, p.z * 1e3]
-            rec.log(f"{base}/tip", rr.Points3D([self._last_tip[robot]]))
-            if target is not None and self._drawn_target.get(robot) != target:  # drawn again when it moves
-                self._drawn_target[robot] = target
-                rec.log(f"{base}/target", rr.Points3D([[0.0, 0.0, target * 1e3]], radii=0.8, colors=[60, 200, 90]))
-                rec.log(f"{base}/planned", rr.LineStrips3D([[[0, 0, 0], [0, 0, target * 1e3]]], radii=0.1,
-                                                           colors=[60, 200, 90]))
+            if self._draw(robot, "tip", msg.t_ns):
+                base = f"world/{robot}"
+                rec.log(f"{base}/needle", rr.LineStrips3D([needle_points_mm(msg)]))  # styled once, static
+                rec.log(f"{base}/tip", rr.Points3D([self._last_tip[robot]]))
+                if target is not None and self._drawn_target.get(robot) != target:  # drawn again when it moves
+                    self._drawn_target[robot] = target
+                    rec.log(f"{base}/target", rr.Points3D([[0.0, 0.0, target * 1e3]], radii=0.8,
+                                                          colors=[60, 200, 90]))
+                    rec.log(f"{base}/planned", rr.LineStrips3D([[[0, 0, 0], [0, 0, target * 1e3]]], radii=0.1,
+                                                               colors=[60, 200, 90]))
             self._scalars(f"telemetry/lateral_error_mm/{robot}", msg.t_ns, [p.x * 1e3, p.y * 1e3])
             self._scalars(f"telemetry/depth_mm/{robot}", msg.t_ns, [msg.depth_m * 1e3, (target or 0.0) * 1e3])
         elif isinstance(msg, Wrench):
             f = msg.force_n
             self._scalars(f"telemetry/force_n/{robot}", msg.t_ns, [f.x, f.y, f.z])
             tip = self._last_tip.get(robot)
-            if tip is not None:  # lateral force at the base, drawn at the tip (10 mm per 0.1 N)
+            if tip is not None and self._draw(robot, "force", msg.t_ns):  # the lateral force at the base,
+                # drawn at the tip (10 mm per 0.1 N)
                 rec.log(f"world/{robot}/force", rr.Arrows3D(origins=[tip], vectors=[[f.x * 100, f.y * 100, 0.0]]))
         elif isinstance(msg, ControllerStatus):
             self._scalars(f"telemetry/solve_ms/{robot}", msg.t_ns, [msg.compute_time_s * 1e3])
-            if msg.predicted_tip_path_m:  # the MPC's plan: where it expects the tip over its horizon
+            # the MPC's plan: where it expects the tip over its horizon
+            if msg.predicted_tip_path_m and self._draw(robot, "plan", msg.t_ns):
                 path = [[p.x * 1e3, p.y * 1e3, p.z * 1e3] for p in msg.predicted_tip_path_m]
                 rec.log(f"world/{robot}/predicted", rr.LineStrips3D([path]))
         elif isinstance(msg, Heading):
@@ -408,7 +423,8 @@ class RerunViewer:
                                                                         math.degrees(msg.heading_y_rad)])
         elif isinstance(msg, SimTruth):  # sim only: the true tip beside the device's estimate, labelled
             t = msg.tip_m
-            rec.log(f"world/{robot}/true_tip", rr.Points3D([[t.x * 1e3, t.y * 1e3, t.z * 1e3]]))
+            if self._draw(robot, "true_tip", msg.t_ns):
+                rec.log(f"world/{robot}/true_tip", rr.Points3D([[t.x * 1e3, t.y * 1e3, t.z * 1e3]]))
             self._scalars(f"telemetry/true_lateral_error_mm/{robot}", msg.t_ns,
                           [(t.x - msg.target_m.x) * 1e3, (t.y - msg.target_m.y) * 1e3])
         else:

@@ -52,8 +52,8 @@ def _die_with_parent() -> None:
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def _serve(rrd_path: str, recording_id: str, rate_hz: float, live: str | None, max_queue: int,
-           telemetry: Any, notes: Any, result: Any, log_level: int) -> None:
+def _serve(rrd_path: str, recording_id: str, rate_hz: float, scene_rate_hz: float | None, live: str | None,
+           max_queue: int, telemetry: Any, notes: Any, result: Any, log_level: int) -> None:
     """The child: forward from the two queues to a RerunViewer until told to close or terminated."""
     _die_with_parent()
     logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s pin-view %(name)s: %(message)s")
@@ -66,7 +66,7 @@ def _serve(rrd_path: str, recording_id: str, rate_hz: float, live: str | None, m
     from monitor.viewer import RerunViewer
 
     viewer = RerunViewer(Path(rrd_path), recording_id=recording_id, rate_hz=rate_hz, live=live,
-                         max_queue=max_queue, gated=False)
+                         max_queue=max_queue, gated=False, scene_rate_hz=scene_rate_hz)
     decoder = Decoder()
     try:
         while True:
@@ -121,7 +121,8 @@ class ViewProcess:
     """
 
     def __init__(self, rrd_path: Path, *, recording_id: str, rate_hz: float = 30.0, max_queue: int = 2000,
-                 live: str | None = None) -> None:
+                 live: str | None = None, scene_rate_hz: float | None = None) -> None:
+        """As :class:`~monitor.viewer.RerunViewer`'s (``scene_rate_hz``: the 3D scene's rate per robot)."""
         self.path = Path(rrd_path)
         ctx = multiprocessing.get_context("spawn")
         self._telemetry = ctx.Queue(maxsize=max_queue)
@@ -135,7 +136,8 @@ class ViewProcess:
         self.logged = 0
         self._closed = False
         self._proc = ctx.Process(target=_serve, name="pin-view", daemon=True,
-                                 args=(str(self.path), recording_id, rate_hz, live, max_queue, self._telemetry,
+                                 args=(str(self.path), recording_id, rate_hz, scene_rate_hz, live, max_queue,
+                                       self._telemetry,
                                        self._notes, self._result, logging.getLogger().getEffectiveLevel()))
         self._proc.start()
 

@@ -21,7 +21,7 @@ from monitor.recorder import SessionRecorder
 from monitor.station import Station
 from monitor.viewer import RerunViewer
 from protocol import codec
-from protocol.messages import DeviceState, DeviceStatus, Event, EventKind, Heading
+from protocol.messages import DeviceState, DeviceStatus, Event, EventKind, Heading, Pose, Time, TipPose, Vector3
 from tests.conftest import liveliness_present, rrd_table, wait_for
 
 
@@ -83,6 +83,20 @@ def test_the_view_leaves_out_telemetry_past_its_rate_but_never_a_state_change_or
     assert [s for s in states if s] == [["INSERTING"], ["ABORTED"]]
     texts = " ".join(str(t) for t in rrd_table(store, "/events").column("TextLog:text").to_pylist())
     assert all(f"event {i}" in texts for i in range(3))
+
+
+def test_the_plots_take_every_row_at_the_views_rate_and_the_3d_scene_its_own(tmp_path: Path) -> None:
+    viewer = RerunViewer(tmp_path / "v.rrd", recording_id="t", rate_hz=30.0, scene_rate_hz=10.0)
+    t0 = time.time_ns()
+    for i in range(1000):  # 2 s of 500 Hz tip poses: 60 rows for the plots, 20 frames of the 3D scene
+        viewer.submit("pin/r1/tip_pose", TipPose(robot_id="r1", seq=i, t_ns=t0 + i * 2_000_000,
+                                                 timestamp=Time.from_ns(t0), pose=Pose(position=Vector3(z=0.01)),
+                                                 depth_m=0.01, lateral_error_m=0.0, source="encoders"))
+    viewer.close()
+    store = RrdReader(str(tmp_path / "v.rrd")).store()
+    assert 59 <= rrd_table(store, "/telemetry/lateral_error_mm/r1").num_rows <= 61
+    assert 19 <= rrd_table(store, "/world/r1/needle").num_rows <= 21
+    assert 19 <= rrd_table(store, "/world/r1/tip").num_rows <= 21
 
 
 def test_the_intake_records_a_burst_in_order_and_its_arrival_after_its_sending(router: tuple[zenoh.Session, str],
