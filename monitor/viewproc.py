@@ -24,6 +24,7 @@ import contextlib
 import ctypes
 import logging
 import multiprocessing
+import os
 import queue
 import signal
 import sys
@@ -53,9 +54,11 @@ def _die_with_parent() -> None:
 
 
 def _serve(rrd_path: str, recording_id: str, rate_hz: float, scene_rate_hz: float | None, live: str | None,
-           max_queue: int, telemetry: Any, notes: Any, result: Any, log_level: int) -> None:
+           max_queue: int, telemetry: Any, notes: Any, result: Any, log_level: int, parent_pid: int) -> None:
     """The child: forward from the two queues to a RerunViewer until told to close or terminated."""
     _die_with_parent()
+    if os.getppid() != parent_pid:  # the station died before the line above: nobody to serve
+        return
     logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s pin-view %(name)s: %(message)s")
 
     def on_term(_signum: int, _frame: object) -> None:
@@ -137,8 +140,8 @@ class ViewProcess:
         self._closed = False
         self._proc = ctx.Process(target=_serve, name="pin-view", daemon=True,
                                  args=(str(self.path), recording_id, rate_hz, scene_rate_hz, live, max_queue,
-                                       self._telemetry,
-                                       self._notes, self._result, logging.getLogger().getEffectiveLevel()))
+                                       self._telemetry, self._notes, self._result,
+                                       logging.getLogger().getEffectiveLevel(), os.getpid()))
         self._proc.start()
 
     @property
