@@ -31,6 +31,7 @@ from bench.stack import (
     Procs,
     States,
     cpu_model,
+    cpu_seconds,
     free_port,
     start_stack,
     wait_for,
@@ -39,14 +40,11 @@ from bench.stack import (
 from monitor.operator import Operator
 from protocol.messages import CommandKind, DeviceState, LoopTiming
 
-_TICK_S = os.sysconf("SC_CLK_TCK")
-
 
 def _cpu_s(pid: int) -> float:
-    """User plus system CPU seconds of a process and all its threads."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / _TICK_S
+    """User plus system CPU seconds of a process, all its threads and its live children (the
+    station's view runs in one: ``bench.stack.cpu_seconds``)."""
+    return cpu_seconds(pid, children=True)
 
 
 def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) -> dict[str, object]:

@@ -14,8 +14,8 @@ robot's 500 Hz is emulated here; the emulator's CPU is not counted.
 2. Station CPU, three ways: ``pin-monitor record --no-foxglove`` (MCAP and .rrd: Foxglove off);
    ``pin-monitor record`` as by default (the derived Foxglove channels in the file too); and that
    with ``--foxglove-port`` and a WebSocket client subscribed to every channel, plus ``pin-monitor
-   igtl`` with the C++ peer connected. CPU is user + system time of each station process over the
-   publishing window, from /proc, as a share of one core.
+   igtl`` with the C++ peer connected. CPU is user + system time of each station process and its
+   children (the view's process) over the publishing window, from /proc, as a share of one core.
 """
 
 from __future__ import annotations
@@ -136,9 +136,9 @@ def _cpu_run(config: str, seconds: float, rate_hz: float, peer: Path) -> tuple[d
             pub = _publish(endpoint, rate_hz, seconds)
             time.sleep(1.5)  # the publisher's own start (1 s) and the first messages
             pids = {name: p.pid for name, p in procs.procs.items()}
-            cpu0, t0 = {n: cpu_seconds(p) for n, p in pids.items()}, time.monotonic()
+            cpu0, t0 = {n: cpu_seconds(p, children=True) for n, p in pids.items()}, time.monotonic()
             time.sleep(max(1.0, seconds - 1.0))
-            cpu1, t1 = {n: cpu_seconds(p) for n, p in pids.items()}, time.monotonic()
+            cpu1, t1 = {n: cpu_seconds(p, children=True) for n, p in pids.items()}, time.monotonic()
             pub.communicate(timeout=60)
         finally:
             stop.set()

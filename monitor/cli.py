@@ -71,9 +71,11 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--view-3d-rate-hz", type=float,
                      help="the view's 3D scene (needle, tip, force, plan), frames per robot per second (default: "
                           "--view-rate-hz for one robot, at most 15 with --robot '*'; the plots keep every row)")
-    rec.add_argument("--intake-rt-priority", type=int, default=10, metavar="PRIO",
+    rec.add_argument("--intake-rt-priority", type=int, default=0, metavar="PRIO",
                      help="SCHED_FIFO priority of the thread that takes the samples off Zenoh and stamps their "
-                          "arrival, where permitted (default 10, below the device's; 0: normal scheduling)")
+                          "arrival, where permitted (default 0: normal scheduling; a fleet station on its own "
+                          "host may want 10, but it preempts every ordinary process on the host, the Slicer "
+                          "bridge included)")
     rec.add_argument("--gil-switch-interval-ms", type=float, default=1.0,
                      help="the longest the station's intake waits for the GIL while the recorder writes (Python's "
                           "default is 5 ms; each wait is latency of every sample behind it)")
