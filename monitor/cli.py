@@ -266,8 +266,8 @@ def _keyboard(station, stop: threading.Event) -> None:  # noqa: ANN001
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
 
 
-#: The 3D scene's default rate per robot in a fleet view (``--robot '*'``): its 3D logs were a third of
-#: the view process's CPU, and the view a third of the station's, at 8 robots (bench.fleet).
+#: The 3D scene's default rate per robot in a fleet view (``--robot '*'``): at 8 robots its 3D logs were
+#: two thirds of the view's work, and the view's process 39 % of a core at 30 Hz (bench.fleet).
 FLEET_SCENE_RATE_HZ = 15.0
 
 
