@@ -41,12 +41,6 @@ from monitor.operator import Operator
 from protocol.messages import CommandKind, DeviceState, LoopTiming
 
 
-def _cpu_s(pid: int) -> float:
-    """User plus system CPU seconds of a process, all its threads and its live children (the
-    station's view runs in one: ``bench.stack.cpu_seconds``)."""
-    return cpu_seconds(pid, children=True)
-
-
 def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) -> dict[str, object]:
     period_ms = 1e3 / rate_hz
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -67,7 +61,7 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) ->
             start_state = states.last
             op.send("r1", CommandKind.INSERT, target_depth_m=0.1)
             pids = {name: p.pid for name, p in procs.procs.items()}
-            cpu0 = {name: _cpu_s(pid) for name, pid in pids.items()}
+            cpu0 = {name: cpu_seconds(pid, children=True) for name, pid in pids.items()}
             t0 = time.monotonic()
             worst: LoopTiming | None = None
             while time.monotonic() - t0 < seconds:
@@ -77,7 +71,7 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) ->
                                                                              timing.work_s > worst.work_s):
                     worst = timing
             elapsed = time.monotonic() - t0
-            cpu = {name: (_cpu_s(pid) - cpu0[name]) / elapsed for name, pid in pids.items()}
+            cpu = {name: (cpu_seconds(pid, children=True) - cpu0[name]) / elapsed for name, pid in pids.items()}
             last = states.last
             op.close()
             states.close()

@@ -527,9 +527,14 @@ def parse_edges(specs: Sequence[str]) -> dict[str, list[str]]:
     return edges
 
 
-def _edge_hosts(edge: str) -> list[str]:
-    """An edge router is reached on its robot PC's loopback only."""
-    return ["localhost", "127.0.0.1", Identity("router", edge).common_name]
+def _hosts_of(site: Site, identity: Identity) -> Sequence[str]:
+    """The names a router's certificate must carry: the site router's every address, an edge router's
+    robot-PC loopback only; none for a client."""
+    if identity.role != "router":
+        return ()
+    if identity.name:
+        return ["localhost", "127.0.0.1", identity.common_name]
+    return site.router_hosts
 
 
 def add(site: Site, identities: set[Identity], *, days: int = DEFAULT_DAYS,
@@ -544,10 +549,7 @@ def add(site: Site, identities: set[Identity], *, days: int = DEFAULT_DAYS,
         identities = identities | {Identity("router", edge)} | {Identity("device", r) for r in robots}
     new = sorted(identities - site.identities)
     for ident in new:
-        hosts: Sequence[str] = ()
-        if ident.role == "router":
-            hosts = _edge_hosts(ident.name) if ident.name else site.router_hosts
-        issue(site.directory, ident, hosts=hosts, days=days)
+        issue(site.directory, ident, hosts=_hosts_of(site, ident), days=days)
     for edge, robots in (edges or {}).items():
         site.edges[edge] = sorted(set(site.edges.get(edge, [])) | set(robots))
     site.identities |= set(new)
@@ -560,10 +562,7 @@ def renew(site: Site, identity: Identity, *, days: int = DEFAULT_DAYS) -> None:
     """A fresh key and certificate for an enrolled identity (same name, so the policy is unchanged)."""
     if identity not in site.identities:
         raise PkiError(f"{identity.common_name} is not enrolled in {site.directory}")
-    hosts: Sequence[str] = ()
-    if identity.role == "router":
-        hosts = _edge_hosts(identity.name) if identity.name else site.router_hosts
-    issue(site.directory, identity, hosts=hosts, days=days)
+    issue(site.directory, identity, hosts=_hosts_of(site, identity), days=days)
 
 
 def revoke(site: Site, identity: Identity) -> None:
