@@ -38,7 +38,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from bench.stack import Procs, command, cpu_model, cpu_seconds, free_port, port_open, wait_for
+from bench.stack import Procs, command, cpu_model, cpu_seconds, free_port, port_open
 from protocol.stats import percentile
 
 KEYS = ("tip_pose", "wrench", "heading", "state", "controller", "events")
@@ -124,11 +124,11 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
                 join = ["--connect", f"tcp/127.0.0.1:{ports[i - 1]}"] if i else []
                 procs.start(f"router{i}", [*command("pin-monitor"), "router", "--mode", "router", "--listen",
                                            f"tcp/127.0.0.1:{port}", *join])
-                wait_for(lambda port=port: port_open(port), 30, f"router {i}")
+                procs.ready(f"router{i}", lambda port=port: port_open(port), 30, f"router {i}")
             out = Path(tmp) / "rec"
             procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out),
                                     "--connect", f"tcp/127.0.0.1:{ports[-1]}", "--station", "fleet", *station_args])
-            wait_for(lambda: "recording" in procs.log("monitor"), 60, "the station")
+            procs.ready("monitor", lambda: "recording" in procs.log("monitor"), 60, "the station")
             time.sleep(1.0)
             emulators = []
             for k in range(0, n_robots, ROBOTS_PER_EMULATOR):

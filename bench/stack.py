@@ -110,6 +110,18 @@ class Procs:
     def log(self, name: str) -> str:
         return (self.tmp / f"{name}.log").read_text(errors="replace")
 
+    def ready(self, name: str, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
+        """:func:`wait_for` ``predicate``, failing at once, with the end of its log, if process ``name``
+        exits first (a command that cannot start says why, instead of timing out on what it never did)."""
+        proc = self.procs[name]
+
+        def done() -> bool:
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with {proc.returncode} before {what}: {self.log(name)[-1500:]}")
+            return predicate()
+
+        wait_for(done, timeout_s, what)
+
     def stop(self, name: str, timeout_s: float = 10.0) -> int:
         proc = self.procs[name]
         if proc.poll() is None:
@@ -158,14 +170,14 @@ def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, 
     if monitor:
         procs.start(f"monitor{tag}", [*command("pin-monitor"), "record", "--robot", robot, "--out", str(out),
                                 *monitor_args, *flags(f"station.{STATION_ID}")])
-        wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
+        procs.ready(f"monitor{tag}", lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
     scenario_args = ["--scenario", scenario] if scenario else []
     procs.start(f"sim{tag}", [*command("pin-sim"), "hardware", "--robot-id", robot, "--can-port", str(can_port),
                         "--sync-period-ms", f"{period_ms:g}", *scenario_args, *sim_args, *flags(f"imager.{robot}")])
-    wait_for(lambda: port_open(can_port), 30, "the sim's CAN hub")
+    procs.ready(f"sim{tag}", lambda: port_open(can_port), 30, "the sim's CAN hub")
     procs.start(f"device{tag}", [*command("pin-device"), "--robot-id", robot, "--can-port", str(can_port),
                            "--period-ms", f"{period_ms:g}", *device_args, *flags(f"device.{robot}")])
-    wait_for(lambda: liveliness_present(session, f"pin/{robot}/alive/device"), 30, "the device")
+    procs.ready(f"device{tag}", lambda: liveliness_present(session, f"pin/{robot}/alive/device"), 30, "the device")
     return can_port
 
 

@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import subprocess
+import sys
+import time
 from pathlib import Path
 
+import pytest
+
+from bench.stack import Procs
 from sim.canhub import CanHub
 from tests.conftest import command, free_port
 
@@ -56,3 +61,14 @@ def test_info_on_a_file_that_is_not_a_session(tmp_path: Path) -> None:
     assert r.returncode == 3 and "not a readable PIN session" in r.stderr
     r = _run([*command("pin-monitor"), "info", str(tmp_path / "missing.mcap")])
     assert r.returncode == 3 and "no such session file" in r.stderr
+
+
+def test_a_process_that_exits_before_it_is_ready_fails_the_wait_at_once(tmp_path: Path) -> None:
+    """A bench's or test's stack names the process that could not start and shows its log, instead of
+    timing out on what it never did."""
+    procs = Procs(tmp_path)
+    procs.start("broken", [sys.executable, "-c", "import sys; print('no such module: monitor'); sys.exit(3)"])
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"broken exited with 3 before the router: .*no such module: monitor"):
+        procs.ready("broken", lambda: False, 30, "the router")
+    assert time.monotonic() - t0 < 10
