@@ -34,21 +34,28 @@ from bench.study import run_cells
 from device.config import DeviceConfig, load_config
 from sim.scenario import load_scenario
 
-#: controller -> config field -> (low, high, log scale)
+#: controller -> config field -> (low, high, log scale). The first searches' ranges were widened where
+#: their best sat at or near an edge, and both searches run again with the same budget (docs/tuning):
+#: the MPC's rotation weight first ended at 0.1, below where the price of turning competes with the
+#: tip's cost (that MPC flipped the bevel every 5 mm or so, 7-8 revolutions per insertion); the PID's
+#: bevel gain started at 5 (its best was 5.6). A third search of the PID's, the gain from 0.1, found no
+#: better (its best J 1.099 at 0.81/s against 0.945 here): the ranges below are the ones that produced
+#: the shipped defaults, so this command reproduces them. Still at an edge, not searched past it yet:
+#: the MPC's rotation-rate weight (best 1.1e-3, its range starts at 1e-3).
 SPACES: dict[str, dict[str, tuple[float, float, bool]]] = {
     "pid": {
         "pid.lookahead_m": (0.0, 0.03, False),
         "pid.integral_per_m": (0.0, 200.0, False),
         "pid.deadband_m": (1e-5, 3e-4, True),
         "pid.spin_rad_s": (0.0, 12.566, False),
-        "pid.phi_gain_per_s": (5.0, 50.0, True),
+        "pid.phi_gain_per_s": (1.0, 50.0, True),
     },
     "mpc": {
         "mpc.weight_tip": (0.1, 10.0, True),
         "mpc.weight_terminal": (1.0, 200.0, True),
         "mpc.weight_lateral_force": (1e-4, 1e-1, True),
         "mpc.weight_rate_rotation": (1e-3, 1.0, True),
-        "mpc.weight_rotation": (1e-4, 1e-1, True),
+        "mpc.weight_rotation": (1e-4, 10.0, True),
     },
 }
 TUNING_SEEDS_NOTE = "tuning seeds 0..S-1; the study evaluates on 1000 and up"

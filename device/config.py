@@ -71,11 +71,11 @@ class PidConfig(_Section):
     procedure, objective and budget as the MPC's weights.
     """
 
-    lookahead_m: float = Field(0.004508, ge=0.0, le=0.1, description="weight of the tip heading (derivative)")
-    integral_per_m: float = Field(90.07, ge=0.0, le=1000.0)
-    deadband_m: float = Field(1.501e-4, ge=0.0, le=1e-3, description="below it the needle spins to go straight")
-    spin_rad_s: float = Field(2.898, ge=0.0, le=100.0, description="spin rate inside the deadband")
-    phi_gain_per_s: float = Field(5.636, gt=0.0, le=1000.0)
+    lookahead_m: float = Field(0.02016, ge=0.0, le=0.1, description="weight of the tip heading (derivative)")
+    integral_per_m: float = Field(39.90, ge=0.0, le=1000.0)
+    deadband_m: float = Field(2.464e-4, ge=0.0, le=1e-3, description="below it the needle spins to go straight")
+    spin_rad_s: float = Field(4.588, ge=0.0, le=100.0, description="spin rate inside the deadband")
+    phi_gain_per_s: float = Field(1.511, gt=0.0, le=1000.0)
     depth_gain_per_s: float = Field(5.0, gt=0.0, le=100.0)
     min_speed_m_s: float = Field(5e-4, gt=0.0, le=0.01)
     depth_tolerance_m: float = Field(1e-5, gt=0.0, le=1e-3)
@@ -185,13 +185,13 @@ class MpcConfig(_Section):
     # speed of 1 mm/s and a rotation speed of 1 rad/s each count as 1 before weighting. The five searched
     # are bench.tune's best for "mpc" (``python -m bench.tune --controller mpc``, the same procedure,
     # objective and budget as the PID's; docs/tuning/mpc.json); "mpc-no-rotation" uses them too.
-    weight_tip: float = Field(0.6443, ge=0.0, description="lateral tip error at every step")
-    weight_terminal: float = Field(2.863, ge=0.0, description="tip error at rest extrapolated to the target depth")
-    weight_lateral_force: float = Field(1.872e-4, ge=0.0, description="generalised tissue force k_t (G q - m)")
+    weight_tip: float = Field(1.879, ge=0.0, description="lateral tip error at every step")
+    weight_terminal: float = Field(4.176, ge=0.0, description="tip error at rest extrapolated to the target depth")
+    weight_lateral_force: float = Field(1.327e-4, ge=0.0, description="generalised tissue force k_t (G q - m)")
     weight_speed: float = Field(0.05, ge=0.0, description="insertion speed below the depth loop's")
     weight_rate_speed: float = Field(0.1, ge=0.0, description="change of insertion speed per step")
-    weight_rate_rotation: float = Field(0.05508, ge=0.0, description="change of rotation speed per step")
-    weight_rotation: float = Field(7.872e-4, ge=0.0, description="rotation speed (no needless spinning)")
+    weight_rate_rotation: float = Field(1.121e-3, ge=0.0, description="change of rotation speed per step")
+    weight_rotation: float = Field(1.165, ge=0.0, description="rotation speed: the price of turning the bevel")
     step_damping: float = Field(1.0, ge=0.0, le=1e6, description="Levenberg-Marquardt damping of each RTI step")
     drive_response_s: float = Field(0.005, gt=0.0, le=0.1, description="the drives reach a new speed in about this")
     max_rail_force_n: float = Field(15.0, gt=0.0, le=200.0, description="F_u bound, with the F_w feedforward")

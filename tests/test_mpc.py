@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import statistics
 
 import casadi as ca
 import numpy as np
@@ -238,3 +239,16 @@ def test_the_bevel_is_turned_when_the_full_gauss_newton_step_would_overshoot() -
     assert run.state == "TARGET_REACHED"
     assert run.lateral_mm < 0.1  # measured 0.017 mm
     assert run.path_max_lateral_mm < 1.5  # it was 2.39 mm on the way
+
+
+def test_the_tuned_mpc_turns_the_bevel_a_few_times_per_insertion_not_every_few_millimetres() -> None:
+    """The MPC's price of turning (``weight_rotation``, bench.tune): with the first search's range it
+    flipped the bevel every 5 mm or so, 7-8 revolutions per insertion for the same accuracy at rest.
+    Realistic scenario, 80 mm, tuning seeds 0 and 3 (truth): measured 1.84 and 4.28 revolutions,
+    0.088 and 0.143 mm at rest. A return to the flipping, or a 2x loss of accuracy, fails."""
+    from bench.lockstep import run_once
+
+    runs = [run_once(load_scenario("realistic"), "mpc", 0.08, seed) for seed in (0, 3)]
+    assert all(r.state == "TARGET_REACHED" for r in runs), [r.state for r in runs]
+    assert statistics.fmean(r.revolutions for r in runs) < 4.5, [r.revolutions for r in runs]
+    assert statistics.fmean(r.lateral_mm for r in runs) < 0.23, [r.lateral_mm for r in runs]
