@@ -1,6 +1,7 @@
 """A fleet into one station: N robots at 500 Hz through one Zenoh router and through a chain of two.
 
     python -m bench.fleet [--robots N] [--seconds 10] [--rate-hz 500] [--events-hz 2] [--hops 1,2]
+        [--station-arg=ARG ...] [--bare-station]
 
 Without ``--robots`` the whole series, N = 1, 2, 4, 8, 10, 16, each through one router and through two.
 
@@ -22,7 +23,9 @@ clock; the station's own clock probe is printed beside it), the station's CPU pe
 process, user + system, over the publishing window), and the recorder's largest backlog. Goals
 (issue 15): 8 robots with 0 lost and p99 < 5 ms; the point where it breaks named. The issue counted
 8 robots as about 24k msg/s (six keys at 500 Hz); the device publishes five, so 8 robots are 20k msg/s
-here and the series has 10 robots (25k msg/s) for the issue's rate.
+here and the series has 10 robots (25k msg/s) for the issue's rate. ``--bare-station`` puts a bare
+subscriber (``BARE_STATION``) where the station was: the same figures for the network and the routers
+alone, which is the floor under the station's.
 """
 
 from __future__ import annotations
@@ -112,9 +115,65 @@ with zenoh.open(conf) as s:
     time.sleep(1.0)
 """
 
+#: ``--bare-station``: the network's share of the latency. One subscriber on ``pin/**`` that does what
+#: the station's intake does and nothing else (a ring channel drained by one thread, each sample stamped
+#: when taken), then reads each sample's ``t_ns`` after the window: no validation, recording or view.
+BARE_STATION = r"""
+import json, re, sys, threading, time, zenoh
+from protocol import transport
+endpoint, seconds = sys.argv[1], float(sys.argv[2])
+conf = transport.build_config(zenoh.Config, transport.ZenohArgs(mode="client", connect=(endpoint,)))
+taken = []
+def drain(ring):
+    try:
+        while True:
+            s = ring.recv()
+            taken.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
+            while (s := ring.try_recv()) is not None:
+                taken.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
+    except zenoh.ZError:
+        return  # undeclared: the window is over
+with zenoh.open(conf) as z:
+    sub = z.declare_subscriber("pin/**", zenoh.handlers.RingChannel(65536))
+    t = threading.Thread(target=drain, args=(sub.handler,))
+    t.start()
+    print("recording", flush=True)
+    time.sleep(seconds)
+    sub.undeclare()
+    t.join()
+t_ns = re.compile(rb'"t_ns":\s*(\d+)')
+received, latencies = {}, []
+for key, payload, at in taken:
+    received[key] = received.get(key, 0) + 1
+    m = t_ns.search(payload)
+    if m:
+        latencies.append((at - int(m.group(1))) / 1e6)
+print(json.dumps({"received": received, "latencies_ms": latencies}), flush=True)
+"""
+
+
+def _read_recording(path: Path) -> tuple[dict[str, int], list[float], dict[str, float], dict[str, dict[str, str]]]:
+    """Messages per key, latencies (arrival minus ``t_ns``), clock offsets and metadata of a station's MCAP."""
+    received: dict[str, int] = {}
+    latencies_ms: list[float] = []
+    offsets: dict[str, float] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        for _s, channel, message in reader.iter_messages(log_time_order=False):
+            topic = channel.topic
+            if topic.startswith("pin/") and topic.rsplit("/", 1)[-1] in KEYS:
+                received[topic] = received.get(topic, 0) + 1
+                latencies_ms.append((message.log_time - message.publish_time) / 1e6)
+            elif topic.endswith("/link"):
+                body = json.loads(message.data)
+                if body["clock_offset_ms"] is not None:
+                    offsets[body["robot_id"]] = body["clock_offset_ms"]
+    return received, latencies_ms, offsets, meta
+
 
 def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: float,
-        station_args: tuple[str, ...] = ()) -> dict[str, object]:
+        station_args: tuple[str, ...] = (), bare: bool = False) -> dict[str, object]:
     robots = [f"f{i:02d}" for i in range(n_robots)]
     with tempfile.TemporaryDirectory() as tmp:
         procs = Procs(Path(tmp))
@@ -126,8 +185,11 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
                                            f"tcp/127.0.0.1:{port}", *join])
                 procs.ready(f"router{i}", lambda port=port: port_open(port), 30, f"router {i}")
             out = Path(tmp) / "rec"
-            procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out),
-                                    "--connect", f"tcp/127.0.0.1:{ports[-1]}", "--station", "fleet", *station_args])
+            station_argv = ([sys.executable, "-c", BARE_STATION, f"tcp/127.0.0.1:{ports[-1]}", str(seconds + 6.0)]
+                            if bare else
+                            [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out),
+                             "--connect", f"tcp/127.0.0.1:{ports[-1]}", "--station", "fleet", *station_args])
+            procs.start("monitor", station_argv)
             procs.ready("monitor", lambda: "recording" in procs.log("monitor"), 60, "the station")
             time.sleep(1.0)
             emulators = []
@@ -154,23 +216,16 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
                 report = json.loads(stdout.strip().splitlines()[-1])
                 sent.update({r: sum(report["sent_per_key"].values()) for r in report["robots"]})
             time.sleep(1.0)
+            if bare:  # it ends by itself after its window, and then prints what it took
+                procs.procs["monitor"].wait(timeout=seconds + 60)
         finally:
             procs.stop_all()
-        received: dict[str, int] = {}
-        latencies_ms: list[float] = []
-        offsets: dict[str, float] = {}
-        with open(out / "session.mcap", "rb") as f:
-            reader = make_reader(f)
-            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-            for _s, channel, message in reader.iter_messages(log_time_order=False):
-                topic = channel.topic
-                if topic.startswith("pin/") and topic.rsplit("/", 1)[-1] in KEYS:
-                    received[topic] = received.get(topic, 0) + 1
-                    latencies_ms.append((message.log_time - message.publish_time) / 1e6)
-                elif topic.endswith("/link"):
-                    body = json.loads(message.data)
-                    if body["clock_offset_ms"] is not None:
-                        offsets[body["robot_id"]] = body["clock_offset_ms"]
+        if bare:
+            taken = json.loads(procs.log("monitor").strip().splitlines()[-1])
+            received = {k: v for k, v in taken["received"].items() if k.rsplit("/", 1)[-1] in KEYS}
+            latencies_ms, offsets, meta = taken["latencies_ms"], {}, {}
+        else:
+            received, latencies_ms, offsets, meta = _read_recording(out / "session.mcap")
     expected = sum(sent.values())
     got = sum(received.values())
     return {
@@ -179,7 +234,7 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
         "latency_p50_ms": percentile(latencies_ms, 0.5) if latencies_ms else None,
         "latency_p99_ms": percentile(latencies_ms, 0.99) if latencies_ms else None,
         "station_cpu_per_robot": (c1 - c0) / (t1 - t0) / n_robots,
-        "station_cpu": (c1 - c0) / (t1 - t0), "view_cpu": (v1 - v0) / (t1 - t0),
+        "station_cpu": (c1 - c0) / (t1 - t0), "view_cpu": (v1 - v0) / (t1 - t0),  # the bare one has none
         "routers_cpu": (r1 - r0) / (t1 - t0),
         "emulators_cpu": (e1 - e0) / (t1 - t0),
         "max_backlog": int(meta.get("summary", {}).get("max_backlog", "-1")),
@@ -194,11 +249,14 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=500.0)
     ap.add_argument("--events-hz", type=float, default=2.0, help="events per robot per second (the device's are rarer)")
     ap.add_argument("--hops", default="1,2", help="routers between the robots and the station, e.g. 1,2")
+    ap.add_argument("--bare-station", action="store_true",
+                    help="a bare subscriber instead of the station: the network's and the routers' share alone")
     ap.add_argument("--station-arg", action="append", default=[], metavar="ARG",
                     help="passed to `pin-monitor record` (repeatable), e.g. --station-arg=--no-rrd")
     ns = ap.parse_args()
     sizes = [ns.robots] if ns.robots else [1, 2, 4, 8, 10, 16]
-    print(f"fleet into one station, 5 keys at {ns.rate_hz:g} Hz and events at {ns.events_hz:g} Hz per robot, "
+    into = "a bare subscriber (--bare-station)" if ns.bare_station else "one station"
+    print(f"fleet into {into}, 5 keys at {ns.rate_hz:g} Hz and events at {ns.events_hz:g} Hz per robot, "
           f"{ns.seconds:g} s, CPU {cpu_model()} "
           f"({os.cpu_count()} cores shared by everything):")
     print(f"  {'robots':>6} {'routers':>7} {'msg/s':>7} {'sent':>8} {'lost':>7} {'p50 ms':>7} {'p99 ms':>8} "
@@ -206,7 +264,7 @@ def main() -> None:
           f"{'|clock offset| ms':>17}")
     for n in sizes:
         for hops in (int(h) for h in ns.hops.split(",")):
-            r = run(n, hops, ns.seconds, ns.rate_hz, ns.events_hz, tuple(ns.station_arg))
+            r = run(n, hops, ns.seconds, ns.rate_hz, ns.events_hz, tuple(ns.station_arg), ns.bare_station)
 
             def f(v: object, spec: str) -> str:
                 return "-" if v is None else format(v, spec)
