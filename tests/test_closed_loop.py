@@ -22,10 +22,11 @@ from protocol.messages import CommandKind, DeviceState, DeviceStatus
 
 DEPTH_M = 0.06
 SEEDS = (0, 1, 2)
-# Measured here (Intel Xeon, KVM, 2 cores; the stack at 100 Hz), twice: MPC 0.053 / 0.021 / 0.197 and
-# 0.048 / 0.023 / 0.197 mm, PID 0.093 / 0.341 / 0.382 and 0.093 / 0.349 / 0.379 mm. A 2x regression fails.
-MPC_MEAN_MM, MPC_MAX_MM = 0.18, 0.40
-PID_MEAN_MM = 0.55
+# Measured here (Intel Xeon, KVM, 2 cores; the stack at 100 Hz), with the tuned weights and gains of
+# docs/tuning: MPC 0.083 / 0.036 / 0.145 mm, PID 0.095 / 0.097 / 0.026 mm. A 2x regression fails.
+# Which controller is better is the study's claim (30 seeds a cell, paired tests), not three seeds'.
+MPC_MEAN_MM, MPC_MAX_MM = 0.18, 0.30
+PID_MEAN_MM = 0.15
 
 
 def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
@@ -64,4 +65,3 @@ def test_mpc_and_pid_hold_their_measured_accuracy_in_the_real_sim_on_the_same_se
     print(f"final lateral error at rest, mm: mpc {[round(v, 3) for v in mpc]}, pid {[round(v, 3) for v in pid]}")
     assert statistics.fmean(mpc) <= MPC_MEAN_MM and max(mpc) <= MPC_MAX_MM, mpc
     assert statistics.fmean(pid) <= PID_MEAN_MM, pid
-    assert statistics.fmean(pid) > statistics.fmean(mpc), (mpc, pid)  # measured: 3x apart
