@@ -16,12 +16,16 @@ from __future__ import annotations
 import math
 import time
 
-from device.config import DeviceConfig, LimitsConfig, PidConfig
+from device.config import DeviceConfig, LimitsConfig
 from device.controller import ControlInputs, ControlOutput, clamp, insertion_speed
 from device.rtgate import SolveWorker
 
+#: The flip baseline's bevel gain, its own: a fixed strategy does not change when the PID is tuned (this
+#: is the PID's gain of the first tuning, with which the flip's earlier figures were measured).
+FLIP_GAIN_PER_S = 5.636
 
-def _turn_to(phi_wanted: float, phi: float, g: PidConfig, lim: LimitsConfig, last_sign: float = 0.0) -> float:
+
+def _turn_to(phi_wanted: float, phi: float, gain_per_s: float, lim: LimitsConfig, last_sign: float = 0.0) -> float:
     """Rotation speed that turns the bevel to ``phi_wanted`` the short way round.
 
     Near half a turn away both ways are as short; the way already taken is kept (``last_sign``),
@@ -30,7 +34,7 @@ def _turn_to(phi_wanted: float, phi: float, g: PidConfig, lim: LimitsConfig, las
     error = math.remainder(phi_wanted - phi, 2.0 * math.pi)
     if last_sign and abs(error) > 0.9 * math.pi and error * last_sign < 0:
         error += math.copysign(2.0 * math.pi, last_sign)
-    return clamp(g.phi_gain_per_s * error, lim.max_rotation_speed_rad_s)
+    return clamp(gain_per_s * error, lim.max_rotation_speed_rad_s)
 
 
 
@@ -65,7 +69,7 @@ class PidSteering:
             omega = g.spin_rad_s if speed > 0.0 else 0.0
         else:
             # turn the bevel so the tip curves back to the line
-            omega = _turn_to(math.atan2(-cy, -cx), inputs.phi_rad, g, lim, self._last_sign)
+            omega = _turn_to(math.atan2(-cy, -cx), inputs.phi_rad, g.phi_gain_per_s, lim, self._last_sign)
         omega = clamp(omega, lim.max_rotation_speed_rad_s)
         self._last_sign = math.copysign(1.0, omega) if omega else 0.0
         return ControlOutput(speed, omega, "ok", time.perf_counter() - t0)
@@ -111,7 +115,8 @@ class FlipAtHalf(_Baseline):
             self._phi0 = inputs.phi_rad
         wanted = self._phi0 + (math.pi if inputs.depth_m >= inputs.target_depth_m / 2 else 0.0)
         speed = insertion_speed(inputs, self._g, self._limits)
-        omega = _turn_to(wanted, inputs.phi_rad, self._g, self._limits) if speed > 0.0 else 0.0  # at rest: still
+        # at rest: still
+        omega = _turn_to(wanted, inputs.phi_rad, FLIP_GAIN_PER_S, self._limits) if speed > 0.0 else 0.0
         return ControlOutput(speed, omega, "ok", time.perf_counter() - t0)
 
 
