@@ -100,15 +100,16 @@ def test_the_tip_reached_the_target(demo) -> None:  # noqa: ANN001
     assert last["pose"]["position"]["z"] == pytest.approx(DEPTH_MM / 1e3, abs=5e-5)
     assert last["source"] == "imaging"
     # Scored against the plant's truth, which the sim records and the device never sees (measured on this
-    # machine kind: 0.007 mm at rest, 0.59 mm at most on the way, seed 0 of the default scenario).
+    # machine kind with the tuned weights of docs/tuning: 0.041 and 0.043 mm at rest, 0.46 mm at most on
+    # the way, seed 0 of the default scenario; the weights before them gave 0.007 mm at rest).
     truth = [b for _, b in messages["pin/r1/sim_truth"]]
     assert truth[-1]["rail_speed_m_s"] == 0.0 and truth[-1]["tip_m"]["z"] == pytest.approx(DEPTH_MM / 1e3, abs=5e-5)
 
     def lateral_mm(t: dict) -> float:
         return math.hypot(t["tip_m"]["x"] - t["target_m"]["x"], t["tip_m"]["y"] - t["target_m"]["y"]) * 1e3
 
-    assert lateral_mm(truth[-1]) < 0.03
-    assert max(lateral_mm(t) for t in truth) < 1.0
+    assert lateral_mm(truth[-1]) < 0.09
+    assert max(lateral_mm(t) for t in truth) < 0.9
     # the device's estimate at rest agrees with the truth
     p = last["pose"]["position"]
     assert math.hypot(p["x"] - truth[-1]["tip_m"]["x"], p["y"] - truth[-1]["tip_m"]["y"]) * 1e3 < 0.03
