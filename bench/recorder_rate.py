@@ -23,7 +23,7 @@ from pathlib import Path
 import zenoh
 from mcap.reader import make_reader
 
-from bench.stack import Procs, command, cpu_model, free_port, liveliness_present, wait_for, zenoh_config
+from bench.stack import Procs, command, cpu_model, free_port, liveliness_present, zenoh_config
 from monitor.recorder import SessionRecorder
 from monitor.station import INTAKE_BATCH
 from protocol import codec
@@ -81,7 +81,7 @@ def live(rates: list[int], seconds: float, fsync_s: str) -> None:
         procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--no-rrd", "--out", str(out),
                                 "--fsync-s", fsync_s, "--connect", endpoint])
         try:
-            wait_for(lambda: liveliness_present(router, "pin/*/alive/monitor/*"), 30, "the monitor")
+            procs.ready("monitor", lambda: liveliness_present(router, "pin/*/alive/monitor/*"), 30, "the monitor")
             results = []
             for rate in rates:
                 r = subprocess.run([sys.executable, "-c", PUBLISHER, endpoint, f"b{rate}", str(rate), str(seconds)],

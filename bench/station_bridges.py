@@ -41,7 +41,6 @@ from bench.stack import (
     free_port,
     liveliness_present,
     port_open,
-    wait_for,
     zenoh_config,
 )
 from protocol.stats import percentile
@@ -59,7 +58,7 @@ def _publish(endpoint: str, rate_hz: float, seconds: float) -> subprocess.Popen[
 def _bridge(procs: Procs, endpoint: str, port: int) -> None:
     procs.start("igtl", [*command("pin-monitor"), "igtl", "--robot", ROBOT, "--port", str(port), "--rate-hz", "60",
                          "--connect", endpoint])
-    wait_for(lambda: port_open(port), 30, "the OpenIGTLink bridge")
+    procs.ready("igtl", lambda: port_open(port), 30, "the OpenIGTLink bridge")
 
 
 def latency(seconds: float, rate_hz: float) -> None:
@@ -126,7 +125,7 @@ def _cpu_run(config: str, seconds: float, rate_hz: float, peer: Path) -> tuple[d
         counts: dict[str, int] = {}
         receiver = None
         try:
-            wait_for(lambda: liveliness_present(r, "pin/*/alive/monitor/*"), 30, "the monitor")
+            procs.ready("monitor", lambda: liveliness_present(r, "pin/*/alive/monitor/*"), 30, "the monitor")
             if bridges:
                 _bridge(procs, endpoint, igtl_port)
                 with open(Path(tmp) / "peer.jsonl", "w") as out:
