@@ -29,6 +29,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--can-host", help="overrides can.host (socketcand)")
     p.add_argument("--can-port", type=int, help="overrides can.port (socketcand)")
     p.add_argument("--period-ms", type=float, help="overrides loop.period_s")
+    p.add_argument("--max-missed-cycles", type=int,
+                   help="overrides loop.max_missed_cycles: incomplete CAN cycles in a row before FAULT (the robot: 3)")
     p.add_argument("--controller", help="overrides controller (mpc, mpc-no-rotation, pid, open-loop, flip, duty-cycle)")
     p.add_argument("--require-tls", action="store_true", default=None,
                    help="overrides security.require_tls: refuse to start unless the Zenoh session is mutual TLS")
@@ -44,6 +46,7 @@ def _overrides(ns: argparse.Namespace) -> dict[str, Any]:
         "robot_id": ns.robot_id, "can.interface": ns.can_interface, "can.channel": ns.can_channel,
         "can.host": ns.can_host, "can.port": ns.can_port,
         "loop.period_s": ns.period_ms / 1e3 if ns.period_ms is not None else None,
+        "loop.max_missed_cycles": ns.max_missed_cycles,
         "controller": ns.controller, "security.require_tls": ns.require_tls,
     }
     return {k: v for k, v in pairs.items() if v is not None}
@@ -120,8 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     except (TransportError, zenoh.ZError) as exc:
         print(f"pin-device: {exc}", file=sys.stderr)
         return 2
-    logger.info("robot %s, %s, CAN %s:%s, period %.1f ms", config.robot_id, transport.describe(zargs),
-                config.can.interface, config.can.channel, config.loop.period_s * 1e3)
+    logger.info("robot %s, %s, CAN %s:%s, period %.1f ms, CAN watchdog %d periods", config.robot_id,
+                transport.describe(zargs), config.can.interface, config.can.channel, config.loop.period_s * 1e3,
+                config.loop.max_missed_cycles)
 
     from protocol.messages import ReasonCode
 

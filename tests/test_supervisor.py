@@ -138,3 +138,46 @@ def test_an_insert_target_beyond_half_the_lateral_limit_is_refused() -> None:
     replan = sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="s1", target_lateral_m=(-0.001, 0.0))
     assert replan.accepted and sup.state is S.INSERTING and sup.snapshot()[2] == 0.06
     assert sup.lateral_target_m == (-0.001, 0.0)
+
+
+class _QuietMaster:
+    """What the watchdogs ask of the CAN master: no emergencies, every heartbeat in time."""
+
+    emergencies: list[tuple[int, int]] = []
+
+    def silent_nodes(self, _timeout_s: float) -> list[int]:
+        return []
+
+
+@pytest.mark.parametrize("limit", [3, 10])
+def test_the_can_watchdog_trips_on_exactly_its_count_of_incomplete_cycles_in_a_row(limit: int) -> None:
+    """The robot's watchdog (3) and the simulated stack's (10): a complete cycle restarts the count, and
+    the FAULT comes with the cycle that makes the streak, not one before."""
+    from device.canbus import Measurements
+    from device.config import load_config
+    from device.watchdogs import LoopCounters, Watchdogs
+
+    sup = _armed()
+    sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
+    dogs = Watchdogs(load_config(overrides={"loop.max_missed_cycles": limit}), supervisor=sup,
+                     master=_QuietMaster(), counters=LoopCounters())  # type: ignore[arg-type]
+    missing = Measurements(complete=False, missing=(0x181,))
+    for _ in range(limit - 1):
+        dogs.check(missing)
+    dogs.check(Measurements(complete=True))
+    for _ in range(limit - 1):
+        dogs.check(missing)
+    assert sup.state is S.INSERTING and dogs.counters.missed_can_cycles == 2 * (limit - 1)
+    dogs.check(missing)
+    assert sup.state is S.FAULT and sup.code is R.CAN_TIMEOUT
+    assert f"CAN: no PDO 0x181 for {limit} periods" in sup.snapshot()[1]
+
+
+def test_the_robots_can_watchdog_is_three_periods() -> None:
+    """The robot's configuration keeps the strict default; only the simulated stack widens it."""
+    from pathlib import Path
+
+    from device.config import load_config
+
+    robot = Path(__file__).resolve().parents[1] / "device" / "configs" / "robot.toml"
+    assert load_config(robot).loop.max_missed_cycles == 3 == load_config().loop.max_missed_cycles
