@@ -1,10 +1,12 @@
 """Fault injection figures: detection and safe-state times, repeated, against the real processes.
 
-    python -m bench.fault_injection [--n 5]
+    python -m bench.fault_injection [--n 5] [--max-missed-cycles 3]
 
 For each fault, the whole stack (monitor, sim, device on an embedded router) is started, an insertion
 begun, the fault injected, and the time (and, for CAN faults, the control periods counted on the
 bus) to the device's safe state measured. Prints median and max per fault: the README's safety table.
+The CAN watchdog is the robot's (3 periods) unless ``--max-missed-cycles`` says otherwise: the bench
+measures what the robot would do; the tests' stack runs with ``SIM_STACK_MISSED_CYCLES``.
 """
 
 from __future__ import annotations
@@ -50,12 +52,12 @@ def _insert(session: zenoh.Session, states: States) -> Operator:
     return op
 
 
-def run_once(fault: Callable[[Procs, zenoh.Session, int, States], Result]) -> Result:
+def run_once(fault: Callable[[Procs, zenoh.Session, int, States], Result], missed_cycles: int) -> Result:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory() as tmp, zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router:
         procs = Procs(Path(tmp))
         try:
-            can_port = start_stack(procs, router, endpoint, Path(tmp) / "rec")
+            can_port = start_stack(procs, router, endpoint, Path(tmp) / "rec", missed_cycles=missed_cycles)
             states = States(router)
             op = _insert(router, states)
             try:
@@ -116,6 +118,7 @@ def device_killed(procs: Procs, session: zenoh.Session, _port: int, _states: Sta
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5)
+    p.add_argument("--max-missed-cycles", type=int, default=3, help="the device's CAN watchdog (the robot's: 3)")
     ns = p.parse_args()
     cases: list[tuple[str, Callable[[Procs, zenoh.Session, int, States], Result], str]] = [
         ("F/T node silent", can_fault(cf.FT_NODE, "silent"), "FAULT CAN_TIMEOUT"),
@@ -127,10 +130,10 @@ def main() -> None:
         ("device killed (kill -9)", device_killed, "monitor alarm; drives fault on heartbeat"),
     ]
     print(f"fault injection, {ns.n} runs each, device at {1e3 / SIM_STACK_PERIOD_MS:.0f} Hz "
-          f"({SIM_STACK_PERIOD_MS:g} ms periods):")
+          f"({SIM_STACK_PERIOD_MS:g} ms periods), CAN watchdog {ns.max_missed_cycles} periods:")
     print(f"  {'fault':<32} {'safe state':<42} {'median ms':>9} {'max ms':>8} {'periods (max)':>14}")
     for name, case, outcome in cases:
-        runs = [run_once(case) for _ in range(ns.n)]
+        runs = [run_once(case, ns.max_missed_cycles) for _ in range(ns.n)]
         ms = [r[0] for r in runs]
         extra = [r[1] for r in runs if r[1] is not None]
         if name.startswith("device killed"):

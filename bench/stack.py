@@ -143,9 +143,15 @@ class Procs:
 #: thread on an idle machine woken up to 12 ms late; the hub's longest pass seen 15 ms). The emulated
 #: drives then answer a SYNC that late, and the device's CAN watchdog (3 periods, about 2.6 periods of
 #: silence) trips: at 500 Hz (5.2 ms) 1 of 5 demos passed; at 250 Hz (10.4 ms) 8 of 10, and CI failed
-#: twice in three clean runs. At 100 Hz it tolerates 26 ms, above every stall measured. The robot runs
-#: at 500 Hz (device/configs/robot.toml, the device's default) and so does the lockstep study.
+#: twice in three clean runs. The robot runs at 500 Hz (device/configs/robot.toml, the device's default)
+#: and so does the lockstep study.
 SIM_STACK_PERIOD_MS = 10.0
+#: The CAN watchdog of the simulated stack, in periods (the robot's: 3, ``loop.max_missed_cycles``). At
+#: 100 Hz and 3 periods it tolerated 26 ms of silence, and CI's stop 21 failed on a host stall of 41 ms:
+#: the sim's hub thread (SCHED_FIFO 30, above every other thread on the machine) returned from select
+#: 40.5 ms late while the device ran on. 10 periods trip after about 96 ms, twice the longest stall seen.
+#: The emulated drives share the vCPUs here; on the robot they are processors of their own.
+SIM_STACK_MISSED_CYCLES = 10
 #: The station id of the stack's recorder: the device follows the station that armed it by that
 #: station's liveliness token, so whoever commands the stack's robot uses this id.
 STATION_ID = "ci-station"
@@ -154,13 +160,15 @@ STATION_ID = "ci-station"
 def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, *, robot: str = "r1",
                 period_ms: float = SIM_STACK_PERIOD_MS, monitor: bool = True, scenario: str | None = None,
                 sim_args: tuple[str, ...] = (), device_args: tuple[str, ...] = (), monitor_args: tuple[str, ...] = (),
-                connect_as: Callable[[str], list[str]] | None = None, tag: str = "") -> int:
+                connect_as: Callable[[str], list[str]] | None = None, tag: str = "",
+                missed_cycles: int = SIM_STACK_MISSED_CYCLES) -> int:
     """Monitor (optional), sim hardware and device on ``endpoint``; returns the CAN hub port.
 
     ``connect_as(identity)``: the Zenoh flags of each process by its identity (``station.<id>``,
     ``imager.<robot>``, ``device.<robot>``), e.g. its ``--zenoh-config`` from a PKI; default
     ``--connect endpoint``, and the station id ``STATION_ID``. ``tag``: appended to the processes'
-    names in ``procs`` (``sim-r2``), so that several stacks share one ``Procs``.
+    names in ``procs`` (``sim-r2``), so that several stacks share one ``Procs``. ``missed_cycles``: the
+    device's CAN watchdog in periods (``SIM_STACK_MISSED_CYCLES``; 3 measures the robot's).
     """
     def plain(identity: str) -> list[str]:
         return ["--connect", endpoint, *(["--station", STATION_ID] if identity.startswith("station.") else [])]
@@ -176,7 +184,8 @@ def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, 
                         "--sync-period-ms", f"{period_ms:g}", *scenario_args, *sim_args, *flags(f"imager.{robot}")])
     procs.ready(f"sim{tag}", lambda: port_open(can_port), 30, "the sim's CAN hub")
     procs.start(f"device{tag}", [*command("pin-device"), "--robot-id", robot, "--can-port", str(can_port),
-                           "--period-ms", f"{period_ms:g}", *device_args, *flags(f"device.{robot}")])
+                           "--period-ms", f"{period_ms:g}", "--max-missed-cycles", str(missed_cycles), *device_args,
+                           *flags(f"device.{robot}")])
     procs.ready(f"device{tag}", lambda: liveliness_present(session, f"pin/{robot}/alive/device"), 30, "the device")
     return can_port
 

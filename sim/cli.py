@@ -65,8 +65,10 @@ def _parser() -> argparse.ArgumentParser:
                       "(device.r1, station.demo, observer.demo, imager.r1)")
     demo.add_argument("--period-ms", type=float, default=10.0,
                       help="the control and SYNC period (the robot runs 2 ms; on a shared VM the host can hold the "
-                      "emulated drives for up to 15 ms, more than the CAN watchdog's 3 periods at 2 or 4 ms: "
-                      "python -m bench.host_latency)")
+                      "emulated drives for tens of ms: python -m bench.host_latency)")
+    demo.add_argument("--max-missed-cycles", type=int, default=10,
+                      help="the device's CAN watchdog: incomplete CAN cycles in a row before FAULT (the robot: 3). "
+                      "The emulated drives share the vCPUs with everything else; a host stall of 41 ms was seen")
     return p
 
 

@@ -223,9 +223,11 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         print(f"  sim hardware on CAN hub 127.0.0.1:{can_port}", flush=True)
         tls = ["--require-tls"] if ns.secure else []
         stack.start("device", [*_command("pin-device"), "--robot-id", ROBOT_ID, "--can-port", str(can_port),
-                               "--period-ms", f"{ns.period_ms:g}", *tls, *connect_as(f"device.{ROBOT_ID}")])
+                               "--period-ms", f"{ns.period_ms:g}", "--max-missed-cycles", str(ns.max_missed_cycles),
+                               *tls, *connect_as(f"device.{ROBOT_ID}")])
         stack.wait_until("the device", lambda: alive(keys.device_alive_key(ROBOT_ID)), 30, "device", "sim")
-        print(f"  device up: CAN nodes answered, control loop at {1e3 / ns.period_ms:.0f} Hz", flush=True)
+        print(f"  device up: CAN nodes answered, control loop at {1e3 / ns.period_ms:.0f} Hz, CAN watchdog "
+              f"{ns.max_missed_cycles} periods", flush=True)
         cmd = [*_command("pin-monitor"), "command"]
         armed = stack.run("operator", [*cmd, "arm", "--robot", ROBOT_ID, "--wait-state", "ARMED",
                                        "--wait-timeout-s", "5", *connect_as(station)], 20)

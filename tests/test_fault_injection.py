@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID, CanAnalyser, States, inject
+from bench.stack import SIM_STACK_MISSED_CYCLES, SIM_STACK_PERIOD_MS, STATION_ID, CanAnalyser, States, inject
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
@@ -34,15 +34,19 @@ def inserting(stack: Stack) -> Iterator[tuple[Stack, States, Operator]]:
     states.close()
 
 
+#: the stack's CAN watchdog judges missing and frozen data; a fault a node reports stops at once
+WATCHDOG = SIM_STACK_MISSED_CYCLES
+
+
 @pytest.mark.parametrize(("node", "fault", "code", "periods"), [
-    (cf.FT_NODE, "silent", ReasonCode.CAN_TIMEOUT, 3),
-    (cf.RAIL_NODE, "garbage", ReasonCode.CAN_TIMEOUT, 3),
+    (cf.FT_NODE, "silent", ReasonCode.CAN_TIMEOUT, WATCHDOG),
+    (cf.RAIL_NODE, "garbage", ReasonCode.CAN_TIMEOUT, WATCHDOG),
     (cf.ROTATION_NODE, "fault", ReasonCode.DRIVE_FAULT, 3),
-    (cf.FT_NODE, "frozen", ReasonCode.FT_FROZEN, 3),
+    (cf.FT_NODE, "frozen", ReasonCode.FT_FROZEN, WATCHDOG),
     (cf.FT_NODE, "fault", ReasonCode.FT_FAULT, 3),
 ])
-def test_can_faults_stop_within_three_control_periods(inserting, node: int, fault: str, code: ReasonCode,
-                                                       periods: int) -> None:  # noqa: ANN001
+def test_can_faults_stop_within_their_watchdogs_periods(inserting, node: int, fault: str, code: ReasonCode,
+                                                         periods: int) -> None:  # noqa: ANN001
     stack, states, _op = inserting
     analyser = CanAnalyser(stack.can_port)
     try:
