@@ -161,7 +161,7 @@ class NeedleTissue:
         # The cut path and tissue properties on a world grid z = 0 .. max depth.
         self.z = np.arange(0.0, 0.16 + _GRID_M / 2, _GRID_M)
         self.path = np.zeros((len(self.z), 2))
-        self.k_factor, self._inclusion_factor = self._stiffness_profile()
+        self.k_factor, self._layer_factor = self._stiffness_profile()
         self.st = NeedleState(phi=initial_phi_rad)  # the per-plane arrays become views of q below
         self._forces = (0.0, 0.0)
         self._tip_force_body = np.zeros(2)  # bevel (and inclusion) force on the tip, turning frame
@@ -199,7 +199,8 @@ class NeedleTissue:
     # --- tissue profile -------------------------------------------------------------------------
 
     def _stiffness_profile(self) -> tuple[np.ndarray, np.ndarray]:
-        """Tissue stiffness factor over depth (layers times inclusions), and the inclusions' alone."""
+        """Tissue stiffness factor on the grid (layers times inclusions: the support along the shaft),
+        and the layers' alone."""
         z_mm = self.z * 1e3
         factor = np.ones_like(z_mm)
         for layer in self.scenario.tissue.layers:
@@ -208,7 +209,16 @@ class NeedleTissue:
         for inc in self.scenario.tissue.inclusions:
             weight = np.array([inc.weight(z) for z in z_mm])
             inclusion *= 1.0 + (inc.stiffness_factor - 1.0) * weight
-        return factor * inclusion, inclusion
+        return factor * inclusion, factor
+
+    def _inclusion_factor_at(self, depth_m: float) -> float:
+        """The inclusions' stiffness factor at the tip's exact depth, not at a grid point: on the 0.25 mm
+        grid a 1 mm edge rose in four steps of up to 42 % within one 0.5 ms step, which stalled the
+        rail and released the bevel force at once (the F/T sensor then rang past its range)."""
+        factor = 1.0
+        for inc in self.scenario.tissue.inclusions:
+            factor *= 1.0 + (inc.stiffness_factor - 1.0) * inc.weight(depth_m * 1e3)
+        return factor
 
     def _inclusion_push(self, tip_depth: float, tip_x: float) -> float:
         """Lateral force (x) an inclusion off the line puts on the tip passing it: away from its centre."""
@@ -247,7 +257,7 @@ class NeedleTissue:
         limit = sc.friction.n_per_mm * 1e3 * inside
         if moving_forward and st.s >= st.cut_depth - 1e-6:
             i = min(int(inside / _GRID_M), len(self.z) - 1)
-            limit += sc.tip.cutting_force_n * self.k_factor[i]
+            limit += sc.tip.cutting_force_n * self._layer_factor[i] * self._inclusion_factor_at(inside)
         return limit, 0.0
 
     def _torque_limit(self) -> float:
@@ -333,9 +343,8 @@ class NeedleTissue:
         st = self.st
         # Bevel force at the tip while it cuts, fixed in the turning frame; an inclusion's push.
         if st.punctured and st.v > 0 and st.s >= st.cut_depth - 1e-6:
-            i = min(int(max(st.s, 0.0) / _GRID_M), len(self.z) - 1)
             cutting = math.tanh(st.v / (self.scenario.tip.cutting_speed_mm_s * 1e-3))  # builds up with the speed
-            fb = self.scenario.tip.bevel_force_n * self._inclusion_factor[i] * cutting
+            fb = self.scenario.tip.bevel_force_n * self._inclusion_factor_at(st.s) * cutting
             fa, fb_ = fb * self.bevel_body[0], fb * self.bevel_body[1]
             if self.scenario.tissue.inclusions:  # the tip deflected as it cuts into the hard tissue
                 push = self._inclusion_push(st.s, self._tip_inertial()[0]) * cutting

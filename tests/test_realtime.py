@@ -160,8 +160,7 @@ def _reference(plant: NeedleTissue, f_w: float, idx: slice) -> None:
     """The plant's own bookkeeping (the bevel's load) with the numpy step instead of the kernel."""
     st = plant.st
     if st.punctured and st.v > 0 and st.s >= st.cut_depth - 1e-6:
-        i = min(int(max(st.s, 0.0) / 2.5e-4), len(plant.z) - 1)
-        fb = plant.scenario.tip.bevel_force_n * plant._inclusion_factor[i] * math.tanh(st.v / 5e-4)  # noqa: SLF001
+        fb = plant.scenario.tip.bevel_force_n * plant._inclusion_factor_at(st.s) * math.tanh(st.v / 5e-4)  # noqa: SLF001
         plant._tip_force_body = np.array((fb * plant.bevel_body[0], fb * plant.bevel_body[1]))  # noqa: SLF001
     else:
         plant._tip_force_body = np.zeros(2)  # noqa: SLF001

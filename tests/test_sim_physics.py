@@ -259,3 +259,27 @@ def test_an_inclusion_has_an_edge_not_a_step() -> None:
     assert inc.weight(49.5) == pytest.approx(0.5) and inc.weight(50.0) == 0.0
     step = Inclusion(depth_mm=45, length_mm=5, stiffness_factor=4.0, edge_mm=0.0)
     assert step.weight(45.0) == 1.0
+
+
+def test_the_tip_load_rises_smoothly_through_an_inclusions_edge() -> None:
+    """The cutting and bevel forces follow the edge at the tip's exact depth. Sampled on the 0.25 mm
+    grid, a 1 mm edge rose in four steps of up to 42 % within one 0.5 ms step: the rail stalled, the
+    bevel force vanished with the cutting, and the needle's spring-back rang the F/T sensor past its
+    moment range (6 of the stress study's 60 MPC runs that crossed the calcification)."""
+    sc = load_scenario("stress", {"tissue.inclusions": [{"depth_mm": 45, "length_mm": 5, "offset_mm": 1.5,
+                                                          "stiffness_factor": 4.0}]})
+    plant = NeedleTissue(sc)
+    loads, limits = [], []
+    kp = plant.m_rail * 2 * math.pi * 50
+    integ = 0.0
+    while plant.st.s < 0.047:  # the stiff velocity loop of _insert at 5 mm/s, recording over the edge
+        err = 0.005 - plant.st.v
+        integ += err * plant.dt
+        plant.step(force_u_n=max(-20.0, min(20.0, kp * err + kp * 2 * math.pi * 10 * integ)), torque_u_nm=0.0)
+        if plant.st.s > 0.0445:
+            loads.append(float(np.hypot(*plant._tip_force_body)))  # noqa: SLF001
+            limits.append(plant._axial_loads(moving_forward=True)[0])  # noqa: SLF001
+    rel = [abs(b - a) / a for a, b in zip(loads, loads[1:], strict=False) if a > 0.05 and b > 0.05]
+    rel_limit = [abs(b - a) / a for a, b in zip(limits, limits[1:], strict=False)]
+    assert max(loads) > 2.5 * min(loads)  # the edge was crossed: the load rose with the stiffness
+    assert max(rel) < 0.05 and max(rel_limit) < 0.05
