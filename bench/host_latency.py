@@ -18,12 +18,7 @@ import sys
 import time
 
 from bench.stack import cpu_model, percentile
-
-
-def _steal_jiffies() -> int:
-    with open("/proc/stat") as f:
-        fields = f.readline().split()
-    return int(fields[8]) if len(fields) > 8 else 0
+from protocol.runtime import host_steal_s
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         policy = f"normal scheduling (SCHED_FIFO not permitted: {exc})"
     period = ns.period_ms / 1e3
-    steal0 = _steal_jiffies()
+    steal0 = host_steal_s()
     late: list[float] = []
     next_t = time.monotonic()
     end = next_t + ns.seconds
@@ -50,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         late.append((now - next_t) * 1e3)
         if now > end:
             break
-    steal_ms = (_steal_jiffies() - steal0) * 1e3 / os.sysconf("SC_CLK_TCK")
+    steal_ms = (host_steal_s() - steal0) * 1e3
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; {policy}, {ns.period_ms:g} ms period, {ns.seconds:g} s")
     print(f"wake-up lateness: median {percentile(late, 0.5):.3f} ms, p99 {percentile(late, 0.99):.3f} ms, "
           f"p99.9 {percentile(late, 0.999):.3f} ms, max {max(late):.3f} ms; over 2 ms {sum(x > 2 for x in late)}, "

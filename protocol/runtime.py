@@ -10,6 +10,17 @@ import time
 logger = logging.getLogger(__name__)
 
 
+def host_steal_s() -> float:
+    """The time the hypervisor has taken the machine's vCPUs away, all CPUs summed (``/proc/stat``'s
+    steal, at the kernel's tick resolution: 10 ms at 100 Hz); 0.0 where the kernel does not report it."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return 0.0
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
 def set_realtime(priority: int | None, what: str) -> bool:
     """Run the calling thread under SCHED_FIFO at ``priority`` (as drive firmware and the robot PC's
     control thread do); logs and carries on with normal scheduling where that is not permitted."""

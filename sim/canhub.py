@@ -35,7 +35,7 @@ from typing import Any, Protocol
 
 import can
 
-from protocol.runtime import set_realtime
+from protocol.runtime import host_steal_s, set_realtime
 from sim.errors import HubError
 
 logger = logging.getLogger(__name__)
@@ -135,6 +135,12 @@ class CanHub:
         self.wait_times = PassTimes()  # select() returning later than its timeout allows (preempted)
         #: the five slowest passes: (total, frames in, timers, bursts out, in socket calls, events) in s
         self.slow_passes: list[tuple[float, float, float, float, float, int]] = []
+        #: the five longest holds of the hub's thread (select late by more than 2 ms), each with the host's
+        #: steal time over a window that covers it: (late, steal, window) in s. Steal near the hold: the
+        #: hypervisor took the vCPU (outside this software); none: the cause was inside the machine.
+        self.stalls: list[tuple[float, float, float]] = []
+        self._steal0: float | None = None  # the host's steal time when the hub's thread started
+        self._steal_at = (0.0, 0.0)  # (perf_counter, steal) of the last sample, at most 0.1 s old
         self._io_s = 0.0
         self._local: LocalNodes | None = None
         self._local_channel = ""
@@ -216,13 +222,25 @@ class CanHub:
     def _run(self) -> None:
         set_realtime(self._rt_priority, "CAN hub")
         self._hub_thread_id = threading.get_ident()
+        self._steal0 = host_steal_s()
+        self._steal_at = (time.perf_counter(), self._steal0)
+        self._loop()
+
+    def steal_since_start_s(self) -> float:
+        """The host's steal time (all CPUs) since the hub's thread started; 0.0 before."""
+        return 0.0 if self._steal0 is None else host_steal_s() - self._steal0
+
+    def _loop(self) -> None:
         while not self._stop.is_set():
             # with local nodes the loop also keeps their timers (heartbeats) running between frames
             t_sel = time.perf_counter()
             timeout = 0.005 if self._local is not None else 0.05
             events = self._sel.select(timeout=timeout)
             t_pass = time.perf_counter()
-            self.wait_times.record(max(0.0, t_pass - t_sel - timeout))
+            late = t_pass - t_sel - timeout
+            self.wait_times.record(max(0.0, late))
+            if late > 2e-3 or t_pass - self._steal_at[0] > 0.1:
+                self._sample_steal(t_pass, late)
             self._io_s = 0.0
             for key, mask in events:
                 if key.data is None:
@@ -249,6 +267,16 @@ class CanHub:
                                          self._io_s, len(events)))
                 self.slow_passes.sort(reverse=True)
                 del self.slow_passes[5:]
+
+    def _sample_steal(self, now: float, late_s: float) -> None:
+        """Sample the host's steal time (every 0.1 s, and at once after a hold of the thread, to judge it)."""
+        steal = host_steal_s()
+        if late_s > 2e-3:
+            t_then, steal_then = self._steal_at
+            self.stalls.append((late_s, steal - steal_then, now - t_then))
+            self.stalls.sort(reverse=True)
+            del self.stalls[5:]
+        self._steal_at = (now, steal)
 
     def _drain_foreign(self) -> None:
         try:

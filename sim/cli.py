@@ -235,7 +235,11 @@ def _log_timing(hw: EmulatedHardware, hub: CanHub | None, put_times: PassTimes) 
     if hub is not None:
         logger.info("CAN hub: %s; %d frames forwarded, %d dropped", hub.pass_times, hub.frames_forwarded,
                     hub.frames_dropped)
-        logger.info("CAN hub: the nodes' handling of a frame: %s; select late: %s", hub.local_times, hub.wait_times)
+        logger.info("CAN hub: the nodes' handling of a frame: %s; select late: %s; host steal meanwhile %.0f ms "
+                    "(all CPUs)", hub.local_times, hub.wait_times, hub.steal_since_start_s() * 1e3)
+        for late, steal, window in hub.stalls:
+            logger.info("CAN hub: thread held %.1f ms; the host's steal over the %.0f ms around it: %.0f ms",
+                        late * 1e3, window * 1e3, steal * 1e3)
         for total, frames, timers, out, io, n in hub.slow_passes:
             logger.info("CAN hub: slow pass %.3f ms: frames in %.3f, timers %.3f, bursts out %.3f (socket calls "
                         "%.3f) ms, %d events", total * 1e3, frames * 1e3, timers * 1e3, out * 1e3, io * 1e3, n)
