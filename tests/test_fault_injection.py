@@ -160,7 +160,7 @@ def test_a_network_cut_between_two_hosts_is_detected_on_both_sides_and_recording
                                 str(out), "--connect", "tcp/10.77.0.1:7447"])
         time.sleep(1.5)
         procs.start("device", [*in_a, *command("pin-device"), "--can-port", str(can_port), "--period-ms", period,
-                               "--connect", "tcp/127.0.0.1:7447"])
+                               "--max-missed-cycles", str(SIM_STACK_MISSED_CYCLES), "--connect", "tcp/127.0.0.1:7447"])
         cmd = [*in_a, *command("pin-monitor"), "command"]
         connect = ["--connect", "tcp/127.0.0.1:7447"]
         for argv in (["arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "20",

@@ -39,7 +39,7 @@ def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router:
     out = tmp_path / "fleet"
     procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out), "--connect",
                             endpoint, "--station", "fleet"])
-    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
+    procs.ready("monitor", lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
     first = subprocess.Popen([sys.executable, "-c", EMULATOR, endpoint, "e1", "200", "6", "20"],
                              stdout=subprocess.PIPE, text=True)
     time.sleep(3.0)  # a second robot appears mid-session: it joins the view and the recording
@@ -83,7 +83,7 @@ def test_aborting_one_robot_leaves_the_other_inserting_and_abort_all_confirms_ea
     out = tmp_path / "two"
     procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out), "--no-rrd",
                             "--connect", endpoint, "--station", STATION_ID])
-    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the fleet station")
+    procs.ready("monitor", lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the fleet station")
     for robot in ("r1", "r2"):
         start_stack(procs, session, endpoint, out, robot=robot, monitor=False, tag=f"-{robot}")
     states: dict[str, list[DeviceStatus]] = {"r1": [], "r2": []}

@@ -19,6 +19,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from bench.stack import SIM_STACK_MISSED_CYCLES
 from monitor.operator import Operator
 from protocol import codec, transport
 from protocol.messages import CommandKind, DeviceState, DeviceStatus, Pose, Time, TipPose
@@ -55,10 +56,11 @@ class Site:
 def _start_robot(procs: Procs, net: Hosts, site: Site, robot: str, host: str) -> None:
     procs.start(f"sim-{robot}", [*net.run(host), *command("pin-sim"), "hardware", "--robot-id", robot, "--can-port",
                                  str(CAN_PORT), "--sync-period-ms", "10", *site.args(f"imager.{robot}", site.local())])
-    wait_for(lambda: "hardware ready" in procs.log(f"sim-{robot}"), 60, f"{robot}'s sim")
+    procs.ready(f"sim-{robot}", lambda: "hardware ready" in procs.log(f"sim-{robot}"), 60, f"{robot}'s sim")
     secure = ["--require-tls"] if site.pki else []
     procs.start(f"device-{robot}", [*net.run(host), *command("pin-device"), "--robot-id", robot, "--can-port",
-                                    str(CAN_PORT), "--period-ms", "10", *secure,
+                                    str(CAN_PORT), "--period-ms", "10", "--max-missed-cycles",
+                                    str(SIM_STACK_MISSED_CYCLES), *secure,
                                     *site.args(f"device.{robot}", site.local())])
 
 
@@ -107,12 +109,12 @@ def test_two_robot_hosts_one_station_host_abort_one_and_cut_one(procs: Procs, tm
             console = (client_config(site.pki, f"station.{STATION_ID}", f"tls/{console_st}:{PORT}") if site.pki
                        else zenoh_config(mode="client", connect=(f"tcp/{console_st}:{PORT}",)))
             with zenoh.open(console) as session:
-                wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 60, "the station")
+                procs.ready("monitor", lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 60, "the station")
                 for robot, host in ROBOTS.items():
                     _start_robot(procs, net, site, robot, host)
                 for robot in ROBOTS:
-                    wait_for(lambda robot=robot: liveliness_present(session, f"pin/{robot}/alive/device"), 60,
-                             f"{robot}'s device, through two routers")
+                    procs.ready(f"device-{robot}", lambda robot=robot: liveliness_present(
+                        session, f"pin/{robot}/alive/device"), 60, f"{robot}'s device, through two routers")
                 states: dict[str, list[DeviceStatus]] = {r: [] for r in ROBOTS}
                 subs = [session.declare_subscriber(f"pin/{r}/state", lambda s, r=r: states[r].append(
                     codec.decode(DeviceStatus, s.payload.to_bytes()))) for r in ROBOTS]

@@ -110,7 +110,7 @@ def test_replay_reproduces_the_session_in_order_with_its_timing_and_never_sends_
     out = tmp_path / "second"
     procs.start("monitor2", [*command("pin-monitor"), "record", "--robot", "*", "--out", str(out), "--no-rrd",
                              "--connect", endpoint])
-    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the second monitor")
+    procs.ready("monitor2", lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the second monitor")
     commands: list[bytes] = []
     sub = session.declare_subscriber("pin/**", lambda s: commands.append(s.payload.to_bytes())
                                      if "/cmd/" in str(s.key_expr) or str(s.key_expr).endswith("/imaging") else None)
@@ -223,7 +223,7 @@ def test_split_by_size_keeps_every_message(procs: Procs, router: tuple[zenoh.Ses
     out = tmp_path / "split"
     procs.start("m", [*command("pin-monitor"), "record", "--robot", "r1", "--out", str(out), "--no-rrd",
                       "--split-mb", "0.2", "--connect", endpoint])
-    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
+    procs.ready("m", lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the monitor")
     pub = session.declare_publisher("pin/r1/heading", congestion_control=zenoh.CongestionControl.BLOCK)
     n = 6000
     for i in range(n):
@@ -248,7 +248,7 @@ def test_web_viewer_listens_on_loopback_only(procs: Procs, router: tuple[zenoh.S
     web_port = free_port()
     procs.start("m", [*command("pin-monitor"), "record", "--robot", "r1", "--out", str(tmp_path / "w"),
                       "--serve-web", str(web_port), "--connect", endpoint])
-    wait_for(lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 60, "the monitor")
+    procs.ready("m", lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 60, "the monitor")
 
     def listeners() -> dict[int, str]:
         found = {}

@@ -69,7 +69,8 @@ def test_a_full_disk_alarms_holds_the_device_refuses_arm_and_exits_non_zero(tiny
             procs.start("monitor", [*command("pin-monitor"), "record", "--robot", "r1", "--out",
                                     str(tiny_disk / "session"), "--station", STATION_ID, "--min-free-mb", "0",
                                     "--no-rrd", "--connect", endpoint])
-            wait_for(lambda: liveliness_present(router, f"pin/r1/alive/monitor/{STATION_ID}"), 30, "the monitor")
+            procs.ready("monitor", lambda: liveliness_present(router, f"pin/r1/alive/monitor/{STATION_ID}"), 30,
+                        "the monitor")
             op = Operator(router, issuer=STATION_ID)
             assert op.wait_for_device("r1", 10)
             assert op.send("r1", CommandKind.ARM).ok

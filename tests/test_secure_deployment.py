@@ -29,6 +29,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from bench.stack import SIM_STACK_MISSED_CYCLES
 from monitor import pki
 from protocol import codec, keys, transport
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, ImagingTip, TipPose, Vector3
@@ -164,8 +165,10 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
         _wait_port(hosts.robot, can_port, 60)
         procs.start("device", in_ns(hosts.robot, [
             *command("pin-device"), "--robot-id", "r1", "--can-port", str(can_port), "--period-ms", f"{PERIOD_MS:g}",
-            "--require-tls", "--zenoh-config", str(pki_dir / "device.r1.json5")]))
-        wait_for(lambda: liveliness_present(observer, "pin/r1/alive/device"), 60, "the device, seen by the observer")
+            "--max-missed-cycles", str(SIM_STACK_MISSED_CYCLES), "--require-tls", "--zenoh-config",
+            str(pki_dir / "device.r1.json5")]))
+        procs.ready("device", lambda: liveliness_present(observer, "pin/r1/alive/device"), 60,
+                    "the device, seen by the observer")
         wait_for(lambda: bool(states), 10, "telemetry at the observer")
         s = Site(hosts, pki_dir, tmp, procs, can_port, observer, states, tips)
         s.start_station("station")
