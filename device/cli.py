@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     from device.supervisor import Supervisor
     from device.telemetry import PhaseLog, TelemetryBuilder, ThreadedTelemetry
     from protocol import transport
-    from protocol.runtime import CollectorPacing, realtime_other_threads
+    from protocol.runtime import CollectorPacing, lock_memory, realtime_other_threads
 
     try:
         config = load_config(ns.config, _overrides(ns))
@@ -126,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     logger.info("robot %s, %s, CAN %s:%s, period %.1f ms, CAN watchdog %d periods", config.robot_id,
                 transport.describe(zargs), config.can.interface, config.can.channel, config.loop.period_s * 1e3,
                 config.loop.max_missed_cycles)
+    if config.loop.lock_memory:
+        lock_memory("device")
 
     from protocol.messages import ReasonCode
 

@@ -56,6 +56,8 @@ class LoopConfig(_Section):
     helper_priority: int | None = Field(
         5, ge=1, le=98, description="SCHED_FIFO priority of every other thread of the device (Zenoh's, the "
         "main thread): a thread holding the GIL is never preempted by an ordinary process")
+    lock_memory: bool = Field(True, description="mlockall: no page of the device's is evicted and re-read from disk "
+                              "while the loop runs (protocol.runtime.lock_memory)")
     gil_switch_interval_s: float = Field(
         2e-4, ge=1e-5, le=0.005, description="sys.setswitchinterval: the longest the loop waits for the GIL")
     spin_s: float = Field(0.0, ge=0.0, le=0.002, description="spin this long before each deadline instead of "

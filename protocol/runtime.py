@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import logging
 import os
@@ -19,6 +20,31 @@ def host_steal_s() -> float:
     except OSError:
         return 0.0
     return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
+
+
+def lock_memory(what: str) -> bool:
+    """Keep every page this process touches in RAM (``mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)``,
+    as cyclictest's ``-m`` and real-time Linux guides do); logs and carries on where not permitted.
+
+    Without it the kernel may evict a page of this process's code while it is cold, and the next thread
+    to run that code waits for the disk, holding the GIL if it has it. This project's VMs run DAMON's
+    ``pageout`` scheme on every page cold for a minute (90 GB paged out in 19 hours of one machine, its
+    page cache under 1 GB). ``ONFAULT`` locks pages as they are first touched, so the process does not
+    pull in whole libraries it never uses.
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0:
+            err = ctypes.get_errno()
+            raise OSError(err, os.strerror(err))
+    except (OSError, AttributeError) as exc:
+        logger.warning("%s: memory not locked (mlockall: %s); its pages may be evicted and re-read", what, exc)
+        return False
+    logger.info("%s: memory locked (mlockall, on fault)", what)
+    return True
 
 
 def set_realtime(priority: int | None, what: str) -> bool:
