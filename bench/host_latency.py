@@ -6,8 +6,9 @@ A SCHED_FIFO 90 thread sleeps to an absolute deadline every period and records h
 (as cyclictest does), and the host's steal time (/proc/stat) over the run is printed beside it. On a
 VM whose host takes the vCPUs away now and then, these stalls reach several milliseconds whatever
 the guest's priorities: the emulated drives (``pin-sim hardware``), which on the robot are processors
-of their own, then answer a SYNC that late, and the device's CAN watchdog (3 periods) judges them.
-Prints the CPU model first.
+of their own, then answer a SYNC that late, and the device's CAN watchdog judges them. Every wake-up
+over 10 ms late is listed with its wall time (on this project's VMs they come at about the same
+second of every minute, steal counted or not). Prints the CPU model first.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import argparse
 import os
 import sys
 import time
+from datetime import datetime
 
 from bench.stack import cpu_model, percentile
 from protocol.runtime import host_steal_s
@@ -34,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     period = ns.period_ms / 1e3
     steal0 = host_steal_s()
     late: list[float] = []
+    worst: list[tuple[float, float]] = []  # (lateness in ms, wall time) of wake-ups over 10 ms
     next_t = time.monotonic()
     end = next_t + ns.seconds
     while True:
@@ -43,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(slack)
         now = time.monotonic()
         late.append((now - next_t) * 1e3)
+        if late[-1] > 10.0:
+            worst.append((late[-1], time.time()))
         if now > end:
             break
     steal_ms = (host_steal_s() - steal0) * 1e3
@@ -51,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
           f"p99.9 {percentile(late, 0.999):.3f} ms, max {max(late):.3f} ms; over 2 ms {sum(x > 2 for x in late)}, "
           f"over 4 ms {sum(x > 4 for x in late)}, over 6 ms {sum(x > 6 for x in late)} of {len(late)}")
     print(f"steal time over the run (all CPUs): {steal_ms:.0f} ms")
+    if worst:  # when they came: a stall at the same second of every minute is the platform's own schedule
+        print("wake-ups over 10 ms late: " + ", ".join(
+            f"{ms:.1f} ms at {datetime.fromtimestamp(t).strftime('%H:%M:%S.%f')[:-3]}" for ms, t in worst))
     return 0
 
 

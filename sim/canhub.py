@@ -24,6 +24,7 @@ TCP side is unchanged: the device still reaches the bus with python-can's stock 
 from __future__ import annotations
 
 import logging
+import os
 import selectors
 import socket
 import threading
@@ -135,12 +136,20 @@ class CanHub:
         self.wait_times = PassTimes()  # select() returning later than its timeout allows (preempted)
         #: the five slowest passes: (total, frames in, timers, bursts out, in socket calls, events) in s
         self.slow_passes: list[tuple[float, float, float, float, float, int]] = []
-        #: the five longest holds of the hub's thread (select late by more than 2 ms), each with the host's
-        #: steal time over a window that covers it: (late, steal, window) in s. Steal near the hold: the
-        #: hypervisor took the vCPU (outside this software); none: the cause was inside the machine.
-        self.stalls: list[tuple[float, float, float]] = []
+        #: the five longest holds of the hub's thread (select late by more than 2 ms), each judged two ways,
+        #: all in s: (late, the host's steal over ``window`` around it, window, wall time at its end, and
+        #: since the last pass: the thread on a CPU, runnable waiting for one, asleep, major page faults). Steal
+        #: near the hold: the hypervisor took the vCPU. Waiting for a CPU: threads above it. Asleep beyond
+        #: select's wait: on a page read from disk if it faulted, else on the GIL or a lock another thread
+        #: holds, which may itself be stalled; ``bench.host_latency`` shows a lone SCHED_FIFO thread held
+        #: as long on these VMs, once a minute, with no steal counted: the platform, not this process.
+        self.stalls: list[tuple[float, float, float, float, float, float, float, int]] = []
+        self._sched = (0, 0, 0)  # this thread's ns on a CPU, ns runnable and waiting, major faults
+        self._t_sched = 0.0  # when it was read (perf_counter)
         self._steal0: float | None = None  # the host's steal time when the hub's thread started
-        self._steal_at = (0.0, 0.0)  # (perf_counter, steal) of the last sample, at most 0.1 s old
+        self._steal_at = (0.0, 0.0)  # (perf_counter, steal) of the last sample, at most 0.05 s old
+        #: late, at, wall, t and steal before, on a CPU, waiting, asleep, major faults
+        self._holds: list[tuple[float, float, float, float, float, float, float, float, int]] = []
         self._io_s = 0.0
         self._local: LocalNodes | None = None
         self._local_channel = ""
@@ -224,13 +233,31 @@ class CanHub:
         self._hub_thread_id = threading.get_ident()
         self._steal0 = host_steal_s()
         self._steal_at = (time.perf_counter(), self._steal0)
-        self._loop()
+        try:
+            fds: tuple[int, int] | None = (os.open("/proc/thread-self/schedstat", os.O_RDONLY),
+                                           os.open("/proc/thread-self/stat", os.O_RDONLY))
+        except OSError:
+            fds = None
+        try:
+            self._loop(fds)
+        finally:
+            for fd in fds or ():
+                os.close(fd)
 
     def steal_since_start_s(self) -> float:
         """The host's steal time (all CPUs) since the hub's thread started; 0.0 before."""
         return 0.0 if self._steal0 is None else host_steal_s() - self._steal0
 
-    def _loop(self) -> None:
+    @staticmethod
+    def _schedstat(fds: tuple[int, int] | None) -> tuple[int, int, int]:
+        """This thread's (ns on a CPU, ns runnable and waiting for one, major page faults)."""
+        if fds is None:
+            return 0, 0, 0
+        sched = os.pread(fds[0], 128, 0).split()
+        stat = os.pread(fds[1], 1024, 0).rsplit(b")", 1)[-1].split()
+        return int(sched[0]), int(sched[1]), int(stat[9])
+
+    def _loop(self, fds: tuple[int, int] | None) -> None:
         while not self._stop.is_set():
             # with local nodes the loop also keeps their timers (heartbeats) running between frames
             t_sel = time.perf_counter()
@@ -239,8 +266,15 @@ class CanHub:
             t_pass = time.perf_counter()
             late = t_pass - t_sel - timeout
             self.wait_times.record(max(0.0, late))
-            if late > 2e-3 or t_pass - self._steal_at[0] > 0.1:
-                self._sample_steal(t_pass, late)
+            sched = self._schedstat(fds)
+            if late > 2e-3:
+                on_cpu, waiting = (sched[0] - self._sched[0]) / 1e9, (sched[1] - self._sched[1]) / 1e9
+                asleep = max(0.0, t_pass - self._t_sched - on_cpu - waiting)
+                self._holds.append((late, t_pass, time.time(), *self._steal_at, on_cpu, waiting, asleep,
+                                    sched[2] - self._sched[2]))
+            self._sched, self._t_sched = sched, t_pass
+            if t_pass - self._steal_at[0] > 0.05:
+                self._sample_steal(t_pass)
             self._io_s = 0.0
             for key, mask in events:
                 if key.data is None:
@@ -268,14 +302,20 @@ class CanHub:
                 self.slow_passes.sort(reverse=True)
                 del self.slow_passes[5:]
 
-    def _sample_steal(self, now: float, late_s: float) -> None:
-        """Sample the host's steal time (every 0.1 s, and at once after a hold of the thread, to judge it)."""
+    def _sample_steal(self, now: float) -> None:
+        """Sample the host's steal time (every 0.05 s) and judge the holds of at least 0.03 s ago by it: the
+        kernel accounts a vCPU's steal at that CPU's next tick, so a reading right after a hold misses it."""
         steal = host_steal_s()
-        if late_s > 2e-3:
-            t_then, steal_then = self._steal_at
-            self.stalls.append((late_s, steal - steal_then, now - t_then))
-            self.stalls.sort(reverse=True)
-            del self.stalls[5:]
+        keep = []
+        for hold in self._holds:
+            late, at, wall, t_before, steal_before, on_cpu, waiting, asleep, faults = hold
+            if now - at < 0.03:
+                keep.append(hold)
+                continue
+            self.stalls.append((late, steal - steal_before, now - t_before, wall, on_cpu, waiting, asleep, faults))
+        self._holds = keep
+        self.stalls.sort(reverse=True)
+        del self.stalls[5:]
         self._steal_at = (now, steal)
 
     def _drain_foreign(self) -> None:

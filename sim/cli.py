@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 import threading
+from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -39,6 +40,8 @@ def _add_hardware_args(p: argparse.ArgumentParser) -> None:
                    "never subscribes to it, the monitor records it")
     p.add_argument("--gil-switch-interval-ms", type=float, default=0.2,
                    help="the longest one of the sim's threads waits for the GIL (the hub's forwarding)")
+    p.add_argument("--no-lock-memory", action="store_true",
+                   help="do not mlockall (by default every page the sim touches stays in RAM)")
     p.add_argument("--rt-priority", type=int, default=30,
                    help="SCHED_FIFO priority of the hub and the nodes (0: off); above the device's loop (20), "
                    "as drive firmware runs on its own processor and is never starved by the master")
@@ -82,13 +85,15 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     from protocol.codec import decode, encode
     from protocol.errors import DecodeError, TransportError
     from protocol.messages import ImagingTip, SimFault
-    from protocol.runtime import CollectorPacing, realtime_other_threads, set_realtime
+    from protocol.runtime import CollectorPacing, lock_memory, realtime_other_threads, set_realtime
     from sim.canhub import CanHub, PassTimes
     from sim.errors import HubError, SimError
     from sim.hardware import EmulatedHardware, HardwareConfig
     from sim.replay import forces_from_session
     from sim.scenario import load_scenario
 
+    if not ns.no_lock_memory:
+        lock_memory("sim")  # the emulated drives stand for processors of their own: nothing of theirs evicted
     try:
         scenario = load_scenario(ns.scenario, {"noise.seed": ns.seed} if ns.seed is not None else None)
         config = HardwareConfig(robot_id=ns.robot_id, sync_period_s=ns.sync_period_ms / 1e3, scenario=scenario)
@@ -119,6 +124,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
             encoding = zenoh.Encoding.APPLICATION_JSON.with_schema(ImagingTip.SCHEMA)
 
             put_times = PassTimes()
+            truth_times = (PassTimes(), PassTimes())  # the truth thread's read of the plant, and its put
 
             def publish(msg: ImagingTip) -> None:
                 t0 = time.perf_counter()
@@ -152,7 +158,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                 hardware.append(hw)
                 if ns.truth_rate_hz > 0:
                     truth_thread = threading.Thread(
-                        target=_publish_truth, args=(session, hw, 1.0 / ns.truth_rate_hz, truth_stop),
+                        target=_publish_truth, args=(session, hw, 1.0 / ns.truth_rate_hz, truth_stop, truth_times),
                         name="sim-truth", daemon=True)
                     truth_thread.start()
                 hw.collector = CollectorPacing()
@@ -180,6 +186,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                     set_realtime(ns.rt_priority or None, "hardware bus thread")
                     hw.run(stop)
                 _log_timing(hw, hub, put_times)
+                logger.info("truth publisher: reading the plant %s; puts %s", *truth_times)
                 truth = hw.truth()
                 if ns.truth_out:
                     import json
@@ -200,8 +207,11 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
     return 0
 
 
-def _publish_truth(session: zenoh.Session, hw: EmulatedHardware, period_s: float, stop: threading.Event) -> None:
+def _publish_truth(session: zenoh.Session, hw: EmulatedHardware, period_s: float, stop: threading.Event,
+                   times: tuple[PassTimes, PassTimes]) -> None:
     """The plant's truth on ``pin/<robot>/sim_truth``, off the SYNC path, until ``stop``."""
+    import time
+
     import zenoh
 
     from protocol import keys
@@ -214,7 +224,12 @@ def _publish_truth(session: zenoh.Session, hw: EmulatedHardware, period_s: float
     seq = 0
     try:
         while not stop.wait(period_s):
-            pub.put(encode(hw.truth_message(seq)))
+            t0 = time.perf_counter()
+            payload = encode(hw.truth_message(seq))
+            t1 = time.perf_counter()
+            pub.put(payload)
+            times[0].record(t1 - t0)
+            times[1].record(time.perf_counter() - t1)
             seq += 1
     except zenoh.ZError as exc:  # the session closing under it: the sim is stopping
         logger.debug("truth publisher stopped: %s", exc)
@@ -237,9 +252,12 @@ def _log_timing(hw: EmulatedHardware, hub: CanHub | None, put_times: PassTimes) 
                     hub.frames_dropped)
         logger.info("CAN hub: the nodes' handling of a frame: %s; select late: %s; host steal meanwhile %.0f ms "
                     "(all CPUs)", hub.local_times, hub.wait_times, hub.steal_since_start_s() * 1e3)
-        for late, steal, window in hub.stalls:
-            logger.info("CAN hub: thread held %.1f ms; the host's steal over the %.0f ms around it: %.0f ms",
-                        late * 1e3, window * 1e3, steal * 1e3)
+        for late, steal, window, wall, on_cpu, waiting, asleep, faults in hub.stalls:
+            logger.info("CAN hub: thread held %.1f ms until %s; the host's steal over the %.0f ms around it: %.0f ms; "
+                        "since the last pass the thread was on a CPU %.1f ms, runnable waiting for one %.1f ms, asleep "
+                        "%.1f ms (select's own wait included), %d major page faults", late * 1e3,
+                        datetime.fromtimestamp(wall).strftime("%H:%M:%S.%f")[:-3], window * 1e3, steal * 1e3,
+                        on_cpu * 1e3, waiting * 1e3, asleep * 1e3, faults)
         for total, frames, timers, out, io, n in hub.slow_passes:
             logger.info("CAN hub: slow pass %.3f ms: frames in %.3f, timers %.3f, bursts out %.3f (socket calls "
                         "%.3f) ms, %d events", total * 1e3, frames * 1e3, timers * 1e3, out * 1e3, io * 1e3, n)
