@@ -1,16 +1,25 @@
 """One tuning procedure for every controller: a seeded random search on the tuning seeds.
 
     python -m bench.tune --controller pid|mpc [--candidates 16] [--seeds 6] [--depths-mm 50,80,100]
-        [--scenario realistic] [--jobs 2] [--json OUT.json]
+        [--scenario realistic] [--stress-scenario none|stress] [--stress-seeds 6] [--stress-depths-mm 70,100]
+        [--jobs 2] [--json OUT.json]
 
 Candidate 0 is the controller's current defaults; candidates 1..N are drawn (``numpy`` generator
 seeded 0, the same for every controller) from the ranges in ``SPACES``, log-uniform where a range
 spans decades. Each candidate runs every (depth, seed) of the tuning seeds 0..S-1, which the study
 never uses (its evaluation seeds start at ``bench.study.EVALUATION_SEED_BASE``), in the lockstep
-harness. The objective is the same for every controller:
+harness. With ``--stress-scenario stress`` each candidate also runs the stress scenario at the depths
+that cross its calcification (70 and 100 mm, the stress seeds 0..T-1), scored only for faults: its
+error is the 2 mm drift of a target nobody told the device about, the same for every controller, and
+what the tuning must not buy is a needle that faults there (saturates the F/T sensor, leaves the
+lateral limit, holds on tracker fixes the model disagrees with). The shipped defaults come from the
+search without it (the default, so this command reproduces them); the guarded search's results are in
+``docs/tuning/*-stress-guard.json`` and not shipped yet (README, the tuning). The objective is the same
+for every controller:
 
-    J = mean over runs of (error at rest + max cut-path deviation over the second half, mm)
-        + 0.1 x mean revolutions over 4 + 5 x the share of runs that faulted
+    J = mean over the realistic runs of (error at rest + max cut-path deviation over the second half, mm)
+        + 0.1 x their mean revolutions over 4 + 5 x the share of them that faulted
+        + 5 x the share of the stress runs that faulted
 
 Printed: every candidate's J and its parts, best first, and the best as the config fields to set.
 "mpc-no-rotation" is the MPC with M_u = 0: it takes the MPC's weights, not a search of its own.
@@ -61,15 +70,17 @@ SPACES: dict[str, dict[str, tuple[float, float, bool]]] = {
 TUNING_SEEDS_NOTE = "tuning seeds 0..S-1; the study evaluates on 1000 and up"
 
 
-def objective(runs: list[Run]) -> dict[str, float]:
-    """J and its parts over one candidate's runs."""
+def objective(runs: list[Run], stress: list[Run] | None = None) -> dict[str, float]:
+    """J and its parts over one candidate's realistic runs and, if given, its stress runs (faults only)."""
     ok = [r for r in runs if not r.faulted]
     rest = statistics.fmean(r.lateral_mm for r in ok) if ok else math.inf
     path = statistics.fmean(r.cut_path_max_mm for r in ok) if ok else math.inf
     revs = statistics.fmean(r.revolutions for r in ok) if ok else math.inf
     fault_share = 1.0 - len(ok) / len(runs)
-    return {"J": rest + path + 0.1 * max(0.0, revs - 4.0) + 5.0 * fault_share, "rest_mm": rest, "path_max_mm": path,
-            "revolutions": revs, "fault_share": fault_share}
+    stress_share = sum(r.faulted for r in stress) / len(stress) if stress else 0.0
+    return {"J": rest + path + 0.1 * max(0.0, revs - 4.0) + 5.0 * fault_share + 5.0 * stress_share,
+            "rest_mm": rest, "path_max_mm": path, "revolutions": revs, "fault_share": fault_share,
+            "stress_fault_share": stress_share}
 
 
 def candidates(controller: str, n: int, base: DeviceConfig) -> list[dict[str, float]]:
@@ -98,25 +109,38 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=6, help=TUNING_SEEDS_NOTE)
     p.add_argument("--depths-mm", default="50,80,100")
     p.add_argument("--scenario", default="realistic")
+    p.add_argument("--stress-scenario", default="none", help="also run this scenario, scored for faults only")
+    p.add_argument("--stress-seeds", type=int, default=6, help="tuning seeds 0..T-1 of the stress scenario")
+    p.add_argument("--stress-depths-mm", default="70,100", help="depths beyond the stress scenario's calcification")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--json", type=Path)
     ns = p.parse_args(argv)
     scenario = load_scenario(ns.scenario)
+    stress = None if ns.stress_scenario == "none" else load_scenario(ns.stress_scenario)
     depths = [float(d) / 1e3 for d in ns.depths_mm.split(",")]
+    stress_depths_mm = [float(d) for d in ns.stress_depths_mm.split(",")]
     cands = candidates(ns.controller, ns.candidates, load_config())
     t0 = time.perf_counter()
     results = []
     for i, params in enumerate(cands):
         config = load_config(None, params)  # a bad draw fails here, naming the field
         cells = run_cells(scenario, [ns.controller], [d * 1e3 for d in depths], range(ns.seeds), config, ns.jobs)
-        score = objective([r for cell in cells.values() for r in cell])
-        results.append({"candidate": i, "params": params, **score})
+        stress_runs = None
+        if stress is not None:
+            stress_cells = run_cells(stress, [ns.controller], stress_depths_mm, range(ns.stress_seeds), config, ns.jobs)
+            stress_runs = [r for cell in stress_cells.values() for r in cell]
+        score = objective([r for cell in cells.values() for r in cell], stress_runs)
+        why = [f"{r.depth_mm:g} mm seed {r.seed}: {r.reason or r.state}" for r in stress_runs or [] if r.faulted]
+        results.append({"candidate": i, "params": params, **score, "stress_faults": why})
         print(f"candidate {i:2d}: J {score['J']:.3f}  rest {score['rest_mm']:.3f}  path max "
               f"{score['path_max_mm']:.3f} mm  revs {score['revolutions']:.1f}  faults {score['fault_share']:.2f}  "
+              f"stress faults {len(why)}  "
               + "  ".join(f"{k.split('.')[1]}={v:.4g}" for k, v in params.items()), flush=True)
     results.sort(key=lambda r: r["J"])
     best = results[0]
-    print(f"\n{ns.controller} on {ns.scenario}, {len(depths)} depths x seeds 0-{ns.seeds - 1}, {len(cands)} "
+    stressed = f" + {ns.stress_scenario} at {ns.stress_depths_mm} mm x seeds 0-{ns.stress_seeds - 1} (faults)" \
+        if stress is not None else ""
+    print(f"\n{ns.controller} on {ns.scenario}, {len(depths)} depths x seeds 0-{ns.seeds - 1}{stressed}, {len(cands)} "
           f"candidates, {time.perf_counter() - t0:.0f} s on {cpu_model()}")
     default_j = next(r["J"] for r in results if r["candidate"] == 0)
     print(f"best: candidate {best['candidate']} J {best['J']:.3f} (defaults: J {default_j:.3f})")
@@ -125,7 +149,11 @@ def main(argv: list[str] | None = None) -> int:
     if ns.json:
         ns.json.parent.mkdir(parents=True, exist_ok=True)
         ns.json.write_text(json.dumps({"controller": ns.controller, "scenario": ns.scenario, "seeds": ns.seeds,
-                                       "depths_mm": [d * 1e3 for d in depths], "results": results}, indent=2))
+                                       "depths_mm": [d * 1e3 for d in depths],
+                                       "stress": None if stress is None else {
+                                           "scenario": ns.stress_scenario, "seeds": ns.stress_seeds,
+                                           "depths_mm": stress_depths_mm},
+                                       "results": results}, indent=2))
     return 0
 
 

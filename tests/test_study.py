@@ -126,3 +126,16 @@ def test_the_study_writes_the_records_the_table_and_the_figures(tmp_path: Path) 
     image = matplotlib.image.imread(tmp_path / "study-plots" / "fig4_deflection.png")
     assert image.shape[0] > 300 and image.shape[1] > 600 and image.std() > 0.01  # a picture, not a blank
     assert not math.isnan(mpc["estimate_rest_error_mm"])
+
+
+def test_the_tuning_objective_prices_a_stress_fault_and_only_its_share() -> None:
+    """The guarded search (``bench.tune --stress-scenario``): a stress run that faulted adds 5 x its
+    share to J, its accuracy nothing (the target's drift is the same for every controller)."""
+    from bench.tune import objective
+
+    runs = [_run(s, 0.1) for s in range(4)]
+    plain = objective(runs)
+    calm = objective(runs, [_run(s, 2.0) for s in range(4)])
+    held = objective(runs, [_run(s, 2.0) for s in range(3)] + [_run(3, 2.0, state="HOLD", reason="x")])
+    assert calm["J"] == pytest.approx(plain["J"]) and calm["stress_fault_share"] == 0.0
+    assert held["J"] == pytest.approx(plain["J"] + 5.0 * 0.25) and held["stress_fault_share"] == 0.25
