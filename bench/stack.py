@@ -147,10 +147,11 @@ class Procs:
 #: and so does the lockstep study.
 SIM_STACK_PERIOD_MS = 10.0
 #: The CAN watchdog of the simulated stack, in periods (the robot's: 3, ``loop.max_missed_cycles``). At
-#: 100 Hz and 3 periods it tolerated 26 ms of silence, and CI's stop 21 failed on a host stall of 41 ms:
-#: the sim's hub thread (SCHED_FIFO 30, above every other thread on the machine) returned from select
-#: 40.5 ms late while the device ran on. 10 periods trip after about 96 ms, twice the longest stall seen.
-#: The emulated drives share the vCPUs here; on the robot they are processors of their own.
+#: 100 Hz and 3 periods it tolerated 26 ms of silence, and CI's stop 21 failed on a stall of 41 ms: the
+#: sim's hub thread (SCHED_FIFO 30, above every other thread on the machine) returned from select 40.5
+#: ms late while the device ran on. The platform holds any thread that long now and then (``python -m
+#: bench.host_latency``: a lone SCHED_FIFO thread on an idle machine, up to 48 ms, once a minute). 10
+#: periods trip after about 96 ms, twice that. On the robot the drives are processors of their own.
 SIM_STACK_MISSED_CYCLES = 10
 #: The station id of the stack's recorder: the device follows the station that armed it by that
 #: station's liveliness token, so whoever commands the stack's robot uses this id.

@@ -71,7 +71,7 @@ def _parser() -> argparse.ArgumentParser:
                       "emulated drives for tens of ms: python -m bench.host_latency)")
     demo.add_argument("--max-missed-cycles", type=int, default=10,
                       help="the device's CAN watchdog: incomplete CAN cycles in a row before FAULT (the robot: 3). "
-                      "The emulated drives share the vCPUs with everything else; a host stall of 41 ms was seen")
+                      "The emulated drives share the vCPUs, which this platform has held for up to 48 ms")
     return p
 
 
