@@ -78,6 +78,99 @@ class PassTimes:
         return f"{self.passes} passes, {self.over_1ms} over 1 ms, longest {self.longest_s * 1e3:.3f} ms"
 
 
+@dataclass
+class Hold:
+    """One hold of the hub's thread: ``select`` came back ``late_s`` after its timeout. Over the interval
+    since the previous pass ended (select's own wait included): the thread's time on a CPU, runnable
+    waiting for one, asleep, its major page faults; and the host's steal over ``window_s`` around it."""
+
+    late_s: float
+    wall: float  # time.time() at the end of the pass it ended in
+    on_cpu_s: float
+    waiting_s: float
+    asleep_s: float
+    major_faults: int
+    steal_s: float = 0.0
+    window_s: float = 0.0
+
+
+class HoldLog:
+    """What held the hub's thread, judged two ways; each reading is taken at the end of a pass, after the
+    pass's frames are out, so none of it delays an answer to a SYNC.
+
+    Steal near a hold: the hypervisor took the vCPU. Waiting for a CPU: threads above it. Asleep beyond
+    select's wait: on a page read from disk if it faulted, else on the GIL or a lock another thread
+    holds, which may itself be stalled; ``bench.host_latency`` shows a lone SCHED_FIFO thread held as
+    long on these VMs, once a minute, with no steal counted: the platform, not this process. The host's
+    steal is sampled every 0.05 s and a hold judged at the first sample 0.03 s after it: the kernel
+    accounts a vCPU's steal at that CPU's next tick, so a reading right after a hold misses it.
+    """
+
+    def __init__(self) -> None:
+        self.longest: list[Hold] = []  # the five longest, judged
+        self._pending: list[tuple[Hold, float, float, float]] = []  # (hold, at, t and steal before)
+        self._fds: tuple[int, int] | None = None
+        self._sched = (0, 0, 0)  # this thread's ns on a CPU, ns runnable and waiting, major faults
+        self._t_sched = 0.0
+        self._steal0: float | None = None
+        self._steal_at = (0.0, 0.0)  # (perf_counter, steal) of the last sample
+
+    def open(self) -> None:
+        """On the thread to judge: its /proc files, and the first readings."""
+        try:
+            self._fds = (os.open("/proc/thread-self/schedstat", os.O_RDONLY),
+                         os.open("/proc/thread-self/stat", os.O_RDONLY))
+        except OSError:
+            self._fds = None
+        now = time.perf_counter()
+        self._sched, self._t_sched = self._read(), now
+        self._steal0 = host_steal_s()
+        self._steal_at = (now, self._steal0)
+
+    def close(self) -> None:
+        for fd in self._fds or ():
+            os.close(fd)
+        self._fds = None
+
+    def steal_since_start_s(self) -> float:
+        """The host's steal time (all CPUs) since :meth:`open`; 0.0 before."""
+        return 0.0 if self._steal0 is None else host_steal_s() - self._steal0
+
+    def _read(self) -> tuple[int, int, int]:
+        if self._fds is None:
+            return 0, 0, 0
+        sched = os.pread(self._fds[0], 128, 0).split()
+        stat = os.pread(self._fds[1], 1024, 0).rsplit(b")", 1)[-1].split()
+        return int(sched[0]), int(sched[1]), int(stat[9])
+
+    def end_of_pass(self, late_s: float) -> None:
+        """A pass ended; its ``select`` came back ``late_s`` after its timeout."""
+        now = time.perf_counter()
+        sched = self._read()
+        if late_s > 2e-3:
+            on_cpu, waiting = (sched[0] - self._sched[0]) / 1e9, (sched[1] - self._sched[1]) / 1e9
+            hold = Hold(late_s, time.time(), on_cpu, waiting, max(0.0, now - self._t_sched - on_cpu - waiting),
+                        sched[2] - self._sched[2])
+            self._pending.append((hold, now, *self._steal_at))
+        self._sched, self._t_sched = sched, now
+        if now - self._steal_at[0] > 0.05:
+            self._sample_steal(now)
+
+    def _sample_steal(self, now: float) -> None:
+        steal = host_steal_s()
+        waiting = []
+        for hold, at, t_before, steal_before in self._pending:
+            if now - at < 0.03:
+                waiting.append((hold, at, t_before, steal_before))
+                continue
+            hold.steal_s, hold.window_s = steal - steal_before, now - t_before
+            self.longest.append(hold)
+        self._pending = waiting
+        self.longest.sort(key=lambda h: h.late_s, reverse=True)
+        del self.longest[5:]
+        self._steal_at = (now, steal)
+
+
 class LocalNodes(Protocol):
     """What sits on the hub itself: the emulated nodes (``sim.hardware.EmulatedHardware``)."""
 
@@ -136,20 +229,7 @@ class CanHub:
         self.wait_times = PassTimes()  # select() returning later than its timeout allows (preempted)
         #: the five slowest passes: (total, frames in, timers, bursts out, in socket calls, events) in s
         self.slow_passes: list[tuple[float, float, float, float, float, int]] = []
-        #: the five longest holds of the hub's thread (select late by more than 2 ms), each judged two ways,
-        #: all in s: (late, the host's steal over ``window`` around it, window, wall time at its end, and
-        #: since the last pass: the thread on a CPU, runnable waiting for one, asleep, major page faults). Steal
-        #: near the hold: the hypervisor took the vCPU. Waiting for a CPU: threads above it. Asleep beyond
-        #: select's wait: on a page read from disk if it faulted, else on the GIL or a lock another thread
-        #: holds, which may itself be stalled; ``bench.host_latency`` shows a lone SCHED_FIFO thread held
-        #: as long on these VMs, once a minute, with no steal counted: the platform, not this process.
-        self.stalls: list[tuple[float, float, float, float, float, float, float, int]] = []
-        self._sched = (0, 0, 0)  # this thread's ns on a CPU, ns runnable and waiting, major faults
-        self._t_sched = 0.0  # when it was read (perf_counter)
-        self._steal0: float | None = None  # the host's steal time when the hub's thread started
-        self._steal_at = (0.0, 0.0)  # (perf_counter, steal) of the last sample, at most 0.05 s old
-        #: late, at, wall, t and steal before, on a CPU, waiting, asleep, major faults
-        self._holds: list[tuple[float, float, float, float, float, float, float, float, int]] = []
+        self.holds = HoldLog()  # what held the hub's thread (select late by more than 2 ms)
         self._io_s = 0.0
         self._local: LocalNodes | None = None
         self._local_channel = ""
@@ -231,33 +311,13 @@ class CanHub:
     def _run(self) -> None:
         set_realtime(self._rt_priority, "CAN hub")
         self._hub_thread_id = threading.get_ident()
-        self._steal0 = host_steal_s()
-        self._steal_at = (time.perf_counter(), self._steal0)
+        self.holds.open()
         try:
-            fds: tuple[int, int] | None = (os.open("/proc/thread-self/schedstat", os.O_RDONLY),
-                                           os.open("/proc/thread-self/stat", os.O_RDONLY))
-        except OSError:
-            fds = None
-        try:
-            self._loop(fds)
+            self._loop()
         finally:
-            for fd in fds or ():
-                os.close(fd)
+            self.holds.close()
 
-    def steal_since_start_s(self) -> float:
-        """The host's steal time (all CPUs) since the hub's thread started; 0.0 before."""
-        return 0.0 if self._steal0 is None else host_steal_s() - self._steal0
-
-    @staticmethod
-    def _schedstat(fds: tuple[int, int] | None) -> tuple[int, int, int]:
-        """This thread's (ns on a CPU, ns runnable and waiting for one, major page faults)."""
-        if fds is None:
-            return 0, 0, 0
-        sched = os.pread(fds[0], 128, 0).split()
-        stat = os.pread(fds[1], 1024, 0).rsplit(b")", 1)[-1].split()
-        return int(sched[0]), int(sched[1]), int(stat[9])
-
-    def _loop(self, fds: tuple[int, int] | None) -> None:
+    def _loop(self) -> None:
         while not self._stop.is_set():
             # with local nodes the loop also keeps their timers (heartbeats) running between frames
             t_sel = time.perf_counter()
@@ -266,15 +326,6 @@ class CanHub:
             t_pass = time.perf_counter()
             late = t_pass - t_sel - timeout
             self.wait_times.record(max(0.0, late))
-            sched = self._schedstat(fds)
-            if late > 2e-3:
-                on_cpu, waiting = (sched[0] - self._sched[0]) / 1e9, (sched[1] - self._sched[1]) / 1e9
-                asleep = max(0.0, t_pass - self._t_sched - on_cpu - waiting)
-                self._holds.append((late, t_pass, time.time(), *self._steal_at, on_cpu, waiting, asleep,
-                                    sched[2] - self._sched[2]))
-            self._sched, self._t_sched = sched, t_pass
-            if t_pass - self._steal_at[0] > 0.05:
-                self._sample_steal(t_pass)
             self._io_s = 0.0
             for key, mask in events:
                 if key.data is None:
@@ -301,22 +352,7 @@ class CanHub:
                                          self._io_s, len(events)))
                 self.slow_passes.sort(reverse=True)
                 del self.slow_passes[5:]
-
-    def _sample_steal(self, now: float) -> None:
-        """Sample the host's steal time (every 0.05 s) and judge the holds of at least 0.03 s ago by it: the
-        kernel accounts a vCPU's steal at that CPU's next tick, so a reading right after a hold misses it."""
-        steal = host_steal_s()
-        keep = []
-        for hold in self._holds:
-            late, at, wall, t_before, steal_before, on_cpu, waiting, asleep, faults = hold
-            if now - at < 0.03:
-                keep.append(hold)
-                continue
-            self.stalls.append((late, steal - steal_before, now - t_before, wall, on_cpu, waiting, asleep, faults))
-        self._holds = keep
-        self.stalls.sort(reverse=True)
-        del self.stalls[5:]
-        self._steal_at = (now, steal)
+            self.holds.end_of_pass(late)
 
     def _drain_foreign(self) -> None:
         try:

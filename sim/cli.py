@@ -185,8 +185,7 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                 else:
                     set_realtime(ns.rt_priority or None, "hardware bus thread")
                     hw.run(stop)
-                _log_timing(hw, hub, put_times)
-                logger.info("truth publisher: reading the plant %s; puts %s", *truth_times)
+                _log_timing(hw, hub, put_times, truth_times if truth_thread is not None else None)
                 truth = hw.truth()
                 if ns.truth_out:
                     import json
@@ -237,7 +236,8 @@ def _publish_truth(session: zenoh.Session, hw: EmulatedHardware, period_s: float
     # main thread undeclared its own raised "Already borrowed" and the sim exited 1 (CI, secure test)
 
 
-def _log_timing(hw: EmulatedHardware, hub: CanHub | None, put_times: PassTimes) -> None:
+def _log_timing(hw: EmulatedHardware, hub: CanHub | None, put_times: PassTimes,
+                truth_times: tuple[PassTimes, PassTimes] | None) -> None:
     """Where the emulated hardware's time went (its answer to SYNC, the physics, the hub's passes), on exit."""
     answers = sorted(hw.sync_answer_s)
     if answers:
@@ -247,17 +247,19 @@ def _log_timing(hw: EmulatedHardware, hub: CanHub | None, put_times: PassTimes) 
                     "came after the next SYNC: %d", len(answers), pct(0.5), pct(0.99), answers[-1] * 1e3,
                     hw.counters.late_advances)
     logger.info("imaging puts: %s; physics per period: %s", put_times, hw.advance_times)
+    if truth_times is not None:
+        logger.info("truth publisher: reading the plant %s; puts %s", *truth_times)
     if hub is not None:
         logger.info("CAN hub: %s; %d frames forwarded, %d dropped", hub.pass_times, hub.frames_forwarded,
                     hub.frames_dropped)
         logger.info("CAN hub: the nodes' handling of a frame: %s; select late: %s; host steal meanwhile %.0f ms "
-                    "(all CPUs)", hub.local_times, hub.wait_times, hub.steal_since_start_s() * 1e3)
-        for late, steal, window, wall, on_cpu, waiting, asleep, faults in hub.stalls:
+                    "(all CPUs)", hub.local_times, hub.wait_times, hub.holds.steal_since_start_s() * 1e3)
+        for h in hub.holds.longest:
             logger.info("CAN hub: thread held %.1f ms until %s; the host's steal over the %.0f ms around it: %.0f ms; "
                         "since the last pass the thread was on a CPU %.1f ms, runnable waiting for one %.1f ms, asleep "
-                        "%.1f ms (select's own wait included), %d major page faults", late * 1e3,
-                        datetime.fromtimestamp(wall).strftime("%H:%M:%S.%f")[:-3], window * 1e3, steal * 1e3,
-                        on_cpu * 1e3, waiting * 1e3, asleep * 1e3, faults)
+                        "%.1f ms (select's own wait included), %d major page faults", h.late_s * 1e3,
+                        datetime.fromtimestamp(h.wall).strftime("%H:%M:%S.%f")[:-3], h.window_s * 1e3,
+                        h.steal_s * 1e3, h.on_cpu_s * 1e3, h.waiting_s * 1e3, h.asleep_s * 1e3, h.major_faults)
         for total, frames, timers, out, io, n in hub.slow_passes:
             logger.info("CAN hub: slow pass %.3f ms: frames in %.3f, timers %.3f, bursts out %.3f (socket calls "
                         "%.3f) ms, %d events", total * 1e3, frames * 1e3, timers * 1e3, out * 1e3, io * 1e3, n)
