@@ -22,6 +22,7 @@ from protocol import codec, keys, transport
 from protocol.cia402 import Controlword
 from protocol.messages import DeviceState, DeviceStatus, SimFault
 from protocol.stats import percentile  # noqa: F401 (the benches' one definition, re-exported)
+from sim.demo import DEVICE_MISSED_CYCLES
 
 
 def cpu_model() -> str:
@@ -146,16 +147,17 @@ class Procs:
 #: twice in three clean runs. The robot runs at 500 Hz (device/configs/robot.toml, the device's default)
 #: and so does the lockstep study.
 SIM_STACK_PERIOD_MS = 10.0
-#: The CAN watchdog of the simulated stack, in periods (the robot's: 3, ``loop.max_missed_cycles``). At
-#: 100 Hz and 3 periods it tolerated 26 ms of silence, and CI's stop 21 failed on a stall of 41 ms: the
-#: sim's hub thread (SCHED_FIFO 30, above every other thread on the machine) returned from select 40.5
-#: ms late while the device ran on. The platform holds any thread that long now and then (``python -m
-#: bench.host_latency``: a lone SCHED_FIFO thread on an idle machine, up to 48 ms, once a minute). 10
-#: periods trip after about 96 ms, twice that. On the robot the drives are processors of their own.
-SIM_STACK_MISSED_CYCLES = 10
+#: The CAN watchdog of the simulated stack, in periods: the demo's (``sim.demo`` says why it is not the
+#: robot's 3).
+SIM_STACK_MISSED_CYCLES = DEVICE_MISSED_CYCLES
 #: The station id of the stack's recorder: the device follows the station that armed it by that
 #: station's liveliness token, so whoever commands the stack's robot uses this id.
 STATION_ID = "ci-station"
+
+
+def sim_device_args(period_ms: float = SIM_STACK_PERIOD_MS, missed_cycles: int = SIM_STACK_MISSED_CYCLES) -> list[str]:
+    """``pin-device``'s timing flags against the emulated drives: the period and the CAN watchdog."""
+    return ["--period-ms", f"{period_ms:g}", "--max-missed-cycles", str(missed_cycles)]
 
 
 def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, *, robot: str = "r1",
@@ -185,8 +187,7 @@ def start_stack(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, 
                         "--sync-period-ms", f"{period_ms:g}", *scenario_args, *sim_args, *flags(f"imager.{robot}")])
     procs.ready(f"sim{tag}", lambda: port_open(can_port), 30, "the sim's CAN hub")
     procs.start(f"device{tag}", [*command("pin-device"), "--robot-id", robot, "--can-port", str(can_port),
-                           "--period-ms", f"{period_ms:g}", "--max-missed-cycles", str(missed_cycles), *device_args,
-                           *flags(f"device.{robot}")])
+                           *sim_device_args(period_ms, missed_cycles), *device_args, *flags(f"device.{robot}")])
     procs.ready(f"device{tag}", lambda: liveliness_present(session, f"pin/{robot}/alive/device"), 30, "the device")
     return can_port
 

@@ -49,6 +49,7 @@ def _add_hardware_args(p: argparse.ArgumentParser) -> None:
 
 def _parser() -> argparse.ArgumentParser:
     from protocol import transport
+    from sim.demo import DEVICE_MISSED_CYCLES
 
     p = argparse.ArgumentParser(prog="pin-sim", description="PIN simulator: emulated hardware and the demo.")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -69,7 +70,7 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--period-ms", type=float, default=10.0,
                       help="the control and SYNC period (the robot runs 2 ms; on a shared VM the host can hold the "
                       "emulated drives for tens of ms: python -m bench.host_latency)")
-    demo.add_argument("--max-missed-cycles", type=int, default=10,
+    demo.add_argument("--max-missed-cycles", type=int, default=DEVICE_MISSED_CYCLES,
                       help="the device's CAN watchdog: incomplete CAN cycles in a row before FAULT (the robot: 3). "
                       "The emulated drives share the vCPUs, which this platform has held for up to 48 ms")
     return p

@@ -38,6 +38,14 @@ from typing import IO
 from protocol import keys, transport
 
 ROBOT_ID = "r1"
+#: The device's CAN watchdog against these emulated drives, in periods (the robot's: 3,
+#: ``loop.max_missed_cycles``). At 100 Hz and 3 periods it tolerated 26 ms of silence, and CI's stop 21
+#: failed on a stall of 41 ms: the sim's hub thread (SCHED_FIFO 30, above every other thread on the
+#: machine) returned from select 40.5 ms late while the device ran on. The platform holds any thread
+#: that long now and then (``python -m bench.host_latency``: a lone SCHED_FIFO thread on an idle
+#: machine, up to 48 ms, once a minute). 10 periods trip after about 96 ms, twice that. On the robot the
+#: drives are processors of their own. The tests' and the benches' stacks use it too (bench.stack).
+DEVICE_MISSED_CYCLES = 10
 #: The throwaway site of ``--secure``: its station (which records and commands) and its observer.
 SECURE_STATION = "demo"
 

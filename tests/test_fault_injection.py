@@ -12,7 +12,15 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from bench.stack import SIM_STACK_MISSED_CYCLES, SIM_STACK_PERIOD_MS, STATION_ID, CanAnalyser, States, inject
+from bench.stack import (
+    SIM_STACK_MISSED_CYCLES,
+    SIM_STACK_PERIOD_MS,
+    STATION_ID,
+    CanAnalyser,
+    States,
+    inject,
+    sim_device_args,
+)
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
@@ -159,8 +167,8 @@ def test_a_network_cut_between_two_hosts_is_detected_on_both_sides_and_recording
         procs.start("monitor", [*in_b, *command("pin-monitor"), "record", "--robot", "r1", "--no-rrd", "--out",
                                 str(out), "--connect", "tcp/10.77.0.1:7447"])
         time.sleep(1.5)
-        procs.start("device", [*in_a, *command("pin-device"), "--can-port", str(can_port), "--period-ms", period,
-                               "--max-missed-cycles", str(SIM_STACK_MISSED_CYCLES), "--connect", "tcp/127.0.0.1:7447"])
+        procs.start("device", [*in_a, *command("pin-device"), "--can-port", str(can_port), *sim_device_args(),
+                               "--connect", "tcp/127.0.0.1:7447"])
         cmd = [*in_a, *command("pin-monitor"), "command"]
         connect = ["--connect", "tcp/127.0.0.1:7447"]
         for argv in (["arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "20",

@@ -19,7 +19,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bench.stack import SIM_STACK_MISSED_CYCLES
+from bench.stack import SIM_STACK_PERIOD_MS, sim_device_args
 from monitor.operator import Operator
 from protocol import codec, transport
 from protocol.messages import CommandKind, DeviceState, DeviceStatus, Pose, Time, TipPose
@@ -55,12 +55,12 @@ class Site:
 
 def _start_robot(procs: Procs, net: Hosts, site: Site, robot: str, host: str) -> None:
     procs.start(f"sim-{robot}", [*net.run(host), *command("pin-sim"), "hardware", "--robot-id", robot, "--can-port",
-                                 str(CAN_PORT), "--sync-period-ms", "10", *site.args(f"imager.{robot}", site.local())])
+                                 str(CAN_PORT), "--sync-period-ms", f"{SIM_STACK_PERIOD_MS:g}",
+                                 *site.args(f"imager.{robot}", site.local())])
     procs.ready(f"sim-{robot}", lambda: "hardware ready" in procs.log(f"sim-{robot}"), 60, f"{robot}'s sim")
     secure = ["--require-tls"] if site.pki else []
     procs.start(f"device-{robot}", [*net.run(host), *command("pin-device"), "--robot-id", robot, "--can-port",
-                                    str(CAN_PORT), "--period-ms", "10", "--max-missed-cycles",
-                                    str(SIM_STACK_MISSED_CYCLES), *secure,
+                                    str(CAN_PORT), *sim_device_args(), *secure,
                                     *site.args(f"device.{robot}", site.local())])
 
 

@@ -29,7 +29,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bench.stack import SIM_STACK_MISSED_CYCLES
+from bench.stack import sim_device_args
 from monitor import pki
 from protocol import codec, keys, transport
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, ImagingTip, TipPose, Vector3
@@ -164,9 +164,8 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
             "--zenoh-config", str(pki_dir / "imager.r1.json5")]))
         _wait_port(hosts.robot, can_port, 60)
         procs.start("device", in_ns(hosts.robot, [
-            *command("pin-device"), "--robot-id", "r1", "--can-port", str(can_port), "--period-ms", f"{PERIOD_MS:g}",
-            "--max-missed-cycles", str(SIM_STACK_MISSED_CYCLES), "--require-tls", "--zenoh-config",
-            str(pki_dir / "device.r1.json5")]))
+            *command("pin-device"), "--robot-id", "r1", "--can-port", str(can_port), *sim_device_args(PERIOD_MS),
+            "--require-tls", "--zenoh-config", str(pki_dir / "device.r1.json5")]))
         procs.ready("device", lambda: liveliness_present(observer, "pin/r1/alive/device"), 60,
                     "the device, seen by the observer")
         wait_for(lambda: bool(states), 10, "telemetry at the observer")
