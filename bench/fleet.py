@@ -119,7 +119,7 @@ with zenoh.open(conf) as s:
 #: the station's intake does and nothing else (a ring channel drained by one thread, each sample stamped
 #: when taken), then reads each sample's ``t_ns`` after the window: no validation, recording or view.
 BARE_STATION = r"""
-import json, re, sys, threading, time, zenoh
+import collections, json, re, sys, threading, time, zenoh
 from protocol import transport
 endpoint, seconds = sys.argv[1], float(sys.argv[2])
 conf = transport.build_config(zenoh.Config, transport.ZenohArgs(mode="client", connect=(endpoint,)))
@@ -129,8 +129,6 @@ def drain(ring):
         while True:
             s = ring.recv()
             taken.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
-            while (s := ring.try_recv()) is not None:
-                taken.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
     except zenoh.ZError:
         return  # undeclared: the window is over
 with zenoh.open(conf) as z:
@@ -142,9 +140,8 @@ with zenoh.open(conf) as z:
     sub.undeclare()
     t.join()
 t_ns = re.compile(rb'"t_ns":\s*(\d+)')
-received, latencies = {}, []
-for key, payload, at in taken:
-    received[key] = received.get(key, 0) + 1
+received, latencies = collections.Counter(key for key, _p, _at in taken), []
+for _key, payload, at in taken:
     m = t_ns.search(payload)
     if m:
         latencies.append((at - int(m.group(1))) / 1e6)
