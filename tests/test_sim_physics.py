@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -134,8 +135,10 @@ def test_energy_does_not_drift_without_damping() -> None:
     assert plant.modal_energy() == pytest.approx(e0, rel=1e-9)
 
 
-def _insert(plant: NeedleTissue, depth_m: float, *, phi_at: object = None, speed: float = 0.01) -> None:
-    """Drive the rail at ``speed`` (a stiff velocity loop) and hold phi to ``phi_at(depth)``."""
+def _insert(plant: NeedleTissue, depth_m: float, *, phi_at: object = None, speed: float = 0.01,
+            after_step: Callable[[], None] | None = None) -> None:
+    """Drive the rail at ``speed`` (a stiff velocity loop) and hold phi to ``phi_at(depth)``; call
+    ``after_step`` after every plant step."""
     kp = plant.m_rail * 2 * math.pi * 50
     ki = kp * 2 * math.pi * 10
     integ = 0.0
@@ -145,6 +148,8 @@ def _insert(plant: NeedleTissue, depth_m: float, *, phi_at: object = None, speed
         target_phi = phi_at(plant.st.s) if callable(phi_at) else 0.0
         torque = 0.02 * math.remainder(target_phi - plant.st.phi, 2 * math.pi) - 5e-4 * plant.st.omega
         plant.step(force_u_n=max(-20.0, min(20.0, kp * err + ki * integ)), torque_u_nm=max(-0.05, min(0.05, torque)))
+        if after_step is not None:
+            after_step()
 
 
 def _scenario(bevel_force: float, **more: object):  # noqa: ANN202
@@ -270,15 +275,13 @@ def test_the_tip_load_rises_smoothly_through_an_inclusions_edge() -> None:
                                                           "stiffness_factor": 4.0}]})
     plant = NeedleTissue(sc)
     loads, limits = [], []
-    kp = plant.m_rail * 2 * math.pi * 50
-    integ = 0.0
-    while plant.st.s < 0.047:  # the stiff velocity loop of _insert at 5 mm/s, recording over the edge
-        err = 0.005 - plant.st.v
-        integ += err * plant.dt
-        plant.step(force_u_n=max(-20.0, min(20.0, kp * err + kp * 2 * math.pi * 10 * integ)), torque_u_nm=0.0)
+
+    def record() -> None:  # over the edge
         if plant.st.s > 0.0445:
             loads.append(float(np.hypot(*plant._tip_force_body)))  # noqa: SLF001
             limits.append(plant._axial_loads(moving_forward=True)[0])  # noqa: SLF001
+
+    _insert(plant, 0.047, speed=0.005, after_step=record)
     rel = [abs(b - a) / a for a, b in zip(loads, loads[1:], strict=False) if a > 0.05 and b > 0.05]
     rel_limit = [abs(b - a) / a for a, b in zip(limits, limits[1:], strict=False)]
     assert max(loads) > 2.5 * min(loads)  # the edge was crossed: the load rose with the stiffness
