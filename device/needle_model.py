@@ -37,6 +37,8 @@ from device.config import NeedleModelConfig
 
 _GAUSS = np.polynomial.legendre.leggauss(10)
 _GEOMETRY_GRID_M = 1e-5
+_GRAM_REGULARISATION = 1e-4  # times the length, added to G before inverting it
+_TABLES_KEPT = 4  # needles whose geometry tables are kept (the estimator and the MPC share one)
 
 
 def beta_l(n: int) -> np.ndarray:
@@ -127,7 +129,8 @@ class NeedleModel:
         self.phi_l, self.dphi_l = self.modes(np.array([self.length_m]))
         self.phi_l, self.dphi_l = self.phi_l[0], self.dphi_l[0]
         self.geometric = np.trapezoid(dphi[:, :, None] * dphi[:, None, :], xs, axis=0)
-        self._cache: dict[int, tuple[np.ndarray, ...]] = {}
+        self._table = _geometry_table(self)
+        self._cache: dict[int, tuple[np.ndarray, ...]] = {}  # depths past the table
 
     def modes(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mode values and slopes at needle coordinates ``x`` (m from the holder): (len(x), n) each."""
@@ -145,11 +148,27 @@ class NeedleModel:
         return x, weights * (s / 2.0), phi, dphi
 
     def _geometry(self, s_m: float) -> tuple[np.ndarray, ...]:
-        """The parts of the maps that depend on the depth only (cached on a 10 um grid)."""
+        """The parts of the maps that depend on the depth only, at ``s_m`` rounded to a 10 um grid.
+
+        Read from the needle's table (:func:`_geometry_table`, built once per needle: a lookup instead of
+        about 70 us of small numpy operations per new depth, which was a third of an MPC solve); depths
+        past the needle's length are computed on demand and cached.
+        """
         key = round(s_m / _GEOMETRY_GRID_M)
+        table = self._table
+        if key <= 0:
+            key = 0  # not inserted: every key up to 0 has the same maps
+        if key < table.keys:
+            return table.row(key)
         hit = self._cache.get(key)
-        if hit is not None:
-            return hit
+        if hit is None:
+            if len(self._cache) > 50_000:
+                self._cache.clear()
+            hit = self._cache[key] = self.geometry_at(key)
+        return hit
+
+    def geometry_at(self, key: int) -> tuple[np.ndarray, ...]:
+        """The depth-only maps at ``key`` grid steps, computed for this one depth (the table's reference)."""
         n, length = self.n, self.length_m
         s_q = key * _GEOMETRY_GRID_M
         x, w, phi, dphi = self._inserted(s_q)
@@ -164,14 +183,10 @@ class NeedleModel:
         else:
             phi_g, x_g = np.zeros(n), 0.0
         # G^-1 regularised: with a few millimetres inserted G is nearly singular (and its moments tiny).
-        gram_inv = np.linalg.inv(gram + 1e-4 * length * np.eye(n))
+        gram_inv = np.linalg.inv(gram + _GRAM_REGULARISATION * length * np.eye(n))
         advect = h @ gram_inv
         k_no_axial = np.diag(self.k_modal) + self.k_t * gram + self.k_g * np.outer(phi_g, phi_g)
-        hit = (gram, gram_inv, advect, phi_bar, phi_bar1, phi_g, np.array(x_g), k_no_axial)
-        if len(self._cache) > 50_000:
-            self._cache.clear()
-        self._cache[key] = hit
-        return hit
+        return gram, gram_inv, advect, phi_bar, phi_bar1, phi_g, np.array(x_g), k_no_axial
 
     def statics(self, s_m: float, axial_force_n: float) -> Statics:
         """The quasi-static maps at inserted length ``s_m`` under the measured axial force (compressive > 0)."""
@@ -183,3 +198,61 @@ class NeedleModel:
             phi_bar1=phi_bar1,
             phi_g=phi_g, x_g_m=float(x_g), k_t=self.k_t, k_g=self.k_g, length_m=self.length_m,
         )
+
+
+class GeometryTable:
+    """The depth-only maps of one needle at every 10 um grid step from 0 to its length, as arrays.
+
+    Each row is bit-identical to :meth:`NeedleModel.geometry_at` (``tests/test_needle_model.py``
+    compares them all): the same operations, stacked. About 12 MB for the default needle.
+    """
+
+    def __init__(self, gram: np.ndarray, gram_inv: np.ndarray, advect: np.ndarray, phi_bar: np.ndarray,
+                 phi_bar1: np.ndarray, phi_g: np.ndarray, x_g: np.ndarray, k_no_axial: np.ndarray) -> None:
+        self._cols = (gram, gram_inv, advect, phi_bar, phi_bar1, phi_g, x_g, k_no_axial)
+        self.keys = len(gram)
+        for col in self._cols:
+            col.flags.writeable = False  # shared by every model of this needle
+
+    def row(self, key: int) -> tuple[np.ndarray, ...]:
+        return tuple(col[key] for col in self._cols)
+
+
+_TABLES: dict[tuple[float, ...], GeometryTable] = {}
+
+
+def _geometry_table(model: NeedleModel) -> GeometryTable:
+    """The model's geometry table, built once per needle (vectorised: about 0.15 s) and shared."""
+    ident = (model.n, model.length_m, model.guide_distance_m, model.k_t, model.k_g, *model.k_modal)
+    table = _TABLES.get(ident)
+    if table is not None:
+        return table
+    n, length = model.n, model.length_m
+    s_q = np.arange(round(length / _GEOMETRY_GRID_M) + 1) * _GEOMETRY_GRID_M
+    s = np.minimum(np.maximum(s_q, 1e-6), length)[:, None]
+    nodes, weights = _GAUSS
+    x = length - s + (nodes + 1.0) * (s / 2.0)  # (keys, Gauss points), as _inserted
+    w = weights * (s / 2.0)
+    bx = x[..., None] * model.beta
+    phi = np.cosh(bx) - np.cos(bx) - model.sigma * (np.sinh(bx) - np.sin(bx))
+    dphi = model.beta * (np.sinh(bx) + np.sin(bx) - model.sigma * (np.cosh(bx) - np.cos(bx)))
+    phi_t, dphi_t = np.swapaxes(phi, 1, 2), np.swapaxes(dphi, 1, 2)
+    gram = (phi_t * w[:, None, :]) @ phi
+    h = (dphi_t * w[:, None, :]) @ phi
+    phi_bar = (phi_t @ w[:, :, None])[..., 0]
+    phi_bar1 = (phi_t @ (w * x)[:, :, None])[..., 0]
+    gram[0], h[0], phi_bar[0], phi_bar1[0] = 0.0, 0.0, 0.0, 0.0  # key 0: nothing inserted
+    x_g = length - s_q - model.guide_distance_m
+    on = (x_g > 0.0) & (x_g < length)
+    phi_g = np.zeros((len(s_q), n))
+    bg = x_g[on, None] * model.beta
+    phi_g[on] = np.cosh(bg) - np.cos(bg) - model.sigma * (np.sinh(bg) - np.sin(bg))
+    x_g = np.where(on, x_g, 0.0)
+    gram_inv = np.linalg.inv(gram + _GRAM_REGULARISATION * length * np.eye(n))
+    advect = h @ gram_inv
+    k_no_axial = np.diag(model.k_modal) + model.k_t * gram + model.k_g * (phi_g[:, :, None] * phi_g[:, None, :])
+    table = GeometryTable(gram, gram_inv, advect, phi_bar, phi_bar1, phi_g, x_g, k_no_axial)
+    if len(_TABLES) >= _TABLES_KEPT:
+        _TABLES.pop(next(iter(_TABLES)))
+    _TABLES[ident] = table
+    return table
