@@ -174,8 +174,8 @@ def table(records: list[dict[str, object]], scenario: str, seeds: Sequence[int])
         "across depths.",
         "",
         "| controller | depth mm | ok | at rest: mean x ± SD | mean y ± SD | mean abs lat [95 % CI] | p95 | max "
-        "| cut path RMS | cut path max [95 % CI] | p95 of max | revs | peak F_u N | peak M_u N mm | solve p50/p99 ms "
-        "| p rest | p path | faults |",
+        "| cut path RMS | cut path max [95 % CI] | p95 of max | revs (max) | peak F_u N | peak M_u N mm "
+        "| solve p50/p99 ms | p rest | p path | faults |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
@@ -193,7 +193,8 @@ def table(records: list[dict[str, object]], scenario: str, seeds: Sequence[int])
             f"{r['mean_abs_lateral_mm']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}] | {r['p95_lateral_mm']:.3f} | "  # type: ignore[index]
             f"{r['max_lateral_mm']:.3f} | {r['cut_path_rms_lateral_mm']:.3f} | "
             f"{r['cut_path_max_lateral_mm']:.3f} [{pci[0]:.3f}, {pci[1]:.3f}] | {r['cut_path_max_p95_mm']:.3f} | "  # type: ignore[index]
-            f"{r['revolutions']:.1f} | {r['peak_force_n']:.2f} | {r['peak_torque_nm'] * 1e3:.1f} | {solve} | "  # type: ignore[operator]
+            f"{r['revolutions']:.1f} ({r['revolutions_max']:.1f}) | {r['peak_force_n']:.2f} | "
+            f"{r['peak_torque_nm'] * 1e3:.1f} | {solve} | "  # type: ignore[operator]
             f"{_fmt(r.get('p_value_final_vs_mpc'), '.2g')} | {_fmt(r.get('p_value_path_vs_mpc'), '.2g')} | {faults} |")
     return "\n".join(lines) + "\n"
 
@@ -206,7 +207,8 @@ def summary_line(scenario: str, r: dict[str, object]) -> str:
     p = "".join(f"  {k.split('_')[2]} p {r[k]:.2g}" for k in ("p_value_final_vs_mpc", "p_value_path_vs_mpc") if k in r)
     return (head + f"  rest |lat| mean {r['mean_abs_lateral_mm']:.3f} p95 {r['p95_lateral_mm']:.3f} max "
             f"{r['max_lateral_mm']:.3f}  cut path rms {r['cut_path_rms_lateral_mm']:.3f} max "
-            f"{r['cut_path_max_lateral_mm']:.3f} (p95 {r['cut_path_max_p95_mm']:.3f}) mm  revs {r['revolutions']:.1f}  "
+            f"{r['cut_path_max_lateral_mm']:.3f} (p95 {r['cut_path_max_p95_mm']:.3f}) mm  "
+            f"revs {r['revolutions']:.1f} (max {r['revolutions_max']:.1f})  "
             f"F_u {r['peak_force_n']:.2f} N  M_u {r['peak_torque_nm'] * 1e3:.1f} N mm{p}  faults {r['faults']}")  # type: ignore[operator]
 
 

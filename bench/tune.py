@@ -1,25 +1,27 @@
-"""One tuning procedure for every controller: a seeded random search on the tuning seeds.
+"""One tuning procedure for every controller: a seeded random search on the tuning seeds, then a refinement.
 
     python -m bench.tune --controller pid|mpc [--candidates 16] [--seeds 6] [--depths-mm 50,80,100]
         [--scenario realistic] [--stress-scenario none|stress] [--stress-seeds 6] [--stress-depths-mm 70,100]
-        [--jobs 2] [--json OUT.json]
+        [--no-refine] [--jobs 2] [--json OUT.json]
 
 Candidate 0 is the controller's current defaults; candidates 1..N are drawn (``numpy`` generator
 seeded 0, the same for every controller) from the ranges in ``SPACES``, log-uniform where a range
 spans decades. Each candidate runs every (depth, seed) of the tuning seeds 0..S-1, which the study
 never uses (its evaluation seeds start at ``bench.study.EVALUATION_SEED_BASE``), in the lockstep
-harness. With ``--stress-scenario stress`` each candidate also runs the stress scenario at the depths
-that cross its calcification (70 and 100 mm, the stress seeds 0..T-1), scored only for faults: its
-error is the 2 mm drift of a target nobody told the device about, the same for every controller, and
-what the tuning must not buy is a needle that faults there (saturates the F/T sensor, leaves the
-lateral limit, holds on tracker fixes the model disagrees with). The shipped defaults come from the
-search without it (the default, so this command reproduces them); the guarded search's results are in
-``docs/tuning/*-stress-guard.json`` and not shipped yet (README, the tuning). The objective is the same
-for every controller:
+harness. Then the refinement, one field at a time in ``SPACES`` order: the best so far with that field
+doubled, else halved (a linear field: moved by a quarter of its range up, else down), kept if its J is
+lower by 0.01 or more (at most two candidates per field). With ``--stress-scenario stress`` each
+candidate also runs the stress scenario at the depths that cross its calcification (70 and 100 mm, the
+stress seeds 0..T-1), scored only for faults: its error is the 2 mm drift of a target nobody told the
+device about, the same for every controller, and what the tuning must not buy is a needle that faults
+there (saturates the F/T sensor, leaves the lateral limit, holds on tracker fixes the model disagrees
+with). The shipped defaults are the winners of the search without it (``docs/tuning/{mpc,pid}.json``,
+whose candidate 0 is the defaults before them); the guarded search's results, from the objective before
+the revolutions' cap, are in ``docs/tuning/*-stress-guard.json``. The objective is the same for every controller:
 
     J = mean over the realistic runs of (error at rest + max cut-path deviation over the second half, mm)
-        + 0.1 x their mean revolutions over 4 + 5 x the share of them that faulted
-        + 5 x the share of the stress runs that faulted
+        + 0.5 x the mean over them of each run's revolutions beyond 4 (the goal's cap, per insertion)
+        + 5 x the share of them that faulted + 5 x the share of the stress runs that faulted
 
 Printed: every candidate's J and its parts, best first, and the best as the config fields to set.
 "mpc-no-rotation" is the MPC with M_u = 0: it takes the MPC's weights, not a search of its own.
@@ -68,6 +70,18 @@ SPACES: dict[str, dict[str, tuple[float, float, bool]]] = {
     },
 }
 TUNING_SEEDS_NOTE = "tuning seeds 0..S-1; the study evaluates on 1000 and up"
+#: The issue's goal: at most 4 revolutions per insertion. Each run's turns beyond it cost J this much (mm per
+#: revolution): two turns too many cost as much as a millimetre of error. The first objective priced the
+#: *mean* over the runs at 0.1 mm per revolution over 4, so the 50 mm runs' 2 revolutions paid for the
+#: 100 mm runs' 5-7. At 1.0 mm per revolution a controller 5x less accurate at rest (0.41 mm) that turns
+#: 1.6 times tied with the best accurate ones in the random stage: that prices the goal above accuracy.
+REVOLUTIONS_CAP = 4.0
+REVOLUTION_PRICE_MM = 0.5
+#: The refinement's steps: a log-scaled field is multiplied by these, a linear one moved by these shares of its range.
+REFINE_FACTORS = (2.0, 0.5)
+REFINE_SHARES = (0.25, -0.25)
+#: A refinement step is kept only if it lowers J by this much: less is within the tuning seeds' noise.
+REFINE_MIN_GAIN_MM = 0.01
 
 
 def objective(runs: list[Run], stress: list[Run] | None = None) -> dict[str, float]:
@@ -76,11 +90,12 @@ def objective(runs: list[Run], stress: list[Run] | None = None) -> dict[str, flo
     rest = statistics.fmean(r.lateral_mm for r in ok) if ok else math.inf
     path = statistics.fmean(r.cut_path_max_mm for r in ok) if ok else math.inf
     revs = statistics.fmean(r.revolutions for r in ok) if ok else math.inf
+    over = statistics.fmean(max(0.0, r.revolutions - REVOLUTIONS_CAP) for r in ok) if ok else math.inf
     fault_share = 1.0 - len(ok) / len(runs)
     stress_share = sum(r.faulted for r in stress) / len(stress) if stress else 0.0
-    return {"J": rest + path + 0.1 * max(0.0, revs - 4.0) + 5.0 * fault_share + 5.0 * stress_share,
-            "rest_mm": rest, "path_max_mm": path, "revolutions": revs, "fault_share": fault_share,
-            "stress_fault_share": stress_share}
+    return {"J": rest + path + REVOLUTION_PRICE_MM * over + 5.0 * fault_share + 5.0 * stress_share,
+            "rest_mm": rest, "path_max_mm": path, "revolutions": revs, "revolutions_over_cap": over,
+            "fault_share": fault_share, "stress_fault_share": stress_share}
 
 
 def candidates(controller: str, n: int, base: DeviceConfig) -> list[dict[str, float]]:
@@ -114,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stress-depths-mm", default="70,100", help="depths beyond the stress scenario's calcification")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--json", type=Path)
+    p.add_argument("--no-refine", dest="refine", action="store_false", help="the random stage only")
     ns = p.parse_args(argv)
     scenario = load_scenario(ns.scenario)
     stress = None if ns.stress_scenario == "none" else load_scenario(ns.stress_scenario)
@@ -121,8 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     stress_depths_mm = [float(d) for d in ns.stress_depths_mm.split(",")]
     cands = candidates(ns.controller, ns.candidates, load_config())
     t0 = time.perf_counter()
-    results = []
-    for i, params in enumerate(cands):
+    results: list[dict] = []
+
+    def evaluate(params: dict[str, float], stage: str) -> dict:
         config = load_config(None, params)  # a bad draw fails here, naming the field
         cells = run_cells(scenario, [ns.controller], [d * 1e3 for d in depths], range(ns.seeds), config, ns.jobs)
         stress_runs = None
@@ -131,17 +148,34 @@ def main(argv: list[str] | None = None) -> int:
             stress_runs = [r for cell in stress_cells.values() for r in cell]
         score = objective([r for cell in cells.values() for r in cell], stress_runs)
         why = [f"{r.depth_mm:g} mm seed {r.seed}: {r.reason or r.state}" for r in stress_runs or [] if r.faulted]
-        results.append({"candidate": i, "params": params, **score, "stress_faults": why})
-        print(f"candidate {i:2d}: J {score['J']:.3f}  rest {score['rest_mm']:.3f}  path max "
-              f"{score['path_max_mm']:.3f} mm  revs {score['revolutions']:.1f}  faults {score['fault_share']:.2f}  "
-              f"stress faults {len(why)}  "
+        result = {"candidate": len(results), "stage": stage, "params": params, **score, "stress_faults": why}
+        results.append(result)
+        print(f"candidate {result['candidate']:2d} ({stage}): J {score['J']:.3f}  rest {score['rest_mm']:.3f}  "
+              f"path max {score['path_max_mm']:.3f} mm  revs {score['revolutions']:.1f} (over the cap "
+              f"{score['revolutions_over_cap']:.2f})  faults {score['fault_share']:.2f}  stress faults {len(why)}  "
               + "  ".join(f"{k.split('.')[1]}={v:.4g}" for k, v in params.items()), flush=True)
+        return result
+
+    for params in cands:
+        evaluate(params, "random")
+    best = min(results, key=lambda r: r["J"])
+    space = SPACES[ns.controller] if ns.refine else {}
+    for field, (lo, hi, log) in space.items():
+        value = best["params"][field]
+        steps = [value * f for f in REFINE_FACTORS] if log else [value + f * (hi - lo) for f in REFINE_SHARES]
+        for step in (min(max(x, lo), hi) for x in steps):
+            if step == value:
+                continue  # at the range's edge already
+            trial = evaluate({**best["params"], field: step}, f"refine {field.split('.')[1]}")
+            if trial["J"] < best["J"] - REFINE_MIN_GAIN_MM:
+                best = trial
+                break  # this field moved: on to the next
     results.sort(key=lambda r: r["J"])
     best = results[0]
     stressed = f" + {ns.stress_scenario} at {ns.stress_depths_mm} mm x seeds 0-{ns.stress_seeds - 1} (faults)" \
         if stress is not None else ""
-    print(f"\n{ns.controller} on {ns.scenario}, {len(depths)} depths x seeds 0-{ns.seeds - 1}{stressed}, {len(cands)} "
-          f"candidates, {time.perf_counter() - t0:.0f} s on {cpu_model()}")
+    print(f"\n{ns.controller} on {ns.scenario}, {len(depths)} depths x seeds 0-{ns.seeds - 1}{stressed}, "
+          f"{len(results)} candidates, {time.perf_counter() - t0:.0f} s on {cpu_model()}")
     default_j = next(r["J"] for r in results if r["candidate"] == 0)
     print(f"best: candidate {best['candidate']} J {best['J']:.3f} (defaults: J {default_j:.3f})")
     for k, v in best["params"].items():
