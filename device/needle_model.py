@@ -233,9 +233,7 @@ def _geometry_table(model: NeedleModel) -> GeometryTable:
     nodes, weights = _GAUSS
     x = length - s + (nodes + 1.0) * (s / 2.0)  # (keys, Gauss points), as _inserted
     w = weights * (s / 2.0)
-    bx = x[..., None] * model.beta
-    phi = np.cosh(bx) - np.cos(bx) - model.sigma * (np.sinh(bx) - np.sin(bx))
-    dphi = model.beta * (np.sinh(bx) + np.sin(bx) - model.sigma * (np.cosh(bx) - np.cos(bx)))
+    phi, dphi = (v.reshape(*x.shape, n) for v in model.modes(x.ravel()))
     phi_t, dphi_t = np.swapaxes(phi, 1, 2), np.swapaxes(dphi, 1, 2)
     gram = (phi_t * w[:, None, :]) @ phi
     h = (dphi_t * w[:, None, :]) @ phi
@@ -245,8 +243,7 @@ def _geometry_table(model: NeedleModel) -> GeometryTable:
     x_g = length - s_q - model.guide_distance_m
     on = (x_g > 0.0) & (x_g < length)
     phi_g = np.zeros((len(s_q), n))
-    bg = x_g[on, None] * model.beta
-    phi_g[on] = np.cosh(bg) - np.cos(bg) - model.sigma * (np.sinh(bg) - np.sin(bg))
+    phi_g[on] = model.modes(x_g[on])[0]
     x_g = np.where(on, x_g, 0.0)
     gram_inv = np.linalg.inv(gram + _GRAM_REGULARISATION * length * np.eye(n))
     advect = h @ gram_inv
