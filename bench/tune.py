@@ -1,27 +1,33 @@
-"""One tuning procedure for every controller: a seeded random search on the tuning seeds, then a refinement.
+"""One tuning procedure for every controller: a seeded random search on the tuning seeds.
 
     python -m bench.tune --controller pid|mpc [--candidates 16] [--seeds 6] [--depths-mm 50,80,100]
         [--scenario realistic] [--stress-scenario none|stress] [--stress-seeds 6] [--stress-depths-mm 70,100]
-        [--no-refine] [--jobs 2] [--json OUT.json]
+        [--refine] [--revolution-cap-price-mm P] [--jobs 2] [--json OUT.json]
 
 Candidate 0 is the controller's current defaults; candidates 1..N are drawn (``numpy`` generator
 seeded 0, the same for every controller) from the ranges in ``SPACES``, log-uniform where a range
 spans decades. Each candidate runs every (depth, seed) of the tuning seeds 0..S-1, which the study
 never uses (its evaluation seeds start at ``bench.study.EVALUATION_SEED_BASE``), in the lockstep
-harness. Then the refinement, one field at a time in ``SPACES`` order: the best so far with that field
-doubled, else halved (a linear field: moved by a quarter of its range up, else down), kept if its J is
-lower by 0.01 or more (at most two candidates per field). With ``--stress-scenario stress`` each
-candidate also runs the stress scenario at the depths that cross its calcification (70 and 100 mm, the
-stress seeds 0..T-1), scored only for faults: its error is the 2 mm drift of a target nobody told the
-device about, the same for every controller, and what the tuning must not buy is a needle that faults
-there (saturates the F/T sensor, leaves the lateral limit, holds on tracker fixes the model disagrees
-with). The shipped defaults are the winners of the search without it (``docs/tuning/{mpc,pid}.json``,
-whose candidate 0 is the defaults before them); the guarded search's results, from the objective before
-the revolutions' cap, are in ``docs/tuning/*-stress-guard.json``. The objective is the same for every controller:
+harness. The objective is the same for every controller:
 
     J = mean over the realistic runs of (error at rest + max cut-path deviation over the second half, mm)
-        + 0.5 x the mean over them of each run's revolutions beyond 4 (the goal's cap, per insertion)
-        + 5 x the share of them that faulted + 5 x the share of the stress runs that faulted
+        + 0.1 x their mean revolutions beyond 4 + 5 x the share of them that faulted
+        + 5 x the share of the stress runs that faulted
+
+The shipped defaults are this search's winners (``docs/tuning/{mpc,pid}.json``; the command reproduces
+them). Options for the studies of the search itself, not shipped:
+
+- ``--stress-scenario stress``: each candidate also runs the stress scenario at the depths that cross
+  its calcification (70 and 100 mm, the stress seeds 0..T-1), scored only for faults: its error is the
+  2 mm drift of a target nobody told the device about, the same for every controller, and what the
+  tuning must not buy is a needle that faults there (saturates the F/T sensor, leaves the lateral
+  limit, holds on tracker fixes the model disagrees with). ``docs/tuning/*-stress-guard.json``.
+- ``--revolution-cap-price-mm P``: the revolutions' term becomes P x the mean over the runs of each
+  run's revolutions beyond 4 (the goal is a cap per insertion, which the mean hides).
+- ``--refine``: then a refinement, one field at a time in ``SPACES`` order: the best so far with that
+  field doubled, else halved (a linear field: moved by a quarter of its range up, else down), kept if
+  its J is lower by 0.01 or more (at most two candidates per field).
+  ``docs/tuning/mpc-revolution-cap.json`` is ``--controller mpc --revolution-cap-price-mm 0.5 --refine``.
 
 Printed: every candidate's J and its parts, best first, and the best as the config fields to set.
 "mpc-no-rotation" is the MPC with M_u = 0: it takes the MPC's weights, not a search of its own.
@@ -70,13 +76,13 @@ SPACES: dict[str, dict[str, tuple[float, float, bool]]] = {
     },
 }
 TUNING_SEEDS_NOTE = "tuning seeds 0..S-1; the study evaluates on 1000 and up"
-#: The issue's goal: at most 4 revolutions per insertion. Each run's turns beyond it cost J this much (mm per
-#: revolution): two turns too many cost as much as a millimetre of error. The first objective priced the
-#: *mean* over the runs at 0.1 mm per revolution over 4, so the 50 mm runs' 2 revolutions paid for the
-#: 100 mm runs' 5-7. At 1.0 mm per revolution a controller 5x less accurate at rest (0.41 mm) that turns
-#: 1.6 times tied with the best accurate ones in the random stage: that prices the goal above accuracy.
+#: The issue's goal: at most 4 revolutions per insertion. The shipped defaults come from pricing the
+#: *mean* over the runs at 0.1 mm per revolution beyond it, so the 50 mm runs' 2 revolutions pay for
+#: the 100 mm runs' 5-7. ``--revolution-cap-price-mm P`` charges each run for its own revolutions beyond
+#: it instead, P mm each: at 0.5, the refined search bought the cap with the error at rest
+#: (docs/tuning/mpc-revolution-cap.json: 0.146 mm against the defaults' 0.082), so it is not shipped.
 REVOLUTIONS_CAP = 4.0
-REVOLUTION_PRICE_MM = 0.5
+MEAN_REVOLUTION_PRICE_MM = 0.1
 #: The refinement's steps: a log-scaled field is multiplied by these, a linear one moved by these shares of its range.
 REFINE_FACTORS = (2.0, 0.5)
 REFINE_SHARES = (0.25, -0.25)
@@ -84,16 +90,21 @@ REFINE_SHARES = (0.25, -0.25)
 REFINE_MIN_GAIN_MM = 0.01
 
 
-def objective(runs: list[Run], stress: list[Run] | None = None) -> dict[str, float]:
-    """J and its parts over one candidate's realistic runs and, if given, its stress runs (faults only)."""
+def objective(runs: list[Run], stress: list[Run] | None = None, *,
+              cap_price_mm: float = 0.0) -> dict[str, float]:
+    """J and its parts over one candidate's realistic runs and, if given, its stress runs (faults only).
+
+    ``cap_price_mm`` > 0: each run's revolutions beyond the cap cost that much, instead of the mean's.
+    """
     ok = [r for r in runs if not r.faulted]
     rest = statistics.fmean(r.lateral_mm for r in ok) if ok else math.inf
     path = statistics.fmean(r.cut_path_max_mm for r in ok) if ok else math.inf
     revs = statistics.fmean(r.revolutions for r in ok) if ok else math.inf
     over = statistics.fmean(max(0.0, r.revolutions - REVOLUTIONS_CAP) for r in ok) if ok else math.inf
+    turning = cap_price_mm * over if cap_price_mm > 0.0 else MEAN_REVOLUTION_PRICE_MM * max(0.0, revs - REVOLUTIONS_CAP)
     fault_share = 1.0 - len(ok) / len(runs)
     stress_share = sum(r.faulted for r in stress) / len(stress) if stress else 0.0
-    return {"J": rest + path + REVOLUTION_PRICE_MM * over + 5.0 * fault_share + 5.0 * stress_share,
+    return {"J": rest + path + turning + 5.0 * fault_share + 5.0 * stress_share,
             "rest_mm": rest, "path_max_mm": path, "revolutions": revs, "revolutions_over_cap": over,
             "fault_share": fault_share, "stress_fault_share": stress_share}
 
@@ -129,7 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stress-depths-mm", default="70,100", help="depths beyond the stress scenario's calcification")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--json", type=Path)
-    p.add_argument("--no-refine", dest="refine", action="store_false", help="the random stage only")
+    p.add_argument("--refine", action="store_true", help="refine the random stage's best, a field at a time")
+    p.add_argument("--revolution-cap-price-mm", type=float, default=0.0,
+                   help="charge each run this much per revolution beyond the cap (0: the mean's 0.1 mm)")
     ns = p.parse_args(argv)
     scenario = load_scenario(ns.scenario)
     stress = None if ns.stress_scenario == "none" else load_scenario(ns.stress_scenario)
@@ -146,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         if stress is not None:
             stress_cells = run_cells(stress, [ns.controller], stress_depths_mm, range(ns.stress_seeds), config, ns.jobs)
             stress_runs = [r for cell in stress_cells.values() for r in cell]
-        score = objective([r for cell in cells.values() for r in cell], stress_runs)
+        score = objective([r for cell in cells.values() for r in cell], stress_runs,
+                          cap_price_mm=ns.revolution_cap_price_mm)
         why = [f"{r.depth_mm:g} mm seed {r.seed}: {r.reason or r.state}" for r in stress_runs or [] if r.faulted]
         result = {"candidate": len(results), "stage": stage, "params": params, **score, "stress_faults": why}
         results.append(result)

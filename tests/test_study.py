@@ -141,18 +141,20 @@ def test_the_tuning_objective_prices_a_stress_fault_and_only_its_share() -> None
     assert held["J"] == pytest.approx(plain["J"] + 5.0 * 0.25) and held["stress_fault_share"] == 0.25
 
 
-def test_the_tuning_objective_charges_each_insertion_for_its_turns_beyond_the_cap() -> None:
-    """The goal is at most 4 revolutions per insertion: a 7-revolution run costs 3 x the price however few
-    the other runs turn (the first objective priced the mean, which a 50 mm run's 2 revolutions hid)."""
-    from bench.tune import REVOLUTION_PRICE_MM, REVOLUTIONS_CAP, objective
+def test_the_tuning_objective_charges_each_insertion_for_its_turns_beyond_the_cap_when_asked() -> None:
+    """The goal is at most 4 revolutions per insertion. The shipped objective prices the mean beyond 4,
+    which a 1-revolution run hides a 7-revolution one behind; ``cap_price_mm`` charges each run."""
+    from bench.tune import MEAN_REVOLUTION_PRICE_MM, REVOLUTIONS_CAP, objective
 
     def turning(seed: int, revs: float) -> Run:
         r = _run(seed, 0.1)
         r.turned_rad = revs * 2.0 * math.pi
         return r
 
-    calm = objective([turning(0, 4.0), turning(1, 4.0)])
-    spun = objective([turning(0, 1.0), turning(1, 7.0)])  # the same mean, 4 revolutions
-    assert calm["revolutions"] == pytest.approx(spun["revolutions"]) == pytest.approx(REVOLUTIONS_CAP)
-    assert calm["revolutions_over_cap"] == 0.0 and spun["revolutions_over_cap"] == pytest.approx(1.5)
-    assert spun["J"] - calm["J"] == pytest.approx(1.5 * REVOLUTION_PRICE_MM)
+    even, spread, many = [turning(0, 4.0), turning(1, 4.0)], [turning(0, 1.0), turning(1, 7.0)], [turning(0, 6.0)]
+    assert objective(even)["revolutions"] == pytest.approx(objective(spread)["revolutions"]) == REVOLUTIONS_CAP
+    assert objective(spread)["J"] == pytest.approx(objective(even)["J"])  # the mean: the same J
+    assert objective(many)["J"] - objective([turning(0, 4.0)])["J"] == pytest.approx(2.0 * MEAN_REVOLUTION_PRICE_MM)
+    capped = {name: objective(runs, cap_price_mm=0.5) for name, runs in (("even", even), ("spread", spread))}
+    assert capped["even"]["revolutions_over_cap"] == 0.0 and capped["spread"]["revolutions_over_cap"] == 1.5
+    assert capped["spread"]["J"] - capped["even"]["J"] == pytest.approx(1.5 * 0.5)
