@@ -184,8 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             if trial["J"] < best["J"] - REFINE_MIN_GAIN_MM:
                 best = trial
                 break  # this field moved: on to the next
-    results.sort(key=lambda r: r["J"])
-    best = results[0]
+    results.sort(key=lambda r: r["J"])  # best stays the refinement's: a trial within its noise is not it
     stressed = f" + {ns.stress_scenario} at {ns.stress_depths_mm} mm x seeds 0-{ns.stress_seeds - 1} (faults)" \
         if stress is not None else ""
     print(f"\n{ns.controller} on {ns.scenario}, {len(depths)} depths x seeds 0-{ns.seeds - 1}{stressed}, "
