@@ -204,15 +204,17 @@ class GeometryTable:
     """The depth-only maps of one needle at every 10 um grid step from 0 to its length, as arrays.
 
     Each row is bit-identical to :meth:`NeedleModel.geometry_at` (``tests/test_needle_model.py``
-    compares them all): the same operations, stacked. About 12 MB for the default needle.
+    compares them all): the same operations, stacked. About 12 MB for the default needle. The rows
+    are shared by every model of the needle, and not to be written. They are not made read-only:
+    numba compiles a kernel anew for a read-only argument, and the filter's would then compile in
+    the loop's first period, about a second with the GIL held on a fresh checkout
+    (``tests/test_realtime.py``).
     """
 
     def __init__(self, gram: np.ndarray, gram_inv: np.ndarray, advect: np.ndarray, phi_bar: np.ndarray,
                  phi_bar1: np.ndarray, phi_g: np.ndarray, x_g: np.ndarray, k_no_axial: np.ndarray) -> None:
         self._cols = (gram, gram_inv, advect, phi_bar, phi_bar1, phi_g, x_g, k_no_axial)
         self.keys = len(gram)
-        for col in self._cols:
-            col.flags.writeable = False  # shared by every model of this needle
 
     def row(self, key: int) -> tuple[np.ndarray, ...]:
         return tuple(col[key] for col in self._cols)

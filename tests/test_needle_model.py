@@ -43,9 +43,8 @@ def test_depths_outside_the_table_match_the_per_depth_computation() -> None:
     assert st.s_m == 0.0605 and np.isfinite(st.q_m).all()
 
 
-def test_the_shared_table_cannot_be_written() -> None:
+def test_models_of_one_needle_share_one_table() -> None:
     a, b = NeedleModel(NeedleModelConfig()), NeedleModel(NeedleModelConfig())
-    gram = a._geometry(0.05)[0]
-    assert gram is not None and np.shares_memory(gram, b._geometry(0.05)[0])
-    with pytest.raises(ValueError):
-        gram[0, 0] = 1.0
+    assert np.shares_memory(a._geometry(0.05)[0], b._geometry(0.05)[0])
+    other = NeedleModel(NeedleModelConfig(tissue_stiffness_n_per_m2=2.0e4))
+    assert not np.shares_memory(a._geometry(0.05)[0], other._geometry(0.05)[0])

@@ -4,6 +4,8 @@ publisher off the control thread, the gate, delayed MPC plans, TARGET_REACHED fr
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import threading
 import time
 
@@ -444,3 +446,30 @@ def test_a_master_held_past_the_deadline_counts_the_pdos_the_bus_stamped_in_time
     meas = master.cycle()
     assert meas.complete is complete  # in time on the bus: the nodes were fine; after it: they were late
     assert meas.rail.statusword == 0x27  # the frames were applied either way (they are the newest values)
+
+
+_KERNEL_TYPES_PROBE = """
+import logging
+logging.getLogger("device").setLevel(logging.ERROR)
+from device import filter_kernels as fk
+from bench.lockstep import run_once
+from sim.scenario import load_scenario
+fk.warm_up()
+warm = {k: set(getattr(fk, k).signatures) for k in ("predict", "kalman")}
+run_once(load_scenario("realistic"), "mpc", 0.02, 0)
+for k in warm:
+    for sig in set(getattr(fk, k).signatures) - warm[k]:
+        print(k, [str(t) for t in sig])
+"""
+
+
+def test_the_loop_calls_the_filter_kernels_only_with_the_types_they_were_warmed_up_with() -> None:
+    """numba compiles a kernel anew for every new set of argument types (a read-only array is one). In
+    the loop that is a compile in the first period with the GIL held: about a second on a checkout
+    without numba's cache. CI's first test once stalled the device that long after ARM, the drives'
+    heartbeat timed out and they faulted; the model's shared maps had been made read-only. Checked in
+    a fresh process, as the device starts: warm-up, then a real insertion, and no new signature."""
+    done = subprocess.run([sys.executable, "-c", _KERNEL_TYPES_PROBE], capture_output=True, text=True, timeout=300,
+                          check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout == "", done.stdout
