@@ -130,7 +130,6 @@ class NeedleModel:
         self.phi_l, self.dphi_l = self.phi_l[0], self.dphi_l[0]
         self.geometric = np.trapezoid(dphi[:, :, None] * dphi[:, None, :], xs, axis=0)
         self._table = _geometry_table(self)
-        self._cache: dict[int, tuple[np.ndarray, ...]] = {}  # depths past the table
 
     def modes(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mode values and slopes at needle coordinates ``x`` (m from the holder): (len(x), n) each."""
@@ -139,33 +138,27 @@ class NeedleModel:
         dphi = self.beta * (np.sinh(bx) + np.sin(bx) - self.sigma * (np.cosh(bx) - np.cos(bx)))
         return phi, dphi
 
-    def _inserted(self, s_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Gauss points over the inserted length: needle coordinates, weights, mode values, slopes."""
-        s = min(max(s_m, 1e-6), self.length_m)
+    def _inserted(self, s_m: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Gauss points over the inserted length: needle coordinates, weights, mode values, slopes.
+
+        ``s_m`` may be an array of depths (the table): then each output has their shape in front.
+        """
+        s = np.minimum(np.maximum(s_m, 1e-6), self.length_m)[..., None]
         nodes, weights = _GAUSS
         x = self.length_m - s + (nodes + 1.0) * (s / 2.0)
-        phi, dphi = self.modes(x)
+        phi, dphi = (v.reshape(*x.shape, self.n) for v in self.modes(x.ravel()))
         return x, weights * (s / 2.0), phi, dphi
 
     def _geometry(self, s_m: float) -> tuple[np.ndarray, ...]:
         """The parts of the maps that depend on the depth only, at ``s_m`` rounded to a 10 um grid.
 
         Read from the needle's table (:func:`_geometry_table`, built once per needle: a lookup instead of
-        about 70 us of small numpy operations per new depth, which was a third of an MPC solve); depths
-        past the needle's length are computed on demand and cached.
+        about 70 us of small numpy operations per new depth, which was a third of an MPC solve). Every
+        key up to 0 has the maps of 0 (nothing inserted), every key past the needle's length those of
+        its length (the whole needle inserted, the guide off it).
         """
-        key = round(s_m / _GEOMETRY_GRID_M)
         table = self._table
-        if key <= 0:
-            key = 0  # not inserted: every key up to 0 has the same maps
-        if key < table.keys:
-            return table.row(key)
-        hit = self._cache.get(key)
-        if hit is None:
-            if len(self._cache) > 50_000:
-                self._cache.clear()
-            hit = self._cache[key] = self.geometry_at(key)
-        return hit
+        return table.row(min(max(round(s_m / _GEOMETRY_GRID_M), 0), table.keys - 1))
 
     def geometry_at(self, key: int) -> tuple[np.ndarray, ...]:
         """The depth-only maps at ``key`` grid steps, computed for this one depth (the table's reference)."""
@@ -231,11 +224,7 @@ def _geometry_table(model: NeedleModel) -> GeometryTable:
         return table
     n, length = model.n, model.length_m
     s_q = np.arange(round(length / _GEOMETRY_GRID_M) + 1) * _GEOMETRY_GRID_M
-    s = np.minimum(np.maximum(s_q, 1e-6), length)[:, None]
-    nodes, weights = _GAUSS
-    x = length - s + (nodes + 1.0) * (s / 2.0)  # (keys, Gauss points), as _inserted
-    w = weights * (s / 2.0)
-    phi, dphi = (v.reshape(*x.shape, n) for v in model.modes(x.ravel()))
+    x, w, phi, dphi = model._inserted(s_q)  # (keys, Gauss points) and (keys, Gauss points, modes)
     phi_t, dphi_t = np.swapaxes(phi, 1, 2), np.swapaxes(dphi, 1, 2)
     gram = (phi_t * w[:, None, :]) @ phi
     h = (dphi_t * w[:, None, :]) @ phi
