@@ -76,11 +76,9 @@ SPACES: dict[str, dict[str, tuple[float, float, bool]]] = {
     },
 }
 TUNING_SEEDS_NOTE = "tuning seeds 0..S-1; the study evaluates on 1000 and up"
-#: The issue's goal: at most 4 revolutions per insertion. The shipped defaults come from pricing the
-#: *mean* over the runs at 0.1 mm per revolution beyond it, so the 50 mm runs' 2 revolutions pay for
-#: the 100 mm runs' 5-7. ``--revolution-cap-price-mm P`` charges each run for its own revolutions beyond
-#: it instead, P mm each: at 0.5, the refined search bought the cap with the error at rest
-#: (docs/tuning/mpc-revolution-cap.json: 0.146 mm against the defaults' 0.082), so it is not shipped.
+#: The issue's goal: at most 4 revolutions per insertion. The shipped objective prices the mean over the
+#: runs beyond it (the 50 mm runs' 2 revolutions pay for the 100 mm runs' 5-7); what pricing each run
+#: did is in the README's tuning section.
 REVOLUTIONS_CAP = 4.0
 MEAN_REVOLUTION_PRICE_MM = 0.1
 #: The refinement's steps: a log-scaled field is multiplied by these, a linear one moved by these shares of its range.
