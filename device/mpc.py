@@ -20,15 +20,19 @@ force ``k_t (G q - m)``, the insertion speed against the shared depth loop's, th
 Solver: Gauss-Newton real-time iteration. Each MPC tick takes one SQP step from the previous plan
 shifted by one step (primal and dual warm start): single-shooting RK4 rollout, its Jacobian by
 algorithmic differentiation, the condensed QP (``2 N`` variables, input bounds, rate bounds) solved
-by DAQP, then the predicted tip path under the new plan. All of it is one CasADi Function, generated
-to C and compiled once with gcc (device/mpc_codegen.py), and called through
-``Function.buffer()`` on preallocated arrays (control.md: about 0.4 ms median for this shape).
+by DAQP, then the predicted tip path under the new plan and its cost. All of it is one CasADi
+Function, generated to C and compiled once with gcc (device/mpc_codegen.py), and called through
+``Function.buffer()`` on preallocated arrays. So is the work around it: the warm start and the
+bounds, the model's maps, the costs of the candidate starts. What stays in Python is a handful of
+scalar assignments and the checks: with the caches cold from the rest of the loop, each small numpy
+operation cost 5-20 us, and they were half of the step (README, "The controller").
 The QP's result is checked every tick (finite, KKT residual, bounds); a failed check returns status
 "failed" and the loop takes the safe path, never a stale plan.
 
 The depth dependence of the model's maps (the inserted length, the guide point sliding along the
 needle) is linear interpolation between the maps at the current depth and at the depth the previous
-plan reaches at the horizon's end, computed exactly in numpy each tick.
+plan reaches at the horizon's end. Each tick a third generated function computes both from the
+needle's geometry table (device/needle_model.py) and the measured axial force.
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ from device.config import DeviceConfig
 from device.controller import ControlInputs, ControlOutput, insertion_speed
 from device.errors import ControllerError
 from device.estimator import ModelState
-from device.mpc_codegen import Layout, compiled_rti, pack_maps
+from device.mpc_codegen import MAP_COLUMNS, PREPARE_SCALARS, Compiled, Layout, compiled_rti, half_turn_steps
 from device.needle_model import NeedleModel
 from device.rtgate import Job, SolveWorker
 
@@ -54,11 +58,13 @@ _SWITCH_MARGIN = 0.05  # a half-turn plan replaces the shifted one only if it co
 
 
 class RtiSolver:
-    """One RTI step per call, through ``Function.buffer()`` on preallocated arrays."""
+    """One RTI step per call, through ``Function.buffer()`` on preallocated arrays; and the generated
+    functions around it (warm start and bounds, maps, the candidate starts' costs) on the same arrays."""
 
-    def __init__(self, fn: ca.Function, layout: Layout, cost_fn: ca.Function) -> None:
-        self.fn = fn
+    def __init__(self, built: Compiled, layout: Layout, table_rows: np.ndarray) -> None:
+        self.fn = built.rti
         self.layout = layout
+        self.table_rows = table_rows  # the needle's geometry table, MAP_COLUMNS per depth key
         nu, nx = layout.nu, layout.nx
         self.x0 = np.zeros(nx)
         self.U = np.zeros(nu)
@@ -66,25 +72,65 @@ class RtiSolver:
         self.lbu, self.ubu = np.zeros(nu), np.zeros(nu)
         self.lba, self.uba = np.zeros(nu), np.zeros(nu)
         self.lam_x, self.lam_a = np.zeros(nu), np.zeros(nu)
-        self.U_new, self.lam_x_new, self.lam_a_new = np.zeros(nu), np.zeros(nu), np.zeros(nu)
+        self._prev = np.zeros(3 * nu)  # the last solve's plan and duals, side by side (the warm start reads them)
+        self.U_new, self.lam_x_new, self.lam_a_new = self._prev[:nu], self._prev[nu:2 * nu], self._prev[2 * nu:]
         self.cost, self.kkt = np.zeros(1), np.zeros(1)
-        self.tip_path, self.depth_path = np.zeros(nu), np.zeros(layout.horizon)
-        self._buf, self._run = fn.buffer()
+        self.tip_path, self.depth_path, self.cost_new = np.zeros(nu), np.zeros(layout.horizon), np.zeros(1)
+        self._buf, self._run = self.fn.buffer()
         for i, arr in enumerate((self.x0, self.U, self.P, self.lbu, self.ubu, self.lba, self.uba, self.lam_x,
                                  self.lam_a)):
             self._buf.set_arg(i, memoryview(arr))
         for i, arr in enumerate((self.U_new, self.lam_x_new, self.lam_a_new, self.cost, self.kkt, self.tip_path,
-                                 self.depth_path)):
+                                 self.depth_path, self.cost_new)):
             self._buf.set_res(i, memoryview(arr))
         self.plan = np.zeros(nu)
         self.plan_cost = np.zeros(1)
-        self._cost_buf, self._cost_run = cost_fn.buffer()
+        self._cost_buf, self._cost_run = built.cost.buffer()
         for i, arr in enumerate((self.x0, self.plan, self.P)):
             self._cost_buf.set_arg(i, memoryview(arr))
         self._cost_buf.set_res(0, memoryview(self.plan_cost))
+        width = table_rows.shape[1]
+        self.map_rows = np.zeros(2 * width + 1)
+        self._rows_at = (self.map_rows[:width], self.map_rows[width:2 * width])
+        self._maps_buf, self._maps_run = built.maps.buffer()
+        self._maps_buf.set_arg(0, memoryview(self.map_rows))
+        self._maps_out = self.P[:2 * layout.n_maps]  # a view: the maps are written into P in place
+        self._maps_buf.set_res(0, memoryview(self._maps_out))
+        self._q = np.zeros(len(PREPARE_SCALARS))
+        self.s_end = np.zeros(1)
+        self._prep_buf, self._prep_run = built.prepare.buffer()
+        self._prep_buf.set_arg(0, memoryview(self._prev))
+        self._prep_buf.set_arg(1, memoryview(self._q))
+        for i, arr in enumerate((self.U, self.lam_x, self.lam_a, self.lbu, self.ubu, self.lba, self.uba, self.s_end)):
+            self._prep_buf.set_res(i, memoryview(arr))
+        self.candidate_costs = np.zeros(3)
+        self._cand_buf, self._cand_run = built.candidates.buffer()
+        for i, arr in enumerate((self.x0, self.U, self.P)):
+            self._cand_buf.set_arg(i, memoryview(arr))
+        self._cand_buf.set_res(0, memoryview(self.candidate_costs))
 
     def run(self) -> None:
         self._run()
+
+    def prepare(self, warm: bool, v_ref: float, axial_force_n: float, u_now: tuple[float, float], w_max: float,
+                s0: float) -> float:
+        """The warm start (the last plan shifted by a step, or a cold start) and the bounds, into the RTI
+        step's inputs (compiled: mpc_codegen.prepare_function); returns the depth the plan reaches."""
+        self._q[:] = (1.0 if warm else 0.0, v_ref, axial_force_n, u_now[0], u_now[1], w_max, s0)
+        self._prep_run()
+        return float(self.s_end[0])
+
+    def candidates(self) -> np.ndarray:
+        """The costs of the shifted plan and of the two half-turn starts, from the current x0, U and P."""
+        self._cand_run()
+        return self.candidate_costs
+
+    def set_maps(self, key0: int, key1: int, axial_force_n: float) -> None:
+        """The model maps at two depths (table keys) under the measured axial force, into P (compiled)."""
+        self._rows_at[0][:] = self.table_rows[key0]
+        self._rows_at[1][:] = self.table_rows[key1]
+        self.map_rows[-1] = axial_force_n
+        self._maps_run()
 
     _INPUTS = ("x0", "U", "P", "lbu", "ubu", "lba", "uba", "lam_x", "lam_a")
 
@@ -106,8 +152,9 @@ class RtiSolver:
 
 def make_solver(config: DeviceConfig) -> tuple[RtiSolver, ca.Function]:
     """A solver with its own buffers around the compiled RTI step, and the step's symbolic original."""
-    rti, cost, fn = compiled_rti(config)
-    return RtiSolver(rti, Layout(config.needle.modes, config.mpc.horizon_steps), cost), fn
+    built = compiled_rti(config)
+    rows = NeedleModel(config.needle).geometry_table.stacked(MAP_COLUMNS)
+    return RtiSolver(built, Layout(config.needle.modes, config.mpc.horizon_steps), rows), built.symbolic
 
 
 class NonlinearMpc:
@@ -140,6 +187,9 @@ class NonlinearMpc:
         self._worker = worker
         self._delay_periods = self._mpc.solve_delay_periods(config.loop.period_s)
         self._mpc_periods = max(1, round(self._dt / config.loop.period_s))
+        self._turn_steps = half_turn_steps(config)
+        self._w_max = config.limits.max_rotation_speed_rad_s if rotation else 0.0
+        self._scalars = slice(self._layout.scalar(Layout.SCALARS[0]), self._layout.n_params)
         self._since = math.inf
         self._held: ControlOutput | None = None
         self._pending: Job[ControlOutput] | None = None
@@ -171,47 +221,26 @@ class NonlinearMpc:
         self._period = 0
         self.solves = 0
 
-    def _bounds(self, v_ref: float, f_w: float, u_now: tuple[float, float]) -> None:
-        s, lim, needle = self._solver, self._cfg.limits, self._cfg.needle
-        w_max = lim.max_rotation_speed_rad_s if self._rotation else 0.0
-        s.lbu[0::2], s.ubu[0::2] = 0.5 * v_ref, v_ref
-        s.lbu[1::2], s.ubu[1::2] = -w_max, w_max
-        # F_u = m_rr dv/dt + F_w and M_u = I dw/dt within their bounds, over the drives' response time
-        tau = self._mpc.drive_response_s
-        dv_lo = (-self._mpc.max_rail_force_n - f_w) * tau / needle.moving_mass_kg / lim.max_insertion_speed_m_s
-        dv_hi = (self._mpc.max_rail_force_n - f_w) * tau / needle.moving_mass_kg / lim.max_insertion_speed_m_s
-        dw = self._mpc.max_rotation_torque_nm * tau / needle.rotation_inertia_kg_m2 / lim.max_rotation_speed_rad_s
-        s.lba[0::2], s.uba[0::2] = dv_lo, dv_hi
-        s.lba[1::2], s.uba[1::2] = -dw, dw
-        # the first step's rate is against the speeds applied now
-        s.lba[0] += u_now[0] / lim.max_insertion_speed_m_s
-        s.uba[0] += u_now[0] / lim.max_insertion_speed_m_s
-        s.lba[1] += u_now[1] / lim.max_rotation_speed_rad_s
-        s.uba[1] += u_now[1] / lim.max_rotation_speed_rad_s
-
     def _choose_linearisation_point(self) -> float:
         """Start the RTI step from the cheapest of the shifted plan and two half turns of the bevel;
         returns the chosen start's cost (which :meth:`_globalise` compares against).
 
         A Gauss-Newton step cannot leave a bevel pointing straight away from where it should: there
         the cost is at a maximum in phi and its gradient vanishes. Comparing the shifted plan with a
-        half turn either way (their costs by rollout, about 20 us each) gets it out.
+        half turn either way (their costs by rollout, in one generated call) gets it out. A half turn
+        must cost ``_SWITCH_MARGIN`` less than the shifted plan to replace it.
         """
-        s, lim = self._solver, self._cfg.limits
-        shifted_cost = s.cost_of(s.U)
-        best, best_cost = None, shifted_cost * (1.0 - _SWITCH_MARGIN)
-        w_max = lim.max_rotation_speed_rad_s
-        turn_steps = max(1, min(self._layout.horizon, math.ceil(math.pi / (w_max * self._dt))))
-        for sign in (1.0, -1.0):
-            cand = s.U.copy()
-            cand[1::2] = 0.0
-            cand[1:2 * turn_steps:2] = sign * math.pi / (turn_steps * self._dt)
-            c = s.cost_of(cand)
-            if c < best_cost:
-                best, best_cost = cand, c
-        if best is None:
+        s = self._solver
+        shifted_cost, *turns = s.candidates().tolist()
+        sign, best_cost = 0.0, shifted_cost * (1.0 - _SWITCH_MARGIN)
+        for turn_sign, cost in zip((1.0, -1.0), turns, strict=True):
+            if cost < best_cost:
+                sign, best_cost = turn_sign, cost
+        if not sign:
             return shifted_cost
-        s.U[:] = best
+        k = self._turn_steps
+        s.U[1::2] = 0.0
+        s.U[1:2 * k:2] = sign * math.pi / (k * self._dt)
         s.lam_x[:] = 0.0
         s.lam_a[:] = 0.0
         return best_cost
@@ -226,19 +255,20 @@ class NonlinearMpc:
         next solve, the QP jumps past it again, and the first input stays near zero. The bevel stayed put
         for 45 mm of one paper insertion (seed 1028 at 70 mm ended 1.91 mm off). A plan between the
         linearisation point and the QP's solution meets every bound both meet (the bounds are linear),
-        so the step is halved until the rollout cost is no higher than at the start (at most four
-        rollouts, about 20 us each), else the start itself is kept. ``cost_start``: the start's cost,
-        when the caller has it already (from the same x0 and P).
+        so the step is halved until the rollout cost is no higher than at the start (the full step's
+        cost comes with the RTI step; at most three more rollouts), else the start itself is kept.
+        ``cost_start``: the start's cost when the caller has it (from the same x0 and P); by default
+        the RTI step's cost at its linearisation point.
         """
         s = self._solver
-        start = s.U.copy()
         if cost_start is None:
-            cost_start = s.cost_of(start)
-        cost_full = s.cost_of(s.U_new)
+            cost_start = float(s.cost[0])
+        cost_full = float(s.cost_new[0])  # the RTI step's rollout of its plan
         if not (math.isfinite(cost_start) and math.isfinite(cost_full)):
             return None
         if cost_full <= cost_start:
             return 1.0
+        start = s.U.copy()
         delta = s.U_new - start
         for fraction in (0.5, 0.25, 0.125):
             plan = start + fraction * delta
@@ -320,39 +350,20 @@ class NonlinearMpc:
     def _solve(self, inputs: ControlInputs, est: ModelState, v_ref: float, u_now: tuple[float, float],
                delay_s: float) -> ControlOutput:
         """One RTI step from ``est`` predicted ``delay_s`` ahead under the inputs ``u_now`` applied meanwhile."""
-        s, lay, n, big_n = self._solver, self._layout, self._layout.n, self._layout.horizon
+        s, n = self._solver, self._layout.n
         gate = self._worker.gate.wait if self._worker is not None else (lambda: None)
         gate()  # the Python below runs between the control loop's ticks
-        # warm start: the previous plan and its duals shifted by one step
-        if self.solves:
-            s.U[:-2] = s.U_new[2:]
-            s.U[-2:] = s.U_new[-2:]
-            s.lam_x[:-2], s.lam_x[-2:] = s.lam_x_new[2:], 0.0
-            s.lam_a[:-2], s.lam_a[-2:] = s.lam_a_new[2:], 0.0
-        else:
-            s.U[0::2], s.U[1::2] = v_ref, 0.0
-        s.U[0::2] = np.clip(s.U[0::2], 0.5 * v_ref, v_ref)
-        if not self._rotation:
-            s.U[1::2] = 0.0
         s0 = est.s_m + u_now[0] * delay_s
         s.x0[0], s.x0[1] = s0, est.phi_rad + u_now[1] * delay_s
         s.x0[2:2 + n], s.x0[2 + n:] = est.m_x, est.m_y
-        s_end = s0 + max(float(np.sum(s.U[0::2])) * self._dt, 1e-4)
-        p = s.P
-        statics = est.statics if est.statics is not None and delay_s == 0.0 else None
-        p[:lay.n_maps] = pack_maps(statics or self._model.statics(s0, est.axial_force_n))
-        p[lay.n_maps:2 * lay.n_maps] = pack_maps(self._model.statics(s_end, est.axial_force_n))
-        sc = lay.scalar
-        p[sc("s0")], p[sc("s1")] = s0, s_end
-        p[sc("bevel_force")] = est.bevel_force_n
-        p[sc("gx")], p[sc("gy")] = est.guide_offset_m
-        p[sc("ref_x")], p[sc("ref_y")] = inputs.target_x_m, inputs.target_y_m
-        p[sc("target_depth")] = max(inputs.target_depth_m, 1e-3)
-        p[sc("v_ref")] = v_ref
-        p[sc("v_prev")], p[sc("w_prev")] = u_now
-        p[sc("lookahead")] = max(0.0, inputs.target_depth_m - s_end)
-        p[sc("damping")] = self._mpc.step_damping
-        self._bounds(v_ref, est.axial_force_n, u_now)
+        # warm start (the previous plan and its duals shifted by one step) and bounds
+        s_end = s.prepare(self.solves > 0, v_ref, est.axial_force_n, u_now, self._w_max, s0)
+        s.set_maps(self._model.geometry_key(s0), self._model.geometry_key(s_end), est.axial_force_n)
+        gx, gy = est.guide_offset_m
+        s.P[self._scalars] = (  # in the order of Layout.SCALARS
+            s0, s_end, est.bevel_force_n, gx, gy, inputs.target_x_m, inputs.target_y_m,
+            max(inputs.target_depth_m, 1e-3), v_ref, u_now[0], u_now[1], max(0.0, inputs.target_depth_m - s_end),
+            self._mpc.step_damping)
         cost_start = self._choose_linearisation_point() if self._rotation else None
         s.run()  # compiled: releases the GIL
         gate()
@@ -380,8 +391,8 @@ class NonlinearMpc:
         force = needle.moving_mass_kg * (v - u_now[0]) / tau + est.axial_force_n
         torque = needle.rotation_inertia_kg_m2 * (w - u_now[1]) / tau
         # the predicted path is the QP's plan's: shown only when that plan is the one applied
-        path = tuple((float(s.tip_path[2 * k]), float(s.tip_path[2 * k + 1]), float(s.depth_path[k]))
-                     for k in range(big_n)) if step == 1.0 else ()
+        tips = s.tip_path.tolist()
+        path = tuple(zip(tips[0::2], tips[1::2], s.depth_path.tolist(), strict=True)) if step == 1.0 else ()
         return ControlOutput(v, w, "ok", 0.0, iterations=1, cost=float(s.cost[0]), predicted_tip_path_m=path,
                              planned_force_n=force, planned_torque_nm=torque)
 

@@ -44,6 +44,55 @@ def pack_maps(st: Statics) -> np.ndarray:
     ])
 
 
+# the table columns the maps are computed from (device/needle_model.py, GeometryTable.stacked)
+MAP_COLUMNS = ("k_no_axial", "gram", "advect", "phi_g")
+
+
+def _inverse_spd(a: ca.SX) -> ca.SX:
+    """The inverse of a small symmetric positive-definite matrix by Gauss-Jordan elimination (no pivoting:
+    none is needed for an SPD matrix), unrolled into the generated code."""
+    n = a.size1()
+    m = ca.horzcat(a, ca.SX.eye(n))
+    rows = [m[i, :] for i in range(n)]
+    for i in range(n):
+        rows[i] = rows[i] / rows[i][i]
+        for j in range(n):
+            if j != i:
+                rows[j] = rows[j] - rows[j][i] * rows[i]
+    return ca.vertcat(*rows)[:, n:]
+
+
+def maps_function(needle: NeedleModelConfig) -> ca.Function:
+    """The per-depth model maps (:func:`pack_maps`' vector) at two depths, from the needle's table rows.
+
+    ``maps(rows) -> P[:2 n_maps]`` with ``rows = (row at s0, row at s1, F_w)``, each row the table's
+    :data:`MAP_COLUMNS` flattened row-major. It computes what ``pack_maps(model.statics(s, F_w))`` does
+    (the compliance under the axial force and its products) in generated C: in numpy it cost about
+    0.1 ms of the MPC step, as small operations. Equal to the numpy original within rounding
+    (``tests/test_mpc.py``).
+    """
+    model = NeedleModel(needle)
+    n = model.n
+    width = 3 * n * n + n
+    rows = ca.SX.sym("rows", 2 * width + 1)
+    f_w = ca.fmax(rows[2 * width], 0.0)
+    phi_l, dphi_l, geometric = ca.DM(model.phi_l), ca.DM(model.dphi_l), ca.DM(model.geometric)
+
+    def row_major(vec: ca.SX) -> ca.SX:
+        return ca.reshape(vec, n, n).T
+
+    packed = []
+    for r in (rows[:width], rows[width:2 * width]):
+        k_no_axial, gram = row_major(r[:n * n]), row_major(r[n * n:2 * n * n])
+        advect, phi_g = r[2 * n * n:3 * n * n], r[3 * n * n:]
+        k_inv = _inverse_spd(k_no_axial - f_w * geometric)
+        q_b, q_m, q_g = ca.mtimes(k_inv, phi_l), model.k_t * k_inv, model.k_g * ca.mtimes(k_inv, phi_g)
+        packed += [ca.dot(phi_l, q_b), ca.mtimes(q_m.T, phi_l), ca.dot(phi_l, q_g),
+                   ca.dot(dphi_l, q_b), ca.mtimes(q_m.T, dphi_l), ca.dot(dphi_l, q_g),
+                   advect, ca.mtimes(gram, q_b), ca.vec(ca.mtimes(gram, q_m).T), ca.mtimes(gram, q_g)]
+    return ca.Function("pin_mpc_maps", [rows], [ca.vertcat(*packed)], ["rows"], ["maps"])
+
+
 @dataclass(frozen=True)
 class Layout:
     """Sizes and offsets of the generated function's vectors."""
@@ -196,11 +245,15 @@ def _block(mat: ca.MX, k: int, nu: int) -> ca.MX:
 
 
 def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
-                            w_max: float) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """The residuals ``r`` of a plan and their Jacobian in the scaled inputs, condensed in code.
+                            w_max: float) -> tuple[ca.Function, ca.DM, ca.Function, ca.Function]:
+    """The residuals of a plan and their Jacobian in the scaled inputs, condensed in code.
 
-    ``lsq(x0, us, P) -> (r, J)`` with ``us`` the inputs scaled by their bounds; ``cost(x0, U, P)`` is
-    ``|r|^2 / 2`` of a physical plan; ``rollout(x0, U, P) -> (tip path, depth path)``. The Jacobian is
+    ``lsq(x0, us, P) -> (r_u, r_m, J_m)`` with ``us`` the inputs scaled by their bounds: ``r_u`` the
+    residuals of the inputs alone (stage by stage), whose Jacobian ``J_u`` (returned) is constant,
+    and ``r_m`` those of the model (each stage's, then the terminal one) with their Jacobian ``J_m``.
+    Apart, the RTI step adds the constant ``J_u^T J_u`` instead of multiplying those rows out every
+    solve. ``cost(x0, U, P)`` is ``(|r_u|^2 + |r_m|^2) / 2`` of a physical plan;
+    ``rollout(x0, U, P) -> (tip path, depth path, cost)``. The Jacobian is
     built stage by stage from the small per-stage Jacobians (multiple-shooting sensitivities
     ``S_{k+1} = A_k S_k + B_k``, condensed), so the generated C holds one copy of the stage and its
     derivatives and a loop's worth of small dense products, instead of an expanded single-shooting
@@ -219,7 +272,6 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
     uu = us * scale
     u_res = _input_residuals(mpc, big_n, uu, scal("v_ref"), scal("v_prev"), scal("w_prev"))
     u_jac = ca.jacobian(ca.vertcat(*u_res), us)  # constant: the input residuals are linear
-    n_u_res = u_res[0].size1()
     res, jac = [], []
     col_scale = ca.diag(scale)
     xk, sens = x0, ca.MX(nx, nu)  # sens = dx_k / d(physical U)
@@ -227,9 +279,9 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
     for k in range(big_n):
         uk = uu[2 * k:2 * k + 2]
         x1, e, head, a, b, ex, eu, hx, hu = stage_jac(xk, uk, p)
-        res += [u_res[k], e]
-        # u_jac is in the scaled inputs already; the model's rows are in physical ones until col_scale
-        jac += [u_jac[k * n_u_res:(k + 1) * n_u_res, :], ca.mtimes(ca.mtimes(ex, sens) + _block(eu, k, nu), col_scale)]
+        res.append(e)
+        # the model's rows are in physical inputs until col_scale
+        jac.append(ca.mtimes(ca.mtimes(ex, sens) + _block(eu, k, nu), col_scale))
         if k == big_n - 1:
             head_jac = ca.mtimes(hx, sens) + _block(hu, k, nu)
         sens = ca.mtimes(a, sens) + _block(b, k, nu)
@@ -237,8 +289,10 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
     t, tx, th = terminal_jac(xk, head, p)
     res.append(t)
     jac.append(ca.mtimes(ca.mtimes(tx, sens) + ca.mtimes(th, head_jac), col_scale))
-    lsq = ca.Function("pin_mpc_lsq", [x0, us, p], [ca.vertcat(*res), ca.vertcat(*jac)], ["x0", "us", "P"],
-                      ["r", "J"])
+    lsq = ca.Function("pin_mpc_lsq", [x0, us, p], [ca.vertcat(*u_res), ca.vertcat(*res), ca.vertcat(*jac)],
+                      ["x0", "us", "P"], ["r_u", "r_m", "J_m"])
+    j_u = ca.Function("pin_mpc_input_jacobian", [x0, us, p], [u_jac])(ca.DM.zeros(nx), ca.DM.zeros(nu),
+                                                                       ca.DM.zeros(lay.n_params))
 
     plan = ca.MX.sym("U", nu)
     u_res_plan = _input_residuals(mpc, big_n, plan, scal("v_ref"), scal("v_prev"), scal("w_prev"))
@@ -251,11 +305,11 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
         depths.append(x1[0])
         xk = x1
     res_plan.append(terminal(xk, head, p))
-    cost_fn = ca.Function("pin_mpc_cost", [x0, plan, p], [0.5 * ca.sumsqr(ca.vertcat(*res_plan))],
-                          ["x0", "U", "P"], ["cost"])
-    rollout = ca.Function("pin_mpc_rollout", [x0, plan, p], [ca.vertcat(*tips), ca.vertcat(*depths)],
-                          ["x0", "U", "P"], ["tip_path", "depth_path"])
-    return lsq, cost_fn, rollout
+    cost_plan = 0.5 * ca.sumsqr(ca.vertcat(*res_plan))
+    cost_fn = ca.Function("pin_mpc_cost", [x0, plan, p], [cost_plan], ["x0", "U", "P"], ["cost"])
+    rollout = ca.Function("pin_mpc_rollout", [x0, plan, p], [ca.vertcat(*tips), ca.vertcat(*depths), cost_plan],
+                          ["x0", "U", "P"], ["tip_path", "depth_path", "cost"])
+    return lsq, ca.DM(j_u), cost_fn, rollout
 
 
 def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
@@ -265,11 +319,11 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     Inputs: x0 (nx), U (2N, physical: v0, w0, v1, w1, ...), P (params), lbu, ubu (2N, physical),
     lba, uba (2N, rate bounds on the scaled inputs), lam_x0, lam_a0 (2N each).
     Outputs: U_new, lam_x, lam_a, cost (at the linearisation point), kkt (max residual), tip_path
-    (2N: x, y after each step, under U_new), depth_path (N).
+    (2N: x, y after each step, under U_new), depth_path (N), cost_new (of U_new).
     """
     n, big_n = needle.modes, mpc.horizon_steps
     lay = Layout(n, big_n)
-    lsq, cost_fn, rollout = least_squares_functions(needle, mpc, v_max=v_max, w_max=w_max)
+    lsq, j_u, cost_fn, rollout = least_squares_functions(needle, mpc, v_max=v_max, w_max=w_max)
     scale = ca.DM(np.tile([v_max, w_max], big_n))
 
     # the condensed QP in the step of the scaled inputs
@@ -285,10 +339,12 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     mlx, mla = ca.MX.sym("lam_x0", lay.nu), ca.MX.sym("lam_a0", lay.nu)
     mscale = ca.MX(scale)
     us0 = mu / mscale
-    r0, j0 = lsq(mx0, us0, mp)
-    # Levenberg-Marquardt damping of the step (plus the regularisation DAQP needs, control.md)
-    h = ca.mtimes(j0.T, j0) + (1e-6 + mp[lay.scalar("damping")]) * ca.MX.eye(lay.nu)
-    g = ca.mtimes(j0.T, r0)
+    r_u, r_m, j_m = lsq(mx0, us0, mp)
+    # Gauss-Newton: the input residuals' part of J^T J is constant. Levenberg-Marquardt damping of the
+    # step (plus the regularisation DAQP needs, control.md)
+    h = (ca.mtimes(j_m.T, j_m) + ca.MX(ca.mtimes(j_u.T, j_u))
+         + (1e-6 + mp[lay.scalar("damping")]) * ca.MX.eye(lay.nu))
+    g = ca.mtimes(j_m.T, r_m) + ca.mtimes(ca.MX(j_u.T), r_u)
     a = ca.MX(ca.DM(rate))
     a_us0 = ca.mtimes(a, us0)
     lbx, ubx = mlbu / mscale - us0, mubu / mscale - us0
@@ -300,13 +356,14 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     primal = ca.vertcat(ca.fmax(lbx - dus, 0), ca.fmax(dus - ubx, 0), ca.fmax(lba - ax, 0), ca.fmax(ax - uba, 0))
     kkt = ca.fmax(ca.mmax(ca.fabs(stationarity)) / (1.0 + ca.mmax(ca.fabs(g))), ca.mmax(primal))
     us_new = us0 + dus
-    tip_new, depth_new = rollout(mx0, us_new * mscale, mp)  # the predicted path under the new plan
-    cost = 0.5 * ca.dot(r0, r0)
+    # the predicted path under the new plan, and its cost (the globalisation compares it with the start's)
+    tip_new, depth_new, cost_new = rollout(mx0, us_new * mscale, mp)
+    cost = 0.5 * (ca.dot(r_u, r_u) + ca.dot(r_m, r_m))
     return ca.Function(
         "pin_mpc_rti", [mx0, mu, mp, mlbu, mubu, mlba, muba, mlx, mla],
-        [us_new * mscale, sol["lam_x"], sol["lam_a"], cost, kkt, tip_new, depth_new],
+        [us_new * mscale, sol["lam_x"], sol["lam_a"], cost, kkt, tip_new, depth_new, cost_new],
         ["x0", "U", "P", "lbu", "ubu", "lba", "uba", "lam_x0", "lam_a0"],
-        ["U_new", "lam_x", "lam_a", "cost", "kkt", "tip_path", "depth_path"],
+        ["U_new", "lam_x", "lam_a", "cost", "kkt", "tip_path", "depth_path", "cost_new"],
     ), cost_fn
 
 
@@ -360,18 +417,106 @@ def _compile(src: Path, lib: Path, flags: list[str], inc: Path, cas: Path) -> No
     logger.info("compiled the MPC in %.1f s", time.perf_counter() - t0)
 
 
-_BUILT: dict[str, tuple[ca.Function, ca.Function, ca.Function]] = {}
+PREPARE_SCALARS = ("warm", "v_ref", "f_w", "v_now", "w_now", "w_max", "s0")
 
 
-def compiled_rti(config: DeviceConfig) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """The compiled (or, with ``mpc.codegen = false``, interpreted) RTI step, the cost of a plan, and the
-    RTI step's symbolic original; built once per process and configuration (a study builds many
-    controllers from them)."""
+def prepare_function(config: DeviceConfig) -> ca.Function:
+    """The RTI step's warm start and bounds, generated too (as numpy, a dozen small operations cost about
+    45 us of the MPC step with the caches cold from the rest of the loop).
+
+    ``prepare(prev, q) -> (U, lam_x, lam_a, lbu, ubu, lba, uba, s_end)``: ``prev`` is the last solve's
+    ``(U_new, lam_x, lam_a)``; ``q`` is :data:`PREPARE_SCALARS`: ``warm`` (1: shift the last plan and
+    its duals by one step; 0: start at the depth loop's speed without rotation), the depth loop's speed,
+    the measured axial force, the speeds applied now, the rotation speed allowed (0 for
+    "mpc-no-rotation") and the depth the solve starts from. The insertion speeds are clipped to
+    ``[v_ref / 2, v_ref]``; the rate bounds keep ``F_u = m_rr dv/dt + F_w`` and ``M_u = I dw/dt``
+    within their bounds over the drives' response time, the first step's against the speeds applied
+    now. ``s_end``: where the plan reaches at the horizon's end (at least 0.1 mm ahead).
+    """
+    mpc, lim, needle = config.mpc, config.limits, config.needle
+    big_n = mpc.horizon_steps
+    nu = 2 * big_n
+    prev, q = ca.SX.sym("prev", 3 * nu), ca.SX.sym("q", len(PREPARE_SCALARS))
+    warm, v_ref, f_w, v_now, w_now, w_max, s0 = (q[i] for i in range(len(PREPARE_SCALARS)))
+    u_new, lx_new, la_new = prev[:nu], prev[nu:2 * nu], prev[2 * nu:]
+    zeros2 = ca.SX.zeros(2)
+    cold = ca.repmat(ca.vertcat(v_ref, 0.0), big_n, 1)
+    u = ca.if_else(warm, ca.vertcat(u_new[2:], u_new[-2:]), cold)
+    lam_x = ca.if_else(warm, ca.vertcat(lx_new[2:], zeros2), ca.SX.zeros(nu))
+    lam_a = ca.if_else(warm, ca.vertcat(la_new[2:], zeros2), ca.SX.zeros(nu))
+    v = ca.fmin(ca.fmax(u[0::2], 0.5 * v_ref), v_ref)
+    w = ca.if_else(w_max > 0.0, u[1::2], ca.SX.zeros(big_n))
+    u = ca.vec(ca.horzcat(v, w).T)  # interleaved again: v0, w0, v1, w1, ...
+    s_end = s0 + ca.fmax(ca.sum1(v) / mpc.rate_hz, 1e-4)
+    v_max, w_lim = lim.max_insertion_speed_m_s, lim.max_rotation_speed_rad_s
+    tau = mpc.drive_response_s
+    dv_lo = (-mpc.max_rail_force_n - f_w) * tau / needle.moving_mass_kg / v_max
+    dv_hi = (mpc.max_rail_force_n - f_w) * tau / needle.moving_mass_kg / v_max
+    dw = mpc.max_rotation_torque_nm * tau / needle.rotation_inertia_kg_m2 / w_lim
+
+    def interleave(a: ca.SX, b: ca.SX) -> ca.SX:
+        return ca.repmat(ca.vertcat(a, b), big_n, 1)
+
+    first = ca.vertcat(v_now / v_max, w_now / w_lim, ca.SX.zeros(nu - 2))
+    outs = [u, lam_x, lam_a, interleave(0.5 * v_ref, -w_max), interleave(v_ref, w_max),
+            interleave(dv_lo, -dw) + first, interleave(dv_hi, dw) + first, s_end]
+    return ca.Function("pin_mpc_prepare", [prev, q], outs, ["prev", "q"],
+                       ["U", "lam_x", "lam_a", "lbu", "ubu", "lba", "uba", "s_end"])
+
+
+def candidates_function(config: DeviceConfig, cost_fn: ca.Function) -> ca.Function:
+    """The costs of the three starts the RTI step chooses from: the shifted plan and two half turns of
+    the bevel (device/mpc.py, ``NonlinearMpc._choose_linearisation_point``), in one generated call.
+
+    ``candidates(x0, U, P) -> costs (3)``. A half turn replaces the plan's rotation speeds by
+    ``+-pi / (k dt)`` over its first ``k`` steps (:func:`half_turn_steps`) and zero after them.
+    """
+    mpc = config.mpc
+    big_n, dt = mpc.horizon_steps, 1.0 / mpc.rate_hz
+    nu = 2 * big_n
+    k = half_turn_steps(config)
+    x0, u, p = ca.MX.sym("x0", cost_fn.size1_in(0)), ca.MX.sym("U", nu), ca.MX.sym("P", cost_fn.size1_in(2))
+    plans = [u]
+    for sign in (1.0, -1.0):
+        w = ca.vertcat(ca.DM.ones(k) * (sign * math.pi / (k * dt)), ca.DM.zeros(big_n - k))
+        plans.append(ca.vec(ca.horzcat(u[0::2], w).T))
+    costs = cost_fn.map(3)(x0, ca.horzcat(*plans), p)
+    return ca.Function("pin_mpc_candidates", [x0, u, p], [costs.T], ["x0", "U", "P"], ["costs"])
+
+
+def half_turn_steps(config: DeviceConfig) -> int:
+    """The steps a half turn of the bevel takes at the rotation speed limit (at least one, at most the horizon)."""
+    w_max, dt = config.limits.max_rotation_speed_rad_s, 1.0 / config.mpc.rate_hz
+    return max(1, min(config.mpc.horizon_steps, math.ceil(math.pi / (w_max * dt))))
+
+
+@dataclass(frozen=True)
+class Compiled:
+    """What the MPC's runtime calls: the RTI step, the cost of a plan, the maps from table rows, the warm
+    start and bounds, the candidate starts' costs; and the RTI step's symbolic original (tests
+    differentiate it)."""
+
+    rti: ca.Function
+    cost: ca.Function
+    maps: ca.Function
+    prepare: ca.Function
+    candidates: ca.Function
+    symbolic: ca.Function
+
+
+_BUILT: dict[str, Compiled] = {}
+
+
+def compiled_rti(config: DeviceConfig) -> Compiled:
+    """The compiled (or, with ``mpc.codegen = false``, interpreted) functions of the MPC; built once per
+    process and configuration (a study builds many controllers from them)."""
     mpc, lim = config.mpc, config.limits
     key = "|".join(m.model_dump_json() for m in (config.needle, mpc, lim))
     if key not in _BUILT:
         fn, cost_fn = build_function(config.needle, mpc, v_max=lim.max_insertion_speed_m_s,
                                      w_max=lim.max_rotation_speed_rad_s)
-        compiled = compile_functions([fn, cost_fn], mpc) if mpc.codegen else [fn, cost_fn]
-        _BUILT[key] = (compiled[0], compiled[1], fn)
+        fns = [fn, cost_fn, maps_function(config.needle), prepare_function(config),
+               candidates_function(config, cost_fn)]
+        compiled = compile_functions(fns, mpc) if mpc.codegen else fns
+        _BUILT[key] = Compiled(*compiled, symbolic=fn)
     return _BUILT[key]

@@ -157,8 +157,16 @@ class NeedleModel:
         key up to 0 has the maps of 0 (nothing inserted), every key past the needle's length those of
         its length (the whole needle inserted, the guide off it).
         """
-        table = self._table
-        return table.row(min(max(round(s_m / _GEOMETRY_GRID_M), 0), table.keys - 1))
+        return self._table.row(self.geometry_key(s_m))
+
+    def geometry_key(self, s_m: float) -> int:
+        """The table row that holds the depth-only maps at ``s_m`` (rounded to the 10 um grid, clamped)."""
+        return min(max(round(s_m / _GEOMETRY_GRID_M), 0), self._table.keys - 1)
+
+    @property
+    def geometry_table(self) -> GeometryTable:
+        """The needle's shared table (rows by :meth:`geometry_key`)."""
+        return self._table
 
     def geometry_at(self, key: int) -> tuple[np.ndarray, ...]:
         """The depth-only maps at ``key`` grid steps, computed for this one depth (the table's reference)."""
@@ -204,13 +212,26 @@ class GeometryTable:
     (``tests/test_realtime.py``).
     """
 
+    COLUMNS = ("gram", "gram_inv", "advect", "phi_bar", "phi_bar1", "phi_g", "x_g", "k_no_axial")
+
     def __init__(self, gram: np.ndarray, gram_inv: np.ndarray, advect: np.ndarray, phi_bar: np.ndarray,
                  phi_bar1: np.ndarray, phi_g: np.ndarray, x_g: np.ndarray, k_no_axial: np.ndarray) -> None:
         self._cols = (gram, gram_inv, advect, phi_bar, phi_bar1, phi_g, x_g, k_no_axial)
         self.keys = len(gram)
+        self._stacked: dict[tuple[str, ...], np.ndarray] = {}
 
     def row(self, key: int) -> tuple[np.ndarray, ...]:
         return tuple(col[key] for col in self._cols)
+
+    def stacked(self, names: tuple[str, ...]) -> np.ndarray:
+        """The named columns side by side, each row's matrices flattened row-major: one ``(keys, width)``
+        array, built once per needle and selection (the MPC copies one row of it per depth)."""
+        arr = self._stacked.get(names)
+        if arr is None:
+            cols = [self._cols[self.COLUMNS.index(nm)] for nm in names]
+            arr = np.ascontiguousarray(np.concatenate([c.reshape(self.keys, -1) for c in cols], axis=1))
+            self._stacked[names] = arr
+        return arr
 
 
 _TABLES: dict[tuple[float, ...], GeometryTable] = {}

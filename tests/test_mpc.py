@@ -57,7 +57,7 @@ def test_the_generated_code_matches_the_symbolic_function() -> None:
     reference = [np.array(v).ravel() for v in symbolic(*[ca.DM(a) for a in args])]
     solver.run()
     compiled = [solver.U_new, solver.lam_x_new, solver.lam_a_new, solver.cost, solver.kkt, solver.tip_path,
-                solver.depth_path]
+                solver.depth_path, solver.cost_new]
     assert solver.fn.name() == "pin_mpc_rti" and isinstance(solver.fn, ca.Function)
     for ref, got in zip(reference, compiled, strict=True):
         np.testing.assert_allclose(got, ref, rtol=1e-7, atol=1e-12)
@@ -252,3 +252,80 @@ def test_the_tuned_mpc_turns_the_bevel_a_few_times_per_insertion_not_every_few_m
     assert all(r.state == "TARGET_REACHED" for r in runs), [r.state for r in runs]
     assert statistics.fmean(r.revolutions for r in runs) < 4.5, [r.revolutions for r in runs]
     assert statistics.fmean(r.lateral_mm for r in runs) < 0.23, [r.lateral_mm for r in runs]
+
+
+def test_the_generated_maps_equal_the_numpy_statics_at_every_kind_of_depth() -> None:
+    from device.mpc_codegen import pack_maps
+    solver, _fn = make_solver(CONFIG)
+    n_maps = solver.layout.n_maps
+    rng = np.random.default_rng(3)
+    depths = [0.0, 1e-5, CONFIG.needle.length_m, CONFIG.needle.length_m + 0.01, *rng.uniform(0.0, 0.2, 60)]
+    for s0, s1, f_w in zip(depths, rng.permutation(depths), rng.uniform(-1.0, 4.0, len(depths)), strict=True):
+        solver.set_maps(MODEL.geometry_key(s0), MODEL.geometry_key(s1), float(f_w))
+        ref = np.concatenate([pack_maps(MODEL.statics(s0, f_w)), pack_maps(MODEL.statics(s1, f_w))])
+        np.testing.assert_allclose(solver.P[:2 * n_maps], ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    assert not np.array_equal(solver.P[:n_maps], solver.P[n_maps:2 * n_maps])  # two depths, not one twice
+
+
+def _prepared_in_numpy(u_new: np.ndarray, lam_x: np.ndarray, lam_a: np.ndarray, warm: bool, v_ref: float,
+                       f_w: float, u_now: tuple[float, float], w_max: float, s0: float) -> dict[str, np.ndarray]:
+    """The warm start and bounds as the MPC computed them in numpy before they were generated."""
+    lim, mpc, needle = CONFIG.limits, CONFIG.mpc, CONFIG.needle
+    nu = len(u_new)
+    if warm:
+        u = np.concatenate([u_new[2:], u_new[-2:]])
+        lx, la = np.concatenate([lam_x[2:], [0.0, 0.0]]), np.concatenate([lam_a[2:], [0.0, 0.0]])
+    else:
+        u, lx, la = np.tile([v_ref, 0.0], nu // 2), np.zeros(nu), np.zeros(nu)
+    u[0::2] = np.clip(u[0::2], 0.5 * v_ref, v_ref)
+    if w_max == 0.0:
+        u[1::2] = 0.0
+    tau, v_max, w_lim = mpc.drive_response_s, lim.max_insertion_speed_m_s, lim.max_rotation_speed_rad_s
+    lbu, ubu = np.tile([0.5 * v_ref, -w_max], nu // 2), np.tile([v_ref, w_max], nu // 2)
+    dv_lo = (-mpc.max_rail_force_n - f_w) * tau / needle.moving_mass_kg / v_max
+    dv_hi = (mpc.max_rail_force_n - f_w) * tau / needle.moving_mass_kg / v_max
+    dw = mpc.max_rotation_torque_nm * tau / needle.rotation_inertia_kg_m2 / w_lim
+    lba, uba = np.tile([dv_lo, -dw], nu // 2), np.tile([dv_hi, dw], nu // 2)
+    for b in (lba, uba):
+        b[0] += u_now[0] / v_max
+        b[1] += u_now[1] / w_lim
+    s_end = s0 + max(float(np.sum(u[0::2])) / mpc.rate_hz, 1e-4)
+    return {"U": u, "lam_x": lx, "lam_a": la, "lbu": lbu, "ubu": ubu, "lba": lba, "uba": uba,
+            "s_end": np.array([s_end])}
+
+
+@pytest.mark.parametrize(("warm", "w_max"), [(True, 3.0), (False, 3.0), (True, 0.0), (False, 0.0)])
+def test_the_generated_warm_start_and_bounds_equal_the_numpy_ones(warm: bool, w_max: float) -> None:
+    solver, _fn = make_solver(CONFIG)
+    rng = np.random.default_rng(5)
+    nu = solver.layout.nu
+    solver.U_new[:] = np.tile([2e-3, 1.0], nu // 2) * rng.uniform(-0.5, 1.5, nu)  # some above v_ref, some below
+    solver.lam_x_new[:], solver.lam_a_new[:] = rng.normal(size=nu), rng.normal(size=nu)
+    prev = (solver.U_new.copy(), solver.lam_x_new.copy(), solver.lam_a_new.copy())
+    args = dict(warm=warm, v_ref=2e-3, f_w=1.3, u_now=(1.5e-3, -0.7), w_max=w_max, s0=0.042)
+    s_end = solver.prepare(args["warm"], args["v_ref"], args["f_w"], args["u_now"], args["w_max"], args["s0"])
+    ref = _prepared_in_numpy(*prev, **args)
+    for name, want in ref.items():
+        got = np.array([s_end]) if name == "s_end" else getattr(solver, name)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15, err_msg=name)
+    assert 0.5 * 2e-3 <= solver.U[0::2].min() < solver.U[0::2].max() <= 2e-3 or not warm  # the clip bit
+
+
+def test_the_candidate_costs_are_the_costs_of_the_shifted_plan_and_the_two_half_turns() -> None:
+    from device.mpc_codegen import half_turn_steps
+    solver, _fn = make_solver(CONFIG)
+    mpc = NonlinearMpc(INLINE, solver=solver)
+    assert mpc.step(_inputs(_offset_state(0.03, (3e-4, -2e-4), 0.4))).status == "ok"  # fills x0 and P
+    solver.U[1::2] = 0.3  # a plan unlike either half turn (the step may have started from one)
+    costs = solver.candidates().copy()
+    k, dt = half_turn_steps(CONFIG), 1.0 / CONFIG.mpc.rate_hz
+    want = [solver.cost_of(solver.U.copy())]
+    for sign in (1.0, -1.0):
+        plan = solver.U.copy()
+        plan[1::2] = 0.0
+        plan[1:2 * k:2] = sign * math.pi / (k * dt)
+        want.append(solver.cost_of(plan))
+    np.testing.assert_allclose(costs, want, rtol=1e-12)
+    assert len(set(np.round(costs, 12))) == 3  # three different plans
+    solver.run()
+    np.testing.assert_allclose(solver.cost_new[0], solver.cost_of(solver.U_new.copy()), rtol=1e-12)

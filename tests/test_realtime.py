@@ -74,8 +74,13 @@ def _single_shooting_lsq(cfg: DeviceConfig) -> ca.Function:
 
 def test_the_condensed_jacobian_equals_the_single_shooting_one() -> None:
     lim = CONFIG.limits
-    lsq, _cost, _rollout = least_squares_functions(CONFIG.needle, CONFIG.mpc, v_max=lim.max_insertion_speed_m_s,
-                                                   w_max=lim.max_rotation_speed_rad_s)
+    lsq, j_u, _cost, _rollout = least_squares_functions(CONFIG.needle, CONFIG.mpc,
+                                                        v_max=lim.max_insertion_speed_m_s,
+                                                        w_max=lim.max_rotation_speed_rad_s)
+    lay = Layout(CONFIG.needle.modes, CONFIG.mpc.horizon_steps)
+    per_stage = 4 + 2 + 2 * lay.n  # the oracle's order: each stage's input residuals, tip, tissue force
+    rows_u = np.array([k * per_stage + i for k in range(lay.horizon) for i in range(4)])
+    rows_m = np.setdiff1d(np.arange(lay.horizon * per_stage + 2), rows_u)
     oracle = _single_shooting_lsq(CONFIG)
     solver, _fn = make_solver(CONFIG)
     mpc = NonlinearMpc(CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.0,
@@ -94,11 +99,14 @@ def test_the_condensed_jacobian_equals_the_single_shooting_one() -> None:
                                      phi_rad=est.phi_rad, dt_s=0.05, model=est))
         assert out.status == "ok"
         us = rng.uniform(-1, 1, Layout(CONFIG.needle.modes, CONFIG.mpc.horizon_steps).nu)
-        r_new, j_new = (np.array(v) for v in lsq(solver.x0, us, solver.P))
+        r_u, r_m, j_m = (np.array(v) for v in lsq(solver.x0, us, solver.P))
         r_ref, j_ref = (np.array(v) for v in oracle(solver.x0, us, solver.P))
-        np.testing.assert_allclose(r_new, r_ref, rtol=1e-10, atol=1e-9)
-        np.testing.assert_allclose(j_new, j_ref, rtol=1e-9, atol=1e-7 * np.abs(j_ref).max())
-        assert np.abs(j_ref).max() > 1.0  # the comparison is not of zeros
+        assert len(r_ref) == len(rows_u) + len(rows_m)
+        np.testing.assert_allclose(r_u, r_ref[rows_u], rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(r_m, r_ref[rows_m], rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(j_m, j_ref[rows_m], rtol=1e-9, atol=1e-7 * np.abs(j_ref).max())
+        np.testing.assert_allclose(np.array(j_u), j_ref[rows_u], rtol=1e-12, atol=1e-12)  # constant
+        assert np.abs(j_ref[rows_m]).max() > 1.0  # the comparison is not of zeros
 
 
 def _numpy_modes_step(plant: NeedleTissue, f_w: float, idx: slice) -> None:
