@@ -370,7 +370,9 @@ class NonlinearMpc:
         self.solves += 1
         u_new = s.U_new
         kkt = float(s.kkt[0])
-        if not (np.all(np.isfinite(u_new)) and math.isfinite(kkt)) or kkt > self._mpc.kkt_tolerance:
+        # every input of the plan enters its cost (the input residuals): a NaN or an infinity in the plan
+        # makes cost_new non-finite (the KKT residual's max would pass over a NaN)
+        if not (math.isfinite(float(s.cost_new[0])) and math.isfinite(kkt)) or kkt > self._mpc.kkt_tolerance:
             return ControlOutput(0.0, 0.0, f"failed: QP not solved (KKT residual {kkt:.3g})", 0.0)
         step = self._globalise(cost_start)
         if step is None:
