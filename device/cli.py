@@ -186,9 +186,9 @@ def main(argv: list[str] | None = None) -> int:
             if not thread.is_alive():
                 code = 4
                 break
-        if code == 0:
-            # A local signal takes the same path as an operator abort: stop the drives, then leave.
-            supervisor.abort(f"{why[0] if why else 'stop'} on the device", ReasonCode.LOCAL_SIGNAL)
+        # A local signal takes the same path as an operator abort (stop the drives, then leave), except
+        # in IDLE: the drives are off there, and a session that ended normally does not end in ABORTED.
+        if code == 0 and supervisor.close(f"{why[0] if why else 'stop'} on the device", ReasonCode.LOCAL_SIGNAL):
             if not supervisor.wait_stop_sent(0.5):
                 logger.error("drives were not sent a stop before shutdown")
         loop_stop.set()

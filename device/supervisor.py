@@ -87,6 +87,7 @@ class Supervisor:
         self._events: deque[QueuedEvent] = deque(maxlen=1000)
         self._stop_generation = 0  # bumped on entering a safe (latched) state
         self._stop_sent_generation = 0  # set by the loop after it sent the safe action
+        self._closing = False  # the device is shutting down: every command but abort is refused
 
     # --- read -----------------------------------------------------------------------------
 
@@ -153,6 +154,18 @@ class Supervisor:
             self._safe(S.ABORTED, reason, code)
             return Decision(True, self._state, reason)
 
+    def close(self, reason: str, code: ReasonCode = ReasonCode.LOCAL_SIGNAL) -> bool:
+        """Before the device exits: from now on every command but abort is refused. In IDLE the drives
+        are off, so there is nothing to stop: no state change, returns False. In any other state this
+        is :meth:`abort` (the drives quick-stopped first), returns True."""
+        with self._cond:
+            self._closing = True
+            if self._state is S.IDLE:
+                logger.info("%s in IDLE (drives off): no abort needed", reason)
+                return False
+        self.abort(reason, code)
+        return True
+
     def fault(self, reason: str, code: ReasonCode) -> None:
         """Latch FAULT (or RETRACTING towards it) now, from any thread, unless already in FAULT."""
         with self._cond:
@@ -194,6 +207,8 @@ class Supervisor:
             return self.abort(f"abort from {issuer}")
         with self._cond:
             st = self._state
+            if self._closing:
+                return Decision(False, st, f"{kind.value} refused: the device is shutting down")
             if kind is CommandKind.ARM:
                 if st is not S.IDLE:
                     return Decision(False, st, f"arm needs IDLE, state is {st.value}")

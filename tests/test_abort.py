@@ -131,3 +131,51 @@ def test_abort_by_the_one_shot_cli(stack: Stack) -> None:
                             capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "abort -> r1: accepted, state ABORTED, drives stopped" in result.stdout
+
+
+class EventWatch:
+    def __init__(self, stack: Stack) -> None:
+        from protocol.messages import Event
+        self.events: list[Event] = []
+        self._sub = stack.session.declare_subscriber(
+            keys.topic_key("r1", keys.Topic.EVENTS), lambda s: self.events.append(decode(Event, s.payload.to_bytes())))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def test_a_signal_on_the_device_in_idle_shuts_it_down_without_an_abort(stack: Stack, operator: Operator) -> None:
+    watch, events = StateWatch(stack), EventWatch(stack)
+    try:
+        wait_for(lambda: bool(watch.samples), 5, "the device's state")
+        assert watch.last.state is DeviceState.IDLE
+        assert stack.procs.stop("device") == 0
+        time.sleep(0.3)  # anything the device published last has arrived
+        assert all(m.state is DeviceState.IDLE for _t, m in watch.samples)
+        assert not [e for e in events.events if e.state is DeviceState.ABORTED], events.events
+        assert "in IDLE (drives off): no abort needed" in stack.procs.log("device")
+    finally:
+        events.close()
+        watch.close()
+
+
+def test_a_signal_on_the_device_while_armed_quick_stops_the_drives_before_it_exits(stack: Stack,
+                                                                                  operator: Operator) -> None:
+    from protocol.messages import ReasonCode
+
+    sniffer, watch, events = Sniffer(stack.can_port), StateWatch(stack), EventWatch(stack)
+    try:
+        assert operator.send("r1", CommandKind.ARM).ok
+        wait_for(lambda: bool(watch.samples) and watch.last.state is DeviceState.ARMED, 5, "ARMED")
+        t_signal = time.monotonic()
+        assert stack.procs.stop("device") == 0
+        time.sleep(0.3)
+        aborted = [e for e in events.events if e.state is DeviceState.ABORTED]
+        assert len(aborted) == 1 and aborted[0].reason_code is ReasonCode.LOCAL_SIGNAL, events.events
+        stops = {n for t, n, c in list(sniffer.frames) if t >= t_signal and c.controlword == Controlword.QUICK_STOP
+                 and c.target_velocity_counts_s == 0}
+        assert stops == set(cf.DRIVE_NODES)  # both drives were sent a quick stop before the device left
+    finally:
+        events.close()
+        watch.close()
+        sniffer.close()

@@ -181,3 +181,29 @@ def test_the_robots_can_watchdog_is_three_periods() -> None:
 
     robot = Path(__file__).resolve().parents[1] / "device" / "configs" / "robot.toml"
     assert load_config(robot).loop.max_missed_cycles == 3 == load_config().loop.max_missed_cycles
+
+
+def test_closing_in_idle_changes_nothing_and_refuses_every_command_but_abort() -> None:
+    sup = Supervisor(max_depth_m=0.12)
+    sup.drain_events()
+    assert sup.close("SIGTERM on the device") is False
+    assert sup.state is S.IDLE and sup.drain_events() == []  # no ABORTED at the end of a normal session
+    refused = sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t")
+    assert not refused.accepted and refused.state is S.IDLE and "shutting down" in refused.detail
+    assert sup.handle_command(CommandKind.ABORT, target_depth_m=None, issuer="t").state is S.ABORTED
+
+
+@pytest.mark.parametrize("moving", [S.ARMED, S.INSERTING, S.TARGET_REACHED])
+def test_closing_while_the_drives_are_on_aborts_with_the_local_signal(moving: DeviceState) -> None:
+    sup = _armed()
+    if moving is not S.ARMED:
+        sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
+    if moving is S.TARGET_REACHED:
+        sup.advance(S.TARGET_REACHED, "depth reached")
+    assert sup.state is moving
+    sup.drain_events()
+    assert sup.close("SIGTERM on the device") is True
+    assert sup.state is S.ABORTED and sup.code is R.LOCAL_SIGNAL
+    (event,) = sup.drain_events()
+    assert event.kind is EventKind.STATE_CHANGE and event.code is R.LOCAL_SIGNAL
+    assert not sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t").accepted
