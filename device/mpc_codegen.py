@@ -36,7 +36,8 @@ ROTATION_SCALE_RAD_S = 1.0
 
 
 def pack_maps(st: Statics) -> np.ndarray:
-    """The per-depth model maps, in the order the generated function reads them."""
+    """The per-depth model maps from the numpy model, in the order the generated function reads them: the
+    definition of that vector, which :func:`maps_function` computes in C (tests hold the two equal)."""
     gq_b, gq_m, gq_g = st.gram @ st.q_b, st.gram @ st.q_m, st.gram @ st.q_g
     return np.concatenate([
         [st.tip_b], st.tip_m, [st.tip_g], [st.heading_b], st.heading_m, [st.heading_g],
