@@ -50,8 +50,10 @@ MAP_COLUMNS = ("k_no_axial", "gram", "advect", "phi_g")
 
 
 def _inverse_spd(a: ca.SX) -> ca.SX:
-    """The inverse of a small symmetric positive-definite matrix by Gauss-Jordan elimination (no pivoting:
-    none is needed for an SPD matrix), unrolled into the generated code."""
+    """The inverse of a small symmetric matrix by Gauss-Jordan elimination without pivoting, unrolled into
+    the generated code. The needle's stiffness under the axial force is positive definite below its
+    buckling load (about 10 N at entry for the default needle), where no pivoting is needed; above it,
+    up to the F/T sensor's 17 N, the result still equals numpy's pivoted inverse to 1e-9 (tests)."""
     n = a.size1()
     m = ca.horzcat(a, ca.SX.eye(n))
     rows = [m[i, :] for i in range(n)]

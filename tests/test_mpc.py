@@ -260,7 +260,8 @@ def test_the_generated_maps_equal_the_numpy_statics_at_every_kind_of_depth() -> 
     n_maps = solver.layout.n_maps
     rng = np.random.default_rng(3)
     depths = [0.0, 1e-5, CONFIG.needle.length_m, CONFIG.needle.length_m + 0.01, *rng.uniform(0.0, 0.2, 60)]
-    for s0, s1, f_w in zip(depths, rng.permutation(depths), rng.uniform(-1.0, 4.0, len(depths)), strict=True):
+    # forces past the model's buckling load too (about 10 N at entry), up to the F/T sensor's range
+    for s0, s1, f_w in zip(depths, rng.permutation(depths), rng.uniform(-1.0, 17.0, len(depths)), strict=True):
         solver.set_maps(MODEL.geometry_key(s0), MODEL.geometry_key(s1), float(f_w))
         ref = np.concatenate([pack_maps(MODEL.statics(s0, f_w)), pack_maps(MODEL.statics(s1, f_w))])
         np.testing.assert_allclose(solver.P[:2 * n_maps], ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
