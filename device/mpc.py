@@ -48,7 +48,7 @@ from device.config import DeviceConfig
 from device.controller import ControlInputs, ControlOutput, insertion_speed
 from device.errors import ControllerError
 from device.estimator import ModelState
-from device.mpc_codegen import MAP_COLUMNS, PREPARE_SCALARS, Compiled, Layout, compiled_rti, half_turn_steps
+from device.mpc_codegen import MAP_COLUMNS, PREPARE_SCALARS, Compiled, Layout, compiled_rti
 from device.needle_model import NeedleModel
 from device.rtgate import Job, SolveWorker
 
@@ -108,6 +108,8 @@ class RtiSolver:
         for i, arr in enumerate((self.x0, self.U, self.P)):
             self._cand_buf.set_arg(i, memoryview(arr))
         self._cand_buf.set_res(0, memoryview(self.candidate_costs))
+        self.turn_plans = np.zeros((2, nu))  # the two half turns' plans, one per row (column-major nu x 2)
+        self._cand_buf.set_res(1, memoryview(self.turn_plans))
 
     def run(self) -> None:
         self._run()
@@ -121,7 +123,8 @@ class RtiSolver:
         return float(self.s_end[0])
 
     def candidates(self) -> np.ndarray:
-        """The costs of the shifted plan and of the two half-turn starts, from the current x0, U and P."""
+        """The costs of the shifted plan and of the two half-turn starts, from the current x0, U and P
+        (the half turns' plans into :attr:`turn_plans`)."""
         self._cand_run()
         return self.candidate_costs
 
@@ -187,7 +190,6 @@ class NonlinearMpc:
         self._worker = worker
         self._delay_periods = self._mpc.solve_delay_periods(config.loop.period_s)
         self._mpc_periods = max(1, round(self._dt / config.loop.period_s))
-        self._turn_steps = half_turn_steps(config)
         self._w_max = config.limits.max_rotation_speed_rad_s if rotation else 0.0
         self._scalars = slice(self._layout.scalar(Layout.SCALARS[0]), self._layout.n_params)
         self._since = math.inf
@@ -232,15 +234,13 @@ class NonlinearMpc:
         """
         s = self._solver
         shifted_cost, *turns = s.candidates().tolist()
-        sign, best_cost = 0.0, shifted_cost * (1.0 - _SWITCH_MARGIN)
-        for turn_sign, cost in zip((1.0, -1.0), turns, strict=True):
+        best, best_cost = -1, shifted_cost * (1.0 - _SWITCH_MARGIN)
+        for i, cost in enumerate(turns):
             if cost < best_cost:
-                sign, best_cost = turn_sign, cost
-        if not sign:
+                best, best_cost = i, cost
+        if best < 0:
             return shifted_cost
-        k = self._turn_steps
-        s.U[1::2] = 0.0
-        s.U[1:2 * k:2] = sign * math.pi / (k * self._dt)
+        s.U[:] = s.turn_plans[best]
         s.lam_x[:] = 0.0
         s.lam_a[:] = 0.0
         return best_cost

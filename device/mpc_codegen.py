@@ -471,8 +471,10 @@ def candidates_function(config: DeviceConfig, cost_fn: ca.Function) -> ca.Functi
     """The costs of the three starts the RTI step chooses from: the shifted plan and two half turns of
     the bevel (device/mpc.py, ``NonlinearMpc._choose_linearisation_point``), in one generated call.
 
-    ``candidates(x0, U, P) -> costs (3)``. A half turn replaces the plan's rotation speeds by
-    ``+-pi / (k dt)`` over its first ``k`` steps (:func:`half_turn_steps`) and zero after them.
+    ``candidates(x0, U, P) -> (costs (3), turns (nu x 2))``: the costs of the shifted plan and of the
+    two half turns, and the half turns' plans (the MPC copies the winner's). A half turn replaces the
+    plan's rotation speeds by ``+-pi / (k dt)`` over its first ``k`` steps (:func:`half_turn_steps`)
+    and zero after them.
     """
     mpc = config.mpc
     big_n, dt = mpc.horizon_steps, 1.0 / mpc.rate_hz
@@ -484,7 +486,8 @@ def candidates_function(config: DeviceConfig, cost_fn: ca.Function) -> ca.Functi
         w = ca.vertcat(ca.DM.ones(k) * (sign * math.pi / (k * dt)), ca.DM.zeros(big_n - k))
         plans.append(ca.vec(ca.horzcat(u[0::2], w).T))
     costs = cost_fn.map(3)(x0, ca.horzcat(*plans), p)
-    return ca.Function("pin_mpc_candidates", [x0, u, p], [costs.T], ["x0", "U", "P"], ["costs"])
+    return ca.Function("pin_mpc_candidates", [x0, u, p], [costs.T, ca.horzcat(*plans[1:])], ["x0", "U", "P"],
+                       ["costs", "turns"])
 
 
 def half_turn_steps(config: DeviceConfig) -> int:

@@ -312,7 +312,7 @@ def test_the_generated_warm_start_and_bounds_equal_the_numpy_ones(warm: bool, w_
     assert 0.5 * 2e-3 <= solver.U[0::2].min() < solver.U[0::2].max() <= 2e-3 or not warm  # the clip bit
 
 
-def test_the_candidate_costs_are_the_costs_of_the_shifted_plan_and_the_two_half_turns() -> None:
+def test_the_candidates_are_the_shifted_plan_and_the_two_half_turns_with_their_costs() -> None:
     from device.mpc_codegen import half_turn_steps
     solver, _fn = make_solver(CONFIG)
     mpc = NonlinearMpc(INLINE, solver=solver)
@@ -321,10 +321,11 @@ def test_the_candidate_costs_are_the_costs_of_the_shifted_plan_and_the_two_half_
     costs = solver.candidates().copy()
     k, dt = half_turn_steps(CONFIG), 1.0 / CONFIG.mpc.rate_hz
     want = [solver.cost_of(solver.U.copy())]
-    for sign in (1.0, -1.0):
+    for row, sign in enumerate((1.0, -1.0)):
         plan = solver.U.copy()
         plan[1::2] = 0.0
         plan[1:2 * k:2] = sign * math.pi / (k * dt)
+        np.testing.assert_array_equal(solver.turn_plans[row], plan)  # the plan the MPC copies if it wins
         want.append(solver.cost_of(plan))
     np.testing.assert_allclose(costs, want, rtol=1e-12)
     assert len(set(np.round(costs, 12))) == 3  # three different plans
