@@ -58,7 +58,6 @@ class ModelState:
     guide_offset_m: tuple[float, float]
     bevel_force_n: float  # calibrated force times the estimated factor
     axial_force_n: float  # F_w, the measured feedforward (compressive > 0)
-    statics: Statics | None = None  # the model's maps at s_m under F_w
 
 
 @dataclass(frozen=True)
@@ -334,7 +333,7 @@ class NeedleEstimator:
         model = ModelState(
             s_m=s, phi_rad=meas.rotation.position, m_x=self.z[0:n].copy(), m_y=self.z[n + 2:2 * n + 2].copy(),
             guide_offset_m=(float(self.z[self._ig]), float(self.z[self._ig + 1])),
-            bevel_force_n=self._needle.bevel_force_n * float(self.z[self._ib]), axial_force_n=f_w, statics=st,
+            bevel_force_n=self._needle.bevel_force_n * float(self.z[self._ib]), axial_force_n=f_w,
         )
         x, y = float(hx @ self.z), float(hy @ self.z)
         bevel = st.tip_b * fb_eff * float(self.z[self._ib])  # the bevel's share of the tip deflection

@@ -24,7 +24,7 @@ WARM_PERIODS = 2 * round(1.0 / CONFIG.mpc.rate_hz / PERIOD_S)
 def _state(s_m: float, offset_m: float, phi_rad: float) -> ModelState:
     st = MODEL.statics(s_m, 0.5)
     return ModelState(s_m=s_m, phi_rad=phi_rad, m_x=offset_m * st.phi_bar, m_y=0.0 * st.phi_bar,
-                      guide_offset_m=(offset_m, 0.0), bevel_force_n=0.15, axial_force_n=0.5, statics=st)
+                      guide_offset_m=(offset_m, 0.0), bevel_force_n=0.15, axial_force_n=0.5)
 
 
 def _inputs(depth_m: float, target_m: float, offset_m: float = 3e-4, phi_rad: float = 0.3) -> ControlInputs:

@@ -33,8 +33,7 @@ def _offset_state(s_m: float, offset_m: tuple[float, float], phi_rad: float) -> 
     """A needle that has cut a straight path offset sideways by ``offset_m`` down to ``s_m``."""
     st_ = MODEL.statics(s_m, 0.5)
     return ModelState(s_m=s_m, phi_rad=phi_rad, m_x=offset_m[0] * st_.phi_bar,
-                      m_y=offset_m[1] * st_.phi_bar, guide_offset_m=offset_m, bevel_force_n=0.15, axial_force_n=0.5,
-                      statics=st_)
+                      m_y=offset_m[1] * st_.phi_bar, guide_offset_m=offset_m, bevel_force_n=0.15, axial_force_n=0.5)
 
 
 def _inputs(est: ModelState, target_m: float = 0.08, dt_s: float = 1.0 / CONFIG.mpc.rate_hz) -> ControlInputs:
@@ -75,9 +74,8 @@ def _closed_loop_on_the_model(allow_rotation: bool, offset_m: tuple[float, float
     applied = []
     dt = 1.0 / config.mpc.rate_hz
     for _ in range(400):
-        st_ = MODEL.statics(float(x[0]), est.axial_force_n)
         est = ModelState(s_m=float(x[0]), phi_rad=float(x[1]), m_x=x[2:2 + MODEL.n], m_y=x[2 + MODEL.n:],
-                         guide_offset_m=offset_m, bevel_force_n=0.15, axial_force_n=0.5, statics=st_)
+                         guide_offset_m=offset_m, bevel_force_n=0.15, axial_force_n=0.5)
         out = mpc.step(_inputs(est, target_m=depth_m, dt_s=dt))
         assert out.status == "ok", out.status
         if out.insertion_velocity_m_s == 0.0:

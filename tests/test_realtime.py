@@ -93,8 +93,7 @@ def test_the_condensed_jacobian_equals_the_single_shooting_one() -> None:
         st = model.statics(s, 1.0)
         off = rng.normal(0.0, 3e-4, 2)
         est = ModelState(s_m=s, phi_rad=float(rng.uniform(-3, 3)), m_x=off[0] * st.phi_bar, m_y=off[1] * st.phi_bar,
-                         guide_offset_m=(float(off[0]), float(off[1])), bevel_force_n=0.15, axial_force_n=1.0,
-                         statics=st)
+                         guide_offset_m=(float(off[0]), float(off[1])), bevel_force_n=0.15, axial_force_n=1.0)
         out = mpc.step(ControlInputs(depth_m=s, target_depth_m=0.1, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
                                      phi_rad=est.phi_rad, dt_s=0.05, model=est))
         assert out.status == "ok"
@@ -247,7 +246,7 @@ def _one_period_inputs(cfg: DeviceConfig) -> ControlInputs:
     """A needle 30 mm in, its path 0.36 mm off the line: the inputs of one loop period."""
     st = NeedleModel(cfg.needle).statics(0.03, 0.5)
     est = ModelState(s_m=0.03, phi_rad=0.4, m_x=3e-4 * st.phi_bar, m_y=-2e-4 * st.phi_bar,
-                     guide_offset_m=(3e-4, -2e-4), bevel_force_n=0.15, axial_force_n=0.5, statics=st)
+                     guide_offset_m=(3e-4, -2e-4), bevel_force_n=0.15, axial_force_n=0.5)
     return ControlInputs(depth_m=0.03, target_depth_m=0.08, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
                          phi_rad=0.4, dt_s=cfg.loop.period_s, model=est)
 
