@@ -137,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stress-seeds", type=int, default=6, help="tuning seeds 0..T-1 of the stress scenario")
     p.add_argument("--stress-depths-mm", default="70,100", help="depths beyond the stress scenario's calcification")
     p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--device-config", type=Path, help="the base config the candidates override (default: the "
+                   "shipped one); device/configs/no-turn-budget.toml reproduces the searches in docs/tuning")
     p.add_argument("--json", type=Path)
     p.add_argument("--refine", action="store_true", help="refine the random stage's best, a field at a time")
     p.add_argument("--revolution-cap-price-mm", type=float, default=0.0,
@@ -146,12 +148,12 @@ def main(argv: list[str] | None = None) -> int:
     stress = None if ns.stress_scenario == "none" else load_scenario(ns.stress_scenario)
     depths = [float(d) / 1e3 for d in ns.depths_mm.split(",")]
     stress_depths_mm = [float(d) for d in ns.stress_depths_mm.split(",")]
-    cands = candidates(ns.controller, ns.candidates, load_config())
+    cands = candidates(ns.controller, ns.candidates, load_config(ns.device_config))
     t0 = time.perf_counter()
     results: list[dict] = []
 
     def evaluate(params: dict[str, float], stage: str) -> dict:
-        config = load_config(None, params)  # a bad draw fails here, naming the field
+        config = load_config(ns.device_config, params)  # a bad draw fails here, naming the field
         cells = run_cells(scenario, [ns.controller], [d * 1e3 for d in depths], range(ns.seeds), config, ns.jobs)
         stress_runs = None
         if stress is not None:

@@ -195,6 +195,19 @@ class MpcConfig(_Section):
     weight_rate_rotation: float = Field(1.121e-3, ge=0.0, description="change of rotation speed per step")
     weight_rotation: float = Field(1.165, ge=0.0, description="rotation speed: the price of turning the bevel")
     step_damping: float = Field(1.0, ge=0.0, le=1e6, description="Levenberg-Marquardt damping of each RTI step")
+    # The turn budget (device/mpc.py, turn_price): revolutions of the bevel per insertion, spent on a
+    # schedule that keeps a reserve for the end; turning ahead of the schedule raises its price. The
+    # budget is the issue's goal (4); reserve, stretch and doubling are the best of six settings tried
+    # on the tuning seeds (README, "The study": the turn budget).
+    turn_budget: bool = Field(True, description="False: turning has the tuned price alone, with no budget")
+    turn_budget_rev: float = Field(4.0, gt=0.0, le=100.0, description="revolutions allowed per insertion: the "
+                                   "rotation stops when they are used")
+    turn_reserve_rev: float = Field(1.0, ge=0.0, le=100.0, description="of the budget, kept for the last "
+                                    "stretch: the rest is scheduled in proportion to the depth")
+    turn_reserve_depth_m: float = Field(0.02, gt=0.0, le=0.5, description="the last stretch, over which the "
+                                        "reserve is released in proportion to the depth")
+    turn_price_doubling_rev: float = Field(0.05, gt=0.0, le=100.0, description="each this many revolutions "
+                                           "ahead of the schedule double the weight of turning")
     drive_response_s: float = Field(0.005, gt=0.0, le=0.1, description="the drives reach a new speed in about this")
     max_rail_force_n: float = Field(15.0, gt=0.0, le=200.0, description="F_u bound, with the F_w feedforward")
     max_rotation_torque_nm: float = Field(0.01, gt=0.0, le=10.0, description="M_u bound")
@@ -208,6 +221,13 @@ class MpcConfig(_Section):
     cache_dir: str | None = Field(None, description="compiled solver cache; default ~/.cache/pin-mpc")
     kkt_tolerance: float = Field(1e-5, gt=0.0, le=1.0, description="QP optimality residual above: failed")
 
+
+    @model_validator(mode="after")
+    def _reserve_within_budget(self) -> MpcConfig:
+        if self.turn_budget and self.turn_reserve_rev >= self.turn_budget_rev:
+            raise ValueError(f"mpc.turn_reserve_rev {self.turn_reserve_rev} must be below mpc.turn_budget_rev "
+                             f"{self.turn_budget_rev}")
+        return self
 
     def solve_delay_periods(self, period_s: float) -> int:
         """``solve_delay_s`` in loop periods, rounded up."""

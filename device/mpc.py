@@ -37,6 +37,7 @@ needle's geometry table (device/needle_model.py) and the measured axial force.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -44,7 +45,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from device.config import DeviceConfig
+from device.config import DeviceConfig, MpcConfig
 from device.controller import ControlInputs, ControlOutput, insertion_speed
 from device.errors import ControllerError
 from device.estimator import ModelState
@@ -55,6 +56,30 @@ from device.rtgate import Job, SolveWorker
 logger = logging.getLogger(__name__)
 
 _SWITCH_MARGIN = 0.05  # a half-turn plan replaces the shifted one only if it costs this much less
+_MAX_PRICE_DOUBLINGS = 10.0  # the turn budget's price at most 2^10 times the tuned one
+
+
+def turn_price(mpc: MpcConfig, turned_rad: float, depth_m: float, target_depth_m: float) -> float:
+    """The factor on the rotation-speed residual that the turn budget asks for (1: the tuned price).
+
+    The budget (``mpc.turn_budget_rev`` revolutions per insertion) less its reserve is scheduled in
+    proportion to the depth: at depth s of a target T, ``(budget - reserve) * s / T`` may be used;
+    the reserve is released over the last ``turn_reserve_depth_m`` before the target, in proportion
+    too (the approach, where a turn sets where the tip comes to rest). Each
+    ``turn_price_doubling_rev`` turned beyond the schedule doubles the weight of turning (the factor
+    on the residual is its square root), up to 2^10. So a short insertion, well within its schedule,
+    turns at the tuned price; a long one pays more as it runs ahead. Turning behind the schedule is
+    never cheaper than the tuned price.
+    """
+    if not mpc.turn_budget:
+        return 1.0
+    target, depth = max(target_depth_m, 1e-3), max(depth_m, 0.0)
+    release = min(mpc.turn_reserve_depth_m, target)
+    allowed_rev = ((mpc.turn_budget_rev - mpc.turn_reserve_rev) * min(1.0, depth / target)
+                   + mpc.turn_reserve_rev * min(max((depth - target + release) / release, 0.0), 1.0))
+    ahead_rev = turned_rad / (2.0 * math.pi) - allowed_rev
+    doublings = min(max(ahead_rev / mpc.turn_price_doubling_rev, 0.0), _MAX_PRICE_DOUBLINGS)
+    return math.sqrt(2.0 ** doublings)
 
 
 class RtiSolver:
@@ -171,6 +196,12 @@ class NonlinearMpc:
     plan that is not done one MPC period after it was due fails the controller (the loop's safe
     path), and so does a solve whose worker raised. With ``allow_rotation = False`` (controller
     "mpc-no-rotation") the rotation speed is bounded to zero: the paper's M_u = 0 comparison.
+
+    The turn budget (``mpc.turn_budget_rev``): the rotation commanded since :meth:`reset` is counted
+    (``turned_rad``, the integral of the commanded speed's magnitude: what the drive is told to turn).
+    Each solve prices turning by :func:`turn_price` and bounds the rotation speed to what is left
+    over the next MPC period; no half-turn start is tried once less than a half turn is left; and
+    every command is clipped so that the count never passes the budget.
     """
 
     def __init__(self, config: DeviceConfig, *, allow_rotation: bool | None = None,
@@ -191,6 +222,8 @@ class NonlinearMpc:
         self._delay_periods = self._mpc.solve_delay_periods(config.loop.period_s)
         self._mpc_periods = max(1, round(self._dt / config.loop.period_s))
         self._w_max = config.limits.max_rotation_speed_rad_s if rotation else 0.0
+        budgeted = config.mpc.turn_budget and rotation
+        self._budget_rad = 2.0 * math.pi * config.mpc.turn_budget_rev if budgeted else math.inf
         self._scalars = slice(self._layout.scalar(Layout.SCALARS[0]), self._layout.n_params)
         self._since = math.inf
         self._held: ControlOutput | None = None
@@ -222,6 +255,8 @@ class NonlinearMpc:
         self._u_prev = (0.0, 0.0)
         self._period = 0
         self.solves = 0
+        self.turned_rad = 0.0  # the rotation commanded in this insertion (the turn budget's count)
+        self._budget_spent = False
 
     def _choose_linearisation_point(self) -> float:
         """Start the RTI step from the cheapest of the shifted plan and two half turns of the bevel;
@@ -286,6 +321,21 @@ class NonlinearMpc:
         self._needs_clear = False
 
     def step(self, inputs: ControlInputs) -> ControlOutput:
+        out = self._step(inputs)
+        w = out.rotation_velocity_rad_s
+        if w:
+            left = max(self._budget_rad - self.turned_rad, 0.0) / inputs.dt_s
+            if abs(w) > left:  # the plan was solved before the last turns were counted
+                out = dataclasses.replace(out, rotation_velocity_rad_s=math.copysign(left, w))
+            self.turned_rad += abs(out.rotation_velocity_rad_s) * inputs.dt_s
+            if self.turned_rad >= self._budget_rad * (1.0 - 1e-9) and not self._budget_spent:
+                self._budget_spent = True
+                logger.info("turn budget of %.2f revolutions used up at %.1f mm of %.1f: the bevel turns no more "
+                            "in this insertion", self._budget_rad / (2.0 * math.pi), inputs.depth_m * 1e3,
+                            inputs.target_depth_m * 1e3)
+        return out
+
+    def _step(self, inputs: ControlInputs) -> ControlOutput:
         t0 = time.perf_counter()
         v_ref = insertion_speed(inputs, self._cfg.pid, self._cfg.limits)
         if v_ref <= 0.0:  # at the target (or asked to go back: not this controller's job)
@@ -334,10 +384,16 @@ class NonlinearMpc:
         self._due = self._period + self._delay_periods
         u_now = self._u_prev
         delay_s = self._delay_periods * self._cfg.loop.period_s
+        # the turn budget, counted to when the plan takes effect (the current command runs until then)
+        turned_rad = self.turned_rad + abs(u_now[1]) * delay_s
+        left_rad = max(self._budget_rad - turned_rad, 0.0)
+        w_max = min(self._w_max, left_rad / self._dt)
+        price = turn_price(self._mpc, turned_rad, inputs.depth_m, inputs.target_depth_m) if self._rotation else 1.0
+        half_turns = self._rotation and left_rad >= math.pi
 
         def solve() -> ControlOutput:
             t0 = time.perf_counter()
-            out = self._solve(inputs, est, v_ref, u_now, delay_s)
+            out = self._solve(inputs, est, v_ref, u_now, delay_s, w_max, price, half_turns)
             return out.with_time(time.perf_counter() - t0)
 
         if self._worker is not None:
@@ -348,8 +404,10 @@ class NonlinearMpc:
             self._pending = job
 
     def _solve(self, inputs: ControlInputs, est: ModelState, v_ref: float, u_now: tuple[float, float],
-               delay_s: float) -> ControlOutput:
-        """One RTI step from ``est`` predicted ``delay_s`` ahead under the inputs ``u_now`` applied meanwhile."""
+               delay_s: float, w_max: float, price: float, half_turns: bool) -> ControlOutput:
+        """One RTI step from ``est`` predicted ``delay_s`` ahead under the inputs ``u_now`` applied meanwhile;
+        rotation bounded to ``w_max`` and priced by ``price`` (the turn budget's), half-turn starts tried
+        if ``half_turns``."""
         s, n = self._solver, self._layout.n
         gate = self._worker.gate.wait if self._worker is not None else (lambda: None)
         gate()  # the Python below runs between the control loop's ticks
@@ -357,14 +415,14 @@ class NonlinearMpc:
         s.x0[0], s.x0[1] = s0, est.phi_rad + u_now[1] * delay_s
         s.x0[2:2 + n], s.x0[2 + n:] = est.m_x, est.m_y
         # warm start (the previous plan and its duals shifted by one step) and bounds
-        s_end = s.prepare(self.solves > 0, v_ref, est.axial_force_n, u_now, self._w_max, s0)
+        s_end = s.prepare(self.solves > 0, v_ref, est.axial_force_n, u_now, w_max, s0)
         s.set_maps(self._model.geometry_key(s0), self._model.geometry_key(s_end), est.axial_force_n)
         gx, gy = est.guide_offset_m
         s.P[self._scalars] = (  # in the order of Layout.SCALARS
             s0, s_end, est.bevel_force_n, gx, gy, inputs.target_x_m, inputs.target_y_m,
             max(inputs.target_depth_m, 1e-3), v_ref, u_now[0], u_now[1], max(0.0, inputs.target_depth_m - s_end),
-            self._mpc.step_damping)
-        cost_start = self._choose_linearisation_point() if self._rotation else None
+            self._mpc.step_damping, price)
+        cost_start = self._choose_linearisation_point() if half_turns else None
         s.run()  # compiled: releases the GIL
         gate()
         self.solves += 1

@@ -118,7 +118,7 @@ class Layout:
 
     # parameter vector: maps at s0, maps at s1, then the scalars below
     SCALARS = ("s0", "s1", "bevel_force", "gx", "gy", "ref_x", "ref_y", "target_depth", "v_ref", "v_prev",
-               "w_prev", "lookahead", "damping")
+               "w_prev", "lookahead", "damping", "rotation_price")
 
     @property
     def n_params(self) -> int:
@@ -221,9 +221,10 @@ def stage_functions(needle: NeedleModelConfig, mpc: MpcConfig) -> tuple[ca.Funct
 
 
 def _input_residuals(mpc: MpcConfig, big_n: int, uu: ca.MX, v_ref: ca.MX, v_prev: ca.MX,
-                     w_prev: ca.MX) -> list[ca.MX]:
+                     w_prev: ca.MX, price: ca.MX) -> list[ca.MX]:
     """Per stage, the residuals of the inputs alone (linear in them): speed against the depth loop's,
-    the rates of both inputs, the rotation speed."""
+    the rates of both inputs, the rotation speed (its weight times ``price``, the turn budget's factor:
+    device/mpc.py, ``turn_price``)."""
     sw = {k: math.sqrt(getattr(mpc, k)) for k in ("weight_speed", "weight_rate_speed", "weight_rate_rotation",
                                                   "weight_rotation")}
     res = []
@@ -232,7 +233,7 @@ def _input_residuals(mpc: MpcConfig, big_n: int, uu: ca.MX, v_ref: ca.MX, v_prev
         res.append(ca.vertcat(sw["weight_speed"] * (v - v_ref) / SPEED_SCALE_M_S,
                               sw["weight_rate_speed"] * (v - v_prev) / SPEED_SCALE_M_S,
                               sw["weight_rate_rotation"] * (w - w_prev) / ROTATION_SCALE_RAD_S,
-                              sw["weight_rotation"] * w / ROTATION_SCALE_RAD_S))
+                              price * sw["weight_rotation"] * w / ROTATION_SCALE_RAD_S))
         v_prev, w_prev = v, w
     return res
 
@@ -248,14 +249,16 @@ def _block(mat: ca.MX, k: int, nu: int) -> ca.MX:
 
 
 def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
-                            w_max: float) -> tuple[ca.Function, ca.DM, ca.Function, ca.Function]:
+                            w_max: float) -> tuple[ca.Function, ca.DM, ca.DM, ca.Function, ca.Function]:
     """The residuals of a plan and their Jacobian in the scaled inputs, condensed in code.
 
     ``lsq(x0, us, P) -> (r_u, r_m, J_m)`` with ``us`` the inputs scaled by their bounds: ``r_u`` the
-    residuals of the inputs alone (stage by stage), whose Jacobian ``J_u`` (returned) is constant,
-    and ``r_m`` those of the model (each stage's, then the terminal one) with their Jacobian ``J_m``.
-    Apart, the RTI step adds the constant ``J_u^T J_u`` instead of multiplying those rows out every
-    solve. ``cost(x0, U, P)`` is ``(|r_u|^2 + |r_m|^2) / 2`` of a physical plan;
+    residuals of the inputs alone (stage by stage), and ``r_m`` those of the model (each stage's, then
+    the terminal one) with their Jacobian ``J_m``. The inputs' Jacobian is ``J_u = J_0 + p J_w`` (both
+    returned, constant) with ``p`` the scalar ``rotation_price``: ``J_w`` holds the rotation-speed
+    rows, ``J_0`` the others, on disjoint rows, so the RTI step adds the constants
+    ``J_0^T J_0 + p^2 J_w^T J_w`` instead of multiplying those rows out every solve.
+    ``cost(x0, U, P)`` is ``(|r_u|^2 + |r_m|^2) / 2`` of a physical plan;
     ``rollout(x0, U, P) -> (tip path, depth path, cost)``. The Jacobian is
     built stage by stage from the small per-stage Jacobians (multiple-shooting sensitivities
     ``S_{k+1} = A_k S_k + B_k``, condensed), so the generated C holds one copy of the stage and its
@@ -273,8 +276,8 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
         return p[lay.scalar(name)]
 
     uu = us * scale
-    u_res = _input_residuals(mpc, big_n, uu, scal("v_ref"), scal("v_prev"), scal("w_prev"))
-    u_jac = ca.jacobian(ca.vertcat(*u_res), us)  # constant: the input residuals are linear
+    u_res = _input_residuals(mpc, big_n, uu, scal("v_ref"), scal("v_prev"), scal("w_prev"), scal("rotation_price"))
+    u_jac = ca.jacobian(ca.vertcat(*u_res), us)  # linear in rotation_price alone: the residuals are linear
     res, jac = [], []
     col_scale = ca.diag(scale)
     xk, sens = x0, ca.MX(nx, nu)  # sens = dx_k / d(physical U)
@@ -294,11 +297,15 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
     jac.append(ca.mtimes(ca.mtimes(tx, sens) + ca.mtimes(th, head_jac), col_scale))
     lsq = ca.Function("pin_mpc_lsq", [x0, us, p], [ca.vertcat(*u_res), ca.vertcat(*res), ca.vertcat(*jac)],
                       ["x0", "us", "P"], ["r_u", "r_m", "J_m"])
-    j_u = ca.Function("pin_mpc_input_jacobian", [x0, us, p], [u_jac])(ca.DM.zeros(nx), ca.DM.zeros(nu),
-                                                                       ca.DM.zeros(lay.n_params))
+    j_fn = ca.Function("pin_mpc_input_jacobian", [x0, us, p], [u_jac])
+    priced = np.zeros(lay.n_params)
+    priced[lay.scalar("rotation_price")] = 1.0
+    j_0 = ca.DM(j_fn(ca.DM.zeros(nx), ca.DM.zeros(nu), ca.DM.zeros(lay.n_params)))
+    j_w = ca.DM(j_fn(ca.DM.zeros(nx), ca.DM.zeros(nu), priced)) - j_0
 
     plan = ca.MX.sym("U", nu)
-    u_res_plan = _input_residuals(mpc, big_n, plan, scal("v_ref"), scal("v_prev"), scal("w_prev"))
+    u_res_plan = _input_residuals(mpc, big_n, plan, scal("v_ref"), scal("v_prev"), scal("w_prev"),
+                                  scal("rotation_price"))
     res_plan, tips, depths = [], [], []
     xk = x0
     for k in range(big_n):
@@ -312,7 +319,7 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
     cost_fn = ca.Function("pin_mpc_cost", [x0, plan, p], [cost_plan], ["x0", "U", "P"], ["cost"])
     rollout = ca.Function("pin_mpc_rollout", [x0, plan, p], [ca.vertcat(*tips), ca.vertcat(*depths), cost_plan],
                           ["x0", "U", "P"], ["tip_path", "depth_path", "cost"])
-    return lsq, ca.DM(j_u), cost_fn, rollout
+    return lsq, j_0, j_w, cost_fn, rollout
 
 
 def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
@@ -326,7 +333,7 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     """
     n, big_n = needle.modes, mpc.horizon_steps
     lay = Layout(n, big_n)
-    lsq, j_u, cost_fn, rollout = least_squares_functions(needle, mpc, v_max=v_max, w_max=w_max)
+    lsq, j_0, j_w, cost_fn, rollout = least_squares_functions(needle, mpc, v_max=v_max, w_max=w_max)
     scale = ca.DM(np.tile([v_max, w_max], big_n))
 
     # the condensed QP in the step of the scaled inputs
@@ -343,11 +350,13 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     mscale = ca.MX(scale)
     us0 = mu / mscale
     r_u, r_m, j_m = lsq(mx0, us0, mp)
-    # Gauss-Newton: the input residuals' part of J^T J is constant. Levenberg-Marquardt damping of the
-    # step (plus the regularisation DAQP needs, control.md)
-    h = (ca.mtimes(j_m.T, j_m) + ca.MX(ca.mtimes(j_u.T, j_u))
+    # Gauss-Newton: the input residuals' part of J^T J is constant but for the rotation's price
+    # (J_0 and J_w share no row). Levenberg-Marquardt damping of the step (plus the regularisation
+    # DAQP needs, control.md)
+    price = mp[lay.scalar("rotation_price")]
+    h = (ca.mtimes(j_m.T, j_m) + ca.MX(ca.mtimes(j_0.T, j_0)) + price ** 2 * ca.MX(ca.mtimes(j_w.T, j_w))
          + (1e-6 + mp[lay.scalar("damping")]) * ca.MX.eye(lay.nu))
-    g = ca.mtimes(j_m.T, r_m) + ca.mtimes(ca.MX(j_u.T), r_u)
+    g = ca.mtimes(j_m.T, r_m) + ca.mtimes(ca.MX(j_0.T) + price * ca.MX(j_w.T), r_u)
     a = ca.MX(ca.DM(rate))
     a_us0 = ca.mtimes(a, us0)
     lbx, ubx = mlbu / mscale - us0, mubu / mscale - us0
@@ -431,10 +440,11 @@ def prepare_function(config: DeviceConfig) -> ca.Function:
     ``(U_new, lam_x, lam_a)``; ``q`` is :data:`PREPARE_SCALARS`: ``warm`` (1: shift the last plan and
     its duals by one step; 0: start at the depth loop's speed without rotation), the depth loop's speed,
     the measured axial force, the speeds applied now, the rotation speed allowed (0 for
-    "mpc-no-rotation") and the depth the solve starts from. The insertion speeds are clipped to
-    ``[v_ref / 2, v_ref]``; the rate bounds keep ``F_u = m_rr dv/dt + F_w`` and ``M_u = I dw/dt``
-    within their bounds over the drives' response time, the first step's against the speeds applied
-    now. ``s_end``: where the plan reaches at the horizon's end (at least 0.1 mm ahead).
+    "mpc-no-rotation"; less once the turn budget runs out) and the depth the solve starts from. The
+    insertion speeds are clipped to ``[v_ref / 2, v_ref]``, the rotation speeds to ``+-w_max``; the
+    rate bounds keep ``F_u = m_rr dv/dt + F_w`` and ``M_u = I dw/dt`` within their bounds over the
+    drives' response time, the first step's against the speeds applied now. ``s_end``: where the plan
+    reaches at the horizon's end (at least 0.1 mm ahead).
     """
     mpc, lim, needle = config.mpc, config.limits, config.needle
     big_n = mpc.horizon_steps
@@ -448,7 +458,7 @@ def prepare_function(config: DeviceConfig) -> ca.Function:
     lam_x = ca.if_else(warm, ca.vertcat(lx_new[2:], zeros2), ca.SX.zeros(nu))
     lam_a = ca.if_else(warm, ca.vertcat(la_new[2:], zeros2), ca.SX.zeros(nu))
     v = ca.fmin(ca.fmax(u[0::2], 0.5 * v_ref), v_ref)
-    w = ca.if_else(w_max > 0.0, u[1::2], ca.SX.zeros(big_n))
+    w = ca.fmin(ca.fmax(u[1::2], -w_max), w_max)
     u = ca.vec(ca.horzcat(v, w).T)  # interleaved again: v0, w0, v1, w1, ...
     s_end = s0 + ca.fmax(ca.sum1(v) / mpc.rate_hz, 1e-4)
     v_max, w_lim = lim.max_insertion_speed_m_s, lim.max_rotation_speed_rad_s

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import statistics
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -15,7 +16,7 @@ from bench.lockstep import LockstepRig
 from device.config import DeviceConfig, load_config
 from device.controller import ControlInputs
 from device.estimator import ModelState
-from device.mpc import NonlinearMpc, make_solver
+from device.mpc import NonlinearMpc, make_solver, turn_price
 from device.mpc_codegen import Layout, model_functions
 from device.needle_model import NeedleModel
 from protocol.messages import CommandKind, DeviceState, ReasonCode
@@ -64,9 +65,13 @@ def test_the_generated_code_matches_the_symbolic_function() -> None:
 
 
 def _closed_loop_on_the_model(allow_rotation: bool, offset_m: tuple[float, float] = (4e-4, -3e-4),
-                              depth_m: float = 0.07) -> tuple[np.ndarray, list[tuple[float, float]]]:
+                              depth_m: float = 0.07, turn_budget_rev: float | None = 4.0,
+                              ) -> tuple[np.ndarray, list[tuple[float, float]]]:
     """The MPC against its own reduced model (RK4 at its rate): the rest tip at the end, the inputs applied."""
-    config = INLINE.model_copy(update={"controller": "mpc" if allow_rotation else "mpc-no-rotation"})
+    config = INLINE.model_copy(update={"controller": "mpc" if allow_rotation else "mpc-no-rotation",
+                                       "mpc": INLINE.mpc.model_copy(update={
+                                           "turn_budget": turn_budget_rev is not None,
+                                           "turn_budget_rev": turn_budget_rev or 4.0})})
     mpc = NonlinearMpc(config, allow_rotation=allow_rotation)
     _ode, _out, step = model_functions(config.needle, config.mpc)
     est = _offset_state(0.01, offset_m, phi_rad=1.0)
@@ -93,6 +98,46 @@ def test_the_mpc_drives_its_reduced_model_to_the_reference_and_rotation_is_what_
     assert np.hypot(*tip) < 0.2 * offset  # 0.5 mm off at the start, on the line at the target
     assert np.hypot(*tip_fixed) > 2 * np.hypot(*tip)  # without rotation it cannot (the paper's Fig. 4b)
     assert max(abs(w) for _v, w in applied) > 1.0 and all(w == 0.0 for _v, w in applied_fixed)
+
+
+def test_the_turn_budget_stops_the_rotation_where_it_is_used_up() -> None:
+    budget_rev = 0.3
+    _tip, free = _closed_loop_on_the_model(allow_rotation=True, turn_budget_rev=None)
+    _tip, capped = _closed_loop_on_the_model(allow_rotation=True, turn_budget_rev=budget_rev)
+    dt = 1.0 / CONFIG.mpc.rate_hz
+    turned_free = sum(abs(w) for _v, w in free) * dt
+    turned = np.cumsum([abs(w) * dt for _v, w in capped])
+    assert turned_free > 2.0 * budget_rev * 2 * math.pi  # without it the MPC turns more
+    assert turned[-1] <= budget_rev * 2 * math.pi * (1 + 1e-12)
+    assert turned[-1] >= 0.95 * budget_rev * 2 * math.pi  # spent, not refused: the cap is what stopped it
+    used_up = int(np.argmax(turned >= 0.999 * budget_rev * 2 * math.pi))
+    assert all(abs(w) < 1e-9 for _v, w in capped[used_up + 1:])
+
+
+def test_the_turn_price_follows_the_schedule_and_releases_the_reserve_for_the_approach() -> None:
+    mpc = CONFIG.mpc.model_copy(update={"turn_budget_rev": 4.0, "turn_reserve_rev": 1.0,
+                                        "turn_reserve_depth_m": 0.02, "turn_price_doubling_rev": 0.05})
+    rev = 2 * math.pi
+    # half way to 100 mm the schedule allows (4 - 1) / 2 = 1.5 revolutions: behind it, the tuned price
+    assert turn_price(mpc, 1.0 * rev, 0.05, 0.1) == 1.0
+    assert turn_price(mpc, 1.5 * rev, 0.05, 0.1) == pytest.approx(1.0)
+    # each 0.05 revolution ahead doubles the weight (the residual's factor is its square root)
+    assert turn_price(mpc, 1.6 * rev, 0.05, 0.1) == pytest.approx(2.0)
+    assert turn_price(mpc, 1.75 * rev, 0.05, 0.1) == pytest.approx(math.sqrt(32.0))
+    assert turn_price(mpc, 9.0 * rev, 0.05, 0.1) == pytest.approx(32.0)  # at most 2^10
+    # the reserve comes in over the last 20 mm: at 80 mm none of it, at 90 mm half, at the target all
+    assert turn_price(mpc, 2.4 * rev, 0.08, 0.1) == pytest.approx(1.0)
+    assert turn_price(mpc, 2.45 * rev, 0.08, 0.1) == pytest.approx(2.0 ** 0.5)
+    assert turn_price(mpc, 3.2 * rev, 0.09, 0.1) == pytest.approx(1.0)
+    assert turn_price(mpc, 4.0 * rev, 0.1, 0.1) == pytest.approx(1.0)
+    # a short insertion's schedule is steeper: 1.5 revolutions by 20 of 40 mm cost nothing extra
+    assert turn_price(mpc, 1.5 * rev, 0.02, 0.04) == pytest.approx(1.0)
+    assert turn_price(mpc.model_copy(update={"turn_budget": False}), 50 * rev, 0.01, 0.1) == 1.0
+
+
+def test_a_reserve_as_large_as_the_budget_is_refused_with_the_field_named() -> None:
+    with pytest.raises(ValueError, match="mpc.turn_reserve_rev 4.0 must be below mpc.turn_budget_rev 4.0"):
+        CONFIG.mpc.model_validate({**CONFIG.mpc.model_dump(), "turn_reserve_rev": 4.0})
 
 
 @settings(max_examples=25, deadline=None)
@@ -228,8 +273,6 @@ def test_the_bevel_is_turned_when_the_full_gauss_newton_step_would_overshoot() -
     """Paper scenario, seed 1028, 70 mm: the half-turn start won every solve and the QP's full step went
     past it to a dearer plan, so the bevel stayed put for 45 mm and the tip ended 1.91 mm off (truth,
     before the step was backtracked). Now it is turned and the tip ends on the target."""
-    from pathlib import Path
-
     from bench.lockstep import run_once
 
     paper = load_config(Path(__file__).parents[1] / "device" / "configs" / "paper-tracker.toml")
@@ -250,6 +293,20 @@ def test_the_tuned_mpc_turns_the_bevel_a_few_times_per_insertion_not_every_few_m
     assert all(r.state == "TARGET_REACHED" for r in runs), [r.state for r in runs]
     assert statistics.fmean(r.revolutions for r in runs) < 4.5, [r.revolutions for r in runs]
     assert statistics.fmean(r.lateral_mm for r in runs) < 0.23, [r.lateral_mm for r in runs]
+
+
+def test_the_turn_budget_holds_a_long_insertion_to_four_revolutions_and_on_target() -> None:
+    """Realistic scenario, 100 mm, tuning seed 4 (truth): without the budget the MPC turned 7.31
+    revolutions (0.005 mm at rest); with it 4.00 (0.025 mm at rest, the reserve spent on the approach)."""
+    from bench.lockstep import run_once
+
+    free_cfg = load_config(Path(__file__).parents[1] / "device" / "configs" / "no-turn-budget.toml")
+    free = run_once(load_scenario("realistic"), "mpc", 0.1, 4, free_cfg)
+    run = run_once(load_scenario("realistic"), "mpc", 0.1, 4, CONFIG)
+    assert free.state == run.state == "TARGET_REACHED"
+    assert free.revolutions > 6.0, free.revolutions
+    assert 3.5 < run.revolutions <= 4.0 + 1e-6, run.revolutions  # the plant's truth, not the count
+    assert run.lateral_mm < 0.1, run.lateral_mm
 
 
 def test_the_generated_maps_equal_the_numpy_statics_at_every_kind_of_depth() -> None:
@@ -277,8 +334,7 @@ def _prepared_in_numpy(u_new: np.ndarray, lam_x: np.ndarray, lam_a: np.ndarray, 
     else:
         u, lx, la = np.tile([v_ref, 0.0], nu // 2), np.zeros(nu), np.zeros(nu)
     u[0::2] = np.clip(u[0::2], 0.5 * v_ref, v_ref)
-    if w_max == 0.0:
-        u[1::2] = 0.0
+    u[1::2] = np.clip(u[1::2], -w_max, w_max)
     tau, v_max, w_lim = mpc.drive_response_s, lim.max_insertion_speed_m_s, lim.max_rotation_speed_rad_s
     lbu, ubu = np.tile([0.5 * v_ref, -w_max], nu // 2), np.tile([v_ref, w_max], nu // 2)
     dv_lo = (-mpc.max_rail_force_n - f_w) * tau / needle.moving_mass_kg / v_max
@@ -293,7 +349,7 @@ def _prepared_in_numpy(u_new: np.ndarray, lam_x: np.ndarray, lam_a: np.ndarray, 
             "s_end": np.array([s_end])}
 
 
-@pytest.mark.parametrize(("warm", "w_max"), [(True, 3.0), (False, 3.0), (True, 0.0), (False, 0.0)])
+@pytest.mark.parametrize(("warm", "w_max"), [(True, 3.0), (False, 3.0), (True, 0.0), (False, 0.0), (True, 0.8)])
 def test_the_generated_warm_start_and_bounds_equal_the_numpy_ones(warm: bool, w_max: float) -> None:
     solver, _fn = make_solver(CONFIG)
     rng = np.random.default_rng(5)

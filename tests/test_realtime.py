@@ -60,7 +60,7 @@ def _single_shooting_lsq(cfg: DeviceConfig) -> ca.Function:
         res += [w["weight_speed"] * (uk[0] - sc("v_ref")) / SPEED_SCALE_M_S,
                 w["weight_rate_speed"] * (uk[0] - v_prev) / SPEED_SCALE_M_S,
                 w["weight_rate_rotation"] * (uk[1] - w_prev) / ROTATION_SCALE_RAD_S,
-                w["weight_rotation"] * uk[1] / ROTATION_SCALE_RAD_S]
+                sc("rotation_price") * w["weight_rotation"] * uk[1] / ROTATION_SCALE_RAD_S]
         v_prev, w_prev = uk[0], uk[1]
         xk = step(xk, uk, p)
         tip, head, force = out(xk, uk, p)
@@ -74,7 +74,7 @@ def _single_shooting_lsq(cfg: DeviceConfig) -> ca.Function:
 
 def test_the_condensed_jacobian_equals_the_single_shooting_one() -> None:
     lim = CONFIG.limits
-    lsq, j_u, _cost, _rollout = least_squares_functions(CONFIG.needle, CONFIG.mpc,
+    lsq, j_0, j_w, _cost, _rollout = least_squares_functions(CONFIG.needle, CONFIG.mpc,
                                                         v_max=lim.max_insertion_speed_m_s,
                                                         w_max=lim.max_rotation_speed_rad_s)
     lay = Layout(CONFIG.needle.modes, CONFIG.mpc.horizon_steps)
@@ -98,13 +98,16 @@ def test_the_condensed_jacobian_equals_the_single_shooting_one() -> None:
                                      phi_rad=est.phi_rad, dt_s=0.05, model=est))
         assert out.status == "ok"
         us = rng.uniform(-1, 1, Layout(CONFIG.needle.modes, CONFIG.mpc.horizon_steps).nu)
+        solver.P[lay.scalar("rotation_price")] = float(rng.uniform(1.0, 4.0))  # the turn budget's factor
         r_u, r_m, j_m = (np.array(v) for v in lsq(solver.x0, us, solver.P))
         r_ref, j_ref = (np.array(v) for v in oracle(solver.x0, us, solver.P))
         assert len(r_ref) == len(rows_u) + len(rows_m)
         np.testing.assert_allclose(r_u, r_ref[rows_u], rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(r_m, r_ref[rows_m], rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(j_m, j_ref[rows_m], rtol=1e-9, atol=1e-7 * np.abs(j_ref).max())
-        np.testing.assert_allclose(np.array(j_u), j_ref[rows_u], rtol=1e-12, atol=1e-12)  # constant
+        price = float(solver.P[lay.scalar("rotation_price")])
+        np.testing.assert_allclose(np.array(j_0 + price * j_w), j_ref[rows_u], rtol=1e-12, atol=1e-12)
+        assert np.abs(np.array(j_w)).max() > 0.0 and not np.any(np.array(j_0)[np.abs(np.array(j_w)) > 0])
         assert np.abs(j_ref[rows_m]).max() > 1.0  # the comparison is not of zeros
 
 
