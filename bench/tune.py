@@ -2,7 +2,7 @@
 
     python -m bench.tune --controller pid|mpc [--candidates 16] [--seeds 6] [--depths-mm 50,80,100]
         [--scenario realistic] [--stress-scenario none|stress] [--stress-seeds 6] [--stress-depths-mm 70,100]
-        [--refine] [--revolution-cap-price-mm P] [--jobs 2] [--json OUT.json]
+        [--refine] [--revolution-cap-price-mm P] [--device-config FILE] [--jobs 2] [--json OUT.json]
 
 Candidate 0 is the controller's current defaults; candidates 1..N are drawn (``numpy`` generator
 seeded 0, the same for every controller) from the ranges in ``SPACES``, log-uniform where a range
@@ -15,7 +15,8 @@ harness. The objective is the same for every controller:
         + 5 x the share of the stress runs that faulted
 
 The shipped defaults are this search's winners (``docs/tuning/{mpc,pid}.json``; the command reproduces
-them). Options for the studies of the search itself, not shipped:
+them; the MPC's searches ran before its turn budget, so for it add ``--device-config
+device/configs/no-turn-budget.toml``). Options for the studies of the search itself, not shipped:
 
 - ``--stress-scenario stress``: each candidate also runs the stress scenario at the depths that cross
   its calcification (70 and 100 mm, the stress seeds 0..T-1), scored only for faults: its error is the
