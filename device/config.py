@@ -221,7 +221,6 @@ class MpcConfig(_Section):
     cache_dir: str | None = Field(None, description="compiled solver cache; default ~/.cache/pin-mpc")
     kkt_tolerance: float = Field(1e-5, gt=0.0, le=1.0, description="QP optimality residual above: failed")
 
-
     @model_validator(mode="after")
     def _reserve_within_budget(self) -> MpcConfig:
         if self.turn_budget and self.turn_reserve_rev >= self.turn_budget_rev:
