@@ -75,8 +75,8 @@ def _single_shooting_lsq(cfg: DeviceConfig) -> ca.Function:
 def test_the_condensed_jacobian_equals_the_single_shooting_one() -> None:
     lim = CONFIG.limits
     lsq, j_0, j_w, _cost, _rollout = least_squares_functions(CONFIG.needle, CONFIG.mpc,
-                                                        v_max=lim.max_insertion_speed_m_s,
-                                                        w_max=lim.max_rotation_speed_rad_s)
+                                                             v_max=lim.max_insertion_speed_m_s,
+                                                             w_max=lim.max_rotation_speed_rad_s)
     lay = Layout(CONFIG.needle.modes, CONFIG.mpc.horizon_steps)
     per_stage = 4 + 2 + 2 * lay.n  # the oracle's order: each stage's input residuals, tip, tissue force
     rows_u = np.array([k * per_stage + i for k in range(lay.horizon) for i in range(4)])
