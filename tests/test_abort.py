@@ -164,17 +164,22 @@ def test_a_signal_on_the_device_while_armed_quick_stops_the_drives_before_it_exi
     from protocol.messages import ReasonCode
 
     sniffer, watch, events = Sniffer(stack.can_port), StateWatch(stack), EventWatch(stack)
+
+    def stops_seen(since: float) -> set[int]:
+        return {n for t, n, c in list(sniffer.frames) if t >= since and c.controlword == Controlword.QUICK_STOP
+                and c.target_velocity_counts_s == 0}
+
     try:
+        # the analyser is listening before anything happens (it sees the device's IDLE commands)
+        wait_for(lambda: len(sniffer.frames) > 0, 5, "the sniffer's first RPDO")
         assert operator.send("r1", CommandKind.ARM).ok
         wait_for(lambda: bool(watch.samples) and watch.last.state is DeviceState.ARMED, 5, "ARMED")
         t_signal = time.monotonic()
-        assert stack.procs.stop("device") == 0
-        time.sleep(0.3)
+        assert stack.procs.stop("device") == 0  # returns once the device has exited
+        # the frames were on the bus before the device exited; the sniffer's thread may take its time
+        wait_for(lambda: stops_seen(t_signal) == set(cf.DRIVE_NODES), 3, "a quick stop to both drives")
         aborted = [e for e in events.events if e.state is DeviceState.ABORTED]
         assert len(aborted) == 1 and aborted[0].reason_code is ReasonCode.LOCAL_SIGNAL, events.events
-        stops = {n for t, n, c in list(sniffer.frames) if t >= t_signal and c.controlword == Controlword.QUICK_STOP
-                 and c.target_velocity_counts_s == 0}
-        assert stops == set(cf.DRIVE_NODES)  # both drives were sent a quick stop before the device left
     finally:
         events.close()
         watch.close()
