@@ -166,6 +166,12 @@ class EstimatorConfig(_Section):
                                         "than it (0.02 mm) would otherwise have every fix refused for")
     imaging_max_rejects: int = Field(10, ge=1, le=10_000, description="this many gated fixes in a row: the tracker "
                                      "and the model disagree, HOLD (IMAGING_INCONSISTENT)")
+    imaging_reacquire_after: int = Field(3, ge=0, le=10_000, description="this many gated fixes in a row that agree "
+                                         "with each other (within 3 sigma of their mean): the model broke (a "
+                                         "calcification threw the tip), not the tracker; the filter widens its "
+                                         "path's covariance until the newest is fused (0: never, HOLD instead)")
+    imaging_reacquire_max_m: float = Field(0.003, ge=0.0, le=0.01, description="a tracker that disagrees by more "
+                                           "is not re-acquired, however consistent: HOLD")
     ft_force_sigma_n: float = Field(0.02, gt=0.0, le=1.0, description="F/T force: noise plus the model's force error")
     ft_torque_sigma_nm: float = Field(0.002, gt=0.0, le=0.1, description="F/T moment: noise plus model error")
     ft_bias_walk_n_per_sqrt_s: float = Field(0.004, ge=0.0, le=1.0, description="bias drift (0.03 N/sqrt(min))")
@@ -176,6 +182,13 @@ class EstimatorConfig(_Section):
     path_noise_per_m: float = Field(2e-5, ge=0.0, le=1.0, description="path moments' model error per m cut")
     max_imaging_gap_s: float = Field(0.5, gt=0.0, le=10.0, description="no fix for longer: encoders only")
     use_force_torque: bool = Field(True, description="fuse the F/T sensor's lateral forces and moments")
+
+    @model_validator(mode="after")
+    def _reacquire(self) -> EstimatorConfig:
+        if self.imaging_reacquire_after >= self.imaging_max_rejects:
+            raise ValueError(f"estimator.imaging_reacquire_after {self.imaging_reacquire_after} must be below "
+                             f"estimator.imaging_max_rejects {self.imaging_max_rejects} (0 turns it off)")
+        return self
 
 
 class MpcConfig(_Section):

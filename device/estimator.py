@@ -45,6 +45,9 @@ logger = logging.getLogger(__name__)
 _STATICS_STEP_M = 5e-5  # recompute the model's maps when the depth moved this much
 _STATICS_FORCE_N = 0.05  # ... or the axial force changed this much
 _BIAS_ARM_M = 0.02  # the moment biases' prior: the force bias at 20 mm
+_REACQUIRE_SPREAD_SIGMA = 3.0  # gated fixes agree: each within this many gate sigmas of their mean
+_REACQUIRE_GATE_SHARE = 0.25  # a re-acquired fix passes at this share of the gate (18.4 -> 4.6)
+_REACQUIRE_MAX_DOUBLINGS = 20  # the covariance is widened by at most 4^20
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,9 @@ class NeedleEstimator:
         self._history: deque[tuple[float, float, float]] = deque(maxlen=1200)  # (t, tip x, tip y) predicted
         self.divergences = 0
         self.fixes_gated = 0  # fixes the outlier gate rejected, ever (published on the state key)
+        self.reacquisitions = 0  # model breaks the tracker was re-acquired after, ever (published too)
+        self._path = np.r_[0:2 * n + 4, self._ib]  # the path moments (both planes) and the bevel factor
+        self._gated: deque[tuple[np.ndarray, float]] = deque(maxlen=max(cfg.imaging_reacquire_after, 1))
         filter_kernels.warm_up()  # compiled (or loaded from the cache) now, not in the first period
         self.reset()
 
@@ -136,6 +142,7 @@ class NeedleEstimator:
         self._tick = 0
         self._last_fix_s = -math.inf
         self.gated_in_row = 0  # fixes the gate rejected since the last it accepted
+        self._gated.clear()  # their innovations and gate sigmas, for the re-acquisition
         self._axial_bias = 0.0
         self._axial_tared = False
         self._statics: Statics | None = None
@@ -306,12 +313,63 @@ class NeedleEstimator:
         if d2 > self._cfg.imaging_gate:  # as the kernel decides (a singular covariance: d2 inf)
             self.fixes_gated += 1
             self.gated_in_row += 1
+            self._gated.append((innovation, math.sqrt(r_gate[0, 0])))
             if self.gated_in_row == 1 or self.gated_in_row % 10 == 0:
                 logger.warning("tracker fix (%.2f, %.2f) mm gated: %.2f mm from the prediction, d^2 %.1f > %.1f "
                                "(%d in a row)", fix.x_m * 1e3, fix.y_m * 1e3,
                                math.hypot(*innovation) * 1e3, d2, self._cfg.imaging_gate, self.gated_in_row)
-            return False
+            if not self._reacquire(h, innovation, r, r_gate, hx, hy):
+                return False
         self.gated_in_row = 0
+        self._gated.clear()
+        return True
+
+    def _reacquire(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, r_gate: np.ndarray,
+                   hx: np.ndarray, hy: np.ndarray) -> bool:
+        """After ``imaging_reacquire_after`` gated fixes in a row that agree with each other, fuse the
+        newest with the path's covariance widened just enough for it to pass well inside the gate.
+
+        Scattered outliers do not agree with each other; a tracker whose fixes agree is seeing a tip
+        the model did not predict: tissue it does not know (a calcification's push) threw the needle.
+        Refusing those fixes left the estimate behind the tip until the loop held. A disagreement
+        beyond ``imaging_reacquire_max_m`` is not re-acquired (the loop holds), nor is one that
+        widening the covariance cannot explain. True if the fix was fused.
+        """
+        cfg = self._cfg
+        k = cfg.imaging_reacquire_after
+        if k == 0 or self.gated_in_row < k or math.hypot(*innovation) > cfg.imaging_reacquire_max_m:
+            return False
+        recent = list(self._gated)[-k:]
+        mean = np.mean([nu for nu, _sigma in recent], axis=0)
+        if any(math.hypot(*(nu - mean)) > _REACQUIRE_SPREAD_SIGMA * sigma for nu, sigma in recent):
+            return False
+        # P -> D P D, D = sqrt(lam) on the path moments and the bevel factor: the states the unknown
+        # tissue changed (the template's hole and the F/T biases are the same as before)
+        scale = np.ones(self.dim)
+        lam = 1.0
+        target = cfg.imaging_gate * _REACQUIRE_GATE_SHARE
+        for _ in range(_REACQUIRE_MAX_DOUBLINGS):
+            lam *= 4.0
+            scale[self._path] = math.sqrt(lam)
+            hd = h * scale
+            s_cov = hd @ self.P @ hd.T + r_gate
+            d2 = float(innovation @ np.linalg.solve(s_cov, innovation))
+            if d2 <= target:
+                break
+        else:
+            return False
+        before = (float(hx @ self.z), float(hy @ self.z))
+        p_saved = self.P
+        self.P = self.P * np.outer(scale, scale)
+        if self._kalman(h, innovation, r, cfg.imaging_gate, r_gate) > cfg.imaging_gate:
+            self.P = p_saved  # the kernel refused it after all (a singular covariance)
+            return False
+        dx, dy = float(hx @ self.z) - before[0], float(hy @ self.z) - before[1]
+        # the fixes still in flight were imaged along the old track: compare them with the corrected one
+        self._history = deque(((t, px + dx, py + dy) for t, px, py in self._history), maxlen=self._history.maxlen)
+        self.reacquisitions += 1
+        logger.warning("tracker re-acquired after %d gated fixes that agree: the estimate moved (%+.2f, %+.2f) mm "
+                       "(path covariance x %.0f)", self.gated_in_row, dx * 1e3, dy * 1e3, lam)
         return True
 
     def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, gate: float = math.inf,

@@ -31,7 +31,7 @@ from device.supervisor import ENABLED_STATES, LATCHED_STATES, STOPPED_STATES, Su
 from device.telemetry import PhaseLog, Snapshot
 from device.watchdogs import LoopCounters, Watchdogs
 from protocol.cia402 import Controlword, DriveState, Mode
-from protocol.messages import DeviceState, ReasonCode
+from protocol.messages import DeviceState, EventKind, ReasonCode
 from protocol.runtime import CollectorPacing, set_realtime
 
 logger = logging.getLogger(__name__)
@@ -89,6 +89,7 @@ class ControlLoop:
         self._last_state = supervisor.state
         self._last_start: float | None = None
         self._late = False
+        self._reacquisitions = estimator.reacquisitions  # alarmed up to here
 
     # --- run ----------------------------------------------------------------------------------
 
@@ -167,6 +168,11 @@ class ControlLoop:
         self.last_tip = tip
         if not tip.valid and self._sup.state in ENABLED_STATES:
             self._sup.fault("the needle-state estimate diverged", R.ESTIMATOR_DIVERGED)
+        if self._estimator.reacquisitions != self._reacquisitions:
+            self._reacquisitions = self._estimator.reacquisitions
+            self._sup.note(EventKind.ALARM, f"the tracker was re-acquired at depth {meas.rail.position * 1e3:.1f} mm: "
+                           f"the tip is where the model did not predict it ({self._reacquisitions} this run)",
+                           code=R.IMAGING_REACQUIRED)
         if self._estimator.gated_in_row >= self._cfg.estimator.imaging_max_rejects:
             self._sup.hold(f"{self._estimator.gated_in_row} tracker fixes in a row disagree with the model",
                            R.IMAGING_INCONSISTENT)
@@ -182,7 +188,8 @@ class ControlLoop:
         state, reason, target = self._sup.snapshot()
         c = self.counters
         self._telemetry.offer(Snapshot(meas, tip, out, state, reason, self._sup.code, target, c.overruns,
-                                       c.missed_can_cycles, self._estimator.fixes_gated, self._sup.lateral_target_m))
+                                       c.missed_can_cycles, self._estimator.fixes_gated,
+                                       self._estimator.reacquisitions, self._sup.lateral_target_m))
         t6 = clock()
         self.phases.add((t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t6 - t1, t6 - t0, interval_error,
                          1.0 if self._late else 0.0))

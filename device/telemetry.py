@@ -93,6 +93,7 @@ class Snapshot:
     overruns: int
     missed_can_cycles: int
     imaging_gated: int = 0
+    imaging_reacquired: int = 0
     target_lateral_m: tuple[float, float] = (0.0, 0.0)  # the planned target's (x, y), template frame
 
 
@@ -206,7 +207,8 @@ class TelemetryBuilder:
                 for name, d in (("rail", meas.rail), ("rotation", meas.rotation))
             ),
             overruns=snap.overruns, missed_can_cycles=snap.missed_can_cycles, rejected_messages=node.rejected,
-            telemetry_dropped=self.dropped, imaging_gated=snap.imaging_gated, timing=self._timing,
+            telemetry_dropped=self.dropped, imaging_gated=snap.imaging_gated,
+            imaging_reacquired=snap.imaging_reacquired, timing=self._timing,
         ))
         gate()
         node.publish(Topic.CONTROLLER, ControllerStatus(

@@ -101,6 +101,7 @@ class ReasonCode(StrEnum):
     CONTROLLER_FAILED = "CONTROLLER_FAILED"
     ESTIMATOR_DIVERGED = "ESTIMATOR_DIVERGED"  # the needle-state filter produced a non-finite state
     IMAGING_INCONSISTENT = "IMAGING_INCONSISTENT"  # the tracker's fixes failed the filter's gate many times running
+    IMAGING_REACQUIRED = "IMAGING_REACQUIRED"  # an alarm, no state change: the filter followed agreeing fixes
     TELEMETRY_FAILED = "TELEMETRY_FAILED"  # the device's telemetry publisher stopped: nobody can watch
     LIMIT_DEPTH = "LIMIT_DEPTH"
     LIMIT_AXIAL_FORCE = "LIMIT_AXIAL_FORCE"
@@ -204,6 +205,8 @@ class DeviceStatus(Message):
     rejected_messages: int = Field(0, ge=0, description="malformed payloads the device counted and dropped")
     telemetry_dropped: int = Field(0, ge=0, description="periods whose telemetry a newer period replaced unsent")
     imaging_gated: int = Field(0, ge=0, description="tracker fixes the filter's outlier gate rejected")
+    imaging_reacquired: int = Field(0, ge=0, description="times the filter re-acquired a tracker whose gated fixes "
+                                    "agreed with each other (the tip went where the model did not predict)")
     timing: LoopTiming | None = Field(None, description="phase p99s, refreshed about twice a second")
 
 

@@ -103,6 +103,87 @@ def test_an_accurate_tracker_is_not_gated_for_the_models_own_error() -> None:
     run = run_once(load_scenario("paper"), "mpc", 0.04, 1000, cfg)
     assert run.state == "TARGET_REACHED", run.reason
     assert math.hypot(*run.estimate_error_mm) < 0.02  # measured 0.005 mm
-    unfloored = cfg.model_copy(update={"estimator": cfg.estimator.model_copy(update={"imaging_gate_floor_m": 0.0})})
+    # without the floor, and without the re-acquisition (which would take the refused fixes back in,
+    # as they agree with each other: the model's error is steady)
+    unfloored = cfg.model_copy(update={"estimator": cfg.estimator.model_copy(
+        update={"imaging_gate_floor_m": 0.0, "imaging_reacquire_after": 0})})
     held = run_once(load_scenario("paper"), "mpc", 0.04, 1000, unfloored)
     assert held.state == "HOLD" and "disagree with the model" in held.reason
+
+
+def _reacquire_after(n: int):  # noqa: ANN202
+    from device.config import load_config
+
+    cfg = load_config()
+    return cfg.model_copy(update={"estimator": cfg.estimator.model_copy(update={"imaging_reacquire_after": n})})
+
+
+def test_a_calcification_that_throws_the_tip_is_re_acquired_instead_of_held() -> None:
+    """Stress seed 1015 at 70 mm: the calcification throws the true tip about 2.8 mm sideways at 45-46 mm,
+    where the model predicts no such thing. The tracker's fixes agree with each other, so the filter
+    re-acquires them and the insertion goes on; without the re-acquisition it held at 48 mm."""
+    from bench.lockstep import run_once
+    from protocol.messages import Event, Message, ReasonCode
+
+    rigs: list[LockstepRig] = []
+    alarms: list[Event] = []
+
+    def watch(rig: LockstepRig) -> None:  # the events the device publishes, as a station would see them
+        rigs.append(rig)
+        publish = rig.node.publish
+
+        def spy(topic: object, msg: Message) -> None:
+            if isinstance(msg, Event) and msg.reason_code is ReasonCode.IMAGING_REACQUIRED:
+                alarms.append(msg)
+            publish(topic, msg)
+
+        rig.node.publish = spy  # type: ignore[method-assign]
+
+    run = run_once(load_scenario("stress"), "mpc", 0.07, 1015, on_rig=watch)
+    assert run.state == "TARGET_REACHED", run.reason
+    assert rigs[0].estimator.reacquisitions >= 1  # measured 1
+    assert len(alarms) == rigs[0].estimator.reacquisitions and alarms[0].kind.value == "alarm"  # one alarm each
+    assert "re-acquired at depth 4" in alarms[0].detail  # at 45-46 mm
+    assert math.hypot(*run.estimate_error_mm) < 0.6  # measured 0.40 mm at rest; 2 mm behind the tip when it held
+    held = run_once(load_scenario("stress"), "mpc", 0.07, 1015, _reacquire_after(0))
+    assert held.state == "HOLD" and "disagree with the model" in held.reason
+
+
+def test_scattered_outliers_are_never_re_acquired_and_a_steady_small_jump_is_followed() -> None:
+    """Imaging replaced by forged fixes from 10 mm on: scattered 2 mm either side of the tip hold the
+    insertion (they do not agree with each other); a steady 2.5 mm offset is re-acquired and then
+    followed: a limit of imaging alone (the README's known limits), bounded by imaging_reacquire_max_m.
+    (Scattered by 1.5 mm, about half pass the gate once the filter's covariance has grown without
+    true fixes, and the insertion goes on, re-acquiring none.)"""
+    outcomes = []
+    for forged in (lambda k: 2e-3 if k % 2 else -2e-3, lambda _k: 2.5e-3):
+        rig = LockstepRig(load_scenario("realistic", {"imaging.rate_hz": 0.0}), "mpc", 0.04, seed=2)
+        try:
+            rig.arm()
+            rig.sup.handle_command(CommandKind.INSERT, target_depth_m=0.04, issuer="test")
+            ticks = k = 0
+            offsets_mm = []
+            while rig.sup.state is DeviceState.INSERTING:
+                rig.loop.tick()
+                ticks += 1
+                tip = rig.hw.plant.outputs.tip_m
+                if rig.hw.plant.st.s > 0.01 and ticks % 25 == 0:  # 20 Hz at 500 Hz
+                    rig.estimator.on_imaging(tip[0] + forged(k), tip[1], tip[2], rig.hw.plant.st.time_s)
+                    k += 1
+                    offsets_mm.append((rig.estimator._history[-1][1] - tip[0]) * 1e3)
+            outcomes.append((rig.sup.state, rig.estimator.reacquisitions, offsets_mm))
+        finally:
+            rig.close()
+    (scattered, scattered_reacq, _), (steady, steady_reacq, steady_offsets) = outcomes
+    assert scattered is DeviceState.HOLD and scattered_reacq == 0
+    assert steady is DeviceState.TARGET_REACHED and steady_reacq >= 1  # measured 2
+    assert abs(steady_offsets[-1] - 2.5) < 0.3, steady_offsets[-1]  # the estimate sits on the forged track
+
+
+def test_a_re_acquisition_that_the_hold_can_never_follow_is_refused_with_the_fields_named() -> None:
+    import pytest
+
+    from device.config import EstimatorConfig
+
+    with pytest.raises(ValueError, match="imaging_reacquire_after 10 must be below estimator.imaging_max_rejects 10"):
+        EstimatorConfig(imaging_reacquire_after=10)
