@@ -69,10 +69,9 @@ def turn_price(mpc: MpcConfig, turned_rad: float, depth_m: float, target_depth_m
     ``turn_price_doubling_rev`` turned beyond the schedule doubles the weight of turning (the factor
     on the residual is its square root), up to 2^10. So a short insertion, well within its schedule,
     turns at the tuned price; a long one pays more as it runs ahead. Turning behind the schedule is
-    never cheaper than the tuned price.
+    never cheaper than the tuned price. (Whether the budget applies at all is the MPC's decision:
+    ``NonlinearMpc`` calls this only with ``mpc.turn_budget`` on and the bevel turning.)
     """
-    if not mpc.turn_budget:
-        return 1.0
     target, depth = max(target_depth_m, 1e-3), max(depth_m, 0.0)
     release = min(mpc.turn_reserve_depth_m, target)
     allowed_rev = ((mpc.turn_budget_rev - mpc.turn_reserve_rev) * min(1.0, depth / target)
@@ -222,8 +221,8 @@ class NonlinearMpc:
         self._delay_periods = self._mpc.solve_delay_periods(config.loop.period_s)
         self._mpc_periods = max(1, round(self._dt / config.loop.period_s))
         self._w_max = config.limits.max_rotation_speed_rad_s if rotation else 0.0
-        budgeted = config.mpc.turn_budget and rotation
-        self._budget_rad = 2.0 * math.pi * config.mpc.turn_budget_rev if budgeted else math.inf
+        self._budgeted = config.mpc.turn_budget and rotation  # the one place this is decided
+        self._budget_rad = 2.0 * math.pi * config.mpc.turn_budget_rev if self._budgeted else math.inf
         self._scalars = slice(self._layout.scalar(Layout.SCALARS[0]), self._layout.n_params)
         self._since = math.inf
         self._held: ControlOutput | None = None
@@ -327,6 +326,8 @@ class NonlinearMpc:
             left = max(self._budget_rad - self.turned_rad, 0.0) / inputs.dt_s
             if abs(w) > left:  # the plan was solved before the last turns were counted
                 out = dataclasses.replace(out, rotation_velocity_rad_s=math.copysign(left, w))
+                # what the drive is told: the next solve predicts (and prices changes) from it
+                self._u_prev = (out.insertion_velocity_m_s, out.rotation_velocity_rad_s)
             self.turned_rad += abs(out.rotation_velocity_rad_s) * inputs.dt_s
             if self.turned_rad >= self._budget_rad * (1.0 - 1e-9) and not self._budget_spent:
                 self._budget_spent = True
@@ -388,7 +389,7 @@ class NonlinearMpc:
         turned_rad = self.turned_rad + abs(u_now[1]) * delay_s
         left_rad = max(self._budget_rad - turned_rad, 0.0)
         w_max = min(self._w_max, left_rad / self._dt)
-        price = turn_price(self._mpc, turned_rad, inputs.depth_m, inputs.target_depth_m) if self._rotation else 1.0
+        price = turn_price(self._mpc, turned_rad, inputs.depth_m, inputs.target_depth_m) if self._budgeted else 1.0
         half_turns = self._rotation and left_rad >= math.pi
 
         def solve() -> ControlOutput:

@@ -114,6 +114,26 @@ def test_the_turn_budget_stops_the_rotation_where_it_is_used_up() -> None:
     assert all(abs(w) < 1e-9 for _v, w in capped[used_up + 1:])
 
 
+def test_a_held_plan_is_clipped_to_the_budget_left_and_the_next_solve_starts_from_the_clipped_speed() -> None:
+    """At 500 Hz a plan is held for 25 periods; the budget can run out within them (a plan solved
+    before the last turns were counted). The speed is clipped to what is left, then 0, and the next
+    solve predicts from what the drive was told, not from the plan."""
+    period_s = CONFIG.loop.period_s
+    mpc = NonlinearMpc(INLINE, allow_rotation=True)
+    est = _offset_state(0.01, (4e-4, -3e-4), phi_rad=1.0)
+    first = mpc.step(_inputs(est, dt_s=period_s))  # solves now
+    assert abs(first.rotation_velocity_rad_s) > 1.0
+    left_rad = 0.3 * abs(first.rotation_velocity_rad_s) * period_s
+    mpc.turned_rad = mpc._budget_rad - left_rad  # noqa: SLF001 - the budget nearly spent meanwhile
+    clipped = mpc.step(_inputs(est, dt_s=period_s))  # the same plan, held
+    assert clipped.rotation_velocity_rad_s == pytest.approx(math.copysign(left_rad / period_s,
+                                                                          first.rotation_velocity_rad_s))
+    assert mpc._u_prev == (clipped.insertion_velocity_m_s, clipped.rotation_velocity_rad_s)  # noqa: SLF001
+    spent = mpc.step(_inputs(est, dt_s=period_s))
+    assert spent.rotation_velocity_rad_s == 0.0 and mpc._u_prev[1] == 0.0  # noqa: SLF001
+    assert mpc.turned_rad == pytest.approx(mpc._budget_rad)  # noqa: SLF001
+
+
 def test_the_turn_price_follows_the_schedule_and_releases_the_reserve_for_the_approach() -> None:
     mpc = CONFIG.mpc.model_copy(update={"turn_budget_rev": 4.0, "turn_reserve_rev": 1.0,
                                         "turn_reserve_depth_m": 0.02, "turn_price_doubling_rev": 0.05})
@@ -132,7 +152,6 @@ def test_the_turn_price_follows_the_schedule_and_releases_the_reserve_for_the_ap
     assert turn_price(mpc, 4.0 * rev, 0.1, 0.1) == pytest.approx(1.0)
     # a short insertion's schedule is steeper: 1.5 revolutions by 20 of 40 mm cost nothing extra
     assert turn_price(mpc, 1.5 * rev, 0.02, 0.04) == pytest.approx(1.0)
-    assert turn_price(mpc.model_copy(update={"turn_budget": False}), 50 * rev, 0.01, 0.1) == 1.0
 
 
 def test_a_reserve_as_large_as_the_budget_is_refused_with_the_field_named() -> None:
