@@ -171,7 +171,7 @@ class ControlLoop:
         if self._estimator.reacquisitions != self._reacquisitions:
             self._reacquisitions = self._estimator.reacquisitions
             self._sup.note(EventKind.ALARM, f"the tracker was re-acquired at depth {meas.rail.position * 1e3:.1f} mm: "
-                           f"the tip is where the model did not predict it ({self._reacquisitions} this run)",
+                           f"the tip is where the model did not predict it ({self._reacquisitions} since the start)",
                            code=R.IMAGING_REACQUIRED)
         if self._estimator.gated_in_row >= self._cfg.estimator.imaging_max_rejects:
             self._sup.hold(f"{self._estimator.gated_in_row} tracker fixes in a row disagree with the model",
