@@ -318,14 +318,13 @@ class NeedleEstimator:
                 logger.warning("tracker fix (%.2f, %.2f) mm gated: %.2f mm from the prediction, d^2 %.1f > %.1f "
                                "(%d in a row)", fix.x_m * 1e3, fix.y_m * 1e3,
                                math.hypot(*innovation) * 1e3, d2, self._cfg.imaging_gate, self.gated_in_row)
-            if not self._reacquire(h, innovation, r, r_gate, hx, hy):
+            if not self._reacquire(h, innovation, r, r_gate):
                 return False
         self.gated_in_row = 0
         self._gated.clear()
         return True
 
-    def _reacquire(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, r_gate: np.ndarray,
-                   hx: np.ndarray, hy: np.ndarray) -> bool:
+    def _reacquire(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, r_gate: np.ndarray) -> bool:
         """After ``imaging_reacquire_after`` gated fixes in a row that agree with each other, fuse the
         newest with the path's covariance widened just enough for it to pass well inside the gate.
 
@@ -358,13 +357,13 @@ class NeedleEstimator:
                 break
         else:
             return False
-        before = (float(hx @ self.z), float(hy @ self.z))
+        before = (float(h[0] @ self.z), float(h[1] @ self.z))  # the tip (h's rows: x, y)
         p_saved = self.P
         self.P = self.P * np.outer(scale, scale)
         if self._kalman(h, innovation, r, cfg.imaging_gate, r_gate) > cfg.imaging_gate:
             self.P = p_saved  # the kernel refused it after all (a singular covariance)
             return False
-        dx, dy = float(hx @ self.z) - before[0], float(hy @ self.z) - before[1]
+        dx, dy = float(h[0] @ self.z) - before[0], float(h[1] @ self.z) - before[1]
         # the fixes still in flight were imaged along the old track: compare them with the corrected one
         self._history = deque(((t, px + dx, py + dy) for t, px, py in self._history), maxlen=self._history.maxlen)
         self.reacquisitions += 1
