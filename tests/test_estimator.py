@@ -6,9 +6,11 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 
 from bench.lockstep import LockstepRig
 from device.canbus import Measurements
+from device.config import DeviceConfig, EstimatorConfig
 from protocol.messages import CommandKind, DeviceState
 from sim.scenario import load_scenario
 
@@ -105,17 +107,14 @@ def test_an_accurate_tracker_is_not_gated_for_the_models_own_error() -> None:
     assert math.hypot(*run.estimate_error_mm) < 0.02  # measured 0.005 mm
     # without the floor, and without the re-acquisition (which would take the refused fixes back in,
     # as they agree with each other: the model's error is steady)
-    unfloored = cfg.model_copy(update={"estimator": cfg.estimator.model_copy(
-        update={"imaging_gate_floor_m": 0.0, "imaging_reacquire_after": 0})})
+    unfloored = _with_estimator(cfg, imaging_gate_floor_m=0.0, imaging_reacquire_after=0)
     held = run_once(load_scenario("paper"), "mpc", 0.04, 1000, unfloored)
     assert held.state == "HOLD" and "disagree with the model" in held.reason
 
 
-def _reacquire_after(n: int):  # noqa: ANN202
-    from device.config import load_config
-
-    cfg = load_config()
-    return cfg.model_copy(update={"estimator": cfg.estimator.model_copy(update={"imaging_reacquire_after": n})})
+def _with_estimator(cfg: DeviceConfig, **fields: object) -> DeviceConfig:
+    """``cfg`` with these estimator fields changed."""
+    return cfg.model_copy(update={"estimator": cfg.estimator.model_copy(update=fields)})
 
 
 def test_a_calcification_that_throws_the_tip_is_re_acquired_instead_of_held() -> None:
@@ -145,7 +144,8 @@ def test_a_calcification_that_throws_the_tip_is_re_acquired_instead_of_held() ->
     assert len(alarms) == rigs[0].estimator.reacquisitions and alarms[0].kind.value == "alarm"  # one alarm each
     assert "re-acquired at depth 4" in alarms[0].detail  # at 45-46 mm
     assert math.hypot(*run.estimate_error_mm) < 0.6  # measured 0.40 mm at rest; 2 mm behind the tip when it held
-    held = run_once(load_scenario("stress"), "mpc", 0.07, 1015, _reacquire_after(0))
+    without = _with_estimator(DeviceConfig(), imaging_reacquire_after=0)
+    held = run_once(load_scenario("stress"), "mpc", 0.07, 1015, without)
     assert held.state == "HOLD" and "disagree with the model" in held.reason
 
 
@@ -181,9 +181,5 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_small_jump_is_fol
 
 
 def test_a_re_acquisition_that_the_hold_can_never_follow_is_refused_with_the_fields_named() -> None:
-    import pytest
-
-    from device.config import EstimatorConfig
-
     with pytest.raises(ValueError, match="imaging_reacquire_after 10 must be below estimator.imaging_max_rejects 10"):
         EstimatorConfig(imaging_reacquire_after=10)
