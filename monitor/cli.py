@@ -26,6 +26,7 @@ a partial file (damaged chunks skipped, each listed).
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import logging
 import os
@@ -39,6 +40,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 logger = logging.getLogger("monitor")
+
+#: A recording's close that takes longer than this dumps every thread's stack to stderr (its steps are
+#: bounded to a few seconds: monitor.station.CLOSE_STEP_S).
+_CLOSE_REPORT_S = 8.0
 
 SUBCOMMANDS = ("record", "abort", "command", "info", "replay", "recover", "sessions", "pki", "router", "igtl",
                "report")
@@ -370,7 +375,11 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
         while not stop.wait(0.1):
             if station.failed.is_set() or (deadline is not None and time.monotonic() > deadline):
                 break
+        # Closing is bounded (Station.close); should it still take this long, every thread's stack goes
+        # to the log, so that a hang is a traceback to read, not a process killed in silence.
+        faulthandler.dump_traceback_later(_CLOSE_REPORT_S)
         summary = station.close()
+    faulthandler.cancel_dump_traceback_later()
     if web is not None:
         web.close()
     if fox is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -28,6 +29,9 @@ logger = logging.getLogger(__name__)
 INTAKE_RING = 65_536
 #: Samples the intake hands the recorder at most in one batch.
 INTAKE_BATCH = 2_048
+#: How long :meth:`Station.close` waits for each step that is not the file's own (a Zenoh call, a
+#: thread's end). Each returns in milliseconds when all is well; the file is finished regardless.
+CLOSE_STEP_S = 2.0
 
 
 def free_stem(out_dir: Path, stem: str = "session") -> str:
@@ -311,21 +315,60 @@ class Station:
         return self.focus
 
     def close(self) -> RecordingSummary:
+        """Stop: the device told first (the token withdrawn), then the recording finished, then the rest.
+
+        The file comes before every wait on the network or on another thread that does not write it,
+        and those waits are bounded: the steps before the file get :data:`CLOSE_STEP_S` together,
+        each after it as much again. A step that overruns is named in the log and closing goes on
+        without it, so a station asked to stop leaves a finished, indexed file even when a Zenoh
+        call or a thread hangs (its router gone, a starved host).
+        """
         self._stop.set()
-        if self._watchdog.is_alive():
-            self._watchdog.join()
-        self.links.close()
-        for entity in self._entities:
-            entity.undeclare()  # type: ignore[attr-defined]
-        if self._intake_thread is not None:
-            self._intake_thread.join(timeout=5.0)
-        self._withdraw_token()
-        self.operator.close()
+
+        def before_the_file(at: list[str]) -> None:
+            at[0] = "the stale watchdog's end"
+            if self._watchdog.is_alive():
+                self._watchdog.join()
+            at[0] = "withdrawing the liveliness token"
+            self._withdraw_token()  # the device holds: nothing moves unrecorded
+            at[0] = "undeclaring the subscribers"
+            for entity in self._entities:
+                entity.undeclare()  # type: ignore[attr-defined]
+            if self._intake_thread is not None:
+                at[0] = "the intake's end"
+                self._intake_thread.join()  # its ring ends with its subscriber
+
+        _bounded("stopping the intake", before_the_file)
         self.recorder.submit_event(MonitorEventKind.SESSION, "recording stopped")
         summary = self.recorder.close(extra_metadata={
             "viewer_dropped": str(self.viewer.dropped if self.viewer else 0),
             "viewer_notes_dropped": str(self.viewer.notes_dropped if self.viewer else 0),
         })
+        _bounded("the clock probe's end", lambda _at: self.links.close())
+        _bounded("undeclaring the operator's queriers", lambda _at: self.operator.close())
         if self.viewer is not None:
-            self.viewer.close()
+            self.viewer.close()  # bounded by its own timeouts; the .rrd is the view's, the .mcap is the record
         return summary
+
+
+def _bounded(what: str, steps: Callable[[list[str]], object], timeout_s: float | None = None) -> None:
+    """Run ``steps`` on a thread of its own and wait at most ``timeout_s`` (:data:`CLOSE_STEP_S`) for
+    it. ``steps`` may name the step it is in by setting ``at[0]`` (first ``what``): an overrun or an
+    error is logged with that name."""
+    timeout_s = CLOSE_STEP_S if timeout_s is None else timeout_s
+    at = [what]
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            steps(at)
+        except Exception as exc:  # noqa: BLE001 - a failed step is logged; closing goes on
+            errors.append(exc)
+
+    thread = threading.Thread(target=run, name="station close", daemon=True)
+    thread.start()
+    thread.join(timeout_s)
+    if thread.is_alive():
+        logger.error("closing: %s did not finish in %.1f s; the station closes without it", at[0], timeout_s)
+    elif errors:
+        logger.error("closing: %s failed: %s", at[0], errors[0])

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import re
 import signal
 import subprocess
+import threading
 import time
 from collections.abc import Iterator
 from datetime import datetime
@@ -33,7 +35,7 @@ from bench.stack import (
     zenoh_config,
 )
 from monitor.operator import Operator
-from monitor.station import Station
+from monitor.station import CLOSE_STEP_S, Station
 from protocol import codec
 from protocol.messages import CommandKind, DeviceState, Heading
 
@@ -149,6 +151,44 @@ def test_a_writer_killed_by_an_injected_exception_withdraws_the_token_and_leaves
         events = [json.loads(m.data)["detail"] for _s, _c, m in reader.iter_messages(topics=["monitor/events"])]
     assert "injected writer fault" in meta["summary"]["recorder_error"]
     assert any("recording failed" in e for e in events)
+
+
+def test_a_close_whose_zenoh_step_hangs_still_finishes_the_file_in_bounded_time_and_names_the_step(
+        router: tuple[zenoh.Session, str], tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    session, endpoint = router
+    release = threading.Event()
+    with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as client:
+        station = Station(client, robot="r1", out_dir=tmp_path, monitor_id="s1", metadata={}, rrd=False).start()
+        wait_for(lambda: liveliness_present(session, "pin/r1/alive/monitor/s1"), 10, "the station's token")
+        pub = session.declare_publisher("pin/r1/heading")
+        t0 = time.time_ns()
+        for i in range(200):
+            pub.put(_heading(i, t0))
+        wait_for(lambda: station.recorder.stats.get("pin/r1/heading") is not None
+                 and station.recorder.stats["pin/r1/heading"].count == 200, 10, "every sample recorded")
+        real = station._token
+
+        class Hung:
+            """A token whose undeclare never returns until released (a Zenoh call stuck on a dead link)."""
+
+            def undeclare(self) -> None:
+                release.wait(30.0)
+
+        station._token = Hung()  # type: ignore[assignment]
+        t_close = time.monotonic()
+        with caplog.at_level(logging.ERROR, logger="monitor.station"):
+            summary = station.close()
+        took_s = time.monotonic() - t_close
+        release.set()
+        real.undeclare()
+    assert took_s < CLOSE_STEP_S + 2.0, took_s  # without the bound: 30 s, the hang's length
+    assert any("withdrawing the liveliness token did not finish" in r.getMessage() for r in caplog.records)
+    with open(summary.path, "rb") as f:  # finished and indexed
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        count = sum(1 for _ in reader.iter_messages(topics=["pin/r1/heading"]))
+        events = [json.loads(m.data)["detail"] for _s, _c, m in reader.iter_messages(topics=["monitor/events"])]
+    assert count == 200 and "recording stopped" in events
 
 
 def test_a_viewer_that_never_reads_costs_the_recording_nothing(router: tuple[zenoh.Session, str],
