@@ -8,22 +8,34 @@ is alive on the network (it would mix its record into a live robot's telemetry),
 whenever such a device appears; ``--robot`` remaps the id. Timing is kept against
 absolute deadlines (sleep, then a short spin for the last half millisecond), and the error of every
 publish against its deadline is measured and reported.
+
+A file with no footer (a session still being recorded, or one whose writer was killed) has no index
+to read it by: it is read in the order it was written, up to the first record that is cut short,
+and the report says the file is unfinished and where the read stopped. A finished file that is
+damaged is an error that names where (``pin-monitor recover`` salvages what is intact).
 """
 
 from __future__ import annotations
 
 import fnmatch
+import io
 import json
 import logging
 import statistics
+import struct
 import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 import zenoh
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import MAGIC_SIZE, StreamReader
+from mcap.writer import MCAP0_MAGIC
 
 from monitor.errors import RecordingError
 from monitor.records import open_session_file, where_damaged
@@ -42,6 +54,9 @@ class ReplayReport:
     loops: int = 0
     wall_s: float = 0.0
     errors_s: list[float] = field(default_factory=list)
+    #: Not empty when the file has no footer (still being written, or its writer was killed): where and
+    #: why the linear read stopped; what came before it was replayed.
+    unfinished: str = ""
 
     def describe(self) -> str:
         rate = self.published / self.wall_s if self.wall_s > 0 else 0.0
@@ -52,6 +67,9 @@ class ReplayReport:
             e = sorted(self.errors_s)
             text += (f"; timing error vs recorded: median {statistics.median(e) * 1e3:.3f} ms, "
                      f"p99 {e[int(0.99 * (len(e) - 1))] * 1e3:.3f} ms, max {e[-1] * 1e3:.3f} ms")
+        if self.unfinished:
+            text += (f"; the file is UNFINISHED (no footer: still being written, or its writer was killed), read "
+                     f"in order of writing up to {self.unfinished}")
         return text
 
 
@@ -66,18 +84,51 @@ class ReplayRefused(RecordingError):
     """The replay would publish under the id of a robot whose device is alive."""
 
 
+def _finished(f: BinaryIO) -> bool:
+    """The file ends with MCAP's magic: its writer finished it (summary, index, footer)."""
+    size = f.seek(0, io.SEEK_END)
+    if size < 2 * MAGIC_SIZE:
+        return False
+    f.seek(-MAGIC_SIZE, io.SEEK_END)
+    finished = f.read(MAGIC_SIZE) == MCAP0_MAGIC
+    f.seek(0)
+    return finished
+
+
+def _linear(f: BinaryIO, cut: list[str]) -> Iterator[tuple[Channel, Message]]:
+    """Every message of an unfinished file in the order it was written, up to the first record that is
+    incomplete (a live writer's tail, a killed one's last chunk); ``cut[0]`` then says where and why."""
+    channels: dict[int, Channel] = {}
+    try:
+        for record in StreamReader(f, skip_magic=False, validate_crcs=True).records:
+            if isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message) and record.channel_id in channels:
+                yield channels[record.channel_id], record
+    except (McapError, EOFError, ValueError, struct.error) as exc:
+        cut[0] = f"byte {f.tell()} ({type(exc).__name__}: {exc})"[:300]
+        return
+    cut[0] = f"byte {f.tell()} (the end of the file)"
+
+
+def _damaged(path: Path, exc: BaseException) -> RecordingError:
+    return RecordingError(f"{path} is not a readable session{where_damaged(exc)} ({type(exc).__name__}: {exc}); "
+                          f"try pin-monitor recover")
+
+
 def _robots_in(path: Path) -> set[str]:
     try:
         with open_session_file(path) as f:
-            summary = make_reader(f).get_summary()
+            if _finished(f):
+                summary = make_reader(f).get_summary()
+                channels = list(summary.channels.values()) if summary is not None else []
+            else:
+                channels = list({c.id: c for c, _m in _linear(f, [""])}.values())
     except FileNotFoundError as exc:
         raise RecordingError(f"no such session file: {path}") from exc
     except Exception as exc:  # McapError, a damaged summary: an error message, never a traceback
-        raise RecordingError(f"{path} is not a readable session{where_damaged(exc)} ({type(exc).__name__}: "
-                             f"{exc}); try pin-monitor recover") from exc
-    if summary is None:
-        return set()
-    return {c.topic.split("/")[1] for c in summary.channels.values()
+        raise _damaged(path, exc) from exc
+    return {c.topic.split("/")[1] for c in channels
             if c.topic.startswith(keys.ROOT + "/") and len(c.topic.split("/")) >= 3 and not is_device_input(c.topic)}
 
 
@@ -99,10 +150,19 @@ def _remap(topic: str, data: bytes, robot: str | None) -> tuple[str, bytes]:
     return "/".join(parts), json.dumps(body, separators=(",", ":")).encode()
 
 
-def _messages(path: Path, start_offset_s: float,
-              validate_crcs: bool = True) -> Iterator[tuple[str, dict[str, str], int, bytes]]:
+def _messages(path: Path, start_offset_s: float, validate_crcs: bool = True,
+              cut: list[str] | None = None) -> Iterator[tuple[str, dict[str, str], int, bytes]]:
+    """The session's messages in log-time order from ``start_offset_s``; a file with no footer is read
+    in the order it was written, and ``cut[0]`` says where that read stopped."""
     try:
         with open_session_file(path) as f:
+            if not _finished(f):
+                begin: int | None = None
+                for channel, message in _linear(f, cut if cut is not None else [""]):
+                    begin = message.log_time + int(start_offset_s * 1e9) if begin is None else begin
+                    if message.log_time >= begin:
+                        yield channel.topic, dict(channel.metadata), message.log_time, message.data
+                return
             reader = make_reader(f, validate_crcs=validate_crcs)
             summary = reader.get_summary()
             start = summary.statistics.message_start_time if summary and summary.statistics else 0
@@ -112,8 +172,7 @@ def _messages(path: Path, start_offset_s: float,
     except FileNotFoundError as exc:
         raise RecordingError(f"no such session file: {path}") from exc
     except Exception as exc:  # McapError, zstd, CRC: a damaged file is an error message, never a traceback
-        raise RecordingError(f"{path} is not a readable session{where_damaged(exc)} ({type(exc).__name__}: "
-                             f"{exc}); try pin-monitor recover") from exc
+        raise _damaged(path, exc) from exc
 
 
 def replay(session: zenoh.Session, path: Path, *, rate: float = 1.0, loop: bool = False,
@@ -148,7 +207,8 @@ def replay(session: zenoh.Session, path: Path, *, rate: float = 1.0, loop: bool 
         while not stop.is_set() and not live:
             t_pass = time.monotonic()
             t_log0: int | None = None
-            for topic, meta, log_time, data in _messages(path, start_offset_s, validate_crcs):
+            cut = [""]
+            for topic, meta, log_time, data in _messages(path, start_offset_s, validate_crcs, cut):
                 if stop.is_set():
                     break
                 if live:
@@ -181,6 +241,10 @@ def replay(session: zenoh.Session, path: Path, *, rate: float = 1.0, loop: bool 
                     report.errors_s.append(time.monotonic() - deadline)
                 report.published += 1
             report.loops += 1
+            if cut[0] and not report.unfinished:
+                report.unfinished = cut[0]
+                logger.warning("%s has no footer (still being written, or its writer was killed): replayed in "
+                               "order of writing up to %s", path, cut[0])
             if not loop:
                 break
     finally:

@@ -136,6 +136,38 @@ def test_replay_reproduces_the_session_in_order_with_its_timing_and_never_sends_
     assert not [t for t in by_topic if "/cmd" in t or t.endswith("/imaging")]
 
 
+def test_replay_of_a_session_still_being_recorded_sends_what_is_on_disk_and_says_the_file_is_unfinished(
+        router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    session, endpoint = router
+    source = tmp_path / "live.mcap"
+    rec = SessionRecorder(source, metadata={"robots": "r1"}, flush_period_s=0.2).start()
+    t0 = time.time_ns()
+    try:
+        for i in range(300):
+            m = Heading(robot_id="r1", seq=i, t_ns=t0 + i * 2_000_000, heading_x_rad=0.0, heading_y_rad=0.0,
+                        deviation_rad=0.0, bevel_angle_rad=0.0)
+            rec.submit_sample("pin/r1/heading", codec.encode(m), t0 + i * 2_000_000)
+        time.sleep(1.0)  # flushed: on disk, with no footer yet
+        with open(source, "rb") as f, pytest.raises(Exception):  # noqa: B017 - the reader alone refuses it
+            make_reader(f).get_summary()
+        got: list[int] = []
+        sub = session.declare_subscriber("pin/r8/heading",
+                                         lambda s: got.append(json.loads(s.payload.to_bytes())["seq"]))
+        time.sleep(0.3)
+        # the half-written tail of a live file: a record cut short, as a reader racing the writer sees it
+        with open(source, "ab") as f:
+            f.write(b"\x05" + (10_000).to_bytes(8, "little") + b"\x00" * 40)
+        r = subprocess.run([*command("pin-monitor"), "replay", str(source), "--robot", "r8", "--rate", "0",
+                            "--connect", endpoint], capture_output=True, text=True, timeout=60, check=False)
+        time.sleep(0.3)
+        sub.undeclare()
+    finally:
+        rec.close()
+    assert r.returncode == 0, r.stderr
+    assert "replayed 300 messages" in r.stdout and "UNFINISHED" in r.stdout, r.stdout
+    assert got == list(range(300))
+
+
 def test_replay_filters_and_rate(router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
     session, endpoint = router
     source = tmp_path / "s.mcap"
