@@ -22,7 +22,7 @@ from device.supervisor import Supervisor
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import Command, CommandAck, CommandKind, DeviceState, ImagingTip, ReasonCode, Vector3
-from tests.conftest import free_port, wait_for, zenoh_config
+from tests.conftest import free_port, insert_with_forged_fixes, wait_for, zenoh_config
 
 S = DeviceState
 
@@ -197,49 +197,20 @@ def test_imaging_age_comes_from_the_capture_stamp_and_is_bounded_both_ways(rig: 
 
 def test_the_estimator_gates_4_mm_outliers_during_an_insertion_and_keeps_tracking() -> None:
     """Lockstep, realistic scenario: the sim's tracker fixes plus a forged one 4 mm off every 5th period."""
-    from bench.lockstep import LockstepRig
-    from sim.scenario import load_scenario
+    errors_mm: list[float] = []
 
-    rig = LockstepRig(load_scenario("realistic"), "mpc", 0.04, seed=2)
-    errors_mm, injected = [], 0
-    try:
-        rig.arm()
-        rig.sup.handle_command(CommandKind.INSERT, target_depth_m=0.04, issuer="test")
-        ticks = 0
-        while rig.sup.state is S.INSERTING:
-            rig.loop.tick()
-            ticks += 1
-            tip = rig.hw.plant.outputs.tip_m
-            if rig.hw.plant.st.s > 0.01:
-                if ticks % 5 == 0:
-                    rig.estimator.on_imaging(tip[0] + 0.004, tip[1], tip[2], rig.hw.plant.st.time_s)
-                    injected += 1
-                est = rig.estimator._history[-1]
-                errors_mm.append(math.hypot(est[1] - tip[0], est[2] - tip[1]) * 1e3)
-        state = rig.sup.state
-    finally:
-        rig.close()
-    assert state is S.TARGET_REACHED  # never held: the good fixes between kept the streak short
+    def error(rig, _forged: bool) -> None:  # noqa: ANN001 - a LockstepRig
+        tip, est = rig.hw.plant.outputs.tip_m, rig.estimator._history[-1]
+        errors_mm.append(math.hypot(est[1] - tip[0], est[2] - tip[1]) * 1e3)
+
+    run = insert_with_forged_fixes(lambda _k: 0.004, every_ticks=5, observe=error)
+    assert run.state is S.TARGET_REACHED  # never held: the good fixes between kept the streak short
     # every forged fix the filter took in was gated (the last one may still be queued when the insertion ends)
-    assert injected > 100 and rig.estimator.fixes_gated >= injected - 1
+    assert run.forged > 100 and run.rig.estimator.fixes_gated >= run.forged - 1
     assert max(errors_mm) < 0.6, max(errors_mm)  # the estimate never followed the forged fixes
 
 
 def test_a_stream_of_outliers_holds_the_insertion() -> None:
-    from bench.lockstep import LockstepRig
-    from sim.scenario import load_scenario
-
-    rig = LockstepRig(load_scenario("realistic", {"imaging.rate_hz": 0.0}), "mpc", 0.04, seed=2)  # no real fixes
-    try:
-        rig.arm()
-        rig.sup.handle_command(CommandKind.INSERT, target_depth_m=0.04, issuer="test")
-        while rig.sup.state is S.INSERTING:
-            rig.loop.tick()
-            if rig.hw.plant.st.s > 0.01:
-                tip = rig.hw.plant.outputs.tip_m
-                rig.estimator.on_imaging(tip[0] + 0.004, tip[1], tip[2], rig.hw.plant.st.time_s)
-        state, code = rig.sup.state, rig.sup.code
-    finally:
-        rig.close()
-    assert state is S.HOLD and code is ReasonCode.IMAGING_INCONSISTENT
-    assert rig.estimator.gated_in_row >= DeviceConfig().estimator.imaging_max_rejects
+    run = insert_with_forged_fixes(lambda _k: 0.004, every_ticks=1, overrides={"imaging.rate_hz": 0.0})  # no real fixes
+    assert run.state is S.HOLD and run.code is ReasonCode.IMAGING_INCONSISTENT
+    assert run.rig.estimator.gated_in_row >= DeviceConfig().estimator.imaging_max_rejects

@@ -13,6 +13,7 @@ from device.canbus import Measurements
 from device.config import DeviceConfig, EstimatorConfig
 from protocol.messages import CommandKind, DeviceState
 from sim.scenario import load_scenario
+from tests.conftest import insert_with_forged_fixes
 
 
 def _track(scenario: str, controller: str, depth_m: float, seed: int, overrides: dict | None = None,
@@ -157,23 +158,15 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_small_jump_is_fol
     true fixes, and the insertion goes on, re-acquiring none.)"""
     outcomes = []
     for forged in (lambda k: 2e-3 if k % 2 else -2e-3, lambda _k: 2.5e-3):
-        rig = LockstepRig(load_scenario("realistic", {"imaging.rate_hz": 0.0}), "mpc", 0.04, seed=2)
-        try:
-            rig.arm()
-            rig.sup.handle_command(CommandKind.INSERT, target_depth_m=0.04, issuer="test")
-            ticks = k = 0
-            offsets_mm = []
-            while rig.sup.state is DeviceState.INSERTING:
-                rig.loop.tick()
-                ticks += 1
-                tip = rig.hw.plant.outputs.tip_m
-                if rig.hw.plant.st.s > 0.01 and ticks % 25 == 0:  # 20 Hz at 500 Hz
-                    rig.estimator.on_imaging(tip[0] + forged(k), tip[1], tip[2], rig.hw.plant.st.time_s)
-                    k += 1
-                    offsets_mm.append((rig.estimator._history[-1][1] - tip[0]) * 1e3)
-            outcomes.append((rig.sup.state, rig.estimator.reacquisitions, offsets_mm))
-        finally:
-            rig.close()
+        offsets_mm: list[float] = []
+
+        def offset(rig, fix: bool, offsets_mm: list[float] = offsets_mm) -> None:  # noqa: ANN001 - a LockstepRig
+            if fix:
+                offsets_mm.append((rig.estimator._history[-1][1] - rig.hw.plant.outputs.tip_m[0]) * 1e3)
+
+        run = insert_with_forged_fixes(forged, every_ticks=25, overrides={"imaging.rate_hz": 0.0},  # 20 Hz at 500 Hz
+                                       observe=offset)
+        outcomes.append((run.state, run.rig.estimator.reacquisitions, offsets_mm))
     (scattered, scattered_reacq, _), (steady, steady_reacq, steady_offsets) = outcomes
     assert scattered is DeviceState.HOLD and scattered_reacq == 0
     assert steady is DeviceState.TARGET_REACHED and steady_reacq >= 1  # measured 2
