@@ -90,6 +90,9 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--stale-ms", type=float, default=500.0, help="alarm when no tip pose arrives for this long")
     rec.add_argument("--split-mb", type=float, help="start a new session-NNN.mcap at this size")
     rec.add_argument("--split-s", type=float, help="start a new session-NNN.mcap after this long")
+    rec.add_argument("--stop-drain-s", type=float, default=5.0,
+                     help="on stop, write a backlog for at most this long, then record the rest as gaps and "
+                          "finish the file (default 5)")
     rec.add_argument("--fsync-s", type=float, default=1.0,
                      help="fsync the recording at least this often (default 1; 0: leave it to the OS)")
     rec.add_argument("--min-free-mb", type=float, default=200.0,
@@ -292,6 +295,8 @@ def _record_checks(ns: argparse.Namespace, out: Path) -> str | None:
         return f"--split-s {ns.split_s}: at least 1"
     if ns.fsync_s < 0 or ns.min_free_mb < 0 or (ns.max_session_mb is not None and ns.max_session_mb <= 0):
         return "--fsync-s and --min-free-mb must be >= 0, --max-session-mb > 0"
+    if not 0.0 <= ns.stop_drain_s <= 600.0:
+        return f"--stop-drain-s {ns.stop_drain_s:g}: from 0 to 600"
     if not (0.0 < ns.view_rate_hz <= 500.0 and 0.0 < _scene_rate_hz(ns) <= 500.0):
         return "--view-rate-hz and --view-3d-rate-hz: above 0, at most 500"
     if not 0 <= ns.intake_rt_priority <= 99:
@@ -358,7 +363,7 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
                               max_bytes=int(ns.max_session_mb * 1e6) if ns.max_session_mb else None,
                               foxglove=not ns.no_foxglove, channel_sink=fox.submit if fox else None,
                               gc_pacing=gc_pacing, intake_priority=ns.intake_rt_priority or None,
-                              view_scene_rate_hz=_scene_rate_hz(ns)).start()
+                              view_scene_rate_hz=_scene_rate_hz(ns), stop_drain_s=ns.stop_drain_s).start()
             gc_pacing.freeze()
         except (RecordingError, OSError) as exc:
             print(f"pin-monitor record: cannot record into {out}: {exc}", file=sys.stderr)
@@ -388,8 +393,10 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
     rejects = sum(summary.rejects.values())
     viewer = station.viewer
     view = f"; the view dropped {viewer.dropped} messages and {viewer.notes_dropped} notes" if viewer else ""
+    at_stop = f", {summary.dropped_at_stop} still queued at the stop" if summary.dropped_at_stop else ""
     print(f"pin-monitor: {summary.messages} messages on {len(summary.per_key)} keys, {gaps} missing by sequence "
-          f"({summary.dropped} dropped at the recorder's bound), {rejects} rejected -> {summary.path}{view}",
+          f"({summary.dropped - summary.dropped_at_stop} dropped at the recorder's bound{at_stop}), {rejects} "
+          f"rejected -> {summary.path}{view}",
           file=sys.stderr, flush=True)
     if station.failed.is_set():
         print(f"pin-monitor: RECORDING FAILED: {station.failure}; what was flushed is in {summary.path} "

@@ -19,6 +19,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 import os
 import queue
 import threading
@@ -68,6 +69,7 @@ class RecordingSummary:
     parts: list[Path] = field(default_factory=list)
     dropped: int = 0  # samples dropped at the queue's bound (each recorded as a gap event)
     error: BaseException | None = None  # why the writer failed, if it did
+    dropped_at_stop: int = 0  # samples still queued when close's drain time ran out (gap events too)
 
 
 def _cause(exc: BaseException) -> str:
@@ -176,6 +178,9 @@ class SessionRecorder:
         self._queued_lock = threading.Lock()
         self.robot_messages: dict[str, int] = {}  # per robot: recorded (written by the writer only)
         self.robot_gaps: dict[str, int] = {}  # per robot: missing by sequence, dropped ones included
+        self._drain_deadline = math.inf  # set by close(drain_s=...): past it, queued samples are dropped
+        self._cut: dict[str, int] = {}  # per key: samples dropped at the stop (the writer only)
+        self._dropped_at_stop = 0
 
     # --- lifecycle ----------------------------------------------------------------------------
 
@@ -218,14 +223,25 @@ class SessionRecorder:
         self._thread.start()
         return self
 
-    def close(self, *, extra_metadata: dict[str, str] | None = None) -> RecordingSummary:
-        """Write everything queued so far, the summary metadata and the MCAP index, and close."""
+    def close(self, *, extra_metadata: dict[str, str] | None = None,
+              drain_s: float | None = None) -> RecordingSummary:
+        """Write everything queued so far, the summary metadata and the MCAP index, and close.
+
+        ``drain_s``: write queued samples for at most this long (None: all of them). A writer far
+        behind (a fleet's backlog of 200,000 samples is seconds of writing on a slow machine) would
+        otherwise keep a station that was told to stop from finishing its file; the samples left
+        when the time runs out are dropped, counted per key and recorded as gaps, and every event
+        and metadata record queued is still written.
+        """
         if self._thread is not None:
+            if drain_s is not None:
+                self._drain_deadline = time.monotonic() + drain_s
             self._queue.put(("stop", extra_metadata or {}))
             self._thread.join()
             self._thread = None
         return RecordingSummary(self.path, self._messages, dict(self.stats), self.decoder.rejects(),
-                                self._events, self._max_backlog, list(self.parts), self._dropped_total, self.error)
+                                self._events, self._max_backlog, list(self.parts), self._dropped_total, self.error,
+                                self._dropped_at_stop)
 
     def set_event_sink(self, sink: Callable[[MonitorEvent], None]) -> None:
         """Where the writer hands each event it wrote (the view); it must not block."""
@@ -319,6 +335,7 @@ class SessionRecorder:
                 if item is not None:
                     if item[0] == "stop":
                         self._record_drops()
+                        self._record_cut()
                         self._finish(item[1])
                         return
                     self._watch_backlog()
@@ -394,6 +411,25 @@ class SessionRecorder:
                                            detail=f"{n} sample(s) dropped at the recorder's bound "
                                                   f"({self._max_queue} queued)"))
 
+    def _record_cut(self) -> None:
+        """The samples close's drain time left unwritten: gaps of their keys, one event each, and a warning."""
+        cut, self._cut = self._cut, {}
+        for key, n in sorted(cut.items()):
+            st = self.stats.setdefault(key, KeyStats())
+            st.gaps += n
+            robot = _robot_of(key)
+            self.robot_gaps[robot] = self.robot_gaps.get(robot, 0) + n
+            self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.GAP, key=key,
+                                           detail=f"{n} sample(s) still queued at the stop, not written (the "
+                                                  f"writer was behind; close's drain time ran out)"))
+        total = sum(cut.values())
+        if total:
+            self._dropped_at_stop += total
+            with self._drop_lock:
+                self._dropped_total += total
+            logger.warning("stopped with %d samples still queued on %d keys: not written, recorded as gaps",
+                           total, len(cut))
+
     def _require_writer(self) -> Writer:
         if self._writer is None:
             raise RuntimeError("recorder not started")
@@ -422,6 +458,10 @@ class SessionRecorder:
             return
         _kind, samples, robots = item
         try:
+            if time.monotonic() > self._drain_deadline:  # stopping, and out of time: count, do not write
+                for key, _payload, _t in samples:
+                    self._cut[key] = self._cut.get(key, 0) + 1
+                return
             for key, payload, recv_t_ns in samples:
                 self._maybe_split()
                 self._handle_sample(key, payload, recv_t_ns)
@@ -571,6 +611,7 @@ class SessionRecorder:
             "events": str(self._events),
             "max_backlog": str(self._max_backlog),
             "dropped": str(self._dropped_total),
+            "dropped_at_stop": str(self._dropped_at_stop),
             "alarms": str(self._alarms),
             "final_state": json.dumps(self._final_state),
             "final_tip_error_mm": json.dumps(self._final_tip_mm),

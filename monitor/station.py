@@ -68,13 +68,16 @@ class Station:
                  live: str | None = None, fsync_period_s: float | None = 1.0, max_bytes: int | None = None,
                  max_queue: int = 200_000, foxglove: bool = True,
                  channel_sink: ChannelSink | None = None, gc_pacing: CollectorPacing | None = None,
-                 intake_priority: int | None = None, view_scene_rate_hz: float | None = None) -> None:
+                 intake_priority: int | None = None, view_scene_rate_hz: float | None = None,
+                 stop_drain_s: float | None = 5.0) -> None:
         """``channel_sink``: also handed every message as written (the live Foxglove server);
         ``gc_pacing``: the process's garbage collection, frozen by the caller, collected from the
         station's watchdog (``protocol.runtime.CollectorPacing``); ``intake_priority``: SCHED_FIFO
         priority of the intake thread where permitted (it stamps each sample's arrival: a thread
         waiting for a core behind other processes is latency of every sample; None: normal);
-        ``view_scene_rate_hz``: the view's 3D scene per robot (default ``view_rate_hz``)."""
+        ``view_scene_rate_hz``: the view's 3D scene per robot (default ``view_rate_hz``);
+        ``stop_drain_s``: on :meth:`close`, write the recorder's backlog for at most this long (the
+        rest is recorded as gaps: ``SessionRecorder.close``; None: all of it, however long)."""
         self._session = session
         self.robot = robot
         self.out_dir = Path(out_dir)
@@ -115,6 +118,7 @@ class Station:
         self._gc_pacing = gc_pacing
         self._view_lost = False
         self._intake_priority = intake_priority
+        self._stop_drain_s = stop_drain_s
 
     def start(self) -> Station:
         self.recorder.start()
@@ -319,9 +323,10 @@ class Station:
 
         The file comes before every wait on the network or on another thread that does not write it,
         and those waits are bounded: the steps before the file get :data:`CLOSE_STEP_S` together,
-        each after it as much again. A step that overruns is named in the log and closing goes on
-        without it, so a station asked to stop leaves a finished, indexed file even when a Zenoh
-        call or a thread hangs (its router gone, a starved host).
+        each after it as much again; the recorder's backlog gets ``stop_drain_s``. A step that
+        overruns is named in the log and closing goes on without it, so a station asked to stop
+        leaves a finished, indexed file even when a Zenoh call or a thread hangs (its router gone, a
+        starved host) or its writer is far behind (a fleet's backlog).
         """
         self._stop.set()
 
@@ -343,7 +348,7 @@ class Station:
         summary = self.recorder.close(extra_metadata={
             "viewer_dropped": str(self.viewer.dropped if self.viewer else 0),
             "viewer_notes_dropped": str(self.viewer.notes_dropped if self.viewer else 0),
-        })
+        }, drain_s=self._stop_drain_s)
         _bounded("the clock probe's end", lambda _at: self.links.close())
         _bounded("undeclaring the operator's queriers", lambda _at: self.operator.close())
         if self.viewer is not None:

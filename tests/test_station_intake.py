@@ -39,6 +39,31 @@ def _started(client: zenoh.Session, session: zenoh.Session, out: Path, *, robot:
     return station
 
 
+def test_a_close_far_behind_writes_for_its_drain_time_then_records_the_rest_as_gaps(tmp_path: Path) -> None:
+    rec = SessionRecorder(tmp_path / "s.mcap", metadata={})
+    t0 = time.time_ns()
+    n = 200_000  # the queue's bound: seconds of writing on this machine kind
+    for k in range(0, n, 1000):  # in the intake's batches
+        rec.submit_samples([("pin/r1/heading", _heading("r1", i, t0 + i), t0 + i) for i in range(k, k + 1000)])
+    rec.start()
+    t_close = time.monotonic()
+    summary = rec.close(drain_s=0.1)
+    took_s = time.monotonic() - t_close
+    written = summary.per_key["pin/r1/heading"].count
+    assert summary.dropped_at_stop > 0 and written + summary.dropped_at_stop == n  # nothing unaccounted
+    assert summary.per_key["pin/r1/heading"].gaps == summary.dropped_at_stop
+    assert took_s < 0.1 + 2.0, took_s  # the drain, one batch past it and the file's end
+    with open(summary.path, "rb") as f:  # finished: indexed, every written sample and the gap there
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        count = sum(1 for _ in reader.iter_messages(topics=["pin/r1/heading"]))
+        gaps = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=["monitor/events"])
+                if json.loads(m.data)["kind"] == "gap"]
+    assert count == written and meta["summary"]["dropped_at_stop"] == str(summary.dropped_at_stop)
+    assert [g["detail"].split()[0] for g in gaps] == [str(summary.dropped_at_stop)]
+    assert "still queued at the stop" in gaps[0]["detail"]
+
+
 def test_a_batch_past_the_bound_keeps_what_fits_and_counts_the_rest_per_key(tmp_path: Path) -> None:
     rec = SessionRecorder(tmp_path / "s.mcap", metadata={}, max_queue=100)
     t0 = time.time_ns()
