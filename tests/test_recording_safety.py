@@ -238,6 +238,7 @@ def test_recording_twice_into_one_folder_never_touches_the_first_file(router: tu
     (["--intake-rt-priority", "120"], "--intake-rt-priority 120: from 0 to 99"),
     (["--gil-switch-interval-ms", "50"], "--gil-switch-interval-ms 50: from 0.05 to 5"),
     (["--view-3d-rate-hz", "0"], "--view-rate-hz and --view-3d-rate-hz: above 0, at most 500"),
+    (["--stop-drain-s", "-1"], "--stop-drain-s -1: from 0 to 600"),
 ])
 def test_bad_recording_options_fail_at_start_with_the_option_named(tmp_path: Path, flags: list[str],
                                                                    message: str) -> None:
