@@ -403,25 +403,14 @@ class SessionRecorder:
         with self._drop_lock:
             dropped, self._dropped = self._dropped, {}
         for key, n in dropped.items():
-            st = self.stats.setdefault(key, KeyStats())
-            st.gaps += n
-            robot = _robot_of(key)
-            self.robot_gaps[robot] = self.robot_gaps.get(robot, 0) + n
-            self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.GAP, key=key,
-                                           detail=f"{n} sample(s) dropped at the recorder's bound "
-                                                  f"({self._max_queue} queued)"))
+            self._record_gap(key, n, f"{n} sample(s) dropped at the recorder's bound ({self._max_queue} queued)")
 
     def _record_cut(self) -> None:
         """The samples close's drain time left unwritten: gaps of their keys, one event each, and a warning."""
         cut, self._cut = self._cut, {}
         for key, n in sorted(cut.items()):
-            st = self.stats.setdefault(key, KeyStats())
-            st.gaps += n
-            robot = _robot_of(key)
-            self.robot_gaps[robot] = self.robot_gaps.get(robot, 0) + n
-            self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.GAP, key=key,
-                                           detail=f"{n} sample(s) still queued at the stop, not written (the "
-                                                  f"writer was behind; close's drain time ran out)"))
+            self._record_gap(key, n, f"{n} sample(s) still queued at the stop, not written (the writer was "
+                                     f"behind; close's drain time ran out)")
         total = sum(cut.values())
         if total:
             self._dropped_at_stop += total
@@ -429,6 +418,14 @@ class SessionRecorder:
                 self._dropped_total += total
             logger.warning("stopped with %d samples still queued on %d keys: not written, recorded as gaps",
                            total, len(cut))
+
+    def _record_gap(self, key: str, n: int, detail: str) -> None:
+        """``n`` samples of ``key`` the file will not hold: its gaps, its robot's, and one event."""
+        st = self.stats.setdefault(key, KeyStats())
+        st.gaps += n
+        robot = _robot_of(key)
+        self.robot_gaps[robot] = self.robot_gaps.get(robot, 0) + n
+        self._write_event(MonitorEvent(t_ns=time.time_ns(), kind=MonitorEventKind.GAP, key=key, detail=detail))
 
     def _require_writer(self) -> Writer:
         if self._writer is None:
