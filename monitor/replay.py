@@ -95,12 +95,12 @@ def _finished(f: BinaryIO) -> bool:
     return finished
 
 
-def _linear(f: BinaryIO, cut: list[str]) -> Iterator[tuple[Channel, Message]]:
+def _linear(f: BinaryIO, cut: list[str], validate_crcs: bool = True) -> Iterator[tuple[Channel, Message]]:
     """Every message of an unfinished file in the order it was written, up to the first record that is
     incomplete (a live writer's tail, a killed one's last chunk); ``cut[0]`` then says where and why."""
     channels: dict[int, Channel] = {}
     try:
-        for record in StreamReader(f, skip_magic=False, validate_crcs=True).records:
+        for record in StreamReader(f, skip_magic=False, validate_crcs=validate_crcs).records:
             if isinstance(record, Channel):
                 channels[record.id] = record
             elif isinstance(record, Message) and record.channel_id in channels:
@@ -158,7 +158,7 @@ def _messages(path: Path, start_offset_s: float, validate_crcs: bool = True,
         with open_session_file(path) as f:
             if not _finished(f):
                 begin: int | None = None
-                for channel, message in _linear(f, cut if cut is not None else [""]):
+                for channel, message in _linear(f, cut if cut is not None else [""], validate_crcs):
                     begin = message.log_time + int(start_offset_s * 1e9) if begin is None else begin
                     if message.log_time >= begin:
                         yield channel.topic, dict(channel.metadata), message.log_time, message.data
