@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -66,12 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     stop_requested = threading.Event()
     why: list[str] = []
 
-    def _on_signal(signum: int, _frame: object) -> None:
-        why.append(signal.Signals(signum).name)
-        stop_requested.set()
+    from protocol.runtime import stop_on_signals  # light: no zenoh, no numpy
 
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop_on_signals(stop_requested, on_signal=lambda signum: why.append(signum.name))
 
     ns = _parser().parse_args(argv)
     logging.basicConfig(level=ns.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)

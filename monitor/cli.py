@@ -30,7 +30,6 @@ import faulthandler
 import json
 import logging
 import os
-import signal
 import socket
 import sys
 import threading
@@ -704,13 +703,10 @@ def _router(ns: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from protocol.runtime import stop_on_signals
+
     stop = threading.Event()
-
-    def _on_signal(_signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop_on_signals(stop)
     args = list(sys.argv[1:] if argv is None else argv)
     if not any(a in SUBCOMMANDS for a in args) and "-h" not in args and "--help" not in args:
         args.insert(0, "record")  # `pin-monitor --robot r1` records

@@ -6,7 +6,10 @@ import ctypes
 import gc
 import logging
 import os
+import signal
+import threading
 import time
+from collections.abc import Callable, Iterable
 
 logger = logging.getLogger(__name__)
 
@@ -120,3 +123,36 @@ class CollectorPacing:
         gc.collect(1)
         self.collections += 1
         self.longest_s = max(self.longest_s, time.perf_counter() - t0)
+
+
+def stop_on_signals(stop: threading.Event, signals: Iterable[signal.Signals] = (signal.SIGINT, signal.SIGTERM),
+                    on_signal: Callable[[signal.Signals], None] | None = None) -> None:
+    """Set ``stop`` (after ``on_signal(signum)``) when one of ``signals`` arrives; call from the main thread.
+
+    The handler takes no lock. A Python signal handler runs on the main thread between two bytecodes,
+    possibly while that thread holds the lock of the very event it would set: ``Event.wait`` holds it
+    from waking up until it returns. ``Event.set()`` in the handler then waits for itself and the
+    process never stops (a loop on ``stop.wait(0.0001)`` hung in 2 of 200 SIGINTs; with ``wait(0.1)``
+    it is rarer, and it left a station killed with its file unfinished in CI). So the handler writes
+    the signal's number to a pipe, and a daemon thread reads it and sets the event.
+    """
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+
+    def relay() -> None:
+        while data := os.read(read_fd, 64):
+            for signum in data:
+                if on_signal is not None:
+                    on_signal(signal.Signals(signum))
+            stop.set()
+
+    threading.Thread(target=relay, name="signal relay", daemon=True).start()
+
+    def handler(signum: int, _frame: object) -> None:
+        try:
+            os.write(write_fd, bytes([signum]))
+        except BlockingIOError:  # the pipe is full of earlier signals: the stop is on its way already
+            pass
+
+    for sig in signals:
+        signal.signal(sig, handler)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import threading
 from datetime import datetime
@@ -279,13 +278,10 @@ def _single_blas_thread() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     _single_blas_thread()
+    from protocol.runtime import stop_on_signals  # light: no zenoh, no numpy
+
     stop = threading.Event()
-
-    def _on_signal(_signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop_on_signals(stop)
     ns = _parser().parse_args(argv)
     logging.basicConfig(level=ns.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)  # "incomplete message" chatter
