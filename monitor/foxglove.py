@@ -23,6 +23,7 @@ the independent check that Foxglove reads them.
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -182,8 +183,9 @@ class FgLog(_Fg):
 FOXGLOVE_MODELS: tuple[type[_Fg], ...] = (FgSceneUpdate, FgFrameTransforms, FgLog)
 
 
+@functools.cache
 def schema_bytes(model: type[_Fg]) -> bytes:
-    """The JSON Schema stored in the MCAP schema record (and advertised by the live server)."""
+    """The JSON Schema stored in the MCAP schema record (and advertised by the live server; made once)."""
     schema = model.model_json_schema()
     schema["$id"] = model.SCHEMA  # type: ignore[attr-defined]
     return json.dumps(schema, sort_keys=True).encode()
@@ -260,12 +262,13 @@ class FoxgloveScene:
         if last_tf is None or msg.t_ns - last_tf >= TF_PERIOD_NS or msg.t_ns < last_tf:
             self._last_tf_ns[robot] = msg.t_ns
             out.append(self._transforms(msg.t_ns))
-        if isinstance(msg, TipPose):
+        kind = type(msg)  # exact types: most messages (wrench, heading, controller) derive nothing here
+        if kind is TipPose:
             last = self._last_scene_ns.get(robot)
             if last is None or msg.t_ns - last >= self._min_dt_ns or msg.t_ns < last:
                 self._last_scene_ns[robot] = msg.t_ns
                 out.append(self._scene(msg))
-        elif isinstance(msg, DeviceStatus):
+        elif kind is DeviceStatus:
             target = status_target_m(msg)
             if target is not None:
                 self._targets[robot] = target
@@ -274,10 +277,10 @@ class FoxgloveScene:
                 level = LogLevel.ERROR if msg.state in _STOPPED else LogLevel.INFO
                 out.append(self._log(msg.t_ns, level, f"[{robot}] state {msg.state.value}: {msg.reason}",
                                      f"pin.device.{robot}"))
-        elif isinstance(msg, Event):
+        elif kind is Event:
             out.append(self._log(msg.t_ns, _DEVICE_LEVEL[msg.kind], f"[{robot}] {msg.kind.value}: {msg.detail}",
                                  f"pin.device.{robot}"))
-        elif isinstance(msg, SimTruth):
+        elif kind is SimTruth:
             self._truth[robot] = (msg.tip_m.x, msg.tip_m.y, msg.tip_m.z)
         return out
 

@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, TypeVar
 
 from mcap.writer import CompressionType, Writer
 
@@ -40,6 +40,8 @@ from protocol.errors import UnknownKeyError
 from protocol.messages import TOPIC_MESSAGES, Command, DeviceStatus, Event, EventKind, Message, TipPose
 
 logger = logging.getLogger(__name__)
+
+_T = TypeVar("_T")
 
 #: Called by the writer thread with every decoded message and its payload as received (the live view);
 #: must not block.
@@ -459,8 +461,10 @@ class SessionRecorder:
                 for key, _payload, _t in samples:
                     self._cut[key] = self._cut.get(key, 0) + 1
                 return
+            splits = self._split_bytes is not None or self._split_s is not None
             for key, payload, recv_t_ns in samples:
-                self._maybe_split()
+                if splits:
+                    self._maybe_split()
                 self._handle_sample(key, payload, recv_t_ns)
         finally:
             with self._queued_lock:
@@ -469,6 +473,8 @@ class SessionRecorder:
                     self._queued[robot] -= n
 
     def _handle_sample(self, key: str, payload: bytes, recv_t_ns: int) -> None:
+        # The writer's hot path (every message of every robot): dictionary lookups and the two
+        # libraries' calls, nothing built per message that is not written (bench.station_cost).
         try:
             cls = _message_type(key)
         except UnknownKeyError as exc:
@@ -479,40 +485,46 @@ class SessionRecorder:
         if msg is None:
             self._report_reject(key, "decode", self.decoder.last_error)
             return
-        st = self.stats.setdefault(key, KeyStats(first_t_ns=msg.t_ns))
-        if st.last_seq is not None and msg.seq != st.last_seq + 1:
-            missing = msg.seq - st.last_seq - 1
+        robot, seq, t_ns = msg.robot_id, msg.seq, msg.t_ns
+        st = self.stats.get(key)
+        if st is None:
+            st = self.stats[key] = KeyStats(first_t_ns=t_ns)
+        elif st.last_seq is not None and seq != st.last_seq + 1:
+            missing = seq - st.last_seq - 1
             if missing > 0:
                 st.gaps += missing
-                self.robot_gaps[msg.robot_id] = self.robot_gaps.get(msg.robot_id, 0) + missing
+                self.robot_gaps[robot] = self.robot_gaps.get(robot, 0) + missing
                 self._write_event(MonitorEvent(t_ns=recv_t_ns, kind=MonitorEventKind.GAP, key=key,
-                                               detail=f"{missing} message(s) missing before seq {msg.seq}"))
+                                               detail=f"{missing} message(s) missing before seq {seq}"))
             else:
                 self._write_event(MonitorEvent(t_ns=recv_t_ns, kind=MonitorEventKind.GAP, key=key,
-                                               detail=f"sequence restarted at {msg.seq} after {st.last_seq}"))
-        st.last_seq = msg.seq
+                                               detail=f"sequence restarted at {seq} after {st.last_seq}"))
+        st.last_seq = seq
         st.count += 1
-        st.last_t_ns = msg.t_ns
-        channel = self._channel(key, cls, msg.robot_id)
-        self._require_writer().add_message(channel, log_time=recv_t_ns, data=payload, publish_time=msg.t_ns,
-                                           sequence=msg.seq & 0xFFFFFFFF)
-        self._emit(key, payload, recv_t_ns)
+        st.last_t_ns = t_ns
+        channel = self._channels.get(key)
+        if channel is None:
+            channel = self._channel(key, cls, robot)
+        self._require_writer().add_message(channel, log_time=recv_t_ns, data=payload, publish_time=t_ns,
+                                           sequence=seq & 0xFFFFFFFF)
+        if self._channel_sinks:
+            self._emit(key, payload, recv_t_ns)
         self._messages += 1
-        self.robot_messages[msg.robot_id] = self.robot_messages.get(msg.robot_id, 0) + 1
-        if isinstance(msg, DeviceStatus):
-            self._final_state[msg.robot_id] = msg.state.value
-        elif isinstance(msg, TipPose):
+        self.robot_messages[robot] = self.robot_messages.get(robot, 0) + 1
+        if cls is DeviceStatus:
+            self._final_state[robot] = msg.state.value
+        elif cls is TipPose:
             if msg.target_depth_m is not None:
                 p = msg.pose.position
-                self._final_tip_mm[msg.robot_id] = [p.x * 1e3, p.y * 1e3, (p.z - msg.target_depth_m) * 1e3]
+                self._final_tip_mm[robot] = [p.x * 1e3, p.y * 1e3, (p.z - msg.target_depth_m) * 1e3]
             if self._on_latency is not None:
-                self._on_latency(msg.robot_id, recv_t_ns - msg.t_ns)
-        elif isinstance(msg, Event) and msg.kind is EventKind.ALARM:
+                self._on_latency(robot, recv_t_ns - t_ns)
+        elif cls is Event and msg.kind is EventKind.ALARM:
             self._alarms += 1
         if self._sink is not None:
             self._sink(key, msg, payload)
         if self._foxglove is not None:
-            self._derive(lambda scene: scene.feed(msg), recv_t_ns)
+            self._derive(self._foxglove.feed, msg, recv_t_ns)
 
     def _report_reject(self, key: str, reason: str, detail: str) -> None:
         count = sum(n for (k, _r), n in self.decoder.rejects().items() if k == key)
@@ -557,16 +569,13 @@ class SessionRecorder:
         if self._event_sink is not None:
             self._event_sink(event)
         if self._foxglove is not None:
-            self._derive(lambda scene: scene.feed_monitor_event(event), event.t_ns)
+            self._derive(self._foxglove.feed_monitor_event, event, event.t_ns)
 
-    def _derive(self, make: Callable[[FoxgloveScene], list[Derived]], log_time_ns: int) -> None:
-        """Foxglove's messages from one recorded message; a failure to derive them stops the derivation
-        (logged once), never the recording of PIN's own messages."""
-        scene = self._foxglove
-        if scene is None:
-            return
+    def _derive(self, make: Callable[[_T], list[Derived]], source: _T, log_time_ns: int) -> None:
+        """Foxglove's messages from one recorded message (``make``: a method of the scene); a failure
+        to derive them stops the derivation (logged once), never the recording of PIN's own messages."""
         try:
-            derived = make(scene)
+            derived = make(source)
         except Exception:  # noqa: BLE001 - the derived channels are a convenience; the telemetry is the record
             logger.exception("deriving Foxglove's messages failed: the file keeps PIN's own channels only from now")
             self._foxglove = None

@@ -8,17 +8,27 @@ measurement of its shape.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from protocol.messages import DeviceStatus, TipPose
 
 
+@functools.lru_cache(maxsize=8)
+def _basis(n: int) -> np.ndarray:
+    """Rows (s², s) for ``n`` points s from 0 to 1 (read-only: shared by every call)."""
+    s = np.linspace(0.0, 1.0, n)
+    basis = np.column_stack([s**2, s])
+    basis.flags.writeable = False
+    return basis
+
+
 def needle_points_m(tip: TipPose, n: int = 20) -> np.ndarray:
     """``n`` points (x, y, z) in metres, template frame, from the entry point (0, 0, 0) to the tip."""
     p = tip.pose.position
-    depth = max(p.z, 0.0)
-    s = np.linspace(0.0, 1.0, n)
-    return np.stack([p.x * s**2, p.y * s**2, depth * s], axis=1)
+    # x and y grow with s², z with s (a station draws this for every robot 15-30 times a second)
+    return _basis(n) @ np.array([[p.x, p.y, 0.0], [0.0, 0.0, max(p.z, 0.0)]])
 
 
 Point = tuple[float, float, float]

@@ -108,6 +108,10 @@ def _due(book: dict[tuple[str, str], int], min_dt_ns: int, robot: str, kind: str
     return True
 
 
+#: The telemetry the view draws at most ``rate_hz`` per robot and kind.
+_DECIMATED = frozenset({TipPose, Wrench, Heading, ControllerStatus, SimTruth})
+
+
 class ViewGate:
     """Which messages the view shows: telemetry at most ``rate_hz`` per robot and kind, the MPC's plans
     apart from its periods; every state change and every event. Checked by the sender, before any
@@ -121,16 +125,17 @@ class ViewGate:
 
     def wanted(self, msg: Message) -> bool:
         robot = msg.robot_id
-        if isinstance(msg, DeviceStatus):
+        kind = type(msg)  # exact types (the station calls this for every message it records)
+        if kind is DeviceStatus:
             state = msg.state.value
             if self._state.get(robot) != state:
                 self._state[robot] = state
                 self._last_ns[(robot, "status")] = msg.t_ns
                 return True
             return _due(self._last_ns, self._min_dt_ns, robot, "status", msg.t_ns)
-        if isinstance(msg, TipPose | Wrench | Heading | ControllerStatus | SimTruth):
-            kind = "plan" if isinstance(msg, ControllerStatus) and msg.predicted_tip_path_m else type(msg).__name__
-            return _due(self._last_ns, self._min_dt_ns, robot, kind, msg.t_ns)
+        if kind in _DECIMATED:
+            name = "plan" if kind is ControllerStatus and msg.predicted_tip_path_m else kind.__name__
+            return _due(self._last_ns, self._min_dt_ns, robot, name, msg.t_ns)
         return True  # events, and anything the view does not know: it decides
 
 

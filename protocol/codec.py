@@ -6,6 +6,7 @@ message is counted and dropped, never a crash of the subscriber.
 
 from __future__ import annotations
 
+import functools
 import json
 import threading
 from collections import Counter
@@ -39,8 +40,8 @@ def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
         raise DecodeError(f"{cls.SCHEMA}: empty payload", reason="empty")
     if size > MAX_PAYLOAD_BYTES:
         raise DecodeError(f"{cls.SCHEMA}: payload of {size} B exceeds {MAX_PAYLOAD_BYTES} B", reason="oversized")
-    try:
-        return cls.model_validate_json(bytes(data))
+    try:  # the validator itself: model_validate_json's wrapper is a tenth of the call on small messages
+        return cls.__pydantic_validator__.validate_json(data if isinstance(data, bytes) else bytes(data))
     except ValidationError as exc:
         json_error = any(err.get("type") == "json_invalid" for err in exc.errors())
         reason = "json" if json_error else "schema"
@@ -49,8 +50,10 @@ def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
         raise DecodeError(f"{cls.SCHEMA}: {where}: {first.get('msg')}", reason=reason) from exc
 
 
+@functools.cache
 def json_schema(cls: type[Message]) -> bytes:
-    """The JSON Schema (draft 2020-12) of a message, as stored in the MCAP schema record."""
+    """The JSON Schema (draft 2020-12) of a message, as stored in the MCAP schema record (made once per
+    class: pydantic takes milliseconds to make one, and a station registers one per channel)."""
     schema = cls.model_json_schema()
     schema["$id"] = cls.SCHEMA
     return json.dumps(schema, sort_keys=True).encode()

@@ -72,6 +72,18 @@ def test_scene_is_decimated_per_robot_and_carries_target_and_truth(official) -> 
     assert {"key": "white_sphere", "value": "true tip (sim truth)"} in entity["metadata"]
 
 
+def test_the_drawn_needle_leaves_the_entry_point_on_the_axis_and_meets_the_tip(official) -> None:  # noqa: ANN001
+    scene = FoxgloveScene(rate_hz=10.0)
+    (update,) = [d for d in scene.feed(_tip("r1", T0, x_m=4e-4, z_m=0.05)) if d.topic.endswith("/scene")]
+    points = _check(update, official)["entities"][0]["lines"][0]["points"]
+    xyz = [(p["x"], p["y"], p["z"]) for p in points]
+    assert len(xyz) == 20 and xyz[0] == (0.0, 0.0, 0.0) and xyz[-1] == pytest.approx((4e-4, -2e-4, 0.05), abs=1e-12)
+    s = 10 / 19  # a parabola laterally (tangent to the axis at the entry), straight in depth
+    assert xyz[10] == pytest.approx((4e-4 * s**2, -2e-4 * s**2, 0.05 * s), abs=1e-12)
+    (update,) = [d for d in scene.feed(_tip("r1", T0 + 10**9, z_m=-0.002)) if d.topic.endswith("/scene")]
+    assert {p["z"] for p in _check(update, official)["entities"][0]["lines"][0]["points"]} == {0.0}  # not out
+
+
 def test_transforms_name_every_robot_and_repeat_each_second(official) -> None:  # noqa: ANN001
     scene = FoxgloveScene()
     tfs = [_check(d, official) for i in range(300) for robot in ("r1", "r2")

@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
 from bench.stack import zenoh_config
+from monitor.foxglove import FoxgloveScene
 from monitor.recorder import SessionRecorder
 from monitor.station import Station
 from monitor.viewer import RerunViewer
@@ -62,6 +63,30 @@ def test_a_close_far_behind_writes_for_its_drain_time_then_records_the_rest_as_g
     assert count == written and meta["summary"]["dropped_at_stop"] == str(summary.dropped_at_stop)
     assert [g["detail"].split()[0] for g in gaps] == [str(summary.dropped_at_stop)]
     assert "still queued at the stop" in gaps[0]["detail"]
+
+
+def test_a_failing_foxglove_derivation_stops_alone_and_every_message_is_still_recorded(tmp_path: Path,
+                                                                                       caplog) -> None:  # noqa: ANN001
+    class Broken(FoxgloveScene):
+        calls = 0
+
+        def feed(self, msg):  # noqa: ANN001, ANN201
+            Broken.calls += 1
+            if Broken.calls > 3:
+                raise ValueError("a scene bug")
+            return super().feed(msg)
+
+    rec = SessionRecorder(tmp_path / "s.mcap", metadata={}, foxglove=Broken(rate_hz=30.0)).start()
+    t0 = time.time_ns()
+    rec.submit_samples([("pin/r1/heading", _heading("r1", i, t0 + i * 2_000_000), t0 + i * 2_000_000)
+                        for i in range(50)])
+    summary = rec.close()
+    assert summary.messages == 50 and summary.per_key["pin/r1/heading"].gaps == 0
+    assert Broken.calls == 4  # derivation stopped at its first failure, the writer did not
+    assert caplog.text.count("deriving Foxglove's messages failed") == 1
+    with open(summary.path, "rb") as f:
+        topics = [c.topic for _s, c, _m in make_reader(f).iter_messages()]
+    assert topics.count("pin/r1/heading") == 50 and topics.count("foxglove/tf") == 1  # derived before the bug
 
 
 def test_a_batch_past_the_bound_keeps_what_fits_and_counts_the_rest_per_key(tmp_path: Path) -> None:
