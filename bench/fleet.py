@@ -20,8 +20,10 @@ channels, as by default) to the last. Everything shares the two cores.
 For each N: loss (messages sent that the recording lacks, from each key's sequence numbers),
 device-to-station latency p50/p99 (each recorded message's arrival minus its ``t_ns``: one host, one
 clock; the station's own clock probe is printed beside it), the station's CPU per robot (the monitor
-process, user + system, over the publishing window), and the recorder's largest backlog. Goals
-(issue 15): 8 robots with 0 lost and p99 < 5 ms; the point where it breaks named. The issue counted
+process, user + system, over the publishing window), and the recorder's largest backlog. Beside
+them: the host's speed just before the run (a fixed Python loop, ``bench.stack.host_speed_ms``, in
+ms: these VMs' speed drifts by half within an hour) and the steal time during it. Goals (issue 15):
+8 robots with 0 lost and p99 < 5 ms; the point where it breaks named. The issue counted
 8 robots as about 24k msg/s (six keys at 500 Hz); the device publishes five, so 8 robots are 20k msg/s
 here and the series has 10 robots (25k msg/s) for the issue's rate. ``--bare-station`` puts a bare
 subscriber (``BARE_STATION``) where the station was: the same figures for the network and the routers
@@ -41,7 +43,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from bench.stack import Procs, command, cpu_model, cpu_seconds, free_port, port_open
+from bench.stack import Procs, command, cpu_model, cpu_seconds, free_port, host_speed_ms, port_open, steal_s
 from protocol.stats import percentile
 
 KEYS = ("tip_pose", "wrench", "heading", "state", "controller", "events")
@@ -172,6 +174,7 @@ def _read_recording(path: Path) -> tuple[dict[str, int], list[float], dict[str, 
 def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: float,
         station_args: tuple[str, ...] = (), bare: bool = False) -> dict[str, object]:
     robots = [f"f{i:02d}" for i in range(n_robots)]
+    speed_ms = host_speed_ms()  # before anything starts: the host's own state
     with tempfile.TemporaryDirectory() as tmp:
         procs = Procs(Path(tmp))
         ports = [free_port() for _ in range(hops)]
@@ -201,10 +204,12 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
             c0, r0, t0 = cpu_seconds(station, children=True), sum(cpu_seconds(p) for p in routers), time.monotonic()
             v0 = c0 - cpu_seconds(station)  # the station's child processes: its view
             e0 = sum(cpu_seconds(e.pid) for e in emulators)
+            s0 = steal_s()
             time.sleep(max(1.0, seconds - 1.5))
             c1, r1, t1 = cpu_seconds(station, children=True), sum(cpu_seconds(p) for p in routers), time.monotonic()
             v1 = c1 - cpu_seconds(station)
             e1 = sum(cpu_seconds(e.pid) for e in emulators)
+            steal = (steal_s() - s0) / (t1 - t0)
             sent: dict[str, int] = {}  # per robot, all keys
             for e in emulators:
                 stdout, stderr = e.communicate(timeout=seconds + 120)
@@ -236,6 +241,7 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
         "emulators_cpu": (e1 - e0) / (t1 - t0),
         "max_backlog": int(meta.get("summary", {}).get("max_backlog", "-1")),
         "clock_offset_ms_max_abs": max((abs(v) for v in offsets.values()), default=None),
+        "host_speed_ms": speed_ms, "steal": steal,
     }
 
 
@@ -258,7 +264,7 @@ def main() -> None:
           f"({os.cpu_count()} cores shared by everything):")
     print(f"  {'robots':>6} {'routers':>7} {'msg/s':>7} {'sent':>8} {'lost':>7} {'p50 ms':>7} {'p99 ms':>8} "
           f"{'station CPU/robot':>17} {'station':>8} {'its view':>8} {'routers':>8} {'robots':>7} {'max backlog':>11} "
-          f"{'|clock offset| ms':>17}")
+          f"{'|clock offset| ms':>17} {'host loop ms':>12} {'steal':>6}")
     for n in sizes:
         for hops in (int(h) for h in ns.hops.split(",")):
             r = run(n, hops, ns.seconds, ns.rate_hz, ns.events_hz, tuple(ns.station_arg), ns.bare_station)
@@ -271,7 +277,8 @@ def main() -> None:
                   f"{r['station_cpu_per_robot'] * 100:>16.1f}% {r['station_cpu'] * 100:>7.0f}% "
                   f"{r['view_cpu'] * 100:>7.0f}% "
                   f"{r['routers_cpu'] * 100:>7.0f}% {r['emulators_cpu'] * 100:>6.0f}% {r['max_backlog']:>11} "
-                  f"{f(r['clock_offset_ms_max_abs'], '.3f'):>17}", flush=True)
+                  f"{f(r['clock_offset_ms_max_abs'], '.3f'):>17} {r['host_speed_ms']:>12.0f} "
+                  f"{r['steal'] * 100:>5.1f}%", flush=True)
 
 
 if __name__ == "__main__":

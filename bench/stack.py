@@ -39,6 +39,30 @@ def cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
+def host_speed_ms() -> float:
+    """How fast this host runs Python now: the median of three runs of a fixed loop (a million
+    additions), in ms. These VMs' speed drifts by half within an hour without any steal time being
+    reported, so a bench prints this beside figures that depend on it (lower is faster)."""
+    runs = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        total = 0
+        for i in range(1_000_000):
+            total += i
+        runs.append((time.perf_counter() - t0) * 1e3)
+    return sorted(runs)[1]
+
+
+def steal_s() -> float:
+    """The CPU time the hypervisor has taken from this VM since boot, all CPUs (``/proc/stat``), in s."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
