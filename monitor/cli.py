@@ -73,8 +73,9 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--foxglove-tls-key", type=Path, help="PEM key of the live Foxglove server")
     rec.add_argument("--view-rate-hz", type=float, default=30.0, help="the view's plots, rows per robot per second")
     rec.add_argument("--view-3d-rate-hz", type=float,
-                     help="the view's 3D scene (needle, tip, force, plan), frames per robot per second (default: "
-                          "--view-rate-hz for one robot, at most 15 with --robot '*'; the plots keep every row)")
+                     help="the 3D scene (needle, tip, force, plan), frames per robot per second, in the view and "
+                          "in the Foxglove channels (default: --view-rate-hz for one robot, at most 15 with --robot "
+                          "'*'; the plots keep every row)")
     rec.add_argument("--intake-rt-priority", type=int, default=0, metavar="PRIO",
                      help="SCHED_FIFO priority of the thread that takes the samples off Zenoh and stamps their "
                           "arrival, where permitted (default 0: normal scheduling; a fleet station on its own "

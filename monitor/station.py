@@ -75,7 +75,8 @@ class Station:
         station's watchdog (``protocol.runtime.CollectorPacing``); ``intake_priority``: SCHED_FIFO
         priority of the intake thread where permitted (it stamps each sample's arrival: a thread
         waiting for a core behind other processes is latency of every sample; None: normal);
-        ``view_scene_rate_hz``: the view's 3D scene per robot (default ``view_rate_hz``);
+        ``view_scene_rate_hz``: the 3D scene per robot, the view's and the Foxglove channels' (default
+        ``view_rate_hz``);
         ``stop_drain_s``: on :meth:`close`, write the recorder's backlog for at most this long (the
         rest is recorded as gaps: ``SessionRecorder.close``; None: all of it, however long)."""
         self._session = session
@@ -92,7 +93,8 @@ class Station:
                                         split_bytes=split_bytes, split_s=split_s, fsync_period_s=fsync_period_s,
                                         max_bytes=max_bytes, max_queue=max_queue,
                                         on_failure=self._on_recorder_failure, on_backlog=self._on_backlog,
-                                        foxglove=FoxgloveScene(rate_hz=view_rate_hz) if foxglove else None,
+                                        foxglove=(FoxgloveScene(rate_hz=view_scene_rate_hz or view_rate_hz)
+                                                  if foxglove else None),
                                         on_latency=self.links.on_latency)
         if channel_sink is not None:
             self.recorder.add_channel_sink(channel_sink)

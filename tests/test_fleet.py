@@ -65,6 +65,8 @@ def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router:
         assert last["clock_uncertainty_ms"] is not None and last["gaps"] == 0
         assert links[-1]["messages"] == sum(per_key.values())
     assert json.loads(meta["summary"]["keys"])["pin/e2/tip_pose"]["gaps"] == 0
+    # the Foxglove 3D scene at the fleet's 3D rate (15 Hz per robot, not the plots' 30): 6 s of e1
+    assert 10 * 6 < len(messages["foxglove/e1/scene"]) <= 15 * 6 + 2
     # the fleet table in the Rerun view lists both robots, read back with Rerun's reader
     store = RrdReader(str(out / "session.rrd")).store()
     chunks = store.stream().filter(content="/fleet", is_static=True).to_chunks()
