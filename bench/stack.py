@@ -159,7 +159,9 @@ class Procs:
         return proc.returncode
 
     def stop_all(self) -> None:
-        for name in list(self.procs):
+        """Stop every process, the last started first: a station before the routers it records through
+        (else it records each robot LOST at the end), a device before the emulated drives it steers."""
+        for name in reversed(list(self.procs)):
             self.stop(name)
 
 

@@ -182,6 +182,7 @@ def test_a_network_cut_between_two_hosts_is_detected_on_both_sides_and_recording
         time.sleep(3.0)
         _ip("-n", b, "link", "set", f"v{b}", "up")
         time.sleep(5.0)
+        t_end = time.time_ns()  # what the teardown does after this (the device stopped first) is not the test's
     finally:
         procs.stop_all()
     by_topic: dict[str, list[dict]] = {}
@@ -193,7 +194,7 @@ def test_a_network_cut_between_two_hosts_is_detected_on_both_sides_and_recording
     back = [e for e in events if e["kind"] == "device" and "online" in e["detail"] and e["log"] > t_cut]
     assert lost and (lost[0]["log"] - t_cut) / 1e9 < 1.5  # the station noticed (lease 0.75 s)
     assert back, "the station reconnected"
-    after = [s for s in by_topic["pin/r1/state"] if s["log"] > back[0]["log"]]
+    after = [s for s in by_topic["pin/r1/state"] if back[0]["log"] < s["log"] < t_end]
     assert after, "recording resumed in the same file"
     assert after[-1]["state"] == "HOLD" and after[-1]["reason_code"] == "MONITOR_LOST"  # the device held
     depths = [s["depth_m"] for s in after]
