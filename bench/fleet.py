@@ -43,7 +43,8 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from bench.stack import Procs, command, cpu_model, cpu_seconds, free_port, host_speed_ms, port_open, steal_s
+from bench.stack import Procs, command, cpu_model, cpu_seconds, free_port, host_speed_ms, port_open
+from protocol.runtime import host_steal_s
 from protocol.stats import percentile
 
 KEYS = ("tip_pose", "wrench", "heading", "state", "controller", "events")
@@ -204,12 +205,12 @@ def run(n_robots: int, hops: int, seconds: float, rate_hz: float, events_hz: flo
             c0, r0, t0 = cpu_seconds(station, children=True), sum(cpu_seconds(p) for p in routers), time.monotonic()
             v0 = c0 - cpu_seconds(station)  # the station's child processes: its view
             e0 = sum(cpu_seconds(e.pid) for e in emulators)
-            s0 = steal_s()
+            s0 = host_steal_s()
             time.sleep(max(1.0, seconds - 1.5))
             c1, r1, t1 = cpu_seconds(station, children=True), sum(cpu_seconds(p) for p in routers), time.monotonic()
             v1 = c1 - cpu_seconds(station)
             e1 = sum(cpu_seconds(e.pid) for e in emulators)
-            steal = (steal_s() - s0) / (t1 - t0)
+            steal = (host_steal_s() - s0) / (t1 - t0)
             sent: dict[str, int] = {}  # per robot, all keys
             for e in emulators:
                 stdout, stderr = e.communicate(timeout=seconds + 120)

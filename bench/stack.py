@@ -53,16 +53,6 @@ def host_speed_ms() -> float:
     return sorted(runs)[1]
 
 
-def steal_s() -> float:
-    """The CPU time the hypervisor has taken from this VM since boot, all CPUs (``/proc/stat``), in s."""
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return float("nan")
-
-
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
