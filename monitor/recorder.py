@@ -143,6 +143,7 @@ class SessionRecorder:
         self.failed = threading.Event()
         self._split_bytes = split_bytes
         self._split_s = split_s
+        self._splits = split_bytes is not None or split_s is not None  # the session is cut into parts
         self._part = 0
         self.parts: list[Path] = []
         self.path = self._part_path(0)
@@ -187,7 +188,7 @@ class SessionRecorder:
     # --- lifecycle ----------------------------------------------------------------------------
 
     def _part_path(self, index: int) -> Path:
-        if self._split_bytes is None and self._split_s is None:
+        if not self._splits:
             return self.base_path
         return self.base_path.with_name(f"{self.base_path.stem}-{index:03d}{self.base_path.suffix}")
 
@@ -461,9 +462,8 @@ class SessionRecorder:
                 for key, _payload, _t in samples:
                     self._cut[key] = self._cut.get(key, 0) + 1
                 return
-            splits = self._split_bytes is not None or self._split_s is not None
             for key, payload, recv_t_ns in samples:
-                if splits:
+                if self._splits:
                     self._maybe_split()
                 self._handle_sample(key, payload, recv_t_ns)
         finally:
@@ -502,13 +502,9 @@ class SessionRecorder:
         st.last_seq = seq
         st.count += 1
         st.last_t_ns = t_ns
-        channel = self._channels.get(key)
-        if channel is None:
-            channel = self._channel(key, cls, robot)
-        self._require_writer().add_message(channel, log_time=recv_t_ns, data=payload, publish_time=t_ns,
-                                           sequence=seq & 0xFFFFFFFF)
-        if self._channel_sinks:
-            self._emit(key, payload, recv_t_ns)
+        self._require_writer().add_message(self._channel(key, cls, robot), log_time=recv_t_ns, data=payload,
+                                           publish_time=t_ns, sequence=seq & 0xFFFFFFFF)
+        self._emit(key, payload, recv_t_ns)
         self._messages += 1
         self.robot_messages[robot] = self.robot_messages.get(robot, 0) + 1
         if cls is DeviceStatus:
@@ -541,15 +537,16 @@ class SessionRecorder:
         return self._schemas[name]
 
     def _channel(self, key: str, cls: type[Message], robot_id: str) -> int:
-        if key not in self._channels:
+        channel = self._channels.get(key)  # once per message: one lookup when the channel exists
+        if channel is None:
             # Foxglove recognises a tip pose by its well-known schema name; the body is ours (a superset).
             name = TipPose.FOXGLOVE_SCHEMA if cls is TipPose else cls.SCHEMA
             sid = self._schema(name, json_schema(cls), key)
-            self._channels[key] = self._require_writer().register_channel(
+            channel = self._channels[key] = self._require_writer().register_channel(
                 topic=key, message_encoding="json", schema_id=sid,
                 metadata={"zenoh_key": key, "pin_schema": cls.SCHEMA, "robot_id": robot_id},
             )
-        return self._channels[key]
+        return channel
 
     def _write_event(self, event: MonitorEvent) -> None:
         writer = self._require_writer()
