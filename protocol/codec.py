@@ -41,7 +41,7 @@ def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
     if size > MAX_PAYLOAD_BYTES:
         raise DecodeError(f"{cls.SCHEMA}: payload of {size} B exceeds {MAX_PAYLOAD_BYTES} B", reason="oversized")
     try:  # the validator itself: model_validate_json's wrapper is a tenth of the call on small messages
-        return cls.__pydantic_validator__.validate_json(data if isinstance(data, bytes) else bytes(data))
+        return cls.__pydantic_validator__.validate_json(bytes(data))  # bytes of bytes: the same object
     except ValidationError as exc:
         json_error = any(err.get("type") == "json_invalid" for err in exc.errors())
         reason = "json" if json_error else "schema"
