@@ -24,7 +24,7 @@ from bench.stack import (
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
-from protocol.messages import CommandKind, DeviceState, ImagingTip, ReasonCode
+from protocol.messages import CommandKind, DeviceState, DeviceStatus, DriveStatus, ImagingTip, ReasonCode
 from tests.conftest import Procs, Stack, command, free_port, wait_for
 
 
@@ -74,6 +74,10 @@ def test_can_faults_stop_within_their_watchdogs_periods(inserting, node: int, fa
         analyser.close()
 
 
+def _rail(status: DeviceStatus) -> DriveStatus:
+    return next(d for d in status.drives if d.name == "rail")
+
+
 def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> None:  # noqa: ANN001
     stack, states, op = inserting
     monitor = stack.procs.procs["monitor"]
@@ -83,9 +87,16 @@ def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> 
     t_hold, status = states.first(DeviceState.HOLD, t_kill)
     assert status.reason_code is ReasonCode.MONITOR_LOST
     assert t_hold - t_kill < 0.050
-    depth = states.last.depth_m
+    # HOLD commands zero speed. The HOLD status may carry the depth measured before the decision (one
+    # period), the command takes effect at the next SYNC, and the drive's 50 Hz velocity loop stops the
+    # rail 9 µm further (measured at 5 mm/s): three periods at the speed it had bound the distance
+    speed_m_s = abs(_rail(status).velocity)
+    wait_for(lambda: abs(_rail(states.last).velocity) < 1e-4, 0.3, "the rail stopped")
+    stopped_m = states.last.depth_m
+    travel_m = stopped_m - status.depth_m
+    assert travel_m < speed_m_s * 3 * SIM_STACK_PERIOD_MS * 1e-3 + 1e-5, (travel_m, speed_m_s)
     time.sleep(0.5)
-    assert abs(states.last.depth_m - depth) < 2e-5  # stopped and holding
+    assert abs(states.last.depth_m - stopped_m) < 1e-5  # holding
     refused = op.send("r1", CommandKind.INSERT, target_depth_m=0.09)
     assert refused.ack is not None and not refused.ack.accepted and "is not connected" in refused.ack.detail
     r = subprocess.run([*command("pin-monitor"), "recover", str(stack.out / "session.mcap"), "--out",
