@@ -186,18 +186,41 @@ def test_the_device_refuses_a_plain_transport_when_tls_is_required(tmp_path: Pat
     assert "mutual TLS is required" in r.stderr and "tcp/127.0.0.1:7447" in r.stderr
 
 
-def test_a_secure_insertion_across_two_hosts_reaches_its_target_and_is_recorded_on_the_station(site: Site) -> None:
-    r = site.station_cmd("command", "arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "10")
-    assert r.returncode == 0, r.stdout + r.stderr
-    r = site.station_cmd("command", "insert", "--robot", "r1", "--depth-mm", f"{DEPTH_MM:g}",
-                         "--wait-state", "TARGET_REACHED", "--wait-timeout-s", "60", timeout=90)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert site.last.state is DeviceState.TARGET_REACHED and abs(site.last.depth_m - DEPTH_MM / 1e3) < 2e-4
+@dataclass
+class Insertion:
+    """What one secure insertion left: the CLI's answers, the state it reached, its recording."""
+
+    steps: dict[str, subprocess.CompletedProcess[str]]
+    reached: DeviceStatus
+    station_exit: int | None
+    recording: Path
+
+
+@pytest.fixture(scope="module")
+def insertion(site: Site) -> Insertion:
+    """Arm, insert and reset r1 from station s1, recorded by the station in ``station/``, which then stops;
+    a second recording station takes over (the device holds without one). Module-scoped: the tests
+    that read the recording get it whichever runs first, or alone."""
+    steps = {"arm": site.station_cmd("command", "arm", "--robot", "r1", "--wait-state", "ARMED",
+                                     "--wait-timeout-s", "10")}
+    steps["insert"] = site.station_cmd("command", "insert", "--robot", "r1", "--depth-mm", f"{DEPTH_MM:g}",
+                                       "--wait-state", "TARGET_REACHED", "--wait-timeout-s", "60", timeout=90)
+    reached = site.last
     time.sleep(0.3)
-    r = site.station_cmd("command", "reset", "--robot", "r1", "--wait-state", "IDLE")
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert site.procs.stop("station") == 0
-    with open(site.out / "station" / "session.mcap", "rb") as f:
+    steps["reset"] = site.station_cmd("command", "reset", "--robot", "r1", "--wait-state", "IDLE")
+    code = site.procs.stop("station")
+    site.start_station("station-2")
+    return Insertion(steps, reached, code, site.out / "station" / "session.mcap")
+
+
+def test_a_secure_insertion_across_two_hosts_reaches_its_target_and_is_recorded_on_the_station(
+        insertion: Insertion) -> None:
+    for name, r in insertion.steps.items():
+        assert r.returncode == 0, (name, r.stdout + r.stderr)
+    reached = insertion.reached
+    assert reached.state is DeviceState.TARGET_REACHED and abs(reached.depth_m - DEPTH_MM / 1e3) < 2e-4
+    assert insertion.station_exit == 0
+    with open(insertion.recording, "rb") as f:
         reader = make_reader(f)
         topics: dict[str, int] = {}
         events = []
@@ -208,7 +231,6 @@ def test_a_secure_insertion_across_two_hosts_reaches_its_target_and_is_recorded_
     assert topics["pin/r1/tip_pose"] > 100
     assert any("arm from s1 via query: accepted" in e for e in events)  # the issuer, from the key's ACL
     assert any("-> TARGET_REACHED" in e for e in events)
-    site.start_station("station-2")
 
 
 def _device_unchanged(site: Site, since: int, state: DeviceState) -> None:
@@ -318,8 +340,8 @@ def test_a_station_and_an_imager_reach_only_their_own_keys(site: Site) -> None:
     _device_unchanged(site, since, DeviceState.IDLE)
 
 
-def test_a_recorded_session_replayed_on_the_live_network_moves_nothing(site: Site) -> None:
-    recording = site.out / "station" / "session.mcap"
+def test_a_recorded_session_replayed_on_the_live_network_moves_nothing(site: Site, insertion: Insertion) -> None:
+    recording = insertion.recording
     since = len(site.states)
     base = [*command("pin-monitor"), "replay", str(recording), "--rate", "0", "--zenoh-config",
             str(site.pki_dir / "observer.o1.json5"), "--connect", f"tls/{ROBOT_THIRD[0]}:7447"]
