@@ -68,21 +68,22 @@ def test_a_close_far_behind_writes_for_its_drain_time_then_records_the_rest_as_g
 def test_a_failing_foxglove_derivation_stops_alone_and_every_message_is_still_recorded(tmp_path: Path,
                                                                                        caplog) -> None:  # noqa: ANN001
     class Broken(FoxgloveScene):
-        calls = 0
+        calls = 0  # this scene's, counted on the instance
 
         def feed(self, msg):  # noqa: ANN001, ANN201
-            Broken.calls += 1
-            if Broken.calls > 3:
+            self.calls += 1
+            if self.calls > 3:
                 raise ValueError("a scene bug")
             return super().feed(msg)
 
-    rec = SessionRecorder(tmp_path / "s.mcap", metadata={}, foxglove=Broken(rate_hz=30.0)).start()
+    scene = Broken(rate_hz=30.0)
+    rec = SessionRecorder(tmp_path / "s.mcap", metadata={}, foxglove=scene).start()
     t0 = time.time_ns()
     rec.submit_samples([("pin/r1/heading", _heading("r1", i, t0 + i * 2_000_000), t0 + i * 2_000_000)
                         for i in range(50)])
     summary = rec.close()
     assert summary.messages == 50 and summary.per_key["pin/r1/heading"].gaps == 0
-    assert Broken.calls == 4  # derivation stopped at its first failure, the writer did not
+    assert scene.calls == 4  # derivation stopped at its first failure, the writer did not
     assert caplog.text.count("deriving Foxglove's messages failed") == 1
     with open(summary.path, "rb") as f:
         topics = [c.topic for _s, c, _m in make_reader(f).iter_messages()]
