@@ -1,6 +1,7 @@
 """MPC step time in closed loop: p50 / p99 / max over at least 10 000 solves, and the RTI call alone.
 
     python -m bench.mpc_timing [--solves 10000] [--scenario realistic] [--depth-mm 100] [--jobs 1]
+        [--replays 1]
 
 Runs lockstep insertions (bench.lockstep: the device's loop, estimator and MPC against the emulated
 hardware) until enough MPC solves were timed. Each figure is the wall time of the controller's step
@@ -10,6 +11,8 @@ through ``Function.buffer()``, checks), as the device publishes it in ``compute_
 Then the compiled RTI call alone, timed again on the inputs of every solve those runs made (their
 states, warm starts, bounds and duals, recorded as they ran), each replayed once, in run order.
 Run it on an otherwise idle machine with ``--jobs 1`` for the figure; more jobs share the cores.
+``--replays N`` replays them N times, for a profile of the call: ``perf record -o mpc.perf python -m
+bench.mpc_timing --solves 300 --replays 300``, then ``perf report -i mpc.perf --sort dso,sym``.
 Percentiles: protocol.stats (nearest rank).
 """
 
@@ -54,15 +57,16 @@ def _run(args: tuple[str, float, int]) -> tuple[list[float], list[dict[str, np.n
     return run.compute_s, recorded
 
 
-def _replay(states: list[dict[str, np.ndarray]]) -> list[float]:
-    """The compiled RTI call alone on each recorded input, once each."""
+def _replay(states: list[dict[str, np.ndarray]], passes: int = 1) -> list[float]:
+    """The compiled RTI call alone on each recorded input, once each per pass."""
     solver, _fn = make_solver(load_config())
     times = []
-    for inputs in states:
-        solver.load(inputs)
-        t0 = time.perf_counter()
-        solver.run()
-        times.append(time.perf_counter() - t0)
+    for _ in range(passes):
+        for inputs in states:
+            solver.load(inputs)
+            t0 = time.perf_counter()
+            solver.run()
+            times.append(time.perf_counter() - t0)
     return times
 
 
@@ -78,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default="realistic")
     p.add_argument("--depth-mm", type=float, default=100.0)
     p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--replays", type=int, default=1,
+                   help="passes of the replay over the recorded solves (many, for a profiler: perf record)")
     ns = p.parse_args(argv)
     make_solver(load_config())  # compile (or load) once before timing
     times: list[float] = []
@@ -94,8 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"CPU: {cpu_model()}")
     print(f"MPC step in closed loop ({ns.scenario}, {ns.depth_mm:.0f} mm, {seed} insertions, seeds 0-{seed - 1}, "
           f"{time.perf_counter() - t0:.0f} s): {_pcts(times)}")
-    rti = _replay(states)
-    print(f"compiled RTI call alone, replayed on those runs' {len(states)} recorded solves: {_pcts(rti)}")
+    rti = _replay(states, ns.replays)
+    passes = f", {ns.replays} passes" if ns.replays > 1 else ""
+    print(f"compiled RTI call alone, replayed on those runs' {len(states)} recorded solves{passes}: {_pcts(rti)}")
     print(f"mean MPC step {statistics.fmean(times) * 1e3:.3f} ms; share under 0.5 ms: "
           f"{100 * sum(t < 5e-4 for t in times) / len(times):.1f} %")
     return 0
