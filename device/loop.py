@@ -180,14 +180,16 @@ class ControlLoop:
         state, _reason, target = self._sup.snapshot()
         out = self._control(state, target, meas, tip)
         t4 = clock()
-        state = self._sup.state
+        # the state this period commands the drives in is the state its status reports: a transition
+        # another thread makes from here on (a command, the monitor's token) is the next period's
+        state, reason, target = self._sup.snapshot()
+        code = self._sup.code
         self._command(state, meas, out)
         if state in LATCHED_STATES:
             self._sup.stop_sent()
         t5 = clock()
-        state, reason, target = self._sup.snapshot()
         c = self.counters
-        self._telemetry.offer(Snapshot(meas, tip, out, state, reason, self._sup.code, target, c.overruns,
+        self._telemetry.offer(Snapshot(meas, tip, out, state, reason, code, target, c.overruns,
                                        c.missed_can_cycles, self._estimator.fixes_gated,
                                        self._estimator.reacquisitions, self._sup.lateral_target_m))
         t6 = clock()

@@ -87,9 +87,10 @@ def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> 
     t_hold, status = states.first(DeviceState.HOLD, t_kill)
     assert status.reason_code is ReasonCode.MONITOR_LOST
     assert t_hold - t_kill < 0.050
-    # HOLD commands zero speed. The HOLD status may carry the depth measured before the decision (one
-    # period), the command takes effect at the next SYNC, and the drive's 50 Hz velocity loop stops the
-    # rail 9 µm further (measured at 5 mm/s): three periods at the speed it had bound the distance
+    # The first HOLD status is the first period that commanded zero speed. From its measurement the
+    # rail runs on until that command lands and the drive's 50 Hz velocity loop stops it: 9 µm at
+    # 5 mm/s (measured). Three periods at the speed it had bound that, with room for a late period
+    # (this platform stalls a process for 4-12 ms at times)
     speed_m_s = abs(_rail(status).velocity)
     wait_for(lambda: abs(_rail(states.last).velocity) < 1e-4, 0.3, "the rail stopped")
     stopped_m = states.last.depth_m

@@ -316,6 +316,44 @@ def test_target_reached_is_decided_from_the_encoder_depth() -> None:
         rig.close()
 
 
+def test_a_period_reports_the_state_it_commanded_in_not_one_another_thread_set_after() -> None:
+    """A HOLD another thread sets while a period is commanding (the monitor's token gone) is the next
+    period's: the period that commanded the insertion reports INSERTING, the next reports HOLD and
+    commands zero speed. (A status that said HOLD while its period still drove the rail showed the
+    rail moving a period after HOLD.)"""
+    from bench.lockstep import LockstepRig
+
+    rig = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=0)
+    try:
+        rig.arm()
+        rig.sup.handle_command(CommandKind.INSERT, target_depth_m=0.02, issuer="test")
+        while rig.hw.plant.st.s < 0.005:
+            rig.loop.tick()
+        master, loop = rig.loop._master, rig.loop  # noqa: SLF001
+        commanded_m_s: list[float] = []  # the rail's speed each period commanded
+        offered: list[DeviceState] = []
+        command, offer = master.command, loop._telemetry.offer  # noqa: SLF001
+
+        def commanding(**kw: object) -> None:
+            if not commanded_m_s:  # the first period: the monitor is lost as its command goes out
+                rig.sup.hold("no monitoring station", ReasonCode.MONITOR_LOST)
+            commanded_m_s.append(kw["rail"].velocity)  # type: ignore[attr-defined]
+            command(**kw)
+
+        def offering(snap: Snapshot) -> None:
+            offered.append(snap.state)
+            offer(snap)
+
+        master.command = commanding
+        loop._telemetry.offer = offering  # noqa: SLF001
+        loop.tick()
+        loop.tick()
+        assert commanded_m_s[0] > 1e-3 and commanded_m_s[1] == 0.0  # the first drove the rail, the second not
+        assert offered == [DeviceState.INSERTING, DeviceState.HOLD]
+    finally:
+        rig.close()
+
+
 def _numpy_predict(est: NeedleEstimator, st: object, s: float, dt: float, c: float, sn: float, fb_eff: float,
                    cutting: bool) -> None:
     """The filter's prediction as it was in numpy (the reference the compiled kernel must reproduce)."""
