@@ -27,7 +27,7 @@ from device.controller import ControlInputs, Controller, ControlOutput, ft_utili
 from device.errors import BusError
 from device.estimator import NeedleEstimator, TipEstimate
 from device.rtgate import RealtimeGate
-from device.supervisor import ENABLED_STATES, LATCHED_STATES, STOPPED_STATES, Supervisor
+from device.supervisor import ENABLED_STATES, LATCHED_STATES, STOPPED_STATES, Supervisor, View
 from device.telemetry import PhaseLog, Snapshot
 from device.watchdogs import LoopCounters, Watchdogs
 from protocol.cia402 import Controlword, DriveState, Mode
@@ -177,31 +177,30 @@ class ControlLoop:
             self._sup.hold(f"{self._estimator.gated_in_row} tracker fixes in a row disagree with the model",
                            R.IMAGING_INCONSISTENT)
         t3 = clock()
-        state, _reason, target = self._sup.snapshot()
-        out = self._control(state, target, meas, tip)
+        out = self._control(self._sup.view(), meas, tip)
         t4 = clock()
         # the state this period commands the drives in is the state its status reports: a transition
         # another thread makes from here on (a command, the monitor's token) is the next period's
-        state, reason, target = self._sup.snapshot()
-        code = self._sup.code
+        view = self._sup.view()
+        state = view.state
         self._command(state, meas, out)
         if state in LATCHED_STATES:
             self._sup.stop_sent()
         t5 = clock()
         c = self.counters
-        self._telemetry.offer(Snapshot(meas, tip, out, state, reason, code, target, c.overruns,
-                                       c.missed_can_cycles, self._estimator.fixes_gated,
-                                       self._estimator.reacquisitions, self._sup.lateral_target_m))
+        self._telemetry.offer(Snapshot(meas, tip, out, state, view.reason, view.code, view.target_depth_m,
+                                       c.overruns, c.missed_can_cycles, self._estimator.fixes_gated,
+                                       self._estimator.reacquisitions, view.target_lateral_m))
         t6 = clock()
         self.phases.add((t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t6 - t1, t6 - t0, interval_error,
                          1.0 if self._late else 0.0))
 
     # --- decisions ----------------------------------------------------------------------------
 
-    def _control(self, state: DeviceState, target: float | None, meas: Measurements,
-                 tip: TipEstimate) -> ControlOutput:
+    def _control(self, view: View, meas: Measurements, tip: TipEstimate) -> ControlOutput:
         """The controller's command while INSERTING; TARGET_REACHED once the measured depth is there."""
-        if state is not DeviceState.INSERTING or target is None:
+        target = view.target_depth_m
+        if view.state is not DeviceState.INSERTING or target is None:
             return _IDLE_OUTPUT
         depth = meas.rail.position
         if depth >= target - self._cfg.pid.depth_tolerance_m:  # the shared depth loop stops there too
@@ -210,7 +209,7 @@ class ControlLoop:
         if tip.lateral_error_m > self._cfg.safety.max_lateral_m:
             self._sup.fault(f"tip {tip.lateral_error_m * 1e3:.2f} mm off the line", R.LIMIT_LATERAL)
             return _IDLE_OUTPUT
-        lateral = self._sup.lateral_target_m
+        lateral = view.target_lateral_m
         out = self._controller.step(ControlInputs(
             depth_m=depth, target_depth_m=target, tip_x_m=tip.x_m, tip_y_m=tip.y_m,
             slope_x=tip.slope_x, slope_y=tip.slope_y, phi_rad=meas.rotation.position, dt_s=self._period_s,

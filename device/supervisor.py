@@ -65,6 +65,17 @@ class QueuedEvent:
 
 
 @dataclass(frozen=True)
+class View:
+    """The supervisor's state as one consistent read: what a control period acts on and reports."""
+
+    state: DeviceState
+    reason: str
+    code: ReasonCode
+    target_depth_m: float | None
+    target_lateral_m: tuple[float, float]  # the planned target's (x, y), template frame
+
+
+@dataclass(frozen=True)
 class Decision:
     accepted: bool
     state: DeviceState
@@ -101,9 +112,14 @@ class Supervisor:
         with self._cond:
             return self._code
 
-    def snapshot(self) -> tuple[DeviceState, str, float | None]:
+    def view(self) -> View:
+        """State, reason, code and targets under one lock: no transition falls between them."""
         with self._cond:
-            return self._state, self._reason, self._target_depth_m
+            return View(self._state, self._reason, self._code, self._target_depth_m, self._target_lateral_m)
+
+    def snapshot(self) -> tuple[DeviceState, str, float | None]:
+        v = self.view()
+        return v.state, v.reason, v.target_depth_m
 
     @property
     def lateral_target_m(self) -> tuple[float, float]:
