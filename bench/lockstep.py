@@ -107,6 +107,8 @@ class Run:
     peak_sensor_force_n: float = 0.0  # the F/T sensor's largest axial reading (its range: the stress case)
     lateral_energy_mj: float = 0.0
     compute_s: list[float] = field(default_factory=list)
+    reacquisitions: int = 0  # the estimator re-acquired the tracker (a break the F/T sensor corroborated)
+    reacquisitions_refused: int = 0  # rows of agreeing fixes it refused, the F/T sensor agreeing with the model
     state: str = ""
     reason: str = ""
     wall_s: float = 0.0
@@ -276,6 +278,8 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
             run.estimate_error_mm = ((loop.last_tip.x_m - out.tip_m[0]) * 1e3, (loop.last_tip.y_m - out.tip_m[1]) * 1e3)
         run.final_heading_deg = math.degrees(math.atan(math.hypot(*out.heading)))
         run.compute_s = rig.node.compute_s
+        run.reacquisitions = rig.estimator.reacquisitions
+        run.reacquisitions_refused = rig.estimator.reacquisitions_refused
         run.state = sup.state.value
         run.reason = sup.snapshot()[1]
     finally:

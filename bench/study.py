@@ -103,6 +103,9 @@ def aggregate(runs: list[Run]) -> dict[str, object]:
         "faults": len(runs) - len(ok), "fault_reasons": dict(sorted(reasons.items())),
         "faulted_seeds": [r.seed for r in runs if r.faulted],
         "success_rate": len(ok) / len(runs),
+        # the estimator's re-acquisitions of the tracker, and the rows it refused them (all runs)
+        "reacquisitions": sum(r.reacquisitions for r in runs),
+        "reacquisitions_refused": sum(r.reacquisitions_refused for r in runs),
     }
     compute = [c for r in runs for c in r.compute_s]
     record["mpc_solve_p50_ms"] = percentile(compute, 0.5) * 1e3 if compute else None
@@ -175,16 +178,17 @@ def table(records: list[dict[str, object]], scenario: str, seeds: Sequence[int])
         "",
         "| controller | depth mm | ok | at rest: mean x ± SD | mean y ± SD | mean abs lat [95 % CI] | p95 | max "
         "| cut path RMS | cut path max [95 % CI] | p95 of max | revs (max) | peak F_u N | peak M_u N mm "
-        "| solve p50/p99 ms | p rest | p path | faults |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| solve p50/p99 ms | p rest | p path | tracker re-acquired (refused) | faults |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
         solve = (f"{r['mpc_solve_p50_ms']:.2f} / {r['mpc_solve_p99_ms']:.2f}"
                  if r["mpc_solve_p99_ms"] is not None else "-")
         faults = ", ".join(f"{n}x {why}" for why, n in r["fault_reasons"].items()) or "-"  # type: ignore[attr-defined]
         head = f"| {r['controller']} | {r['depth_mm']:.0f} | {r['seeds'] - r['faults']}/{r['seeds']} |"  # type: ignore[operator]
+        reacq = f"{r.get('reacquisitions', '-')} ({r.get('reacquisitions_refused', '-')})"
         if "mean_mm" not in r:
-            lines.append(head + " - |" * 14 + f" {solve} | - | - | {faults} |")
+            lines.append(head + " - |" * 14 + f" {solve} | - | - | {reacq} | {faults} |")
             continue
         m, sd = r["mean_mm"], r["sd_mm"]
         ci, pci = r["mean_abs_lateral_ci95_mm"], r["cut_path_max_ci95_mm"]
@@ -195,7 +199,8 @@ def table(records: list[dict[str, object]], scenario: str, seeds: Sequence[int])
             f"{r['cut_path_max_lateral_mm']:.3f} [{pci[0]:.3f}, {pci[1]:.3f}] | {r['cut_path_max_p95_mm']:.3f} | "  # type: ignore[index]
             f"{r['revolutions']:.1f} ({r['revolutions_max']:.1f}) | {r['peak_force_n']:.2f} | "
             f"{r['peak_torque_nm'] * 1e3:.1f} | {solve} | "  # type: ignore[operator]
-            f"{_fmt(r.get('p_value_final_vs_mpc'), '.2g')} | {_fmt(r.get('p_value_path_vs_mpc'), '.2g')} | {faults} |")
+            f"{_fmt(r.get('p_value_final_vs_mpc'), '.2g')} | {_fmt(r.get('p_value_path_vs_mpc'), '.2g')} | {reacq} | "
+            f"{faults} |")
     return "\n".join(lines) + "\n"
 
 

@@ -172,6 +172,11 @@ class EstimatorConfig(_Section):
                                          "path's covariance until the newest is fused (0: never, HOLD instead)")
     imaging_reacquire_max_m: float = Field(0.003, ge=0.0, le=0.01, description="a tracker that disagrees by more "
                                            "is not re-acquired, however consistent: HOLD")
+    imaging_reacquire_ft_nis: float = Field(4.0, ge=0.0, le=1e4, description="the F/T sensor must see the break "
+                                            "too: the mean of its normalised innovation (4 dof: 4 on average when "
+                                            "it agrees with the model) over the gated row above this, or the "
+                                            "tracker (a moved probe, a slipped registration) is not re-acquired: "
+                                            "HOLD (0: imaging alone decides)")
     ft_force_sigma_n: float = Field(0.02, gt=0.0, le=1.0, description="F/T force: noise plus the model's force error")
     ft_torque_sigma_nm: float = Field(0.002, gt=0.0, le=0.1, description="F/T moment: noise plus model error")
     ft_bias_walk_n_per_sqrt_s: float = Field(0.004, ge=0.0, le=1.0, description="bias drift (0.03 N/sqrt(min))")

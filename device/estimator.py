@@ -119,6 +119,8 @@ class NeedleEstimator:
         self.divergences = 0
         self.fixes_gated = 0  # fixes the outlier gate rejected, ever (published on the state key)
         self.reacquisitions = 0  # model breaks the tracker was re-acquired after, ever (published too)
+        self.reacquisitions_refused = 0  # rows of agreeing fixes the F/T sensor did not corroborate, ever
+        self.last_break_ft_nis = math.nan  # the F/T's mean normalised innovation the last decision on a row saw
         self._path = np.r_[0:2 * n + 4, self._ib]  # the path moments (both planes) and the bevel factor
         self._gated: deque[tuple[np.ndarray, float]] = deque(maxlen=max(cfg.imaging_reacquire_after, 1))
         filter_kernels.warm_up()  # compiled (or loaded from the cache) now, not in the first period
@@ -143,6 +145,8 @@ class NeedleEstimator:
         self._last_fix_s = -math.inf
         self.gated_in_row = 0  # fixes the gate rejected since the last it accepted
         self._gated.clear()  # their innovations and gate sigmas, for the re-acquisition
+        self._row_ft_nis: list[float] = []  # the F/T updates' normalised innovations since the row's first
+        self.tracker_suspect = False  # this row's fixes agree, but the F/T sensor sees no break: the tracker moved
         self._axial_bias = 0.0
         self._axial_tared = False
         self._statics: Statics | None = None
@@ -292,7 +296,9 @@ class NeedleEstimator:
     def _update_ft(self, st: Statics, meas: Measurements, c: float, sn: float, fb_eff: float) -> None:
         h = self._ft_rows(st, c, sn, fb_eff)
         y = np.array([meas.force_n[0], meas.force_n[1], meas.torque_nm[0], meas.torque_nm[1]])
-        self._kalman(h, y - h @ self.z, self._ft_noise)
+        d2 = self._kalman(h, y - h @ self.z, self._ft_noise)
+        if self.gated_in_row and math.isfinite(d2):  # while the tracker disagrees: does the sensor too?
+            self._row_ft_nis.append(d2)
 
     def _update_fix(self, fix: _Fix, hx: np.ndarray, hy: np.ndarray) -> bool:
         """Fuse one fix unless the gate rejects it; True if it was fused."""
@@ -322,6 +328,8 @@ class NeedleEstimator:
                 return False
         self.gated_in_row = 0
         self._gated.clear()
+        self._row_ft_nis.clear()
+        self.tracker_suspect = False
         return True
 
     def _reacquire(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, r_gate: np.ndarray) -> bool:
@@ -333,6 +341,15 @@ class NeedleEstimator:
         Refusing those fixes left the estimate behind the tip until the loop held. A disagreement
         beyond ``imaging_reacquire_max_m`` is not re-acquired (the loop holds), nor is one that
         widening the covariance cannot explain. True if the fix was fused.
+
+        Imaging alone cannot tell a needle the tissue threw from a tracker that moved (a bumped probe, a
+        registration that slipped): both give fixes that agree with each other. The F/T sensor can. Tissue
+        that throws the needle pushes on it, and the base's lateral load leaves the model's prediction;
+        a tracker that moved leaves the load where the model has it. So the row is re-acquired only if the
+        F/T updates since its first fix disagree with the model too: their normalised innovation (4 dof)
+        above ``imaging_reacquire_ft_nis`` on average. Measured (lockstep, the README's estimator section):
+        0.1-1.8 with a tracker offset by 1.5-3 mm, 7.6-100 where the stress case's calcification threw the
+        tip. Without F/T updates in the row (``use_force_torque`` off) nothing corroborates: not re-acquired.
         """
         cfg = self._cfg
         k = cfg.imaging_reacquire_after
@@ -341,6 +358,8 @@ class NeedleEstimator:
         recent = list(self._gated)[-k:]
         mean = np.mean([nu for nu, _sigma in recent], axis=0)
         if any(math.hypot(*(nu - mean)) > _REACQUIRE_SPREAD_SIGMA * sigma for nu, sigma in recent):
+            return False
+        if cfg.imaging_reacquire_ft_nis > 0.0 and not self._ft_sees_a_break():
             return False
         # P -> D P D, D = sqrt(lam) on the path moments and the bevel factor: the states the unknown
         # tissue changed (the template's hole and the F/T biases are the same as before)
@@ -368,8 +387,25 @@ class NeedleEstimator:
         self._history = deque(((t, px + dx, py + dy) for t, px, py in self._history), maxlen=self._history.maxlen)
         self.reacquisitions += 1
         logger.warning("tracker re-acquired after %d gated fixes that agree: the estimate moved (%+.2f, %+.2f) mm "
-                       "(path covariance x %.0f)", self.gated_in_row, dx * 1e3, dy * 1e3, lam)
+                       "(path covariance x %.0f; the F/T sensor's mean normalised innovation %.1f)", self.gated_in_row,
+                       dx * 1e3, dy * 1e3, lam, self.last_break_ft_nis)
         return True
+
+    def _ft_sees_a_break(self) -> bool:
+        """True if the F/T sensor corroborates this row's break (see :meth:`_reacquire`); logs a refusal once."""
+        nis, limit = self._row_ft_nis, self._cfg.imaging_reacquire_ft_nis
+        mean_nis = sum(nis) / len(nis) if nis else 0.0
+        self.last_break_ft_nis = mean_nis
+        if mean_nis > limit:
+            return True
+        if not self.tracker_suspect:
+            self.tracker_suspect = True
+            self.reacquisitions_refused += 1
+            logger.warning("%d tracker fixes agree with each other but the F/T sensor agrees with the model (mean "
+                           "normalised innovation %.1f over %d readings, at most %.1f): the tracker or its "
+                           "registration moved, not the needle; not re-acquired", self.gated_in_row, mean_nis,
+                           len(nis), limit)
+        return False
 
     def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, gate: float = math.inf,
                 r_gate: np.ndarray | None = None) -> float:

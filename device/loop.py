@@ -174,7 +174,9 @@ class ControlLoop:
                            f"the tip is where the model did not predict it ({self._reacquisitions} since the start)",
                            code=R.IMAGING_REACQUIRED)
         if self._estimator.gated_in_row >= self._cfg.estimator.imaging_max_rejects:
-            self._sup.hold(f"{self._estimator.gated_in_row} tracker fixes in a row disagree with the model",
+            suspect = "; they agree with each other, the F/T sensor with the model: the tracker or its registration " \
+                "moved" if self._estimator.tracker_suspect else ""
+            self._sup.hold(f"{self._estimator.gated_in_row} tracker fixes in a row disagree with the model{suspect}",
                            R.IMAGING_INCONSISTENT)
         t3 = clock()
         out = self._control(self._sup.view(), meas, tip)

@@ -24,6 +24,7 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
     wait_for,
     zenoh_config,
 )
+from device.config import DeviceConfig
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -108,7 +109,8 @@ class ForgedRun:
 
 def insert_with_forged_fixes(offset_x_m: Callable[[int], float], *, every_ticks: int, overrides: dict | None = None,
                              observe: Callable[[object, bool], None] | None = None, depth_m: float = 0.04,
-                             seed: int = 2, from_depth_m: float = 0.01) -> ForgedRun:
+                             seed: int = 2, from_depth_m: float = 0.01,
+                             device_config: DeviceConfig | None = None) -> ForgedRun:
     """A lockstep MPC insertion (the realistic scenario with ``overrides``) to ``depth_m``, into whose
     estimator, from ``from_depth_m`` on, every ``every_ticks``-th period a tracker fix goes that lies
     ``offset_x_m(k)`` beside the true tip in x (k: the forged fix's number), as if imaging had sent
@@ -117,7 +119,7 @@ def insert_with_forged_fixes(offset_x_m: Callable[[int], float], *, every_ticks:
     from protocol.messages import CommandKind, DeviceState
     from sim.scenario import load_scenario
 
-    rig = LockstepRig(load_scenario("realistic", overrides), "mpc", depth_m, seed=seed)
+    rig = LockstepRig(load_scenario("realistic", overrides), "mpc", depth_m, seed=seed, device_config=device_config)
     forged = ticks = 0
     try:
         rig.arm()

@@ -11,7 +11,7 @@ import pytest
 from bench.lockstep import LockstepRig
 from device.canbus import Measurements
 from device.config import DeviceConfig, EstimatorConfig
-from protocol.messages import CommandKind, DeviceState
+from protocol.messages import CommandKind, DeviceState, ReasonCode
 from sim.scenario import load_scenario
 from tests.conftest import insert_with_forged_fixes
 
@@ -120,8 +120,9 @@ def _with_estimator(cfg: DeviceConfig, **fields: object) -> DeviceConfig:
 
 def test_a_calcification_that_throws_the_tip_is_re_acquired_instead_of_held() -> None:
     """Stress seed 1015 at 70 mm: the calcification throws the true tip about 2.8 mm sideways at 45-46 mm,
-    where the model predicts no such thing. The tracker's fixes agree with each other, so the filter
-    re-acquires them and the insertion goes on; without the re-acquisition it held at 48 mm."""
+    where the model predicts no such thing. The tracker's fixes agree with each other, and the F/T sensor
+    feels the push too, so the filter re-acquires them and the insertion goes on; without the
+    re-acquisition it held at 48 mm."""
     from bench.lockstep import run_once
     from protocol.messages import Event, Message, ReasonCode
 
@@ -142,6 +143,9 @@ def test_a_calcification_that_throws_the_tip_is_re_acquired_instead_of_held() ->
     run = run_once(load_scenario("stress"), "mpc", 0.07, 1015, on_rig=watch)
     assert run.state == "TARGET_REACHED", run.reason
     assert rigs[0].estimator.reacquisitions >= 1  # measured 1
+    assert rigs[0].estimator.reacquisitions_refused == 0
+    # the sensor's disagreement over the row, against the 4.0 it must exceed: measured 82.1
+    assert rigs[0].estimator.last_break_ft_nis > 40.0, rigs[0].estimator.last_break_ft_nis
     assert len(alarms) == rigs[0].estimator.reacquisitions and alarms[0].kind.value == "alarm"  # one alarm each
     assert "re-acquired at depth 4" in alarms[0].detail  # at 45-46 mm
     assert math.hypot(*run.estimate_error_mm) < 0.6  # measured 0.40 mm at rest; 2 mm behind the tip when it held
@@ -150,14 +154,18 @@ def test_a_calcification_that_throws_the_tip_is_re_acquired_instead_of_held() ->
     assert held.state == "HOLD" and "disagree with the model" in held.reason
 
 
-def test_scattered_outliers_are_never_re_acquired_and_a_steady_small_jump_is_followed() -> None:
-    """Imaging replaced by forged fixes from 10 mm on: scattered 2 mm either side of the tip hold the
-    insertion (they do not agree with each other); a steady 2.5 mm offset is re-acquired and then
-    followed: a limit of imaging alone (the README's known limits), bounded by imaging_reacquire_max_m.
-    (Scattered by 1.5 mm, about half pass the gate once the filter's covariance has grown without
-    true fixes, and the insertion goes on, re-acquiring none.)"""
+def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_sensor_does_not_feel_holds() -> None:
+    """Imaging replaced by forged fixes from 10 mm on. Scattered 2 mm either side of the tip hold the
+    insertion (they do not agree with each other). A steady 2.5 mm offset agrees with itself, as a
+    bumped probe or a slipped registration would: imaging alone cannot tell it from a needle the tissue
+    threw, and without the F/T check it is re-acquired and followed. The F/T sensor, which feels no
+    push, refuses it, and the insertion holds with the cause named. (Scattered by 1.5 mm, about half
+    pass the gate once the filter's covariance has grown without true fixes, and the insertion goes
+    on, re-acquiring none.)"""
     outcomes = []
-    for forged in (lambda k: 2e-3 if k % 2 else -2e-3, lambda _k: 2.5e-3):
+    imaging_alone = _with_estimator(DeviceConfig(), imaging_reacquire_ft_nis=0.0)
+    for forged, config in ((lambda k: 2e-3 if k % 2 else -2e-3, None), (lambda _k: 2.5e-3, None),
+                           (lambda _k: 2.5e-3, imaging_alone)):
         offsets_mm: list[float] = []
 
         def offset(rig, fix: bool, offsets_mm: list[float] = offsets_mm) -> None:  # noqa: ANN001 - a LockstepRig
@@ -165,12 +173,19 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_small_jump_is_fol
                 offsets_mm.append((rig.estimator._history[-1][1] - rig.hw.plant.outputs.tip_m[0]) * 1e3)
 
         run = insert_with_forged_fixes(forged, every_ticks=25, overrides={"imaging.rate_hz": 0.0},  # 20 Hz at 500 Hz
-                                       observe=offset)
-        outcomes.append((run.state, run.rig.estimator.reacquisitions, offsets_mm))
-    (scattered, scattered_reacq, _), (steady, steady_reacq, steady_offsets) = outcomes
-    assert scattered is DeviceState.HOLD and scattered_reacq == 0
-    assert steady is DeviceState.TARGET_REACHED and steady_reacq >= 1  # measured 2
-    assert abs(steady_offsets[-1] - 2.5) < 0.3, steady_offsets[-1]  # the estimate sits on the forged track
+                                       observe=offset, device_config=config)
+        outcomes.append((run, offsets_mm))
+    (scattered, _), (steady, steady_offsets), (alone, alone_offsets) = outcomes
+    assert scattered.state is DeviceState.HOLD and scattered.rig.estimator.reacquisitions == 0
+    assert not scattered.rig.estimator.tracker_suspect  # its fixes never agreed: no F/T decision was asked for
+    assert steady.state is DeviceState.HOLD and steady.code is ReasonCode.IMAGING_INCONSISTENT
+    est = steady.rig.estimator
+    assert est.reacquisitions == 0 and est.reacquisitions_refused == 1 and est.tracker_suspect
+    assert est.last_break_ft_nis < 2.0, est.last_break_ft_nis  # measured 0.1-1.8 over offsets of 1.5-3 mm
+    assert "the tracker or its registration moved" in steady.rig.sup.snapshot()[1]
+    assert abs(steady_offsets[-1]) < 0.3, steady_offsets[-1]  # the estimate stayed on the true tip
+    assert alone.state is DeviceState.TARGET_REACHED and alone.rig.estimator.reacquisitions >= 1  # measured 2
+    assert abs(alone_offsets[-1] - 2.5) < 0.3, alone_offsets[-1]  # imaging alone: on the forged track
 
 
 def test_a_re_acquisition_that_the_hold_can_never_follow_is_refused_with_the_fields_named() -> None:
