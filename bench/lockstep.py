@@ -30,9 +30,9 @@ from device.loop import ControlLoop
 from device.supervisor import Supervisor
 from device.telemetry import InlineTelemetry, PhaseLog, TelemetryBuilder
 from protocol.codec import Decoder
-from protocol.messages import CommandKind, ControllerStatus, DeviceState, ImagingTip, Message
+from protocol.messages import CommandKind, ControllerStatus, DeviceState, ImagingTip, Message, ReasonCode
 from sim.hardware import EmulatedHardware, HardwareConfig
-from sim.scenario import Scenario
+from sim.scenario import Scenario, load_scenario
 
 SETTLE_S = 0.3  # after the insertion ends, before the tip error is taken
 
@@ -286,3 +286,46 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
         rig.close()
     run.wall_s = time.perf_counter() - t_wall
     return run
+
+
+@dataclass
+class ForgedRun:
+    """How an insertion with forged tracker fixes ended (:func:`insert_with_forged_fixes`)."""
+
+    state: DeviceState
+    code: ReasonCode | None
+    forged: int  # fixes forged into the estimator
+    rig: LockstepRig  # closed: its estimator's counters and its supervisor stay readable
+
+
+def insert_with_forged_fixes(offset_x_m: Callable[[int], float], *, every_ticks: int, overrides: dict | None = None,
+                             observe: Callable[[LockstepRig, bool], None] | None = None, depth_m: float = 0.04,
+                             seed: int = 2, from_depth_m: float = 0.01, device_config: DeviceConfig | None = None,
+                             on_rig: Callable[[LockstepRig], None] | None = None) -> ForgedRun:
+    """A lockstep MPC insertion (the realistic scenario with ``overrides``) to ``depth_m``, into whose
+    estimator, from ``from_depth_m`` on, every ``every_ticks``-th period a tracker fix goes that lies
+    ``offset_x_m(k)`` beside the true tip in x (k: the forged fix's number), as if imaging had sent
+    it. ``observe(rig, forged)`` is called in every period from ``from_depth_m`` on, after the fix;
+    ``on_rig(rig)`` once, before the insertion starts (a bench instruments it)."""
+    rig = LockstepRig(load_scenario("realistic", overrides), "mpc", depth_m, seed=seed, device_config=device_config)
+    if on_rig is not None:
+        on_rig(rig)
+    forged = ticks = 0
+    try:
+        rig.arm()
+        rig.sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="forged")
+        while rig.sup.state is DeviceState.INSERTING:
+            rig.loop.tick()
+            ticks += 1
+            if rig.hw.plant.st.s <= from_depth_m:
+                continue
+            fix = ticks % every_ticks == 0
+            if fix:
+                tip = rig.hw.plant.outputs.tip_m
+                rig.estimator.on_imaging(tip[0] + offset_x_m(forged), tip[1], tip[2], rig.hw.plant.st.time_s)
+                forged += 1
+            if observe is not None:
+                observe(rig, fix)
+        return ForgedRun(rig.sup.state, rig.sup.code, forged, rig)
+    finally:
+        rig.close()

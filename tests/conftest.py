@@ -7,13 +7,14 @@ process a test starts is stopped (SIGINT, then kill) when the test ends, whateve
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import zenoh
 
+from bench.lockstep import ForgedRun, insert_with_forged_fixes  # noqa: F401 - re-exported for the tests
 from bench.stack import (  # noqa: F401 - re-exported for the tests
     STATION_ID,
     Procs,
@@ -24,7 +25,6 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
     wait_for,
     zenoh_config,
 )
-from device.config import DeviceConfig
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -95,47 +95,3 @@ def rrd_table(store: object, entity: str) -> object:
 
     chunks = store.stream().filter(content=entity, is_static=False).to_chunks()  # type: ignore[attr-defined]
     return pa.concat_tables([pa.Table.from_batches([c.to_record_batch()]) for c in chunks], promote_options="default")
-
-
-@dataclass
-class ForgedRun:
-    """How an insertion with forged tracker fixes ended (:func:`insert_with_forged_fixes`)."""
-
-    state: object  # protocol.messages.DeviceState
-    code: object  # protocol.messages.ReasonCode
-    forged: int  # fixes forged into the estimator
-    rig: object  # the closed bench.lockstep.LockstepRig: its estimator's counters stay readable
-
-
-def insert_with_forged_fixes(offset_x_m: Callable[[int], float], *, every_ticks: int, overrides: dict | None = None,
-                             observe: Callable[[object, bool], None] | None = None, depth_m: float = 0.04,
-                             seed: int = 2, from_depth_m: float = 0.01,
-                             device_config: DeviceConfig | None = None) -> ForgedRun:
-    """A lockstep MPC insertion (the realistic scenario with ``overrides``) to ``depth_m``, into whose
-    estimator, from ``from_depth_m`` on, every ``every_ticks``-th period a tracker fix goes that lies
-    ``offset_x_m(k)`` beside the true tip in x (k: the forged fix's number), as if imaging had sent
-    it. ``observe(rig, forged)`` is called in every period from ``from_depth_m`` on, after the fix."""
-    from bench.lockstep import LockstepRig
-    from protocol.messages import CommandKind, DeviceState
-    from sim.scenario import load_scenario
-
-    rig = LockstepRig(load_scenario("realistic", overrides), "mpc", depth_m, seed=seed, device_config=device_config)
-    forged = ticks = 0
-    try:
-        rig.arm()
-        rig.sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="test")
-        while rig.sup.state is DeviceState.INSERTING:
-            rig.loop.tick()
-            ticks += 1
-            if rig.hw.plant.st.s <= from_depth_m:
-                continue
-            fix = ticks % every_ticks == 0
-            if fix:
-                tip = rig.hw.plant.outputs.tip_m
-                rig.estimator.on_imaging(tip[0] + offset_x_m(forged), tip[1], tip[2], rig.hw.plant.st.time_s)
-                forged += 1
-            if observe is not None:
-                observe(rig, fix)
-        return ForgedRun(rig.sup.state, rig.sup.code, forged, rig)
-    finally:
-        rig.close()
