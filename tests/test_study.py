@@ -18,7 +18,7 @@ FIELDS = {"controller", "depth_mm", "seeds", "seed_list", "mean_mm", "sd_mm", "m
           "mean_abs_lateral_ci95_mm", "p95_lateral_mm", "max_lateral_mm", "cut_path_rms_lateral_mm",
           "cut_path_max_lateral_mm", "cut_path_max_ci95_mm", "cut_path_max_p95_mm", "revolutions", "faults",
           "fault_reasons", "success_rate", "flips", "final_heading_deg", "peak_force_n", "peak_torque_nm",
-          "mpc_solve_p99_ms", "estimate_rest_error_mm"}
+          "mpc_solve_p99_ms", "estimate_rest_error_mm", "reacquisitions", "reacquisitions_refused"}
 
 
 def test_a_lockstep_run_is_a_function_of_its_seed_and_reaches_the_depth() -> None:
@@ -52,7 +52,10 @@ def _run(seed: int, lateral: float, *, state: str = "TARGET_REACHED", reason: st
 
 def test_faulted_runs_are_counted_apart_and_left_out_of_the_accuracy_statistics() -> None:
     runs = [_run(s, 0.1 * (s + 1)) for s in range(4)] + [_run(9, 7.0, state="FAULT", reason="tip off the line")]
+    runs[1].reacquisitions = 2
+    runs[4].reacquisitions_refused = 1  # the tracker refused where the run then faulted: counted all the same
     rec = aggregate(runs)
+    assert rec["reacquisitions"] == 2 and rec["reacquisitions_refused"] == 1
     assert rec["seeds"] == 5 and rec["faults"] == 1 and rec["success_rate"] == pytest.approx(0.8)
     assert rec["fault_reasons"] == {"tip off the line": 1}
     assert rec["max_lateral_mm"] == pytest.approx(0.4)  # the faulted run's 7 mm is not in it
@@ -118,6 +121,7 @@ def test_the_study_writes_the_records_the_table_and_the_figures(tmp_path: Path) 
     assert "p_value_final_vs_mpc" not in mpc
     table = out.with_suffix(".md").read_text()
     assert "| mpc-no-rotation | 25 | 2/2 |" in table
+    assert "| tracker re-acquired (refused) | faults |" in table and "| 0 (0) | - |" in table
     figures = sorted(p.name for p in (tmp_path / "study-plots").iterdir())
     assert figures == ["accuracy_by_depth.png", "fig4_deflection.png", "fig5_heading.png", "fig6_wrench.png",
                        "fig7_mpc_vs_pid.png", "fig8_swing.png"]
