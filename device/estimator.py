@@ -315,15 +315,21 @@ class NeedleEstimator:
         # the outlier gate: the innovation's squared Mahalanobis distance, in the update itself
         r = np.eye(2) * fix.sigma_m**2
         r_gate = np.eye(2) * max(fix.sigma_m, self._cfg.imaging_gate_floor_m) ** 2
-        d2 = self._kalman(h, innovation, r, self._cfg.imaging_gate, r_gate)
-        if d2 > self._cfg.imaging_gate:  # as the kernel decides (a singular covariance: d2 inf)
+        gate = self._cfg.imaging_gate
+        if self.tracker_suspect and self._with_the_row(innovation):
+            # the row the F/T sensor refused goes on: the covariance grew while no fix was fused, and a fix
+            # with the moved tracker that now passes the gate would be fused and the tracker followed
+            gate = 0.0
+        d2 = self._kalman(h, innovation, r, gate, r_gate)
+        if d2 > gate:  # as the kernel decides (a singular covariance: d2 inf)
             self.fixes_gated += 1
             self.gated_in_row += 1
             self._gated.append((innovation, math.sqrt(r_gate[0, 0])))
             if self.gated_in_row == 1 or self.gated_in_row % 10 == 0:
-                logger.warning("tracker fix (%.2f, %.2f) mm gated: %.2f mm from the prediction, d^2 %.1f > %.1f "
-                               "(%d in a row)", fix.x_m * 1e3, fix.y_m * 1e3,
-                               math.hypot(*innovation) * 1e3, d2, self._cfg.imaging_gate, self.gated_in_row)
+                logger.warning("tracker fix (%.2f, %.2f) mm gated: %.2f mm from the prediction, d^2 %.1f > %.1f%s "
+                               "(%d in a row)", fix.x_m * 1e3, fix.y_m * 1e3, math.hypot(*innovation) * 1e3, d2,
+                               self._cfg.imaging_gate, " or with the tracker the F/T sensor refused" if gate == 0.0
+                               else "", self.gated_in_row)
             if not self._reacquire(h, innovation, r, r_gate):
                 return False
         self.gated_in_row = 0
@@ -350,6 +356,8 @@ class NeedleEstimator:
         above ``imaging_reacquire_ft_nis`` on average. Measured (lockstep, the README's estimator section):
         0.1-1.8 with a tracker offset by 1.5-3 mm, 7.6-100 where the stress case's calcification threw the
         tip. Without F/T updates in the row (``use_force_torque`` off) nothing corroborates: not re-acquired.
+        A refused row goes on to the hold: a later fix with it is gated even when it passes the gate (the
+        covariance grows while nothing is fused, and a 2 mm offset then got in and was followed).
         """
         cfg = self._cfg
         k = cfg.imaging_reacquire_after
@@ -390,6 +398,12 @@ class NeedleEstimator:
                        "(path covariance x %.0f; the F/T sensor's mean normalised innovation %.1f)", self.gated_in_row,
                        dx * 1e3, dy * 1e3, lam, self.last_break_ft_nis)
         return True
+
+    def _with_the_row(self, innovation: np.ndarray) -> bool:
+        """True if ``innovation`` lies with this row's gated fixes (within the spread they agree by)."""
+        recent = list(self._gated)
+        mean = np.mean([nu for nu, _sigma in recent], axis=0)
+        return math.hypot(*(innovation - mean)) <= _REACQUIRE_SPREAD_SIGMA * max(sigma for _nu, sigma in recent)
 
     def _ft_sees_a_break(self) -> bool:
         """True if the F/T sensor corroborates this row's break (see :meth:`_reacquire`); logs a refusal once."""

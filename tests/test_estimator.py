@@ -159,13 +159,16 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_se
     insertion (they do not agree with each other). A steady 2.5 mm offset agrees with itself, as a
     bumped probe or a slipped registration would: imaging alone cannot tell it from a needle the tissue
     threw, and without the F/T check it is re-acquired and followed. The F/T sensor, which feels no
-    push, refuses it, and the insertion holds with the cause named. (Scattered by 1.5 mm, about half
-    pass the gate once the filter's covariance has grown without true fixes, and the insertion goes
-    on, re-acquiring none.)"""
+    push, refuses it, and the insertion holds with the cause named. A 2 mm offset from 30 mm (seed 4)
+    is near the gate: while the refused row went on, the filter's covariance grew until its 8th fix
+    passed the gate, was fused and the tracker followed (the true tip 1.9 mm off at 60 mm); a fix with
+    a refused row now goes on gated. (Scattered by 1.5 mm, about half pass the gate once the filter's
+    covariance has grown without true fixes, and the insertion goes on, re-acquiring none.)"""
     outcomes = []
     imaging_alone = _with_estimator(DeviceConfig(), imaging_reacquire_ft_nis=0.0)
-    for forged, config in ((lambda k: 2e-3 if k % 2 else -2e-3, None), (lambda _k: 2.5e-3, None),
-                           (lambda _k: 2.5e-3, imaging_alone)):
+    near_the_gate = {"seed": 4, "depth_m": 0.06, "from_depth_m": 0.03}
+    for forged, config, where in ((lambda k: 2e-3 if k % 2 else -2e-3, None, {}), (lambda _k: 2.5e-3, None, {}),
+                                  (lambda _k: 2.5e-3, imaging_alone, {}), (lambda _k: 2e-3, None, near_the_gate)):
         offsets_mm: list[float] = []
 
         def offset(rig, fix: bool, offsets_mm: list[float] = offsets_mm) -> None:  # noqa: ANN001 - a LockstepRig
@@ -173,9 +176,9 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_se
                 offsets_mm.append((rig.estimator._history[-1][1] - rig.hw.plant.outputs.tip_m[0]) * 1e3)
 
         run = insert_with_forged_fixes(forged, every_ticks=25, overrides={"imaging.rate_hz": 0.0},  # 20 Hz at 500 Hz
-                                       observe=offset, device_config=config)
+                                       observe=offset, device_config=config, **where)
         outcomes.append((run, offsets_mm))
-    (scattered, _), (steady, steady_offsets), (alone, alone_offsets) = outcomes
+    (scattered, _), (steady, steady_offsets), (alone, alone_offsets), (near, near_offsets) = outcomes
     assert scattered.state is DeviceState.HOLD and scattered.rig.estimator.reacquisitions == 0
     assert not scattered.rig.estimator.tracker_suspect  # its fixes never agreed: no F/T decision was asked for
     assert steady.state is DeviceState.HOLD and steady.code is ReasonCode.IMAGING_INCONSISTENT
@@ -186,6 +189,8 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_se
     assert abs(steady_offsets[-1]) < 0.3, steady_offsets[-1]  # the estimate stayed on the true tip
     assert alone.state is DeviceState.TARGET_REACHED and alone.rig.estimator.reacquisitions >= 1  # measured 2
     assert abs(alone_offsets[-1] - 2.5) < 0.3, alone_offsets[-1]  # imaging alone: on the forged track
+    assert near.state is DeviceState.HOLD and near.rig.estimator.reacquisitions == 0
+    assert max(abs(v) for v in near_offsets) < 1.0, near_offsets  # measured 0.58 (no fix fused); 2.2 followed
 
 
 def test_a_re_acquisition_that_the_hold_can_never_follow_is_refused_with_the_fields_named() -> None:
