@@ -354,7 +354,7 @@ class NeedleEstimator:
         a tracker that moved leaves the load where the model has it. So the row is re-acquired only if the
         F/T updates since its first fix disagree with the model too: their normalised innovation (4 dof)
         above ``imaging_reacquire_ft_nis`` on average. Measured (lockstep, the README's estimator section):
-        0.1-1.8 with a tracker offset by 1.5-3 mm, 7.6-100 where the stress case's calcification threw the
+        0.1-1.2 with a tracker offset by 1.5-3 mm, 7.6-100 where the stress case's calcification threw the
         tip. Without F/T updates in the row (``use_force_torque`` off) nothing corroborates: not re-acquired.
         A refused row goes on to the hold: a later fix with it is gated even when it passes the gate (the
         covariance grows while nothing is fused, and a 2 mm offset then got in and was followed).

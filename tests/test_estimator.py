@@ -184,7 +184,7 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_se
     assert steady.state is DeviceState.HOLD and steady.code is ReasonCode.IMAGING_INCONSISTENT
     est = steady.rig.estimator
     assert est.reacquisitions == 0 and est.reacquisitions_refused == 1 and est.tracker_suspect
-    assert est.last_break_ft_nis < 2.0, est.last_break_ft_nis  # measured 0.1-1.8 over offsets of 1.5-3 mm
+    assert est.last_break_ft_nis < 2.0, est.last_break_ft_nis  # measured 0.1-1.2 over offsets of 1.5-3 mm
     assert "the tracker or its registration moved" in steady.rig.sup.snapshot()[1]
     assert abs(steady_offsets[-1]) < 0.3, steady_offsets[-1]  # the estimate stayed on the true tip
     assert alone.state is DeviceState.TARGET_REACHED and alone.rig.estimator.reacquisitions >= 1  # measured 2
