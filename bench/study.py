@@ -188,7 +188,7 @@ def table(records: list[dict[str, object]], scenario: str, seeds: Sequence[int])
         head = f"| {r['controller']} | {r['depth_mm']:.0f} | {r['seeds'] - r['faults']}/{r['seeds']} |"  # type: ignore[operator]
         reacq = f"{r.get('reacquisitions', '-')} ({r.get('reacquisitions_refused', '-')})"
         if "mean_mm" not in r:
-            lines.append(head + " - |" * 14 + f" {solve} | - | - | {reacq} | {faults} |")
+            lines.append(head + " - |" * 11 + f" {solve} | - | - | {reacq} | {faults} |")  # the 11 accuracy columns
             continue
         m, sd = r["mean_mm"], r["sd_mm"]
         ci, pci = r["mean_abs_lateral_ci95_mm"], r["cut_path_max_ci95_mm"]

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from bench.lockstep import Run, run_once
-from bench.study import EVALUATION_SEED_BASE, aggregate, bootstrap_ci, holm, main, paired_p_value
+from bench.study import EVALUATION_SEED_BASE, aggregate, bootstrap_ci, holm, main, paired_p_value, table
 from protocol.stats import percentile
 from sim.scenario import load_scenario
 
@@ -65,6 +65,8 @@ def test_faulted_runs_are_counted_apart_and_left_out_of_the_accuracy_statistics(
     assert 0.1 <= lo < 0.25 < hi <= 0.4
     only_faults = aggregate([_run(1, 3.0, state="HOLD", reason="x")])
     assert only_faults["success_rate"] == 0.0 and "mean_abs_lateral_mm" not in only_faults
+    header, rule, *rows = [line for line in table([rec, only_faults], "x", [1]).splitlines() if line.startswith("|")]
+    assert len(rows) == 2 and {row.count("|") for row in rows} == {header.count("|")} == {rule.count("|")}
 
 
 def test_the_paired_test_sees_a_consistent_difference_and_not_noise() -> None:
