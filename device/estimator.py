@@ -145,7 +145,7 @@ class NeedleEstimator:
         self._last_fix_s = -math.inf
         self.gated_in_row = 0  # fixes the gate rejected since the last it accepted
         self._gated.clear()  # their innovations and gate sigmas, for the re-acquisition
-        self._row_ft_nis: list[float] = []  # the F/T updates' normalised innovations since the row's first
+        self._row_ft_nis = (0.0, 0)  # the F/T updates' normalised innovations since the row's first: sum, count
         self.tracker_suspect = False  # this row's fixes agree, but the F/T sensor sees no break: the tracker moved
         self._axial_bias = 0.0
         self._axial_tared = False
@@ -298,7 +298,8 @@ class NeedleEstimator:
         y = np.array([meas.force_n[0], meas.force_n[1], meas.torque_nm[0], meas.torque_nm[1]])
         d2 = self._kalman(h, y - h @ self.z, self._ft_noise)
         if self.gated_in_row and math.isfinite(d2):  # while the tracker disagrees: does the sensor too?
-            self._row_ft_nis.append(d2)
+            total, count = self._row_ft_nis
+            self._row_ft_nis = (total + d2, count + 1)
 
     def _update_fix(self, fix: _Fix, hx: np.ndarray, hy: np.ndarray) -> bool:
         """Fuse one fix unless the gate rejects it; True if it was fused."""
@@ -334,7 +335,7 @@ class NeedleEstimator:
                 return False
         self.gated_in_row = 0
         self._gated.clear()
-        self._row_ft_nis.clear()
+        self._row_ft_nis = (0.0, 0)
         self.tracker_suspect = False
         return True
 
@@ -407,8 +408,8 @@ class NeedleEstimator:
 
     def _ft_sees_a_break(self) -> bool:
         """True if the F/T sensor corroborates this row's break (see :meth:`_reacquire`); logs a refusal once."""
-        nis, limit = self._row_ft_nis, self._cfg.imaging_reacquire_ft_nis
-        mean_nis = sum(nis) / len(nis) if nis else 0.0
+        (total, count), limit = self._row_ft_nis, self._cfg.imaging_reacquire_ft_nis
+        mean_nis = total / count if count else 0.0
         self.last_break_ft_nis = mean_nis
         if mean_nis > limit:
             return True
@@ -418,7 +419,7 @@ class NeedleEstimator:
             logger.warning("%d tracker fixes agree with each other but the F/T sensor agrees with the model (mean "
                            "normalised innovation %.1f over %d readings, at most %.1f): the tracker or its "
                            "registration moved, not the needle; not re-acquired", self.gated_in_row, mean_nis,
-                           len(nis), limit)
+                           count, limit)
         return False
 
     def _kalman(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, gate: float = math.inf,
