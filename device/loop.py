@@ -192,7 +192,8 @@ class ControlLoop:
         c = self.counters
         self._telemetry.offer(Snapshot(meas, tip, out, state, view.reason, view.code, view.target_depth_m,
                                        c.overruns, c.missed_can_cycles, self._estimator.fixes_gated,
-                                       self._estimator.reacquisitions, view.target_lateral_m))
+                                       self._estimator.reacquisitions, view.target_lateral_m,
+                                       self._estimator.reacquisitions_refused))
         t6 = clock()
         self.phases.add((t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t6 - t1, t6 - t0, interval_error,
                          1.0 if self._late else 0.0))

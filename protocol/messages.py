@@ -207,6 +207,8 @@ class DeviceStatus(Message):
     imaging_gated: int = Field(0, ge=0, description="tracker fixes the filter's outlier gate rejected")
     imaging_reacquired: int = Field(0, ge=0, description="times the filter re-acquired a tracker whose gated fixes "
                                     "agreed with each other (the tip went where the model did not predict)")
+    imaging_reacquire_refused: int = Field(0, ge=0, description="rows of such fixes it refused because the F/T "
+                                           "sensor agreed with the model (the tracker or its registration moved)")
     timing: LoopTiming | None = Field(None, description="phase p99s, refreshed about twice a second")
 
 

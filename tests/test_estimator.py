@@ -11,7 +11,7 @@ import pytest
 from bench.lockstep import LockstepRig
 from device.canbus import Measurements
 from device.config import DeviceConfig, EstimatorConfig
-from protocol.messages import CommandKind, DeviceState, ReasonCode
+from protocol.messages import CommandKind, DeviceState, DeviceStatus, Message, ReasonCode
 from sim.scenario import load_scenario
 from tests.conftest import insert_with_forged_fixes
 
@@ -124,7 +124,7 @@ def test_a_calcification_that_throws_the_tip_is_re_acquired_instead_of_held() ->
     feels the push too, so the filter re-acquires them and the insertion goes on; without the
     re-acquisition it held at 48 mm."""
     from bench.lockstep import run_once
-    from protocol.messages import Event, Message, ReasonCode
+    from protocol.messages import Event
 
     rigs: list[LockstepRig] = []
     alarms: list[Event] = []
@@ -170,15 +170,27 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_se
     for forged, config, where in ((lambda k: 2e-3 if k % 2 else -2e-3, None, {}), (lambda _k: 2.5e-3, None, {}),
                                   (lambda _k: 2.5e-3, imaging_alone, {}), (lambda _k: 2e-3, None, near_the_gate)):
         offsets_mm: list[float] = []
+        refused: list[int] = []  # DeviceStatus.imaging_reacquire_refused, as the state key carries it
 
         def offset(rig, fix: bool, offsets_mm: list[float] = offsets_mm) -> None:  # noqa: ANN001 - a LockstepRig
             if fix:
                 offsets_mm.append((rig.estimator._history[-1][1] - rig.hw.plant.outputs.tip_m[0]) * 1e3)
 
+        def statuses(rig, refused: list[int] = refused) -> None:  # noqa: ANN001 - a LockstepRig
+            publish = rig.node.publish
+
+            def spy(topic: object, msg: Message) -> None:
+                if isinstance(msg, DeviceStatus):
+                    refused.append(msg.imaging_reacquire_refused)
+                publish(topic, msg)
+
+            rig.node.publish = spy  # type: ignore[method-assign]
+
         run = insert_with_forged_fixes(forged, every_ticks=25, overrides={"imaging.rate_hz": 0.0},  # 20 Hz at 500 Hz
-                                       observe=offset, device_config=config, **where)
-        outcomes.append((run, offsets_mm))
-    (scattered, _), (steady, steady_offsets), (alone, alone_offsets), (near, near_offsets) = outcomes
+                                       observe=offset, device_config=config, on_rig=statuses, **where)
+        outcomes.append((run, offsets_mm, refused))
+    (scattered, _, _), (steady, steady_offsets, steady_refused), (alone, alone_offsets, _), (near, near_offsets, _) = \
+        outcomes
     assert scattered.state is DeviceState.HOLD and scattered.rig.estimator.reacquisitions == 0
     assert not scattered.rig.estimator.tracker_suspect  # its fixes never agreed: no F/T decision was asked for
     assert steady.state is DeviceState.HOLD and steady.code is ReasonCode.IMAGING_INCONSISTENT
@@ -186,6 +198,7 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_se
     assert est.reacquisitions == 0 and est.reacquisitions_refused == 1 and est.tracker_suspect
     assert est.last_break_ft_nis < 2.0, est.last_break_ft_nis  # measured 0.1-1.2 over offsets of 1.5-3 mm
     assert "the tracker or its registration moved" in steady.rig.sup.snapshot()[1]
+    assert steady_refused and steady_refused[0] == 0 and steady_refused[-1] == 1  # and the state key says so
     assert abs(steady_offsets[-1]) < 0.3, steady_offsets[-1]  # the estimate stayed on the true tip
     assert alone.state is DeviceState.TARGET_REACHED and alone.rig.estimator.reacquisitions >= 1  # measured 2
     assert abs(alone_offsets[-1] - 2.5) < 0.3, alone_offsets[-1]  # imaging alone: on the forged track
