@@ -149,6 +149,9 @@ class Imaging(_Section):
     latency_ms: float = Field(0.0, ge=0.0, le=1000.0, description="the tracker's latency, as its stamps assume it")
     latency_jitter_ms: float = Field(0.0, ge=0.0, le=1000.0, description="each frame is later by U(0, this) than "
                                      "its stamp says (the stamp's error the device cannot see)")
+    slip_mm: float = Field(0.0, ge=-10.0, le=10.0, description="the tracker's registration slips (a bumped probe): "
+                           "once the tip passes slip_at_depth_mm, every fix lies this far beside it in x")
+    slip_at_depth_mm: float = Field(0.0, ge=0.0, le=300.0)
 
 
 class Template(_Section):

@@ -206,6 +206,23 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_se
     assert max(abs(v) for v in near_offsets) < 1.0, near_offsets  # measured 0.58 (no fix fused); 2.2 followed
 
 
+def test_a_tracker_whose_registration_slips_holds_instead_of_steering_the_needle_off() -> None:
+    """The sim's own tracker (realistic: noise, latency, jitter, outliers) slips its registration by
+    2.5 mm at 20 mm, as a bumped probe would. The F/T sensor feels nothing, so the device refuses the
+    re-acquisition and holds, its estimate still on the true tip. Imaging alone re-acquired twice and
+    steered on: the estimate 2.65 mm from the tip while the device believed it on the line."""
+    from bench.lockstep import run_once
+
+    slipped = load_scenario("realistic", {"imaging.slip_mm": 2.5, "imaging.slip_at_depth_mm": 20.0})
+    held = run_once(slipped, "mpc", 0.05, 1000)
+    assert held.state == "HOLD" and "the tracker or its registration moved" in held.reason, held.reason
+    assert held.reacquisitions == 0 and held.reacquisitions_refused == 1
+    assert math.hypot(*held.estimate_error_mm) < 0.3, held.estimate_error_mm  # measured 0.09 mm
+    followed = run_once(slipped, "mpc", 0.05, 1000, _with_estimator(DeviceConfig(), imaging_reacquire_ft_nis=0.0))
+    assert followed.state == "TARGET_REACHED" and followed.reacquisitions >= 1  # measured 2
+    assert math.hypot(*followed.estimate_error_mm) > 2.0, followed.estimate_error_mm  # measured 2.65 mm
+
+
 def test_a_re_acquisition_that_the_hold_can_never_follow_is_refused_with_the_fields_named() -> None:
     with pytest.raises(ValueError, match="imaging_reacquire_after 10 must be below estimator.imaging_max_rejects 10"):
         EstimatorConfig(imaging_reacquire_after=10)
