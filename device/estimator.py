@@ -143,10 +143,7 @@ class NeedleEstimator:
         self._t_prev: float | None = None
         self._tick = 0
         self._last_fix_s = -math.inf
-        self.gated_in_row = 0  # fixes the gate rejected since the last it accepted
-        self._gated.clear()  # their innovations and gate sigmas, for the re-acquisition
-        self._row_ft_nis = (0.0, 0)  # the F/T updates' normalised innovations since the row's first: sum, count
-        self.tracker_suspect = False  # this row's fixes agree, but the F/T sensor sees no break: the tracker moved
+        self._end_row()
         self._axial_bias = 0.0
         self._axial_tared = False
         self._statics: Statics | None = None
@@ -333,11 +330,19 @@ class NeedleEstimator:
                                else "", self.gated_in_row)
             if not self._reacquire(h, innovation, r, r_gate):
                 return False
-        self.gated_in_row = 0
-        self._gated.clear()
-        self._row_ft_nis = (0.0, 0)
-        self.tracker_suspect = False
+        self._end_row()
         return True
+
+    def _end_row(self) -> None:
+        """A fix was fused (or the filter reset): no row of gated fixes is open."""
+        self.gated_in_row = 0  # fixes the gate rejected since the last it accepted
+        self._gated.clear()  # their innovations and gate sigmas, for the re-acquisition
+        self._row_ft_nis = (0.0, 0)  # the F/T updates' normalised innovations since the row's first: sum, count
+        self.tracker_suspect = False  # this row's fixes agree, but the F/T sensor sees no break: the tracker moved
+
+    def _row_mean(self) -> np.ndarray:
+        """The mean innovation of the row's last gated fixes (``_gated`` keeps ``imaging_reacquire_after``)."""
+        return np.mean([nu for nu, _sigma in self._gated], axis=0)
 
     def _reacquire(self, h: np.ndarray, innovation: np.ndarray, r: np.ndarray, r_gate: np.ndarray) -> bool:
         """After ``imaging_reacquire_after`` gated fixes in a row that agree with each other, fuse the
@@ -364,9 +369,8 @@ class NeedleEstimator:
         k = cfg.imaging_reacquire_after
         if k == 0 or self.gated_in_row < k or math.hypot(*innovation) > cfg.imaging_reacquire_max_m:
             return False
-        recent = list(self._gated)[-k:]
-        mean = np.mean([nu for nu, _sigma in recent], axis=0)
-        if any(math.hypot(*(nu - mean)) > _REACQUIRE_SPREAD_SIGMA * sigma for nu, sigma in recent):
+        mean = self._row_mean()
+        if any(math.hypot(*(nu - mean)) > _REACQUIRE_SPREAD_SIGMA * sigma for nu, sigma in self._gated):
             return False
         if cfg.imaging_reacquire_ft_nis > 0.0 and not self._ft_sees_a_break():
             return False
@@ -402,9 +406,8 @@ class NeedleEstimator:
 
     def _with_the_row(self, innovation: np.ndarray) -> bool:
         """True if ``innovation`` lies with this row's gated fixes (within the spread they agree by)."""
-        recent = list(self._gated)
-        mean = np.mean([nu for nu, _sigma in recent], axis=0)
-        return math.hypot(*(innovation - mean)) <= _REACQUIRE_SPREAD_SIGMA * max(sigma for _nu, sigma in recent)
+        return math.hypot(*(innovation - self._row_mean())) <= \
+            _REACQUIRE_SPREAD_SIGMA * max(sigma for _nu, sigma in self._gated)
 
     def _ft_sees_a_break(self) -> bool:
         """True if the F/T sensor corroborates this row's break (see :meth:`_reacquire`); logs a refusal once."""
