@@ -281,7 +281,7 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
         run.reacquisitions = rig.estimator.reacquisitions
         run.reacquisitions_refused = rig.estimator.reacquisitions_refused
         run.state = sup.state.value
-        run.reason = sup.snapshot()[1]
+        run.reason = sup.view().reason
     finally:
         rig.close()
     run.wall_s = time.perf_counter() - t_wall

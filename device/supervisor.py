@@ -117,16 +117,6 @@ class Supervisor:
         with self._cond:
             return View(self._state, self._reason, self._code, self._target_depth_m, self._target_lateral_m)
 
-    def snapshot(self) -> tuple[DeviceState, str, float | None]:
-        v = self.view()
-        return v.state, v.reason, v.target_depth_m
-
-    @property
-    def lateral_target_m(self) -> tuple[float, float]:
-        """The planned target's (x, y) in the template frame, as the station's insert named it."""
-        with self._cond:
-            return self._target_lateral_m
-
     def drain_events(self) -> list[QueuedEvent]:
         with self._cond:
             events = list(self._events)

@@ -159,7 +159,7 @@ def test_the_station_that_armed_owns_the_robot_and_its_loss_holds_whatever_else_
         refused = s2.send("r1", CommandKind.INSERT, target_depth_m=0.05)
         assert refused.ack is not None and not refused.ack.accepted and "armed by station s1" in refused.ack.detail
         assert s1.send("r1", CommandKind.INSERT, target_depth_m=0.05, target_lateral_m=(0.001, -0.0005)).ok
-        assert rig.sup.state is S.INSERTING and rig.sup.lateral_target_m == pytest.approx((0.001, -0.0005))
+        assert rig.sup.state is S.INSERTING and rig.sup.view().target_lateral_m == pytest.approx((0.001, -0.0005))
         t_lost = time.monotonic()
         t1.undeclare()  # the station that armed goes; s2 and its token remain
         wait_for(lambda: rig.sup.state is S.HOLD, 2, "HOLD on the owner's loss")

@@ -197,7 +197,7 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_se
     est = steady.rig.estimator
     assert est.reacquisitions == 0 and est.reacquisitions_refused == 1 and est.tracker_suspect
     assert est.last_break_ft_nis < 2.0, est.last_break_ft_nis  # measured 0.1-1.2 over offsets of 1.5-3 mm
-    assert "the tracker or its registration moved" in steady.rig.sup.snapshot()[1]
+    assert "the tracker or its registration moved" in steady.rig.sup.view().reason
     assert steady_refused and steady_refused[0] == 0 and steady_refused[-1] == 1  # and the state key says so
     assert abs(steady_offsets[-1]) < 0.3, steady_offsets[-1]  # the estimate stayed on the true tip
     assert alone.state is DeviceState.TARGET_REACHED and alone.rig.estimator.reacquisitions >= 1  # measured 2

@@ -310,7 +310,7 @@ def test_target_reached_is_decided_from_the_encoder_depth() -> None:
         while rig.sup.state is DeviceState.INSERTING:
             rig.loop.tick()
         assert rig.sup.state is DeviceState.TARGET_REACHED
-        assert "(encoder)" in rig.sup.snapshot()[1]
+        assert "(encoder)" in rig.sup.view().reason
         assert rig.hw.plant.st.s >= 0.02 - CONFIG.pid.depth_tolerance_m - 1e-6  # the rail is really there
     finally:
         rig.close()

@@ -35,7 +35,8 @@ def test_normal_insertion_sequence() -> None:
     d = sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
     assert d.accepted and d.state is S.INSERTING
     sup.advance(S.TARGET_REACHED, "depth reached")
-    assert sup.snapshot() == (S.TARGET_REACHED, "depth reached", 0.06)
+    view = sup.view()
+    assert (view.state, view.reason, view.target_depth_m) == (S.TARGET_REACHED, "depth reached", 0.06)
     kinds = [e.kind for e in sup.drain_events()]
     assert kinds == [EventKind.STATE_CHANGE] * 4 and sup.drain_events() == []
 
@@ -51,7 +52,7 @@ def test_abort_is_latched_until_reset() -> None:
     assert sup.state is S.ABORTED
     assert sup.abort("again").detail == "already ABORTED"
     assert sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t").state is S.IDLE
-    assert sup.snapshot()[2] is None
+    assert sup.view().target_depth_m is None
 
 
 def test_refusals_leave_the_state_unchanged() -> None:
@@ -136,8 +137,8 @@ def test_an_insert_target_beyond_half_the_lateral_limit_is_refused() -> None:
     ok = sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="s1", target_lateral_m=(0.001, 0.0))
     assert ok.accepted and sup.state is S.INSERTING
     replan = sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="s1", target_lateral_m=(-0.001, 0.0))
-    assert replan.accepted and sup.state is S.INSERTING and sup.snapshot()[2] == 0.06
-    assert sup.lateral_target_m == (-0.001, 0.0)
+    assert replan.accepted and sup.state is S.INSERTING and sup.view().target_depth_m == 0.06
+    assert sup.view().target_lateral_m == (-0.001, 0.0)
 
 
 class _QuietMaster:
@@ -170,7 +171,7 @@ def test_the_can_watchdog_trips_on_exactly_its_count_of_incomplete_cycles_in_a_r
     assert sup.state is S.INSERTING and dogs.counters.missed_can_cycles == 2 * (limit - 1)
     dogs.check(missing)
     assert sup.state is S.FAULT and sup.code is R.CAN_TIMEOUT
-    assert f"CAN: no PDO 0x181 for {limit} periods" in sup.snapshot()[1]
+    assert f"CAN: no PDO 0x181 for {limit} periods" in sup.view().reason
 
 
 def test_the_robots_can_watchdog_is_three_periods() -> None:
