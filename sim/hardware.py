@@ -412,9 +412,12 @@ class EmulatedHardware:
         if self._publish_imaging is None:
             return
         self.tracker.sample(now_s, tip_m, self.plant.target_m(self.scenario.target.depth_mm * 1e-3))
-        slip = self.scenario.imaging.slip_mm * 1e-3 \
-            if self.plant.st.s * 1e3 >= self.scenario.imaging.slip_at_depth_mm else 0.0
-        for fix in self.tracker.due(now_s):
+        fixes = self.tracker.due(now_s)
+        if not fixes:
+            return
+        imaging = self.scenario.imaging
+        slip = imaging.slip_mm * 1e-3 if self.plant.st.s * 1e3 >= imaging.slip_at_depth_mm else 0.0
+        for fix in fixes:
             x, y, z = fix.tip_m
             x += slip  # a registration that slipped moves every fix, whatever the tip does
             t_ns = time.time_ns()
