@@ -190,10 +190,12 @@ class ControlLoop:
             self._sup.stop_sent()
         t5 = clock()
         c = self.counters
-        self._telemetry.offer(Snapshot(meas, tip, out, state, view.reason, view.code, view.target_depth_m,
-                                       c.overruns, c.missed_can_cycles, self._estimator.fixes_gated,
-                                       self._estimator.reacquisitions, view.target_lateral_m,
-                                       self._estimator.reacquisitions_refused))
+        est = self._estimator
+        self._telemetry.offer(Snapshot(
+            meas=meas, tip=tip, out=out, state=state, reason=view.reason, reason_code=view.code,
+            target_depth_m=view.target_depth_m, overruns=c.overruns, missed_can_cycles=c.missed_can_cycles,
+            imaging_gated=est.fixes_gated, imaging_reacquired=est.reacquisitions,
+            target_lateral_m=view.target_lateral_m, imaging_reacquire_refused=est.reacquisitions_refused))
         t6 = clock()
         self.phases.add((t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t6 - t1, t6 - t0, interval_error,
                          1.0 if self._late else 0.0))

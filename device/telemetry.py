@@ -79,7 +79,7 @@ class Publisher(Protocol):
     def rejected(self) -> int: ...
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Snapshot:
     """One period's values, as the control thread left them (nothing in it is mutated afterwards)."""
 

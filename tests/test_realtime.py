@@ -215,8 +215,9 @@ def _snapshot(depth: float) -> Snapshot:
     meas = Measurements()
     meas.rail.position = depth
     meas.t_ns = time.time_ns()
-    return Snapshot(meas, TipEstimate(0.0, 0.0, depth, 0.0, 0.0, "encoders"), ControlOutput(0.0, 0.0, "idle", 0.0),
-                    DeviceState.IDLE, "", ReasonCode.NONE, None, 0, 0)
+    return Snapshot(meas=meas, tip=TipEstimate(0.0, 0.0, depth, 0.0, 0.0, "encoders"),
+                    out=ControlOutput(0.0, 0.0, "idle", 0.0), state=DeviceState.IDLE, reason="",
+                    reason_code=ReasonCode.NONE, target_depth_m=None, overruns=0, missed_can_cycles=0)
 
 
 def test_telemetry_is_latest_wins_never_drops_events_and_waits_for_the_gate() -> None:
