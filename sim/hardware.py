@@ -415,8 +415,7 @@ class EmulatedHardware:
         fixes = self.tracker.due(now_s)
         if not fixes:
             return
-        imaging = self.scenario.imaging
-        slip = imaging.slip_mm * 1e-3 if self.plant.st.s * 1e3 >= imaging.slip_at_depth_mm else 0.0
+        slip = self.scenario.imaging.slip_at_m(self.plant.st.s)
         for fix in fixes:
             x, y, z = fix.tip_m
             x += slip  # a registration that slipped moves every fix, whatever the tip does

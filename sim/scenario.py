@@ -152,6 +152,17 @@ class Imaging(_Section):
     slip_mm: float = Field(0.0, ge=-10.0, le=10.0, description="the tracker's registration slips (a bumped probe): "
                            "once the tip passes slip_at_depth_mm, every fix lies this far beside it in x")
     slip_at_depth_mm: float = Field(0.0, ge=0.0, le=300.0)
+    slip_over_mm: float = Field(0.0, ge=0.0, le=300.0, description="the slip grows in proportion to the depth over "
+                                "this much insertion from slip_at_depth_mm (a registration that creeps: each fix "
+                                "moves a little); 0: all at once")
+
+    def slip_at_m(self, depth_m: float) -> float:
+        """The registration's slip (x, m) once the tip is at ``depth_m``."""
+        into_mm = depth_m * 1e3 - self.slip_at_depth_mm
+        if into_mm < 0.0:
+            return 0.0
+        share = min(into_mm / self.slip_over_mm, 1.0) if self.slip_over_mm > 0.0 else 1.0
+        return self.slip_mm * 1e-3 * share
 
 
 class Template(_Section):

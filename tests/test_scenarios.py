@@ -129,3 +129,13 @@ def test_forces_from_a_file_without_an_insertion_is_refused(tmp_path: Path) -> N
         forces_from_session(tmp_path / "empty.mcap")
     with pytest.raises(ScenarioError, match="cannot read"):
         forces_from_session(tmp_path / "missing.mcap")
+
+
+def test_a_creeping_registration_grows_in_proportion_to_the_depth_and_a_slip_comes_at_once() -> None:
+    creep = load_scenario("realistic", {"imaging.slip_mm": 1.0, "imaging.slip_at_depth_mm": 30.0,
+                                        "imaging.slip_over_mm": 20.0}).imaging
+    assert [creep.slip_at_m(d * 1e-3) * 1e3 for d in (0.0, 29.9, 30.0, 40.0, 45.0, 50.0, 90.0)] == \
+        pytest.approx([0.0, 0.0, 0.0, 0.5, 0.75, 1.0, 1.0])
+    step = load_scenario("realistic", {"imaging.slip_mm": -2.0, "imaging.slip_at_depth_mm": 20.0}).imaging
+    assert [step.slip_at_m(d * 1e-3) * 1e3 for d in (19.9, 20.0, 60.0)] == pytest.approx([0.0, -2.0, -2.0])
+    assert load_scenario("realistic").imaging.slip_at_m(0.05) == 0.0  # shipped worlds: the tracker stays put
