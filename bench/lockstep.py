@@ -109,6 +109,7 @@ class Run:
     compute_s: list[float] = field(default_factory=list)
     reacquisitions: int = 0  # the estimator re-acquired the tracker (a break the F/T sensor corroborated)
     reacquisitions_refused: int = 0  # rows of agreeing fixes it refused, the F/T sensor agreeing with the model
+    registration_shift_mm: float = 0.0  # the most the template hole's estimate moved once the watch began
     state: str = ""
     reason: str = ""
     wall_s: float = 0.0
@@ -280,6 +281,7 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
         run.compute_s = rig.node.compute_s
         run.reacquisitions = rig.estimator.reacquisitions
         run.reacquisitions_refused = rig.estimator.reacquisitions_refused
+        run.registration_shift_mm = rig.estimator.registration_shift_m * 1e3
         run.state = sup.state.value
         run.reason = sup.view().reason
     finally:

@@ -177,6 +177,15 @@ class EstimatorConfig(_Section):
                                             "it agrees with the model) over the gated row above this, or the "
                                             "tracker (a moved probe, a slipped registration) is not re-acquired: "
                                             "HOLD (0: imaging alone decides)")
+    registration_watch_m: float = Field(2.5e-4, ge=0.0, le=0.01, description="the template's hole cannot move: "
+                                        "once the tip is past registration_watch_from_depth_m with the tracker fused, "
+                                        "an estimate of the hole that moves more than this from where it stood there "
+                                        "means the tracker's registration is creeping (each fix inside the gate): "
+                                        "HOLD (IMAGING_INCONSISTENT) until the next insertion from the skin "
+                                        "(0: off)")
+    registration_watch_from_depth_m: float = Field(0.02, ge=0.0, le=0.3, description="where the hole's estimate "
+                                                   "has settled and the watch takes its reference (and as far "
+                                                   "again past each re-acquisition of the tracker)")
     ft_force_sigma_n: float = Field(0.02, gt=0.0, le=1.0, description="F/T force: noise plus the model's force error")
     ft_torque_sigma_nm: float = Field(0.002, gt=0.0, le=0.1, description="F/T moment: noise plus model error")
     ft_bias_walk_n_per_sqrt_s: float = Field(0.004, ge=0.0, le=1.0, description="bias drift (0.03 N/sqrt(min))")

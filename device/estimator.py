@@ -143,6 +143,10 @@ class NeedleEstimator:
         self._t_prev: float | None = None
         self._tick = 0
         self._last_fix_s = -math.inf
+        self._guide_ref: np.ndarray | None = None  # the hole's estimate where the registration watch started
+        self._watch_from_m = self._cfg.registration_watch_from_depth_m  # the depth it starts from
+        self.registration_shift_m = 0.0  # the most the hole's estimate has moved from there
+        self.registration_moved_m = 0.0  # how far it had moved when the watch tripped (0: not tripped)
         self._end_row()
         self._axial_bias = 0.0
         self._axial_tared = False
@@ -248,12 +252,49 @@ class NeedleEstimator:
         for fix in fixes:
             if self._update_fix(fix, hx, hy):
                 self._last_fix_s = max(self._last_fix_s, fix.imaged_at_s)
+        if fixes:
+            self._watch_registration(s)
         if not (np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.P))):
             self.divergences += 1
             logger.error("the needle-state filter diverged at depth %.2f mm: reset to its prior", s * 1e3)
             self.reset()
             return TipEstimate(0.0, 0.0, max(s, 0.0), 0.0, 0.0, "encoders", valid=False)
         return self._estimate(st, meas, hx, hy, c, sn, fb_eff, f_w, now_s)
+
+    def _watch_registration(self, s: float) -> None:
+        """Trip :attr:`registration_moved_m` if the template hole's estimate moved since the watch began.
+
+        A tracker whose registration creeps (a probe pressed aside, a frame that slides) moves each fix
+        a little: every one passes the gate, and the filter follows it as any Kalman filter follows its
+        measurement, so the controller steers the real tip off by the creep. The encoders and the F/T
+        sensor do not follow it, and the state the filter reconciles them with is the template's hole:
+        fixed on the robot, so its estimate moves little once the first centimetres are cut (at most
+        0.17 mm after 20 mm where nothing moved, ``python -m bench.registration_watch``), but under a
+        creeping tracker it moves with a share of the creep (about a quarter). The watch takes the
+        hole's estimate as its reference once the tip passes ``registration_watch_from_depth_m`` with
+        fixes fused, and trips when it has moved more than ``registration_watch_m`` from there (0:
+        measured in :attr:`registration_shift_m`, never tripped); it stays tripped until :meth:`reset`.
+        A re-acquisition (the F/T sensor corroborated a break of the model, which a creeping tracker
+        never gives) starts the watch again ``registration_watch_from_depth_m`` further on: the tissue
+        that threw the needle goes on pushing it, unmodelled, and the filter explains part of that
+        with the hole (0.17-0.18 mm after the re-acquisition in one stress run). Called after periods
+        that brought tracker fixes. It cannot tell which moved, the tracker or the template, and either
+        way the tracker's frame no longer matches the robot's.
+        """
+        cfg = self._cfg
+        if s < self._watch_from_m or self._last_fix_s == -math.inf:
+            return
+        guide = self.z[self._ig:self._ig + 2]
+        if self._guide_ref is None:
+            self._guide_ref = guide.copy()
+            return
+        moved = math.hypot(*(guide - self._guide_ref))
+        self.registration_shift_m = max(self.registration_shift_m, moved)
+        if cfg.registration_watch_m > 0.0 and moved > cfg.registration_watch_m and not self.registration_moved_m:
+            self.registration_moved_m = moved
+            logger.warning("the template hole's estimate moved %.3f mm since %.1f mm of depth (at most %.3f): the "
+                           "tracker's registration is creeping, or the template moved", moved * 1e3,
+                           self._watch_from_m * 1e3, cfg.registration_watch_m * 1e3)
 
     def _predict(self, st: Statics, s: float, dt: float, c: float, sn: float, fb_eff: float, cutting: bool) -> None:
         n, cfg, length = self.n, self._cfg, self.model.length_m
@@ -399,6 +440,11 @@ class NeedleEstimator:
         # the fixes still in flight were imaged along the old track: compare them with the corrected one
         self._history = deque(((t, px + dx, py + dy) for t, px, py in self._history), maxlen=self._history.maxlen)
         self.reacquisitions += 1
+        # the model broke (the F/T sensor corroborated it), and the correction and what follows it move the hole's
+        # estimate too: the registration watch starts again further on (a tracker that creeps is never re-acquired)
+        self._guide_ref = None
+        self.registration_shift_m = 0.0
+        self._watch_from_m = (self._s_prev or 0.0) + cfg.registration_watch_from_depth_m
         logger.warning("tracker re-acquired after %d gated fixes that agree: the estimate moved (%+.2f, %+.2f) mm "
                        "(path covariance x %.0f; the F/T sensor's mean normalised innovation %.1f)", self.gated_in_row,
                        dx * 1e3, dy * 1e3, lam, self.last_break_ft_nis)

@@ -178,6 +178,10 @@ class ControlLoop:
                 "moved" if self._estimator.tracker_suspect else ""
             self._sup.hold(f"{self._estimator.gated_in_row} tracker fixes in a row disagree with the model{suspect}",
                            R.IMAGING_INCONSISTENT)
+        if self._estimator.registration_moved_m:
+            self._sup.hold(f"the template hole's estimate moved {self._estimator.registration_moved_m * 1e3:.2f} mm "
+                           "while the tracker was fused: its registration is creeping (or the template moved); "
+                           "re-register before a new insertion", R.IMAGING_INCONSISTENT)
         t3 = clock()
         out = self._control(self._sup.view(), meas, tip)
         t4 = clock()
@@ -195,7 +199,8 @@ class ControlLoop:
             meas=meas, tip=tip, out=out, state=state, reason=view.reason, reason_code=view.code,
             target_depth_m=view.target_depth_m, overruns=c.overruns, missed_can_cycles=c.missed_can_cycles,
             imaging_gated=est.fixes_gated, imaging_reacquired=est.reacquisitions,
-            target_lateral_m=view.target_lateral_m, imaging_reacquire_refused=est.reacquisitions_refused))
+            target_lateral_m=view.target_lateral_m, imaging_reacquire_refused=est.reacquisitions_refused,
+            imaging_registration_shift_m=est.registration_shift_m))
         t6 = clock()
         self.phases.add((t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t6 - t1, t6 - t0, interval_error,
                          1.0 if self._late else 0.0))

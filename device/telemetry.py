@@ -96,6 +96,7 @@ class Snapshot:
     imaging_reacquired: int = 0
     target_lateral_m: tuple[float, float] = (0.0, 0.0)  # the planned target's (x, y), template frame
     imaging_reacquire_refused: int = 0
+    imaging_registration_shift_m: float = 0.0
 
 
 class PhaseLog:
@@ -210,7 +211,7 @@ class TelemetryBuilder:
             overruns=snap.overruns, missed_can_cycles=snap.missed_can_cycles, rejected_messages=node.rejected,
             telemetry_dropped=self.dropped, imaging_gated=snap.imaging_gated,
             imaging_reacquired=snap.imaging_reacquired, imaging_reacquire_refused=snap.imaging_reacquire_refused,
-            timing=self._timing,
+            imaging_registration_shift_m=snap.imaging_registration_shift_m, timing=self._timing,
         ))
         gate()
         node.publish(Topic.CONTROLLER, ControllerStatus(

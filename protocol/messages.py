@@ -209,6 +209,10 @@ class DeviceStatus(Message):
                                     "agreed with each other (the tip went where the model did not predict)")
     imaging_reacquire_refused: int = Field(0, ge=0, description="rows of such fixes it refused because the F/T "
                                            "sensor agreed with the model (the tracker or its registration moved)")
+    imaging_registration_shift_m: float = Field(0.0, ge=0.0, description="the most the template hole's estimate "
+                                                "moved while the tracker was fused in this insertion (since the "
+                                                "last re-acquisition): the device holds beyond its "
+                                                "estimator.registration_watch_m (a creeping registration)")
     timing: LoopTiming | None = Field(None, description="phase p99s, refreshed about twice a second")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -113,6 +114,22 @@ def test_an_accurate_tracker_is_not_gated_for_the_models_own_error() -> None:
     assert held.state == "HOLD" and "disagree with the model" in held.reason
 
 
+def _published(field: str, into: list[object]) -> Callable[[LockstepRig], None]:
+    """An ``on_rig`` hook that keeps ``field`` of every DeviceStatus the rig's device publishes, in order."""
+
+    def hook(rig: LockstepRig) -> None:
+        publish = rig.node.publish
+
+        def spy(topic: object, msg: Message) -> None:
+            if isinstance(msg, DeviceStatus):
+                into.append(getattr(msg, field))
+            publish(topic, msg)
+
+        rig.node.publish = spy  # type: ignore[method-assign]
+
+    return hook
+
+
 def _with_estimator(cfg: DeviceConfig, **fields: object) -> DeviceConfig:
     """``cfg`` with these estimator fields changed."""
     return cfg.model_copy(update={"estimator": cfg.estimator.model_copy(update=fields)})
@@ -176,18 +193,9 @@ def test_scattered_outliers_are_never_re_acquired_and_a_steady_jump_the_force_se
             if fix:
                 offsets_mm.append((rig.estimator._history[-1][1] - rig.hw.plant.outputs.tip_m[0]) * 1e3)
 
-        def statuses(rig, refused: list[int] = refused) -> None:  # noqa: ANN001 - a LockstepRig
-            publish = rig.node.publish
-
-            def spy(topic: object, msg: Message) -> None:
-                if isinstance(msg, DeviceStatus):
-                    refused.append(msg.imaging_reacquire_refused)
-                publish(topic, msg)
-
-            rig.node.publish = spy  # type: ignore[method-assign]
-
         run = insert_with_forged_fixes(forged, every_ticks=25, overrides={"imaging.rate_hz": 0.0},  # 20 Hz at 500 Hz
-                                       observe=offset, device_config=config, on_rig=statuses, **where)
+                                       observe=offset, device_config=config,
+                                       on_rig=_published("imaging_reacquire_refused", refused), **where)
         outcomes.append((run, offsets_mm, refused))
     (scattered, _, _), (steady, steady_offsets, steady_refused), (alone, alone_offsets, _), (near, near_offsets, _) = \
         outcomes
@@ -221,6 +229,28 @@ def test_a_tracker_whose_registration_slips_holds_instead_of_steering_the_needle
     followed = run_once(slipped, "mpc", 0.05, 1000, _with_estimator(DeviceConfig(), imaging_reacquire_ft_nis=0.0))
     assert followed.state == "TARGET_REACHED" and followed.reacquisitions >= 1  # measured 2
     assert math.hypot(*followed.estimate_error_mm) > 2.0, followed.estimate_error_mm  # measured 2.65 mm
+
+
+def test_a_registration_that_creeps_holds_before_the_needle_is_steered_far_off() -> None:
+    """A registration that creeps 2 mm over 30-60 mm of insertion moves each fix a little: every one
+    passes the gate, and the filter follows it. The template's hole cannot move, and its estimate does
+    (about a quarter of the creep): the watch holds, at 57.7 mm with the true tip 0.64 mm off the line
+    (realistic, seed 1001, 70 mm). Without the watch the controller steered the real tip to 1.25 mm
+    off the target while the device believed it on the line."""
+    from bench.lockstep import run_once
+
+    shifts: list[float] = []  # DeviceStatus.imaging_registration_shift_m, as the state key carries it
+    creeping = load_scenario("realistic", {"imaging.slip_mm": 2.0, "imaging.slip_at_depth_mm": 30.0,
+                                           "imaging.slip_over_mm": 30.0})
+    held = run_once(creeping, "mpc", 0.07, 1001, on_rig=_published("imaging_registration_shift_m", shifts))
+    limit_mm = DeviceConfig().estimator.registration_watch_m * 1e3
+    assert held.state == "HOLD" and "registration is creeping" in held.reason, held.reason
+    assert held.registration_shift_mm > limit_mm
+    assert shifts[0] == 0.0 and shifts[-1] * 1e3 == pytest.approx(held.registration_shift_mm)
+    assert shifts == sorted(shifts)  # the most it moved, never less
+    assert held.lateral_mm < 0.9, held.error_mm  # the true tip at the hold: measured 0.64 mm
+    followed = run_once(creeping, "mpc", 0.07, 1001, _with_estimator(DeviceConfig(), registration_watch_m=0.0))
+    assert followed.state == "TARGET_REACHED" and followed.lateral_mm > 1.0, followed.error_mm  # measured 1.25
 
 
 def test_a_re_acquisition_that_the_hold_can_never_follow_is_refused_with_the_fields_named() -> None:
