@@ -13,6 +13,7 @@ import hashlib
 import logging
 import math
 import os
+import platform
 import subprocess
 import tempfile
 import time
@@ -379,6 +380,13 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     ), cost_fn
 
 
+# gcc 12.2's loop vectoriser with AVX-512 (an AMD EPYC that has it, -march=native or x86-64-v4, at -O2 and -O3)
+# miscompiles the generated half-turn candidates: 7 steps of rotation instead of 6 (tests/test_mpc.py caught it;
+# -fno-tree-loop-vectorize, AVX2 or -mno-avx512f give 6). The RTI step came out the same to the bit either way
+# on 300 recorded solves. Without AVX-512 the code is the same on every machine that has AVX2 and FMA.
+_NO_AVX512 = ("-mno-avx512f",) if platform.machine() in ("x86_64", "AMD64") else ()
+
+
 def _cache_dir(mpc: MpcConfig) -> Path:
     if mpc.cache_dir:
         return Path(mpc.cache_dir).expanduser()
@@ -400,7 +408,7 @@ def compile_functions(fns: list[ca.Function], mpc: MpcConfig) -> list[ca.Functio
         for fn in fns:
             gen.add(fn)
         gen.generate(f"{tmp}/")
-        flags = ["-O3", "-march=native", "-fPIC", "-shared"]
+        flags = ["-O3", "-march=native", *_NO_AVX512, "-fPIC", "-shared"]
         digest = hashlib.sha256(src.read_bytes() + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()
         cache = _cache_dir(mpc)
         lib = cache / f"pin_mpc_rti_{digest[:20]}.so"
