@@ -8,9 +8,14 @@ prints, from the device's own state key (``DeviceStatus.timing``, the p99 of eac
 1000 periods, sampled through the run and the worst window kept), the phases of a period: SYNC to
 the last PDO, checks, estimate, control, command, publish (the hand-off), the device's own work and
 the whole tick; the late periods and CAN misses over the run; the sim's SYNC answer time (its log);
-and each process's CPU share (from /proc). ``--burner`` adds a process that burns one core
-(``python -c 'while True: pass'``), the issue's loaded case. The CPU model is printed first: figures
-from one machine do not hold on another.
+each process's CPU share (from /proc) and the host's steal time over the run (the time the
+hypervisor took the vCPUs away, in % of the two: these VMs lose 0-20 %, and that moves every figure
+here); and, with the MPC, its whole step in this real closed loop: the ``compute_time_s`` of every
+solve the device published on its controller key during the run (the step on the solver's thread,
+as ``bench.mpc_timing`` times it in lockstep). The controller key's payloads are kept as bytes while
+the stack runs and decoded after it, so the bench adds no decoding to the two cores it measures.
+``--burner`` adds a process that burns one core (``python -c 'while True: pass'``), the issue's
+loaded case. The CPU model is printed first: figures from one machine do not hold on another.
 """
 
 from __future__ import annotations
@@ -38,7 +43,10 @@ from bench.stack import (
     zenoh_config,
 )
 from monitor.operator import Operator
-from protocol.messages import CommandKind, DeviceState, LoopTiming
+from protocol import codec, keys
+from protocol.messages import CommandKind, ControllerStatus, DeviceState, LoopTiming
+from protocol.runtime import host_steal_s
+from protocol.stats import percentile
 
 
 def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) -> dict[str, object]:
@@ -60,8 +68,12 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) ->
                      10, "ARMED")
             start_state = states.last
             op.send("r1", CommandKind.INSERT, target_depth_m=0.1)
+            raw: list[bytes] = []
+            ctrl = router.declare_subscriber(keys.topic_key("r1", keys.Topic.CONTROLLER),
+                                             lambda sample: raw.append(sample.payload.to_bytes()))
             pids = {name: p.pid for name, p in procs.procs.items()}
             cpu0 = {name: cpu_seconds(pid, children=True) for name, pid in pids.items()}
+            steal0 = host_steal_s()
             t0 = time.monotonic()
             worst: LoopTiming | None = None
             while time.monotonic() - t0 < seconds:
@@ -71,6 +83,8 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) ->
                                                                              timing.work_s > worst.work_s):
                     worst = timing
             elapsed = time.monotonic() - t0
+            steal = (host_steal_s() - steal0) / elapsed / (os.cpu_count() or 1)
+            ctrl.undeclare()
             cpu = {name: (cpu_seconds(pid, children=True) - cpu0[name]) / elapsed for name, pid in pids.items()}
             last = states.last
             op.close()
@@ -79,10 +93,12 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) ->
             procs.stop("sim")
             sim_answer = next((line.split("SYNC answer: ", 1)[1] for line in procs.log("sim").splitlines()
                                if "SYNC answer: " in line), "not logged")
+            solves = [m.compute_time_s for m in (codec.decode(ControllerStatus, b) for b in raw) if m.iterations >= 1]
             return {"state": last.state.value, "reason": last.reason, "timing": last.timing, "worst": worst,
                     "overruns": last.overruns - start_state.overruns, "periods": last.seq - start_state.seq,
                     "missed": last.missed_can_cycles - start_state.missed_can_cycles,
-                    "dropped": last.telemetry_dropped, "cpu": cpu, "sim_answer": sim_answer}
+                    "dropped": last.telemetry_dropped, "cpu": cpu, "sim_answer": sim_answer,
+                    "solves": solves, "steal": steal}
         finally:
             if burn is not None:
                 burn.kill()
@@ -116,8 +132,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  p99 per phase, last window:  {_ms(r['timing'])}")  # type: ignore[arg-type]
         print(f"  p99 per phase, worst window: {_ms(r['worst'])}")  # type: ignore[arg-type]
         print(f"  sim SYNC answer: {r['sim_answer']}")
+        solves = [t * 1e3 for t in r["solves"]]  # type: ignore[attr-defined]
+        if solves:
+            print(f"  MPC step (solver's thread), {len(solves)} solves: p50 {percentile(solves, 0.5):.3f}, p90 "
+                  f"{percentile(solves, 0.9):.3f}, p99 {percentile(solves, 0.99):.3f}, max {max(solves):.3f} ms")
         cpu = r["cpu"]
-        print("  CPU share of one core: " + ", ".join(f"{k} {v * 100:.0f} %" for k, v in cpu.items()))  # type: ignore[union-attr]
+        print("  CPU share of one core: " + ", ".join(f"{k} {v * 100:.0f} %" for k, v in cpu.items())  # type: ignore[union-attr]
+              + f"; the host's steal {r['steal'] * 100:.1f} % of the vCPUs")
     return 0
 
 
