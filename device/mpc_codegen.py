@@ -542,5 +542,48 @@ def compiled_rti(config: DeviceConfig) -> Compiled:
         fns = [fn, cost_fn, maps_function(config.needle), prepare_function(config),
                candidates_function(config, cost_fn)]
         compiled = compile_functions(fns, mpc) if mpc.codegen else fns
+        if mpc.codegen:
+            check_compiled(config, fns, compiled)
         _BUILT[key] = Compiled(*compiled, symbolic=fn)
     return _BUILT[key]
+
+
+def check_compiled(config: DeviceConfig, originals: list[ca.Function], compiled: list[ca.Function]) -> None:
+    """Evaluate each compiled function and its CasADi original on one realistic set of inputs (a solve at 20
+    mm, 0.3 mm off the line, the bevel half turned) and refuse a build whose results differ.
+
+    The C compiler is part of the controller: gcc 12.2 with AVX-512 compiled the half-turn candidates
+    wrong (7 rotation steps instead of 6) while every other function came out right. This runs once per
+    process and configuration, before the first solve.
+
+    Raises:
+        ControllerError: Naming the function and the largest difference.
+    """
+    rti, cost, maps, prepare, candidates = originals
+    lay = Layout(config.needle.modes, config.mpc.horizon_steps)
+    rows = NeedleModel(config.needle).geometry_table.stacked(MAP_COLUMNS)
+    s0 = 0.02
+    map_in = np.concatenate([rows[len(rows) // 8], rows[len(rows) // 6], [0.5]])
+    params = np.zeros(lay.n_params)
+    params[:2 * lay.n_maps] = np.asarray(maps(map_in)).ravel()
+    scalars = {"s0": s0, "s1": s0 + 0.01, "bevel_force": config.needle.bevel_force_n, "ref_x": 3e-4, "ref_y": -2e-4,
+               "target_depth": 0.06, "v_ref": 2e-3, "v_prev": 2e-3, "lookahead": 0.03,
+               "damping": config.mpc.step_damping, "rotation_price": 1.0}
+    for name, value in scalars.items():
+        params[lay.scalar(name)] = value
+    prev = np.concatenate([np.tile([2e-3, 0.5], lay.horizon), np.zeros(2 * lay.nu)])
+    q = np.array([1.0, 2e-3, 0.5, 2e-3, 0.5, config.limits.max_rotation_speed_rad_s, s0])
+    x0 = np.concatenate([[s0, math.pi / 2], np.full(lay.nx - 2, 1e-6)])
+    u, lam_x, lam_a, lbu, ubu, lba, uba, _s_end = (np.asarray(v).ravel() for v in prepare(prev, q))
+    inputs = {"pin_mpc_rti": (x0, u, params, lbu, ubu, lba, uba, lam_x, lam_a), "pin_mpc_cost": (x0, u, params),
+              "pin_mpc_maps": (map_in,), "pin_mpc_prepare": (prev, q), "pin_mpc_candidates": (x0, u, params)}
+    for original, built in zip(originals, compiled, strict=True):
+        args = inputs[original.name()]
+        want, got = original.call(list(args)), built.call(list(args))
+        for i, (a, b) in enumerate(zip(want, got, strict=True)):
+            a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+            if not np.allclose(a, b, rtol=1e-9, atol=1e-12, equal_nan=True):
+                worst = float(np.max(np.abs(a - b)))
+                raise ControllerError(f"the compiled MPC's {original.name()} (output {original.name_out(i)}) differs "
+                                      f"from its CasADi original by up to {worst:.3g}: the C compiler built it "
+                                      "wrong; set mpc.codegen = false or use another compiler")

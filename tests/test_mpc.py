@@ -404,3 +404,22 @@ def test_the_candidates_are_the_shifted_plan_and_the_two_half_turns_with_their_c
     assert len(set(np.round(costs, 12))) == 3  # three different plans
     solver.run()
     np.testing.assert_allclose(solver.cost_new[0], solver.cost_of(solver.U_new.copy()), rtol=1e-12)
+
+
+def test_a_compiled_mpc_that_differs_from_its_casadi_original_is_refused_at_build() -> None:
+    """gcc 12.2 with AVX-512 built the half-turn candidates wrong (7 rotation steps instead of 6): the build
+    is checked against the CasADi originals once, before the first solve, and a difference is refused."""
+    from device.errors import ControllerError
+    from device.mpc_codegen import build_function, candidates_function, check_compiled, maps_function, prepare_function
+
+    lim = CONFIG.limits
+    rti, cost = build_function(CONFIG.needle, CONFIG.mpc, v_max=lim.max_insertion_speed_m_s,
+                               w_max=lim.max_rotation_speed_rad_s)
+    originals = [rti, cost, maps_function(CONFIG.needle), prepare_function(CONFIG), candidates_function(CONFIG, cost)]
+    check_compiled(CONFIG, originals, originals)  # the same functions: accepted
+    x0, u, p = (ca.MX.sym(n, originals[4].size1_in(i)) for i, n in enumerate(("x0", "U", "P")))
+    costs, turns = originals[4](x0, u, p)
+    wrong = ca.Function("pin_mpc_candidates", [x0, u, p], [costs, turns + 1e-6])  # one turn plan off by 1e-6 rad/s
+    refused = r"pin_mpc_candidates \(output turns\) differs from its CasADi original by up to 1e-06"
+    with pytest.raises(ControllerError, match=refused):
+        check_compiled(CONFIG, originals, [*originals[:4], wrong])
