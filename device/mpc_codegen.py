@@ -550,7 +550,7 @@ def compiled_rti(config: DeviceConfig) -> Compiled:
 
 def check_compiled(config: DeviceConfig, originals: list[ca.Function], compiled: list[ca.Function]) -> None:
     """Evaluate each compiled function and its CasADi original on one realistic set of inputs (a solve at 20
-    mm, 0.3 mm off the line, the bevel half turned) and refuse a build whose results differ.
+    mm, the target 0.36 mm off the line, the bevel turned a quarter) and refuse a build whose results differ.
 
     The C compiler is part of the controller: gcc 12.2 with AVX-512 compiled the half-turn candidates
     wrong (7 rotation steps instead of 6) while every other function came out right. This runs once per
@@ -559,7 +559,7 @@ def check_compiled(config: DeviceConfig, originals: list[ca.Function], compiled:
     Raises:
         ControllerError: Naming the function and the largest difference.
     """
-    rti, cost, maps, prepare, candidates = originals
+    _rti, _cost, maps, prepare, _candidates = originals
     lay = Layout(config.needle.modes, config.mpc.horizon_steps)
     rows = NeedleModel(config.needle).geometry_table.stacked(MAP_COLUMNS)
     s0 = 0.02
