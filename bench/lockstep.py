@@ -200,6 +200,14 @@ TRACE_FIELDS = ("depth_mm", "x_mm", "y_mm", "heading_x_deg", "heading_y_deg", "p
 CUT_PATH_BIN_M = 5e-4  # the cut path is sampled once per this much depth
 
 
+def parse_seeds(text: str) -> list[int]:
+    """Seeds from a bench's command line: a range ``1000-1015`` (both ends included) or a list ``2,3,4``."""
+    if "-" in text:
+        first, last = (int(v) for v in text.split("-"))
+        return list(range(first, last + 1))
+    return [int(v) for v in text.split(",")]
+
+
 def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
              device_config: DeviceConfig | None = None, *, trace_every: int = 0,
              target_step_m: float = 0.0, on_rig: Callable[[LockstepRig], None] | None = None) -> Run:

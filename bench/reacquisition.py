@@ -25,7 +25,7 @@ import logging
 import sys
 from dataclasses import dataclass, field
 
-from bench.lockstep import LockstepRig, insert_with_forged_fixes, run_once
+from bench.lockstep import LockstepRig, insert_with_forged_fixes, parse_seeds, run_once
 from device.config import DeviceConfig
 from sim.scenario import load_scenario
 
@@ -50,13 +50,6 @@ class Decisions:
         est._ft_sees_a_break = spy  # type: ignore[method-assign]
 
 
-def _seeds(text: str) -> list[int]:
-    if "-" in text:
-        first, last = (int(v) for v in text.split("-"))
-        return list(range(first, last + 1))
-    return [int(v) for v in text.split(",")]
-
-
 def _line(label: str, state: str, d: Decisions) -> str:
     steps = ", ".join(f"{'re-acquired' if ok else 'refused'} at {s:.1f} mm (NIS {nis:.1f})" for s, nis, ok in d.rows)
     return f"{label:<34} {state:<15} {steps}"
@@ -75,14 +68,14 @@ def main(argv: list[str] | None = None) -> int:
     kinds: dict[str, list[tuple[str, Decisions]]] = {"thrown": [], "moved": []}
     stress = load_scenario("stress")
     for depth in (float(v) for v in ns.stress_depths_mm.split(",")):
-        for seed in _seeds(ns.stress_seeds):
+        for seed in parse_seeds(ns.stress_seeds):
             d = Decisions()
             run = run_once(stress, "mpc", depth / 1e3, seed, on_rig=d.instrument)
             if d.rows:
                 kinds["thrown"].append((run.state, d))
                 print(_line(f"thrown: stress {depth:.0f} mm seed {seed}", run.state, d), flush=True)
     for offset in (float(v) for v in ns.offsets_mm.split(",")):
-        for seed in _seeds(ns.forged_seeds):
+        for seed in parse_seeds(ns.forged_seeds):
             for from_mm in (float(v) for v in ns.forged_from_mm.split(",")):
                 d = Decisions()
                 forged = insert_with_forged_fixes(lambda _k, off=offset * 1e-3: off, every_ticks=FIX_EVERY_TICKS,

@@ -32,11 +32,11 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from bench.lockstep import Run, run_once
+from bench.lockstep import Run, parse_seeds, run_once
 from bench.stack import cpu_model
 from device.config import DeviceConfig, load_config
 from protocol.stats import percentile
-from sim.scenario import load_scenario
+from sim.scenario import Scenario, load_scenario
 
 PAPER_CONFIG = Path(__file__).resolve().parent.parent / "device" / "configs" / "paper-tracker.toml"
 CREEP_FROM_MM, CREEP_OVER_MM, CREEP_DEPTH_MM = 30.0, 30.0, 100.0
@@ -52,21 +52,16 @@ def _config(scenario: str, watch: bool) -> DeviceConfig:
 def _run(job: tuple[str, str, float, int, float, bool]) -> tuple[tuple[str, str, float, int, float, bool], Run]:
     scenario, controller, depth_mm, seed, creep_mm, watch = job
     logging.getLogger("device").setLevel(logging.ERROR)  # the watch's own warning: the table says it
-    overrides = {"imaging.slip_mm": creep_mm, "imaging.slip_at_depth_mm": CREEP_FROM_MM,
-                 "imaging.slip_over_mm": CREEP_OVER_MM} if creep_mm else None
-    run = run_once(load_scenario(scenario, overrides), controller, depth_mm / 1e3, seed, _config(scenario, watch))
+    run = run_once(_scenario(scenario, creep_mm), controller, depth_mm / 1e3, seed, _config(scenario, watch))
     return job, run
 
 
-def _seeds(text: str) -> list[int]:
-    if "-" in text:
-        first, last = (int(v) for v in text.split("-"))
-        return list(range(first, last + 1))
-    return [int(v) for v in text.split(",")]
-
-
-def _creep_at(depth_mm: float, creep_mm: float) -> float:
-    return creep_mm * min(max((depth_mm - CREEP_FROM_MM) / CREEP_OVER_MM, 0.0), 1.0)
+def _scenario(name: str, creep_mm: float) -> Scenario:
+    """The shipped scenario, its tracker's registration creeping by ``creep_mm`` (0: it stays put)."""
+    if not creep_mm:
+        return load_scenario(name)
+    return load_scenario(name, {"imaging.slip_mm": creep_mm, "imaging.slip_at_depth_mm": CREEP_FROM_MM,
+                                "imaging.slip_over_mm": CREEP_OVER_MM})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--creeps-mm", default="0.3,0.5,1,2")
     p.add_argument("--jobs", type=int, default=2)
     ns = p.parse_args(argv)
-    seeds = _seeds(ns.seeds)
+    seeds = parse_seeds(ns.seeds)
     limit_mm = DeviceConfig().estimator.registration_watch_m * 1e3
     print(f"CPU: {cpu_model()}; seeds {ns.seeds}; the shipped watch holds beyond {limit_mm:.3f} mm "
           "(estimator.registration_watch_m)", flush=True)
@@ -107,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
                 held = [r for r in runs if r.state == "HOLD"]
                 if held:
                     at = [CREEP_DEPTH_MM + r.error_mm[2] for r in held]
-                    crept = [_creep_at(d, creep) for d in at]
+                    imaging = _scenario("realistic", creep).imaging
+                    crept = [imaging.slip_at_m(d / 1e3) * 1e3 for d in at]
                     line += (f"; held at {min(at):.1f}-{max(at):.1f} mm, the creep then "
                              f"{min(crept):.2f}-{max(crept):.2f} mm")
                 print(line)
