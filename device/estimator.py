@@ -143,10 +143,8 @@ class NeedleEstimator:
         self._t_prev: float | None = None
         self._tick = 0
         self._last_fix_s = -math.inf
-        self._guide_ref: np.ndarray | None = None  # the hole's estimate where the registration watch started
-        self._watch_from_m = self._cfg.registration_watch_from_depth_m  # the depth it starts from
-        self.registration_shift_m = 0.0  # the most the hole's estimate has moved from there
-        self.registration_moved_m = 0.0  # how far it had moved when the watch tripped (0: not tripped)
+        self._start_watch(cfg.registration_watch_from_depth_m)
+        self.registration_moved_m = 0.0  # how far the hole's estimate had moved when the watch tripped (0: not)
         self._end_row()
         self._axial_bias = 0.0
         self._axial_tared = False
@@ -260,6 +258,12 @@ class NeedleEstimator:
             self.reset()
             return TipEstimate(0.0, 0.0, max(s, 0.0), 0.0, 0.0, "encoders", valid=False)
         return self._estimate(st, meas, hx, hy, c, sn, fb_eff, f_w, now_s)
+
+    def _start_watch(self, from_depth_m: float) -> None:
+        """The registration watch takes a new reference once the tip passes ``from_depth_m`` (with fixes fused)."""
+        self._watch_from_m = from_depth_m
+        self._guide_ref: np.ndarray | None = None  # the hole's estimate there
+        self.registration_shift_m = 0.0  # the most the hole's estimate has moved from it
 
     def _watch_registration(self, s: float) -> None:
         """Trip :attr:`registration_moved_m` if the template hole's estimate moved since the watch began.
@@ -442,9 +446,7 @@ class NeedleEstimator:
         self.reacquisitions += 1
         # the model broke (the F/T sensor corroborated it), and the correction and what follows it move the hole's
         # estimate too: the registration watch starts again further on (a tracker that creeps is never re-acquired)
-        self._guide_ref = None
-        self.registration_shift_m = 0.0
-        self._watch_from_m = (self._s_prev or 0.0) + cfg.registration_watch_from_depth_m
+        self._start_watch((self._s_prev or 0.0) + cfg.registration_watch_from_depth_m)
         logger.warning("tracker re-acquired after %d gated fixes that agree: the estimate moved (%+.2f, %+.2f) mm "
                        "(path covariance x %.0f; the F/T sensor's mean normalised innovation %.1f)", self.gated_in_row,
                        dx * 1e3, dy * 1e3, lam, self.last_break_ft_nis)
