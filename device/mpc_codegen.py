@@ -559,7 +559,8 @@ def check_compiled(config: DeviceConfig, originals: list[ca.Function], compiled:
     Raises:
         ControllerError: Naming the function and the largest difference.
     """
-    _rti, _cost, maps, prepare, _candidates = originals
+    by_name = {fn.name(): fn for fn in originals}
+    maps, prepare = by_name["pin_mpc_maps"], by_name["pin_mpc_prepare"]
     lay = Layout(config.needle.modes, config.mpc.horizon_steps)
     rows = NeedleModel(config.needle).geometry_table.stacked(MAP_COLUMNS)
     s0 = 0.02
