@@ -16,8 +16,9 @@ Forces on the needle, in the inertial frame and then projected on the modes:
 - the bevel at the tip: a lateral force along the bevel direction, which turns with ``phi``
   (a 180 degree rotation flips it), while the tip cuts;
 - the axial resistance ``F_w`` (Okamura 2004: pre-puncture stiffness, puncture, cutting, shaft
-  friction growing with depth) on the rail, and as axial compression of the needle (geometric
-  stiffness); the resistant torque ``M_w`` from shaft friction on the rotation.
+  friction growing with depth, and with the speed where the scenario gives it a viscous share) on the
+  rail, and as axial compression of the needle (geometric stiffness); the resistant torque ``M_w``
+  from shaft friction on the rotation.
 
 Integration: the modes by Newmark's average-acceleration rule (implicit, unconditionally stable for
 the stiff supported modes, no numerical damping), the rail and the rotation by implicit Euler on
@@ -260,6 +261,12 @@ class NeedleTissue:
             limit += sc.tip.cutting_force_n * self._layer_factor[i] * self._inclusion_factor_at(inside)
         return limit, 0.0
 
+    def _viscous_n_s_per_m(self) -> float:
+        """The viscous share of the shaft friction, N per m/s of rail speed: it grows with the inserted length."""
+        if self.forces_by_depth is not None or not self.st.punctured:
+            return 0.0
+        return self.scenario.friction.viscous_n_s_per_mm2 * 1e6 * max(self.st.s, 0.0)
+
     def _torque_limit(self) -> float:
         """Coulomb limit of the resistant torque M_w: shaft friction times the needle radius."""
         if self.forces_by_depth is not None:
@@ -286,6 +293,10 @@ class NeedleTissue:
         # Rail: the drive's force against the elastic pre-puncture load and Coulomb resistance.
         limit, elastic = self._axial_loads(moving_forward=st.v + dt * (force_u_n / self.m_rail) > 0)
         v, friction = self._coulomb_step(st.v, force_u_n - elastic, limit, self.m_rail, dt)
+        damping = self._viscous_n_s_per_m()
+        if damping:  # implicit: the viscous share cannot reverse the motion however stiff it is
+            v /= 1.0 + dt * damping / self.m_rail
+            friction += damping * v
         f_w = friction + elastic
         st.accel = (v - st.v) / dt
         st.v = v

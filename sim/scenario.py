@@ -10,7 +10,7 @@ A scenario names only what it changes::
     rate_hz = 20
     latency_ms = 50
 
-``load_scenario`` takes a shipped name (``paper``, ``realistic``, ``stress``) or a path. An unknown or
+``load_scenario`` takes a shipped name (``paper``, ``realistic``, ``stress``, ``dense``) or a path. An unknown or
 out-of-range field fails at start with its dotted name. Units are in the field names (as a study
 writes them); the physics reads the SI properties.
 """
@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from protocol import settings
 from sim.errors import ScenarioError
 
-SHIPPED = ("paper", "realistic", "stress")
+SHIPPED = ("paper", "realistic", "stress", "dense")
 
 
 class _Section(BaseModel):
@@ -127,7 +127,14 @@ class Tip(_Section):
 
 
 class Friction(_Section):
+    """Shaft friction: Coulomb per inserted mm (physics.md 0.01-0.03 N/mm), plus a viscous share that grows
+    with the insertion speed (Kim & Lee's Dahl-plus-viscous fit; the friction coefficient rises with the
+    speed in ex-vivo tissue). The viscous coefficient is assumed, not from a source: 0, the shipped
+    scenarios' value, keeps their axial force speed-independent."""
+
     n_per_mm: float = Field(0.02, ge=0.0, le=1.0, description="shaft friction per inserted mm, 0.01-0.03")
+    viscous_n_s_per_mm2: float = Field(0.0, ge=0.0, le=0.1, description="viscous shaft friction per inserted mm "
+                                       "per mm/s of insertion speed (assumed)")
 
 
 class Target(_Section):
@@ -216,11 +223,14 @@ class Scenario(_Section):
         def factor(pct: float) -> float:
             return float(rng.uniform(1.0 - pct / 100.0, 1.0 + pct / 100.0))
 
+        stiffness, bevel, friction = factor(r.stiffness_pct), factor(r.bevel_force_pct), factor(r.friction_pct)
         return self.model_copy(update={
             "tissue": self.tissue.model_copy(
-                update={"stiffness_n_per_mm2": self.tissue.stiffness_n_per_mm2 * factor(r.stiffness_pct)}),
-            "tip": self.tip.model_copy(update={"bevel_force_n": self.tip.bevel_force_n * factor(r.bevel_force_pct)}),
-            "friction": self.friction.model_copy(update={"n_per_mm": self.friction.n_per_mm * factor(r.friction_pct)}),
+                update={"stiffness_n_per_mm2": self.tissue.stiffness_n_per_mm2 * stiffness}),
+            "tip": self.tip.model_copy(update={"bevel_force_n": self.tip.bevel_force_n * bevel}),
+            "friction": self.friction.model_copy(update={"n_per_mm": self.friction.n_per_mm * friction,
+                                                         "viscous_n_s_per_mm2": self.friction.viscous_n_s_per_mm2
+                                                         * friction}),
         })
 
 

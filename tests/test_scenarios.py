@@ -33,14 +33,17 @@ def test_every_field_a_study_varies_exists_with_a_default() -> None:
 
 
 def test_shipped_scenarios_load_and_differ_as_physics_md_says() -> None:
-    paper, realistic, stress = (load_scenario(n) for n in SHIPPED)
+    paper, realistic, stress, dense = (load_scenario(n) for n in SHIPPED)
     assert paper.noise.imaging_sigma_mm == 0.02 and paper.imaging.latency_ms == 0 and paper.noise.ft_sigma_n == 0
     assert (realistic.imaging.rate_hz, realistic.imaging.latency_ms) == (20, 50)
     assert stress.target.motion_mm == 2.0 and stress.tissue.inclusions
-    assert all(s.randomize.enabled for s in (paper, realistic, stress))
+    assert all(s.randomize.enabled for s in (paper, realistic, stress, dense))
+    # the dense gland: shaft friction at the top of physics.md's range, and a share that grows with the speed
+    assert dense.friction.n_per_mm == 0.03 and dense.friction.viscous_n_s_per_mm2 > 0
+    assert all(s.friction.viscous_n_s_per_mm2 == 0 for s in (paper, realistic, stress))
 
 
-@pytest.mark.parametrize("name", ["realistic", "stress"])
+@pytest.mark.parametrize("name", ["realistic", "stress", "dense"])
 def test_the_realistic_worlds_differ_from_the_devices_calibration(name: str) -> None:
     """The amounts realistic.toml documents: every one the device could have wrong, it has wrong."""
     world, device = load_scenario(name), DeviceConfig()

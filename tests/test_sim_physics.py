@@ -184,6 +184,21 @@ def test_deflection_grows_with_bevel_force_and_depth_as_physics_md_calibrates() 
     assert tips[0.1][1] > 2.2 * tips[0.1][0]  # and growing faster than depth
 
 
+def test_the_viscous_share_of_the_shaft_friction_grows_with_speed_and_inserted_length() -> None:
+    """F_w = Coulomb (friction per mm inside, the cutting force) + viscous (per mm inside per mm/s)."""
+    def axial_n(viscous: float, speed: float, depth_m: float) -> float:
+        plant = NeedleTissue(_scenario(0.15, **{"friction.viscous_n_s_per_mm2": viscous}))
+        _insert(plant, depth_m, speed=speed)
+        return plant.outputs.axial_resistance_n
+
+    b = 0.004  # N s / mm^2
+    for speed, depth in ((0.01, 0.05), (0.01, 0.08), (0.002, 0.08)):
+        coulomb = axial_n(0.0, speed, depth)
+        assert axial_n(0.0, speed / 2, depth) == pytest.approx(coulomb, rel=0.02)  # the shipped law: no speed in it
+        expected = b * (depth * 1e3) * (speed * 1e3)
+        assert axial_n(b, speed, depth) - coulomb == pytest.approx(expected, rel=0.05)
+
+
 def test_paper_coupling_terms_are_present() -> None:
     plant = _free_needle()
     plant.q[0] = 2e-3
