@@ -106,6 +106,7 @@ class Run:
     peak_torque_nm: float = 0.0
     peak_sensor_force_n: float = 0.0  # the F/T sensor's largest axial reading (its range: the stress case)
     lateral_energy_mj: float = 0.0
+    insertion_s: float = 0.0  # from the insert command to the end of the insertion (the target, a fault, a hold)
     compute_s: list[float] = field(default_factory=list)
     reacquisitions: int = 0  # the estimator re-acquired the tracker (a break the F/T sensor corroborated)
     reacquisitions_refused: int = 0  # rows of agreeing fixes it refused, the F/T sensor agreeing with the model
@@ -198,6 +199,7 @@ class LockstepRig:
 TRACE_FIELDS = ("depth_mm", "x_mm", "y_mm", "heading_x_deg", "heading_y_deg", "phi_rad", "fx_n", "fy_n", "fz_n",
                 "mx_nmm", "my_nmm", "mz_nmm", "ref_x_mm", "ref_y_mm", "est_x_mm", "est_y_mm")
 CUT_PATH_BIN_M = 5e-4  # the cut path is sampled once per this much depth
+OUT_OF_TIME = "OUT_OF_TIME"  # a run's state when it was still inserting at its time limit (not a device state)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -234,7 +236,10 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
     try:
         rig.arm()
         sup.handle_command(CommandKind.INSERT, target_depth_m=depth_m, issuer="study")
-        limit_s = hw.plant.st.time_s + depth_m / config.limits.max_insertion_speed_m_s * 2 + 5
+        t_insert = hw.plant.st.time_s
+        # out of time: four times the insertion at full speed (the MPC inserts at about half of it, and
+        # slower where the force-aware speed slows it), and a run still inserting then is not a success
+        limit_s = t_insert + depth_m / config.limits.max_insertion_speed_m_s * 4 + 5
         phi_prev = hw.plant.st.phi
         ticks = 0
         next_bin = depth_m / 2
@@ -274,6 +279,8 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
             run.lateral_energy_mj = max(run.lateral_energy_mj, out.lateral_force_energy_j * 1e3)
             run.turned_rad += abs(st.phi - phi_prev)
             phi_prev = st.phi
+        run.insertion_s = hw.plant.st.time_s - t_insert
+        out_of_time = sup.state is DeviceState.INSERTING
         # the seed is placed where the tip comes to rest: hold for a while after the insertion ends
         t_end = hw.plant.st.time_s + SETTLE_S
         while hw.plant.st.time_s < t_end:
@@ -290,8 +297,8 @@ def run_once(scenario: Scenario, controller: str, depth_m: float, seed: int,
         run.reacquisitions = rig.estimator.reacquisitions
         run.reacquisitions_refused = rig.estimator.reacquisitions_refused
         run.registration_shift_mm = rig.estimator.registration_shift_m * 1e3
-        run.state = sup.state.value
-        run.reason = sup.view().reason
+        run.state = OUT_OF_TIME if out_of_time else sup.state.value
+        run.reason = f"still inserting after {run.insertion_s:.0f} s" if out_of_time else sup.view().reason
     finally:
         rig.close()
     run.wall_s = time.perf_counter() - t_wall

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.lockstep import Run, run_once
+from bench.lockstep import OUT_OF_TIME, Run, run_once
 from bench.study import EVALUATION_SEED_BASE, aggregate, bootstrap_ci, holm, main, paired_p_value, table
 from protocol.stats import percentile
 from sim.scenario import load_scenario
@@ -32,6 +32,19 @@ def test_a_lockstep_run_is_a_function_of_its_seed_and_reaches_the_depth() -> Non
     assert a.cut_path_max_mm <= a.path_max_lateral_mm
     c = run_once(sc, "pid", 0.03, seed=4)
     assert c.error_mm != a.error_mm
+
+
+def test_a_run_still_inserting_at_its_time_limit_is_out_of_time_not_a_success() -> None:
+    from device.config import DeviceConfig
+
+    cfg = DeviceConfig()
+    creeping = cfg.model_copy(update={"limits": cfg.limits.model_copy(  # creeps (0.2 mm/s) from 0.2 N axial
+        update={"slow_from_ft_fraction": 0.01, "creep_at_ft_fraction": 0.02})})
+    run = run_once(load_scenario("paper"), "pid", 0.03, seed=3, device_config=creeping)
+    limit_s = 0.03 / cfg.limits.max_insertion_speed_m_s * 4 + 5
+    assert run.state == OUT_OF_TIME and run.faulted and run.reason == f"still inserting after {limit_s:.0f} s"
+    assert run.insertion_s == pytest.approx(limit_s, abs=0.01)
+    assert run.error_mm[2] < -20.0  # scored where it was: far short of the target
 
 
 def test_controllers_differ_as_designed() -> None:
