@@ -89,7 +89,8 @@ class LimitsConfig(_Section):
     max_rotation_speed_rad_s: float = Field(12.566, gt=0.0, le=63.0, description="2 rev/s")
     max_axial_force_n: float = Field(10.0, gt=0.0, le=20.0)
     # Force-aware insertion speed (every controller's depth loop, and the MPC's speed bound): the robot
-    # slows down as the F/T sensor's reading approaches its range, instead of saturating it and faulting.
+    # slows down as the F/T sensor's reading approaches its range (the axial channel: or max_axial_force_n,
+    # whichever is nearer), instead of saturating it or reaching the limit and faulting.
     ft_range_n: tuple[float, float, float] = Field((12.0, 12.0, 17.0), description="the F/T sensor's rated "
                                                    "force range per axis (Nano17 SI-12-0.12)")
     ft_range_nm: tuple[float, float, float] = Field((0.12, 0.12, 0.12), description="... and moment range")
@@ -98,6 +99,8 @@ class LimitsConfig(_Section):
     creep_at_ft_fraction: float = Field(0.85, gt=0.0, lt=1.0, description="... down to creep_speed_m_s here")
     creep_speed_m_s: float = Field(2e-4, gt=0.0, le=0.005, description="the slowest insertion (below the bevel's "
                                    "cutting speed: its lateral force fades too)")
+    force_aware_speed: bool = Field(True, description="false only to measure what the slowdown does "
+                                    "(bench.force_aware): the axial limit is then met at full speed")
 
     @model_validator(mode="after")
     def _slowdown(self) -> LimitsConfig:

@@ -42,7 +42,7 @@ class ControlInputs:
     model: ModelState | None = None  # the estimator's reduced-model state (the MPC's initial state)
     rest_x_m: float | None = None  # the estimated tip at rest (None: tip_x_m): the aim of every controller
     rest_y_m: float | None = None
-    ft_utilisation: float = 0.0  # the F/T sensor's most loaded channel, as a fraction of its range
+    ft_utilisation: float = 0.0  # the F/T sensor's most loaded channel, as a fraction of its range or limit
 
     @property
     def rest_error_m(self) -> tuple[float, float]:
@@ -87,7 +87,8 @@ def clamp(value: float, limit: float) -> float:
 
 def force_speed_limit(ft_utilisation: float, lim: LimitsConfig) -> float:
     """The fastest insertion the F/T sensor's load allows: full speed below ``slow_from_ft_fraction`` of its
-    range, then linearly down to ``creep_speed_m_s`` at ``creep_at_ft_fraction`` and beyond."""
+    range (:func:`ft_utilisation`), then linearly down to ``creep_speed_m_s`` at ``creep_at_ft_fraction``
+    and beyond."""
     lo, hi = lim.slow_from_ft_fraction, lim.creep_at_ft_fraction
     share = min(1.0, max(0.0, (hi - ft_utilisation) / (hi - lo)))
     return lim.creep_speed_m_s + share * (lim.max_insertion_speed_m_s - lim.creep_speed_m_s)
@@ -95,8 +96,12 @@ def force_speed_limit(ft_utilisation: float, lim: LimitsConfig) -> float:
 
 def ft_utilisation(force_n: tuple[float, float, float], torque_nm: tuple[float, float, float],
                    lim: LimitsConfig) -> float:
-    """The most loaded F/T channel as a fraction of its rated range."""
-    return max(max(abs(v) / r for v, r in zip(force_n, lim.ft_range_n, strict=True)),
+    """The most loaded F/T channel as a fraction of its rated range, the axial channel's of the nearer of
+    its range and the axial force limit (``limits.max_axial_force_n``, 10 N, a fault): the insertion is to
+    slow down before that limit, not after it (against the sensor's 17 N alone it would have slowed from
+    8.5 N and still been at three quarters of full speed at the fault)."""
+    axial = abs(force_n[2]) / min(lim.ft_range_n[2], lim.max_axial_force_n)
+    return max(axial, max(abs(v) / r for v, r in zip(force_n, lim.ft_range_n, strict=True)),
                max(abs(v) / r for v, r in zip(torque_nm, lim.ft_range_nm, strict=True)))
 
 
@@ -107,7 +112,7 @@ def insertion_speed(inputs: ControlInputs, g: PidConfig, lim: LimitsConfig) -> f
     if abs(depth_err) <= g.depth_tolerance_m:
         return 0.0
     speed = math.copysign(max(g.min_speed_m_s, g.depth_gain_per_s * abs(depth_err)), depth_err)
-    if speed > 0.0:
+    if speed > 0.0 and lim.force_aware_speed:
         speed = min(speed, force_speed_limit(inputs.ft_utilisation, lim))
     return clamp(speed, lim.max_insertion_speed_m_s)
 

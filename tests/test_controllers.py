@@ -101,12 +101,37 @@ def test_the_depth_loop_slows_as_the_ft_sensor_nears_its_range() -> None:
     assert force_speed_limit(0.99, lim) == lim.creep_speed_m_s  # never zero: it creeps, the bevel force fades
     # the most loaded channel decides: 60 N mm of 120 is half the moment range
     assert ft_utilisation((1.0, 0.0, -3.0), (0.06, 0.0, 0.0), lim) == pytest.approx(0.5)
+    # the axial channel against the axial force limit (10 N, a fault) before the sensor's 17 N: the
+    # insertion creeps before the fault, not after it
+    assert lim.max_axial_force_n < lim.ft_range_n[2]
+    assert ft_utilisation((0.0, 0.0, -0.5 * lim.max_axial_force_n), (0.0, 0.0, 0.0), lim) == pytest.approx(0.5)
+    near = 0.9 * lim.max_axial_force_n
+    assert force_speed_limit(ft_utilisation((0.0, 0.0, -near), (0.0, 0.0, 0.0), lim), lim) == lim.creep_speed_m_s
+    wide = lim.model_copy(update={"max_axial_force_n": 20.0})  # a limit beyond the range: the range decides
+    assert ft_utilisation((0.0, 0.0, 8.5), (0.0, 0.0, 0.0), wide) == pytest.approx(0.5)
     far = _inputs(0.02, 0.06)
     loaded = dataclasses.replace(far, ft_utilisation=0.95)
     assert insertion_speed(far, g, lim) == lim.max_insertion_speed_m_s
     assert insertion_speed(loaded, g, lim) == lim.creep_speed_m_s
     back = dataclasses.replace(loaded, depth_m=0.07)  # a retraction is never slowed by the load
     assert insertion_speed(back, g, lim) < -lim.creep_speed_m_s
+
+
+def test_in_a_dense_gland_the_force_aware_speed_reaches_the_target_where_full_speed_meets_the_axial_limit() -> None:
+    """Lockstep, scored from the plant's truth: sim/scenarios/dense.toml, whose friction grows with the
+    speed, at 100 mm (bench.force_aware: the PID faulted at full speed in 10 of 10 seeds there)."""
+    from bench.lockstep import run_once
+    from sim.scenario import load_scenario
+
+    dense, lim = load_scenario("dense"), CONFIG.limits
+    off = CONFIG.model_copy(update={"limits": lim.model_copy(update={"force_aware_speed": False})})
+    slowed, full = run_once(dense, "pid", 0.1, 1000), run_once(dense, "pid", 0.1, 1000, off)
+    assert full.state == "FAULT" and full.reason.startswith("axial force"), full.reason
+    assert slowed.state == "TARGET_REACHED", slowed.reason
+    # it settled where the load and the speed law meet, short of the creep point (8.5 N; measured 6.9 N)
+    assert 0.5 * lim.max_axial_force_n < slowed.peak_sensor_force_n < lim.creep_at_ft_fraction * lim.max_axial_force_n
+    assert slowed.lateral_mm < 0.3  # measured 0.15 mm
+    assert slowed.insertion_s > 1.2 * 0.1 / lim.max_insertion_speed_m_s  # slower than full speed would take
 
 
 @pytest.mark.parametrize("name", sorted(REGISTRY))
