@@ -357,23 +357,25 @@ def test_the_station_that_armed_hung_by_sigstop_holds_the_device_within_1_s(site
     r = site.station_cmd("command", "arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "10")
     assert r.returncode == 0, r.stdout + r.stderr
     station = site.procs.procs["station"]
-    # a second station (this host) holds its token throughout: "some monitor is connected" stays true
-    with zenoh.open(client(site.pki_dir, "station.s2")) as s2:
-        token = s2.liveliness().declare_token(keys.monitor_alive_key("r1", "s2"))
-        time.sleep(0.5)
-        t_stop_ns = time.time_ns()
-        os.kill(station.pid, signal.SIGSTOP)  # hung: its link stays open, only the lease (0.75 s) can tell
-        try:
-            wait_for(lambda: site.last.state is DeviceState.HOLD, 5, "HOLD")
-            held = next(m for m in site.states if m.state is DeviceState.HOLD and m.t_ns > t_stop_ns)
-            assert held.reason_code.value == "MONITOR_LOST" and "station s1, which armed r1" in held.reason
-            assert (held.t_ns - t_stop_ns) / 1e9 < 1.0  # the lease kept from PIN's defaults over the config file
-            assert liveliness_present(site.observer, "pin/r1/alive/monitor/s2")  # the other station stayed connected
-        finally:
-            os.kill(station.pid, signal.SIGCONT)
-        token.undeclare()
-    wait_for(lambda: liveliness_present(site.observer, "pin/r1/alive/monitor/s1"), 10, "the station back")
-    r = site.station_cmd("command", "reset", "--robot", "r1", "--wait-state", "IDLE")
+    try:
+        # a second station (this host) holds its token throughout: "some monitor is connected" stays true
+        with zenoh.open(client(site.pki_dir, "station.s2")) as s2:
+            token = s2.liveliness().declare_token(keys.monitor_alive_key("r1", "s2"))
+            time.sleep(0.5)
+            t_stop_ns = time.time_ns()
+            os.kill(station.pid, signal.SIGSTOP)  # hung: its link stays open, only the lease (0.75 s) can tell
+            try:
+                wait_for(lambda: site.last.state is DeviceState.HOLD, 5, "HOLD")
+                held = next(m for m in site.states if m.state is DeviceState.HOLD and m.t_ns > t_stop_ns)
+                assert held.reason_code.value == "MONITOR_LOST" and "station s1, which armed r1" in held.reason
+                assert (held.t_ns - t_stop_ns) / 1e9 < 1.0  # the lease kept from PIN's defaults over the config file
+                assert liveliness_present(site.observer, "pin/r1/alive/monitor/s2")  # the other station stayed
+            finally:
+                os.kill(station.pid, signal.SIGCONT)
+            token.undeclare()
+    finally:  # the site is shared with the next tests: leave r1 IDLE even when an assertion above failed
+        wait_for(lambda: liveliness_present(site.observer, "pin/r1/alive/monitor/s1"), 10, "the station back")
+        r = site.station_cmd("command", "reset", "--robot", "r1", "--wait-state", "IDLE")
     assert r.returncode == 0, r.stdout + r.stderr
 
 
