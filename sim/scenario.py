@@ -129,8 +129,8 @@ class Tip(_Section):
 class Friction(_Section):
     """Shaft friction: Coulomb per inserted mm (physics.md 0.01-0.03 N/mm), plus a viscous share that grows
     with the insertion speed (Kim & Lee's Dahl-plus-viscous fit; the friction coefficient rises with the
-    speed in ex-vivo tissue). The viscous coefficient is assumed, not from a source: 0, the shipped
-    scenarios' value, keeps their axial force speed-independent."""
+    speed in ex-vivo tissue). The viscous coefficient is assumed, not from a source: 0 (paper, realistic
+    and stress) keeps the axial force speed-independent; ``dense`` gives it one."""
 
     n_per_mm: float = Field(0.02, ge=0.0, le=1.0, description="shaft friction per inserted mm, 0.01-0.03")
     viscous_n_s_per_mm2: float = Field(0.0, ge=0.0, le=0.1, description="viscous shaft friction per inserted mm "
