@@ -117,7 +117,16 @@ class DeviceNode:
         self._token: zenoh.LivelinessToken | None = None
 
     def announce(self) -> None:
-        """Declare the device's liveliness token (once the loop runs)."""
+        """Declare the device's liveliness token (once the loop runs), after asking which stations are
+        connected now: the liveliness subscriber's history arrives asynchronously, and a station that
+        saw the device's token and armed at once was refused as "not connected" (CI, under load)."""
+        for reply in self._session.liveliness().get(keys.monitors_alive_selector(), timeout=1.0):
+            if reply.ok is not None:
+                key = str(reply.ok.key_expr)
+                station = self._watched_station(key)
+                if station is not None:
+                    with self._monitors_lock:
+                        self._monitors.setdefault(key, station)
         self._token = self._session.liveliness().declare_token(keys.device_alive_key(self.robot_id))
 
     def close(self) -> None:
@@ -177,13 +186,18 @@ class DeviceNode:
         """The station that armed the robot (None when idle or reset)."""
         return self._owner
 
-    def _on_monitor_liveliness(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
+    def _watched_station(self, key: str) -> str | None:
+        """The station whose liveliness token ``key`` is, if it watches this robot (None: not one)."""
         try:
             watched, station = keys.parse_monitor_alive_key(key)
         except UnknownKeyError:
-            return
-        if watched not in ("*", self.robot_id):
+            return None
+        return station if watched in ("*", self.robot_id) else None
+
+    def _on_monitor_liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        station = self._watched_station(key)
+        if station is None:
             return
         with self._monitors_lock:
             if sample.kind == zenoh.SampleKind.PUT:

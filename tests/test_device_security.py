@@ -76,6 +76,34 @@ def _ready(rig: Rig, station: str) -> Operator:
     return op
 
 
+def test_a_station_connected_before_the_device_started_may_arm_as_soon_as_the_device_is_alive() -> None:
+    """The device's token appears only once it knows the stations already connected: the liveliness
+    subscriber's history is asynchronous, and an arm sent on the device's token was refused as "not
+    connected" (CI, under load)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = DeviceConfig()
+    with zenoh.open(zenoh_config(mode="router", listen=(endpoint,))), \
+            zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as station:
+        token = _token(station, "s0")
+        for _ in range(5):  # five device starts against the one station
+            with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as device:
+                sup = Supervisor(max_depth_m=0.1, max_target_offset_m=0.0025)
+                node = DeviceNode(device, robot_id="r1", supervisor=sup,
+                                  estimator=NeedleEstimator(cfg.needle, cfg.estimator), abort_ack_timeout_s=0.02,
+                                  security=SecurityConfig(command_max_age_s=2.0, command_max_future_s=0.5,
+                                                           remembered_commands=64))
+                try:
+                    node.announce()
+                    assert node._station_present("s0")  # at once: no waiting for the subscriber's history
+                    ack = _query(station, Command(robot_id="r1", t_ns=time.time_ns(), command=CommandKind.ARM,
+                                                  issuer="s0"))
+                    assert isinstance(ack, CommandAck) and ack.accepted, ack
+                    assert sup.state is S.ARMING
+                finally:
+                    node.close()
+        token.undeclare()
+
+
 def test_a_repeated_command_id_is_acknowledged_again_and_never_run_twice(rig: Rig) -> None:
     token = _token(rig.other, "s1")
     op = _ready(rig, "s1")
