@@ -112,21 +112,27 @@ class DeviceNode:
         self._monitors: dict[str, str] = {}  # liveliness key -> station id
         self._monitors_lock = threading.Lock()
         self.monitor_lost_at: float | None = None
+        # The stations connected now, asked before the subscriber exists (in a session with a liveliness
+        # subscriber the same get often came back empty): announce() waits for its history to bring them.
+        present = session.liveliness().get(keys.monitors_alive_selector(), timeout=1.0)
+        self._stations_at_start = {str(r.ok.key_expr) for r in present
+                                   if r.ok is not None and self._watched_station(str(r.ok.key_expr))}
         self._monitor_sub = session.liveliness().declare_subscriber(
             keys.monitors_alive_selector(), self._on_monitor_liveliness, history=True)
         self._token: zenoh.LivelinessToken | None = None
 
-    def announce(self) -> None:
-        """Declare the device's liveliness token (once the loop runs), after asking which stations are
-        connected now: the liveliness subscriber's history arrives asynchronously, and a station that
-        saw the device's token and armed at once was refused as "not connected" (CI, under load)."""
-        for reply in self._session.liveliness().get(keys.monitors_alive_selector(), timeout=1.0):
-            if reply.ok is not None:
-                key = str(reply.ok.key_expr)
-                station = self._watched_station(key)
-                if station is not None:
-                    with self._monitors_lock:
-                        self._monitors.setdefault(key, station)
+    def announce(self, *, history_timeout_s: float = 1.0) -> None:
+        """Declare the device's liveliness token (once the loop runs), once the liveliness subscriber's
+        history has brought the stations that were connected at the start (at most ``history_timeout_s``:
+        one that left meanwhile never comes). That history arrives asynchronously, and a station that saw
+        the device's token and armed at once was refused as "not connected" (CI, under load). Only the
+        subscriber fills the stations: it is also what sees them leave."""
+        deadline = time.monotonic() + history_timeout_s
+        while time.monotonic() < deadline:
+            with self._monitors_lock:
+                if self._stations_at_start <= self._monitors.keys():
+                    break
+            time.sleep(0.005)
         self._token = self._session.liveliness().declare_token(keys.device_alive_key(self.robot_id))
 
     def close(self) -> None:

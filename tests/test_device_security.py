@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import pytest
 import zenoh
 
+from bench.stack import liveliness_present
 from device.config import DeviceConfig, SecurityConfig
 from device.estimator import NeedleEstimator
 from device.node import DeviceNode
@@ -82,9 +83,11 @@ def test_a_station_connected_before_the_device_started_may_arm_as_soon_as_the_de
     connected" (CI, under load)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = DeviceConfig()
-    with zenoh.open(zenoh_config(mode="router", listen=(endpoint,))), \
+    with zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router, \
             zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as station:
         token = _token(station, "s0")
+        # connected: the router has the token (its declaration, too, travels asynchronously)
+        wait_for(lambda: liveliness_present(router, keys.monitor_alive_key("r1", "s0")), 5, "the station's token")
         for _ in range(5):  # five device starts against the one station
             with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as device:
                 sup = Supervisor(max_depth_m=0.1, max_target_offset_m=0.0025)
