@@ -119,7 +119,7 @@ def test_the_depth_loop_slows_as_the_ft_sensor_nears_its_range() -> None:
 
 def test_in_a_dense_gland_the_force_aware_speed_reaches_the_target_where_full_speed_meets_the_axial_limit() -> None:
     """Lockstep, scored from the plant's truth: sim/scenarios/dense.toml, whose friction grows with the
-    speed, at 100 mm (bench.force_aware: the PID faulted at full speed in 10 of 10 seeds there)."""
+    speed, at 100 mm (bench.force_aware: the PID faulted at full speed in 8 of 10 seeds there)."""
     from bench.lockstep import run_once
     from sim.scenario import load_scenario
 

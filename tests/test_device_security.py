@@ -97,7 +97,7 @@ def test_a_station_connected_before_the_device_started_may_arm_as_soon_as_the_de
                                                            remembered_commands=64))
                 try:
                     node.announce()
-                    assert node._station_present("s0")  # at once: no waiting for the subscriber's history
+                    assert node._station_present("s0")  # as soon as the device is alive
                     ack = _query(station, Command(robot_id="r1", t_ns=time.time_ns(), command=CommandKind.ARM,
                                                   issuer="s0"))
                     assert isinstance(ack, CommandAck) and ack.accepted, ack
