@@ -110,6 +110,13 @@ class LimitsConfig(_Section):
             raise ValueError("limits.ft_range_n and limits.ft_range_nm must be positive")
         return self
 
+    @property
+    def ft_slowdown_range_n(self) -> tuple[float, float, float]:
+        """The force each F/T channel's slowdown is measured against: its range, the axial channel's capped
+        by ``max_axial_force_n`` (a fault), so that the insertion slows before that limit, not after it."""
+        x, y, z = self.ft_range_n
+        return x, y, min(z, self.max_axial_force_n)
+
 
 class SafetyConfig(_Section):
     """Watchdogs and the safe action per cause (see device/supervisor.py and the README's safety section)."""

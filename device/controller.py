@@ -96,12 +96,10 @@ def force_speed_limit(ft_utilisation: float, lim: LimitsConfig) -> float:
 
 def ft_utilisation(force_n: tuple[float, float, float], torque_nm: tuple[float, float, float],
                    lim: LimitsConfig) -> float:
-    """The most loaded F/T channel as a fraction of its rated range; the axial channel as a fraction of the
-    nearer of its range and the axial force limit (``limits.max_axial_force_n``, 10 N, a fault), so that
-    the insertion slows before that limit, not after it (against the sensor's 17 N alone it slowed from
-    8.5 N and was still at three quarters of full speed at the fault)."""
-    axial = abs(force_n[2]) / min(lim.ft_range_n[2], lim.max_axial_force_n)
-    return max(axial, max(abs(v) / r for v, r in zip(force_n, lim.ft_range_n, strict=True)),
+    """The most loaded F/T channel as a fraction of its range (:attr:`LimitsConfig.ft_slowdown_range_n`: the
+    axial channel's is the nearer of its range and the 10 N axial force limit; against the sensor's 17 N
+    alone the insertion slowed from 8.5 N and was still at three quarters of full speed at the fault)."""
+    return max(max(abs(v) / r for v, r in zip(force_n, lim.ft_slowdown_range_n, strict=True)),
                max(abs(v) / r for v, r in zip(torque_nm, lim.ft_range_nm, strict=True)))
 
 
