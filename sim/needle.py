@@ -156,6 +156,8 @@ class NeedleTissue:
         self.m_rail = sc.drives.rail_mass_kg + self.m3
         self.i2 = sc.drives.rotation_inertia_kg_m2
         self.forces_by_depth = forces_by_depth
+        # the viscous share of the shaft friction per metre inside, N per m/s (a replayed profile has its own)
+        self._viscous_n_s_per_m2 = 0.0 if forces_by_depth is not None else sc.friction.viscous_n_s_per_mm2 * 1e6
         self.target_drift_dir = target_drift_dir
         #: An external lateral load at the tip (inertial x, y; N), for verification against closed forms.
         self.tip_load_n = np.zeros(2)
@@ -261,12 +263,6 @@ class NeedleTissue:
             limit += sc.tip.cutting_force_n * self._layer_factor[i] * self._inclusion_factor_at(inside)
         return limit, 0.0
 
-    def _viscous_n_s_per_m(self) -> float:
-        """The viscous share of the shaft friction, N per m/s of rail speed: it grows with the inserted length."""
-        if self.forces_by_depth is not None or not self.st.punctured:
-            return 0.0
-        return self.scenario.friction.viscous_n_s_per_mm2 * 1e6 * max(self.st.s, 0.0)
-
     def _torque_limit(self) -> float:
         """Coulomb limit of the resistant torque M_w: shaft friction times the needle radius."""
         if self.forces_by_depth is not None:
@@ -293,8 +289,9 @@ class NeedleTissue:
         # Rail: the drive's force against the elastic pre-puncture load and Coulomb resistance.
         limit, elastic = self._axial_loads(moving_forward=st.v + dt * (force_u_n / self.m_rail) > 0)
         v, friction = self._coulomb_step(st.v, force_u_n - elastic, limit, self.m_rail, dt)
-        damping = self._viscous_n_s_per_m()
-        if damping:  # implicit: the viscous share cannot reverse the motion however stiff it is
+        if self._viscous_n_s_per_m2 and st.punctured and st.s > 0.0:
+            # the viscous share grows with the inserted length; implicit: it cannot reverse the motion
+            damping = self._viscous_n_s_per_m2 * st.s
             v /= 1.0 + dt * damping / self.m_rail
             friction += damping * v
         f_w = friction + elastic
