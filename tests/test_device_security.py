@@ -38,18 +38,24 @@ class Rig:
     endpoint: str
 
 
+def _node(device: zenoh.Session) -> tuple[DeviceNode, Supervisor, NeedleEstimator]:
+    """The device's node on ``device``, its supervisor and estimator (not yet announced)."""
+    cfg = DeviceConfig()
+    sup = Supervisor(max_depth_m=0.1, max_target_offset_m=0.0025)
+    estimator = NeedleEstimator(cfg.needle, cfg.estimator)
+    node = DeviceNode(device, robot_id="r1", supervisor=sup, estimator=estimator, abort_ack_timeout_s=0.02,
+                      security=SecurityConfig(command_max_age_s=2.0, command_max_future_s=0.5,
+                                               remembered_commands=64))
+    return node, sup, estimator
+
+
 @pytest.fixture()
 def rig() -> Iterator[Rig]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = DeviceConfig()
     with zenoh.open(zenoh_config(mode="router", listen=(endpoint,))), \
             zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as device, \
             zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as other:
-        sup = Supervisor(max_depth_m=0.1, max_target_offset_m=0.0025)
-        estimator = NeedleEstimator(cfg.needle, cfg.estimator)
-        node = DeviceNode(device, robot_id="r1", supervisor=sup, estimator=estimator, abort_ack_timeout_s=0.02,
-                          security=SecurityConfig(command_max_age_s=2.0, command_max_future_s=0.5,
-                                                   remembered_commands=64))
+        node, sup, estimator = _node(device)
         node.announce()
         try:
             yield Rig(node, sup, estimator, device, other, endpoint)
@@ -82,7 +88,6 @@ def test_a_station_connected_before_the_device_started_may_arm_as_soon_as_the_de
     subscriber's history is asynchronous, and an arm sent on the device's token was refused as "not
     connected" (CI, under load)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = DeviceConfig()
     with zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router, \
             zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as station:
         token = _token(station, "s0")
@@ -90,11 +95,7 @@ def test_a_station_connected_before_the_device_started_may_arm_as_soon_as_the_de
         wait_for(lambda: liveliness_present(router, keys.monitor_alive_key("r1", "s0")), 5, "the station's token")
         for _ in range(5):  # five device starts against the one station
             with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as device:
-                sup = Supervisor(max_depth_m=0.1, max_target_offset_m=0.0025)
-                node = DeviceNode(device, robot_id="r1", supervisor=sup,
-                                  estimator=NeedleEstimator(cfg.needle, cfg.estimator), abort_ack_timeout_s=0.02,
-                                  security=SecurityConfig(command_max_age_s=2.0, command_max_future_s=0.5,
-                                                           remembered_commands=64))
+                node, sup, _estimator = _node(device)
                 try:
                     node.announce()
                     assert node._station_present("s0")  # as soon as the device is alive
