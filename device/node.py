@@ -56,6 +56,8 @@ logger = logging.getLogger(__name__)
 
 #: States in which a station other than the owner may reset (nothing moves, a stop is latched).
 _ANYONE_RESETS = frozenset({DeviceState.IDLE, DeviceState.ABORTED, DeviceState.FAULT})
+#: how long the device asks for, and then waits for, the station tokens present when it starts
+STATIONS_AT_START_TIMEOUT_S = 1.0
 
 
 @dataclass
@@ -114,20 +116,20 @@ class DeviceNode:
         self.monitor_lost_at: float | None = None
         # The stations connected now, asked before the subscriber exists (in a session with a liveliness
         # subscriber the same get often came back empty): announce() waits for its history to bring them.
-        present = session.liveliness().get(keys.monitors_alive_selector(), timeout=1.0)
-        self._stations_at_start = {str(r.ok.key_expr) for r in present
-                                   if r.ok is not None and self._watched_station(str(r.ok.key_expr))}
+        present = session.liveliness().get(keys.monitors_alive_selector(), timeout=STATIONS_AT_START_TIMEOUT_S)
+        tokens = (str(r.ok.key_expr) for r in present if r.ok is not None)
+        self._stations_at_start = {key for key in tokens if self._watched_station(key)}
         self._monitor_sub = session.liveliness().declare_subscriber(
             keys.monitors_alive_selector(), self._on_monitor_liveliness, history=True)
         self._token: zenoh.LivelinessToken | None = None
 
-    def announce(self, *, history_timeout_s: float = 1.0) -> None:
+    def announce(self) -> None:
         """Declare the device's liveliness token (once the loop runs), once the liveliness subscriber's
-        history has brought the stations that were connected at the start (at most ``history_timeout_s``:
-        one that left meanwhile never comes). That history arrives asynchronously, and a station that saw
-        the device's token and armed at once was refused as "not connected" (CI, under load). Only the
-        subscriber fills the stations: it is also what sees them leave."""
-        deadline = time.monotonic() + history_timeout_s
+        history has brought the stations that were connected at the start (at most
+        ``STATIONS_AT_START_TIMEOUT_S``: one that left meanwhile never comes). That history arrives
+        asynchronously, and a station that saw the device's token and armed at once was refused as "not
+        connected" (CI, under load). Only the subscriber fills the stations: it also sees them leave."""
+        deadline = time.monotonic() + STATIONS_AT_START_TIMEOUT_S
         while time.monotonic() < deadline:
             with self._monitors_lock:
                 if self._stations_at_start <= self._monitors.keys():
