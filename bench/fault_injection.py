@@ -5,6 +5,9 @@
 For each fault, the whole stack (monitor, sim, device on an embedded router) is started, an insertion
 begun, the fault injected, and the time (and, for CAN faults, the control periods counted on the
 bus) to the device's safe state measured. Prints median and max per fault: the README's safety table.
+For the monitor's kill -9 it also prints the device's part: from the station's loss known at the
+router to the device's first HOLD period, by the device's clock (before it, the kernel tears the
+killed process down).
 The CAN watchdog is the robot's (3 periods) unless ``--max-missed-cycles`` says otherwise: the bench
 measures what the robot would do; the tests' stack runs with ``SIM_STACK_MISSED_CYCLES``.
 """
@@ -85,13 +88,24 @@ def can_fault(node: int, kind: str) -> Callable[[Procs, zenoh.Session, int, Stat
 
 
 def monitor_fault(sig: signal.Signals) -> Callable[[Procs, zenoh.Session, int, States], Result]:
-    def go(procs: Procs, _session: zenoh.Session, _port: int, states: States) -> Result:
+    """To the HOLD status seen here; for SIGKILL also the device's part: from the station's token gone
+    at the router (the kernel's teardown of the killed process comes first) to the first HOLD period,
+    by the device's own timestamp (the same host's clock)."""
+    def go(procs: Procs, session: zenoh.Session, _port: int, states: States) -> Result:
+        gone_ns: list[int] = []
+        watch = session.liveliness().declare_subscriber("pin/*/alive/monitor/*", lambda s: gone_ns.append(
+            time.time_ns()) if s.kind == zenoh.SampleKind.DELETE else None)
+        time.sleep(0.2)
         t0 = time.monotonic()
         procs.procs["monitor"].send_signal(sig)
         try:
             wait_for(lambda: states.first(DeviceState.HOLD, t0) is not None, 3, "HOLD")
-            return (states.first(DeviceState.HOLD, t0)[0] - t0) * 1e3, None  # type: ignore[index]
+            t_hold, status = states.first(DeviceState.HOLD, t0)  # type: ignore[misc]
+            wait_for(lambda: bool(gone_ns) or sig is not signal.SIGKILL, 3, "the station's token gone")
+            device_ms = (status.t_ns - gone_ns[0]) * 1e-6 if sig is signal.SIGKILL else None
+            return (t_hold - t0) * 1e3, device_ms
         finally:
+            watch.undeclare()
             if sig is signal.SIGSTOP:
                 procs.procs["monitor"].send_signal(signal.SIGCONT)
     return go
@@ -139,6 +153,10 @@ def main() -> None:
         if name.startswith("device killed"):
             drives = f"drives {statistics.median(extra):.0f} ms" if extra else "drives ?"
             print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {drives:>14}")
+        elif extra:  # the monitor killed: the device's part, from the station's loss known at the router
+            print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {'-':>14}")
+            print(f"  {'  of which the device, from the loss':<32} {'(its own clock)':<42} "
+                  f"{statistics.median(extra):>9.1f} {max(extra):>8.1f} {'-':>14}")
         else:
             periods = f"{max(extra):.0f}" if extra else "-"
             print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {periods:>14}")
