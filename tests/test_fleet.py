@@ -20,7 +20,15 @@ from bench.fleet import EMULATOR
 from monitor.operator import Operator
 from protocol import codec
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
-from tests.conftest import STATION_ID, Procs, command, liveliness_present, start_stack, wait_for
+from tests.conftest import (
+    FLEET_DEVICE_ARGS,
+    STATION_ID,
+    Procs,
+    command,
+    liveliness_present,
+    start_stack,
+    wait_for,
+)
 
 
 def _read(path: Path) -> tuple[dict[str, list[tuple[int, dict]]], dict[str, dict[str, str]]]:
@@ -87,7 +95,8 @@ def test_aborting_one_robot_leaves_the_other_inserting_and_abort_all_confirms_ea
                             "--connect", endpoint, "--station", STATION_ID])
     procs.ready("monitor", lambda: liveliness_present(session, "pin/*/alive/monitor/*"), 30, "the fleet station")
     for robot in ("r1", "r2"):
-        start_stack(procs, session, endpoint, out, robot=robot, monitor=False, tag=f"-{robot}")
+        start_stack(procs, session, endpoint, out, robot=robot, monitor=False, tag=f"-{robot}",
+                    device_args=FLEET_DEVICE_ARGS)
     states: dict[str, list[DeviceStatus]] = {"r1": [], "r2": []}
     subs = [session.declare_subscriber(f"pin/{r}/state", lambda s, r=r: states[r].append(
         codec.decode(DeviceStatus, s.payload.to_bytes()))) for r in states]

@@ -23,7 +23,15 @@ from bench.stack import SIM_STACK_PERIOD_MS, sim_device_args
 from monitor.operator import Operator
 from protocol import codec, transport
 from protocol.messages import CommandKind, DeviceState, DeviceStatus, Pose, Time, TipPose
-from tests.conftest import STATION_ID, Procs, command, liveliness_present, wait_for, zenoh_config
+from tests.conftest import (
+    FLEET_DEVICE_ARGS,
+    STATION_ID,
+    Procs,
+    command,
+    liveliness_present,
+    wait_for,
+    zenoh_config,
+)
 from tests.netns import Hosts
 
 ROBOTS = {"r1": "h1", "r2": "h2"}
@@ -60,7 +68,7 @@ def _start_robot(procs: Procs, net: Hosts, site: Site, robot: str, host: str) ->
     procs.ready(f"sim-{robot}", lambda: "hardware ready" in procs.log(f"sim-{robot}"), 60, f"{robot}'s sim")
     secure = ["--require-tls"] if site.pki else []
     procs.start(f"device-{robot}", [*net.run(host), *command("pin-device"), "--robot-id", robot, "--can-port",
-                                    str(CAN_PORT), *sim_device_args(), *secure,
+                                    str(CAN_PORT), *sim_device_args(), *FLEET_DEVICE_ARGS, *secure,
                                     *site.args(f"device.{robot}", site.local())])
 
 
