@@ -146,20 +146,32 @@ def main() -> None:
     print(f"fault injection, {ns.n} runs each, device at {1e3 / SIM_STACK_PERIOD_MS:.0f} Hz "
           f"({SIM_STACK_PERIOD_MS:g} ms periods), CAN watchdog {ns.max_missed_cycles} periods:")
     print(f"  {'fault':<32} {'safe state':<42} {'median ms':>9} {'max ms':>8} {'periods (max)':>14}")
+    unstarted = 0
     for name, case, outcome in cases:
-        runs = [run_once(case, ns.max_missed_cycles) for _ in range(ns.n)]
+        runs: list[Result] = []
+        for _attempt in range(3 * ns.n):
+            if len(runs) == ns.n:
+                break
+            try:
+                runs.append(run_once(case, ns.max_missed_cycles))
+            except TimeoutError as exc:  # the stack never got to the fault: counted, not a figure
+                unstarted += 1
+                print(f"  ({name}: a run did not get to its fault: {exc})")
+        if not runs:
+            raise SystemExit(f"{name}: no run got to its fault in {3 * ns.n} attempts")
         ms = [r[0] for r in runs]
         extra = [r[1] for r in runs if r[1] is not None]
         if name.startswith("device killed"):
             drives = f"drives {statistics.median(extra):.0f} ms" if extra else "drives ?"
             print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {drives:>14}")
-        elif extra:  # the monitor killed: the device's part, from the station's loss known at the router
+        elif name.startswith("monitor killed"):  # the device's part, from the station's loss known at the router
             print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {'-':>14}")
             print(f"  {'  of which the device, from the loss':<32} {'(its own clock)':<42} "
                   f"{statistics.median(extra):>9.1f} {max(extra):>8.1f} {'-':>14}")
         else:
             periods = f"{max(extra):.0f}" if extra else "-"
             print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {periods:>14}")
+    print(f"runs that did not get to their fault (not in the figures): {unstarted}")
 
 
 if __name__ == "__main__":
