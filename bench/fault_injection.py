@@ -42,7 +42,9 @@ from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol.messages import CommandKind, DeviceState
 
-Result = tuple[float, float | None]  # (ms to the safe state, control periods on the bus or None)
+#: (ms to the safe state; control periods on the bus, the device's part or the drives' fault, or None;
+#: for the monitor's kill, ms from the kill to its token gone at the router, else None)
+Result = tuple[float, float | None, float | None]
 
 
 def _insert(session: zenoh.Session, states: States) -> Operator:
@@ -81,7 +83,7 @@ def can_fault(node: int, kind: str) -> Callable[[Procs, zenoh.Session, int, Stat
             wait_for(lambda: states.first(DeviceState.FAULT, t0) is not None, 2, "FAULT")
             time.sleep(0.05)
             t_fault = states.first(DeviceState.FAULT, t0)[0]  # type: ignore[index]
-            return (t_fault - t0) * 1e3, analyser.syncs_until_quick_stop(t0)
+            return (t_fault - t0) * 1e3, analyser.syncs_until_quick_stop(t0), None
         finally:
             analyser.close()
     return go
@@ -96,14 +98,15 @@ def monitor_fault(sig: signal.Signals) -> Callable[[Procs, zenoh.Session, int, S
         watch = session.liveliness().declare_subscriber("pin/*/alive/monitor/*", lambda s: gone_ns.append(
             time.time_ns()) if s.kind == zenoh.SampleKind.DELETE else None)
         time.sleep(0.2)
-        t0 = time.monotonic()
+        t0, t0_ns = time.monotonic(), time.time_ns()
         procs.procs["monitor"].send_signal(sig)
         try:
             wait_for(lambda: states.first(DeviceState.HOLD, t0) is not None, 3, "HOLD")
             t_hold, status = states.first(DeviceState.HOLD, t0)  # type: ignore[misc]
             wait_for(lambda: bool(gone_ns) or sig is not signal.SIGKILL, 3, "the station's token gone")
-            device_ms = (status.t_ns - gone_ns[0]) * 1e-6 if sig is signal.SIGKILL else None
-            return (t_hold - t0) * 1e3, device_ms
+            if sig is not signal.SIGKILL:
+                return (t_hold - t0) * 1e3, None, None
+            return (t_hold - t0) * 1e3, (status.t_ns - gone_ns[0]) * 1e-6, (gone_ns[0] - t0_ns) * 1e-6
         finally:
             watch.undeclare()
             if sig is signal.SIGSTOP:
@@ -126,7 +129,7 @@ def device_killed(procs: Procs, session: zenoh.Session, _port: int, _states: Sta
     if m:
         t_fault = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
         drives_ms = (t_fault - t_wall) * 1e3
-    return (lost[0] - t0) * 1e3, drives_ms
+    return (lost[0] - t0) * 1e3, drives_ms, None
 
 
 def main() -> None:
@@ -166,7 +169,10 @@ def main() -> None:
             print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {drives:>14}")
         elif name.startswith("monitor killed"):  # the device's part, from the station's loss known at the router
             print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {'-':>14}")
-            print(f"  {'  of which the device, from the loss':<32} {'(its own clock)':<42} "
+            gone = [r[2] for r in runs if r[2] is not None]
+            print(f"  {'  the kill to its token gone':<32} {'(at the router)':<42} "
+                  f"{statistics.median(gone):>9.1f} {max(gone):>8.1f} {'-':>14}")
+            print(f"  {'  then to the first HOLD period':<32} {'(the device, its own clock)':<42} "
                   f"{statistics.median(extra):>9.1f} {max(extra):>8.1f} {'-':>14}")
         else:
             periods = f"{max(extra):.0f}" if extra else "-"
