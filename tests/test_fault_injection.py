@@ -98,7 +98,7 @@ def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> 
     # The bound is the device's: from the station's loss being known on the network (the earlier of the
     # router's token deletion and the killed process reaped) to the device's first HOLD period, by its own
     # clock (this host's CLOCK_REALTIME), the period that commanded zero speed. Before that, the kernel
-    # tears the monitor down (20-28 ms here, measured) before it closes its sockets: no device sees that
+    # tears the monitor down before it closes its sockets (`bench.fault_injection` prints both parts)
     lost_ns = min(gone_ns[0], reaped_ns)
     hold_ms, teardown_ms = (status.t_ns - lost_ns) * 1e-6, (lost_ns - t_kill_ns) * 1e-6
     assert hold_ms < 50, f"HOLD {hold_ms:.1f} ms after the station was lost ({teardown_ms:.1f} ms after the kill)"
