@@ -28,7 +28,7 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
 
 #: The tests that run two robots' whole stacks run them with the PID. Here both share this host's two
 #: cores, where each robot has a PC of its own: two MPC stacks, their sims, three routers and a station
-#: overran 18-21 % of their periods under 30 % steal, and one MPC solve came 5 periods late (a FAULT,
+#: overran 17-21 % of their periods under 30 % steal, and one MPC solve came 5 periods late (a FAULT,
 #: as it must be). Those tests are about the routing, the aborts and the recording; the MPC's deadlines
 #: are tested with one robot on the host (test_realtime_stack, the e2e demo)
 FLEET_DEVICE_ARGS = ("--controller", "pid")
