@@ -32,8 +32,11 @@ PID_MEAN_MM = 0.15
 def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
     """One insertion; the final lateral error at rest in mm."""
     truth = out / f"truth-{controller}-{seed}.json"
+    # the station makes no .rrd: this test reads the plant's truth, and the Rerun recording's 15 % of a
+    # core (`bench.stack_cpu`) is load that the e2e demo and test_realtime_stack carry
     start_stack(procs, session, endpoint, out / f"{controller}-{seed}", scenario="realistic",
-                sim_args=("--seed", str(seed), "--truth-out", str(truth)), device_args=("--controller", controller))
+                sim_args=("--seed", str(seed), "--truth-out", str(truth)), device_args=("--controller", controller),
+                monitor_args=("--no-rrd",))
     states: list[DeviceStatus] = []
     sub = session.declare_subscriber(keys.topic_key("r1", keys.Topic.STATE),
                                      lambda s: states.append(codec.decode(DeviceStatus, s.payload.to_bytes())))
