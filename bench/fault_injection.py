@@ -32,6 +32,7 @@ from bench.stack import (
     CanAnalyser,
     Procs,
     States,
+    TokensGone,
     free_port,
     inject,
     start_stack,
@@ -94,42 +95,39 @@ def monitor_fault(sig: signal.Signals) -> Callable[[Procs, zenoh.Session, int, S
     at the router (the kernel's teardown of the killed process comes first) to the first HOLD period,
     by the device's own timestamp (the same host's clock)."""
     def go(procs: Procs, session: zenoh.Session, _port: int, states: States) -> Result:
-        gone_ns: list[int] = []
-        watch = session.liveliness().declare_subscriber("pin/*/alive/monitor/*", lambda s: gone_ns.append(
-            time.time_ns()) if s.kind == zenoh.SampleKind.DELETE else None)
+        watch = TokensGone(session, "pin/*/alive/monitor/*")
         time.sleep(0.2)
         t0, t0_ns = time.monotonic(), time.time_ns()
         procs.procs["monitor"].send_signal(sig)
         try:
             wait_for(lambda: states.first(DeviceState.HOLD, t0) is not None, 3, "HOLD")
             t_hold, status = states.first(DeviceState.HOLD, t0)  # type: ignore[misc]
-            wait_for(lambda: bool(gone_ns) or sig is not signal.SIGKILL, 3, "the station's token gone")
             if sig is not signal.SIGKILL:
                 return (t_hold - t0) * 1e3, None, None
-            return (t_hold - t0) * 1e3, (status.t_ns - gone_ns[0]) * 1e-6, (gone_ns[0] - t0_ns) * 1e-6
+            wait_for(lambda: bool(watch.t_ns), 3, "the station's token gone")
+            gone_ns = watch.t_ns[0]
+            return (t_hold - t0) * 1e3, (status.t_ns - gone_ns) * 1e-6, (gone_ns - t0_ns) * 1e-6
         finally:
-            watch.undeclare()
+            watch.close()
             if sig is signal.SIGSTOP:
                 procs.procs["monitor"].send_signal(signal.SIGCONT)
     return go
 
 
 def device_killed(procs: Procs, session: zenoh.Session, _port: int, _states: States) -> Result:
-    lost: list[float] = []
-    sub = session.liveliness().declare_subscriber("pin/r1/alive/device", lambda s: lost.append(time.monotonic())
-                                                  if s.kind == zenoh.SampleKind.DELETE else None)
+    lost = TokensGone(session, "pin/r1/alive/device")
     time.sleep(0.2)
-    t_wall, t0 = time.time(), time.monotonic()
+    t_wall, t0_ns = time.time(), time.time_ns()
     procs.procs["device"].kill()
-    wait_for(lambda: bool(lost), 3, "liveliness lost")
+    wait_for(lambda: bool(lost.t_ns), 3, "liveliness lost")
     time.sleep(1.0)
-    sub.undeclare()
+    lost.close()
     m = re.search(r"^(\S+ \S+) WARNING sim.hardware: drive \w+: master heartbeat lost", procs.log("sim"), re.M)
     drives_ms = None
     if m:
         t_fault = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
         drives_ms = (t_fault - t_wall) * 1e3
-    return (lost[0] - t0) * 1e3, drives_ms, None
+    return (lost.t_ns[0] - t0_ns) * 1e-6, drives_ms, None
 
 
 def main() -> None:

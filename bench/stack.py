@@ -259,6 +259,22 @@ class States:
         self._sub.undeclare()
 
 
+class TokensGone:
+    """When liveliness tokens matching ``selector`` were seen to go (``time.time_ns()``, the host's
+    CLOCK_REALTIME, as the device stamps its telemetry): a killed process's end as the router knows it."""
+
+    def __init__(self, session: zenoh.Session, selector: str) -> None:
+        self.t_ns: list[int] = []
+        self._sub = session.liveliness().declare_subscriber(selector, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.t_ns.append(time.time_ns())
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
 def inject(session: zenoh.Session, node: int, fault: str, robot: str = "r1") -> float:
     """Ask the emulated hardware to misbehave; returns when it took the injection (monotonic time)."""
     payload = codec.encode(SimFault(robot_id=robot, t_ns=time.time_ns(), node=node, fault=fault))

@@ -10,7 +10,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import zenoh
 from mcap.reader import make_reader
 
 from bench.stack import (
@@ -19,6 +18,7 @@ from bench.stack import (
     STATION_ID,
     CanAnalyser,
     States,
+    TokensGone,
     inject,
     sim_device_args,
 )
@@ -82,24 +82,22 @@ def _rail(status: DeviceStatus) -> DriveStatus:
 def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> None:  # noqa: ANN001
     stack, states, op = inserting
     monitor = stack.procs.procs["monitor"]
-    gone_ns: list[int] = []  # the station's token, gone at the router (this test's session is the router)
-    watch = stack.session.liveliness().declare_subscriber("pin/*/alive/monitor/*", lambda s: gone_ns.append(
-        time.time_ns()) if s.kind == zenoh.SampleKind.DELETE else None)
+    gone = TokensGone(stack.session, "pin/*/alive/monitor/*")  # at the router: this test's session is it
     try:
         t_kill, t_kill_ns = time.monotonic(), time.time_ns()
         monitor.kill()
         monitor.wait(5)
         reaped_ns = time.time_ns()
-        wait_for(lambda: states.first(DeviceState.HOLD, t_kill) is not None and bool(gone_ns), 2, "HOLD")
+        wait_for(lambda: states.first(DeviceState.HOLD, t_kill) is not None and bool(gone.t_ns), 2, "HOLD")
     finally:
-        watch.undeclare()
+        gone.close()
     _t_seen, status = states.first(DeviceState.HOLD, t_kill)
     assert status.reason_code is ReasonCode.MONITOR_LOST
     # The bound is the device's: from the station's loss being known on the network (the earlier of the
     # router's token deletion and the killed process reaped) to the device's first HOLD period, by its own
     # clock (this host's CLOCK_REALTIME), the period that commanded zero speed. Before that, the kernel
     # tears the monitor down before it closes its sockets (`bench.fault_injection` prints both parts)
-    lost_ns = min(gone_ns[0], reaped_ns)
+    lost_ns = min(gone.t_ns[0], reaped_ns)
     hold_ms, teardown_ms = (status.t_ns - lost_ns) * 1e-6, (lost_ns - t_kill_ns) * 1e-6
     assert hold_ms < 50, f"HOLD {hold_ms:.1f} ms after the station was lost ({teardown_ms:.1f} ms after the kill)"
     # The first HOLD status is the first period that commanded zero speed. From its measurement the
