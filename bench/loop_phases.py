@@ -1,6 +1,7 @@
 """Where a control period's time goes, with sim, device and monitor on the same two cores.
 
     python -m bench.loop_phases [--seconds 10] [--rate-hz 100] [--burner] [--controller mpc] [--runs 1]
+        [--monitor-arg=ARG ...]
 
 Starts the real processes (an embedded router, ``pin-monitor record``, ``pin-sim hardware``,
 ``pin-device``), arms, and inserts slowly enough that the insertion lasts the whole measurement. It
@@ -8,12 +9,14 @@ prints, from the device's own state key (``DeviceStatus.timing``, the p99 of eac
 1000 periods, sampled through the run and the worst window kept), the phases of a period: SYNC to
 the last PDO, checks, estimate, control, command, publish (the hand-off), the device's own work and
 the whole tick; the late periods and CAN misses over the run; the sim's SYNC answer time (its log);
-each process's CPU share (from /proc) and the host's steal time over the run (the time the
-hypervisor took the vCPUs away, in % of the two: these VMs lose 0-20 %, and that moves every figure
-here); and, with the MPC, its whole step in this real closed loop: the ``compute_time_s`` of every
-solve the device published on its controller key during the run (the step on the solver's thread,
-as ``bench.mpc_timing`` times it in lockstep). The controller key's payloads are kept as bytes while
-the stack runs and decoded after it, so the bench adds no decoding to the two cores it measures.
+each process's CPU share (from /proc, the station's view in its child process counted;
+``--monitor-arg=--no-rrd`` for the station without its Rerun recording) and the host's steal time
+over the run (the time the hypervisor took the vCPUs away, in % of the two: these VMs lose 0-20 %,
+and that moves every figure here); and, with the MPC, its whole step in this real closed loop: the
+``compute_time_s`` of every solve the device published on its controller key during the run (the
+step on the solver's thread, as ``bench.mpc_timing`` times it in lockstep). The controller key's
+payloads are kept as bytes while the stack runs and decoded after it, so the bench adds no decoding
+to the two cores it measures.
 ``--burner`` adds a process that burns one core (``python -c 'while True: pass'``), the issue's
 loaded case. The CPU model is printed first: figures from one machine do not hold on another.
 """
@@ -49,7 +52,8 @@ from protocol.runtime import host_steal_s
 from protocol.stats import percentile
 
 
-def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) -> dict[str, object]:
+def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str,
+            monitor_args: tuple[str, ...] = ()) -> dict[str, object]:
     period_ms = 1e3 / rate_hz
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     burn = None
@@ -59,7 +63,7 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str) ->
             if burner:
                 burn = subprocess.Popen([sys.executable, "-c", "while True: pass"])
             start_stack(procs, router, endpoint, Path(tmp) / "rec", period_ms=period_ms,
-                        device_args=("--controller", controller))
+                        device_args=("--controller", controller), monitor_args=monitor_args)
             states = States(router)
             op = Operator(router, issuer=STATION_ID)
             op.wait_for_device("r1", 10)
@@ -122,11 +126,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--burner", action="store_true", help="another process burns one core meanwhile")
     p.add_argument("--controller", default="mpc")
     p.add_argument("--runs", type=int, default=1)
+    p.add_argument("--monitor-arg", action="append", default=[], metavar="ARG",
+                   help="passed to `pin-monitor record` (repeatable), e.g. --monitor-arg=--no-rrd")
     ns = p.parse_args(argv)
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; {ns.rate_hz:.0f} Hz, {ns.controller}, "
-          f"{'one core burnt by another process' if ns.burner else 'no other load'}")
+          f"{'one core burnt by another process' if ns.burner else 'no other load'}"
+          f"{'; the station with ' + ' '.join(ns.monitor_arg) if ns.monitor_arg else ''}")
     for run in range(ns.runs):
-        r = measure(ns.rate_hz, ns.seconds, burner=ns.burner, controller=ns.controller)
+        r = measure(ns.rate_hz, ns.seconds, burner=ns.burner, controller=ns.controller,
+                    monitor_args=tuple(ns.monitor_arg))
         print(f"run {run + 1}: final state {r['state']} ({r['reason']}); late periods {r['overruns']} of "
               f"{r['periods']}, incomplete CAN cycles {r['missed']}, telemetry replaced unsent {r['dropped']}")
         print(f"  p99 per phase, last window:  {_ms(r['timing'])}")  # type: ignore[arg-type]
