@@ -32,8 +32,9 @@ PID_MEAN_MM = 0.15
 def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
     """One insertion; the final lateral error at rest in mm."""
     truth = out / f"truth-{controller}-{seed}.json"
-    # the station makes no .rrd: this test reads the plant's truth, and the Rerun recording's 15 % of a
-    # core (`bench.stack_cpu`) is load that the e2e demo and test_realtime_stack carry
+    # the station makes no .rrd: this test reads the plant's truth, and the Rerun recording's 17 % of a
+    # core (`bench.loop_phases`, with and without --monitor-arg=--no-rrd) is load that the e2e demo and
+    # test_realtime_stack carry
     start_stack(procs, session, endpoint, out / f"{controller}-{seed}", scenario="realistic",
                 sim_args=("--seed", str(seed), "--truth-out", str(truth)), device_args=("--controller", controller),
                 monitor_args=("--no-rrd",))
