@@ -91,9 +91,9 @@ def can_fault(node: int, kind: str) -> Callable[[Procs, zenoh.Session, int, Stat
 
 
 def monitor_fault(sig: signal.Signals) -> Callable[[Procs, zenoh.Session, int, States], Result]:
-    """To the HOLD status seen here; for SIGKILL also the device's part: from the station's token gone
-    at the router (the kernel's teardown of the killed process comes first) to the first HOLD period,
-    by the device's own timestamp (the same host's clock)."""
+    """To the HOLD status seen here, and its two parts: the signal to the station's token gone at the
+    router (for SIGKILL the kernel's teardown of the killed process, for SIGSTOP the lease), then to the
+    first HOLD period, by the device's own timestamp (the same host's clock)."""
     def go(procs: Procs, session: zenoh.Session, _port: int, states: States) -> Result:
         watch = TokensGone(session, "pin/*/alive/monitor/*")
         time.sleep(0.2)
@@ -102,8 +102,6 @@ def monitor_fault(sig: signal.Signals) -> Callable[[Procs, zenoh.Session, int, S
         try:
             wait_for(lambda: states.first(DeviceState.HOLD, t0) is not None, 3, "HOLD")
             t_hold, status = states.first(DeviceState.HOLD, t0)  # type: ignore[misc]
-            if sig is not signal.SIGKILL:
-                return (t_hold - t0) * 1e3, None, None
             wait_for(lambda: bool(watch.t_ns), 3, "the station's token gone")
             gone_ns = watch.t_ns[0]
             return (t_hold - t0) * 1e3, (status.t_ns - gone_ns) * 1e-6, (gone_ns - t0_ns) * 1e-6
@@ -165,10 +163,11 @@ def main() -> None:
         if name.startswith("device killed"):
             drives = f"drives {statistics.median(extra):.0f} ms" if extra else "drives ?"
             print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {drives:>14}")
-        elif name.startswith("monitor killed"):  # the device's part, from the station's loss known at the router
+        elif name.startswith("monitor"):  # the device's part, from the station's loss known at the router
             print(f"  {name:<32} {outcome:<42} {statistics.median(ms):>9.1f} {max(ms):>8.1f} {'-':>14}")
             gone = [r[2] for r in runs if r[2] is not None]
-            print(f"  {'  the kill to its token gone':<32} {'(at the router)':<42} "
+            why = "(at the router: the lease)" if "SIGSTOP" in name else "(at the router: the teardown)"
+            print(f"  {'  the signal to its token gone':<32} {why:<42} "
                   f"{statistics.median(gone):>9.1f} {max(gone):>8.1f} {'-':>14}")
             print(f"  {'  then to the first HOLD period':<32} {'(the device, its own clock)':<42} "
                   f"{statistics.median(extra):>9.1f} {max(extra):>8.1f} {'-':>14}")

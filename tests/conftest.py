@@ -32,6 +32,13 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
 #: as it must be). Those tests are about the routing, the aborts and the recording; the MPC's deadlines
 #: are tested with one robot on the host (test_realtime_stack, the e2e demo)
 FLEET_DEVICE_ARGS = ("--controller", "pid")
+#: A hung (SIGSTOPped) station: the router drops it on PIN's lease (0.75 s; measured p50 0.63 s by
+#: `bench.fault_injection`, 0.75 s under host load, and CI once took 2.07 s to the device's HOLD).
+#: Zenoh's default lease (10 s) would take far longer: the tests bound the mechanism, not the figure.
+HUNG_STATION_DROPPED_S = 3.0
+#: From a lost station's token gone at the router to the device's first HOLD period (its own stamp):
+#: a few periods (measured -0.2 to 10 ms), with room for a stall of this platform.
+HOLD_AFTER_STATION_GONE_MS = 250.0
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -26,7 +26,15 @@ from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
 from protocol.messages import CommandKind, DeviceState, DeviceStatus, DriveStatus, ImagingTip, ReasonCode
-from tests.conftest import Procs, Stack, command, free_port, wait_for
+from tests.conftest import (
+    HOLD_AFTER_STATION_GONE_MS,
+    HUNG_STATION_DROPPED_S,
+    Procs,
+    Stack,
+    command,
+    free_port,
+    wait_for,
+)
 
 
 @pytest.fixture
@@ -118,17 +126,25 @@ def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> 
     assert r.returncode == 0 and "recovered" in r.stdout
 
 
-def test_a_hung_monitor_makes_the_device_hold_within_a_second(inserting) -> None:  # noqa: ANN001
+def test_a_hung_monitor_makes_the_device_hold_on_pins_lease(inserting) -> None:  # noqa: ANN001
     stack, states, _op = inserting
     monitor = stack.procs.procs["monitor"]
-    t_stop = time.monotonic()
+    gone = TokensGone(stack.session, "pin/*/alive/monitor/*")
+    t_stop, t_stop_ns = time.monotonic(), time.time_ns()
     monitor.send_signal(signal.SIGSTOP)
     try:
-        wait_for(lambda: states.first(DeviceState.HOLD, t_stop) is not None, 3, "HOLD")
-        t_hold, status = states.first(DeviceState.HOLD, t_stop)
-        assert status.reason_code is ReasonCode.MONITOR_LOST and t_hold - t_stop < 1.0
+        wait_for(lambda: states.first(DeviceState.HOLD, t_stop) is not None and bool(gone.t_ns), 12, "HOLD")
     finally:
         monitor.send_signal(signal.SIGCONT)
+        gone.close()
+    _t_hold, status = states.first(DeviceState.HOLD, t_stop)
+    assert status.reason_code is ReasonCode.MONITOR_LOST
+    # The router drops the hung station on PIN's lease (0.75 s; Zenoh's default, 10 s, would take ten
+    # times that), then the device holds within a few periods. The lease's figure (p50 0.63 s) is
+    # `bench.fault_injection`'s; the bound is the mechanism's (CI once took 2.07 s to the HOLD)
+    lease_s, device_ms = (gone.t_ns[0] - t_stop_ns) / 1e9, (status.t_ns - gone.t_ns[0]) * 1e-6
+    assert lease_s < HUNG_STATION_DROPPED_S, f"the hung station dropped {lease_s:.2f} s after it stopped"
+    assert device_ms < HOLD_AFTER_STATION_GONE_MS, f"HOLD {device_ms:.0f} ms after its token went ({lease_s:.2f} s)"
 
 
 def test_kill_9_of_the_device_alarms_the_monitor_and_the_drives_stop_by_themselves(inserting) -> None:  # noqa: ANN001

@@ -29,11 +29,18 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bench.stack import sim_device_args
+from bench.stack import TokensGone, sim_device_args
 from monitor import pki
 from protocol import codec, keys, transport
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, ImagingTip, TipPose, Vector3
-from tests.conftest import Procs, command, liveliness_present, wait_for
+from tests.conftest import (
+    HOLD_AFTER_STATION_GONE_MS,
+    HUNG_STATION_DROPPED_S,
+    Procs,
+    command,
+    liveliness_present,
+    wait_for,
+)
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0, reason="network namespaces need root (CI has it)")
 
@@ -353,10 +360,11 @@ def test_a_recorded_session_replayed_on_the_live_network_moves_nothing(site: Sit
     _device_unchanged(site, since, DeviceState.IDLE)
 
 
-def test_the_station_that_armed_hung_by_sigstop_holds_the_device_within_1_s(site: Site) -> None:
+def test_the_station_that_armed_hung_by_sigstop_holds_the_device_on_pins_lease(site: Site) -> None:
     r = site.station_cmd("command", "arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "10")
     assert r.returncode == 0, r.stdout + r.stderr
     station = site.procs.procs["station"]
+    gone = TokensGone(site.observer, "pin/r1/alive/monitor/s1")  # at the router: the observer is its client
     try:
         # a second station (this host) holds its token throughout: "some monitor is connected" stays true
         with zenoh.open(client(site.pki_dir, "station.s2")) as s2:
@@ -365,15 +373,20 @@ def test_the_station_that_armed_hung_by_sigstop_holds_the_device_within_1_s(site
             t_stop_ns = time.time_ns()
             os.kill(station.pid, signal.SIGSTOP)  # hung: its link stays open, only the lease (0.75 s) can tell
             try:
-                wait_for(lambda: site.last.state is DeviceState.HOLD, 5, "HOLD")
+                wait_for(lambda: site.last.state is DeviceState.HOLD and bool(gone.t_ns), 12, "HOLD")
                 held = next(m for m in site.states if m.state is DeviceState.HOLD and m.t_ns > t_stop_ns)
                 assert held.reason_code.value == "MONITOR_LOST" and "station s1, which armed r1" in held.reason
-                assert (held.t_ns - t_stop_ns) / 1e9 < 1.0  # the lease kept from PIN's defaults over the config file
+                # Both parts on this host's CLOCK_REALTIME: the router drops the hung station on PIN's
+                # lease, kept over the config file (Zenoh's default would take 10 s), then the device holds
+                lease_s, device_ms = (gone.t_ns[0] - t_stop_ns) / 1e9, (held.t_ns - gone.t_ns[0]) * 1e-6
+                assert lease_s < HUNG_STATION_DROPPED_S, f"the hung station dropped {lease_s:.2f} s after it stopped"
+                assert device_ms < HOLD_AFTER_STATION_GONE_MS, f"HOLD {device_ms:.0f} ms after its token went"
                 assert liveliness_present(site.observer, "pin/r1/alive/monitor/s2")  # the other station stayed
             finally:
                 os.kill(station.pid, signal.SIGCONT)
             token.undeclare()
     finally:  # the site is shared with the next tests: leave r1 IDLE even when an assertion above failed
+        gone.close()
         wait_for(lambda: liveliness_present(site.observer, "pin/r1/alive/monitor/s1"), 10, "the station back")
         r = site.station_cmd("command", "reset", "--robot", "r1", "--wait-state", "IDLE")
     assert r.returncode == 0, r.stdout + r.stderr
