@@ -14,7 +14,10 @@ each process's CPU share (from /proc, the station's view in its child process co
 over the run (the time the hypervisor took the vCPUs away, in % of the two: these VMs lose 0-20 %,
 and that moves every figure here); and, with the MPC, its whole step in this real closed loop: the
 ``compute_time_s`` of every solve the device published on its controller key during the run (the
-step on the solver's thread, as ``bench.mpc_timing`` times it in lockstep). The controller key's
+step on the solver's thread, as ``bench.mpc_timing`` times it in lockstep, less its waits at the
+real-time gate: its Python runs only between the loop's ticks), the thread's CPU time in it
+(``compute_cpu_s``: the rest of the step it was runnable but preempted, or the host had the vCPU),
+and those waits (``gate_wait_s``). The controller key's
 payloads are kept as bytes while the stack runs and decoded after it, so the bench adds no decoding
 to the two cores it measures.
 ``--burner`` adds a process that burns one core (``python -c 'while True: pass'``), the issue's
@@ -97,12 +100,15 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str,
             procs.stop("sim")
             sim_answer = next((line.split("SYNC answer: ", 1)[1] for line in procs.log("sim").splitlines()
                                if "SYNC answer: " in line), "not logged")
-            solves = [m.compute_time_s for m in (codec.decode(ControllerStatus, b) for b in raw) if m.iterations >= 1]
+            solved = [m for m in (codec.decode(ControllerStatus, b) for b in raw) if m.iterations >= 1]
+            solves = [m.compute_time_s for m in solved]
+            waits = [m.gate_wait_s for m in solved]
+            cpus = [m.compute_cpu_s for m in solved if m.compute_cpu_s is not None]
             return {"state": last.state.value, "reason": last.reason, "timing": last.timing, "worst": worst,
                     "overruns": last.overruns - start_state.overruns, "periods": last.seq - start_state.seq,
                     "missed": last.missed_can_cycles - start_state.missed_can_cycles,
                     "dropped": last.telemetry_dropped, "cpu": cpu, "sim_answer": sim_answer,
-                    "solves": solves, "steal": steal}
+                    "solves": solves, "waits": waits, "cpus": cpus, "steal": steal}
         finally:
             if burn is not None:
                 burn.kill()
@@ -141,9 +147,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  p99 per phase, worst window: {_ms(r['worst'])}")  # type: ignore[arg-type]
         print(f"  sim SYNC answer: {r['sim_answer']}")
         solves = [t * 1e3 for t in r["solves"]]  # type: ignore[attr-defined]
+        waits = [t * 1e3 for t in r["waits"]]  # type: ignore[attr-defined]
+        cpus = [t * 1e3 for t in r["cpus"]]  # type: ignore[attr-defined]
         if solves:
-            print(f"  MPC step (solver's thread), {len(solves)} solves: p50 {percentile(solves, 0.5):.3f}, p90 "
-                  f"{percentile(solves, 0.9):.3f}, p99 {percentile(solves, 0.99):.3f}, max {max(solves):.3f} ms")
+            print(f"  MPC step (solver's thread, its waits at the gate apart), {len(solves)} solves: p50 "
+                  f"{percentile(solves, 0.5):.3f}, p90 {percentile(solves, 0.9):.3f}, p99 "
+                  f"{percentile(solves, 0.99):.3f}, max {max(solves):.3f} ms")
+            if cpus:
+                print(f"  of it on a CPU (the thread's CPU time): p50 {percentile(cpus, 0.5):.3f}, p90 "
+                      f"{percentile(cpus, 0.9):.3f}, p99 {percentile(cpus, 0.99):.3f}, max {max(cpus):.3f} ms")
+            print(f"  its waits at the gate (the loop's tick to end): p50 {percentile(waits, 0.5):.3f}, p90 "
+                  f"{percentile(waits, 0.9):.3f}, p99 {percentile(waits, 0.99):.3f}, max {max(waits):.3f} ms; "
+                  f"step and waits, p99 {percentile([a + b for a, b in zip(solves, waits, strict=True)], 0.99):.3f} ms")
         cpu = r["cpu"]
         print("  CPU share of one core: " + ", ".join(f"{k} {v * 100:.0f} %" for k, v in cpu.items())  # type: ignore[union-attr]
               + f"; the host's steal {r['steal'] * 100:.1f} % of the vCPUs")

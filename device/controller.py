@@ -57,20 +57,25 @@ class ControlOutput:
     insertion_velocity_m_s: float
     rotation_velocity_rad_s: float
     status: str  # "ok", or "failed: why"
-    compute_time_s: float
+    compute_time_s: float  # the step's own time: for a solve on a worker, less its waits at the gate
     iterations: int = 0
     cost: float | None = None
     predicted_tip_path_m: tuple[tuple[float, float, float], ...] = ()
     planned_force_n: float | None = None  # F_u the MPC planned (drives in velocity mode deliver it)
     planned_torque_nm: float | None = None
+    gate_wait_s: float = 0.0  # a worker's solve: its waits at the real-time gate (yielding to the loop)
+    compute_cpu_s: float | None = None  # the CPU time the step's thread spent on it (None: not measured)
 
-    def with_time(self, compute_time_s: float) -> ControlOutput:
-        return dataclasses.replace(self, compute_time_s=compute_time_s)
+    def with_time(self, compute_time_s: float, gate_wait_s: float = 0.0,
+                  compute_cpu_s: float | None = None) -> ControlOutput:
+        return dataclasses.replace(self, compute_time_s=compute_time_s, gate_wait_s=gate_wait_s,
+                                   compute_cpu_s=compute_cpu_s)
 
     def held(self, compute_time_s: float) -> ControlOutput:
         """The same command again, in a period where the controller did not compute (iterations 0; the
         predicted path is published with the solve that made it, not again every period)."""
-        return dataclasses.replace(self, compute_time_s=compute_time_s, iterations=0, predicted_tip_path_m=())
+        return dataclasses.replace(self, compute_time_s=compute_time_s, iterations=0, predicted_tip_path_m=(),
+                                   gate_wait_s=0.0, compute_cpu_s=None)
 
 
 class Controller(Protocol):

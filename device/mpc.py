@@ -393,9 +393,12 @@ class NonlinearMpc:
         half_turns = self._rotation and left_rad >= math.pi
 
         def solve() -> ControlOutput:
-            t0 = time.perf_counter()
-            out = self._solve(inputs, est, v_ref, u_now, delay_s, w_max, price, half_turns)
-            return out.with_time(time.perf_counter() - t0)
+            t0, c0 = time.perf_counter(), time.thread_time()
+            waited = [0.0]
+            out = self._solve(inputs, est, v_ref, u_now, delay_s, w_max, price, half_turns, waited)
+            # the step's time is its own: its waits at the gate (for the loop's tick to end) are apart;
+            # its thread's CPU time beside it (what is left of the wall time: other threads, the host)
+            return out.with_time(time.perf_counter() - t0 - waited[0], waited[0], time.thread_time() - c0)
 
         if self._worker is not None:
             self._pending = self._worker.submit(solve)
@@ -405,12 +408,17 @@ class NonlinearMpc:
             self._pending = job
 
     def _solve(self, inputs: ControlInputs, est: ModelState, v_ref: float, u_now: tuple[float, float],
-               delay_s: float, w_max: float, price: float, half_turns: bool) -> ControlOutput:
+               delay_s: float, w_max: float, price: float, half_turns: bool, waited: list[float]) -> ControlOutput:
         """One RTI step from ``est`` predicted ``delay_s`` ahead under the inputs ``u_now`` applied meanwhile;
         rotation bounded to ``w_max`` and priced by ``price`` (the turn budget's), half-turn starts tried
-        if ``half_turns``."""
+        if ``half_turns``; the seconds it waited at the real-time gate are added to ``waited[0]``."""
         s, n = self._solver, self._layout.n
-        gate = self._worker.gate.wait if self._worker is not None else (lambda: None)
+        worker_gate = self._worker.gate if self._worker is not None else None
+
+        def gate() -> None:
+            if worker_gate is not None:
+                waited[0] += worker_gate.wait()
+
         gate()  # the Python below runs between the control loop's ticks
         s0 = est.s_m + u_now[0] * delay_s
         s.x0[0], s.x0[1] = s0, est.phi_rad + u_now[1] * delay_s

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
@@ -38,9 +39,13 @@ class RealtimeGate:
     def open(self) -> None:
         self._open.set()
 
-    def wait(self) -> None:
-        """Return once the control thread is between ticks (or after ``GATE_TIMEOUT_S``)."""
+    def wait(self) -> float:
+        """Return once the control thread is between ticks (or after ``GATE_TIMEOUT_S``): the seconds waited."""
+        if self._open.is_set():
+            return 0.0
+        t0 = time.perf_counter()
         self._open.wait(GATE_TIMEOUT_S)
+        return time.perf_counter() - t0
 
 
 class Job(Generic[T]):

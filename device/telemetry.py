@@ -216,7 +216,8 @@ class TelemetryBuilder:
         gate()
         node.publish(Topic.CONTROLLER, ControllerStatus(
             robot_id=rid, seq=node.next_seq(Topic.CONTROLLER), t_ns=t_ns, controller=self._controller,
-            status=out.status, compute_time_s=out.compute_time_s, period_s=self._period_s, iterations=out.iterations,
+            status=out.status, compute_time_s=out.compute_time_s, gate_wait_s=out.gate_wait_s,
+            compute_cpu_s=out.compute_cpu_s, period_s=self._period_s, iterations=out.iterations,
             cost=out.cost, lateral_error_x_m=tip.x_m, lateral_error_y_m=tip.y_m,
             insertion_velocity_cmd_m_s=out.insertion_velocity_m_s,
             rotation_velocity_cmd_rad_s=out.rotation_velocity_rad_s,

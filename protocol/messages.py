@@ -222,7 +222,12 @@ class ControllerStatus(Message):
     SCHEMA: ClassVar[str] = "pin.ControllerStatus/1"
     controller: str = Field(max_length=32)
     status: Literal["ok", "idle", "failed"]
-    compute_time_s: float = Field(ge=0.0)
+    compute_time_s: float = Field(ge=0.0, description="the step's own time (an MPC solve: on the solver's thread, "
+                                  "from its start to its result, less gate_wait_s)")
+    gate_wait_s: float = Field(0.0, ge=0.0, description="an MPC solve's waits for the control loop's tick to end "
+                               "(its Python runs only between ticks)")
+    compute_cpu_s: float | None = Field(None, ge=0.0, description="the CPU time the step's thread spent on it "
+                                        "(an MPC solve); the rest of compute_time_s it was runnable or preempted")
     period_s: float = Field(gt=0.0)
     iterations: int = Field(ge=0, default=0)
     cost: float | None = None

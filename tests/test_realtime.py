@@ -439,6 +439,37 @@ def test_a_reset_never_waits_for_a_running_solve_and_its_buffers_are_cleared_onl
         worker.close()
 
 
+def test_a_solves_waits_at_the_gate_are_reported_apart_from_its_time_and_its_cpu_time() -> None:
+    cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.01})})
+    gate = RealtimeGate()
+    worker = SolveWorker(gate).start()
+    try:
+        mpc = NonlinearMpc(cfg, worker=worker)
+        solver, call = mpc.solver, mpc.solver.run
+
+        def a_tick_begins_meanwhile() -> None:  # the loop closes the gate for 30 ms while the C runs
+            gate.close()
+            threading.Timer(0.03, gate.open).start()
+            call()
+
+        solver.run = a_tick_begins_meanwhile  # type: ignore[method-assign]
+        inputs = _one_period_inputs(cfg)
+        solved = []
+        for _ in range(20):
+            out = mpc.step(inputs)
+            if out.iterations == 1:
+                solved.append(out)
+                break
+            time.sleep(0.01)
+        assert solved, "no solve came back"
+        out = solved[0]
+        assert out.status == "ok" and 0.025 < out.gate_wait_s < 0.5
+        assert out.compute_time_s < out.gate_wait_s  # the step's own time leaves the wait out
+        assert out.compute_cpu_s is not None and 0.0 < out.compute_cpu_s <= out.compute_time_s + 1e-3
+    finally:
+        worker.close()
+
+
 def test_a_solve_dropped_by_reset_that_never_ends_fails_the_controller() -> None:
     cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.01})})
     worker = SolveWorker(RealtimeGate())  # never started: the submitted solve never runs
