@@ -76,11 +76,18 @@ class Stack:
 
 
 @pytest.fixture
-def stack(procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> Iterator[Stack]:
-    """Monitor, sim hardware and device as three processes on the embedded router (robot r1)."""
+def stack(procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path, request: pytest.FixtureRequest,
+          ) -> Iterator[Stack]:
+    """Monitor, sim hardware and device as three processes on the embedded router (robot r1).
+
+    The station records without its Rerun view unless the test is marked ``rerun_view``: the view's
+    process is half the station's CPU (31-33 % of a core against 13-15 %, ``bench.loop_phases``), and
+    the less the suite uses of the two cores, the more margin its stacks keep when the host steals
+    them (0-35 % here, in bursts). The demo's tests and test_realtime_stack run the whole station."""
     session, endpoint = router
     out = tmp_path / "session"
-    can_port = start_stack(procs, session, endpoint, out)
+    view = request.node.get_closest_marker("rerun_view") is not None
+    can_port = start_stack(procs, session, endpoint, out, monitor_args=() if view else ("--no-rrd",))
     yield Stack(endpoint, can_port, out, procs, session)
     for name in ("device", "monitor", "sim"):
         procs.stop(name)

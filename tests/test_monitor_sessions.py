@@ -56,6 +56,7 @@ def _children(pid: int) -> list[int]:
     return kids
 
 
+@pytest.mark.rerun_view
 def test_kill_9_of_the_monitor_loses_at_most_the_last_second(stack: Stack, tmp_path: Path) -> None:
     _drive_insertion(stack)
     time.sleep(3.0)
@@ -229,6 +230,7 @@ def test_device_info_goes_into_the_session_metadata(stack: Stack) -> None:
     assert config["loop"]["period_s"] == SIM_STACK_PERIOD_MS / 1e3
 
 
+@pytest.mark.rerun_view
 def test_stale_telemetry_and_a_lost_device_raise_alarms(stack: Stack) -> None:
     time.sleep(0.5)
     device = stack.procs.procs["device"]
