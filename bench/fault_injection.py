@@ -80,11 +80,12 @@ def can_fault(node: int, kind: str) -> Callable[[Procs, zenoh.Session, int, Stat
         analyser = CanAnalyser(can_port)
         try:
             time.sleep(0.1)
-            t0 = inject(session, node, kind)
+            injected = inject(session, node, kind)
+            t0 = injected.replied
             wait_for(lambda: states.first(DeviceState.FAULT, t0) is not None, 2, "FAULT")
             time.sleep(0.05)
             t_fault = states.first(DeviceState.FAULT, t0)[0]  # type: ignore[index]
-            return (t_fault - t0) * 1e3, analyser.syncs_until_quick_stop(t0), None
+            return (t_fault - t0) * 1e3, analyser.syncs_until_quick_stop(injected.taken_s), None
         finally:
             analyser.close()
     return go

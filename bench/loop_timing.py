@@ -3,7 +3,8 @@
     python -m bench.loop_timing [--seconds 10] [--rates-hz 500,1000]
 
 The device sends SYNC at the start of every period (absolute deadlines, SCHED_FIFO where permitted).
-A bus analyser on the sim's hub timestamps the SYNC frames; the period error is |interval - period|.
+The sim's hub stamps every frame as it relays it (socketcand's frame time), and a bus analyser on
+the hub collects the SYNC frames' stamps; the period error is |interval - period|.
 Runs during an insertion with the monitor recording everything. Goal (issue 4): at 1 kHz, p99 error
 < 0.2 ms. The hub adds its own forwarding jitter, so these are upper bounds on the loop's; the
 device also logs the period error on its own clock when it stops, printed below each rate.

@@ -222,10 +222,13 @@ class CanAnalyser:
         while not self._stop.is_set():
             m = self.bus.recv(0.05)
             if m is not None and (m.arbitration_id == cf.SYNC_ID or m.arbitration_id in (0x201, 0x202)):
-                self.frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
+                # the hub's time of the frame (time.time() as it relayed it), as a bus analyser stamps
+                # frames at its interface: this thread may read them late, behind the GIL
+                self.frames.append((m.timestamp, m.arbitration_id, bytes(m.data)))
 
     def syncs_until_quick_stop(self, after: float) -> int | None:
-        """SYNC frames sent after ``after`` up to the first quick-stop RPDO, or None if none came."""
+        """SYNC frames the hub relayed after ``after`` (``time.time()``) up to the first quick-stop RPDO,
+        or None if none came."""
         syncs = 0
         for t, can_id, data in list(self.frames):
             if t < after:
@@ -275,10 +278,21 @@ class TokensGone:
         self._sub.undeclare()
 
 
-def inject(session: zenoh.Session, node: int, fault: str, robot: str = "r1") -> float:
-    """Ask the emulated hardware to misbehave; returns when it took the injection (monotonic time)."""
+@dataclass(frozen=True)
+class Injected:
+    """When a fault injection was taken: ``replied`` this process's monotonic time at the sim's
+    answer (what telemetry received here is timed by), ``taken_s`` the sim's ``time.time()`` when it
+    set the fault (what the hub stamps CAN frames by: the fault shows from the next SYNC after it)."""
+
+    replied: float
+    taken_s: float
+
+
+def inject(session: zenoh.Session, node: int, fault: str, robot: str = "r1") -> Injected:
+    """Ask the emulated hardware to misbehave; returns when it took the injection."""
     payload = codec.encode(SimFault(robot_id=robot, t_ns=time.time_ns(), node=node, fault=fault))
     replies = list(session.get(keys.sim_inject_key(robot), timeout=2.0, payload=payload))
     if not replies or replies[0].ok is None:
         raise RuntimeError("the sim did not take the injection")
-    return time.monotonic()
+    taken = codec.decode(SimFault, replies[0].ok.payload.to_bytes())
+    return Injected(time.monotonic(), taken.t_ns / 1e9)

@@ -297,7 +297,9 @@ class SimTruth(Message):
 
 class SimFault(Message):
     """A fault the emulated hardware should show from its next SYNC (test and bench tooling only;
-    sent as a query to ``pin/<robot_id>/sim/inject``, never read by the device)."""
+    sent as a query to ``pin/<robot_id>/sim/inject``, never read by the device). The sim answers
+    with the same fault as it took it, ``t_ns`` its own clock when it did: the fault shows from the
+    first SYNC on the bus after that."""
 
     SCHEMA: ClassVar[str] = "pin.SimFault/1"
     seq: int = Field(ge=0, default=0)

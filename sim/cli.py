@@ -148,7 +148,8 @@ def _hardware(ns: argparse.Namespace, stop: threading.Event) -> int:
                         query.reply_err("hardware not running yet")
                         return
                     hardware[0].inject(fault.node, fault.fault)
-                    query.reply(query.key_expr, b"ok")
+                    taken = fault.model_copy(update={"robot_id": config.robot_id, "t_ns": time.time_ns()})
+                    query.reply(query.key_expr, encode(taken))
 
             injector = session.declare_queryable(keys.sim_inject_key(config.robot_id), on_inject)
             truth_stop = threading.Event()

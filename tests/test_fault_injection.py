@@ -68,13 +68,14 @@ def test_can_faults_stop_within_their_watchdogs_periods(inserting, node: int, fa
     analyser = CanAnalyser(stack.can_port)
     try:
         time.sleep(0.1)
-        t_inj = inject(stack.session, node, fault)
-        wait_for(lambda: states.first(DeviceState.FAULT, t_inj) is not None, 2, "FAULT")
-        _t, status = states.first(DeviceState.FAULT, t_inj)
+        injected = inject(stack.session, node, fault)
+        wait_for(lambda: states.first(DeviceState.FAULT, injected.replied) is not None, 2, "FAULT")
+        _t, status = states.first(DeviceState.FAULT, injected.replied)
         assert status.reason_code is code, status.reason
         time.sleep(0.05)
-        syncs = analyser.syncs_until_quick_stop(t_inj)
-        # the sim takes the injection at its next SYNC; from then, at most `periods` periods to the stop
+        syncs = analyser.syncs_until_quick_stop(injected.taken_s)
+        # the sim takes the injection at its next SYNC; from then, at most `periods` periods to the stop.
+        # Counted by the hub's stamps from the sim's own: this process reads the frames when it can
         assert syncs is not None and syncs <= periods + 1, f"{syncs} SYNCs before the quick stop"
         depth = states.last.depth_m
         time.sleep(0.5)
