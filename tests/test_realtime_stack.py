@@ -3,19 +3,26 @@ core, and a closed-loop insertion in real time whose late periods and phase time
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
 from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID, Procs, States, command, free_port, start_stack, wait_for
 from monitor.operator import Operator
-from protocol.messages import CommandKind, DeviceState
+from protocol.messages import CommandKind, DeviceState, DeviceStatus
+from protocol.runtime import host_steal_s
 
 #: At most this share of periods may end late in an insertion (measured: bench.loop_phases).
 MAX_LATE_SHARE = 0.01
+#: An insertion that missed MAX_LATE_SHARE while the host stole more than this share of the vCPUs
+#: is run again, at most ATTEMPTS times in all.
+STEAL_RETRY_SHARE = 0.02
+ATTEMPTS = 3
 
 
 def test_the_demo_completes_while_another_process_burns_a_core(tmp_path: Path) -> None:
@@ -33,34 +40,78 @@ def test_the_demo_completes_while_another_process_burns_a_core(tmp_path: Path) -
     assert "TARGET_REACHED" in r.stdout and "FAULT" not in r.stdout
 
 
-def test_a_real_time_insertion_keeps_its_periods_and_publishes_where_their_time_went(
-        procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
-    session, endpoint = router
-    start_stack(procs, session, endpoint, tmp_path / "rec", scenario="realistic")
-    states = States(session)
-    op = Operator(session, issuer=STATION_ID)
+@dataclass(frozen=True)
+class _Insertion:
+    start: DeviceStatus
+    end: DeviceStatus
+    steal_share: float  # of the two vCPUs, over the insertion (/proc/stat)
+
+    @property
+    def periods(self) -> int:
+        return self.end.seq - self.start.seq
+
+    @property
+    def late(self) -> int:
+        return self.end.overruns - self.start.overruns
+
+    @property
+    def missed(self) -> int:
+        return self.end.missed_can_cycles - self.start.missed_can_cycles
+
+    def kept_its_periods(self) -> bool:
+        return self.end.state is DeviceState.TARGET_REACHED and self.late <= MAX_LATE_SHARE * self.periods \
+            and self.missed <= MAX_LATE_SHARE * self.periods
+
+
+def _insert_50_mm(session: zenoh.Session, endpoint: str, out: Path) -> _Insertion:
+    out.mkdir(parents=True)
+    procs = Procs(out)
     try:
-        assert op.wait_for_device("r1", timeout_s=20)
-        assert op.send("r1", CommandKind.ARM).ok
-        wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 10, "ARMED")
-        start = states.last
-        assert op.send("r1", CommandKind.INSERT, target_depth_m=0.05).ok
-        wait_for(lambda: states.last.state is not DeviceState.INSERTING and states.last.state is not DeviceState.ARMED,
-                 40, "the end of the insertion")
-        time.sleep(1.0)  # the timing window refreshes twice a second
-        end = states.last
+        start_stack(procs, session, endpoint, out / "rec", scenario="realistic")
+        states = States(session)
+        op = Operator(session, issuer=STATION_ID)
+        try:
+            assert op.wait_for_device("r1", timeout_s=20)
+            assert op.send("r1", CommandKind.ARM).ok
+            wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 10, "ARMED")
+            start, steal0, t0 = states.last, host_steal_s(), time.monotonic()
+            assert op.send("r1", CommandKind.INSERT, target_depth_m=0.05).ok
+            wait_for(lambda: states.last.state not in (DeviceState.INSERTING, DeviceState.ARMED), 40,
+                     "the end of the insertion")
+            steal = (host_steal_s() - steal0) / (time.monotonic() - t0) / (os.cpu_count() or 1)
+            time.sleep(1.0)  # the timing window refreshes twice a second
+            return _Insertion(start, states.last, steal)
+        finally:
+            op.close()
+            states.close()
     finally:
-        op.close()
-        states.close()
-    assert end.state is DeviceState.TARGET_REACHED, (end.state, end.reason)
-    periods = end.seq - start.seq
-    late = end.overruns - start.overruns
-    assert periods > 0.9 * (0.05 / 0.01) / (SIM_STACK_PERIOD_MS / 1e3)  # about 5 s of periods went by
-    assert late <= MAX_LATE_SHARE * periods, f"{late} of {periods} periods ended late"
-    assert end.missed_can_cycles - start.missed_can_cycles <= MAX_LATE_SHARE * periods
-    timing = end.timing
+        procs.stop_all()
+
+
+def test_a_real_time_insertion_keeps_its_periods_and_publishes_where_their_time_went(
+        router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    session, endpoint = router
+    # The bound is the device's, on a host that gives it its CPUs. A VM's host takes them away now
+    # and then (/proc/stat's steal: 0-40 % on these, in bursts; CI saw 108 of 718 periods late in
+    # one insertion, and the MPC's solve 5 periods late, a FAULT). An insertion that did not reach
+    # its target within the bound while the host stole more than
+    # STEAL_RETRY_SHARE of the vCPUs is run again, at most ATTEMPTS times; one that missed it with
+    # less steal fails at once, and so does the test when every attempt was stolen from.
+    runs: list[_Insertion] = []
+    for attempt in range(ATTEMPTS):
+        run = _insert_50_mm(session, endpoint, tmp_path / f"attempt-{attempt + 1}")
+        runs.append(run)
+        if run.kept_its_periods() or run.steal_share <= STEAL_RETRY_SHARE:
+            break
+    seen = "; ".join(f"{r.end.state.value} ({r.end.reason}), {r.late} late and {r.missed} incomplete CAN cycles "
+                     f"of {r.periods} periods at {r.steal_share:.1%} steal" for r in runs)
+    assert run.end.state is DeviceState.TARGET_REACHED, seen
+    assert run.periods > 0.9 * (0.05 / 0.01) / (SIM_STACK_PERIOD_MS / 1e3)  # about 5 s of periods went by
+    assert run.late <= MAX_LATE_SHARE * run.periods, seen
+    assert run.missed <= MAX_LATE_SHARE * run.periods, seen
+    timing = run.end.timing
     # the published window refreshes twice a second: it covers most of the insertion, or its full 1000
-    assert timing is not None and timing.window_periods >= min(1000, periods // 2)
+    assert timing is not None and timing.window_periods >= min(1000, run.periods // 2)
     period_s = SIM_STACK_PERIOD_MS / 1e3
     # issue 10's budget: the device's own work in at most half a period at p99
     assert timing.work_s <= 0.5 * period_s, timing
