@@ -7,9 +7,11 @@ process a test starts is stopped (SIGINT, then kill) when the test ends, whateve
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Generic, TypeVar
 
 import pytest
 import zenoh
@@ -25,6 +27,9 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
     wait_for,
     zenoh_config,
 )
+from protocol.runtime import host_steal_s
+
+T = TypeVar("T")
 
 #: The tests that run two robots' whole stacks run them with the PID. Here both share this host's two
 #: cores, where each robot has a PC of its own: two MPC stacks, their sims, three routers and a station
@@ -39,6 +44,36 @@ HUNG_STATION_DROPPED_S = 3.0
 #: From a lost station's token gone at the router to the device's first HOLD period (its own stamp):
 #: a few periods (measured -0.2 to 10 ms), with room for a stall of this platform.
 HOLD_AFTER_STATION_GONE_MS = 250.0
+#: A whole-stack run that failed while the host stole more than this share of the two vCPUs over it
+#: (/proc/stat: 0.4 % here idle, up to 40 % under load, in bursts) is run again, at most
+#: STEAL_ATTEMPTS times in all: the device's watchdogs fault a stack that the host stops, as they
+#: must. A run that failed with less steal fails the test at once. How often a stack passes on this
+#: machine kind is a figure, the bench's (`bench.demo_runs`, `bench.loop_phases`), not a test's.
+STEAL_RETRY_SHARE = 0.02
+STEAL_ATTEMPTS = 3
+
+
+@dataclass(frozen=True)
+class Attempt(Generic[T]):
+    """One run of :func:`unless_stolen`: its result and the share of the vCPUs the host stole over it."""
+
+    result: T
+    steal_share: float
+
+
+def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool]) -> tuple[T, list[Attempt[T]]]:
+    """``run(attempt)`` until ``ok(result)``, or a run failed with at most ``STEAL_RETRY_SHARE`` of
+    the vCPUs stolen over it, or ``STEAL_ATTEMPTS`` ran: the last result, and every attempt (for the
+    test's message)."""
+    attempts: list[Attempt[T]] = []
+    for k in range(STEAL_ATTEMPTS):
+        steal0, t0 = host_steal_s(), time.monotonic()
+        result = run(k)
+        steal = (host_steal_s() - steal0) / max(time.monotonic() - t0, 1e-3) / (os.cpu_count() or 1)
+        attempts.append(Attempt(result, steal))
+        if ok(result) or steal <= STEAL_RETRY_SHARE:
+            break
+    return result, attempts
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -19,6 +19,7 @@ from bench.stack import STATION_ID, Procs, start_stack, wait_for
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
+from tests.conftest import unless_stolen
 
 DEPTH_M = 0.06
 SEEDS = (0, 1, 2)
@@ -30,7 +31,22 @@ PID_MEAN_MM = 0.15
 
 
 def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
-    """One insertion; the final lateral error at rest in mm."""
+    """One insertion; the final lateral error at rest in mm. One the host stole from is run again
+    (tests/conftest.py, unless_stolen): a FAULT there is the device's watchdogs doing their work."""
+    def once(k: int) -> DeviceStatus | float:
+        return _insert_once(procs, session, endpoint, out / f"attempt-{k + 1}", controller, seed)
+
+    result, attempts = unless_stolen(once, lambda r: isinstance(r, float))
+    seen = "; ".join(f"{a.steal_share:.1%} steal: " + (f"{a.result:.3f} mm" if isinstance(a.result, float) else
+                     f"{a.result.state.value} ({a.result.reason})") for a in attempts)
+    assert isinstance(result, float), f"{controller} seed {seed}: {seen}"
+    return result
+
+
+def _insert_once(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, controller: str,
+                 seed: int) -> DeviceStatus | float:
+    """One insertion: the final lateral error at rest in mm, or the status it ended in short of its target."""
+    out.mkdir(parents=True, exist_ok=True)  # one folder per attempt, shared by the seeds
     truth = out / f"truth-{controller}-{seed}.json"
     # the station makes no .rrd: this test reads the plant's truth, and the Rerun recording's 17 % of a
     # core (`bench.loop_phases`, with and without --monitor-arg=--no-rrd) is load that the e2e demo and
@@ -49,7 +65,8 @@ def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, cont
         assert op.send("r1", CommandKind.INSERT, target_depth_m=DEPTH_M).ok
         wait_for(lambda: states[-1].state is not DeviceState.INSERTING and states[-1].state is not DeviceState.ARMED,
                  30, "the end of the insertion")
-        assert states[-1].state is DeviceState.TARGET_REACHED, (states[-1].state, states[-1].reason)
+        if states[-1].state is not DeviceState.TARGET_REACHED:
+            return states[-1]
         time.sleep(0.5)  # the tip comes to rest
     finally:
         op.close()

@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
 from bench.stack import SIM_STACK_PERIOD_MS  # the demo's default period too (sim/cli.py)
-from tests.conftest import command, free_port, processes_with, rrd_table, zenoh_config
+from tests.conftest import command, free_port, processes_with, rrd_table, unless_stolen, zenoh_config
 from tests.peers import CHROMIUM_ARGS, chromium, foxglove_schemas
 
 KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging",
@@ -30,12 +30,23 @@ DEPTH_MM = 60.0
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], Path, str]:
-    out = tmp_path_factory.mktemp("demo") / "session"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    result = subprocess.run([*command("pin-sim"), "demo", "--out", str(out), "--endpoint", endpoint,
-                             "--depth-mm", f"{DEPTH_MM:g}"], capture_output=True, text=True, timeout=180,
-                            stdin=subprocess.DEVNULL, check=False)
-    return result, out, endpoint
+    """One demo, as the quick start runs it. A demo that failed while the host stole from it is run
+    again (tests/conftest.py, unless_stolen); its pass rate on this machine is `bench.demo_runs`'."""
+    base = tmp_path_factory.mktemp("demo")
+
+    def once(k: int) -> tuple[subprocess.CompletedProcess[str], Path, str]:
+        out = base / ("session" if k == 0 else f"session-{k + 1}")
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        result = subprocess.run([*command("pin-sim"), "demo", "--out", str(out), "--endpoint", endpoint,
+                                 "--depth-mm", f"{DEPTH_MM:g}"], capture_output=True, text=True, timeout=180,
+                                stdin=subprocess.DEVNULL, check=False)
+        return result, out, endpoint
+
+    ran, attempts = unless_stolen(once, lambda r: r[0].returncode == 0)
+    # shown with a failing test's report (its captured set-up output)
+    print("demo attempts: " + "; ".join(f"exit {a.result[0].returncode} at {a.steal_share:.1%} steal"
+                                        for a in attempts))
+    return ran
 
 
 def test_demo_exits_zero_and_prints_the_summary(demo) -> None:  # noqa: ANN001

@@ -34,6 +34,7 @@ from protocol.keys import Topic
 from protocol.messages import CommandKind, DeviceState, EventKind, ReasonCode
 from sim.needle import NeedleTissue
 from sim.scenario import load_scenario
+from tests import conftest
 
 CONFIG = DeviceConfig()
 
@@ -553,3 +554,23 @@ def test_the_loop_calls_the_filter_kernels_only_with_the_types_they_were_warmed_
                           check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout == "", done.stdout
+
+
+@pytest.mark.parametrize(("stolen_s", "results", "runs"), [
+    (0.0, [False, True], 1),  # failed with nothing stolen: not run again
+    (10.0, [False, False, False, True], 3),  # failed each time the host stole from it: three in all
+    (10.0, [False, True, False], 2),  # stolen from, then passed: stops there
+    (10.0, [True], 1),
+])
+def test_a_stack_run_is_repeated_only_while_the_host_steals_from_it(monkeypatch: pytest.MonkeyPatch, stolen_s: float,
+                                                                     results: list[bool], runs: int) -> None:
+    steal = [0.0]
+
+    def run(k: int) -> bool:
+        steal[0] += stolen_s  # seconds of the vCPUs taken during the run (a run lasts milliseconds)
+        return results[k]
+
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: steal[0])
+    last, attempts = conftest.unless_stolen(run, lambda ok: ok)
+    assert len(attempts) == runs and last is results[runs - 1]
+    assert all(a.steal_share > conftest.STEAL_RETRY_SHARE for a in attempts) == (stolen_s > 0)

@@ -3,7 +3,6 @@ core, and a closed-loop insertion in real time whose late periods and phase time
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
@@ -15,28 +14,31 @@ import zenoh
 from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID, Procs, States, command, free_port, start_stack, wait_for
 from monitor.operator import Operator
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
-from protocol.runtime import host_steal_s
+from tests.conftest import unless_stolen
 
 #: At most this share of periods may end late in an insertion (measured: bench.loop_phases).
 MAX_LATE_SHARE = 0.01
-#: An insertion that missed MAX_LATE_SHARE while the host stole more than this share of the vCPUs
-#: is run again, at most ATTEMPTS times in all.
-STEAL_RETRY_SHARE = 0.02
-ATTEMPTS = 3
 
 
-def test_the_demo_completes_while_another_process_burns_a_core(tmp_path: Path) -> None:
+def _demo_under_a_burner(out: Path) -> subprocess.CompletedProcess[str]:
     burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        out = tmp_path / "session"
-        r = subprocess.run([*command("pin-sim"), "demo", "--out", str(out), "--depth-mm", "40",
-                            "--endpoint", f"tcp/127.0.0.1:{free_port()}"],
-                           capture_output=True, text=True, timeout=240, stdin=subprocess.DEVNULL)
+        return subprocess.run([*command("pin-sim"), "demo", "--out", str(out), "--depth-mm", "40",
+                               "--endpoint", f"tcp/127.0.0.1:{free_port()}"],
+                              capture_output=True, text=True, timeout=240, stdin=subprocess.DEVNULL)
     finally:
         burner.kill()
         burner.wait()
+
+
+def test_the_demo_completes_while_another_process_burns_a_core(tmp_path: Path) -> None:
+    # a demo the host stole from is run again (tests/conftest.py); the pass rate is bench.demo_runs'
+    r, attempts = unless_stolen(lambda k: _demo_under_a_burner(tmp_path / f"attempt-{k + 1}"),
+                                lambda r: r.returncode == 0)
+    out = tmp_path / f"attempt-{len(attempts)}"
     device_log = (out / "device.log").read_text(errors="replace") if (out / "device.log").exists() else ""
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:] + device_log[-2000:]
+    seen = "; ".join(f"exit {a.result.returncode} at {a.steal_share:.1%} steal" for a in attempts)
+    assert r.returncode == 0, seen + "\n" + r.stdout[-2000:] + r.stderr[-2000:] + device_log[-2000:]
     assert "TARGET_REACHED" in r.stdout and "FAULT" not in r.stdout
 
 
@@ -44,7 +46,6 @@ def test_the_demo_completes_while_another_process_burns_a_core(tmp_path: Path) -
 class _Insertion:
     start: DeviceStatus
     end: DeviceStatus
-    steal_share: float  # of the two vCPUs, over the insertion (/proc/stat)
 
     @property
     def periods(self) -> int:
@@ -74,13 +75,12 @@ def _insert_50_mm(session: zenoh.Session, endpoint: str, out: Path) -> _Insertio
             assert op.wait_for_device("r1", timeout_s=20)
             assert op.send("r1", CommandKind.ARM).ok
             wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 10, "ARMED")
-            start, steal0, t0 = states.last, host_steal_s(), time.monotonic()
+            start = states.last
             assert op.send("r1", CommandKind.INSERT, target_depth_m=0.05).ok
             wait_for(lambda: states.last.state not in (DeviceState.INSERTING, DeviceState.ARMED), 40,
                      "the end of the insertion")
-            steal = (host_steal_s() - steal0) / (time.monotonic() - t0) / (os.cpu_count() or 1)
             time.sleep(1.0)  # the timing window refreshes twice a second
-            return _Insertion(start, states.last, steal)
+            return _Insertion(start, states.last)
         finally:
             op.close()
             states.close()
@@ -91,20 +91,14 @@ def _insert_50_mm(session: zenoh.Session, endpoint: str, out: Path) -> _Insertio
 def test_a_real_time_insertion_keeps_its_periods_and_publishes_where_their_time_went(
         router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
     session, endpoint = router
-    # The bound is the device's, on a host that gives it its CPUs. A VM's host takes them away now
-    # and then (/proc/stat's steal: 0-40 % on these, in bursts; CI saw 108 of 718 periods late in
-    # one insertion, and the MPC's solve 5 periods late, a FAULT). An insertion that did not reach
-    # its target within the bound while the host stole more than
-    # STEAL_RETRY_SHARE of the vCPUs is run again, at most ATTEMPTS times; one that missed it with
-    # less steal fails at once, and so does the test when every attempt was stolen from.
-    runs: list[_Insertion] = []
-    for attempt in range(ATTEMPTS):
-        run = _insert_50_mm(session, endpoint, tmp_path / f"attempt-{attempt + 1}")
-        runs.append(run)
-        if run.kept_its_periods() or run.steal_share <= STEAL_RETRY_SHARE:
-            break
-    seen = "; ".join(f"{r.end.state.value} ({r.end.reason}), {r.late} late and {r.missed} incomplete CAN cycles "
-                     f"of {r.periods} periods at {r.steal_share:.1%} steal" for r in runs)
+    # The bound is the device's, on a host that gives it its CPUs: CI saw 108 of 718 periods late in
+    # one insertion, and here one faulted on an MPC solve 5 periods late at 39 % steal. An insertion
+    # the host stole from is run again on a fresh stack (tests/conftest.py, unless_stolen)
+    run, attempts = unless_stolen(lambda k: _insert_50_mm(session, endpoint, tmp_path / f"attempt-{k + 1}"),
+                                  _Insertion.kept_its_periods)
+    seen = "; ".join(f"{a.result.end.state.value} ({a.result.end.reason}), {a.result.late} late and "
+                     f"{a.result.missed} incomplete CAN cycles of {a.result.periods} periods at "
+                     f"{a.steal_share:.1%} steal" for a in attempts)
     assert run.end.state is DeviceState.TARGET_REACHED, seen
     assert run.periods > 0.9 * (0.05 / 0.01) / (SIM_STACK_PERIOD_MS / 1e3)  # about 5 s of periods went by
     assert run.late <= MAX_LATE_SHARE * run.periods, seen
