@@ -55,25 +55,40 @@ STEAL_ATTEMPTS = 3
 
 @dataclass(frozen=True)
 class Attempt(Generic[T]):
-    """One run of :func:`unless_stolen`: its result and the share of the vCPUs the host stole over it."""
+    """One run of :func:`unless_stolen`: its result (None if it raised), what it raised, and the share
+    of the vCPUs the host stole over it."""
 
-    result: T
+    result: T | None
     steal_share: float
+    error: BaseException | None = None
+
+    def __str__(self) -> str:
+        outcome = f"raised {self.error!r}" if self.error is not None else repr(self.result)
+        return f"{outcome} at {self.steal_share:.1%} steal"
 
 
 def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool]) -> tuple[T, list[Attempt[T]]]:
-    """``run(attempt)`` until ``ok(result)``, or a run failed with at most ``STEAL_RETRY_SHARE`` of
-    the vCPUs stolen over it, or ``STEAL_ATTEMPTS`` ran: the last result, and every attempt (for the
-    test's message)."""
+    """``run(attempt)`` until ``ok(result)``, or a run failed (``ok`` false, or an AssertionError or a
+    TimeoutError raised: a stack that faulted before it got going) with at most ``STEAL_RETRY_SHARE``
+    of the vCPUs stolen over it, or ``STEAL_ATTEMPTS`` ran: the last result, and every attempt (for
+    the test's message). The last run's error, if it raised, is raised again, with every attempt named."""
     attempts: list[Attempt[T]] = []
     for k in range(STEAL_ATTEMPTS):
         steal0, t0 = host_steal_s(), time.monotonic()
-        result = run(k)
+        result: T | None = None
+        error: AssertionError | TimeoutError | None = None
+        try:
+            result = run(k)
+        except (AssertionError, TimeoutError) as exc:
+            error = exc
         steal = (host_steal_s() - steal0) / max(time.monotonic() - t0, 1e-3) / (os.cpu_count() or 1)
-        attempts.append(Attempt(result, steal))
-        if ok(result) or steal <= STEAL_RETRY_SHARE:
-            break
-    return result, attempts
+        attempts.append(Attempt(result, steal, error))
+        passed = error is None and ok(result)  # type: ignore[arg-type]
+        if passed or steal <= STEAL_RETRY_SHARE or k == STEAL_ATTEMPTS - 1:
+            if error is not None:
+                raise type(error)(f"{error} (attempts: {'; '.join(map(str, attempts))})") from error
+            return result, attempts  # type: ignore[return-value]
+    raise AssertionError("unreachable: the last attempt returns or raises")
 
 
 @pytest.fixture(scope="session", autouse=True)

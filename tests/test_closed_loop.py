@@ -37,8 +37,9 @@ def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, cont
         return _insert_once(procs, session, endpoint, out / f"attempt-{k + 1}", controller, seed)
 
     result, attempts = unless_stolen(once, lambda r: isinstance(r, float))
-    seen = "; ".join(f"{a.steal_share:.1%} steal: " + (f"{a.result:.3f} mm" if isinstance(a.result, float) else
-                     f"{a.result.state.value} ({a.result.reason})") for a in attempts)
+    seen = "; ".join(f"{a.result:.3f} mm at {a.steal_share:.1%} steal" if isinstance(a.result, float) else
+                     f"{a.result.state.value} ({a.result.reason}) at {a.steal_share:.1%} steal"
+                     if a.result is not None else str(a) for a in attempts)
     assert isinstance(result, float), f"{controller} seed {seed}: {seen}"
     return result
 

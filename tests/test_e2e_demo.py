@@ -45,7 +45,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.Completed
     ran, attempts = unless_stolen(once, lambda r: r[0].returncode == 0)
     # shown with a failing test's report (its captured set-up output)
     print("demo attempts: " + "; ".join(f"exit {a.result[0].returncode} at {a.steal_share:.1%} steal"
-                                        for a in attempts))
+                                        if a.result is not None else str(a) for a in attempts))
     return ran
 
 

@@ -574,3 +574,19 @@ def test_a_stack_run_is_repeated_only_while_the_host_steals_from_it(monkeypatch:
     last, attempts = conftest.unless_stolen(run, lambda ok: ok)
     assert len(attempts) == runs and last is results[runs - 1]
     assert all(a.steal_share > conftest.STEAL_RETRY_SHARE for a in attempts) == (stolen_s > 0)
+
+
+@pytest.mark.parametrize(("stolen_s", "runs"), [(0.0, 1), (10.0, 3)])
+def test_a_stack_run_that_raised_is_repeated_only_while_the_host_steals_and_its_error_names_every_attempt(
+        monkeypatch: pytest.MonkeyPatch, stolen_s: float, runs: int) -> None:
+    steal, ran = [0.0], []
+
+    def run(k: int) -> bool:
+        steal[0] += stolen_s
+        ran.append(k)
+        raise TimeoutError(f"timed out waiting for ARMED ({k})")
+
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: steal[0])
+    with pytest.raises(TimeoutError, match=rf"ARMED \({runs - 1}\) \(attempts: ") as info:
+        conftest.unless_stolen(run, lambda ok: ok)
+    assert ran == list(range(runs)) and str(info.value).count("steal") == runs

@@ -37,7 +37,8 @@ def test_the_demo_completes_while_another_process_burns_a_core(tmp_path: Path) -
                                 lambda r: r.returncode == 0)
     out = tmp_path / f"attempt-{len(attempts)}"
     device_log = (out / "device.log").read_text(errors="replace") if (out / "device.log").exists() else ""
-    seen = "; ".join(f"exit {a.result.returncode} at {a.steal_share:.1%} steal" for a in attempts)
+    seen = "; ".join(f"exit {a.result.returncode} at {a.steal_share:.1%} steal" if a.result is not None else str(a)
+                     for a in attempts)
     assert r.returncode == 0, seen + "\n" + r.stdout[-2000:] + r.stderr[-2000:] + device_log[-2000:]
     assert "TARGET_REACHED" in r.stdout and "FAULT" not in r.stdout
 
@@ -98,7 +99,7 @@ def test_a_real_time_insertion_keeps_its_periods_and_publishes_where_their_time_
                                   _Insertion.kept_its_periods)
     seen = "; ".join(f"{a.result.end.state.value} ({a.result.end.reason}), {a.result.late} late and "
                      f"{a.result.missed} incomplete CAN cycles of {a.result.periods} periods at "
-                     f"{a.steal_share:.1%} steal" for a in attempts)
+                     f"{a.steal_share:.1%} steal" if a.result is not None else str(a) for a in attempts)
     assert run.end.state is DeviceState.TARGET_REACHED, seen
     assert run.periods > 0.9 * (0.05 / 0.01) / (SIM_STACK_PERIOD_MS / 1e3)  # about 5 s of periods went by
     assert run.late <= MAX_LATE_SHARE * run.periods, seen
