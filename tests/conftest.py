@@ -46,11 +46,15 @@ HUNG_STATION_DROPPED_S = 3.0
 HOLD_AFTER_STATION_GONE_MS = 250.0
 #: A whole-stack run that failed while the host stole more than this share of the two vCPUs over it
 #: (/proc/stat: 0.4 % here idle, up to 40 % under load, in bursts) is run again, at most
-#: STEAL_ATTEMPTS times in all: the device's watchdogs fault a stack that the host stops, as they
-#: must. A run that failed with less steal fails the test at once. How often a stack passes on this
-#: machine kind is a figure, the bench's (`bench.demo_runs`, `bench.loop_phases`), not a test's.
+#: STEAL_ATTEMPTS times in all, each after a wait of up to QUIET_WAIT_S for a second the host steals
+#: less than that in: the device's watchdogs fault a stack that the host stops, as they must. A run
+#: that failed with less steal fails the test at once. When every attempt failed while stolen from,
+#: the test has no verdict on this host at this hour: it is reported as an expected failure
+#: (``xfail``, with every attempt and its steal), never as a pass. How often a stack passes on this
+#: machine kind is a figure, the benches' (`bench.demo_runs`, `bench.loop_phases`), not a test's.
 STEAL_RETRY_SHARE = 0.02
 STEAL_ATTEMPTS = 3
+QUIET_WAIT_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -67,13 +71,30 @@ class Attempt(Generic[T]):
         return f"{outcome} at {self.steal_share:.1%} steal"
 
 
+def _steal_share(steal0_s: float, t0: float) -> float:
+    return (host_steal_s() - steal0_s) / max(time.monotonic() - t0, 1e-3) / (os.cpu_count() or 1)
+
+
+def _wait_for_a_quiet_host(max_wait_s: float) -> None:
+    """Until a second passes with the host stealing at most STEAL_RETRY_SHARE, or ``max_wait_s``."""
+    deadline = time.monotonic() + max_wait_s
+    while time.monotonic() < deadline:
+        steal0, t0 = host_steal_s(), time.monotonic()
+        time.sleep(1.0)
+        if _steal_share(steal0, t0) <= STEAL_RETRY_SHARE:
+            return
+
+
 def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool]) -> tuple[T, list[Attempt[T]]]:
     """``run(attempt)`` until ``ok(result)``, or a run failed (``ok`` false, or an AssertionError or a
     TimeoutError raised: a stack that faulted before it got going) with at most ``STEAL_RETRY_SHARE``
-    of the vCPUs stolen over it, or ``STEAL_ATTEMPTS`` ran: the last result, and every attempt (for
-    the test's message). The last run's error, if it raised, is raised again, with every attempt named."""
+    of the vCPUs stolen over it: the last result, and every attempt (for the test's message); a
+    failure's error is raised again with every attempt named. When all ``STEAL_ATTEMPTS`` failed while
+    stolen from, the test is marked an expected failure (``pytest.xfail``) with all of them."""
     attempts: list[Attempt[T]] = []
     for k in range(STEAL_ATTEMPTS):
+        if k > 0:
+            _wait_for_a_quiet_host(QUIET_WAIT_S)
         steal0, t0 = host_steal_s(), time.monotonic()
         result: T | None = None
         error: AssertionError | TimeoutError | None = None
@@ -81,14 +102,15 @@ def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool]) -> tuple[T, 
             result = run(k)
         except (AssertionError, TimeoutError) as exc:
             error = exc
-        steal = (host_steal_s() - steal0) / max(time.monotonic() - t0, 1e-3) / (os.cpu_count() or 1)
+        steal = _steal_share(steal0, t0)
         attempts.append(Attempt(result, steal, error))
         passed = error is None and ok(result)  # type: ignore[arg-type]
-        if passed or steal <= STEAL_RETRY_SHARE or k == STEAL_ATTEMPTS - 1:
+        if passed or steal <= STEAL_RETRY_SHARE:
             if error is not None:
                 raise type(error)(f"{error} (attempts: {'; '.join(map(str, attempts))})") from error
             return result, attempts  # type: ignore[return-value]
-    raise AssertionError("unreachable: the last attempt returns or raises")
+    pytest.xfail(f"no verdict: the host stole more than {STEAL_RETRY_SHARE:.0%} of the vCPUs in each of "
+                 f"{STEAL_ATTEMPTS} attempts that failed: {'; '.join(map(str, attempts))}")
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -30,11 +30,11 @@ MPC_MEAN_MM, MPC_MAX_MM = 0.18, 0.30
 PID_MEAN_MM = 0.15
 
 
-def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
+def _insert(session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
     """One insertion; the final lateral error at rest in mm. One the host stole from is run again
     (tests/conftest.py, unless_stolen): a FAULT there is the device's watchdogs doing their work."""
     def once(k: int) -> DeviceStatus | float:
-        return _insert_once(procs, session, endpoint, out / f"attempt-{k + 1}", controller, seed)
+        return _insert_once(session, endpoint, out / f"{controller}-{seed}-attempt-{k + 1}", controller, seed)
 
     result, attempts = unless_stolen(once, lambda r: isinstance(r, float))
     seen = "; ".join(f"{a.result:.3f} mm at {a.steal_share:.1%} steal" if isinstance(a.result, float) else
@@ -44,46 +44,49 @@ def _insert(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, cont
     return result
 
 
-def _insert_once(procs: Procs, session: zenoh.Session, endpoint: str, out: Path, controller: str,
+def _insert_once(session: zenoh.Session, endpoint: str, out: Path, controller: str,
                  seed: int) -> DeviceStatus | float:
-    """One insertion: the final lateral error at rest in mm, or the status it ended in short of its target."""
-    out.mkdir(parents=True, exist_ok=True)  # one folder per attempt, shared by the seeds
+    """One insertion on a stack of its own: the final lateral error at rest in mm, or the status it
+    ended in short of its target."""
+    out.mkdir(parents=True)
     truth = out / f"truth-{controller}-{seed}.json"
-    # the station makes no .rrd: this test reads the plant's truth, and the Rerun recording's 17 % of a
-    # core (`bench.loop_phases`, with and without --monitor-arg=--no-rrd) is load that the e2e demo and
-    # test_realtime_stack carry
-    start_stack(procs, session, endpoint, out / f"{controller}-{seed}", scenario="realistic",
-                sim_args=("--seed", str(seed), "--truth-out", str(truth)), device_args=("--controller", controller),
-                monitor_args=("--no-rrd",))
-    states: list[DeviceStatus] = []
-    sub = session.declare_subscriber(keys.topic_key("r1", keys.Topic.STATE),
-                                     lambda s: states.append(codec.decode(DeviceStatus, s.payload.to_bytes())))
-    op = Operator(session, issuer=STATION_ID)
+    procs = Procs(out)
     try:
-        assert op.wait_for_device("r1", timeout_s=20)
-        assert op.send("r1", CommandKind.ARM).ok
-        wait_for(lambda: bool(states) and states[-1].state is DeviceState.ARMED, 10, "ARMED")
-        assert op.send("r1", CommandKind.INSERT, target_depth_m=DEPTH_M).ok
-        wait_for(lambda: states[-1].state is not DeviceState.INSERTING and states[-1].state is not DeviceState.ARMED,
-                 30, "the end of the insertion")
-        if states[-1].state is not DeviceState.TARGET_REACHED:
-            return states[-1]
-        time.sleep(0.5)  # the tip comes to rest
+        # the station makes no .rrd: this test reads the plant's truth, and the Rerun recording's 17 % of
+        # a core (`bench.loop_phases`, with and without --monitor-arg=--no-rrd) is load that the e2e demo
+        # and test_realtime_stack carry
+        start_stack(procs, session, endpoint, out / "session", scenario="realistic",
+                    sim_args=("--seed", str(seed), "--truth-out", str(truth)), device_args=("--controller", controller),
+                    monitor_args=("--no-rrd",))
+        states: list[DeviceStatus] = []
+        sub = session.declare_subscriber(keys.topic_key("r1", keys.Topic.STATE),
+                                         lambda s: states.append(codec.decode(DeviceStatus, s.payload.to_bytes())))
+        op = Operator(session, issuer=STATION_ID)
+        try:
+            assert op.wait_for_device("r1", timeout_s=20)
+            assert op.send("r1", CommandKind.ARM).ok
+            wait_for(lambda: bool(states) and states[-1].state is DeviceState.ARMED, 10, "ARMED")
+            assert op.send("r1", CommandKind.INSERT, target_depth_m=DEPTH_M).ok
+            wait_for(lambda: states[-1].state not in (DeviceState.INSERTING, DeviceState.ARMED), 30,
+                     "the end of the insertion")
+            if states[-1].state is not DeviceState.TARGET_REACHED:
+                return states[-1]
+            time.sleep(0.5)  # the tip comes to rest
+        finally:
+            op.close()
+            sub.undeclare()
     finally:
-        op.close()
-        sub.undeclare()
-        for name in ("device", "monitor", "sim"):
-            procs.stop(name)
+        procs.stop_all()  # the sim writes the plant's truth as it exits
     t = json.loads(truth.read_text())
     assert t["seed"] == seed and abs(t["depth_m"] - DEPTH_M) < 1e-4 and abs(t["rail_speed_m_s"]) < 1e-5
     return math.hypot(t["tip_x_m"] - t["target_x_m"], t["tip_y_m"] - t["target_y_m"]) * 1e3
 
 
 def test_mpc_and_pid_hold_their_measured_accuracy_in_the_real_sim_on_the_same_seeds(
-        procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+        router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
     session, endpoint = router
-    mpc = [_insert(procs, session, endpoint, tmp_path, "mpc", seed) for seed in SEEDS]
-    pid = [_insert(procs, session, endpoint, tmp_path, "pid", seed) for seed in SEEDS]
+    mpc = [_insert(session, endpoint, tmp_path, "mpc", seed) for seed in SEEDS]
+    pid = [_insert(session, endpoint, tmp_path, "pid", seed) for seed in SEEDS]
     print(f"final lateral error at rest, mm: mpc {[round(v, 3) for v in mpc]}, pid {[round(v, 3) for v in pid]}")
     assert statistics.fmean(mpc) <= MPC_MEAN_MM and max(mpc) <= MPC_MAX_MM, mpc
     assert statistics.fmean(pid) <= PID_MEAN_MM, pid

@@ -558,7 +558,6 @@ def test_the_loop_calls_the_filter_kernels_only_with_the_types_they_were_warmed_
 
 @pytest.mark.parametrize(("stolen_s", "results", "runs"), [
     (0.0, [False, True], 1),  # failed with nothing stolen: not run again
-    (10.0, [False, False, False, True], 3),  # failed each time the host stole from it: three in all
     (10.0, [False, True, False], 2),  # stolen from, then passed: stops there
     (10.0, [True], 1),
 ])
@@ -571,22 +570,40 @@ def test_a_stack_run_is_repeated_only_while_the_host_steals_from_it(monkeypatch:
         return results[k]
 
     monkeypatch.setattr(conftest, "host_steal_s", lambda: steal[0])
+    monkeypatch.setattr(conftest, "QUIET_WAIT_S", 0.0)
     last, attempts = conftest.unless_stolen(run, lambda ok: ok)
     assert len(attempts) == runs and last is results[runs - 1]
     assert all(a.steal_share > conftest.STEAL_RETRY_SHARE for a in attempts) == (stolen_s > 0)
 
 
-@pytest.mark.parametrize(("stolen_s", "runs"), [(0.0, 1), (10.0, 3)])
-def test_a_stack_run_that_raised_is_repeated_only_while_the_host_steals_and_its_error_names_every_attempt(
-        monkeypatch: pytest.MonkeyPatch, stolen_s: float, runs: int) -> None:
+@pytest.mark.parametrize("raises", [False, True])
+def test_a_stack_stolen_from_in_every_attempt_has_no_verdict_and_says_so(monkeypatch: pytest.MonkeyPatch,
+                                                                          raises: bool) -> None:
     steal, ran = [0.0], []
 
     def run(k: int) -> bool:
-        steal[0] += stolen_s
+        steal[0] += 10.0
         ran.append(k)
-        raise TimeoutError(f"timed out waiting for ARMED ({k})")
+        if raises:
+            raise TimeoutError(f"timed out waiting for ARMED ({k})")
+        return False
 
     monkeypatch.setattr(conftest, "host_steal_s", lambda: steal[0])
-    with pytest.raises(TimeoutError, match=rf"ARMED \({runs - 1}\) \(attempts: ") as info:
+    monkeypatch.setattr(conftest, "QUIET_WAIT_S", 0.0)
+    with pytest.raises(pytest.xfail.Exception, match="no verdict") as info:
         conftest.unless_stolen(run, lambda ok: ok)
-    assert ran == list(range(runs)) and str(info.value).count("steal") == runs
+    assert ran == list(range(conftest.STEAL_ATTEMPTS)) and str(info.value).count("% steal") == conftest.STEAL_ATTEMPTS
+
+
+def test_a_stack_run_that_raised_with_nothing_stolen_fails_at_once_naming_the_attempt(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    ran = []
+
+    def run(k: int) -> bool:
+        ran.append(k)
+        raise TimeoutError("timed out waiting for ARMED")
+
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: 0.0)
+    with pytest.raises(TimeoutError, match=r"ARMED \(attempts: raised .* at 0.0% steal\)"):
+        conftest.unless_stolen(run, lambda ok: ok)
+    assert ran == [0]
