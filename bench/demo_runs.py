@@ -26,20 +26,18 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.stack import command, cpu_model, host_speed_ms
+from bench.stack import command, cpu_model, first_safe_state, host_speed_ms
 from protocol.runtime import host_steal_s
 
 _TRUE_ERROR = re.compile(r"true tip error \(sim truth\)[^(]*\(lateral ([0-9.]+) mm\)")
-#: the supervisor's log line of a safe state: "state INSERTING -> FAULT [OVERRUN_STREAK] (why)"
-_SAFE_STATE = re.compile(r"-> (FAULT|ABORTED|HOLD|RETRACTING) \[([A-Z_]+)\] \(([^\n]*)\)$", re.M)
 
 
 def _why(output: str, log_dir: Path) -> str:
     """The first safe state the device's log names with its code and reason, else the demo's own error."""
     device_log = log_dir / "device.log"
-    m = _SAFE_STATE.search(device_log.read_text(errors="replace")) if device_log.exists() else None
-    if m:
-        return f"{m.group(1)} {m.group(2)} ({m.group(3)})"
+    safe = first_safe_state(device_log.read_text(errors="replace")) if device_log.exists() else None
+    if safe:
+        return f"{safe[0]} {safe[1]} ({safe[2]})"
     errors = [line for line in output.splitlines() if line.startswith("pin-sim demo:")]
     return errors[0] if errors else "exit code only (see the logs)"
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import socket
@@ -276,6 +277,30 @@ class TokensGone:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+#: The supervisor's log line of a safe state: "state INSERTING -> FAULT [OVERRUN_STREAK] (why)".
+SAFE_STATE_LINE = re.compile(r"-> (FAULT|ABORTED|HOLD|RETRACTING) \[([A-Z_]+)\] \(([^\n]*)\)$", re.M)
+
+
+def first_safe_state(device_log: str) -> tuple[str, str, str] | None:
+    """The first safe state a device's log names: (state, reason code, reason), or None."""
+    m = SAFE_STATE_LINE.search(device_log)
+    return (m.group(1), m.group(2), m.group(3)) if m else None
+
+
+def is_deadline_fault(code: str, reason: str) -> bool:
+    """A fault of the kind a host that stops the VM causes: a deadline the device's watchdogs saw
+    missed (its periods, the drives' PDOs, the F/T sensor's counter, the MPC's solve), as opposed to a
+    fault of what the device computed or was told."""
+    return code in ("OVERRUN_STREAK", "CAN_TIMEOUT", "FT_FROZEN") or (
+        code == "CONTROLLER_FAILED" and "after it was due" in reason)
+
+
+def faulted_on_a_deadline(device_log_path: Path) -> bool:
+    """Whether the first safe state in a device's log file is a FAULT on a missed deadline."""
+    safe = first_safe_state(device_log_path.read_text(errors="replace")) if device_log_path.exists() else None
+    return safe is not None and safe[0] == "FAULT" and is_deadline_fault(safe[1], safe[2])
 
 
 @dataclass(frozen=True)

@@ -47,8 +47,9 @@ HOLD_AFTER_STATION_GONE_MS = 250.0
 #: A whole-stack run that failed while the host stole more than this share of the two vCPUs over it
 #: (/proc/stat: 0.4 % here idle, up to 40 % under load, in bursts) is run again, at most
 #: STEAL_ATTEMPTS times in all, each after a wait of up to QUIET_WAIT_S for a second the host steals
-#: less than that in: the device's watchdogs fault a stack that the host stops, as they must. A run
-#: that failed with less steal fails the test at once. When every attempt failed while stolen from,
+#: less than that in, if it failed by a missed deadline: the device's watchdogs fault a stack that the
+#: host stops, as they must. A run that failed with less steal, or otherwise (a wrong result, a
+#: functional assertion), fails the test at once. When every attempt missed a deadline while stolen from,
 #: the test has no verdict on this host at this hour: it is reported as an expected failure
 #: (``xfail``, with every attempt and its steal), never as a pass. How often a stack passes on this
 #: machine kind is a figure, the benches' (`bench.demo_runs`, `bench.loop_phases`), not a test's.
@@ -85,12 +86,16 @@ def _wait_for_a_quiet_host(max_wait_s: float) -> None:
             return
 
 
-def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool]) -> tuple[T, list[Attempt[T]]]:
-    """``run(attempt)`` until ``ok(result)``, or a run failed (``ok`` false, or an AssertionError or a
-    TimeoutError raised: a stack that faulted before it got going) with at most ``STEAL_RETRY_SHARE``
-    of the vCPUs stolen over it: the last result, and every attempt (for the test's message); a
-    failure's error is raised again with every attempt named. When all ``STEAL_ATTEMPTS`` failed while
-    stolen from, the test is marked an expected failure (``pytest.xfail``) with all of them."""
+def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool],
+                  missed_a_deadline: Callable[[T], bool]) -> tuple[T, list[Attempt[T]]]:
+    """``run(attempt)`` until ``ok(result)``, or a run failed otherwise than by a missed deadline, or
+    with at most ``STEAL_RETRY_SHARE`` of the vCPUs stolen over it: the last result, and every attempt
+    (for the test's message); a failure's error is raised again with every attempt named. Only a
+    deadline the host can make the device miss is retried: a result ``missed_a_deadline`` says so of
+    (late periods, a watchdog's FAULT: ``bench.stack.is_deadline_fault``), or a wait that timed out (a
+    stack that faulted before it got going). An assertion that fails inside ``run`` fails at once.
+    When all ``STEAL_ATTEMPTS`` missed a deadline while stolen from, the test is marked an expected
+    failure (``pytest.xfail``) with all of them."""
     attempts: list[Attempt[T]] = []
     for k in range(STEAL_ATTEMPTS):
         if k > 0:
@@ -105,12 +110,13 @@ def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool]) -> tuple[T, 
         steal = _steal_share(steal0, t0)
         attempts.append(Attempt(result, steal, error))
         passed = error is None and ok(result)  # type: ignore[arg-type]
-        if passed or steal <= STEAL_RETRY_SHARE:
+        deadline = isinstance(error, TimeoutError) or (error is None and missed_a_deadline(result))  # type: ignore[arg-type]
+        if passed or not deadline or steal <= STEAL_RETRY_SHARE:
             if error is not None:
                 raise type(error)(f"{error} (attempts: {'; '.join(map(str, attempts))})") from error
             return result, attempts  # type: ignore[return-value]
     pytest.xfail(f"no verdict: the host stole more than {STEAL_RETRY_SHARE:.0%} of the vCPUs in each of "
-                 f"{STEAL_ATTEMPTS} attempts that failed: {'; '.join(map(str, attempts))}")
+                 f"{STEAL_ATTEMPTS} attempts that missed a deadline: {'; '.join(map(str, attempts))}")
 
 
 @pytest.fixture(scope="session", autouse=True)

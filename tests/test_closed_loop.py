@@ -15,7 +15,7 @@ from pathlib import Path
 
 import zenoh
 
-from bench.stack import STATION_ID, Procs, start_stack, wait_for
+from bench.stack import STATION_ID, Procs, is_deadline_fault, start_stack, wait_for
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
@@ -31,12 +31,13 @@ PID_MEAN_MM = 0.15
 
 
 def _insert(session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
-    """One insertion; the final lateral error at rest in mm. One the host stole from is run again
-    (tests/conftest.py, unless_stolen): a FAULT there is the device's watchdogs doing their work."""
+    """One insertion; the final lateral error at rest in mm. One that faulted on a deadline while the
+    host stole from it is run again (tests/conftest.py, unless_stolen): the watchdogs doing their work."""
     def once(k: int) -> DeviceStatus | float:
         return _insert_once(session, endpoint, out / f"{controller}-{seed}-attempt-{k + 1}", controller, seed)
 
-    result, attempts = unless_stolen(once, lambda r: isinstance(r, float))
+    result, attempts = unless_stolen(once, lambda r: isinstance(r, float), lambda r: isinstance(r, DeviceStatus)
+                                     and is_deadline_fault(r.reason_code.value, r.reason))
     seen = "; ".join(f"{a.result:.3f} mm at {a.steal_share:.1%} steal" if isinstance(a.result, float) else
                      f"{a.result.state.value} ({a.result.reason}) at {a.steal_share:.1%} steal"
                      if a.result is not None else str(a) for a in attempts)

@@ -19,7 +19,10 @@ import zenoh
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from bench.stack import SIM_STACK_PERIOD_MS  # the demo's default period too (sim/cli.py)
+from bench.stack import (
+    SIM_STACK_PERIOD_MS,  # the demo's default period too (sim/cli.py)
+    faulted_on_a_deadline,
+)
 from tests.conftest import command, free_port, processes_with, rrd_table, unless_stolen, zenoh_config
 from tests.peers import CHROMIUM_ARGS, chromium, foxglove_schemas
 
@@ -30,8 +33,9 @@ DEPTH_MM = 60.0
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], Path, str]:
-    """One demo, as the quick start runs it. A demo that failed while the host stole from it is run
-    again (tests/conftest.py, unless_stolen); its pass rate on this machine is `bench.demo_runs`'."""
+    """One demo, as the quick start runs it. A demo whose device faulted on a deadline while the host
+    stole from it is run again (tests/conftest.py, unless_stolen); its pass rate on this machine is
+    `bench.demo_runs`'."""
     base = tmp_path_factory.mktemp("demo")
 
     def once(k: int) -> tuple[subprocess.CompletedProcess[str], Path, str]:
@@ -42,7 +46,8 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.Completed
                                 stdin=subprocess.DEVNULL, check=False)
         return result, out, endpoint
 
-    ran, attempts = unless_stolen(once, lambda r: r[0].returncode == 0)
+    ran, attempts = unless_stolen(once, lambda r: r[0].returncode == 0,
+                                  lambda r: faulted_on_a_deadline(r[1] / "device.log"))
     # shown with a failing test's report (its captured set-up output)
     print("demo attempts: " + "; ".join(f"exit {a.result[0].returncode} at {a.steal_share:.1%} steal"
                                         if a.result is not None else str(a) for a in attempts))

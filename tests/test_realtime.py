@@ -571,7 +571,7 @@ def test_a_stack_run_is_repeated_only_while_the_host_steals_from_it(monkeypatch:
 
     monkeypatch.setattr(conftest, "host_steal_s", lambda: steal[0])
     monkeypatch.setattr(conftest, "QUIET_WAIT_S", 0.0)
-    last, attempts = conftest.unless_stolen(run, lambda ok: ok)
+    last, attempts = conftest.unless_stolen(run, lambda ok: ok, lambda ok: True)  # every failure a deadline's
     assert len(attempts) == runs and last is results[runs - 1]
     assert all(a.steal_share > conftest.STEAL_RETRY_SHARE for a in attempts) == (stolen_s > 0)
 
@@ -591,7 +591,7 @@ def test_a_stack_stolen_from_in_every_attempt_has_no_verdict_and_says_so(monkeyp
     monkeypatch.setattr(conftest, "host_steal_s", lambda: steal[0])
     monkeypatch.setattr(conftest, "QUIET_WAIT_S", 0.0)
     with pytest.raises(pytest.xfail.Exception, match="no verdict") as info:
-        conftest.unless_stolen(run, lambda ok: ok)
+        conftest.unless_stolen(run, lambda ok: ok, lambda ok: True)
     assert ran == list(range(conftest.STEAL_ATTEMPTS)) and str(info.value).count("% steal") == conftest.STEAL_ATTEMPTS
 
 
@@ -605,5 +605,28 @@ def test_a_stack_run_that_raised_with_nothing_stolen_fails_at_once_naming_the_at
 
     monkeypatch.setattr(conftest, "host_steal_s", lambda: 0.0)
     with pytest.raises(TimeoutError, match=r"ARMED \(attempts: raised .* at 0.0% steal\)"):
-        conftest.unless_stolen(run, lambda ok: ok)
+        conftest.unless_stolen(run, lambda ok: ok, lambda ok: True)
     assert ran == [0]
+
+
+def test_a_stack_run_that_failed_otherwise_than_on_a_deadline_fails_at_once_however_much_was_stolen(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    steal, ran = [0.0], []
+
+    def wrong(k: int) -> str:
+        steal[0] += 10.0
+        ran.append(k)
+        return "reached the target 2 mm off"
+
+    def asserts(k: int) -> str:
+        steal[0] += 10.0
+        ran.append(k)
+        raise AssertionError("a key missing from the recording")
+
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: steal[0])
+    monkeypatch.setattr(conftest, "QUIET_WAIT_S", 0.0)
+    last, attempts = conftest.unless_stolen(wrong, lambda r: r == "ok", lambda r: "late" in r)
+    assert last == "reached the target 2 mm off" and len(attempts) == 1
+    with pytest.raises(AssertionError, match="a key missing"):
+        conftest.unless_stolen(asserts, lambda r: r == "ok", lambda r: True)
+    assert ran == [0, 0]

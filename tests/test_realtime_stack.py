@@ -11,7 +11,18 @@ from pathlib import Path
 
 import zenoh
 
-from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID, Procs, States, command, free_port, start_stack, wait_for
+from bench.stack import (
+    SIM_STACK_PERIOD_MS,
+    STATION_ID,
+    Procs,
+    States,
+    command,
+    faulted_on_a_deadline,
+    free_port,
+    is_deadline_fault,
+    start_stack,
+    wait_for,
+)
 from monitor.operator import Operator
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
 from tests.conftest import unless_stolen
@@ -20,24 +31,27 @@ from tests.conftest import unless_stolen
 MAX_LATE_SHARE = 0.01
 
 
-def _demo_under_a_burner(out: Path) -> subprocess.CompletedProcess[str]:
+def _demo_under_a_burner(out: Path) -> tuple[subprocess.CompletedProcess[str], Path]:
+    """The demo's result and its folder."""
     burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        return subprocess.run([*command("pin-sim"), "demo", "--out", str(out), "--depth-mm", "40",
-                               "--endpoint", f"tcp/127.0.0.1:{free_port()}"],
-                              capture_output=True, text=True, timeout=240, stdin=subprocess.DEVNULL)
+        r = subprocess.run([*command("pin-sim"), "demo", "--out", str(out), "--depth-mm", "40",
+                            "--endpoint", f"tcp/127.0.0.1:{free_port()}"],
+                           capture_output=True, text=True, timeout=240, stdin=subprocess.DEVNULL)
     finally:
         burner.kill()
         burner.wait()
+    return r, out
 
 
 def test_the_demo_completes_while_another_process_burns_a_core(tmp_path: Path) -> None:
-    # a demo the host stole from is run again (tests/conftest.py); the pass rate is bench.demo_runs'
-    r, attempts = unless_stolen(lambda k: _demo_under_a_burner(tmp_path / f"attempt-{k + 1}"),
-                                lambda r: r.returncode == 0)
-    out = tmp_path / f"attempt-{len(attempts)}"
+    # a demo that faulted on a deadline while the host stole from it is run again (tests/conftest.py);
+    # the pass rate is bench.demo_runs'
+    (r, out), attempts = unless_stolen(lambda k: _demo_under_a_burner(tmp_path / f"attempt-{k + 1}"),
+                                       lambda ro: ro[0].returncode == 0,
+                                       lambda ro: faulted_on_a_deadline(ro[1] / "device.log"))
     device_log = (out / "device.log").read_text(errors="replace") if (out / "device.log").exists() else ""
-    seen = "; ".join(f"exit {a.result.returncode} at {a.steal_share:.1%} steal" if a.result is not None else str(a)
+    seen = "; ".join(f"exit {a.result[0].returncode} at {a.steal_share:.1%} steal" if a.result is not None else str(a)
                      for a in attempts)
     assert r.returncode == 0, seen + "\n" + r.stdout[-2000:] + r.stderr[-2000:] + device_log[-2000:]
     assert "TARGET_REACHED" in r.stdout and "FAULT" not in r.stdout
@@ -63,6 +77,12 @@ class _Insertion:
     def kept_its_periods(self) -> bool:
         return self.end.state is DeviceState.TARGET_REACHED and self.late <= MAX_LATE_SHARE * self.periods \
             and self.missed <= MAX_LATE_SHARE * self.periods
+
+    def missed_deadlines(self) -> bool:
+        """Late periods or incomplete CAN cycles over the bound, or a watchdog's FAULT on a deadline."""
+        if self.end.state is DeviceState.FAULT:
+            return is_deadline_fault(self.end.reason_code.value, self.end.reason)
+        return self.late > MAX_LATE_SHARE * self.periods or self.missed > MAX_LATE_SHARE * self.periods
 
 
 def _insert_50_mm(session: zenoh.Session, endpoint: str, out: Path) -> _Insertion:
@@ -96,7 +116,7 @@ def test_a_real_time_insertion_keeps_its_periods_and_publishes_where_their_time_
     # one insertion, and here one faulted on an MPC solve 5 periods late at 39 % steal. An insertion
     # the host stole from is run again on a fresh stack (tests/conftest.py, unless_stolen)
     run, attempts = unless_stolen(lambda k: _insert_50_mm(session, endpoint, tmp_path / f"attempt-{k + 1}"),
-                                  _Insertion.kept_its_periods)
+                                  _Insertion.kept_its_periods, _Insertion.missed_deadlines)
     seen = "; ".join(f"{a.result.end.state.value} ({a.result.end.reason}), {a.result.late} late and "
                      f"{a.result.missed} incomplete CAN cycles of {a.result.periods} periods at "
                      f"{a.steal_share:.1%} steal" if a.result is not None else str(a) for a in attempts)
