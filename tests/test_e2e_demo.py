@@ -115,20 +115,23 @@ def test_the_tip_reached_the_target(demo) -> None:  # noqa: ANN001
     assert last["target_depth_m"] == pytest.approx(DEPTH_MM / 1e3)
     assert last["pose"]["position"]["z"] == pytest.approx(DEPTH_MM / 1e3, abs=5e-5)
     assert last["source"] == "imaging"
-    # Scored against the plant's truth, which the sim records and the device never sees (measured on this
-    # machine kind with the tuned weights of docs/tuning: 0.041 and 0.043 mm at rest, 0.46 mm at most on
-    # the way, seed 0 of the default scenario; the weights before them gave 0.007 mm at rest).
+    # Scored against the plant's truth, which the sim records and the device never sees. One run is one
+    # draw: the same seed in real time gave 0.022-0.056 mm at rest in 20 runs of `bench.demo_runs` and
+    # 0.110 mm in one CI run with no late period (AMD EPYC), and the realistic study puts the MPC at
+    # 60 mm at mean 0.069, p95 0.122, max 0.143 mm over 30 seeds (docs/study/realistic.json). The bound
+    # is that max: a regression of the mean is the study's to find, a broken loop this test's.
     truth = [b for _, b in messages["pin/r1/sim_truth"]]
     assert truth[-1]["rail_speed_m_s"] == 0.0 and truth[-1]["tip_m"]["z"] == pytest.approx(DEPTH_MM / 1e3, abs=5e-5)
 
     def lateral_mm(t: dict) -> float:
         return math.hypot(t["tip_m"]["x"] - t["target_m"]["x"], t["tip_m"]["y"] - t["target_m"]["y"]) * 1e3
 
-    assert lateral_mm(truth[-1]) < 0.09
+    assert lateral_mm(truth[-1]) < 0.15
     assert max(lateral_mm(t) for t in truth) < 0.9
-    # the device's estimate at rest agrees with the truth
+    # the device's estimate at rest agrees with the truth: `bench.estimator_accuracy` (realistic, MPC)
+    # puts it at p50 0.050, p95 0.096, max 0.114 mm at rest; the CI run above, 0.031 mm
     p = last["pose"]["position"]
-    assert math.hypot(p["x"] - truth[-1]["tip_m"]["x"], p["y"] - truth[-1]["tip_m"]["y"]) * 1e3 < 0.03
+    assert math.hypot(p["x"] - truth[-1]["tip_m"]["x"], p["y"] - truth[-1]["tip_m"]["y"]) * 1e3 < 0.12
     events = [b["detail"] for _, b in messages["pin/r1/events"]]
     assert any("INSERTING -> TARGET_REACHED" in e for e in events)
 
