@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 from bench.stack import command, cpu_model, first_safe_state, host_speed_ms
-from protocol.runtime import host_steal_s
+from protocol.runtime import host_steal_s, steal_share
 
 _TRUE_ERROR = re.compile(r"true tip error \(sim truth\)[^(]*\(lateral ([0-9.]+) mm\)")
 
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             took_s = time.monotonic() - t0
             steal_s = host_steal_s() - steal0
             steal_total_s, wall_total_s = steal_total_s + steal_s, wall_total_s + took_s
-            steal_pct = 100.0 * steal_s / took_s / (os.cpu_count() or 1)
+            steal_pct = 100.0 * steal_share(steal_s, took_s)
             m = _TRUE_ERROR.search(output)
             error = f"true tip error {m.group(1)} mm" if m else "no true tip error printed"
             if code == 0:
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
             burn.wait()
         if not any(base.iterdir()):
             base.rmdir()
-    steal_pct = 100.0 * steal_total_s / wall_total_s / (os.cpu_count() or 1)
+    steal_pct = 100.0 * steal_share(steal_total_s, wall_total_s)
     print(f"passed {passed} of {ns.runs}; the host's steal over the runs {steal_pct:.1f} % of the vCPUs")
     return 0 if passed == ns.runs else 1
 

@@ -51,7 +51,7 @@ from bench.stack import (
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import CommandKind, ControllerStatus, DeviceState, LoopTiming
-from protocol.runtime import host_steal_s
+from protocol.runtime import host_steal_s, steal_share
 from protocol.stats import percentile
 
 
@@ -90,7 +90,7 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str,
                                                                              timing.work_s > worst.work_s):
                     worst = timing
             elapsed = time.monotonic() - t0
-            steal = (host_steal_s() - steal0) / elapsed / (os.cpu_count() or 1)
+            steal = steal_share(host_steal_s() - steal0, elapsed)
             ctrl.undeclare()
             cpu = {name: (cpu_seconds(pid, children=True) - cpu0[name]) / elapsed for name, pid in pids.items()}
             last = states.last

@@ -25,6 +25,12 @@ def host_steal_s() -> float:
     return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
 
 
+def steal_share(steal_s: float, wall_s: float) -> float:
+    """The share of the machine's vCPUs the host took over ``wall_s`` seconds, from the steal
+    (:func:`host_steal_s`'s difference) over them."""
+    return steal_s / max(wall_s, 1e-3) / (os.cpu_count() or 1)
+
+
 _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 
 

@@ -27,7 +27,7 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
     wait_for,
     zenoh_config,
 )
-from protocol.runtime import host_steal_s
+from protocol.runtime import host_steal_s, steal_share
 
 T = TypeVar("T")
 
@@ -72,17 +72,13 @@ class Attempt(Generic[T]):
         return f"{outcome} at {self.steal_share:.1%} steal"
 
 
-def _steal_share(steal0_s: float, t0: float) -> float:
-    return (host_steal_s() - steal0_s) / max(time.monotonic() - t0, 1e-3) / (os.cpu_count() or 1)
-
-
 def _wait_for_a_quiet_host(max_wait_s: float) -> None:
     """Until a second passes with the host stealing at most STEAL_RETRY_SHARE, or ``max_wait_s``."""
     deadline = time.monotonic() + max_wait_s
     while time.monotonic() < deadline:
         steal0, t0 = host_steal_s(), time.monotonic()
         time.sleep(1.0)
-        if _steal_share(steal0, t0) <= STEAL_RETRY_SHARE:
+        if steal_share(host_steal_s() - steal0, time.monotonic() - t0) <= STEAL_RETRY_SHARE:
             return
 
 
@@ -107,7 +103,7 @@ def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool],
             result = run(k)
         except (AssertionError, TimeoutError) as exc:
             error = exc
-        steal = _steal_share(steal0, t0)
+        steal = steal_share(host_steal_s() - steal0, time.monotonic() - t0)
         attempts.append(Attempt(result, steal, error))
         passed = error is None and ok(result)  # type: ignore[arg-type]
         deadline = isinstance(error, TimeoutError) or (error is None and missed_a_deadline(result))  # type: ignore[arg-type]
