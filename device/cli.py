@@ -172,10 +172,19 @@ def main(argv: list[str] | None = None) -> int:
                            estimator=estimator, telemetry=telemetry, phases=phases, gate=gate, collector=collector)
         thread = threading.Thread(target=loop.run, args=(loop_stop,), name="control-loop")
         thread.start()
-        node.announce()
         # Zenoh's threads (Python callbacks, log forwarding take the GIL) and the main thread: never
         # preempted by an ordinary process while holding the GIL the control loop needs next
         realtime_other_threads(config.loop.helper_priority, "device")
+        # Stations see the device (and may arm it) once its loop keeps its period: its first ones run late
+        c = loop.counters
+        if loop.wait_warm(stop_requested):
+            logger.info("control loop warm: %d periods in a row on time, %d of the first %d late",
+                        c.on_time_streak, c.overruns, c.ticks)
+        elif not stop_requested.is_set():
+            logger.warning("control loop not warm after %.0f s (%d of %d periods late): announcing the device "
+                           "anyway; its overrun watchdog judges its periods once it is armed",
+                           config.loop.warmup_timeout_s, c.overruns, c.ticks)
+        node.announce()
         logger.info("device ready: %s", config.robot_id)
         code = 0
         while not stop_requested.wait(0.1):

@@ -62,6 +62,12 @@ class LoopConfig(_Section):
         2e-4, ge=1e-5, le=0.005, description="sys.setswitchinterval: the longest the loop waits for the GIL")
     spin_s: float = Field(0.0, ge=0.0, le=0.002, description="spin this long before each deadline instead of "
                           "sleeping (sleep overshoots about 0.24 ms at p99 here; 1 kHz needs it)")
+    warmup_s: float = Field(
+        0.25, ge=0.0, le=5.0, description="the device announces itself (its liveliness token: stations may arm it "
+        "from then on) once its loop has kept this long of periods in a row on time; 0: at once")
+    warmup_timeout_s: float = Field(
+        10.0, gt=0.0, le=60.0, description="the longest the start waits for that; then the device announces itself "
+        "anyway, with a warning, and its overrun watchdog judges the periods as ever")
 
 
 class PidConfig(_Section):

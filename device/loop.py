@@ -15,6 +15,7 @@ overrun. The wait sleeps until ``loop.spin_s`` before the deadline and spins the
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
 import time
@@ -120,6 +121,21 @@ class ControlLoop:
         finally:
             logger.info("loop timing: %s", self.timing_summary())
 
+    def wait_warm(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> bool:
+        """Wait until the running loop has kept ``loop.warmup_s`` of periods in a row on time (True), or
+        ``loop.warmup_timeout_s`` went by, or ``stop`` was set (False). A loop's first periods run late:
+        at 1 kHz 144 of its first 255 did (its memory touched for the first time, the compiled kernels
+        loaded, the process's other threads starting), and a station that armed the device at once saw
+        it FAULT on its overrun watchdog 5 ms into ARMED."""
+        cfg = self._cfg.loop
+        needed = math.ceil(cfg.warmup_s / cfg.period_s - 1e-9)
+        deadline = clock() + cfg.warmup_timeout_s
+        while self.counters.on_time_streak < needed:
+            if stop.is_set() or clock() >= deadline:
+                return False
+            stop.wait(0.005)
+        return True
+
     def timing_summary(self) -> str:
         t = self.phases.summary()
         return (f"{t.window_periods} periods: p99 SYNC->PDOs {t.sync_to_pdos_s * 1e3:.3f} ms, work "
@@ -138,11 +154,13 @@ class ControlLoop:
         if slack < 0:
             c.overruns += 1
             c.overrun_streak += 1
+            c.on_time_streak = 0
             self._late = True
             if slack < -period:  # more than a whole period late: re-phase instead of bursting
                 next_t = clock()
             return next_t
         c.overrun_streak = 0
+        c.on_time_streak += 1
         self._late = False
         if slack > spin:
             time.sleep(slack - spin)

@@ -27,6 +27,7 @@ class LoopCounters:
     ticks: int = 0
     overruns: int = 0
     overrun_streak: int = 0
+    on_time_streak: int = 0  # periods in a row that ended on time (the start-up's warm-up judges it)
     missed_can_cycles: int = 0
     missed_streak: int = 0
     stale_streak: int = 0

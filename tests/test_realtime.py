@@ -356,6 +356,36 @@ def test_a_period_reports_the_state_it_commanded_in_not_one_another_thread_set_a
         rig.close()
 
 
+def test_the_device_is_warm_once_its_loop_kept_warmup_s_of_periods_on_time() -> None:
+    """The start announces the device (stations may arm it) only once its loop keeps its period: at 1
+    kHz 144 of the first 255 periods ran late, and a station that armed at once saw it FAULT."""
+    from bench.lockstep import LockstepRig
+
+    rig = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=0)
+    try:
+        loop, c, cfg = rig.loop, rig.loop.counters, rig.config.loop
+        period = cfg.period_s
+        loop._clock = time.monotonic  # noqa: SLF001 - the host's clock here: the rig's stands still
+        loop._wait_next(time.monotonic() - 2 * period, period)  # noqa: SLF001 - a deadline already past: late
+        assert (c.on_time_streak, c.overrun_streak) == (0, 1)
+        for _ in range(3):
+            loop._wait_next(time.monotonic() - period + 1e-4, period)  # noqa: SLF001 - 0.1 ms of slack: on time
+        assert (c.on_time_streak, c.overrun_streak) == (3, 0)
+        needed = math.ceil(cfg.warmup_s / period)
+        stop = threading.Event()
+        c.on_time_streak = needed - 1
+        assert not loop.wait_warm(stop, clock=iter([0.0, 0.0, cfg.warmup_timeout_s]).__next__)  # timed out
+        threading.Timer(0.05, lambda: setattr(c, "on_time_streak", needed)).start()
+        t0 = time.monotonic()
+        assert loop.wait_warm(stop)
+        assert 0.04 <= time.monotonic() - t0 < 1.0
+        c.on_time_streak = 0
+        stop.set()
+        assert not loop.wait_warm(stop)  # a stop during the warm-up ends it
+    finally:
+        rig.close()
+
+
 def _numpy_predict(est: NeedleEstimator, st: object, s: float, dt: float, c: float, sn: float, fb_eff: float,
                    cutting: bool) -> None:
     """The filter's prediction as it was in numpy (the reference the compiled kernel must reproduce)."""
