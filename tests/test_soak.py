@@ -1,0 +1,59 @@
+"""The clinical cycle again and again on the real stack: withdraw on abort, arm and insert once more.
+
+``bench.soak`` runs sim, device and station as processes and drives one needle's cycle (arm, insert,
+rest at the target, abort as a withdrawal to the skin, reset) until its time is up. The default run
+holds two cycles; the 10-minute soak at the issue's 1 kHz is marked ``soak`` (``pytest -m soak``).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from bench.soak import SoakResult, soak
+from bench.stack import is_deadline_fault
+from device.config import load_config
+from tests.conftest import unless_stolen
+
+#: The tip at rest from the truth (as the e2e demo's bound: the study's largest at 60 mm is 0.143 mm).
+MAX_TRUE_ERROR_MM = 0.15
+#: At most this share of periods late over a soak (issue 10, at 1 kHz: fewer than 0.5 %).
+MAX_LATE_SHARE = 0.005
+
+
+def _missed_a_deadline(r: SoakResult) -> bool:
+    return any(is_deadline_fault(c.code, c.reason) for c in r.cycles) or r.late > MAX_LATE_SHARE * r.periods
+
+
+def _check(r: SoakResult) -> None:
+    cycles = "; ".join(f"{c.number}: {c.outcome}" for c in r.cycles)
+    assert r.ok, f"{cycles}; safe states: {r.safe_states}"
+    retract_to_mm = load_config().safety.retract_to_m * 1e3
+    for c in r.cycles:
+        assert c.true_error_mm < MAX_TRUE_ERROR_MM, cycles
+        # the abort withdrew the needle to the skin (the supervisor's end of RETRACTING), not merely stopped it
+        assert 0.0 <= c.withdrawn_to_mm <= retract_to_mm + 0.1, c
+    assert r.late <= MAX_LATE_SHARE * r.periods, (r.late, r.periods)
+    assert r.periods > 0 and r.recorded > r.periods  # the station recorded every period's keys and more
+    assert not any(r.gaps.values()), r.gaps
+
+
+def test_an_aborted_needle_is_withdrawn_and_the_robot_inserts_again(tmp_path: Path) -> None:
+    r, _attempts = unless_stolen(
+        lambda k: soak(10.0, max_cycles=2, depth_mm=30.0, keep=tmp_path / f"attempt-{k + 1}"),
+        lambda r: r.ok and r.late <= MAX_LATE_SHARE * r.periods, _missed_a_deadline)
+    assert len(r.cycles) == 2
+    _check(r)
+    assert all(not math.isnan(c.insertion_s) and c.insertion_s > 1.0 for c in r.cycles)
+
+
+@pytest.mark.soak
+def test_ten_minutes_of_needles_at_1_khz_without_a_fault(tmp_path: Path) -> None:
+    # issue 10's soak: no retry, a burst of the host that faults the device fails it
+    r = soak(10.0, rate_hz=1000.0, depth_mm=40.0, keep=tmp_path)
+    _check(r)
+    assert r.wall_s >= 600.0 and len(r.cycles) >= 10
+    for name, first in r.rss_first_mb.items():  # no process grows as the cycles go on
+        assert r.rss_last_mb[name] - first < 50.0, (name, r.rss_first_mb, r.rss_last_mb)
