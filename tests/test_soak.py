@@ -2,7 +2,8 @@
 
 ``bench.soak`` runs sim, device and station as processes and drives one needle's cycle (arm, insert,
 rest at the target, abort as a withdrawal to the skin, reset) until its time is up. The default run
-holds two cycles; the 10-minute soak at the issue's 1 kHz is marked ``soak`` (``pytest -m soak``).
+holds two cycles; the 10-minute soaks (the simulated stack's 100 Hz, the robot's 500 Hz, the issue's
+1 kHz) are marked ``soak`` (``pytest -m soak``).
 """
 
 from __future__ import annotations
@@ -50,9 +51,11 @@ def test_an_aborted_needle_is_withdrawn_and_the_robot_inserts_again(tmp_path: Pa
 
 
 @pytest.mark.soak
-def test_ten_minutes_of_needles_at_1_khz_without_a_fault(tmp_path: Path) -> None:
-    # issue 10's soak: no retry, a burst of the host that faults the device fails it
-    r = soak(10.0, rate_hz=1000.0, depth_mm=40.0, keep=tmp_path)
+@pytest.mark.parametrize("rate_hz", [100.0, 500.0, 1000.0])
+def test_ten_minutes_of_needles_without_a_fault(tmp_path: Path, rate_hz: float) -> None:
+    # issue 10's soak (at 1 kHz, the robot's 500 Hz, and the simulated stack's 100 Hz): no retry, a
+    # burst of the host that faults the device fails it
+    r = soak(10.0, rate_hz=rate_hz, depth_mm=40.0, keep=tmp_path)
     _check(r)
     assert r.wall_s >= 600.0 and len(r.cycles) >= 10
     for name, first in r.rss_first_mb.items():  # no process grows as the cycles go on
