@@ -43,6 +43,7 @@ from bench.stack import (
     cpu_seconds,
     free_port,
     start_stack,
+    wait_for,
     zenoh_config,
 )
 from monitor.operator import Operator
@@ -246,6 +247,7 @@ def soak(minutes: float, *, rate_hz: float = 1e3 / SIM_STACK_PERIOD_MS, depth_mm
                 op = Operator(router, issuer=STATION_ID)
                 if not op.wait_for_device("r1", 10):
                     raise TimeoutError("the device's command queryable did not appear within 10 s")
+                wait_for(lambda: watch.last is not None, 10, "the device's first status")
                 pids = {name: p.pid for name, p in procs.procs.items()}
                 cpu0 = {name: cpu_seconds(pid, children=True) for name, pid in pids.items()}
                 steal0, t0 = host_steal_s(), time.monotonic()

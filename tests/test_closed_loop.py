@@ -27,7 +27,12 @@ SEEDS = (0, 1, 2)
 # docs/tuning: MPC 0.083 / 0.036 / 0.145 mm, PID 0.095 / 0.097 / 0.026 mm. A 2x regression fails.
 # Which controller is better is the study's claim (30 seeds a cell, paired tests), not three seeds'.
 MPC_MEAN_MM, MPC_MAX_MM = 0.18, 0.30
-PID_MEAN_MM = 0.15
+# In real time a seed's noise meets the insertion where the device's start puts it: the device's
+# warm-up (0.25 s more before a station can arm) moved PID seed 1 from 0.097-0.103 to 0.365-0.399 mm
+# (4 and 2 runs, AMD EPYC), inside the PID's spread in the study at 60 mm (30 seeds: mean 0.189, p95
+# 0.419, max 0.426 mm; docs/study/realistic.json). The PID's bound is twice that mean: the old 0.15
+# sat below the PID's own mean, held by three lucky realisations.
+PID_MEAN_MM = 0.38
 
 
 def _insert(session: zenoh.Session, endpoint: str, out: Path, controller: str, seed: int) -> float:
