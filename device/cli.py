@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         if loop.wait_warm(stop_requested):
             logger.info("control loop warm: %d periods in a row on time, %d of the first %d late",
                         c.on_time_streak, c.overruns, c.ticks)
-        elif not stop_requested.is_set():
+        elif not stop_requested.is_set() and not loop.ended.is_set():
             logger.warning("control loop not warm after %.0f s (%d of %d periods late): announcing the device "
                            "anyway; its overrun watchdog judges its periods once it is armed",
                            config.loop.warmup_timeout_s, c.overruns, c.ticks)

@@ -91,6 +91,7 @@ class ControlLoop:
         self._last_start: float | None = None
         self._late = False
         self._reacquisitions = estimator.reacquisitions  # alarmed up to here
+        self.ended = threading.Event()  # run() returned (a stop, or a bus failure)
 
     # --- run ----------------------------------------------------------------------------------
 
@@ -119,19 +120,20 @@ class ControlLoop:
                 self._gate.open()
                 next_t = self._wait_next(next_t, period)
         finally:
+            self.ended.set()
             logger.info("loop timing: %s", self.timing_summary())
 
     def wait_warm(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> bool:
         """Wait until the running loop has kept ``loop.warmup_s`` of periods in a row on time (True), or
-        ``loop.warmup_timeout_s`` went by, or ``stop`` was set (False). A loop's first periods run late:
-        at 1 kHz 144 of its first 255 did (its memory touched for the first time, the compiled kernels
-        loaded, the process's other threads starting), and a station that armed the device at once saw
-        it FAULT on its overrun watchdog 5 ms into ARMED."""
+        ``loop.warmup_timeout_s`` went by, or ``stop`` was set, or the loop ended (False). A loop's
+        first periods run late: at 1 kHz 144 of its first 255 did (its memory touched for the first
+        time, the compiled kernels loaded, the process's other threads starting), and a station that
+        armed the device at once saw it FAULT on its overrun watchdog 5 ms into ARMED."""
         cfg = self._cfg.loop
         needed = math.ceil(cfg.warmup_s / cfg.period_s - 1e-9)
         deadline = clock() + cfg.warmup_timeout_s
         while self.counters.on_time_streak < needed:
-            if stop.is_set() or clock() >= deadline:
+            if stop.is_set() or self.ended.is_set() or clock() >= deadline:
                 return False
             stop.wait(0.005)
         return True

@@ -380,6 +380,9 @@ def test_the_device_is_warm_once_its_loop_kept_warmup_s_of_periods_on_time() -> 
         assert loop.wait_warm(stop)
         assert 0.04 <= time.monotonic() - t0 < 1.0
         c.on_time_streak = 0
+        loop.ended.set()
+        assert not loop.wait_warm(stop)  # a loop that ended (a bus failure) is never warm: the start goes on
+        loop.ended.clear()
         stop.set()
         assert not loop.wait_warm(stop)  # a stop during the warm-up ends it
     finally:
