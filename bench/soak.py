@@ -14,7 +14,8 @@ with its reason, late periods of all periods, CAN misses, telemetry replaced uns
 over every solve (p50/p99/max), each process's CPU share and its resident memory at the first and the
 last cycle (a leak grows it), the host's steal, and the station's recording read back (messages, and
 sequence gaps per key). A cycle that does not reach the target ends the run: the device is then in a
-safe state, and the run says which.
+safe state, and the run says which; a failed run's logs and recording are kept, and their folder
+printed.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -159,6 +161,7 @@ class SoakResult:
     wall_s: float = 0.0
     recorded: int = 0
     gaps: dict[str, int] = field(default_factory=dict)
+    folder: Path | None = None  # where the processes' logs and the recording are, if kept
 
     @property
     def reached(self) -> int:
@@ -226,78 +229,82 @@ def soak(minutes: float, *, rate_hz: float = 1e3 / SIM_STACK_PERIOD_MS, depth_mm
          on_cycle: Callable[[Cycle], None] | None = None) -> SoakResult:
     """Run the soak for ``minutes`` or ``max_cycles`` cycles, whichever ends first (the last cycle
     started in time is finished); ``on_cycle(cycle)`` is called after each. The processes' logs and
-    the recording stay in ``keep`` if given."""
+    the recording stay in ``keep`` if given, and in a new temporary folder if the run failed
+    (``SoakResult.folder``)."""
     result = SoakResult(cpu_model(), rate_hz)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    tmp_obj = None if keep else tempfile.TemporaryDirectory(prefix="pin-soak-")
-    tmp = keep or Path(tmp_obj.name)  # type: ignore[union-attr]
+    tmp = keep or Path(tempfile.mkdtemp(prefix="pin-soak-"))
     tmp.mkdir(parents=True, exist_ok=True)
     config = tmp / "soak-device.toml"
     config.write_text(SOAK_DEVICE_CONFIG)
-    burn = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if burner else None
     rec = tmp / "rec"
     try:
-        with zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router:
-            procs = Procs(tmp)
-            try:
-                start_stack(procs, router, endpoint, rec, period_ms=1e3 / rate_hz,
-                            device_args=("--controller", controller, "--config", str(config)),
-                            monitor_args=monitor_args)
-                watch = Watch(router)
-                op = Operator(router, issuer=STATION_ID)
-                if not op.wait_for_device("r1", 10):
-                    raise TimeoutError("the device's command queryable did not appear within 10 s")
-                wait_for(lambda: watch.last is not None, 10, "the device's first status")
-                pids = {name: p.pid for name, p in procs.procs.items()}
-                cpu0 = {name: cpu_seconds(pid, children=True) for name, pid in pids.items()}
-                steal0, t0 = host_steal_s(), time.monotonic()
-                first = watch.last
-                # the insertion's time at the MPC's speed is ~0.25 s per mm here; give it four times that
-                timeout_s = max(60.0, depth_mm * 1.0)
-                while time.monotonic() - t0 < minutes * 60.0 and len(result.cycles) < (max_cycles or sys.maxsize):
-                    steal_c, t_c = host_steal_s(), time.monotonic()
-                    cycle = _cycle(op, watch, len(result.cycles) + 1, depth_mm / 1e3, timeout_s)
-                    cycle.steal = steal_share(host_steal_s() - steal_c, time.monotonic() - t_c)
-                    result.cycles.append(cycle)
-                    if len(result.cycles) == 1:
-                        result.rss_first_mb = {n: resident_mb(pid, children=True) for n, pid in pids.items()}
-                    if on_cycle is not None:
-                        on_cycle(cycle)
-                    if cycle.outcome != "reached":
-                        break
-                result.wall_s = time.monotonic() - t0
-                result.steal = steal_share(host_steal_s() - steal0, result.wall_s)
-                result.cpu_share = {n: (cpu_seconds(pid, children=True) - cpu0[n]) / result.wall_s
-                                    for n, pid in pids.items()}
-                result.rss_last_mb = {n: resident_mb(pid, children=True) for n, pid in pids.items()}
-                last = watch.last
-                if last is not None and first is not None:
-                    result.periods = last.seq - first.seq
-                    result.late = last.overruns - first.overruns
-                    result.missed = last.missed_can_cycles - first.missed_can_cycles
-                    result.telemetry_dropped = last.telemetry_dropped - first.telemetry_dropped
-                result.safe_states = [f"{m.state.value} [{m.reason_code.value}] ({m.reason})"
-                                      for _, m in watch.transitions if m.state in _SAFE]
-                op.close()
-                watch.close()
-                raw = watch.controller
-            finally:
-                procs.stop_all()
+        burn = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if burner else None
+        try:
+            with zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router:
+                procs = Procs(tmp)
+                try:
+                    start_stack(procs, router, endpoint, rec, period_ms=1e3 / rate_hz,
+                                device_args=("--controller", controller, "--config", str(config)),
+                                monitor_args=monitor_args)
+                    watch = Watch(router)
+                    op = Operator(router, issuer=STATION_ID)
+                    if not op.wait_for_device("r1", 10):
+                        raise TimeoutError("the device's command queryable did not appear within 10 s")
+                    wait_for(lambda: watch.last is not None, 10, "the device's first status")
+                    pids = {name: p.pid for name, p in procs.procs.items()}
+                    cpu0 = {name: cpu_seconds(pid, children=True) for name, pid in pids.items()}
+                    steal0, t0 = host_steal_s(), time.monotonic()
+                    first = watch.last
+                    # the insertion's time at the MPC's speed is ~0.25 s per mm here; give it four times that
+                    timeout_s = max(60.0, depth_mm * 1.0)
+                    while time.monotonic() - t0 < minutes * 60.0 and len(result.cycles) < (max_cycles or sys.maxsize):
+                        steal_c, t_c = host_steal_s(), time.monotonic()
+                        cycle = _cycle(op, watch, len(result.cycles) + 1, depth_mm / 1e3, timeout_s)
+                        cycle.steal = steal_share(host_steal_s() - steal_c, time.monotonic() - t_c)
+                        result.cycles.append(cycle)
+                        if len(result.cycles) == 1:
+                            result.rss_first_mb = {n: resident_mb(pid, children=True) for n, pid in pids.items()}
+                        if on_cycle is not None:
+                            on_cycle(cycle)
+                        if cycle.outcome != "reached":
+                            break
+                    result.wall_s = time.monotonic() - t0
+                    result.steal = steal_share(host_steal_s() - steal0, result.wall_s)
+                    result.cpu_share = {n: (cpu_seconds(pid, children=True) - cpu0[n]) / result.wall_s
+                                        for n, pid in pids.items()}
+                    result.rss_last_mb = {n: resident_mb(pid, children=True) for n, pid in pids.items()}
+                    last = watch.last
+                    if last is not None and first is not None:
+                        result.periods = last.seq - first.seq
+                        result.late = last.overruns - first.overruns
+                        result.missed = last.missed_can_cycles - first.missed_can_cycles
+                        result.telemetry_dropped = last.telemetry_dropped - first.telemetry_dropped
+                    result.safe_states = [f"{m.state.value} [{m.reason_code.value}] ({m.reason})"
+                                          for _, m in watch.transitions if m.state in _SAFE]
+                    op.close()
+                    watch.close()
+                    raw = watch.controller
+                finally:
+                    procs.stop_all()
+        finally:
+            if burn is not None:
+                burn.kill()
+                burn.wait()
+        solved = [m for m in (codec.decode(ControllerStatus, b) for b in raw) if m.iterations >= 1]
+        result.solves_ms = [m.compute_time_s * 1e3 for m in solved]
+        for path in sorted(rec.glob("*.mcap")):
+            info = subprocess.run([*command("pin-monitor"), "info", str(path), "--json", "--events", "0", "--no-crc"],
+                                  capture_output=True, text=True, check=True)
+            summary = json.loads(info.stdout)
+            result.recorded += summary["messages"]
+            for topic, stats in summary["topics"].items():
+                result.gaps[topic] = result.gaps.get(topic, 0) + stats["gaps"]
     finally:
-        if burn is not None:
-            burn.kill()
-            burn.wait()
-    solved = [m for m in (codec.decode(ControllerStatus, b) for b in raw) if m.iterations >= 1]
-    result.solves_ms = [m.compute_time_s * 1e3 for m in solved]
-    for path in sorted(rec.glob("*.mcap")):
-        info = subprocess.run([*command("pin-monitor"), "info", str(path), "--json", "--events", "0", "--no-crc"],
-                              capture_output=True, text=True, check=True)
-        summary = json.loads(info.stdout)
-        result.recorded += summary["messages"]
-        for topic, stats in summary["topics"].items():
-            result.gaps[topic] = result.gaps.get(topic, 0) + stats["gaps"]
-    if tmp_obj is not None:
-        tmp_obj.cleanup()
+        if keep is None and result.ok:  # a failed run's logs and recording stay, for its cause
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            result.folder = tmp
     return result
 
 
@@ -342,6 +349,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{k} {r.rss_first_mb.get(k, math.nan):.0f} -> {v:.0f}" for k, v in r.rss_last_mb.items()))
     gaps = {k: v for k, v in r.gaps.items() if v}
     print(f"recorded {r.recorded} messages; sequence gaps: {json.dumps(gaps) if gaps else 'none'}")
+    if r.folder is not None:
+        print(f"logs and recording in {r.folder}")
     return 0 if r.ok else 1
 
 
