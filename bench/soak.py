@@ -44,6 +44,7 @@ from bench.stack import (
     cpu_model,
     cpu_seconds,
     free_port,
+    resident_mb,
     start_stack,
     wait_for,
     zenoh_config,
@@ -62,26 +63,8 @@ SOAK_DEVICE_CONFIG = f"""\
 retract_on = ["OPERATOR_ABORT"]
 retract_speed_m_s = {SOAK_RETRACT_SPEED_M_S}
 """
-#: The state after a withdrawal the abort asked for.
+#: The safe states no step of the cycle asks for (its abort ends in ABORTED): any of them ends the run.
 _SAFE = (DeviceState.FAULT, DeviceState.HOLD)
-
-
-def resident_mb(pid: int, *, children: bool = False) -> float:
-    """A process's resident memory (VmRSS) in MB; with ``children``, its live child processes' too."""
-    total = 0.0
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    total = int(line.split()[1]) / 1024.0
-                    break
-        if children:
-            for task in os.listdir(f"/proc/{pid}/task"):
-                with open(f"/proc/{pid}/task/{task}/children") as f:
-                    total += sum(resident_mb(int(c), children=True) for c in f.read().split())
-    except OSError:  # the process (or a child) just ended
-        pass
-    return total
 
 
 class Watch:

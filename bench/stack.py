@@ -85,20 +85,50 @@ def liveliness_present(session: zenoh.Session, selector: str) -> bool:
     return any(r.ok is not None for r in session.liveliness().get(selector, timeout=0.5))
 
 
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and its live descendants (the station's view runs in a child process), from /proc."""
+    pids = [pid]
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:  # the process just ended
+        return pids
+    for task in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{task}/children") as f:
+                kids = [int(c) for c in f.read().split()]
+        except OSError:
+            continue
+        for kid in kids:
+            pids += process_tree(kid)
+    return pids
+
+
 def cpu_seconds(pid: int, *, children: bool = False) -> float:
     """A process's user + system CPU time so far (from /proc), in seconds; with ``children``, its live
-    child processes' too (the station's view runs in one)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    total = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    if children:
-        for task in os.listdir(f"/proc/{pid}/task"):
-            try:
-                with open(f"/proc/{pid}/task/{task}/children") as f:
-                    kids = [int(c) for c in f.read().split()]
-            except OSError:
-                continue
-            total += sum(cpu_seconds(k, children=True) for k in kids)
+    child processes' too."""
+    total = 0.0
+    for p in process_tree(pid) if children else [pid]:
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:  # a child that just ended (the process itself is read below, and must exist)
+            if p == pid:
+                raise
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
+def resident_mb(pid: int, *, children: bool = False) -> float:
+    """A process's resident memory (VmRSS) in MB; with ``children``, its live child processes' too;
+    0 for a process that has ended."""
+    total = 0.0
+    for p in process_tree(pid) if children else [pid]:
+        try:
+            with open(f"/proc/{p}/status") as f:
+                total += next((int(line.split()[1]) for line in f if line.startswith("VmRSS:")), 0) / 1024.0
+        except OSError:
+            continue
     return total
 
 
