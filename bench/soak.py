@@ -21,6 +21,7 @@ printed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -69,14 +70,15 @@ _SAFE = (DeviceState.FAULT, DeviceState.HOLD)
 
 class Watch:
     """The device's state key and the sim's truth, kept small: the transitions, the last status and
-    the last truth (a soak at 1 kHz publishes 600,000 statuses in 10 minutes); the controller key's
-    payloads as bytes, decoded after the run (decoding here would load the cores being measured)."""
+    the last truth (a soak at 1 kHz publishes 600,000 statuses in 10 minutes); the truth and the
+    controller key's payloads as bytes, decoded when read and after the run (decoding each here
+    would load the cores being measured)."""
 
     def __init__(self, session: zenoh.Session, robot: str = "r1") -> None:
         self._lock = threading.Lock()
         self.transitions: list[tuple[float, DeviceStatus]] = []
         self.last: DeviceStatus | None = None
-        self.truth: SimTruth | None = None
+        self._truth: bytes | None = None  # the last one, decoded only when a cycle reads it (once per cycle)
         self.controller: list[bytes] = []
         self._subs = [
             session.declare_subscriber(keys.topic_key(robot, keys.Topic.STATE), self._on_state),
@@ -93,7 +95,12 @@ class Watch:
             self.last = msg
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
-        self.truth = codec.decode(SimTruth, sample.payload.to_bytes())
+        self._truth = sample.payload.to_bytes()
+
+    @property
+    def truth(self) -> SimTruth | None:
+        raw = self._truth
+        return codec.decode(SimTruth, raw) if raw is not None else None
 
     def wait_state(self, wanted: tuple[DeviceState, ...], after: float, timeout_s: float) -> DeviceStatus | None:
         """The first status in one of ``wanted`` since ``after`` (monotonic), or a safe state the cycle did
@@ -222,59 +229,54 @@ def soak(minutes: float, *, rate_hz: float = 1e3 / SIM_STACK_PERIOD_MS, depth_mm
     config.write_text(SOAK_DEVICE_CONFIG)
     rec = tmp / "rec"
     try:
-        burn = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if burner else None
-        try:
-            with zenoh.open(zenoh_config(mode="router", listen=(endpoint,))) as router:
-                procs = Procs(tmp)
-                try:
-                    start_stack(procs, router, endpoint, rec, period_ms=1e3 / rate_hz,
-                                device_args=("--controller", controller, "--config", str(config)),
-                                monitor_args=monitor_args)
-                    watch = Watch(router)
-                    op = Operator(router, issuer=STATION_ID)
-                    if not op.wait_for_device("r1", 10):
-                        raise TimeoutError("the device's command queryable did not appear within 10 s")
-                    wait_for(lambda: watch.last is not None, 10, "the device's first status")
-                    pids = {name: p.pid for name, p in procs.procs.items()}
-                    cpu0 = {name: cpu_seconds(pid, children=True) for name, pid in pids.items()}
-                    steal0, t0 = host_steal_s(), time.monotonic()
-                    first = watch.last
-                    # the insertion's time at the MPC's speed is ~0.25 s per mm here; give it four times that
-                    timeout_s = max(60.0, depth_mm * 1.0)
-                    while time.monotonic() - t0 < minutes * 60.0 and len(result.cycles) < (max_cycles or sys.maxsize):
-                        steal_c, t_c = host_steal_s(), time.monotonic()
-                        cycle = _cycle(op, watch, len(result.cycles) + 1, depth_mm / 1e3, timeout_s)
-                        cycle.steal = steal_share(host_steal_s() - steal_c, time.monotonic() - t_c)
-                        result.cycles.append(cycle)
-                        if len(result.cycles) == 1:
-                            result.rss_first_mb = {n: resident_mb(pid, children=True) for n, pid in pids.items()}
-                        if on_cycle is not None:
-                            on_cycle(cycle)
-                        if cycle.outcome != "reached":
-                            break
-                    result.wall_s = time.monotonic() - t0
-                    result.steal = steal_share(host_steal_s() - steal0, result.wall_s)
-                    result.cpu_share = {n: (cpu_seconds(pid, children=True) - cpu0[n]) / result.wall_s
-                                        for n, pid in pids.items()}
-                    result.rss_last_mb = {n: resident_mb(pid, children=True) for n, pid in pids.items()}
-                    last = watch.last
-                    if last is not None and first is not None:
-                        result.periods = last.seq - first.seq
-                        result.late = last.overruns - first.overruns
-                        result.missed = last.missed_can_cycles - first.missed_can_cycles
-                        result.telemetry_dropped = last.telemetry_dropped - first.telemetry_dropped
-                    result.safe_states = [f"{m.state.value} [{m.reason_code.value}] ({m.reason})"
-                                          for _, m in watch.transitions if m.state in _SAFE]
-                    op.close()
-                    watch.close()
-                    raw = watch.controller
-                finally:
-                    procs.stop_all()
-        finally:
-            if burn is not None:
-                burn.kill()
-                burn.wait()
-        solved = [m for m in (codec.decode(ControllerStatus, b) for b in raw) if m.iterations >= 1]
+        with contextlib.ExitStack() as stack:  # undone last first: the processes, the router, the burner
+            if burner:
+                burn = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+                stack.callback(burn.wait)
+                stack.callback(burn.kill)
+            router = stack.enter_context(zenoh.open(zenoh_config(mode="router", listen=(endpoint,))))
+            procs = Procs(tmp)
+            stack.callback(procs.stop_all)
+            start_stack(procs, router, endpoint, rec, period_ms=1e3 / rate_hz,
+                        device_args=("--controller", controller, "--config", str(config)), monitor_args=monitor_args)
+            watch = Watch(router)
+            stack.callback(watch.close)
+            op = Operator(router, issuer=STATION_ID)
+            stack.callback(op.close)
+            if not op.wait_for_device("r1", 10):
+                raise TimeoutError("the device's command queryable did not appear within 10 s")
+            wait_for(lambda: watch.last is not None, 10, "the device's first status")
+            pids = {name: p.pid for name, p in procs.procs.items()}
+            cpu0 = {name: cpu_seconds(pid, children=True) for name, pid in pids.items()}
+            steal0, t0 = host_steal_s(), time.monotonic()
+            first = watch.last
+            # the insertion's time at the MPC's speed is ~0.25 s per mm here; give it four times that
+            timeout_s = max(60.0, depth_mm * 1.0)
+            while time.monotonic() - t0 < minutes * 60.0 and len(result.cycles) < (max_cycles or sys.maxsize):
+                steal_c, t_c = host_steal_s(), time.monotonic()
+                cycle = _cycle(op, watch, len(result.cycles) + 1, depth_mm / 1e3, timeout_s)
+                cycle.steal = steal_share(host_steal_s() - steal_c, time.monotonic() - t_c)
+                result.cycles.append(cycle)
+                if len(result.cycles) == 1:
+                    result.rss_first_mb = {n: resident_mb(pid, children=True) for n, pid in pids.items()}
+                if on_cycle is not None:
+                    on_cycle(cycle)
+                if cycle.outcome != "reached":
+                    break
+            result.wall_s = time.monotonic() - t0
+            result.steal = steal_share(host_steal_s() - steal0, result.wall_s)
+            result.cpu_share = {n: (cpu_seconds(pid, children=True) - cpu0[n]) / result.wall_s
+                                for n, pid in pids.items()}
+            result.rss_last_mb = {n: resident_mb(pid, children=True) for n, pid in pids.items()}
+            last = watch.last
+            if last is not None and first is not None:
+                result.periods = last.seq - first.seq
+                result.late = last.overruns - first.overruns
+                result.missed = last.missed_can_cycles - first.missed_can_cycles
+                result.telemetry_dropped = last.telemetry_dropped - first.telemetry_dropped
+            result.safe_states = [f"{m.state.value} [{m.reason_code.value}] ({m.reason})"
+                                  for _, m in watch.transitions if m.state in _SAFE]
+        solved = [m for m in (codec.decode(ControllerStatus, b) for b in watch.controller) if m.iterations >= 1]
         result.solves_ms = [m.compute_time_s * 1e3 for m in solved]
         for path in sorted(rec.glob("*.mcap")):
             info = subprocess.run([*command("pin-monitor"), "info", str(path), "--json", "--events", "0", "--no-crc"],
