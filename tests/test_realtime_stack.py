@@ -74,15 +74,19 @@ class _Insertion:
     def missed(self) -> int:
         return self.end.missed_can_cycles - self.start.missed_can_cycles
 
+    @property
+    def over_the_bound(self) -> bool:
+        """More late periods or incomplete CAN cycles than MAX_LATE_SHARE of the periods."""
+        return max(self.late, self.missed) > MAX_LATE_SHARE * self.periods
+
     def kept_its_periods(self) -> bool:
-        return self.end.state is DeviceState.TARGET_REACHED and self.late <= MAX_LATE_SHARE * self.periods \
-            and self.missed <= MAX_LATE_SHARE * self.periods
+        return self.end.state is DeviceState.TARGET_REACHED and not self.over_the_bound
 
     def missed_deadlines(self) -> bool:
         """Late periods or incomplete CAN cycles over the bound, or a watchdog's FAULT on a deadline."""
         if self.end.state is DeviceState.FAULT:
             return is_deadline_fault(self.end.reason_code.value, self.end.reason)
-        return self.late > MAX_LATE_SHARE * self.periods or self.missed > MAX_LATE_SHARE * self.periods
+        return self.over_the_bound
 
 
 def _insert_50_mm(session: zenoh.Session, endpoint: str, out: Path) -> _Insertion:
