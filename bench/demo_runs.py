@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.stack import command, cpu_model, first_safe_state, host_speed_ms
+from bench.stack import command, cpu_model, first_safe_state_in, host_speed_ms
 from protocol.runtime import host_steal_s, steal_share
 
 _TRUE_ERROR = re.compile(r"true tip error \(sim truth\)[^(]*\(lateral ([0-9.]+) mm\)")
@@ -34,10 +34,9 @@ _TRUE_ERROR = re.compile(r"true tip error \(sim truth\)[^(]*\(lateral ([0-9.]+) 
 
 def _why(output: str, log_dir: Path) -> str:
     """The first safe state the device's log names with its code and reason, else the demo's own error."""
-    device_log = log_dir / "device.log"
-    safe = first_safe_state(device_log.read_text(errors="replace")) if device_log.exists() else None
+    safe = first_safe_state_in(log_dir / "device.log")
     if safe:
-        return f"{safe[0]} {safe[1]} ({safe[2]})"
+        return f"{safe.state} {safe.code} ({safe.reason})"
     errors = [line for line in output.splitlines() if line.startswith("pin-sim demo:")]
     return errors[0] if errors else "exit code only (see the logs)"
 

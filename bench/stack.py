@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import can
 import zenoh
@@ -313,10 +314,23 @@ class TokensGone:
 SAFE_STATE_LINE = re.compile(r"-> (FAULT|ABORTED|HOLD|RETRACTING) \[([A-Z_]+)\] \(([^\n]*)\)$", re.M)
 
 
-def first_safe_state(device_log: str) -> tuple[str, str, str] | None:
-    """The first safe state a device's log names: (state, reason code, reason), or None."""
+class SafeState(NamedTuple):
+    """A safe state as the device's log names it."""
+
+    state: str
+    code: str
+    reason: str
+
+
+def first_safe_state(device_log: str) -> SafeState | None:
+    """The first safe state a device's log names, or None."""
     m = SAFE_STATE_LINE.search(device_log)
-    return (m.group(1), m.group(2), m.group(3)) if m else None
+    return SafeState(m.group(1), m.group(2), m.group(3)) if m else None
+
+
+def first_safe_state_in(device_log_path: Path) -> SafeState | None:
+    """:func:`first_safe_state` of a device's log file; None if there is no such file (it never started)."""
+    return first_safe_state(device_log_path.read_text(errors="replace")) if device_log_path.exists() else None
 
 
 def is_deadline_fault(code: str, reason: str) -> bool:
@@ -329,8 +343,8 @@ def is_deadline_fault(code: str, reason: str) -> bool:
 
 def faulted_on_a_deadline(device_log_path: Path) -> bool:
     """Whether the first safe state in a device's log file is a FAULT on a missed deadline."""
-    safe = first_safe_state(device_log_path.read_text(errors="replace")) if device_log_path.exists() else None
-    return safe is not None and safe[0] == "FAULT" and is_deadline_fault(safe[1], safe[2])
+    safe = first_safe_state_in(device_log_path)
+    return safe is not None and safe.state == "FAULT" and is_deadline_fault(safe.code, safe.reason)
 
 
 @dataclass(frozen=True)
