@@ -143,14 +143,20 @@ class RerunViewer:
     """Feed decoded messages with :meth:`submit` (non-blocking, from the recorder thread)."""
 
     def __init__(self, rrd_path: Path, *, recording_id: str, rate_hz: float = 30.0, max_queue: int = 2000,
-                 live: str | None = None, gated: bool = True, scene_rate_hz: float | None = None) -> None:
+                 live: str | None = None, gated: bool = True, scene_rate_hz: float | None = None,
+                 footer: bool = False) -> None:
         """``live``: None (only the .rrd), ``"spawn"`` (the native viewer too) or a gRPC URL of a viewer
         or of ``rerun --serve-web --bind 127.0.0.1`` to stream to as well; ``gated``: apply the
         :class:`ViewGate` in :meth:`submit` (False: the sender did already); ``scene_rate_hz``: the
-        3D scene's rate per robot (default ``rate_hz``; the plots keep every row at ``rate_hz``)."""
+        3D scene's rate per robot (default ``rate_hz``; the plots keep every row at ``rate_hz``);
+        ``footer``: end the file with Rerun's footer, its index of chunks, which Rerun builds in memory
+        from every chunk's metadata until the file closes: it grew the view's memory about 6 MB a
+        minute per robot (``python -m bench.view_memory``). Without it (the default) the file is a valid
+        .rrd, like one a crash cut short: the viewer and ``RrdReader(...).stream()`` read it, and
+        ``rerun rrd optimize`` writes one with the index."""
         self.path = Path(rrd_path)
         self._rec = rr.RecordingStream("pin_monitor", recording_id=recording_id)
-        sinks: list[object] = [rr.FileSink(str(self.path))]
+        sinks: list[object] = [rr.FileSink(str(self.path), write_footer=footer)]
         if live == "spawn" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             logger.warning("no display to spawn the Rerun viewer on: saving %s only", self.path)
             live = None

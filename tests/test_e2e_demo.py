@@ -17,13 +17,12 @@ import pyarrow as pa
 import pytest
 import zenoh
 from mcap.reader import make_reader
-from rerun.chunk import RrdReader
 
 from bench.stack import (
     SIM_STACK_PERIOD_MS,  # the demo's default period too (sim/cli.py)
     faulted_on_a_deadline,
 )
-from tests.conftest import command, free_port, processes_with, rrd_table, unless_stolen, zenoh_config
+from tests.conftest import command, free_port, processes_with, read_rrd, rrd_table, unless_stolen, zenoh_config
 from tests.peers import CHROMIUM_ARGS, chromium, foxglove_schemas
 
 KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging",
@@ -247,7 +246,7 @@ def test_the_session_report_opens_in_chromium_and_states_what_the_mcap_holds(dem
 def test_rrd_matches_the_recording(demo) -> None:  # noqa: ANN001
     _result, out, _ = demo
     _channels, messages, _ = _read(out / "session.mcap")
-    store = RrdReader(str(out / "session.rrd")).store()
+    store = read_rrd(out / "session.rrd")
     tips = rrd_table(store, "/world/r1/tip")
     assert tips.num_rows > 50  # decimated to 30 Hz over several seconds
     times = tips.column("device_time").cast(pa.int64()).to_pylist()

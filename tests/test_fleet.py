@@ -14,7 +14,6 @@ from pathlib import Path
 import pyarrow as pa
 import zenoh
 from mcap.reader import make_reader
-from rerun.chunk import RrdReader
 
 from bench.fleet import EMULATOR
 from monitor.operator import Operator
@@ -26,6 +25,7 @@ from tests.conftest import (
     Procs,
     command,
     liveliness_present,
+    read_rrd,
     start_stack,
     wait_for,
 )
@@ -76,7 +76,7 @@ def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router:
     # the Foxglove 3D scene at the fleet's 3D rate (15 Hz per robot, not the plots' 30): 6 s of e1
     assert 10 * 6 < len(messages["foxglove/e1/scene"]) <= 15 * 6 + 2
     # the fleet table in the Rerun view lists both robots, read back with Rerun's reader
-    store = RrdReader(str(out / "session.rrd")).store()
+    store = read_rrd(out / "session.rrd")
     chunks = store.stream().filter(content="/fleet", is_static=True).to_chunks()
     table = pa.concat_tables([pa.Table.from_batches([c.to_record_batch()]) for c in chunks],
                              promote_options="default")

@@ -12,14 +12,13 @@ from pathlib import Path
 import pytest
 import zenoh
 from mcap.reader import make_reader
-from rerun.chunk import RrdReader
 
 from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID, States
 from monitor.operator import Operator
 from monitor.recorder import SessionRecorder
 from protocol import codec
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, Heading, ImagingTip, Vector3
-from tests.conftest import Procs, Stack, command, free_port, liveliness_present, rrd_table, wait_for
+from tests.conftest import Procs, Stack, command, free_port, liveliness_present, read_rrd, rrd_table, wait_for
 
 
 def _read(path: Path) -> tuple[dict[str, list[tuple[int, int, dict]]], dict[str, dict[str, str]]]:
@@ -69,7 +68,7 @@ def test_kill_9_of_the_monitor_loses_at_most_the_last_second(stack: Stack, tmp_p
     # the view's process does not outlive the station: it finishes its .rrd and ends
     wait_for(lambda: not Path(f"/proc/{views[0]}").exists() or "Z" in Path(f"/proc/{views[0]}/stat").read_text()
              .rsplit(")", 1)[1].split()[0], 10, "the view's process to end")
-    tips_in_view = rrd_table(RrdReader(str(stack.out / "session.rrd")).store(), "/world/r1/tip")
+    tips_in_view = rrd_table(read_rrd(stack.out / "session.rrd"), "/world/r1/tip")
     assert tips_in_view.num_rows > 2.0 * 10  # seconds of the view's 30 Hz, read back with Rerun's reader
     broken = stack.out / "session.mcap"
     with open(broken, "rb") as f, pytest.raises(Exception):  # noqa: B017 - no footer: the reader refuses it
@@ -209,7 +208,7 @@ def test_converted_rrd_matches_the_mcap(tmp_path: Path, stack: Stack) -> None:
                        capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0, r.stderr
     by_topic, _ = _read(stack.out / "session.mcap")
-    store = RrdReader(str(rrd)).store()
+    store = read_rrd(rrd)
     tips = rrd_table(store, "/world/r1/tip")
     assert tips.num_rows == len(by_topic["pin/r1/tip_pose"])
     z_mm = sorted(p[0][2] for p in tips.column("Points3D:positions").to_pylist())
@@ -247,7 +246,7 @@ def test_stale_telemetry_and_a_lost_device_raise_alarms(stack: Stack) -> None:
     alarms = [b["detail"] for _t, _s, b in by_topic["monitor/events"] if b["kind"] == "alarm"]
     assert any("telemetry STALE" in a for a in alarms)
     assert any("LOST" in a for a in alarms)
-    store = RrdReader(str(stack.out / "session.rrd")).store()
+    store = read_rrd(stack.out / "session.rrd")
     texts = rrd_table(store, "/events")
     assert any("ALARM" in t[0] and "STALE" in t[0] for t in texts.column("TextLog:text").to_pylist())
 
