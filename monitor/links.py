@@ -71,11 +71,16 @@ class LinkMonitor:
             self._robots.discard(robot)
 
     def on_latency(self, robot: str, raw_ns: int) -> None:
-        """A tip pose's arrival minus its ``t_ns`` (recorder thread: an append, nothing more)."""
+        """A tip pose's arrival minus its ``t_ns`` (recorder thread: an append, and the samples older
+        than the window dropped, so that a robot's window holds its last ``window_s``, not its last
+        ``max_samples``, and the station's memory does not fill it at a slow rate)."""
         q = self._lat.get(robot)
         if q is None:
             q = self._lat.setdefault(robot, collections.deque(maxlen=self._max_samples))
-        q.append((time.monotonic_ns(), raw_ns))
+        now = time.monotonic_ns()
+        q.append((now, raw_ns))
+        while now - q[0][0] > self._window_ns:
+            q.popleft()
 
     def add_probe(self, robot: str, t_send_ns: int, device_ns: int, t_receive_ns: int) -> ClockSample:
         sample = ClockSample(device_ns - (t_send_ns + t_receive_ns) // 2, t_receive_ns - t_send_ns)
