@@ -51,7 +51,7 @@ from device.errors import ControllerError
 from device.estimator import ModelState
 from device.mpc_codegen import MAP_COLUMNS, PREPARE_SCALARS, Compiled, Layout, compiled_rti
 from device.needle_model import NeedleModel
-from device.rtgate import Job, SolveWorker
+from device.rtgate import Job, RealtimeGate, SolveWorker
 
 logger = logging.getLogger(__name__)
 
@@ -394,11 +394,11 @@ class NonlinearMpc:
 
         def solve() -> ControlOutput:
             t0, c0 = time.perf_counter(), time.thread_time()
-            waited = [0.0]
-            out = self._solve(inputs, est, v_ref, u_now, delay_s, w_max, price, half_turns, waited)
+            gate = _GateWaits(self._worker.gate if self._worker is not None else None)
+            out = self._solve(inputs, est, v_ref, u_now, delay_s, w_max, price, half_turns, gate)
             # the step's time is its own: its waits at the gate (for the loop's tick to end) are apart;
             # its thread's CPU time beside it (what is left of the wall time: other threads, the host)
-            return out.with_time(time.perf_counter() - t0 - waited[0], waited[0], time.thread_time() - c0)
+            return out.with_time(time.perf_counter() - t0 - gate.waited_s, gate.waited_s, time.thread_time() - c0)
 
         if self._worker is not None:
             self._pending = self._worker.submit(solve)
@@ -408,17 +408,11 @@ class NonlinearMpc:
             self._pending = job
 
     def _solve(self, inputs: ControlInputs, est: ModelState, v_ref: float, u_now: tuple[float, float],
-               delay_s: float, w_max: float, price: float, half_turns: bool, waited: list[float]) -> ControlOutput:
+               delay_s: float, w_max: float, price: float, half_turns: bool, gate: _GateWaits) -> ControlOutput:
         """One RTI step from ``est`` predicted ``delay_s`` ahead under the inputs ``u_now`` applied meanwhile;
         rotation bounded to ``w_max`` and priced by ``price`` (the turn budget's), half-turn starts tried
-        if ``half_turns``; the seconds it waited at the real-time gate are added to ``waited[0]``."""
+        if ``half_turns``; its Python waits at ``gate`` for the loop's tick to end."""
         s, n = self._solver, self._layout.n
-        worker_gate = self._worker.gate if self._worker is not None else None
-
-        def gate() -> None:
-            if worker_gate is not None:
-                waited[0] += worker_gate.wait()
-
         gate()  # the Python below runs between the control loop's ticks
         s0 = est.s_m + u_now[0] * delay_s
         s.x0[0], s.x0[1] = s0, est.phi_rad + u_now[1] * delay_s
@@ -464,6 +458,21 @@ class NonlinearMpc:
         path = tuple(zip(tips[0::2], tips[1::2], s.depth_path.tolist(), strict=True)) if step == 1.0 else ()
         return ControlOutput(v, w, "ok", 0.0, iterations=1, cost=float(s.cost[0]), predicted_tip_path_m=path,
                              planned_force_n=force, planned_torque_nm=torque)
+
+
+class _GateWaits:
+    """A solve's passage through the worker's real-time gate (none: a solve in the caller's thread),
+    and the seconds it has waited there."""
+
+    __slots__ = ("_gate", "waited_s")
+
+    def __init__(self, gate: RealtimeGate | None) -> None:
+        self._gate = gate
+        self.waited_s = 0.0
+
+    def __call__(self) -> None:
+        if self._gate is not None:
+            self.waited_s += self._gate.wait()
 
 
 def make_mpc(config: DeviceConfig, *, worker: SolveWorker | None = None) -> NonlinearMpc:
