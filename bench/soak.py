@@ -11,11 +11,11 @@ reset. Issue 10's goal is no FAULT in 10 minutes. Printed: each cycle (its inser
 tip error at rest from the sim's truth, which only the bench reads, and the late periods and
 incomplete CAN cycles in it); then the whole run: cycles that reached the target, every safe state
 with its reason, late periods of all periods, CAN misses, telemetry replaced unsent, the MPC's step
-over every solve (p50/p99/max), each process's CPU share and its resident memory at the first and the
-last cycle (a leak grows it), the host's steal, and the station's recording read back (messages, and
-sequence gaps per key). A cycle that does not reach the target ends the run: the device is then in a
-safe state, and the run says which; a failed run's logs and recording are kept, and their folder
-printed.
+over every solve (p50/p99/max, and its thread's CPU time in it), each process's CPU share and its
+resident memory at the first and the last cycle (a leak grows it), the host's steal, and the
+station's recording read back (messages, and sequence gaps per key). A cycle that does not reach
+the target ends the run: the device is then in a safe state, and the run says which; a failed run's
+logs and recording are kept, and their folder printed.
 """
 
 from __future__ import annotations
@@ -144,6 +144,7 @@ class SoakResult:
     missed: int = 0
     telemetry_dropped: int = 0
     solves_ms: list[float] = field(default_factory=list)
+    solves_cpu_ms: list[float] = field(default_factory=list)  # the CPU time of each step's thread in it
     cpu_share: dict[str, float] = field(default_factory=dict)
     rss_first_mb: dict[str, float] = field(default_factory=dict)
     rss_last_mb: dict[str, float] = field(default_factory=dict)
@@ -278,6 +279,7 @@ def soak(minutes: float, *, rate_hz: float = 1e3 / SIM_STACK_PERIOD_MS, depth_mm
                                   for _, m in watch.transitions if m.state in _SAFE]
         solved = [m for m in (codec.decode(ControllerStatus, b) for b in watch.controller) if m.iterations >= 1]
         result.solves_ms = [m.compute_time_s * 1e3 for m in solved]
+        result.solves_cpu_ms = [m.compute_cpu_s * 1e3 for m in solved if m.compute_cpu_s is not None]
         for path in sorted(rec.glob("*.mcap")):
             info = subprocess.run([*command("pin-monitor"), "info", str(path), "--json", "--events", "0", "--no-crc"],
                                   capture_output=True, text=True, check=True)
@@ -327,7 +329,10 @@ def main(argv: list[str] | None = None) -> int:
           f"telemetry replaced unsent {r.telemetry_dropped}")
     if r.solves_ms:
         print(f"MPC step, {len(r.solves_ms)} solves: p50 {percentile(r.solves_ms, 0.5):.3f}, p99 "
-              f"{percentile(r.solves_ms, 0.99):.3f}, max {max(r.solves_ms):.3f} ms")
+              f"{percentile(r.solves_ms, 0.99):.3f}, max {max(r.solves_ms):.3f} ms" + (
+                  f"; of it on the CPU p50 {percentile(r.solves_cpu_ms, 0.5):.3f}, p99 "
+                  f"{percentile(r.solves_cpu_ms, 0.99):.3f} ms (the rest runnable but preempted, or stolen)"
+                  if r.solves_cpu_ms else ""))
     print("CPU share of one core: " + ", ".join(f"{k} {v * 100:.0f} %" for k, v in r.cpu_share.items())
           + f"; the host's steal {r.steal * 100:.1f} % of the vCPUs")
     print("resident memory, first cycle -> last (MB): " + ", ".join(
