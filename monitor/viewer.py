@@ -150,10 +150,10 @@ class RerunViewer:
         :class:`ViewGate` in :meth:`submit` (False: the sender did already); ``scene_rate_hz``: the
         3D scene's rate per robot (default ``rate_hz``; the plots keep every row at ``rate_hz``);
         ``footer``: end the file with Rerun's footer, its index of chunks, which Rerun builds in memory
-        from every chunk's metadata until the file closes: it grew the view's memory about 6 MB a
-        minute per robot (``python -m bench.view_memory``). Without it (the default) the file is a valid
-        .rrd, like one a crash cut short: the viewer and ``RrdReader(...).stream()`` read it, and
-        ``rerun rrd optimize`` writes one with the index."""
+        from every chunk's metadata until the file closes: it grew the view's memory 1.5-6 MB a minute
+        with one robot (``python -m bench.view_memory --footer``, and the soak). Without it (the
+        default) the file is a valid .rrd, like one a crash cut short: the viewer and
+        ``RrdReader(...).stream()`` read it, and ``rerun rrd optimize`` writes one with the index."""
         self.path = Path(rrd_path)
         self._rec = rr.RecordingStream("pin_monitor", recording_id=recording_id)
         sinks: list[object] = [rr.FileSink(str(self.path), write_footer=footer)]

@@ -189,7 +189,7 @@ def read_rrd(path: Path) -> object:
 
     The station's live view is written without Rerun's footer (its manifest grows in memory with
     every chunk: ``monitor/viewer.py``), as is a file a crash cut short, so the reader's warning that
-    the footer is missing is expected here and is the only one let through."""
+    the footer is missing is expected here, and the only warning ignored."""
     from rerun.chunk import RrdReader
 
     with warnings.catch_warnings():
