@@ -14,7 +14,6 @@ from pathlib import Path
 
 import zenoh
 from mcap.reader import make_reader
-from rerun.chunk import RrdReader
 
 from bench.stack import zenoh_config
 from monitor.foxglove import FoxgloveScene
@@ -23,7 +22,7 @@ from monitor.station import Station
 from monitor.viewer import RerunViewer
 from protocol import codec
 from protocol.messages import DeviceState, DeviceStatus, Event, EventKind, Heading, Pose, Time, TipPose, Vector3
-from tests.conftest import liveliness_present, rrd_table, wait_for
+from tests.conftest import liveliness_present, read_rrd, rrd_table, wait_for
 
 
 def _heading(robot: str, seq: int, t_ns: int) -> bytes:
@@ -127,7 +126,7 @@ def test_the_view_leaves_out_telemetry_past_its_rate_but_never_a_state_change_or
                                              state=DeviceState.INSERTING, detail=f"event {i}"))
     viewer.close()
     assert viewer.dropped == 0
-    store = RrdReader(str(tmp_path / "v.rrd")).store()
+    store = read_rrd(tmp_path / "v.rrd")
     headings = rrd_table(store, "/telemetry/heading_deg/r1")
     assert headings.num_rows == 10
     states = rrd_table(store, "/state/r1").column("StateChange:state").to_pylist()
@@ -144,7 +143,7 @@ def test_the_plots_take_every_row_at_the_views_rate_and_the_3d_scene_its_own(tmp
                                                  timestamp=Time.from_ns(t0), pose=Pose(position=Vector3(z=0.01)),
                                                  depth_m=0.01, lateral_error_m=0.0, source="encoders"))
     viewer.close()
-    store = RrdReader(str(tmp_path / "v.rrd")).store()
+    store = read_rrd(tmp_path / "v.rrd")
     assert 59 <= rrd_table(store, "/telemetry/lateral_error_mm/r1").num_rows <= 61
     assert 19 <= rrd_table(store, "/world/r1/needle").num_rows <= 21
     assert 19 <= rrd_table(store, "/world/r1/tip").num_rows <= 21
