@@ -51,6 +51,7 @@ def test_an_aborted_needle_is_withdrawn_and_the_robot_inserts_again(tmp_path: Pa
 
 
 @pytest.mark.soak
+@pytest.mark.timeout(15 * 60)  # ten minutes of cycles, the stack's start and the recording read back
 @pytest.mark.parametrize("rate_hz", [100.0, 500.0, 1000.0])
 def test_ten_minutes_of_needles_without_a_fault(tmp_path: Path, rate_hz: float) -> None:
     # issue 10's soak (at 1 kHz, the robot's 500 Hz, and the simulated stack's 100 Hz): no retry, a
