@@ -7,7 +7,7 @@ Feeds a recorded session's messages (default: a new ``pin-sim demo``'s) to the s
 ``--speed`` times the recorded rate, until ``--minutes`` of session time have gone in. After each
 pass it prints the process's resident memory (VmRSS), Python's own heap (``tracemalloc``) and the
 view's logged and dropped counts; at the end, the growth per minute of session time and per
-thousand chunks of the .rrd (read back with Rerun's reader). ``--footer`` writes the .rrd with Rerun's
+chunk of the .rrd (read back with Rerun's reader). ``--footer`` writes the .rrd with Rerun's
 footer, the chunk index that Rerun builds in memory until the file is closed; without it (the
 station's default) the memory should level off once the view reaches its working size.
 """
@@ -46,6 +46,7 @@ def session_messages(path: Path) -> list[tuple[str, Message]]:
 
 
 def rrd_chunks(path: Path) -> int:
+    """The chunks as written (``monitor.viewer.read_rrd``'s store compacts them: 4,505 read as 29)."""
     from rerun.chunk import RrdReader
 
     with warnings.catch_warnings():
@@ -99,9 +100,9 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         view.close()
         chunks = rrd_chunks(rrd)
-    warm = min(1, len(rss) - 1)  # from the end of the second pass: the view's working size reached
-    minutes = (len(rss) - 1 - warm) * span_ns / 60e9 or float("nan")
-    chunks_since = chunks * (len(rss) - 1 - warm) / len(rss) or float("nan")  # the passes log alike
+    warm = 1  # from the end of the second pass: the view's working size reached (passes >= 3)
+    minutes = (passes - 1 - warm) * span_ns / 60e9
+    chunks_since = chunks * (passes - 1 - warm) / passes  # the passes log alike
     growth = rss[-1] - rss[warm]
     print(f"resident memory after pass {warm + 1}: {rss[warm]:.1f} MB, at the end {rss[-1]:.1f} MB: "
           f"{growth:+.1f} MB, {growth / minutes:+.2f} MB per minute of session")

@@ -139,6 +139,20 @@ class ViewGate:
         return True  # events, and anything the view does not know: it decides
 
 
+def read_rrd(path: Path) -> object:
+    """An .rrd file read whole with Rerun's own reader, as a chunk store (``.stream()`` for queries).
+
+    The live view is written without Rerun's footer (:class:`RerunViewer`), as is a file a crash cut
+    short, so the reader's warning that the footer is missing is expected, and the only one ignored."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        return RrdReader(str(path)).stream().collect()
+
+
 class RerunViewer:
     """Feed decoded messages with :meth:`submit` (non-blocking, from the recorder thread)."""
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import time
-import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
     wait_for,
     zenoh_config,
 )
+from monitor.viewer import read_rrd  # noqa: F401 - re-exported for the tests
 from protocol.runtime import host_steal_s, steal_share
 
 T = TypeVar("T")
@@ -182,19 +182,6 @@ def processes_with(text: str) -> list[int]:
         if text in cmdline:
             pids.append(int(entry))
     return pids
-
-
-def read_rrd(path: Path) -> object:
-    """An .rrd file read whole with Rerun's own reader, as a chunk store (``.stream()`` for queries).
-
-    The station's live view is written without Rerun's footer (its manifest grows in memory with
-    every chunk: ``monitor/viewer.py``), as is a file a crash cut short, so the reader's warning that
-    the footer is missing is expected here, and the only warning ignored."""
-    from rerun.chunk import RrdReader
-
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="RRD file has no footer")
-        return RrdReader(str(path)).stream().collect()
 
 
 def rrd_table(store: object, entity: str) -> object:
