@@ -170,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             worker.start()
         loop = ControlLoop(config, master=master, supervisor=supervisor, controller=controller,
                            estimator=estimator, telemetry=telemetry, phases=phases, gate=gate, collector=collector)
+        supervisor.set_interlock(loop.readiness)  # no arm or start of a motion while the loop is not keeping time
         thread = threading.Thread(target=loop.run, args=(loop_stop,), name="control-loop")
         thread.start()
         # Zenoh's threads (Python callbacks, log forwarding take the GIL) and the main thread: never

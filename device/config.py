@@ -140,6 +140,12 @@ class SafetyConfig(_Section):
     max_bending_force_n: float = Field(1.0, gt=0.0, le=20.0, description="lateral force at the needle base")
     overspeed_factor: float = Field(1.5, ge=1.0, le=5.0, description="measured speed over the limit by this ...")
     overspeed_s: float = Field(0.05, ge=0.0, le=1.0, description="... for this long: a runaway (puncture jolts pass)")
+    interlock_window_s: float = Field(
+        1.0, gt=0.0, le=10.0, description="arm, and an insert that starts the needle moving, are refused unless the "
+        "control loop kept its period over the last this long (see interlock_max_late_fraction), with every CAN "
+        "cycle of it complete and every node's heartbeat in")
+    interlock_max_late_fraction: float = Field(
+        0.05, ge=0.0, le=1.0, description="the share of the interlock window's periods that may have ended late")
 
     @model_validator(mode="after")
     def _codes(self) -> SafetyConfig:

@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-from device.canbus import CanMaster, DriveOutput, DriveReading, Measurements
+from device.canbus import NODE_NAMES, CanMaster, DriveOutput, DriveReading, Measurements
 from device.config import DeviceConfig
 from device.controller import ControlInputs, Controller, ControlOutput, ft_utilisation
 from device.errors import BusError
@@ -124,19 +124,51 @@ class ControlLoop:
             logger.info("loop timing: %s", self.timing_summary())
 
     def wait_warm(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> bool:
-        """Wait until the running loop has kept ``loop.warmup_s`` of periods in a row on time (True), or
-        ``loop.warmup_timeout_s`` went by, or ``stop`` was set, or the loop ended (False). A loop's
-        first periods run late: at 1 kHz 144 of its first 255 did (its memory touched for the first
-        time, the compiled kernels loaded, the process's other threads starting), and a station that
-        armed the device at once saw it FAULT on its overrun watchdog 5 ms into ARMED."""
+        """Wait until the running loop has kept ``loop.warmup_s`` of periods in a row on time and its
+        :meth:`readiness` has no objection (True), or ``loop.warmup_timeout_s`` went by, or ``stop`` was
+        set, or the loop ended (False). A loop's first periods run late: at 1 kHz 144 of its first 255
+        did (its memory touched for the first time, the compiled kernels loaded, the process's other
+        threads starting), and a station that armed the device at once saw it FAULT on its overrun
+        watchdog 5 ms into ARMED (the interlock refuses such an arm now; this keeps a station from
+        seeing the device before it would be accepted)."""
         cfg = self._cfg.loop
         needed = math.ceil(cfg.warmup_s / cfg.period_s - 1e-9)
         deadline = clock() + cfg.warmup_timeout_s
-        while self.counters.on_time_streak < needed:
+        while self.counters.on_time_streak < needed or self.readiness() is not None:
             if stop.is_set() or self.ended.is_set() or clock() >= deadline:
                 return False
             stop.wait(0.005)
         return True
+
+    def readiness(self) -> str | None:
+        """Why the loop cannot be trusted to start the needle moving now, or None: it can.
+
+        The supervisor's interlock (:meth:`Supervisor.set_interlock`) asks this before an arm and before an
+        insert that starts a motion. Over the last ``safety.interlock_window_s`` the loop must have run its
+        periods with at most ``safety.interlock_max_late_fraction`` of them late, every CAN cycle complete
+        and fresh, and every node's heartbeat in. Otherwise the watchdogs would stop the drives moments
+        after they were enabled (a loop 10 periods late in a row, a bus 3 cycles short), and the
+        operator would have to reset a FAULT that an honest "not ready" avoids. Reads the loop's counters
+        and the master's heartbeat times only: safe from any thread, never waits for the loop.
+        """
+        safety = self._cfg.safety
+        if self.ended.is_set():
+            return "the control loop has stopped"
+        window = max(1, round(safety.interlock_window_s / self._period_s))
+        c = self.counters
+        if c.ticks < window:
+            return f"the control loop has run {c.ticks} periods, {window} are needed to judge its timing"
+        late, judged = self.phases.late_in_last(window)
+        if late > safety.interlock_max_late_fraction * judged:
+            return (f"{late} of the last {judged} control periods ended late (at most "
+                    f"{safety.interlock_max_late_fraction:.0%} may)")
+        if c.last_incomplete_tick is not None and (ago := c.ticks - c.last_incomplete_tick) < window:
+            when = "the last CAN cycle was" if ago == 0 else f"a CAN cycle {ago} periods ago was"
+            return f"{when} incomplete ({c.missed_can_cycles} since the start)"
+        silent = self._master.silent_nodes(safety.node_heartbeat_timeout_s)
+        if silent:
+            return "no heartbeat from " + ", ".join(NODE_NAMES.get(n, str(n)) for n in silent)
+        return None
 
     def timing_summary(self) -> str:
         t = self.phases.summary()

@@ -22,7 +22,7 @@ import logging
 import math
 import threading
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from protocol.messages import CommandKind, DeviceState, EventKind, ReasonCode
@@ -31,6 +31,11 @@ logger = logging.getLogger(__name__)
 
 S = DeviceState
 R = ReasonCode
+
+
+def _no_interlock() -> str | None:
+    return None
+
 
 #: Allowed transitions. Anything else is refused (commands) or is a bug (raises).
 TRANSITIONS: dict[DeviceState, frozenset[DeviceState]] = {
@@ -99,6 +104,14 @@ class Supervisor:
         self._stop_generation = 0  # bumped on entering a safe (latched) state
         self._stop_sent_generation = 0  # set by the loop after it sent the safe action
         self._closing = False  # the device is shutting down: every command but abort is refused
+        self._interlock: Callable[[], str | None] = _no_interlock
+
+    def set_interlock(self, check: Callable[[], str | None]) -> None:
+        """Refuse an arm, and an insert that starts the needle moving, while ``check()`` gives a reason
+        (the control loop's :meth:`~device.loop.ControlLoop.readiness`). A re-plan while INSERTING and
+        every stop are never refused by it. ``check`` is called under the supervisor's lock: it must
+        not call back into the supervisor."""
+        self._interlock = check
 
     # --- read -----------------------------------------------------------------------------
 
@@ -220,6 +233,9 @@ class Supervisor:
                     return Decision(False, st, f"arm needs IDLE, state is {st.value}")
                 if not monitor_present:
                     return Decision(False, st, "arm refused: no monitoring station is connected")
+                not_ready = self._interlock()
+                if not_ready is not None:
+                    return Decision(False, st, f"arm refused: the device is not ready: {not_ready}")
                 self._transition(S.ARMING, f"arm from {issuer}", R.OPERATOR)
             elif kind is CommandKind.INSERT:
                 if st not in (S.ARMED, S.TARGET_REACHED, S.HOLD, S.INSERTING):
@@ -235,6 +251,9 @@ class Supervisor:
                                                f"beyond {self._max_target_offset_m * 1e3:.2f} mm")
                 if not monitor_present:
                     return Decision(False, st, "insert refused: no monitoring station is connected")
+                not_ready = None if st is S.INSERTING else self._interlock()
+                if not_ready is not None:
+                    return Decision(False, st, f"insert refused: the device is not ready: {not_ready}")
                 self._target_depth_m = target_depth_m
                 self._target_lateral_m = (float(target_lateral_m[0]), float(target_lateral_m[1]))
                 x_mm, y_mm = (v * 1e3 for v in self._target_lateral_m)

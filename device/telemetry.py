@@ -110,6 +110,15 @@ class PhaseLog:
         self.rows[self.count % len(self.rows)] = row
         self.count += 1
 
+    def late_in_last(self, periods: int) -> tuple[int, int]:
+        """How many of the last ``periods`` periods (at most the window's) ended late, and how many there were."""
+        n = min(periods, self.count, len(self.rows))
+        end = self.count % len(self.rows)
+        late = self.rows[:, -1]
+        if n <= end:
+            return int(late[end - n:end].sum()), n
+        return int(late[:end].sum() + late[len(self.rows) - (n - end):].sum()), n
+
     def summary(self) -> LoopTiming:
         n = min(self.count, len(self.rows))
         if n == 0:

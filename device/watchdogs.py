@@ -32,6 +32,7 @@ class LoopCounters:
     missed_streak: int = 0
     stale_streak: int = 0
     overspeed_streak: int = 0
+    last_incomplete_tick: int | None = None  # the last period whose CAN cycle missed a PDO or carried stale data
 
 
 class Watchdogs:
@@ -56,6 +57,8 @@ class Watchdogs:
             c.missed_can_cycles += 1
             c.missed_streak += 1
         c.stale_streak = c.stale_streak + 1 if meas.stale_counter else 0
+        if c.missed_streak or c.stale_streak:
+            c.last_incomplete_tick = c.ticks
         if sup.state in ENABLED_STATES:
             fast = abs(meas.rail.velocity) > safety.overspeed_factor * lim.max_insertion_speed_m_s or \
                 abs(meas.rotation.velocity) > safety.overspeed_factor * lim.max_rotation_speed_rad_s

@@ -84,6 +84,38 @@ def test_can_faults_stop_within_their_watchdogs_periods(inserting, node: int, fa
         analyser.close()
 
 
+def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: Stack) -> None:
+    """The interlock across the real processes: with the F/T sensor silent while the drives are off, an
+    arm is refused with the reason, and the device stays IDLE (before, it armed, powered the drives and
+    latched a FAULT at once, for a reset). Once the bus is whole for the interlock's window, it arms."""
+    states = States(stack.session)
+    op = Operator(stack.session, issuer=STATION_ID)
+    try:
+        assert op.wait_for_device("r1", 10)
+        inject(stack.session, cf.FT_NODE, "silent")
+        time.sleep(0.1)
+        refused = op.send("r1", CommandKind.ARM)
+        assert refused.ack is not None and not refused.ack.accepted, refused.describe()
+        assert refused.ack.state is DeviceState.IDLE
+        assert "arm refused: the device is not ready: the last CAN cycle was incomplete" in refused.ack.detail
+        time.sleep(0.2)
+        assert states.last.state is DeviceState.IDLE and not any(
+            s.state in (DeviceState.ARMING, DeviceState.FAULT) for _t, s in states.samples)
+        inject(stack.session, cf.FT_NODE, "clear")
+        refusals = 0
+        deadline = time.monotonic() + 10.0
+        while not (result := op.send("r1", CommandKind.ARM)).ok and time.monotonic() < deadline:
+            refusals += 1
+            assert result.ack is not None and "not ready" in result.ack.detail, result.describe()
+            time.sleep(0.2)
+        assert result.ok, result.describe()
+        assert refusals >= 1  # the window (1 s) still held the silent cycles just after the clear
+        wait_for(lambda: states.last.state is DeviceState.ARMED, 5, "ARMED")
+    finally:
+        op.close()
+        states.close()
+
+
 def _rail(status: DeviceStatus) -> DriveStatus:
     return next(d for d in status.drives if d.name == "rail")
 

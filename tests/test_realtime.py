@@ -30,6 +30,7 @@ from device.mpc_codegen import (
 from device.needle_model import NeedleModel
 from device.rtgate import RealtimeGate, SolveWorker
 from device.telemetry import PHASES, PhaseLog, Snapshot, TelemetryBuilder, ThreadedTelemetry
+from protocol import can_frames as cf
 from protocol.keys import Topic
 from protocol.messages import CommandKind, DeviceState, EventKind, ReasonCode
 from sim.needle import NeedleTissue
@@ -356,6 +357,42 @@ def test_a_period_reports_the_state_it_commanded_in_not_one_another_thread_set_a
         rig.close()
 
 
+def test_the_loops_readiness_names_what_would_make_an_arm_fail() -> None:
+    """The interlock's judge (``ControlLoop.readiness``): a loop that has not run its window yet, late
+    periods beyond the allowed share of it, an incomplete CAN cycle in it, a silent node."""
+    from bench.lockstep import LockstepRig
+
+    rig = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=0)
+    try:
+        loop, safety = rig.loop, rig.config.safety
+        window = round(safety.interlock_window_s / rig.config.loop.period_s)
+        allowed = math.floor(safety.interlock_max_late_fraction * window)
+        assert loop.readiness() == f"the control loop has run 0 periods, {window} are needed to judge its timing"
+        for _ in range(window):
+            loop.tick()
+        assert loop.readiness() is None
+        rows = loop.phases.rows
+        end = loop.phases.count % len(rows)
+        rows[end - allowed:end, -1] = 1.0  # as many late periods as the window allows: still ready
+        assert loop.readiness() is None
+        rows[end - allowed - 1, -1] = 1.0
+        assert loop.readiness() == (f"{allowed + 1} of the last {window} control periods ended late "
+                                    f"(at most {safety.interlock_max_late_fraction:.0%} may)")
+        for _ in range(window):  # the late periods slide out of the window
+            loop.tick()
+        assert loop.readiness() is None
+        loop.counters.last_incomplete_tick = loop.counters.ticks - window + 1
+        assert loop.readiness() == f"a CAN cycle {window - 1} periods ago was incomplete (0 since the start)"
+        loop.tick()
+        assert loop.readiness() is None
+        rig.loop._master.heartbeat_at[cf.RAIL_NODE] -= 2 * safety.node_heartbeat_timeout_s  # noqa: SLF001
+        assert loop.readiness() == "no heartbeat from rail drive"
+        loop.ended.set()
+        assert loop.readiness() == "the control loop has stopped"
+    finally:
+        rig.close()
+
+
 def test_the_device_is_warm_once_its_loop_kept_warmup_s_of_periods_on_time() -> None:
     """The start announces the device (stations may arm it) only once its loop keeps its period: at 1
     kHz 144 of the first 255 periods ran late, and a station that armed at once saw it FAULT."""
@@ -365,6 +402,9 @@ def test_the_device_is_warm_once_its_loop_kept_warmup_s_of_periods_on_time() -> 
     try:
         loop, c, cfg = rig.loop, rig.loop.counters, rig.config.loop
         period = cfg.period_s
+        for _ in range(round(rig.config.safety.interlock_window_s / period)):  # the interlock's window: ready
+            loop.tick()
+        assert loop.readiness() is None
         loop._clock = time.monotonic  # noqa: SLF001 - the host's clock here: the rig's stands still
         loop._wait_next(time.monotonic() - 2 * period, period)  # noqa: SLF001 - a deadline already past: late
         assert (c.on_time_streak, c.overrun_streak) == (0, 1)

@@ -141,6 +141,32 @@ def test_an_insert_target_beyond_half_the_lateral_limit_is_refused() -> None:
     assert sup.view().target_lateral_m == (-0.001, 0.0)
 
 
+def test_the_interlock_refuses_arm_and_the_start_of_a_motion_but_never_a_replan_or_a_stop() -> None:
+    not_ready: list[str | None] = ["3 of the last 100 control periods ended late"]
+    sup = Supervisor(max_depth_m=0.1)
+    sup.set_interlock(lambda: not_ready[0])
+    arm = sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t")
+    assert not arm.accepted and sup.state is S.IDLE
+    assert arm.detail == "arm refused: the device is not ready: 3 of the last 100 control periods ended late"
+    assert sup.drain_events() == []  # a refusal changes nothing (the node notes the command and its answer)
+    not_ready[0] = None
+    assert sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t").accepted
+    sup.advance(S.ARMED, "drives enabled")
+    not_ready[0] = "a CAN cycle was incomplete 4 periods ago (1 since the start)"
+    start = sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="t")
+    assert not start.accepted and sup.state is S.ARMED and "incomplete 4 periods ago" in start.detail
+    not_ready[0] = None
+    assert sup.handle_command(CommandKind.INSERT, target_depth_m=0.05, issuer="t").accepted
+    not_ready[0] = "no heartbeat from rail"
+    replan = sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
+    assert replan.accepted and sup.view().target_depth_m == 0.06  # the watchdogs judge a motion under way
+    sup.hold("monitor lost", R.MONITOR_LOST)
+    resume = sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
+    assert not resume.accepted and sup.state is S.HOLD  # a resume starts a motion
+    assert sup.handle_command(CommandKind.ABORT, target_depth_m=None, issuer="t").state is S.ABORTED
+    assert sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t").state is S.IDLE
+
+
 class _QuietMaster:
     """What the watchdogs ask of the CAN master: no emergencies, every heartbeat in time."""
 
