@@ -113,6 +113,10 @@ class Supervisor:
         not call back into the supervisor."""
         self._interlock = check
 
+    def not_ready(self) -> str | None:
+        """What the start interlock objects to now (None: an arm would pass it)."""
+        return self._interlock()
+
     # --- read -----------------------------------------------------------------------------
 
     @property

@@ -164,6 +164,7 @@ class TelemetryBuilder:
         self.phases = phases
         self.dropped = 0
         self._timing: LoopTiming | None = None
+        self._not_ready: str | None = None
         self._timing_at = -math.inf
 
     def publish_events(self) -> None:
@@ -204,6 +205,8 @@ class TelemetryBuilder:
         now = time.monotonic()
         if now - self._timing_at >= TIMING_EVERY_S:
             self._timing, self._timing_at = self.phases.summary(), now
+            not_ready = self._sup.not_ready()
+            self._not_ready = not_ready[:200] if not_ready is not None else None
         gate()
         node.publish(Topic.STATE, DeviceStatus(
             robot_id=rid, seq=node.next_seq(Topic.STATE), t_ns=t_ns, state=state, reason=snap.reason[:200],
@@ -221,6 +224,7 @@ class TelemetryBuilder:
             telemetry_dropped=self.dropped, imaging_gated=snap.imaging_gated,
             imaging_reacquired=snap.imaging_reacquired, imaging_reacquire_refused=snap.imaging_reacquire_refused,
             imaging_registration_shift_m=snap.imaging_registration_shift_m, timing=self._timing,
+            not_ready=self._not_ready,
         ))
         gate()
         node.publish(Topic.CONTROLLER, ControllerStatus(

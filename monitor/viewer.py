@@ -75,6 +75,7 @@ class FleetRow:
     latency_p99_ms: float | None = None
     gaps: int = 0
     backlog: int = 0
+    not_ready: str | None = None  # what the device's start interlock objects to (DeviceStatus.not_ready)
 
 
 def fleet_markdown(rows: dict[str, FleetRow], focus: str | None) -> str:
@@ -82,14 +83,17 @@ def fleet_markdown(rows: dict[str, FleetRow], focus: str | None) -> str:
     def num(v: float | None, spec: str) -> str:
         return "-" if v is None else format(v, spec)
 
-    lines = ["| robot | state | depth (mm) | lateral error (mm) | alarms | link p99 (ms) | gaps | backlog |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| robot | state | ready to start | depth (mm) | lateral error (mm) | alarms | link p99 (ms) | gaps "
+             "| backlog |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for robot in sorted(rows):
         r = rows[robot]
         name = f"**{robot}** (focus)" if robot == focus else robot
         state = f"**{r.state}**" if r.state in _STOPPED else r.state
-        lines.append(f"| {name} | {state} | {num(r.depth_mm, '.1f')} | {num(r.lateral_mm, '.3f')} | {r.alarms} | "
-                     f"{num(r.latency_p99_ms, '.2f')} | {r.gaps} | {r.backlog} |")
+        ready = "-" if r.state == "-" else "yes" if r.not_ready is None else \
+            "**no**: " + r.not_ready.replace("|", "/")
+        lines.append(f"| {name} | {state} | {ready} | {num(r.depth_mm, '.1f')} | {num(r.lateral_mm, '.3f')} | "
+                     f"{r.alarms} | {num(r.latency_p99_ms, '.2f')} | {r.gaps} | {r.backlog} |")
     return "\n".join(lines)
 
 
@@ -397,6 +401,9 @@ class RerunViewer:
             if msg.target_depth_m is not None:
                 self._targets[robot] = msg.target_depth_m
             row.state, row.depth_mm = msg.state.value, msg.depth_m * 1e3
+            if msg.not_ready != row.not_ready:
+                row.not_ready = msg.not_ready
+                self._draw_fleet(force=True)
             if self._last_state.get(robot) != msg.state.value:
                 self._last_state[robot] = msg.state.value
                 self._draw_fleet(force=True)

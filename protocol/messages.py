@@ -191,7 +191,7 @@ class LoopTiming(_Model):
 class DeviceStatus(Message):
     """The supervisor's state and why it is in it."""
 
-    SCHEMA: ClassVar[str] = "pin.DeviceStatus/2"
+    SCHEMA: ClassVar[str] = "pin.DeviceStatus/3"
     state: DeviceState
     reason: str = Field(max_length=200)
     reason_code: ReasonCode = ReasonCode.NONE
@@ -214,6 +214,9 @@ class DeviceStatus(Message):
                                                 "last re-acquisition): the device holds beyond its "
                                                 "estimator.registration_watch_m (a creeping registration)")
     timing: LoopTiming | None = Field(None, description="phase p99s, refreshed about twice a second")
+    not_ready: str | None = Field(None, max_length=200, description="why the start interlock would refuse an arm, "
+                                  "or an insert that starts a motion, now (None: it would let it through); "
+                                  "refreshed with timing")
 
 
 class ControllerStatus(Message):

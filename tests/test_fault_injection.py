@@ -98,9 +98,10 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         assert refused.ack is not None and not refused.ack.accepted, refused.describe()
         assert refused.ack.state is DeviceState.IDLE
         assert "arm refused: the device is not ready: the last CAN cycle was incomplete" in refused.ack.detail
-        time.sleep(0.2)
+        time.sleep(0.6)  # the state key's readiness is refreshed twice a second
         assert states.last.state is DeviceState.IDLE and not any(
             s.state in (DeviceState.ARMING, DeviceState.FAULT) for _t, s in states.samples)
+        assert states.last.not_ready is not None and "CAN cycle" in states.last.not_ready  # stations see why
         inject(stack.session, cf.FT_NODE, "clear")
         refusals = 0
         deadline = time.monotonic() + 10.0
@@ -111,6 +112,7 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         assert result.ok, result.describe()
         assert refusals >= 1  # the window (1 s) still held the silent cycles just after the clear
         wait_for(lambda: states.last.state is DeviceState.ARMED, 5, "ARMED")
+        wait_for(lambda: states.last.not_ready is None, 2, "the state key saying the device is ready")
     finally:
         op.close()
         states.close()

@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 
 from bench.fleet import EMULATOR
 from monitor.operator import Operator
+from monitor.viewer import FleetRow, fleet_markdown
 from protocol import codec
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
 from tests.conftest import (
@@ -82,6 +83,7 @@ def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router:
                              promote_options="default")
     text = " ".join(str(t) for t in table.column("TextDocument:text").to_pylist())
     assert "| e1 |" in text and "| e2 |" in text and "INSERTING" in text
+    assert "| ready to start |" in text and "| INSERTING | yes |" in text  # the start interlock's verdict
     info = subprocess.run([*command("pin-monitor"), "info", str(out / "session.mcap"), "--events", "0"],
                           capture_output=True, text=True, timeout=60, check=True)
     assert "link e1 (the station's last figures): latency p50" in info.stdout and "link e2" in info.stdout
@@ -159,3 +161,13 @@ def test_zenoh_namespaces_keep_two_wards_apart_under_pin_key_layout(procs: Procs
         assert [s for s, _ in messages["pin/r1/tip_pose"]] == list(range(3 * rate))  # its own ward's r1 alone
         assert any("device r1 online" in b["detail"] for _, b in messages["monitor/events"])  # liveliness too
         assert [b for _, b in messages["monitor/r1/link"]][-1]["clock_offset_ms"] is not None  # and queries
+
+
+def test_the_fleet_table_says_which_robot_may_start_and_why_another_may_not() -> None:
+    rows = {"r1": FleetRow(state="IDLE", not_ready="no heartbeat from rail drive | F/T sensor"),
+            "r2": FleetRow(state="INSERTING", depth_mm=12.0), "r3": FleetRow()}
+    lines = fleet_markdown(rows, focus="r2").splitlines()
+    assert lines[2].startswith("| r1 | IDLE | **no**: no heartbeat from rail drive / F/T sensor | - |")  # one cell
+    assert lines[3].startswith("| **r2** (focus) | INSERTING | yes | 12.0 |")
+    assert lines[4].startswith("| r3 | - | - |")  # nothing heard from it yet: no verdict
+    assert all(line.count("|") == lines[0].count("|") for line in lines)
