@@ -25,7 +25,7 @@ import warnings
 from pathlib import Path
 
 from bench.stack import command, cpu_model, resident_mb
-from monitor.replay import _messages
+from monitor.replay import session_records
 from monitor.viewer import RerunViewer
 from monitor.viewproc import TOPIC_TYPES
 from protocol.codec import Decoder
@@ -37,7 +37,7 @@ _BY_SCHEMA = {cls.SCHEMA: cls for cls in TOPIC_TYPES.values()}
 def session_messages(path: Path) -> list[tuple[str, Message]]:
     """Every device and sim message of a recording, decoded, in log-time order."""
     decoder, out = Decoder(), []
-    for topic, metadata, _log_ns, data in _messages(path, 0.0):
+    for topic, metadata, _log_ns, data in session_records(path, 0.0):
         cls = _BY_SCHEMA.get(metadata.get("pin_schema", ""))
         msg = decoder.decode(topic, cls, data) if cls is not None else None
         if msg is not None:

@@ -150,10 +150,16 @@ def _remap(topic: str, data: bytes, robot: str | None) -> tuple[str, bytes]:
     return "/".join(parts), json.dumps(body, separators=(",", ":")).encode()
 
 
-def _messages(path: Path, start_offset_s: float, validate_crcs: bool = True,
+def session_records(path: Path, start_offset_s: float, validate_crcs: bool = True,
               cut: list[str] | None = None) -> Iterator[tuple[str, dict[str, str], int, bytes]]:
-    """The session's messages in log-time order from ``start_offset_s``; a file with no footer is read
-    in the order it was written, and ``cut[0]`` says where that read stopped."""
+    """The session's records ``(topic, channel metadata, log time ns, payload)`` in log-time order from
+    ``start_offset_s``; a file with no footer is read in the order it was written, and ``cut[0]`` says
+    where that read stopped. What :func:`replay` republishes, for readers that want the raw payloads
+    (``bench.view_memory``).
+
+    Raises:
+        RecordingError: If the file is missing or damaged (naming the file and the cause).
+    """
     try:
         with open_session_file(path) as f:
             if not _finished(f):
@@ -208,7 +214,7 @@ def replay(session: zenoh.Session, path: Path, *, rate: float = 1.0, loop: bool 
             t_pass = time.monotonic()
             t_log0: int | None = None
             cut = [""]
-            for topic, meta, log_time, data in _messages(path, start_offset_s, validate_crcs, cut):
+            for topic, meta, log_time, data in session_records(path, start_offset_s, validate_crcs, cut):
                 if stop.is_set():
                     break
                 if live:

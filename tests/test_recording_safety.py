@@ -305,10 +305,10 @@ def test_a_corrupt_chunk_is_a_clear_error_for_info_and_replay_and_recover_keeps_
                        capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
     from monitor.errors import RecordingError
-    from monitor.replay import _messages
+    from monitor.replay import session_records
 
     with pytest.raises(RecordingError, match="not a readable session near byte"):  # what replay reads with
-        list(_messages(path, 0.0))
+        list(session_records(path, 0.0))
     fixed = tmp_path / "fixed.mcap"
     r = subprocess.run([*command("pin-monitor"), "recover", str(path), "--out", str(fixed)], capture_output=True,
                        text=True, timeout=60, check=False)
