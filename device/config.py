@@ -142,10 +142,11 @@ class SafetyConfig(_Section):
     overspeed_s: float = Field(0.05, ge=0.0, le=1.0, description="... for this long: a runaway (puncture jolts pass)")
     interlock_window_s: float = Field(
         1.0, gt=0.0, le=10.0, description="arm, and an insert that starts the needle moving, are refused unless the "
-        "control loop kept its period over the last this long (see interlock_max_late_fraction), with every CAN "
-        "cycle of it complete and every node's heartbeat in")
-    interlock_max_late_fraction: float = Field(
-        0.05, ge=0.0, le=1.0, description="the share of the interlock window's periods that may have ended late")
+        "control loop kept its period and its CAN cycle over the last this long (interlock_max_share), the last "
+        "cycle complete and every node's heartbeat in")
+    interlock_max_share: float = Field(
+        0.05, ge=0.0, le=1.0, description="the share of the interlock window's periods that may have ended late, "
+        "and the share whose CAN cycle may have been incomplete")
 
     @model_validator(mode="after")
     def _codes(self) -> SafetyConfig:

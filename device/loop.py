@@ -14,6 +14,7 @@ overrun. The wait sleeps until ``loop.spin_s`` before the deadline and spins the
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import sys
@@ -144,12 +145,14 @@ class ControlLoop:
         """Why the loop cannot be trusted to start the needle moving now, or None: it can.
 
         The supervisor's interlock (:meth:`Supervisor.set_interlock`) asks this before an arm and before an
-        insert that starts a motion. Over the last ``safety.interlock_window_s`` the loop must have run its
-        periods with at most ``safety.interlock_max_late_fraction`` of them late, every CAN cycle complete
-        and fresh, and every node's heartbeat in. Otherwise the watchdogs would stop the drives moments
-        after they were enabled (a loop 10 periods late in a row, a bus 3 cycles short), and the
-        operator would have to reset a FAULT that an honest "not ready" avoids. Reads the loop's counters
-        and the master's heartbeat times only: safe from any thread, never waits for the loop.
+        insert that starts a motion. Over the last ``safety.interlock_window_s`` at most
+        ``safety.interlock_max_share`` of the periods may have ended late, and as many may have had an
+        incomplete CAN cycle; the last cycle must be complete and fresh, and every node's heartbeat in.
+        Otherwise the watchdogs would stop the drives moments after they were enabled (a loop 10
+        periods late in a row, a bus 3 cycles short), and the operator would have to reset a FAULT
+        that an honest "not ready" avoids. A late period or a missed PDO now and then (a few in ten
+        minutes at 100 Hz, ``bench.soak``) does not refuse a start. Reads the loop's counters and the
+        master's heartbeat times only: safe from any thread, never waits for the loop.
         """
         safety = self._cfg.safety
         if self.ended.is_set():
@@ -158,13 +161,18 @@ class ControlLoop:
         c = self.counters
         if c.ticks < window:
             return f"the control loop has run {c.ticks} periods, {window} are needed to judge its timing"
+        allowed = safety.interlock_max_share * window
         late, judged = self.phases.late_in_last(window)
-        if late > safety.interlock_max_late_fraction * judged:
+        if late > allowed:
             return (f"{late} of the last {judged} control periods ended late (at most "
-                    f"{safety.interlock_max_late_fraction:.0%} may)")
-        if c.last_incomplete_tick is not None and (ago := c.ticks - c.last_incomplete_tick) < window:
-            when = "the last CAN cycle was" if ago == 0 else f"a CAN cycle {ago} periods ago was"
-            return f"{when} incomplete ({c.missed_can_cycles} since the start)"
+                    f"{safety.interlock_max_share:.0%} may)")
+        if c.missed_streak or c.stale_streak:
+            return f"the last CAN cycle was incomplete ({c.missed_can_cycles} since the start)"
+        ticks = tuple(c.incomplete_ticks)  # copied in one C call: the loop appends meanwhile (ascending)
+        incomplete = len(ticks) - bisect.bisect_right(ticks, c.ticks - window)
+        if incomplete > allowed:
+            return (f"{incomplete} of the last {window} CAN cycles were incomplete (at most "
+                    f"{safety.interlock_max_share:.0%} may)")
         silent = self._master.silent_nodes(safety.node_heartbeat_timeout_s)
         if silent:
             return "no heartbeat from " + ", ".join(NODE_NAMES.get(n, str(n)) for n in silent)

@@ -8,7 +8,8 @@ cause is logged and published once. The checks run only while the drives may be 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 
 from device.canbus import NODE_NAMES, CanMaster, Measurements
 from device.config import DeviceConfig
@@ -18,6 +19,7 @@ from protocol.cia402 import DriveState
 from protocol.messages import ReasonCode
 
 R = ReasonCode
+_INCOMPLETE_KEPT = 10_000  # more than any interlock window's periods (10 s at 1 kHz)
 
 
 @dataclass
@@ -32,7 +34,8 @@ class LoopCounters:
     missed_streak: int = 0
     stale_streak: int = 0
     overspeed_streak: int = 0
-    last_incomplete_tick: int | None = None  # the last period whose CAN cycle missed a PDO or carried stale data
+    # the periods (tick numbers) whose CAN cycle missed a PDO or carried stale data, the latest last
+    incomplete_ticks: deque[int] = field(default_factory=lambda: deque(maxlen=_INCOMPLETE_KEPT))
 
 
 class Watchdogs:
@@ -58,7 +61,7 @@ class Watchdogs:
             c.missed_streak += 1
         c.stale_streak = c.stale_streak + 1 if meas.stale_counter else 0
         if c.missed_streak or c.stale_streak:
-            c.last_incomplete_tick = c.ticks
+            c.incomplete_ticks.append(c.ticks)
         if sup.state in ENABLED_STATES:
             fast = abs(meas.rail.velocity) > safety.overspeed_factor * lim.max_insertion_speed_m_s or \
                 abs(meas.rotation.velocity) > safety.overspeed_factor * lim.max_rotation_speed_rad_s

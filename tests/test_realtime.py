@@ -359,14 +359,16 @@ def test_a_period_reports_the_state_it_commanded_in_not_one_another_thread_set_a
 
 def test_the_loops_readiness_names_what_would_make_an_arm_fail() -> None:
     """The interlock's judge (``ControlLoop.readiness``): a loop that has not run its window yet, late
-    periods beyond the allowed share of it, an incomplete CAN cycle in it, a silent node."""
+    periods or incomplete CAN cycles beyond the allowed share of it, the last cycle incomplete, a silent
+    node; and a late period or a missed PDO now and then is no objection."""
     from bench.lockstep import LockstepRig
 
     rig = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=0)
     try:
-        loop, safety = rig.loop, rig.config.safety
+        loop, c, safety = rig.loop, rig.loop.counters, rig.config.safety
         window = round(safety.interlock_window_s / rig.config.loop.period_s)
-        allowed = math.floor(safety.interlock_max_late_fraction * window)
+        allowed = math.floor(safety.interlock_max_share * window)
+        share = f"(at most {safety.interlock_max_share:.0%} may)"
         assert loop.readiness() == f"the control loop has run 0 periods, {window} are needed to judge its timing"
         for _ in range(window):
             loop.tick()
@@ -376,14 +378,18 @@ def test_the_loops_readiness_names_what_would_make_an_arm_fail() -> None:
         rows[end - allowed:end, -1] = 1.0  # as many late periods as the window allows: still ready
         assert loop.readiness() is None
         rows[end - allowed - 1, -1] = 1.0
-        assert loop.readiness() == (f"{allowed + 1} of the last {window} control periods ended late "
-                                    f"(at most {safety.interlock_max_late_fraction:.0%} may)")
+        assert loop.readiness() == f"{allowed + 1} of the last {window} control periods ended late {share}"
         for _ in range(window):  # the late periods slide out of the window
             loop.tick()
         assert loop.readiness() is None
-        loop.counters.last_incomplete_tick = loop.counters.ticks - window + 1
-        assert loop.readiness() == f"a CAN cycle {window - 1} periods ago was incomplete (0 since the start)"
-        loop.tick()
+        c.missed_streak = 1  # the last cycle short of a PDO: refused however clean the rest
+        assert loop.readiness() == "the last CAN cycle was incomplete (0 since the start)"
+        c.missed_streak = 0
+        c.incomplete_ticks.extend(range(c.ticks - window + 1, c.ticks - window + 1 + allowed))  # allowed: ready
+        assert loop.readiness() is None
+        c.incomplete_ticks.append(c.ticks - 1)
+        assert loop.readiness() == f"{allowed + 1} of the last {window} CAN cycles were incomplete {share}"
+        loop.tick()  # the oldest of them leaves the window
         assert loop.readiness() is None
         rig.loop._master.heartbeat_at[cf.RAIL_NODE] -= 2 * safety.node_heartbeat_timeout_s  # noqa: SLF001
         assert loop.readiness() == "no heartbeat from rail drive"
