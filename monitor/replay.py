@@ -151,7 +151,7 @@ def _remap(topic: str, data: bytes, robot: str | None) -> tuple[str, bytes]:
 
 
 def session_records(path: Path, start_offset_s: float, validate_crcs: bool = True,
-              cut: list[str] | None = None) -> Iterator[tuple[str, dict[str, str], int, bytes]]:
+                    cut: list[str] | None = None) -> Iterator[tuple[str, dict[str, str], int, bytes]]:
     """The session's records ``(topic, channel metadata, log time ns, payload)`` in log-time order from
     ``start_offset_s``; a file with no footer is read in the order it was written, and ``cut[0]`` says
     where that read stopped. What :func:`replay` republishes, for readers that want the raw payloads
