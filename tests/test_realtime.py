@@ -421,6 +421,9 @@ def test_the_device_is_warm_once_its_loop_kept_warmup_s_of_periods_on_time() -> 
         stop = threading.Event()
         c.on_time_streak = needed - 1
         assert not loop.wait_warm(stop, clock=iter([0.0, 0.0, cfg.warmup_timeout_s]).__next__)  # timed out
+        c.on_time_streak, c.missed_streak = needed, 1  # on time, but the interlock objects: not warm either
+        assert not loop.wait_warm(stop, clock=iter([0.0, 0.0, cfg.warmup_timeout_s]).__next__)
+        c.on_time_streak, c.missed_streak = needed - 1, 0
         threading.Timer(0.05, lambda: setattr(c, "on_time_streak", needed)).start()
         t0 = time.monotonic()
         assert loop.wait_warm(stop)
