@@ -13,9 +13,11 @@ incomplete CAN cycles in it); then the whole run: cycles that reached the target
 with its reason, late periods of all periods, CAN misses, telemetry replaced unsent, the MPC's step
 over every solve (p50/p99/max, and its thread's CPU time in it), each process's CPU share and its
 resident memory at the first and the last cycle (a leak grows it), the host's steal, and the
-station's recording read back (messages, and sequence gaps per key). A cycle that does not reach
-the target ends the run: the device is then in a safe state, and the run says which; a failed run's
-logs and recording are kept, and their folder printed.
+station's recording read back (messages, and sequence gaps per key). An arm the device refuses as
+not ready (its start interlock) is sent again, as an operator would, for up to ``ARM_WAIT_S``, and
+the refusals are counted. A cycle that does not reach the target, or whose command is refused
+otherwise, ends the run, which says where, and the safe state the device took if it took one; a
+failed run's logs and recording are kept, and their folder printed.
 """
 
 from __future__ import annotations
@@ -59,6 +61,8 @@ from protocol.stats import percentile
 #: The device config of the soak: an operator's abort withdraws the needle (the cycle's end), as fast as
 #: the safety config allows.
 SOAK_RETRACT_SPEED_M_S = 0.005
+#: how long an arm waits for a device that says it is not ready (its start interlock judges the last 1 s)
+ARM_WAIT_S = 5.0
 SOAK_DEVICE_CONFIG = f"""\
 [safety]
 retract_on = ["OPERATOR_ABORT"]
@@ -131,6 +135,7 @@ class Cycle:
     steal: float = 0.0  # the share of the vCPUs the host stole over the cycle
     code: str = ""  # the reason code of a state that ended the cycle early
     reason: str = ""
+    arms_refused: int = 0  # arms the device's start interlock refused ("not ready") before one was accepted
 
 
 @dataclass
@@ -164,10 +169,30 @@ class SoakResult:
         return bool(self.cycles) and self.reached == len(self.cycles) and not self.safe_states
 
 
+class CommandRefused(Exception):
+    """The device did not accept one of the cycle's commands (its answer, or no answer, in the message)."""
+
+
 def _send(op: Operator, kind: CommandKind, **kwargs: float) -> None:
     result = op.send("r1", kind, **kwargs)
     if not result.ok:
-        raise RuntimeError(f"the device did not accept {kind.value}: {result.describe()}")
+        raise CommandRefused(result.describe())
+
+
+def arm_when_ready(op: Operator, wait_s: float = ARM_WAIT_S) -> int:
+    """Arm as an operator does: while the device says it is not ready (its start interlock), wait and
+    try again, for up to ``wait_s``; any other refusal, or still not ready then, is the cycle's end.
+    Returns how many arms were refused as not ready before one was accepted."""
+    end = time.monotonic() + wait_s
+    refused = 0
+    while True:
+        result = op.send("r1", CommandKind.ARM)
+        if result.ok:
+            return refused
+        if result.ack is None or "not ready" not in result.ack.detail or time.monotonic() >= end:
+            raise CommandRefused(result.describe())
+        refused += 1
+        time.sleep(0.2)
 
 
 def _ended(number: int, where: str, got: DeviceStatus | None, timeout_s: float, **done: float) -> Cycle:
@@ -180,8 +205,16 @@ def _ended(number: int, where: str, got: DeviceStatus | None, timeout_s: float, 
 def _cycle(op: Operator, watch: Watch, number: int, depth_m: float, timeout_s: float) -> Cycle:
     """One needle: arm, insert, rest, withdraw, reset. Ends early (and says where) in a safe state."""
     start = watch.last
+    try:
+        return _steps(op, watch, number, depth_m, timeout_s, start)
+    except CommandRefused as exc:
+        return Cycle(number, f"a command was refused: {exc}")
+
+
+def _steps(op: Operator, watch: Watch, number: int, depth_m: float, timeout_s: float,
+           start: DeviceStatus | None) -> Cycle:
     t = time.monotonic()
-    _send(op, CommandKind.ARM)
+    refused = arm_when_ready(op)
     got = watch.wait_state((DeviceState.ARMED,), t, 10)
     if got is None or got.state is not DeviceState.ARMED:
         return _ended(number, "arming", got, 10)
@@ -208,7 +241,7 @@ def _cycle(op: Operator, watch: Watch, number: int, depth_m: float, timeout_s: f
     late = end.overruns - start.overruns if end and start else 0
     missed = end.missed_can_cycles - start.missed_can_cycles if end and start else 0
     done = {"insertion_s": insertion_s, "true_error_mm": err, "withdrawn_to_mm": withdrawn_mm,
-            "late": late, "missed": missed}
+            "late": late, "missed": missed, "arms_refused": refused}
     if got is None or got.state is not DeviceState.IDLE:
         return _ended(number, "the reset", got, 10, **done)
     return Cycle(number, "reached", **done)  # type: ignore[arg-type]
@@ -298,7 +331,8 @@ def soak(minutes: float, *, rate_hz: float = 1e3 / SIM_STACK_PERIOD_MS, depth_mm
 def _print_cycle(c: Cycle) -> None:
     print(f"cycle {c.number}: {c.outcome}; insertion {c.insertion_s:.1f} s, true tip error at rest "
           f"{c.true_error_mm:.3f} mm; late periods {c.late}, incomplete CAN cycles {c.missed}; steal "
-          f"{c.steal * 100:.1f} %", flush=True)
+          f"{c.steal * 100:.1f} %" + (f"; {c.arms_refused} arms refused as not ready first" if c.arms_refused else ""),
+          flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -321,7 +355,8 @@ def main(argv: list[str] | None = None) -> int:
              monitor_args=tuple(ns.monitor_arg), keep=ns.keep, on_cycle=_print_cycle)
     errors = [c.true_error_mm for c in r.cycles if not math.isnan(c.true_error_mm)]
     print(f"\n{r.reached} of {len(r.cycles)} cycles reached the target in {r.wall_s / 60:.1f} min; safe states: "
-          f"{'; '.join(r.safe_states) or 'none'}")
+          f"{'; '.join(r.safe_states) or 'none'}; arms refused as not ready (then accepted): "
+          f"{sum(c.arms_refused for c in r.cycles)}")
     if errors:
         print(f"true tip error at rest: p50 {percentile(errors, 0.5):.3f}, max {max(errors):.3f} mm")
     share = 100.0 * r.late / r.periods if r.periods else math.nan

@@ -13,9 +13,11 @@ from pathlib import Path
 
 import pytest
 
-from bench.soak import SoakResult, soak
+from bench.soak import CommandRefused, SoakResult, arm_when_ready, soak
 from bench.stack import is_deadline_fault
 from device.config import load_config
+from monitor.operator import CommandResult
+from protocol.messages import Command, CommandAck, CommandKind, DeviceState
 from tests.conftest import unless_stolen
 
 #: The tip at rest from the truth (as the e2e demo's bound: the study's largest at 60 mm is 0.143 mm).
@@ -39,6 +41,34 @@ def _check(r: SoakResult) -> None:
     assert r.late <= MAX_LATE_SHARE * r.periods, (r.late, r.periods)
     assert r.periods > 0 and r.recorded > r.periods  # the station recorded every period's keys and more
     assert not any(r.gaps.values()), r.gaps
+
+
+class _Device:
+    """The operator's side of a device that answers arms from a script (the soak's retry is logic)."""
+
+    def __init__(self, answers: list[tuple[bool, str]]) -> None:
+        self.answers, self.sent = answers, 0
+
+    def send(self, robot_id: str, kind: CommandKind) -> CommandResult:
+        accepted, detail = self.answers[min(self.sent, len(self.answers) - 1)]
+        self.sent += 1
+        cmd = Command(robot_id=robot_id, t_ns=1, command=kind, issuer="t")
+        ack = CommandAck(robot_id=robot_id, seq=0, t_ns=1, command_id=cmd.command_id, command=kind,
+                         accepted=accepted, state=DeviceState.ARMING if accepted else DeviceState.IDLE,
+                         detail=detail, drives_stopped=False)
+        return CommandResult(cmd, ack, 0.001, "query")
+
+
+def test_the_soak_arms_again_while_the_device_says_it_is_not_ready_and_no_longer() -> None:
+    not_ready = (False, "arm refused: the device is not ready: the last CAN cycle was incomplete (3 since the start)")
+    device = _Device([not_ready, not_ready, (True, "arm from t")])
+    assert arm_when_ready(device, wait_s=5.0) == 2 and device.sent == 3  # type: ignore[arg-type]
+    with pytest.raises(CommandRefused, match="no monitoring station"):  # any other refusal: at once
+        arm_when_ready(_Device([(False, "arm refused: no monitoring station is connected")]), wait_s=5.0)  # type: ignore[arg-type]
+    always = _Device([not_ready])
+    with pytest.raises(CommandRefused, match="not ready"):  # still not ready when the wait is over
+        arm_when_ready(always, wait_s=0.3)  # type: ignore[arg-type]
+    assert 2 <= always.sent <= 4  # one try every 0.2 s
 
 
 def test_an_aborted_needle_is_withdrawn_and_the_robot_inserts_again(tmp_path: Path) -> None:
