@@ -203,7 +203,8 @@ def _ended(number: int, where: str, got: DeviceStatus | None, timeout_s: float, 
 
 
 def _cycle(op: Operator, watch: Watch, number: int, depth_m: float, timeout_s: float) -> Cycle:
-    """One needle: arm, insert, rest, withdraw, reset. Ends early (and says where) in a safe state."""
+    """One needle: arm, insert, rest, withdraw, reset. Ends early, and says where: in a safe state, or
+    at a command the device refused."""
     start = watch.last
     try:
         return _steps(op, watch, number, depth_m, timeout_s, start)
