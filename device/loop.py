@@ -162,8 +162,8 @@ class ControlLoop:
         if c.ticks < window:
             return f"the control loop has run {c.ticks} periods, {window} are needed to judge its timing"
         allowed = safety.interlock_max_share * window
-        late, judged = self.phases.late_in_last(window)
-        if late > allowed:
+        late, judged = self.phases.late_in_last(window)  # judged: at most the phase log's 1000 periods
+        if late > safety.interlock_max_share * judged:
             return (f"{late} of the last {judged} control periods ended late (at most "
                     f"{safety.interlock_max_share:.0%} may)")
         if c.missed_streak or c.stale_streak:

@@ -399,6 +399,30 @@ def test_the_loops_readiness_names_what_would_make_an_arm_fail() -> None:
         rig.close()
 
 
+def test_a_window_longer_than_the_phase_log_judges_late_periods_by_their_share_of_what_it_holds() -> None:
+    """The phase log keeps the last 1000 periods: a 4 s window at 500 Hz (2000 periods) judges the late
+    ones over those 1000, not as a share of 2000 (which would let twice as many through)."""
+    from bench.lockstep import LockstepRig
+    from device.config import load_config
+
+    config = load_config(overrides={"safety.interlock_window_s": 4.0})
+    rig = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=0, device_config=config)
+    try:
+        loop, safety = rig.loop, rig.config.safety
+        window = round(safety.interlock_window_s / rig.config.loop.period_s)
+        rows = loop.phases.rows
+        assert window > len(rows)
+        for _ in range(window):
+            loop.tick()
+        assert loop.readiness() is None
+        late = math.floor(safety.interlock_max_share * len(rows)) + 1  # over the share of the 1000 held
+        rows[:late, -1] = 1.0
+        assert loop.readiness() == (f"{late} of the last {len(rows)} control periods ended late (at most "
+                                    f"{safety.interlock_max_share:.0%} may)")
+    finally:
+        rig.close()
+
+
 def test_the_device_is_warm_once_its_loop_kept_warmup_s_of_periods_on_time() -> None:
     """The start announces the device (stations may arm it) only once its loop keeps its period: at 1
     kHz 144 of the first 255 periods ran late, and a station that armed at once saw it FAULT."""
