@@ -189,7 +189,7 @@ def arm_when_ready(op: Operator, wait_s: float = ARM_WAIT_S) -> int:
         result = op.send("r1", CommandKind.ARM)
         if result.ok:
             return refused
-        if result.ack is None or "not ready" not in result.ack.detail or time.monotonic() >= end:
+        if not result.not_ready or time.monotonic() >= end:
             raise CommandRefused(result.describe())
         refused += 1
         time.sleep(0.2)

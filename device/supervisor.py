@@ -25,7 +25,7 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-from protocol.messages import CommandKind, DeviceState, EventKind, ReasonCode
+from protocol.messages import NOT_READY, CommandKind, DeviceState, EventKind, ReasonCode
 
 logger = logging.getLogger(__name__)
 
@@ -239,7 +239,7 @@ class Supervisor:
                     return Decision(False, st, "arm refused: no monitoring station is connected")
                 not_ready = self._interlock()
                 if not_ready is not None:
-                    return Decision(False, st, f"arm refused: the device is not ready: {not_ready}")
+                    return Decision(False, st, f"arm refused: {NOT_READY}: {not_ready}")
                 self._transition(S.ARMING, f"arm from {issuer}", R.OPERATOR)
             elif kind is CommandKind.INSERT:
                 if st not in (S.ARMED, S.TARGET_REACHED, S.HOLD, S.INSERTING):
@@ -257,7 +257,7 @@ class Supervisor:
                     return Decision(False, st, "insert refused: no monitoring station is connected")
                 not_ready = None if st is S.INSERTING else self._interlock()
                 if not_ready is not None:
-                    return Decision(False, st, f"insert refused: the device is not ready: {not_ready}")
+                    return Decision(False, st, f"insert refused: {NOT_READY}: {not_ready}")
                 self._target_depth_m = target_depth_m
                 self._target_lateral_m = (float(target_lateral_m[0]), float(target_lateral_m[1]))
                 x_mm, y_mm = (v * 1e3 for v in self._target_lateral_m)

@@ -3,6 +3,7 @@
     pin-monitor [record] --robot r1|'*' --out DIR     record (MCAP) + view (.rrd); 'a' or space aborts
     pin-monitor abort --robot r1                      one-shot abort, prints the acknowledgement
     pin-monitor command arm|insert|reset --robot r1 [--depth-mm 60] [--wait-state TARGET_REACHED]
+                       [--wait-ready-s 5]             arm/insert: again while the device is not ready
     pin-monitor info SESSION.mcap [--json]            duration, counts per key, gaps, events, tip error
     pin-monitor replay SESSION.mcap [--rate 1] [--loop] [--topics G] [--exclude G] [--start-offset S]
                        [--robot NEW_ID] | --to-rrd OUT.rrd
@@ -123,6 +124,9 @@ def _parser() -> argparse.ArgumentParser:
     cmd.add_argument("--wait-timeout-s", type=float, default=60.0)
     cmd.add_argument("--timeout-s", type=float, default=1.0)
     cmd.add_argument("--device-timeout-s", type=float, default=5.0, help="wait this long for the device to be up")
+    cmd.add_argument("--wait-ready-s", type=float, default=0.0,
+                     help="arm or insert: while the device refuses it as not ready (its start interlock), send it "
+                     "again every 0.2 s for up to this long (default 0: once)")
     transport.add_zenoh_arguments(cmd)
 
     rp = sub.add_parser("replay", help="republish a session on Zenoh with its timing (never commands)")
@@ -412,6 +416,9 @@ def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> i
     from protocol.messages import CommandKind, DeviceStatus
 
     kind = CommandKind(kind_name)
+    if getattr(ns, "wait_ready_s", 0.0) < 0.0:
+        print("pin-monitor: --wait-ready-s must be 0 or more", file=sys.stderr)
+        return 2
     if ns.robot == "*":
         if kind is not CommandKind.ABORT:
             print("pin-monitor: only abort goes to every robot (--robot '*')", file=sys.stderr)
@@ -440,6 +447,11 @@ def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> i
                 return 3
         lateral = tuple(v / 1e3 for v in ns.target_mm) if getattr(ns, "target_mm", None) else None
         result = op.send(ns.robot, kind, target_depth_m=depth_m, target_lateral_m=lateral)
+        ready_by = time.monotonic() + getattr(ns, "wait_ready_s", 0.0)
+        while result.not_ready and time.monotonic() < ready_by and not stop.is_set():
+            print(f"{result.describe()}; sending it again", file=sys.stderr, flush=True)
+            time.sleep(0.2)
+            result = op.send(ns.robot, kind, target_depth_m=depth_m, target_lateral_m=lateral)
         print(result.describe(), flush=True)
         if result.ack is None:
             return 3

@@ -20,7 +20,7 @@ import zenoh
 from protocol import keys
 from protocol.codec import decode, encode
 from protocol.errors import DecodeError
-from protocol.messages import Command, CommandAck, CommandKind, Vector3
+from protocol.messages import NOT_READY, Command, CommandAck, CommandKind, Vector3
 
 logger = logging.getLogger(__name__)
 
@@ -36,6 +36,11 @@ class CommandResult:
     @property
     def ok(self) -> bool:
         return self.ack is not None and self.ack.accepted
+
+    @property
+    def not_ready(self) -> bool:
+        """Refused by the device's start interlock (``protocol.messages.NOT_READY``): it may be sent again."""
+        return self.ack is not None and not self.ack.accepted and NOT_READY in self.ack.detail
 
     def describe(self) -> str:
         c = self.command

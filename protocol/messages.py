@@ -360,6 +360,11 @@ class Command(Message):
         return (self.target_m.x, self.target_m.y) if self.target_m is not None else (0.0, 0.0)
 
 
+#: In a refused arm's or insert's ``CommandAck.detail``: the device's start interlock objected (its loop
+#: or bus is not keeping time; ``DeviceStatus.not_ready`` says why). Such a command may be sent again.
+NOT_READY = "the device is not ready"
+
+
 class CommandAck(Message):
     """The device's answer to a command: accepted or refused, and the state after handling it."""
 

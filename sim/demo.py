@@ -238,7 +238,7 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
               f"{ns.max_missed_cycles} periods", flush=True)
         cmd = [*_command("pin-monitor"), "command"]
         armed = stack.run("operator", [*cmd, "arm", "--robot", ROBOT_ID, "--wait-state", "ARMED",
-                                       "--wait-timeout-s", "5", *connect_as(station)], 20)
+                                       "--wait-timeout-s", "5", "--wait-ready-s", "5", *connect_as(station)], 20)
         print("  " + armed.replace("\n", "\n  "), flush=True)
         t_insert = time.monotonic()
         print(f"  inserting to {ns.depth_mm:g} mm ...", flush=True)

@@ -43,6 +43,12 @@ def test_a_client_without_an_endpoint_is_refused() -> None:
         assert "--connect" in r.stderr
 
 
+def test_a_negative_wait_for_readiness_is_refused_before_anything_is_sent() -> None:
+    r = _run([*command("pin-monitor"), "command", "arm", "--robot", "r1", "--wait-ready-s", "-1",
+              "--connect", "tcp/127.0.0.1:1"])
+    assert r.returncode == 2 and "--wait-ready-s must be 0 or more" in r.stderr, r.stderr
+
+
 def test_device_names_the_silent_nodes_and_exits(tmp_path: Path) -> None:
     cfg = tmp_path / "fast.toml"
     cfg.write_text("[can]\nnode_start_timeout_s = 0.5\n")

@@ -102,16 +102,28 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         assert states.last.state is DeviceState.IDLE and not any(
             s.state in (DeviceState.ARMING, DeviceState.FAULT) for _t, s in states.samples)
         assert states.last.not_ready is not None and "CAN cycle" in states.last.not_ready  # stations see why
-        inject(stack.session, cf.FT_NODE, "clear")
-        refusals = 0
-        deadline = time.monotonic() + 10.0
-        while not (result := op.send("r1", CommandKind.ARM)).ok and time.monotonic() < deadline:
-            refusals += 1
-            assert result.ack is not None and "not ready" in result.ack.detail, result.describe()
-            time.sleep(0.2)
-        assert result.ok, result.describe()
-        assert refusals >= 1  # the window (1 s) still held the silent cycles just after the clear
-        wait_for(lambda: states.last.state is DeviceState.ARMED, 5, "ARMED")
+        # the station's command line, as an operator would use it: it sends the arm again while the device
+        # says it is not ready, and the bus is mended meanwhile
+        arm = subprocess.Popen([*command("pin-monitor"), "command", "arm", "--robot", "r1", "--connect",
+                                stack.endpoint, "--station", STATION_ID, "--wait-ready-s", "15", "--wait-state",
+                                "ARMED", "--wait-timeout-s", "5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+        try:
+            first = ""
+            for line in arm.stderr:  # type: ignore[union-attr]  # its log, then the first refusal
+                first += line
+                if "sending it again" in line:
+                    break
+            assert "the last CAN cycle was incomplete" in first and first.rstrip().endswith("; sending it again"), \
+                first
+            inject(stack.session, cf.FT_NODE, "clear")
+            out, err = arm.communicate(timeout=30)
+        finally:
+            arm.kill()
+        assert arm.returncode == 0, out + first + err
+        assert "arm -> r1: accepted" in out and "r1: ARMED" in out
+        # the window (1 s) still held the silent cycles just after the clear: refused by their share then
+        assert "CAN cycles were incomplete (at most 5% may); sending it again" in err, err
         wait_for(lambda: states.last.not_ready is None, 2, "the state key saying the device is ready")
     finally:
         op.close()
