@@ -52,7 +52,7 @@ from bench.stack import (
     wait_for,
     zenoh_config,
 )
-from monitor.operator import Operator
+from monitor.operator import CommandResult, Operator, send_when_ready
 from protocol import codec, keys
 from protocol.messages import CommandKind, ControllerStatus, DeviceState, DeviceStatus, SimTruth
 from protocol.runtime import host_steal_s, steal_share
@@ -180,19 +180,14 @@ def _send(op: Operator, kind: CommandKind, **kwargs: float) -> None:
 
 
 def arm_when_ready(op: Operator, wait_s: float = ARM_WAIT_S) -> int:
-    """Arm as an operator does: while the device says it is not ready (its start interlock), wait and
-    try again, for up to ``wait_s``; any other refusal, or still not ready then, is the cycle's end.
-    Returns how many arms were refused as not ready before one was accepted."""
-    end = time.monotonic() + wait_s
-    refused = 0
-    while True:
-        result = op.send("r1", CommandKind.ARM)
-        if result.ok:
-            return refused
-        if not result.not_ready or time.monotonic() >= end:
-            raise CommandRefused(result.describe())
-        refused += 1
-        time.sleep(0.2)
+    """Arm as an operator does (``monitor.operator.send_when_ready``): while the device says it is not
+    ready (its start interlock), again, for up to ``wait_s``; any other refusal, or still not ready
+    then, is the cycle's end. Returns how many arms were refused as not ready before one was accepted."""
+    refusals: list[CommandResult] = []
+    result = send_when_ready(lambda: op.send("r1", CommandKind.ARM), wait_s, on_refused=refusals.append)
+    if not result.ok:
+        raise CommandRefused(result.describe())
+    return len(refusals)
 
 
 def _ended(number: int, where: str, got: DeviceStatus | None, timeout_s: float, **done: float) -> Cycle:

@@ -410,7 +410,7 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> int:
-    from monitor.operator import Operator
+    from monitor.operator import Operator, send_when_ready
     from protocol import keys
     from protocol.codec import Decoder
     from protocol.messages import CommandKind, DeviceStatus
@@ -446,12 +446,10 @@ def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> i
             if kind is not CommandKind.ABORT:
                 return 3
         lateral = tuple(v / 1e3 for v in ns.target_mm) if getattr(ns, "target_mm", None) else None
-        result = op.send(ns.robot, kind, target_depth_m=depth_m, target_lateral_m=lateral)
-        ready_by = time.monotonic() + getattr(ns, "wait_ready_s", 0.0)
-        while result.not_ready and time.monotonic() < ready_by and not stop.is_set():
-            print(f"{result.describe()}; sending it again", file=sys.stderr, flush=True)
-            time.sleep(0.2)
-            result = op.send(ns.robot, kind, target_depth_m=depth_m, target_lateral_m=lateral)
+        result = send_when_ready(
+            lambda: op.send(ns.robot, kind, target_depth_m=depth_m, target_lateral_m=lateral),
+            getattr(ns, "wait_ready_s", 0.0), stop=stop,
+            on_refused=lambda r: print(f"{r.describe()}; sending it again", file=sys.stderr, flush=True))
         print(result.describe(), flush=True)
         if result.ack is None:
             return 3

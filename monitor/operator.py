@@ -12,7 +12,9 @@ acknowledgement the operator looks at the device's state before trying again.
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
@@ -51,6 +53,28 @@ class CommandResult:
         stopped = ", drives stopped" if self.ack.drives_stopped else ""
         return (f"{c.command.value} -> {c.robot_id}: {verdict}, state {self.ack.state.value}{stopped} "
                 f"({self.latency_s * 1e3:.1f} ms): {self.ack.detail}")
+
+
+#: how often a command refused as not ready is sent again (:func:`send_when_ready`)
+READY_RETRY_S = 0.2
+
+
+def send_when_ready(send: Callable[[], CommandResult], wait_s: float, *,
+                    on_refused: Callable[[CommandResult], None] | None = None,
+                    stop: threading.Event | None = None) -> CommandResult:
+    """``send()`` a command, and again every :data:`READY_RETRY_S` while the device refuses it as not
+    ready (:attr:`CommandResult.not_ready`, its start interlock), for up to ``wait_s`` or until
+    ``stop`` is set; the last result. ``on_refused`` sees each refusal that is sent again. Any other
+    answer (accepted, refused otherwise, no answer) ends it at once: only the interlock's verdict is
+    one that a moment may change."""
+    end = time.monotonic() + wait_s
+    result = send()
+    while result.not_ready and time.monotonic() < end and not (stop is not None and stop.is_set()):
+        if on_refused is not None:
+            on_refused(result)
+        time.sleep(READY_RETRY_S)
+        result = send()
+    return result
 
 
 class Operator:
