@@ -21,12 +21,11 @@ import subprocess
 import tempfile
 import time
 import tracemalloc
-import warnings
 from pathlib import Path
 
 from bench.stack import command, cpu_model, resident_mb
 from monitor.replay import session_records
-from monitor.viewer import RerunViewer
+from monitor.viewer import RerunViewer, read_rrd
 from monitor.viewproc import TOPIC_TYPES
 from protocol.codec import Decoder
 from protocol.messages import Message
@@ -46,12 +45,8 @@ def session_messages(path: Path) -> list[tuple[str, Message]]:
 
 
 def rrd_chunks(path: Path) -> int:
-    """The chunks as written (``monitor.viewer.read_rrd``'s store compacts them: 4,505 read as 29)."""
-    from rerun.chunk import RrdReader
-
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="RRD file has no footer")  # the point of the default
-        return len(RrdReader(str(path)).stream().to_chunks())
+    """The chunks as written (the store ``read_rrd`` makes by default compacts them)."""
+    return len(read_rrd(path, as_written=True))  # type: ignore[arg-type]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -143,8 +143,9 @@ class ViewGate:
         return True  # events, and anything the view does not know: it decides
 
 
-def read_rrd(path: Path) -> object:
-    """An .rrd file read whole with Rerun's own reader, as a chunk store (``.stream()`` for queries).
+def read_rrd(path: Path, *, as_written: bool = False) -> object:
+    """An .rrd file read whole with Rerun's own reader, as a chunk store (``.stream()`` for queries);
+    ``as_written``: its chunks as written instead, a list (the store compacts them: 4,505 read as 29).
 
     The live view is written without Rerun's footer (:class:`RerunViewer`), as is a file a crash cut
     short, so the reader's warning that the footer is missing is expected, and the only one ignored."""
@@ -154,7 +155,8 @@ def read_rrd(path: Path) -> object:
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="RRD file has no footer")
-        return RrdReader(str(path)).stream().collect()
+        stream = RrdReader(str(path)).stream()
+        return stream.to_chunks() if as_written else stream.collect()
 
 
 class RerunViewer:
