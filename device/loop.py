@@ -161,18 +161,16 @@ class ControlLoop:
         c = self.counters
         if c.ticks < window:
             return f"the control loop has run {c.ticks} periods, {window} are needed to judge its timing"
-        allowed = safety.interlock_max_share * window
+        share = safety.interlock_max_share
         late, judged = self.phases.late_in_last(window)  # judged: at most the phase log's 1000 periods
-        if late > safety.interlock_max_share * judged:
-            return (f"{late} of the last {judged} control periods ended late (at most "
-                    f"{safety.interlock_max_share:.0%} may)")
+        if late > share * judged:
+            return f"{late} of the last {judged} control periods ended late (at most {share:.0%} may)"
         if c.missed_streak or c.stale_streak:
             return f"the last CAN cycle was incomplete ({c.missed_can_cycles} since the start)"
         ticks = tuple(c.incomplete_ticks)  # copied in one C call: the loop appends meanwhile (ascending)
         incomplete = len(ticks) - bisect.bisect_right(ticks, c.ticks - window)
-        if incomplete > allowed:
-            return (f"{incomplete} of the last {window} CAN cycles were incomplete (at most "
-                    f"{safety.interlock_max_share:.0%} may)")
+        if incomplete > share * window:
+            return f"{incomplete} of the last {window} CAN cycles were incomplete (at most {share:.0%} may)"
         silent = self._master.silent_nodes(safety.node_heartbeat_timeout_s)
         if silent:
             return "no heartbeat from " + ", ".join(NODE_NAMES.get(n, str(n)) for n in silent)

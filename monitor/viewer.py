@@ -402,10 +402,8 @@ class RerunViewer:
         if isinstance(msg, DeviceStatus):
             if msg.target_depth_m is not None:
                 self._targets[robot] = msg.target_depth_m
-            row.state, row.depth_mm = msg.state.value, msg.depth_m * 1e3
-            if msg.not_ready != row.not_ready:
-                row.not_ready = msg.not_ready
-                self._draw_fleet(force=True)
+            readiness_changed = msg.not_ready != row.not_ready
+            row.state, row.depth_mm, row.not_ready = msg.state.value, msg.depth_m * 1e3, msg.not_ready
             if self._last_state.get(robot) != msg.state.value:
                 self._last_state[robot] = msg.state.value
                 self._draw_fleet(force=True)
@@ -414,6 +412,8 @@ class RerunViewer:
                 rec.log("events", rr.TextLog(f"[{robot}] state {msg.state.value}: {msg.reason}", level=level))
                 rec.log(f"state/{robot}", rr.StateChange(state=msg.state.value))
                 self.logged += 1
+            elif readiness_changed:
+                self._draw_fleet(force=True)
             if msg.drives and self._due(robot, "drives", msg.t_ns):
                 efforts = {d.name: d.effort for d in msg.drives}
                 self._scalars(f"telemetry/drive_effort/{robot}", msg.t_ns,
