@@ -24,6 +24,7 @@ import can
 import zenoh
 
 from bench.stack import (
+    READY_WAIT_S,
     SIM_STACK_PERIOD_MS,
     STATION_ID,
     Procs,
@@ -31,6 +32,7 @@ from bench.stack import (
     free_port,
     percentile,
     start_stack,
+    started,
     wait_for,
     zenoh_config,
 )
@@ -75,10 +77,10 @@ def abort_rounds(session: zenoh.Session, op: Operator, can_port: int, n: int, se
         rng = random.Random(seed)
         for _ in range(n):
             op.send("r1", CommandKind.RESET)
-            op.send("r1", CommandKind.ARM)
+            started(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
             wait_for(lambda: bool(last) and last[-1].state is DeviceState.ARMED, 5, "ARMED")
             target = min(0.11, last[-1].depth_m + 0.004)
-            op.send("r1", CommandKind.INSERT, target_depth_m=target)
+            started(op.send_ready("r1", CommandKind.INSERT, target_depth_m=target, wait_ready_s=READY_WAIT_S))
             time.sleep(rng.uniform(0.05, 0.15))
             stops.clear()
             t0 = time.monotonic()

@@ -27,6 +27,7 @@ from pathlib import Path
 import zenoh
 
 from bench.stack import (
+    READY_WAIT_S,
     SIM_STACK_PERIOD_MS,
     STATION_ID,
     CanAnalyser,
@@ -36,6 +37,7 @@ from bench.stack import (
     free_port,
     inject,
     start_stack,
+    started,
     wait_for,
     zenoh_config,
 )
@@ -51,9 +53,9 @@ Result = tuple[float, float | None, float | None]
 def _insert(session: zenoh.Session, states: States) -> Operator:
     op = Operator(session, issuer=STATION_ID)
     op.wait_for_device("r1", 10)
-    op.send("r1", CommandKind.ARM)
+    started(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
     wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
-    op.send("r1", CommandKind.INSERT, target_depth_m=0.09)
+    started(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S))
     wait_for(lambda: states.last.depth_m > 0.005, 10, "insertion under way")
     return op
 

@@ -37,6 +37,7 @@ from pathlib import Path
 import zenoh
 
 from bench.stack import (
+    READY_WAIT_S,
     SIM_STACK_PERIOD_MS,
     STATION_ID,
     Procs,
@@ -70,11 +71,15 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str,
             states = States(router)
             op = Operator(router, issuer=STATION_ID)
             op.wait_for_device("r1", 10)
-            op.send("r1", CommandKind.ARM)
-            wait_for(lambda: bool(states.samples) and states.last.state in (DeviceState.ARMED, DeviceState.FAULT),
-                     10, "ARMED")
+            # a loop that cannot keep this rate is refused the start (its interlock): measured as it runs
+            armed = op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S)
+            if armed.ok:
+                wait_for(lambda: bool(states.samples) and states.last.state in (DeviceState.ARMED, DeviceState.FAULT),
+                         10, "ARMED")
+            wait_for(lambda: bool(states.samples), 10, "the device's state")
             start_state = states.last
-            op.send("r1", CommandKind.INSERT, target_depth_m=0.1)
+            if armed.ok:
+                op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.1, wait_ready_s=READY_WAIT_S)
             raw: list[bytes] = []
             ctrl = router.declare_subscriber(keys.topic_key("r1", keys.Topic.CONTROLLER),
                                              lambda sample: raw.append(sample.payload.to_bytes()))
@@ -104,7 +109,8 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str,
             solves = [m.compute_time_s for m in solved]
             waits = [m.gate_wait_s for m in solved]
             cpus = [m.compute_cpu_s for m in solved if m.compute_cpu_s is not None]
-            return {"state": last.state.value, "reason": last.reason, "timing": last.timing, "worst": worst,
+            return {"state": last.state.value, "reason": last.reason, "refused": "" if armed.ok else armed.describe(),
+                    "timing": last.timing, "worst": worst,
                     "overruns": last.overruns - start_state.overruns, "periods": last.seq - start_state.seq,
                     "missed": last.missed_can_cycles - start_state.missed_can_cycles,
                     "dropped": last.telemetry_dropped, "cpu": cpu, "sim_answer": sim_answer,
@@ -143,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                     monitor_args=tuple(ns.monitor_arg))
         print(f"run {run + 1}: final state {r['state']} ({r['reason']}); late periods {r['overruns']} of "
               f"{r['periods']}, incomplete CAN cycles {r['missed']}, telemetry replaced unsent {r['dropped']}")
+        if r["refused"]:
+            print(f"  no insertion: {r['refused']}")
         print(f"  p99 per phase, last window:  {_ms(r['timing'])}")  # type: ignore[arg-type]
         print(f"  p99 per phase, worst window: {_ms(r['worst'])}")  # type: ignore[arg-type]
         print(f"  sim SYNC answer: {r['sim_answer']}")

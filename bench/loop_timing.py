@@ -22,6 +22,7 @@ from pathlib import Path
 import zenoh
 
 from bench.stack import (
+    READY_WAIT_S,
     STATION_ID,
     CanAnalyser,
     Procs,
@@ -29,6 +30,7 @@ from bench.stack import (
     free_port,
     percentile,
     start_stack,
+    started,
     wait_for,
     zenoh_config,
 )
@@ -47,10 +49,10 @@ def measure(rate_hz: float, seconds: float) -> tuple[list[float], int, int, str]
             states = States(router)
             op = Operator(router, issuer=STATION_ID)
             op.wait_for_device("r1", 10)
-            op.send("r1", CommandKind.ARM)
+            started(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
             wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
             # slow enough that the insertion lasts the whole measurement
-            op.send("r1", CommandKind.INSERT, target_depth_m=0.1)
+            started(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.1, wait_ready_s=READY_WAIT_S))
             analyser = CanAnalyser(can_port)
             time.sleep(seconds)
             analyser.close()

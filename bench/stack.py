@@ -19,6 +19,7 @@ from typing import NamedTuple
 import can
 import zenoh
 
+from monitor.operator import CommandResult
 from protocol import can_frames as cf
 from protocol import codec, keys, transport
 from protocol.cia402 import Controlword
@@ -195,6 +196,19 @@ class Procs:
 #: twice in three clean runs. The robot runs at 500 Hz (device/configs/robot.toml, the device's default)
 #: and so does the lockstep study.
 SIM_STACK_PERIOD_MS = 10.0
+#: How long a bench's arm or insert is sent again while the device's start interlock refuses it
+#: (``Operator.send_ready``), as a station does with ``pin-monitor command --wait-ready-s``.
+READY_WAIT_S = 5.0
+
+
+def started(result: CommandResult) -> CommandResult:
+    """``result`` if the device accepted the command (a bench's arm or insert); otherwise a
+    RuntimeError with the device's answer, rather than a wait for a state that will not come."""
+    if not result.ok:
+        raise RuntimeError(f"the bench's command was not accepted: {result.describe()}")
+    return result
+
+
 #: The CAN watchdog of the simulated stack, in periods: the demo's (``sim.demo`` says why it is not the
 #: robot's 3).
 SIM_STACK_MISSED_CYCLES = DEVICE_MISSED_CYCLES

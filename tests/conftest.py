@@ -38,6 +38,12 @@ T = TypeVar("T")
 #: as it must be). Those tests are about the routing, the aborts and the recording; the MPC's deadlines
 #: are tested with one robot on the host (test_realtime_stack, the e2e demo)
 FLEET_DEVICE_ARGS = ("--controller", "pid")
+#: How long a test's arm or insert is sent again while the device's start interlock refuses it
+#: (``Operator.send_ready``, as a station does with ``--wait-ready-s``). The interlock refuses a start
+#: while more than 5 % of the last second's periods ended late: a steal burst on a shared CI host can
+#: do that for a moment, and a test about routing, recording or aborts is not a test of that verdict
+#: (test_supervisor, test_realtime and test_fault_injection test it, with plain sends).
+READY_WAIT_S = 10.0
 #: A hung (SIGSTOPped) station: the router drops it on PIN's lease (0.75 s; measured p50 0.63 s by
 #: `bench.fault_injection`, 0.75 s under host load, and CI once took 2.07 s to the device's HOLD).
 #: Zenoh's default lease (10 s) would take far longer: the tests bound the mechanism, not the figure.

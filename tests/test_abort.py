@@ -16,7 +16,7 @@ from protocol import keys
 from protocol.cia402 import Controlword
 from protocol.codec import decode
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
-from tests.conftest import STATION_ID, Stack, wait_for
+from tests.conftest import READY_WAIT_S, STATION_ID, Stack, wait_for
 
 
 class Sniffer:
@@ -73,9 +73,9 @@ def test_abort_during_insertion_is_acknowledged_latched_and_stops_the_drives(sta
     sniffer = Sniffer(stack.can_port)
     watch = StateWatch(stack)
     try:
-        assert operator.send("r1", CommandKind.ARM).ok
+        assert operator.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
         wait_for(lambda: bool(watch.samples) and watch.last.state is DeviceState.ARMED, 5, "ARMED")
-        assert operator.send("r1", CommandKind.INSERT, target_depth_m=0.09).ok
+        assert operator.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S).ok
         wait_for(lambda: watch.last.depth_m > 0.01, 10, "insertion under way")
 
         t_cmd = time.monotonic()
@@ -115,7 +115,7 @@ def test_abort_during_insertion_is_acknowledged_latched_and_stops_the_drives(sta
         # Reset leaves ABORTED; the device can be armed again.
         reset = operator.send("r1", CommandKind.RESET)
         assert reset.ok and reset.ack is not None and reset.ack.state is DeviceState.IDLE
-        assert operator.send("r1", CommandKind.ARM).ok
+        assert operator.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
         wait_for(lambda: watch.last.state is DeviceState.ARMED, 5, "ARMED again after reset")
     finally:
         watch.close()
@@ -172,7 +172,7 @@ def test_a_signal_on_the_device_while_armed_quick_stops_the_drives_before_it_exi
     try:
         # the analyser is listening before anything happens (it sees the device's IDLE commands)
         wait_for(lambda: len(sniffer.frames) > 0, 5, "the sniffer's first RPDO")
-        assert operator.send("r1", CommandKind.ARM).ok
+        assert operator.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
         wait_for(lambda: bool(watch.samples) and watch.last.state is DeviceState.ARMED, 5, "ARMED")
         t_signal = time.monotonic()
         assert stack.procs.stop("device") == 0  # returns once the device has exited

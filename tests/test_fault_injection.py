@@ -29,6 +29,7 @@ from protocol.messages import CommandKind, DeviceState, DeviceStatus, DriveStatu
 from tests.conftest import (
     HOLD_AFTER_STATION_GONE_MS,
     HUNG_STATION_DROPPED_S,
+    READY_WAIT_S,
     Procs,
     Stack,
     command,
@@ -42,9 +43,9 @@ def inserting(stack: Stack) -> Iterator[tuple[Stack, States, Operator]]:
     states = States(stack.session)
     op = Operator(stack.session, issuer=STATION_ID)
     assert op.wait_for_device("r1", 10)
-    assert op.send("r1", CommandKind.ARM).ok
+    assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
     wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
-    assert op.send("r1", CommandKind.INSERT, target_depth_m=0.09).ok
+    assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S).ok
     wait_for(lambda: states.last.depth_m > 0.008, 10, "insertion under way")
     yield stack, states, op
     op.close()
@@ -259,9 +260,10 @@ def test_a_network_cut_between_two_hosts_is_detected_on_both_sides_and_recording
                                "--connect", "tcp/127.0.0.1:7447"])
         cmd = [*in_a, *command("pin-monitor"), "command"]
         connect = ["--connect", "tcp/127.0.0.1:7447"]
+        ready = ["--wait-ready-s", f"{READY_WAIT_S:g}"]
         for argv in (["arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "20",
-                      "--device-timeout-s", "30"],
-                     ["insert", "--robot", "r1", "--depth-mm", "80"]):
+                      "--device-timeout-s", "30", *ready],
+                     ["insert", "--robot", "r1", "--depth-mm", "80", *ready]):
             r = subprocess.run([*cmd, *argv, *connect], capture_output=True, text=True, timeout=60, check=False)
             assert r.returncode == 0, r.stdout + r.stderr
         time.sleep(1.0)

@@ -18,7 +18,17 @@ from monitor.operator import Operator
 from monitor.recorder import SessionRecorder
 from protocol import codec
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, Heading, ImagingTip, Vector3
-from tests.conftest import Procs, Stack, command, free_port, liveliness_present, read_rrd, rrd_table, wait_for
+from tests.conftest import (
+    READY_WAIT_S,
+    Procs,
+    Stack,
+    command,
+    free_port,
+    liveliness_present,
+    read_rrd,
+    rrd_table,
+    wait_for,
+)
 
 
 def _read(path: Path) -> tuple[dict[str, list[tuple[int, int, dict]]], dict[str, dict[str, str]]]:
@@ -40,9 +50,9 @@ def _drive_insertion(stack: Stack, depth_m: float = 0.04) -> None:
         # the device's first states go out before Zenoh's routes to the station are up: arm once the
         # idle device is being seen through the router (so the recording starts in IDLE)
         wait_for(lambda: any(m.state is DeviceState.IDLE for _t, m in states.samples), 10, "an IDLE state")
-        assert op.send("r1", CommandKind.ARM).ok
+        assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
         time.sleep(0.2)
-        assert op.send("r1", CommandKind.INSERT, target_depth_m=depth_m).ok
+        assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=depth_m, wait_ready_s=READY_WAIT_S).ok
     finally:
         states.close()
         op.close()

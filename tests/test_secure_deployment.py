@@ -36,6 +36,7 @@ from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, I
 from tests.conftest import (
     HOLD_AFTER_STATION_GONE_MS,
     HUNG_STATION_DROPPED_S,
+    READY_WAIT_S,
     Procs,
     command,
     liveliness_present,
@@ -46,6 +47,8 @@ pytestmark = pytest.mark.skipif(os.geteuid() != 0, reason="network namespaces ne
 
 PERIOD_MS = 10.0
 DEPTH_MM = 40.0
+#: an arm or insert waits out the start interlock as a station would (conftest.READY_WAIT_S)
+READY = ("--wait-ready-s", f"{READY_WAIT_S:g}")
 ROBOT_STATION = ("10.213.1.1", "10.213.1.2")  # robot <-> station link
 ROBOT_THIRD = ("10.213.2.1", "10.213.2.2")  # robot <-> this (third) host
 
@@ -208,9 +211,9 @@ def insertion(site: Site) -> Insertion:
     """Arm, insert and reset r1 from station s1, recorded by the station in ``station/``, which then stops;
     a second recording station takes over (the device holds without one). Module-scoped: the tests
     that read the recording get it whichever runs first, or alone."""
-    steps = {"arm": site.station_cmd("command", "arm", "--robot", "r1", "--wait-state", "ARMED",
+    steps = {"arm": site.station_cmd("command", "arm", "--robot", "r1", *READY, "--wait-state", "ARMED",
                                      "--wait-timeout-s", "10")}
-    steps["insert"] = site.station_cmd("command", "insert", "--robot", "r1", "--depth-mm", f"{DEPTH_MM:g}",
+    steps["insert"] = site.station_cmd("command", "insert", "--robot", "r1", "--depth-mm", f"{DEPTH_MM:g}", *READY,
                                        "--wait-state", "TARGET_REACHED", "--wait-timeout-s", "60", timeout=90)
     reached = site.last
     time.sleep(0.3)
@@ -361,7 +364,7 @@ def test_a_recorded_session_replayed_on_the_live_network_moves_nothing(site: Sit
 
 
 def test_the_station_that_armed_hung_by_sigstop_holds_the_device_on_pins_lease(site: Site) -> None:
-    r = site.station_cmd("command", "arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "10")
+    r = site.station_cmd("command", "arm", "--robot", "r1", *READY, "--wait-state", "ARMED", "--wait-timeout-s", "10")
     assert r.returncode == 0, r.stdout + r.stderr
     station = site.procs.procs["station"]
     gone = TokensGone(site.observer, "pin/r1/alive/monitor/s1")  # at the router: the observer is its client
@@ -393,7 +396,7 @@ def test_the_station_that_armed_hung_by_sigstop_holds_the_device_on_pins_lease(s
 
 
 def test_an_authorised_imager_sending_4_mm_outliers_is_gated_and_the_target_is_still_reached(site: Site) -> None:
-    r = site.station_cmd("command", "arm", "--robot", "r1", "--wait-state", "ARMED", "--wait-timeout-s", "10")
+    r = site.station_cmd("command", "arm", "--robot", "r1", *READY, "--wait-state", "ARMED", "--wait-timeout-s", "10")
     assert r.returncode == 0, r.stdout + r.stderr
     stop = threading.Event()
     sent = [0]
