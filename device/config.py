@@ -147,6 +147,10 @@ class SafetyConfig(_Section):
     interlock_max_share: float = Field(
         0.05, ge=0.0, le=1.0, description="the share of the interlock window's periods that may have ended late, "
         "and the share whose CAN cycle may have been incomplete")
+    start_requires_imaging: bool = Field(
+        True, description="the interlock also refuses arm, and an insert that starts the needle moving, while no "
+        "tracker fix was fused within estimator.max_imaging_gap_s: the tip would be steered on the model, the "
+        "encoders and the F/T sensor alone (false: a robot without a tracker)")
 
     @model_validator(mode="after")
     def _codes(self) -> SafetyConfig:

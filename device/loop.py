@@ -126,7 +126,7 @@ class ControlLoop:
 
     def wait_warm(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> bool:
         """Wait until the running loop has kept ``loop.warmup_s`` of periods in a row on time and its
-        :meth:`readiness` has no objection (True), or ``loop.warmup_timeout_s`` went by, or ``stop`` was
+        :meth:`timing_readiness` has no objection (True), or ``loop.warmup_timeout_s`` went by, or ``stop`` was
         set, or the loop ended (False). A loop's first periods run late: at 1 kHz 144 of its first 255
         did (its memory touched for the first time, the compiled kernels loaded, the process's other
         threads starting), and a station that armed the device at once saw it FAULT on its overrun
@@ -135,24 +135,53 @@ class ControlLoop:
         cfg = self._cfg.loop
         needed = math.ceil(cfg.warmup_s / cfg.period_s - 1e-9)
         deadline = clock() + cfg.warmup_timeout_s
-        while self.counters.on_time_streak < needed or self.readiness() is not None:
+        while self.counters.on_time_streak < needed or self.timing_readiness() is not None:
             if stop.is_set() or self.ended.is_set() or clock() >= deadline:
                 return False
             stop.wait(0.005)
         return True
 
     def readiness(self) -> str | None:
-        """Why the loop cannot be trusted to start the needle moving now, or None: it can.
+        """Why the device cannot be trusted to start the needle moving now, or None: it can.
 
         The supervisor's interlock (:meth:`Supervisor.set_interlock`) asks this before an arm and before an
-        insert that starts a motion. Over the last ``safety.interlock_window_s`` at most
+        insert that starts a motion: the loop's timing and its bus (:meth:`timing_readiness`), then, with
+        ``safety.start_requires_imaging``, the tracker (:meth:`imaging_readiness`). Safe from any thread,
+        never waits for the loop.
+        """
+        return self.timing_readiness() or self.imaging_readiness()
+
+    def imaging_readiness(self) -> str | None:
+        """Why the tip would be steered blind, or None (or ``safety.start_requires_imaging`` is off): the
+        last period's estimate fused no tracker fix within ``estimator.max_imaging_gap_s``. The tracker is
+        silent, or every fix it sent disagreed with the model and was gated (a moved registration holds the
+        device too; it is not a start either). Reads the last estimate and a counter: safe from any thread."""
+        if not self._cfg.safety.start_requires_imaging:
+            return None
+        tip, gap_s = self.last_tip, self._cfg.estimator.max_imaging_gap_s
+        if tip is None or not tip.valid:
+            return "the needle-state estimate is not valid yet"
+        if tip.source == "imaging":
+            return None
+        gated = self._estimator.gated_in_row
+        if gated:
+            return (f"no tracker fix fused in the last {gap_s:g} s: {gated} in a row disagreed with the model "
+                    "and were gated")
+        return f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"
+
+    def timing_readiness(self) -> str | None:
+        """Why the loop cannot be trusted to keep its deadlines if the needle started moving now, or None.
+
+        Over the last ``safety.interlock_window_s`` at most
         ``safety.interlock_max_share`` of the periods may have ended late, and as many may have had an
         incomplete CAN cycle; the last cycle must be complete and fresh, and every node's heartbeat in.
         Otherwise the watchdogs would stop the drives moments after they were enabled (a loop 10
         periods late in a row, a bus 3 cycles short), and the operator would have to reset a FAULT
         that an honest "not ready" avoids. A late period or a missed PDO now and then (a few in ten
-        minutes at 100 Hz, ``bench.soak``) does not refuse a start. Reads the loop's counters and the
-        master's heartbeat times only: safe from any thread, never waits for the loop.
+        minutes at 100 Hz, ``bench.soak``) does not refuse a start. The warm-up (:meth:`wait_warm`) waits
+        for this, not for the tracker: a station sees the device while its imaging is still starting.
+        Reads the loop's counters and the master's heartbeat times only: safe from any thread, never
+        waits for the loop.
         """
         safety = self._cfg.safety
         if self.ended.is_set():

@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
 from bench.stack import (
@@ -25,7 +27,16 @@ from bench.stack import (
 from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
-from protocol.messages import CommandKind, DeviceState, DeviceStatus, DriveStatus, ImagingTip, ReasonCode
+from protocol.messages import (
+    CommandKind,
+    DeviceState,
+    DeviceStatus,
+    DriveStatus,
+    ImagingTip,
+    ReasonCode,
+    TipPose,
+    Vector3,
+)
 from tests.conftest import (
     HOLD_AFTER_STATION_GONE_MS,
     HUNG_STATION_DROPPED_S,
@@ -34,6 +45,7 @@ from tests.conftest import (
     Stack,
     command,
     free_port,
+    start_stack,
     wait_for,
 )
 
@@ -127,6 +139,63 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         assert "CAN cycles were incomplete (at most 5% may); sending it again" in err, err
         wait_for(lambda: states.last.not_ready is None, 2, "the state key saying the device is ready")
     finally:
+        op.close()
+        states.close()
+
+
+def test_a_silent_tracker_refuses_the_start_until_its_fixes_are_fused(procs: Procs, router: tuple[zenoh.Session, str],
+                                                                      tmp_path: Path) -> None:
+    """The interlock's imaging part across the real processes. With the sim's tracker off the device still
+    comes up (its warm-up judges its timing only), and an arm is refused naming the tracker, on the ack and
+    on the state key: the tip would be steered on the model alone. Once an imager publishes fixes where the
+    tip is, they are fused and the arm is accepted."""
+    session, endpoint = router
+    scenario = tmp_path / "no-tracker.toml"
+    scenario.write_text("[imaging]\nrate_hz = 0\n")
+    start_stack(procs, session, endpoint, tmp_path / "session", scenario=str(scenario), monitor_args=("--no-rrd",))
+    states = States(session)
+    tips: list[TipPose] = []
+    tip_sub = session.declare_subscriber(keys.topic_key("r1", keys.Topic.TIP_POSE),
+                                         lambda s: tips.append(codec.decode(TipPose, s.payload.to_bytes())))
+    op = Operator(session, issuer=STATION_ID)
+    stop = threading.Event()
+    imager: threading.Thread | None = None
+    silent = "the device is not ready: no tracker fix fused in the last 0.5 s: the tracker is silent"
+    try:
+        assert op.wait_for_device("r1", 15)
+        refused = op.send("r1", CommandKind.ARM)
+        deadline = time.monotonic() + READY_WAIT_S
+        while refused.not_ready and "tracker" not in refused.ack.detail and time.monotonic() < deadline:  # type: ignore[union-attr]
+            time.sleep(0.2)  # a steal burst made the loop's timing the first objection
+            refused = op.send("r1", CommandKind.ARM)
+        assert refused.ack is not None and refused.ack.detail == f"arm refused: {silent}", refused.describe()
+        assert refused.ack.state is DeviceState.IDLE
+        wait_for(lambda: bool(states.samples) and states.last.not_ready == silent.split(": ", 1)[1], 2,
+                 "the state key naming the silent tracker")
+
+        def image() -> None:  # 20 Hz, where the device's own estimate puts the tip (at the skin)
+            pub = session.declare_publisher(keys.topic_key("r1", keys.Topic.IMAGING))
+            seq = 0
+            while not stop.wait(0.05):
+                if tips:
+                    tip, now = tips[-1].pose.position, time.time_ns()
+                    pub.put(codec.encode(ImagingTip(robot_id="r1", seq=seq, t_ns=now, captured_t_ns=now - 50_000_000,
+                                                    position_m=Vector3(x=tip.x, y=tip.y, z=tip.z))))
+                    seq += 1
+            pub.undeclare()
+
+        imager = threading.Thread(target=image, daemon=True)
+        imager.start()
+        armed = op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S)
+        assert armed.ok, armed.describe()
+        wait_for(lambda: states.last.state is DeviceState.ARMED and states.last.not_ready is None, 5,
+                 "ARMED, and the state key saying the device is ready")
+        assert not any(s.state is DeviceState.FAULT for _t, s in states.samples)
+    finally:
+        stop.set()
+        if imager is not None:
+            imager.join()
+        tip_sub.undeclare()
         op.close()
         states.close()
 

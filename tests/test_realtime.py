@@ -399,6 +399,54 @@ def test_the_loops_readiness_names_what_would_make_an_arm_fail() -> None:
         rig.close()
 
 
+def test_the_interlock_refuses_a_start_with_the_tracker_silent_or_gated_and_the_warm_up_does_not_wait_for_it() -> None:
+    """Without a fused tracker fix in ``estimator.max_imaging_gap_s`` the tip would be steered on the model
+    alone: readiness names a silent tracker, and one whose fixes all disagree (gated); the warm-up judges the
+    loop's timing only (a station may see the device while its imaging starts); a robot without a tracker
+    turns the check off (``safety.start_requires_imaging``)."""
+    from bench.lockstep import LockstepRig
+    from device.config import load_config
+
+    gap_s = load_config().estimator.max_imaging_gap_s
+    with_tracker = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=0)
+    try:
+        for _ in range(round(with_tracker.config.safety.interlock_window_s / with_tracker.config.loop.period_s)):
+            with_tracker.loop.tick()
+        assert with_tracker.loop.last_tip is not None and with_tracker.loop.last_tip.source == "imaging"
+        assert with_tracker.loop.readiness() is None
+    finally:
+        with_tracker.close()
+    blind = LockstepRig(load_scenario("paper", {"imaging.rate_hz": 0.0}), "pid", 0.02, seed=0)
+    try:
+        loop = blind.loop
+        first = loop.readiness()  # the window is judged first
+        assert first is not None and first == loop.timing_readiness()
+        for _ in range(round(blind.config.safety.interlock_window_s / blind.config.loop.period_s)):
+            loop.tick()
+        assert loop.timing_readiness() is None
+        assert loop.readiness() == f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"
+        needed = math.ceil(blind.config.loop.warmup_s / blind.config.loop.period_s)
+        loop.counters.on_time_streak = needed
+        assert loop.wait_warm(threading.Event())  # warm: the loop keeps time, whatever the tracker
+        for _ in range(2):  # two fixes 4 mm beside the needle at the skin: gated
+            blind.estimator.on_imaging(0.004, 0.0, 0.0, blind.hw.plant.st.time_s)
+            loop.tick()
+        assert blind.estimator.gated_in_row == 2
+        assert loop.readiness() == (f"no tracker fix fused in the last {gap_s:g} s: 2 in a row disagreed with "
+                                    "the model and were gated")
+    finally:
+        blind.close()
+    config = load_config(overrides={"safety.start_requires_imaging": False})
+    without = LockstepRig(load_scenario("paper", {"imaging.rate_hz": 0.0}), "pid", 0.02, seed=0, device_config=config)
+    try:
+        for _ in range(round(config.safety.interlock_window_s / config.loop.period_s)):
+            without.loop.tick()
+        assert without.loop.last_tip is not None and without.loop.last_tip.source == "encoders"
+        assert without.loop.readiness() is None
+    finally:
+        without.close()
+
+
 def test_a_window_longer_than_the_phase_log_judges_late_periods_by_their_share_of_what_it_holds() -> None:
     """The phase log keeps the last 1000 periods: a 4 s window at 500 Hz (2000 periods) judges the late
     ones over those 1000, not as a share of 2000 (which would let twice as many through)."""
