@@ -1,7 +1,7 @@
 """MPC step time in closed loop: p50 / p99 / max over at least 10 000 solves, and the RTI call alone.
 
     python -m bench.mpc_timing [--solves 10000] [--scenario realistic] [--depth-mm 100] [--jobs 1]
-        [--replays 1]
+        [--replays 1] [--cold] [--parts]
 
 Runs lockstep insertions (bench.lockstep: the device's loop, estimator and MPC against the emulated
 hardware) until enough MPC solves were timed. Each figure is the wall time of the controller's step
@@ -13,6 +13,10 @@ states, warm starts, bounds and duals, recorded as they ran), each replayed once
 Run it on an otherwise idle machine with ``--jobs 1`` for the figure; more jobs share the cores.
 ``--replays N`` replays them N times, for a profile of the call: ``perf record -o mpc.perf python -m
 bench.mpc_timing --solves 300 --replays 300``, then ``perf report -i mpc.perf --sort dso,sym``.
+``--cold`` replays the call again with the caches emptied before each call (``COLD_EVICT_BYTES``
+streamed), as the device runs it. ``--parts`` times parts of that call the same way, each compiled
+alone: the residuals and their condensed Jacobian, those with the Gauss-Newton products on top, one
+rollout (the rest is the QP).
 Percentiles: protocol.stats (nearest rank).
 """
 
@@ -25,12 +29,14 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+import casadi as ca
 import numpy as np
 
 from bench.lockstep import LockstepRig, run_once
 from bench.stack import cpu_model
 from device.config import load_config
 from device.mpc import NonlinearMpc, make_solver
+from device.mpc_codegen import Layout, compile_functions, least_squares_functions
 from protocol.stats import percentile
 from sim.scenario import load_scenario
 
@@ -57,16 +63,64 @@ def _run(args: tuple[str, float, int]) -> tuple[list[float], list[dict[str, np.n
     return run.compute_s, recorded
 
 
-def _replay(states: list[dict[str, np.ndarray]], passes: int = 1) -> list[float]:
-    """The compiled RTI call alone on each recorded input, once each per pass."""
+#: ``--cold`` streams this much memory before each replayed call: more than the last-level cache (16 MiB
+#: on the AMD EPYC here), so that the call's code and data come from memory, as in the device, where the
+#: sim, the station and the loop run on the same cores in the 50 ms between two solves
+COLD_EVICT_BYTES = 64 * 2**20
+
+
+def _replay(states: list[dict[str, np.ndarray]], passes: int = 1, *, cold: bool = False) -> list[float]:
+    """The compiled RTI call alone on each recorded input, once each per pass (``cold``: with the caches
+    emptied before each call)."""
     solver, _fn = make_solver(load_config())
+    junk = np.zeros(COLD_EVICT_BYTES // 8) if cold else None
     times = []
     for _ in range(passes):
         for inputs in states:
             solver.load(inputs)
+            if junk is not None:
+                junk += 1.0
             t0 = time.perf_counter()
             solver.run()
             times.append(time.perf_counter() - t0)
+    return times
+
+
+def _parts(states: list[dict[str, np.ndarray]], passes: int = 1) -> dict[str, list[float]]:
+    """Parts of the RTI call, each compiled alone as the step builds it (device/mpc_codegen.py) and
+    replayed on the recorded inputs: the residuals and their condensed Jacobian (the stage-by-stage
+    sensitivities), those and the Gauss-Newton products ``J^T J``, ``J^T r`` on top, and one rollout of
+    a plan (the step makes one for the new plan's cost and path). The rest of the step's call is the QP
+    (DAQP) and the checks around it."""
+    cfg = load_config()
+    lim, lay = cfg.limits, Layout(cfg.needle.modes, cfg.mpc.horizon_steps)
+    lsq, _j0, _jw, _cost, rollout = least_squares_functions(cfg.needle, cfg.mpc, v_max=lim.max_insertion_speed_m_s,
+                                                            w_max=lim.max_rotation_speed_rad_s)
+    x0, us, params = ca.MX.sym("x0", lay.nx), ca.MX.sym("us", lay.nu), ca.MX.sym("P", lay.n_params)
+    _r_u, r_m, j_m = lsq(x0, us, params)
+    gauss_newton = ca.Function("pin_bench_gauss_newton", [x0, us, params],
+                               [ca.mtimes(j_m.T, j_m), ca.mtimes(j_m.T, r_m)])
+    built = dict(zip(("residuals and Jacobian", "with J^T J and J^T r", "rollout of a plan"),
+                     compile_functions([lsq, gauss_newton, rollout], cfg.mpc), strict=True))
+    scale = np.tile([lim.max_insertion_speed_m_s, lim.max_rotation_speed_rad_s], lay.horizon)
+    times: dict[str, list[float]] = {}
+    for name, fn in built.items():
+        buf, run = fn.buffer()
+        x, u, par = np.zeros(lay.nx), np.zeros(lay.nu), np.zeros(lay.n_params)
+        for i, arr in enumerate((x, u, par)):
+            buf.set_arg(i, memoryview(arr))
+        outs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for i, out in enumerate(outs):
+            buf.set_res(i, memoryview(out))
+        scaled = name != "rollout of a plan"  # the least squares take the inputs scaled by their bounds
+        times[name] = []
+        for _ in range(passes):
+            for inputs in states:
+                x[:], par[:] = inputs["x0"], inputs["P"]
+                u[:] = inputs["U"] / scale if scaled else inputs["U"]
+                t0 = time.perf_counter()
+                run()
+                times[name].append(time.perf_counter() - t0)
     return times
 
 
@@ -84,6 +138,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--replays", type=int, default=1,
                    help="passes of the replay over the recorded solves (many, for a profiler: perf record)")
+    p.add_argument("--cold", action="store_true",
+                   help="also replay the RTI call with the caches emptied before each call (as in the device)")
+    p.add_argument("--parts", action="store_true",
+                   help="also time parts of the RTI call (the Jacobian, the Gauss-Newton products, a rollout)")
     ns = p.parse_args(argv)
     make_solver(load_config())  # compile (or load) once before timing
     times: list[float] = []
@@ -103,6 +161,12 @@ def main(argv: list[str] | None = None) -> int:
     rti = _replay(states, ns.replays)
     passes = f", {ns.replays} passes" if ns.replays > 1 else ""
     print(f"compiled RTI call alone, replayed on those runs' {len(states)} recorded solves{passes}: {_pcts(rti)}")
+    if ns.cold:
+        print(f"  the same with the caches emptied before each call ({COLD_EVICT_BYTES >> 20} MiB streamed): "
+              f"{_pcts(_replay(states, ns.replays, cold=True))}")
+    if ns.parts:
+        for name, part in _parts(states, ns.replays).items():
+            print(f"  part of it, {name}: {_pcts(part)}")
     print(f"mean MPC step {statistics.fmean(times) * 1e3:.3f} ms; share under 0.5 ms: "
           f"{100 * sum(t < 5e-4 for t in times) / len(times):.1f} %")
     return 0
