@@ -33,6 +33,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,6 +137,7 @@ class Cycle:
     code: str = ""  # the reason code of a state that ended the cycle early
     reason: str = ""
     arms_refused: int = 0  # arms the device's start interlock refused ("not ready") before one was accepted
+    refusals: tuple[str, ...] = ()  # the device's answer to each of them
 
 
 @dataclass
@@ -179,15 +181,16 @@ def _send(op: Operator, kind: CommandKind, **kwargs: float) -> None:
         raise CommandRefused(result.describe())
 
 
-def arm_when_ready(op: Operator, wait_s: float = ARM_WAIT_S) -> int:
+def arm_when_ready(op: Operator, wait_s: float = ARM_WAIT_S) -> tuple[str, ...]:
     """Arm as an operator does (``monitor.operator.send_when_ready``): while the device says it is not
     ready (its start interlock), again, for up to ``wait_s``; any other refusal, or still not ready
-    then, is the cycle's end. Returns how many arms were refused as not ready before one was accepted."""
+    then, is the cycle's end. Returns the device's answer to each arm refused as not ready before one
+    was accepted."""
     refusals: list[CommandResult] = []
     result = send_when_ready(lambda: op.send("r1", CommandKind.ARM), wait_s, on_refused=refusals.append)
     if not result.ok:
         raise CommandRefused(result.describe())
-    return len(refusals)
+    return tuple(r.ack.detail if r.ack is not None else r.error for r in refusals)
 
 
 def _ended(number: int, where: str, got: DeviceStatus | None, timeout_s: float, **done: float) -> Cycle:
@@ -237,7 +240,7 @@ def _steps(op: Operator, watch: Watch, number: int, depth_m: float, timeout_s: f
     late = end.overruns - start.overruns if end and start else 0
     missed = end.missed_can_cycles - start.missed_can_cycles if end and start else 0
     done = {"insertion_s": insertion_s, "true_error_mm": err, "withdrawn_to_mm": withdrawn_mm,
-            "late": late, "missed": missed, "arms_refused": refused}
+            "late": late, "missed": missed, "arms_refused": len(refused), "refusals": refused}
     if got is None or got.state is not DeviceState.IDLE:
         return _ended(number, "the reset", got, 10, **done)
     return Cycle(number, "reached", **done)  # type: ignore[arg-type]
@@ -353,6 +356,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{r.reached} of {len(r.cycles)} cycles reached the target in {r.wall_s / 60:.1f} min; safe states: "
           f"{'; '.join(r.safe_states) or 'none'}; arms refused as not ready (then accepted): "
           f"{sum(c.arms_refused for c in r.cycles)}")
+    for reason, count in Counter(x for c in r.cycles for x in c.refusals).most_common():
+        print(f"  {count} x {reason}")
     if errors:
         print(f"true tip error at rest: p50 {percentile(errors, 0.5):.3f}, max {max(errors):.3f} mm")
     share = 100.0 * r.late / r.periods if r.periods else math.nan

@@ -155,7 +155,9 @@ class ControlLoop:
         """Why the tip would be steered blind, or None (or ``safety.start_requires_imaging`` is off): the
         last period's estimate fused no tracker fix within ``estimator.max_imaging_gap_s``. The tracker is
         silent, or every fix it sent disagreed with the model and was gated (a moved registration holds the
-        device too; it is not a start either). Reads the last estimate and a counter: safe from any thread."""
+        device too; it is not a start either), or the filter was reset for a new needle (at the skin, back
+        in IDLE) a moment ago and the tracker's next fix is not in yet. Reads the last estimate and the
+        estimator's counters: safe from any thread."""
         if not self._cfg.safety.start_requires_imaging:
             return None
         tip, gap_s = self.last_tip, self._cfg.estimator.max_imaging_gap_s
@@ -163,10 +165,13 @@ class ControlLoop:
             return "the needle-state estimate is not valid yet"
         if tip.source == "imaging":
             return None
-        gated = self._estimator.gated_in_row
+        est = self._estimator
+        gated = est.gated_in_row
         if gated:
             return (f"no tracker fix fused in the last {gap_s:g} s: {gated} in a row disagreed with the model "
                     "and were gated")
+        if est.fixes_fused == 0 and est.track_age_s <= gap_s:
+            return "waiting for the tracker's first fix since the needle-state filter's reset (a new needle)"
         return f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"
 
     def timing_readiness(self) -> str | None:

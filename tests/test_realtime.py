@@ -401,9 +401,10 @@ def test_the_loops_readiness_names_what_would_make_an_arm_fail() -> None:
 
 def test_the_interlock_refuses_a_start_with_the_tracker_silent_or_gated_and_the_warm_up_does_not_wait_for_it() -> None:
     """Without a fused tracker fix in ``estimator.max_imaging_gap_s`` the tip would be steered on the model
-    alone: readiness names a silent tracker, and one whose fixes all disagree (gated); the warm-up judges the
-    loop's timing only (a station may see the device while its imaging starts); a robot without a tracker
-    turns the check off (``safety.start_requires_imaging``)."""
+    alone: readiness names a silent tracker, one whose fixes all disagree (gated), and a filter just reset
+    for a new needle that waits for its first fix; the warm-up judges the loop's timing only (a station
+    may see the device while its imaging starts); a robot without a tracker turns the check off
+    (``safety.start_requires_imaging``)."""
     from bench.lockstep import LockstepRig
     from device.config import load_config
 
@@ -413,6 +414,13 @@ def test_the_interlock_refuses_a_start_with_the_tracker_silent_or_gated_and_the_
         for _ in range(round(with_tracker.config.safety.interlock_window_s / with_tracker.config.loop.period_s)):
             with_tracker.loop.tick()
         assert with_tracker.loop.last_tip is not None and with_tracker.loop.last_tip.source == "imaging"
+        assert with_tracker.loop.readiness() is None
+        with_tracker.estimator.reset()  # a new needle at the skin: the old track's fixes are forgotten
+        with_tracker.loop.tick()
+        assert with_tracker.loop.imaging_readiness() == ("waiting for the tracker's first fix since the "
+                                                         "needle-state filter's reset (a new needle)")
+        for _ in range(round(0.1 / with_tracker.config.loop.period_s)):  # the tracker's next fix (50 Hz)
+            with_tracker.loop.tick()
         assert with_tracker.loop.readiness() is None
     finally:
         with_tracker.close()

@@ -62,7 +62,7 @@ class _Device:
 def test_the_soak_arms_again_while_the_device_says_it_is_not_ready_and_no_longer() -> None:
     not_ready = (False, "arm refused: the device is not ready: the last CAN cycle was incomplete (3 since the start)")
     device = _Device([not_ready, not_ready, (True, "arm from t")])
-    assert arm_when_ready(device, wait_s=5.0) == 2 and device.sent == 3  # type: ignore[arg-type]
+    assert arm_when_ready(device, wait_s=5.0) == (not_ready[1],) * 2 and device.sent == 3  # type: ignore[arg-type]
     with pytest.raises(CommandRefused, match="no monitoring station"):  # any other refusal: at once
         arm_when_ready(_Device([(False, "arm refused: no monitoring station is connected")]), wait_s=5.0)  # type: ignore[arg-type]
     always = _Device([not_ready])
