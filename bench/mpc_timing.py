@@ -1,7 +1,7 @@
 """MPC step time in closed loop: p50 / p99 / max over at least 10 000 solves, and the RTI call alone.
 
     python -m bench.mpc_timing [--solves 10000] [--scenario realistic] [--depth-mm 100] [--jobs 1]
-        [--replays 1] [--cold] [--parts]
+        [--replays 1] [--cold [MIB]] [--parts]
 
 Runs lockstep insertions (bench.lockstep: the device's loop, estimator and MPC against the emulated
 hardware) until enough MPC solves were timed. Each figure is the wall time of the controller's step
@@ -13,10 +13,10 @@ states, warm starts, bounds and duals, recorded as they ran), each replayed once
 Run it on an otherwise idle machine with ``--jobs 1`` for the figure; more jobs share the cores.
 ``--replays N`` replays them N times, for a profile of the call: ``perf record -o mpc.perf python -m
 bench.mpc_timing --solves 300 --replays 300``, then ``perf report -i mpc.perf --sort dso,sym``.
-``--cold`` replays the call again with the caches emptied before each call (``COLD_EVICT_BYTES``
-streamed), as the device runs it. ``--parts`` times parts of that call the same way, each compiled
-alone: the residuals and their condensed Jacobian, those with the Gauss-Newton products on top, one
-rollout (the rest is the QP).
+``--cold`` replays the call again with the caches emptied before each call (``COLD_EVICT_MIB``
+streamed, or the MiB given: 4 empties L1 and L2 only), as the device runs it. ``--parts`` times
+parts of that call the same way, each compiled alone: the residuals and their condensed Jacobian,
+those with the Gauss-Newton products on top, one rollout (the rest is the QP).
 Percentiles: protocol.stats (nearest rank).
 """
 
@@ -63,17 +63,17 @@ def _run(args: tuple[str, float, int]) -> tuple[list[float], list[dict[str, np.n
     return run.compute_s, recorded
 
 
-#: ``--cold`` streams this much memory before each replayed call: more than the last-level cache (16 MiB
-#: on the AMD EPYC here), so that the call's code and data come from memory, as in the device, where the
-#: sim, the station and the loop run on the same cores in the 50 ms between two solves
-COLD_EVICT_BYTES = 64 * 2**20
+#: ``--cold`` streams this many MiB before each replayed call by default: more than the last-level cache
+#: (16 MiB on the AMD EPYC here), so that the call's code and data come from memory, as in the device,
+#: where the sim, the station and the loop run on the same cores in the 50 ms between two solves
+COLD_EVICT_MIB = 64
 
 
-def _replay(states: list[dict[str, np.ndarray]], passes: int = 1, *, cold: bool = False) -> list[float]:
-    """The compiled RTI call alone on each recorded input, once each per pass (``cold``: with the caches
-    emptied before each call)."""
+def _replay(states: list[dict[str, np.ndarray]], passes: int = 1, *, evict_mib: int = 0) -> list[float]:
+    """The compiled RTI call alone on each recorded input, once each per pass (``evict_mib``: that much
+    memory streamed through the caches before each call)."""
     solver, _fn = make_solver(load_config())
-    junk = np.zeros(COLD_EVICT_BYTES // 8) if cold else None
+    junk = np.zeros(evict_mib * 2**20 // 8) if evict_mib > 0 else None
     times = []
     for _ in range(passes):
         for inputs in states:
@@ -138,8 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--replays", type=int, default=1,
                    help="passes of the replay over the recorded solves (many, for a profiler: perf record)")
-    p.add_argument("--cold", action="store_true",
-                   help="also replay the RTI call with the caches emptied before each call (as in the device)")
+    p.add_argument("--cold", type=int, nargs="?", const=COLD_EVICT_MIB, default=0, metavar="MIB",
+                   help="also replay the RTI call with MIB (default 64) streamed through the caches before "
+                        "each call (as in the device)")
     p.add_argument("--parts", action="store_true",
                    help="also time parts of the RTI call (the Jacobian, the Gauss-Newton products, a rollout)")
     ns = p.parse_args(argv)
@@ -162,8 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     passes = f", {ns.replays} passes" if ns.replays > 1 else ""
     print(f"compiled RTI call alone, replayed on those runs' {len(states)} recorded solves{passes}: {_pcts(rti)}")
     if ns.cold:
-        print(f"  the same with the caches emptied before each call ({COLD_EVICT_BYTES >> 20} MiB streamed): "
-              f"{_pcts(_replay(states, ns.replays, cold=True))}")
+        print(f"  the same with {ns.cold} MiB streamed through the caches before each call: "
+              f"{_pcts(_replay(states, ns.replays, evict_mib=ns.cold))}")
     if ns.parts:
         for name, part in _parts(states, ns.replays).items():
             print(f"  part of it, {name}: {_pcts(part)}")
