@@ -131,7 +131,8 @@ class ControlLoop:
         did (its memory touched for the first time, the compiled kernels loaded, the process's other
         threads starting), and a station that armed the device at once saw it FAULT on its overrun
         watchdog 5 ms into ARMED (the interlock refuses such an arm now; this keeps a station from
-        seeing the device before it would be accepted)."""
+        seeing the device before its timing would let an arm through; the tracker may still be starting,
+        and the state key's ``not_ready`` then says so)."""
         cfg = self._cfg.loop
         needed = math.ceil(cfg.warmup_s / cfg.period_s - 1e-9)
         deadline = clock() + cfg.warmup_timeout_s
