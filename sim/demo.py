@@ -242,9 +242,11 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
         print("  " + armed.replace("\n", "\n  "), flush=True)
         t_insert = time.monotonic()
         print(f"  inserting to {ns.depth_mm:g} mm ...", flush=True)
+        # an insert from ARMED passes the start interlock too: a stall of the host between the two (a 100 ms
+        # one, with a burner, left 8 of the window's CAN cycles incomplete) is waited out, as for the arm
         inserted = stack.run("operator", [*cmd, "insert", "--robot", ROBOT_ID, "--depth-mm", f"{ns.depth_mm:g}",
                                           "--wait-state", "TARGET_REACHED", "--wait-timeout-s", str(ns.timeout_s),
-                                          *connect_as(station)], ns.timeout_s + 10)
+                                          "--wait-ready-s", "5", *connect_as(station)], ns.timeout_s + 15)
         print("  " + inserted.replace("\n", "\n  "), flush=True)
         print(f"  insertion took {time.monotonic() - t_insert:.1f} s", flush=True)
         stack.run("operator", [*cmd, "reset", "--robot", ROBOT_ID, *connect_as(station)], 20)
