@@ -144,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parts", action="store_true",
                    help="also time parts of the RTI call (the Jacobian, the Gauss-Newton products, a rollout)")
     ns = p.parse_args(argv)
+    if ns.cold < 0:
+        p.error("--cold takes the MiB to stream, 0 or more")
     make_solver(load_config())  # compile (or load) once before timing
     times: list[float] = []
     states: list[dict[str, np.ndarray]] = []
