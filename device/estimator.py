@@ -143,9 +143,6 @@ class NeedleEstimator:
         self._t_prev: float | None = None
         self._tick = 0
         self._last_fix_s = -math.inf
-        self.fixes_fused = 0  # tracker fixes fused since this reset (the start interlock reads it)
-        self._track_start_s: float | None = None
-        self.track_age_s = 0.0  # since this reset's first period, on the loop's clock (read from any thread)
         self._start_watch(cfg.registration_watch_from_depth_m)
         self.registration_moved_m = 0.0  # how far the hole's estimate had moved when the watch tripped (0: not)
         self._end_row()
@@ -158,6 +155,17 @@ class NeedleEstimator:
         self._history.clear()
         with self._lock:
             self._fixes.clear()
+
+    @property
+    def periods_since_reset(self) -> int:
+        """The periods (:meth:`update` calls) since the last :meth:`reset`: a new needle's track's age."""
+        return self._tick
+
+    @property
+    def fused_since_reset(self) -> bool:
+        """Whether a tracker fix has been fused since the last :meth:`reset` (the start interlock reads
+        both from another thread: each is one attribute read)."""
+        return self._last_fix_s > -math.inf
 
     # --- inputs ---------------------------------------------------------------------------------
 
@@ -231,9 +239,6 @@ class NeedleEstimator:
         self._v_last = v
         dt = 0.0 if self._t_prev is None else max(0.0, now_s - self._t_prev)
         self._t_prev = now_s
-        if self._track_start_s is None:
-            self._track_start_s = now_s
-        self.track_age_s = now_s - self._track_start_s
         # axial force: tared at rest at the skin (the rail's zero), then the feedforward F_w
         if abs(v) < 1e-4 and s < 5e-4:
             self._axial_bias = meas.force_n[2] if not self._axial_tared else \
@@ -256,7 +261,6 @@ class NeedleEstimator:
         for fix in fixes:
             if self._update_fix(fix, hx, hy):
                 self._last_fix_s = max(self._last_fix_s, fix.imaged_at_s)
-                self.fixes_fused += 1
         if fixes:
             self._watch_registration(s)
         if not (np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.P))):

@@ -171,7 +171,7 @@ class ControlLoop:
         if gated:
             return (f"no tracker fix fused in the last {gap_s:g} s: {gated} in a row disagreed with the model "
                     "and were gated")
-        if est.fixes_fused == 0 and est.track_age_s <= gap_s:
+        if not est.fused_since_reset and est.periods_since_reset * self._period_s <= gap_s:
             return "waiting for the tracker's first fix since the needle-state filter's reset (a new needle)"
         return f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"
 
