@@ -43,6 +43,7 @@ import zenoh
 from bench.stack import (
     SIM_STACK_PERIOD_MS,
     STATION_ID,
+    CommandRefused,
     Procs,
     command,
     cpu_model,
@@ -50,6 +51,7 @@ from bench.stack import (
     free_port,
     resident_mb,
     start_stack,
+    started,
     wait_for,
     zenoh_config,
 )
@@ -171,14 +173,8 @@ class SoakResult:
         return bool(self.cycles) and self.reached == len(self.cycles) and not self.safe_states
 
 
-class CommandRefused(Exception):
-    """The device did not accept one of the cycle's commands (its answer, or no answer, in the message)."""
-
-
 def _send(op: Operator, kind: CommandKind, **kwargs: float) -> None:
-    result = op.send("r1", kind, **kwargs)
-    if not result.ok:
-        raise CommandRefused(result.describe())
+    started(op.send("r1", kind, **kwargs))  # a refusal (CommandRefused) ends the cycle
 
 
 def arm_when_ready(op: Operator, wait_s: float = ARM_WAIT_S) -> tuple[str, ...]:
@@ -187,9 +183,7 @@ def arm_when_ready(op: Operator, wait_s: float = ARM_WAIT_S) -> tuple[str, ...]:
     then, is the cycle's end. Returns the device's answer to each arm refused as not ready before one
     was accepted."""
     refusals: list[CommandResult] = []
-    result = send_when_ready(lambda: op.send("r1", CommandKind.ARM), wait_s, on_refused=refusals.append)
-    if not result.ok:
-        raise CommandRefused(result.describe())
+    started(send_when_ready(lambda: op.send("r1", CommandKind.ARM), wait_s, on_refused=refusals.append))
     return tuple(r.ack.detail if r.ack is not None else r.error for r in refusals)
 
 

@@ -201,11 +201,15 @@ SIM_STACK_PERIOD_MS = 10.0
 READY_WAIT_S = 5.0
 
 
+class CommandRefused(RuntimeError):
+    """The device did not accept a bench's command (its answer, or no answer, in the message)."""
+
+
 def started(result: CommandResult) -> CommandResult:
-    """``result`` if the device accepted the command (a bench's arm or insert); otherwise a
-    RuntimeError with the device's answer, rather than a wait for a state that will not come."""
+    """``result`` if the device accepted the command (a bench's arm or insert); otherwise
+    :class:`CommandRefused` with the device's answer, rather than a wait for a state that will not come."""
     if not result.ok:
-        raise RuntimeError(f"the bench's command was not accepted: {result.describe()}")
+        raise CommandRefused(result.describe())
     return result
 
 

@@ -410,7 +410,7 @@ def _record(ns: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> int:
-    from monitor.operator import Operator, send_when_ready
+    from monitor.operator import Operator
     from protocol import keys
     from protocol.codec import Decoder
     from protocol.messages import CommandKind, DeviceStatus
@@ -446,9 +446,9 @@ def _command(ns: argparse.Namespace, kind_name: str, stop: threading.Event) -> i
             if kind is not CommandKind.ABORT:
                 return 3
         lateral = tuple(v / 1e3 for v in ns.target_mm) if getattr(ns, "target_mm", None) else None
-        result = send_when_ready(
-            lambda: op.send(ns.robot, kind, target_depth_m=depth_m, target_lateral_m=lateral),
-            getattr(ns, "wait_ready_s", 0.0), stop=stop,
+        result = op.send_ready(
+            ns.robot, kind, wait_ready_s=getattr(ns, "wait_ready_s", 0.0), target_depth_m=depth_m,
+            target_lateral_m=lateral, stop=stop,
             on_refused=lambda r: print(f"{r.describe()}; sending it again", file=sys.stderr, flush=True))
         print(result.describe(), flush=True)
         if result.ack is None:

@@ -146,13 +146,15 @@ class Operator:
         return CommandResult(cmd, None, time.perf_counter() - t0, "put", error)
 
     def send_ready(self, robot_id: str, kind: CommandKind, *, wait_ready_s: float,
-                   target_depth_m: float | None = None,
-                   target_lateral_m: tuple[float, float] | None = None) -> CommandResult:
+                   target_depth_m: float | None = None, target_lateral_m: tuple[float, float] | None = None,
+                   on_refused: Callable[[CommandResult], None] | None = None,
+                   stop: threading.Event | None = None) -> CommandResult:
         """:meth:`send`, and again while the device refuses it as not ready (its start interlock), for up
-        to ``wait_ready_s`` (:func:`send_when_ready`): what a station does before an arm or an insert,
-        as ``pin-monitor command --wait-ready-s`` does."""
+        to ``wait_ready_s`` (:func:`send_when_ready`, with its ``on_refused`` and ``stop``): what a station
+        does before an arm or an insert, as ``pin-monitor command --wait-ready-s`` does."""
         return send_when_ready(lambda: self.send(robot_id, kind, target_depth_m=target_depth_m,
-                                                 target_lateral_m=target_lateral_m), wait_ready_s)
+                                                 target_lateral_m=target_lateral_m), wait_ready_s,
+                               on_refused=on_refused, stop=stop)
 
     def close(self) -> None:
         for q in self._queriers.values():
