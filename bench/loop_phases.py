@@ -73,10 +73,9 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str,
             op.wait_for_device("r1", 10)
             # a loop that cannot keep this rate is refused the start (its interlock): measured as it runs
             armed = op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S)
-            if armed.ok:
-                wait_for(lambda: bool(states.samples) and states.last.state in (DeviceState.ARMED, DeviceState.FAULT),
-                         10, "ARMED")
-            wait_for(lambda: bool(states.samples), 10, "the device's state")
+            wait_for(lambda: bool(states.samples) and (not armed.ok or states.last.state in (DeviceState.ARMED,
+                                                                                              DeviceState.FAULT)),
+                     10, "ARMED" if armed.ok else "the device's state")
             start_state = states.last
             if armed.ok:
                 op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.1, wait_ready_s=READY_WAIT_S)

@@ -361,7 +361,8 @@ class Command(Message):
 
 
 #: In a refused arm's or insert's ``CommandAck.detail``: the device's start interlock objected (its loop
-#: or bus is not keeping time; ``DeviceStatus.not_ready`` says why). Such a command may be sent again.
+#: or bus is not keeping time, or no tracker fix is fused; ``DeviceStatus.not_ready`` says why). Such a
+#: command may be sent again.
 NOT_READY = "the device is not ready"
 
 
