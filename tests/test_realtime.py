@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import TYPE_CHECKING
 
 import can
 import casadi as ca
@@ -36,6 +37,9 @@ from protocol.messages import CommandKind, DeviceState, EventKind, ReasonCode
 from sim.needle import NeedleTissue
 from sim.scenario import load_scenario
 from tests import conftest
+
+if TYPE_CHECKING:
+    from bench.lockstep import LockstepRig
 
 CONFIG = DeviceConfig()
 
@@ -399,6 +403,12 @@ def test_the_loops_readiness_names_what_would_make_an_arm_fail() -> None:
         rig.close()
 
 
+def _tick_the_interlock_window(rig: LockstepRig) -> None:
+    """As many periods as the start interlock judges (``safety.interlock_window_s``) on a lockstep rig."""
+    for _ in range(round(rig.config.safety.interlock_window_s / rig.config.loop.period_s)):
+        rig.loop.tick()
+
+
 def test_the_interlock_refuses_a_start_with_the_tracker_silent_or_gated_and_the_warm_up_does_not_wait_for_it() -> None:
     """Without a fused tracker fix in ``estimator.max_imaging_gap_s`` the tip would be steered on the model
     alone: readiness names a silent tracker, one whose fixes all disagree (gated), and a filter just reset
@@ -411,8 +421,7 @@ def test_the_interlock_refuses_a_start_with_the_tracker_silent_or_gated_and_the_
     gap_s = load_config().estimator.max_imaging_gap_s
     with_tracker = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=0)
     try:
-        for _ in range(round(with_tracker.config.safety.interlock_window_s / with_tracker.config.loop.period_s)):
-            with_tracker.loop.tick()
+        _tick_the_interlock_window(with_tracker)
         assert with_tracker.loop.last_tip is not None and with_tracker.loop.last_tip.source == "imaging"
         assert with_tracker.loop.readiness() is None
         with_tracker.estimator.reset()  # a new needle at the skin: the old track's fixes are forgotten
@@ -429,8 +438,7 @@ def test_the_interlock_refuses_a_start_with_the_tracker_silent_or_gated_and_the_
         loop = blind.loop
         first = loop.readiness()  # the window is judged first
         assert first is not None and first == loop.timing_readiness()
-        for _ in range(round(blind.config.safety.interlock_window_s / blind.config.loop.period_s)):
-            loop.tick()
+        _tick_the_interlock_window(blind)
         assert loop.timing_readiness() is None
         assert loop.readiness() == f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"
         needed = math.ceil(blind.config.loop.warmup_s / blind.config.loop.period_s)
@@ -447,8 +455,7 @@ def test_the_interlock_refuses_a_start_with_the_tracker_silent_or_gated_and_the_
     config = load_config(overrides={"safety.start_requires_imaging": False})
     without = LockstepRig(load_scenario("paper", {"imaging.rate_hz": 0.0}), "pid", 0.02, seed=0, device_config=config)
     try:
-        for _ in range(round(config.safety.interlock_window_s / config.loop.period_s)):
-            without.loop.tick()
+        _tick_the_interlock_window(without)
         assert without.loop.last_tip is not None and without.loop.last_tip.source == "encoders"
         assert without.loop.readiness() is None
     finally:
