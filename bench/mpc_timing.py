@@ -100,11 +100,12 @@ def _parts(states: list[dict[str, np.ndarray]], passes: int = 1) -> dict[str, li
     _r_u, r_m, j_m = lsq(x0, us, params)
     gauss_newton = ca.Function("pin_bench_gauss_newton", [x0, us, params],
                                [ca.mtimes(j_m.T, j_m), ca.mtimes(j_m.T, r_m)])
-    built = dict(zip(("residuals and Jacobian", "with J^T J and J^T r", "rollout of a plan"),
-                     compile_functions([lsq, gauss_newton, rollout], cfg.mpc), strict=True))
+    # the least squares take the inputs scaled by their bounds, the rollout the physical ones
+    names = (("residuals and Jacobian", True), ("with J^T J and J^T r", True), ("rollout of a plan", False))
+    built = compile_functions([lsq, gauss_newton, rollout], cfg.mpc)
     scale = np.tile([lim.max_insertion_speed_m_s, lim.max_rotation_speed_rad_s], lay.horizon)
     times: dict[str, list[float]] = {}
-    for name, fn in built.items():
+    for (name, scaled), fn in zip(names, built, strict=True):
         buf, run = fn.buffer()
         x, u, par = np.zeros(lay.nx), np.zeros(lay.nu), np.zeros(lay.n_params)
         for i, arr in enumerate((x, u, par)):
@@ -112,7 +113,6 @@ def _parts(states: list[dict[str, np.ndarray]], passes: int = 1) -> dict[str, li
         outs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         for i, out in enumerate(outs):
             buf.set_res(i, memoryview(out))
-        scaled = name != "rollout of a plan"  # the least squares take the inputs scaled by their bounds
         times[name] = []
         for _ in range(passes):
             for inputs in states:
