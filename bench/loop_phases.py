@@ -1,7 +1,7 @@
 """Where a control period's time goes, with sim, device and monitor on the same two cores.
 
     python -m bench.loop_phases [--seconds 10] [--rate-hz 100] [--burner] [--controller mpc] [--runs 1]
-        [--monitor-arg=ARG ...]
+        [--monitor-arg=ARG ...] [--device-arg=ARG ...]
 
 Starts the real processes (an embedded router, ``pin-monitor record``, ``pin-sim hardware``,
 ``pin-device``), arms, and inserts slowly enough that the insertion lasts the whole measurement. It
@@ -10,7 +10,8 @@ prints, from the device's own state key (``DeviceStatus.timing``, the p99 of eac
 the last PDO, checks, estimate, control, command, publish (the hand-off), the device's own work and
 the whole tick; the late periods and CAN misses over the run; the sim's SYNC answer time (its log);
 each process's CPU share (from /proc, the station's view in its child process counted;
-``--monitor-arg=--no-rrd`` for the station without its Rerun recording) and the host's steal time
+``--monitor-arg=--no-rrd`` for the station without its Rerun recording; ``--device-arg=--config=FILE``
+for a device configuration of its own, e.g. ``loop.spin_s``) and the host's steal time
 over the run (the time the hypervisor took the vCPUs away, in % of the two: these VMs lose 0-20 %,
 and that moves every figure here); and, with the MPC, its whole step in this real closed loop: the
 ``compute_time_s`` of every solve the device published on its controller key during the run (the
@@ -57,7 +58,7 @@ from protocol.stats import percentile
 
 
 def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str,
-            monitor_args: tuple[str, ...] = ()) -> dict[str, object]:
+            monitor_args: tuple[str, ...] = (), device_args: tuple[str, ...] = ()) -> dict[str, object]:
     period_ms = 1e3 / rate_hz
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     burn = None
@@ -67,7 +68,7 @@ def measure(rate_hz: float, seconds: float, *, burner: bool, controller: str,
             if burner:
                 burn = subprocess.Popen([sys.executable, "-c", "while True: pass"])
             start_stack(procs, router, endpoint, Path(tmp) / "rec", period_ms=period_ms,
-                        device_args=("--controller", controller), monitor_args=monitor_args)
+                        device_args=("--controller", controller, *device_args), monitor_args=monitor_args)
             states = States(router)
             op = Operator(router, issuer=STATION_ID)
             op.wait_for_device("r1", 10)
@@ -139,13 +140,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=1)
     p.add_argument("--monitor-arg", action="append", default=[], metavar="ARG",
                    help="passed to `pin-monitor record` (repeatable), e.g. --monitor-arg=--no-rrd")
+    p.add_argument("--device-arg", action="append", default=[], metavar="ARG",
+                   help="passed to `pin-device` (repeatable), e.g. --device-arg=--config=FILE")
     ns = p.parse_args(argv)
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; {ns.rate_hz:.0f} Hz, {ns.controller}, "
           f"{'one core burnt by another process' if ns.burner else 'no other load'}"
-          f"{'; the station with ' + ' '.join(ns.monitor_arg) if ns.monitor_arg else ''}")
+          f"{'; the station with ' + ' '.join(ns.monitor_arg) if ns.monitor_arg else ''}"
+          f"{'; the device with ' + ' '.join(ns.device_arg) if ns.device_arg else ''}")
     for run in range(ns.runs):
         r = measure(ns.rate_hz, ns.seconds, burner=ns.burner, controller=ns.controller,
-                    monitor_args=tuple(ns.monitor_arg))
+                    monitor_args=tuple(ns.monitor_arg), device_args=tuple(ns.device_arg))
         print(f"run {run + 1}: final state {r['state']} ({r['reason']}); late periods {r['overruns']} of "
               f"{r['periods']}, incomplete CAN cycles {r['missed']}, telemetry replaced unsent {r['dropped']}")
         if r["refused"]:

@@ -1,7 +1,7 @@
 """MPC step time in closed loop: p50 / p99 / max over at least 10 000 solves, and the RTI call alone.
 
     python -m bench.mpc_timing [--solves 10000] [--scenario realistic] [--depth-mm 100] [--jobs 1]
-        [--replays 1] [--cold [MIB]] [--parts]
+        [--replays 1] [--cold [MIB]] [--idle MS] [--parts]
 
 Runs lockstep insertions (bench.lockstep: the device's loop, estimator and MPC against the emulated
 hardware) until enough MPC solves were timed. Each figure is the wall time of the controller's step
@@ -17,6 +17,10 @@ bench.mpc_timing --solves 300 --replays 300``, then ``perf report -i mpc.perf --
 streamed, or the MiB given: 4 empties L1 and L2 only), as the device runs it. ``--parts`` times
 parts of that call the same way, each compiled alone: the residuals and their condensed Jacobian,
 those with the Gauss-Newton products on top, one rollout (the rest is the QP).
+``--idle MS`` replays the call after the thread slept MS (50: the MPC's period), as the solver thread
+does between two solves, on at most ``IDLE_REPLAY_SOLVES`` of the recorded inputs; then the
+same with ``IDLE_SPIN_S`` spun after the sleep, which wakes the core without touching the call's
+code or data: what the spin takes back is the core's wake-up, what it leaves is the caches.
 Percentiles: protocol.stats (nearest rank).
 """
 
@@ -69,9 +73,20 @@ def _run(args: tuple[str, float, int]) -> tuple[list[float], list[dict[str, np.n
 COLD_EVICT_MIB = 64
 
 
-def _replay(states: list[dict[str, np.ndarray]], passes: int = 1, *, evict_mib: int = 0) -> list[float]:
+#: ``--idle`` replays this many of the recorded solves at most (evenly spread over them): each waits
+#: the idle time first, so 600 take 30 s per line at 50 ms
+IDLE_REPLAY_SOLVES = 600
+
+#: ``--idle``'s second line spins this long after each sleep, before the call (a spin of 0.3 ms took
+#: back little of the wake-up's cost on the AMD EPYC here, 1 ms most of it)
+IDLE_SPIN_S = 1e-3
+
+
+def _replay(states: list[dict[str, np.ndarray]], passes: int = 1, *, evict_mib: int = 0, idle_s: float = 0.0,
+            spin_s: float = 0.0) -> list[float]:
     """The compiled RTI call alone on each recorded input, once each per pass (``evict_mib``: that much
-    memory streamed through the caches before each call)."""
+    memory streamed through the caches before each call; ``idle_s``: the thread sleeps that long before
+    each call, then spins ``spin_s``)."""
     solver, _fn = make_solver(load_config())
     junk = np.zeros(evict_mib * 2**20 // 8) if evict_mib > 0 else None
     times = []
@@ -80,6 +95,11 @@ def _replay(states: list[dict[str, np.ndarray]], passes: int = 1, *, evict_mib: 
             solver.load(inputs)
             if junk is not None:
                 junk += 1.0
+            if idle_s > 0.0:
+                time.sleep(idle_s)
+                awake = time.perf_counter() + spin_s
+                while time.perf_counter() < awake:
+                    pass
             t0 = time.perf_counter()
             solver.run()
             times.append(time.perf_counter() - t0)
@@ -141,11 +161,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cold", type=int, nargs="?", const=COLD_EVICT_MIB, default=0, metavar="MIB",
                    help="also replay the RTI call with MIB (default 64) streamed through the caches before "
                         "each call (as in the device)")
+    p.add_argument("--idle", type=float, default=0.0, metavar="MS",
+                   help="also replay the RTI call with the thread asleep MS before each call (50: the MPC's "
+                        "period at its 20 Hz), then with 1 ms spun after the sleep")
     p.add_argument("--parts", action="store_true",
                    help="also time parts of the RTI call (the Jacobian, the Gauss-Newton products, a rollout)")
     ns = p.parse_args(argv)
     if ns.cold < 0:
         p.error("--cold takes the MiB to stream, 0 or more")
+    if not ns.idle >= 0.0:  # (NaN too)
+        p.error(f"--idle takes the milliseconds to sleep, 0 or more, not {ns.idle}")
+    idle_s = ns.idle / 1e3
     make_solver(load_config())  # compile (or load) once before timing
     times: list[float] = []
     states: list[dict[str, np.ndarray]] = []
@@ -167,6 +193,13 @@ def main(argv: list[str] | None = None) -> int:
     if ns.cold:
         print(f"  the same with {ns.cold} MiB streamed through the caches before each call: "
               f"{_pcts(_replay(states, ns.replays, evict_mib=ns.cold))}")
+    if idle_s > 0.0:
+        spread = states[::max(1, -(-len(states) // IDLE_REPLAY_SOLVES))]
+        asleep = _replay(spread, ns.replays, idle_s=idle_s)
+        print(f"  the same with the thread asleep {idle_s * 1e3:g} ms before each call: {_pcts(asleep)}")
+        woken = _replay(spread, ns.replays, idle_s=idle_s, spin_s=IDLE_SPIN_S)
+        print(f"  the same asleep {idle_s * 1e3:g} ms, then {IDLE_SPIN_S * 1e3:g} ms spun before each call: "
+              f"{_pcts(woken)}")
     if ns.parts:
         for name, part in _parts(states, ns.replays).items():
             print(f"  part of it, {name}: {_pcts(part)}")
