@@ -143,6 +143,7 @@ class NeedleEstimator:
         self._t_prev: float | None = None
         self._tick = 0
         self._last_fix_s = -math.inf
+        self._refused: tuple[int, str] | None = None  # (period, why) of the last fix refused on its stamp
         self._start_watch(cfg.registration_watch_from_depth_m)
         self.registration_moved_m = 0.0  # how far the hole's estimate had moved when the watch tripped (0: not)
         self._end_row()
@@ -167,7 +168,21 @@ class NeedleEstimator:
         both from another thread: each is one attribute read)."""
         return self._last_fix_s > -math.inf
 
+    def refused_within(self, periods: int) -> str | None:
+        """Why the last tracker fix refused on its time stamp (:meth:`on_imaging_refused`) was, if that
+        was at most ``periods`` periods ago in this track; else None. Safe from another thread."""
+        refused, tick = self._refused, self._tick
+        if refused is None or not 0 <= tick - refused[0] <= periods:
+            return None
+        return refused[1]
+
     # --- inputs ---------------------------------------------------------------------------------
+
+    def on_imaging_refused(self, why: str) -> None:
+        """A tracker fix refused before the filter on its time stamp (captured too long ago, or stamped
+        ahead of this clock), ``why`` naming which: the start interlock reports it, not a silent tracker.
+        Called from a Zenoh thread: one attribute written."""
+        self._refused = (self._tick, why)
 
     def on_imaging(self, x_m: float, y_m: float, z_m: float, imaged_at_s: float, *,
                    quality: float | None = None) -> None:

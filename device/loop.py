@@ -156,7 +156,8 @@ class ControlLoop:
         """Why the tip would be steered blind, or None (or ``safety.start_requires_imaging`` is off): the
         last period's estimate fused no tracker fix within ``estimator.max_imaging_gap_s``. The tracker is
         silent, or every fix it sent disagreed with the model and was gated (a moved registration holds the
-        device too; it is not a start either), or the filter was reset for a new needle (at the skin, back
+        device too; it is not a start either), or was refused on its time stamp (an imager's clock out of
+        step looks like a silent tracker otherwise), or the filter was reset for a new needle (at the skin, back
         in IDLE) a moment ago and the tracker's next fix is not in yet. Reads the last estimate and the
         estimator's counters: safe from any thread."""
         if not self._cfg.safety.start_requires_imaging:
@@ -171,6 +172,10 @@ class ControlLoop:
         if gated:
             return (f"no tracker fix fused in the last {gap_s:g} s: {gated} in a row disagreed with the model "
                     "and were gated")
+        refused = est.refused_within(round(gap_s / self._period_s))
+        if refused is not None:
+            return (f"no tracker fix fused in the last {gap_s:g} s: its fixes are refused on their time stamps, "
+                    f"the last {refused} (is the imager's clock in step with the robot's?)")
         if not est.fused_since_reset and est.periods_since_reset * self._period_s <= gap_s:
             return "waiting for the tracker's first fix since the needle-state filter's reset (a new needle)"
         return f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"

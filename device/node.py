@@ -169,11 +169,16 @@ class DeviceNode:
             self.decoder.count_reject(self._imaging_key, "robot_id", f"fix for {msg.robot_id}")
             return
         age_s = (time.time_ns() - msg.captured_t_ns) / 1e9
-        if age_s > self._imaging_max_age_s:  # counted and published with the other rejects
-            self.decoder.count_reject(self._imaging_key, "stale", f"fix captured {age_s:.3f} s ago")
+        # counted and published with the other rejects; the start interlock names the last (loop.py)
+        if age_s > self._imaging_max_age_s:
+            why = f"fix captured {age_s:.3f} s ago, more than zenoh.imaging_max_age_s {self._imaging_max_age_s:g}"
+            self.decoder.count_reject(self._imaging_key, "stale", why)
+            self._estimator.on_imaging_refused(why)
             return
         if age_s < -self._imaging_max_future_s:
-            self.decoder.count_reject(self._imaging_key, "future", f"fix stamped {-age_s:.3f} s ahead of this clock")
+            why = f"fix stamped {-age_s:.3f} s ahead of this clock"
+            self.decoder.count_reject(self._imaging_key, "future", why)
+            self._estimator.on_imaging_refused(why)
             return
         p = msg.position_m
         self._estimator.on_imaging(p.x, p.y, p.z, time.monotonic() - max(0.0, age_s), quality=msg.quality)

@@ -147,8 +147,9 @@ def test_a_silent_tracker_refuses_the_start_until_its_fixes_are_fused(procs: Pro
                                                                       tmp_path: Path) -> None:
     """The interlock's imaging part across the real processes. With the sim's tracker off the device still
     comes up (its warm-up judges its timing only), and an arm is refused naming the tracker, on the ack and
-    on the state key: the tip would be steered on the model alone. Once an imager publishes fixes where the
-    tip is, they are fused and the arm is accepted."""
+    on the state key: the tip would be steered on the model alone. An imager whose clock runs ahead has its
+    fixes refused, and the refusal names their stamps, not a silent tracker. Once an imager publishes fixes
+    where the tip is, on the robot's time, they are fused and the arm is accepted."""
     session, endpoint = router
     scenario = tmp_path / "no-tracker.toml"
     scenario.write_text("[imaging]\nrate_hz = 0\n")
@@ -173,18 +174,29 @@ def test_a_silent_tracker_refuses_the_start_until_its_fixes_are_fused(procs: Pro
         wait_for(lambda: bool(states.samples) and states.last.not_ready == silent.split(": ", 1)[1], 2,
                  "the state key naming the silent tracker")
 
-        def image() -> None:  # 20 Hz, where the device's own estimate puts the tip (at the skin)
+        def image(clock_ahead_ns: int) -> None:  # 20 Hz, where the device's own estimate puts the tip (at the skin)
             pub = session.declare_publisher(keys.topic_key("r1", keys.Topic.IMAGING))
             seq = 0
             while not stop.wait(0.05):
                 if tips:
-                    tip, now = tips[-1].pose.position, time.time_ns()
+                    tip, now = tips[-1].pose.position, time.time_ns() + clock_ahead_ns
                     pub.put(codec.encode(ImagingTip(robot_id="r1", seq=seq, t_ns=now, captured_t_ns=now - 50_000_000,
                                                     position_m=Vector3(x=tip.x, y=tip.y, z=tip.z))))
                     seq += 1
             pub.undeclare()
 
-        imager = threading.Thread(target=image, daemon=True)
+        # an imager whose clock runs 1 s ahead of the robot's: its fixes are refused, and the refusal says why
+        imager = threading.Thread(target=image, args=(1_000_000_000,), daemon=True)
+        imager.start()
+        wait_for(lambda: "ahead of this clock" in (states.last.not_ready or ""), 5,
+                 "the state key naming the fixes refused on their stamps")
+        skewed = op.send("r1", CommandKind.ARM)
+        assert skewed.not_ready and "s ahead of this clock (is the imager's clock in step" in skewed.ack.detail, \
+            skewed.describe()  # type: ignore[union-attr]
+        stop.set()
+        imager.join()
+        stop.clear()
+        imager = threading.Thread(target=image, args=(0,), daemon=True)
         imager.start()
         armed = op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S)
         assert armed.ok, armed.describe()

@@ -411,8 +411,9 @@ def _tick_the_interlock_window(rig: LockstepRig) -> None:
 
 def test_the_interlock_refuses_a_start_with_the_tracker_silent_or_gated_and_the_warm_up_does_not_wait_for_it() -> None:
     """Without a fused tracker fix in ``estimator.max_imaging_gap_s`` the tip would be steered on the model
-    alone: readiness names a silent tracker, one whose fixes all disagree (gated), and a filter just reset
-    for a new needle that waits for its first fix; the warm-up judges the loop's timing only (a station
+    alone: readiness names a silent tracker, one whose fixes all disagree (gated), one whose fixes were
+    refused on their time stamps (a clock out of step), and a filter just reset for a new needle that
+    waits for its first fix; the warm-up judges the loop's timing only (a station
     may see the device while its imaging starts); a robot without a tracker turns the check off
     (``safety.start_requires_imaging``)."""
     from bench.lockstep import LockstepRig
@@ -440,7 +441,21 @@ def test_the_interlock_refuses_a_start_with_the_tracker_silent_or_gated_and_the_
         assert first is not None and first == loop.timing_readiness()
         _tick_the_interlock_window(blind)
         assert loop.timing_readiness() is None
-        assert loop.readiness() == f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"
+        silent = f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"
+        assert loop.readiness() == silent
+        blind.estimator.on_imaging_refused("fix stamped 1.000 s ahead of this clock")  # as the node refuses one
+        loop.tick()
+        assert loop.readiness() == (f"no tracker fix fused in the last {gap_s:g} s: its fixes are refused on their "
+                                    "time stamps, the last fix stamped 1.000 s ahead of this clock (is the "
+                                    "imager's clock in step with the robot's?)")
+        for _ in range(round(gap_s / blind.config.loop.period_s) + 1):  # no refusal in the gap: silent again
+            loop.tick()
+        assert loop.readiness() == silent
+        blind.estimator.on_imaging_refused("fix captured 0.700 s ago")
+        blind.estimator.reset()  # a new needle: the old track's refusals are not this one's
+        loop.tick()
+        assert "refused" not in (loop.readiness() or "")
+        _tick_the_interlock_window(blind)
         needed = math.ceil(blind.config.loop.warmup_s / blind.config.loop.period_s)
         loop.counters.on_time_streak = needed
         assert loop.wait_warm(threading.Event())  # warm: the loop keeps time, whatever the tracker
