@@ -191,8 +191,8 @@ def test_a_silent_tracker_refuses_the_start_until_its_fixes_are_fused(procs: Pro
         wait_for(lambda: "ahead of this clock" in (states.last.not_ready or ""), 5,
                  "the state key naming the fixes refused on their stamps")
         skewed = op.send("r1", CommandKind.ARM)
-        assert skewed.not_ready and "s ahead of this clock (is the imager's clock in step" in skewed.ack.detail, \
-            skewed.describe()  # type: ignore[union-attr]
+        assert skewed.not_ready and skewed.ack is not None, skewed.describe()
+        assert "s ahead of this clock (is the imager's clock in step" in skewed.ack.detail, skewed.describe()
         stop.set()
         imager.join()
         stop.clear()
