@@ -7,7 +7,9 @@ process a test starts is stopped (SIGINT, then kill) when the test ends, whateve
 from __future__ import annotations
 
 import os
+import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,20 +65,64 @@ HOLD_AFTER_STATION_GONE_MS = 250.0
 STEAL_RETRY_SHARE = 0.02
 STEAL_ATTEMPTS = 3
 QUIET_WAIT_S = 10.0
+#: A burst counts too: a run that missed a deadline while the host stole at least STEAL_BURST_S (both
+#: vCPUs summed) within some STEAL_BURST_WINDOW_S of it is run again, whatever the share over the whole
+#: run. The stack's CAN watchdog is 10 periods (96 ms): one CI run's demo faulted on CAN_TIMEOUT after
+#: its target, the sim's hub "runnable waiting for a CPU 100.0 ms" while the host stole 100 ms, which
+#: was 0.3 % of the attempt's vCPU time. Idle, this host steals about 1 ms in such a window.
+STEAL_BURST_S = 0.05
+STEAL_BURST_WINDOW_S = 0.25
+_STEAL_SAMPLE_S = 0.01  # /proc/stat's steal moves in ticks of 10 ms
 
 
 @dataclass(frozen=True)
 class Attempt(Generic[T]):
-    """One run of :func:`unless_stolen`: its result (None if it raised), what it raised, and the share
-    of the vCPUs the host stole over it."""
+    """One run of :func:`unless_stolen`: its result (None if it raised), what it raised, the share of the
+    vCPUs the host stole over it, and the most it stole within any ``STEAL_BURST_WINDOW_S``."""
 
     result: T | None
     steal_share: float
     error: BaseException | None = None
+    steal_burst_s: float = 0.0
+
+    @property
+    def stolen(self) -> bool:
+        """Whether the host took enough to explain a missed deadline: over the run, or in one burst."""
+        return self.steal_share > STEAL_RETRY_SHARE or self.steal_burst_s >= STEAL_BURST_S
 
     def __str__(self) -> str:
         outcome = f"raised {self.error!r}" if self.error is not None else repr(self.result)
-        return f"{outcome} at {self.steal_share:.1%} steal"
+        return (f"{outcome} at {self.steal_share:.1%} steal, at most {self.steal_burst_s * 1e3:.0f} ms in "
+                f"{STEAL_BURST_WINDOW_S:g} s")
+
+
+class _StealBursts:
+    """The most steal (both vCPUs summed) within any ``STEAL_BURST_WINDOW_S`` while it runs, sampled
+    every 10 ms on a thread of its own."""
+
+    def __init__(self) -> None:
+        self.max_s = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="steal-bursts", daemon=True)
+
+    def __enter__(self) -> _StealBursts:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        window: deque[tuple[float, float]] = deque()
+        while True:
+            now, steal = time.monotonic(), host_steal_s()
+            window.append((now, steal))
+            while now - window[0][0] > STEAL_BURST_WINDOW_S:
+                window.popleft()
+            self.max_s = max(self.max_s, steal - window[0][1])
+            if self._stop.wait(_STEAL_SAMPLE_S):
+                return
 
 
 def _wait_for_a_quiet_host(max_wait_s: float) -> None:
@@ -92,7 +138,8 @@ def _wait_for_a_quiet_host(max_wait_s: float) -> None:
 def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool],
                   missed_a_deadline: Callable[[T], bool]) -> tuple[T, list[Attempt[T]]]:
     """``run(attempt)`` until ``ok(result)``, or a run failed otherwise than by a missed deadline, or
-    with at most ``STEAL_RETRY_SHARE`` of the vCPUs stolen over it: the last result, and every attempt
+    with at most ``STEAL_RETRY_SHARE`` of the vCPUs stolen over it and no burst of ``STEAL_BURST_S``
+    (:attr:`Attempt.stolen`): the last result, and every attempt
     (for the test's message); a failure's error is raised again with every attempt named. Only a
     deadline the host can make the device miss is retried: a result ``missed_a_deadline`` says so of
     (late periods, a watchdog's FAULT: ``bench.stack.is_deadline_fault``), or a wait that timed out (a
@@ -106,20 +153,22 @@ def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool],
         steal0, t0 = host_steal_s(), time.monotonic()
         result: T | None = None
         error: AssertionError | TimeoutError | None = None
-        try:
-            result = run(k)
-        except (AssertionError, TimeoutError) as exc:
-            error = exc
-        steal = steal_share(host_steal_s() - steal0, time.monotonic() - t0)
-        attempts.append(Attempt(result, steal, error))
+        with _StealBursts() as bursts:
+            try:
+                result = run(k)
+            except (AssertionError, TimeoutError) as exc:
+                error = exc
+        attempt = Attempt(result, steal_share(host_steal_s() - steal0, time.monotonic() - t0), error, bursts.max_s)
+        attempts.append(attempt)
         passed = error is None and ok(result)  # type: ignore[arg-type]
         deadline = isinstance(error, TimeoutError) or (error is None and missed_a_deadline(result))  # type: ignore[arg-type]
-        if passed or not deadline or steal <= STEAL_RETRY_SHARE:
+        if passed or not deadline or not attempt.stolen:
             if error is not None:
                 raise type(error)(f"{error} (attempts: {'; '.join(map(str, attempts))})") from error
             return result, attempts  # type: ignore[return-value]
-    pytest.xfail(f"no verdict: the host stole more than {STEAL_RETRY_SHARE:.0%} of the vCPUs in each of "
-                 f"{STEAL_ATTEMPTS} attempts that missed a deadline: {'; '.join(map(str, attempts))}")
+    pytest.xfail(f"no verdict: the host stole more than {STEAL_RETRY_SHARE:.0%} of the vCPUs, or "
+                 f"{STEAL_BURST_S * 1e3:.0f} ms in {STEAL_BURST_WINDOW_S:g} s, in each of {STEAL_ATTEMPTS} attempts "
+                 f"that missed a deadline: {'; '.join(map(str, attempts))}")
 
 
 @pytest.fixture(scope="session", autouse=True)

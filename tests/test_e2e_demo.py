@@ -45,7 +45,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.Completed
                                 stdin=subprocess.DEVNULL, check=False)
         return result, out, endpoint
 
-    ran, attempts = unless_stolen(once, lambda r: r[0].returncode == 0,
+    ran, attempts = unless_stolen(once, lambda r: r[0].returncode == 0 and "FAULT" not in r[0].stdout,
                                   lambda r: faulted_on_a_deadline(r[1] / "device.log"))
     # shown with a failing test's report (its captured set-up output)
     print("demo attempts: " + "; ".join(f"exit {a.result[0].returncode} at {a.steal_share:.1%} steal"

@@ -760,6 +760,29 @@ def test_a_stack_run_is_repeated_only_while_the_host_steals_from_it(monkeypatch:
     assert all(a.steal_share > conftest.STEAL_RETRY_SHARE for a in attempts) == (stolen_s > 0)
 
 
+@pytest.mark.parametrize(("burst_s", "runs"), [(0.06, 2), (0.03, 1)])
+def test_a_burst_of_steal_makes_a_run_that_missed_a_deadline_run_again_however_small_its_share(
+        monkeypatch: pytest.MonkeyPatch, burst_s: float, runs: int) -> None:
+    """A burst the stack's 96 ms CAN watchdog cannot ride out is stolen from the run, even when the run's
+    average share is far below ``STEAL_RETRY_SHARE``: run again. A smaller one is not."""
+    steal = [0.0]
+
+    def run(k: int) -> bool:
+        time.sleep(1.0)
+        if k == 0:
+            steal[0] += burst_s  # at once: within one sampling of the window
+        time.sleep(1.0)
+        return k > 0
+
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: steal[0])
+    monkeypatch.setattr(conftest, "QUIET_WAIT_S", 0.0)
+    last, attempts = conftest.unless_stolen(run, lambda ok: ok, lambda ok: True)
+    assert len(attempts) == runs and last is (runs > 1)
+    first = attempts[0]
+    assert first.steal_share < conftest.STEAL_RETRY_SHARE and first.steal_burst_s == pytest.approx(burst_s)
+    assert first.stolen == (burst_s >= conftest.STEAL_BURST_S)
+
+
 @pytest.mark.parametrize("raises", [False, True])
 def test_a_stack_stolen_from_in_every_attempt_has_no_verdict_and_says_so(monkeypatch: pytest.MonkeyPatch,
                                                                           raises: bool) -> None:
@@ -788,7 +811,7 @@ def test_a_stack_run_that_raised_with_nothing_stolen_fails_at_once_naming_the_at
         raise TimeoutError("timed out waiting for ARMED")
 
     monkeypatch.setattr(conftest, "host_steal_s", lambda: 0.0)
-    with pytest.raises(TimeoutError, match=r"ARMED \(attempts: raised .* at 0.0% steal\)"):
+    with pytest.raises(TimeoutError, match=r"ARMED \(attempts: raised .* at 0.0% steal, at most 0 ms in 0.25 s\)"):
         conftest.unless_stolen(run, lambda ok: ok, lambda ok: True)
     assert ran == [0]
 
