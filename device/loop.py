@@ -77,6 +77,8 @@ class ControlLoop:
         self._clock = clock
         self._cfg = config
         self._period_s = config.loop.period_s
+        # the start interlock's imaging gap (estimator.max_imaging_gap_s) in periods, as the estimator counts
+        self._imaging_gap_periods = round(config.estimator.max_imaging_gap_s / self._period_s)
         self._master = master
         self._sup = supervisor
         self._controller = controller
@@ -172,11 +174,11 @@ class ControlLoop:
         if gated:
             return (f"no tracker fix fused in the last {gap_s:g} s: {gated} in a row disagreed with the model "
                     "and were gated")
-        refused = est.refused_within(round(gap_s / self._period_s))
+        refused = est.refused_within(self._imaging_gap_periods)
         if refused is not None:
             return (f"no tracker fix fused in the last {gap_s:g} s: its fixes are refused on their time stamps, "
                     f"the last {refused} (is the imager's clock in step with the robot's?)")
-        if not est.fused_since_reset and est.periods_since_reset * self._period_s <= gap_s:
+        if not est.fused_since_reset and est.periods_since_reset <= self._imaging_gap_periods:
             return "waiting for the tracker's first fix since the needle-state filter's reset (a new needle)"
         return f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"
 

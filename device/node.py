@@ -169,16 +169,15 @@ class DeviceNode:
             self.decoder.count_reject(self._imaging_key, "robot_id", f"fix for {msg.robot_id}")
             return
         age_s = (time.time_ns() - msg.captured_t_ns) / 1e9
-        # counted and published with the other rejects; the start interlock names the last (loop.py)
+        refusal = None
         if age_s > self._imaging_max_age_s:
-            why = f"fix captured {age_s:.3f} s ago, more than zenoh.imaging_max_age_s {self._imaging_max_age_s:g}"
-            self.decoder.count_reject(self._imaging_key, "stale", why)
-            self._estimator.on_imaging_refused(why)
-            return
-        if age_s < -self._imaging_max_future_s:
-            why = f"fix stamped {-age_s:.3f} s ahead of this clock"
-            self.decoder.count_reject(self._imaging_key, "future", why)
-            self._estimator.on_imaging_refused(why)
+            refusal = "stale", f"fix captured {age_s:.3f} s ago, more than zenoh.imaging_max_age_s " \
+                f"{self._imaging_max_age_s:g}"
+        elif age_s < -self._imaging_max_future_s:
+            refusal = "future", f"fix stamped {-age_s:.3f} s ahead of this clock"
+        if refusal is not None:  # counted and published with the other rejects; the start interlock names it
+            self.decoder.count_reject(self._imaging_key, *refusal)
+            self._estimator.on_imaging_refused(refusal[1])
             return
         p = msg.position_m
         self._estimator.on_imaging(p.x, p.y, p.z, time.monotonic() - max(0.0, age_s), quality=msg.quality)
