@@ -7,6 +7,7 @@ process a test starts is stopped (SIGINT, then kill) when the test ends, whateve
 from __future__ import annotations
 
 import os
+import subprocess
 import threading
 import time
 from collections import deque
@@ -123,6 +124,12 @@ class _StealBursts:
             self.max_s = max(self.max_s, steal - window[0][1])
             if self._stop.wait(_STEAL_SAMPLE_S):
                 return
+
+
+def demo_passed(result: subprocess.CompletedProcess[str]) -> bool:
+    """Whether a ``pin-sim demo`` run passed: it exited 0 and its device never faulted (the demo exits 0
+    when the insertion reached its target, even if the device faulted after it)."""
+    return result.returncode == 0 and "FAULT" not in result.stdout
 
 
 def _wait_for_a_quiet_host(max_wait_s: float) -> None:

@@ -22,7 +22,16 @@ from bench.stack import (
     SIM_STACK_PERIOD_MS,  # the demo's default period too (sim/cli.py)
     faulted_on_a_deadline,
 )
-from tests.conftest import command, free_port, processes_with, read_rrd, rrd_table, unless_stolen, zenoh_config
+from tests.conftest import (
+    command,
+    demo_passed,
+    free_port,
+    processes_with,
+    read_rrd,
+    rrd_table,
+    unless_stolen,
+    zenoh_config,
+)
 from tests.peers import CHROMIUM_ARGS, chromium, foxglove_schemas
 
 KEYS = {f"pin/r1/{t}" for t in ("tip_pose", "wrench", "heading", "state", "controller", "events", "imaging",
@@ -45,7 +54,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.Completed
                                 stdin=subprocess.DEVNULL, check=False)
         return result, out, endpoint
 
-    ran, attempts = unless_stolen(once, lambda r: r[0].returncode == 0 and "FAULT" not in r[0].stdout,
+    ran, attempts = unless_stolen(once, lambda r: demo_passed(r[0]),
                                   lambda r: faulted_on_a_deadline(r[1] / "device.log"))
     # shown with a failing test's report (its captured set-up output)
     print("demo attempts: " + "; ".join(f"exit {a.result[0].returncode} at {a.steal_share:.1%} steal"

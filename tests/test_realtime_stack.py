@@ -25,7 +25,7 @@ from bench.stack import (
 )
 from monitor.operator import Operator
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
-from tests.conftest import READY_WAIT_S, unless_stolen
+from tests.conftest import READY_WAIT_S, demo_passed, unless_stolen
 
 #: At most this share of periods may end late in an insertion (measured: bench.loop_phases).
 MAX_LATE_SHARE = 0.01
@@ -48,7 +48,7 @@ def test_the_demo_completes_while_another_process_burns_a_core(tmp_path: Path) -
     # a demo that faulted on a deadline while the host stole from it is run again (tests/conftest.py);
     # the pass rate is bench.demo_runs'
     (r, out), attempts = unless_stolen(lambda k: _demo_under_a_burner(tmp_path / f"attempt-{k + 1}"),
-                                       lambda ro: ro[0].returncode == 0 and "FAULT" not in ro[0].stdout,
+                                       lambda ro: demo_passed(ro[0]),
                                        lambda ro: faulted_on_a_deadline(ro[1] / "device.log"))
     device_log = (out / "device.log").read_text(errors="replace") if (out / "device.log").exists() else ""
     seen = "; ".join(f"exit {a.result[0].returncode} at {a.steal_share:.1%} steal" if a.result is not None else str(a)
