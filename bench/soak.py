@@ -55,7 +55,7 @@ from bench.stack import (
     wait_for,
     zenoh_config,
 )
-from monitor.operator import CommandResult, Operator
+from monitor.operator import CommandResult, Operator, send_when_ready
 from protocol import codec, keys
 from protocol.messages import CommandKind, ControllerStatus, DeviceState, DeviceStatus, SimTruth
 from protocol.runtime import host_steal_s, steal_share
@@ -178,12 +178,12 @@ def _send(op: Operator, kind: CommandKind, **kwargs: float) -> None:
 
 
 def arm_when_ready(op: Operator, wait_s: float = ARM_WAIT_S) -> tuple[str, ...]:
-    """Arm as an operator does (``Operator.send_ready``): while the device says it is not
+    """Arm as an operator does (``monitor.operator.send_when_ready``): while the device says it is not
     ready (its start interlock), again, for up to ``wait_s``; any other refusal, or still not ready
     then, is the cycle's end. Returns the device's answer to each arm refused as not ready before one
     was accepted."""
     refusals: list[CommandResult] = []
-    started(op.send_ready("r1", CommandKind.ARM, wait_ready_s=wait_s, on_refused=refusals.append))
+    started(send_when_ready(lambda: op.send("r1", CommandKind.ARM), wait_s, on_refused=refusals.append))
     return tuple(r.ack.detail if r.ack is not None else r.error for r in refusals)
 
 
