@@ -17,6 +17,8 @@ robot's imager), the embedded router listens on ``tls/127.0.0.1:PORT`` with the 
 of ``DIR/pki/router.json5``, every process connects with its own ``--zenoh-config`` file, and the
 device requires mutual TLS. Ctrl-C at any moment stops all
 three (each handles SIGINT itself; the demo forwards it too) and still leaves a readable recording.
+The demo exits 0 only when the insertion reached its target, every process ended cleanly and the
+recording, read back, shows no fault of the device: one after the target fails the demo too.
 Each process's log is in DIR/<name>.log.
 """
 
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 import signal
 import socket
@@ -36,6 +39,7 @@ from pathlib import Path
 from typing import IO
 
 from protocol import keys, transport
+from sim.errors import DemoError
 
 ROBOT_ID = "r1"
 #: The device's CAN watchdog against these emulated drives, in periods (the robot's: 3,
@@ -48,10 +52,8 @@ ROBOT_ID = "r1"
 DEVICE_MISSED_CYCLES = 10
 #: The throwaway site of ``--secure``: its station (which records and commands) and its observer.
 SECURE_STATION = "demo"
-
-
-class DemoError(Exception):
-    """A step of the demo failed; the message says which and where its log is."""
+#: a recorded state change into FAULT, as ``pin-monitor info`` prints the device's events
+_INTO_FAULT = re.compile(r"\] state_change: (\w+ -> FAULT: .*)$")
 
 
 def _command(name: str) -> list[str]:
@@ -155,6 +157,28 @@ class _Stack:
         for log in self._logs.values():
             log.close()
         return codes
+
+
+def faults_in(summary: dict[str, object]) -> list[str]:
+    """The device's state changes into FAULT in a ``pin-monitor info --json`` summary (its recorded events,
+    each ``<time> [<robot>] state_change: <from> -> FAULT: <reason>``), as ``<from> -> FAULT: <reason>``."""
+    events = summary.get("events")
+    if not isinstance(events, list):
+        raise DemoError("pin-monitor info --json gave no list of events")
+    return [m.group(1) for e in events if isinstance(e, str) and (m := _INTO_FAULT.search(e))]
+
+
+def _device_faults(mcap_path: Path) -> list[str]:
+    """Every fault of the device in the session's recording (read back by ``pin-monitor info``, which the
+    demo runs as a command: the sim does not import the monitor)."""
+    info = subprocess.run([*_command("pin-monitor"), "info", str(mcap_path), "--json"], capture_output=True,
+                          text=True, check=False)
+    if info.returncode != 0:
+        return [f"the recording could not be read back: {info.stderr.strip()}"]
+    try:
+        return faults_in(json.loads(info.stdout))
+    except (ValueError, DemoError) as exc:
+        return [f"the recording's summary could not be read: {exc}"]
 
 
 def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
@@ -277,6 +301,11 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
                               capture_output=True, text=True, check=False)
         print(info.stdout.rstrip() or info.stderr.rstrip(), flush=True)
         if info.returncode != 0:
+            code = code or 1
+        faults = _device_faults(mcap_path)
+        if faults:  # the insertion may have reached its target first: a device that faulted still fails
+            print(f"pin-sim demo: the device faulted during the session: {'; '.join(faults)}; logs in {out}",
+                  file=sys.stderr)
             code = code or 1
         report = subprocess.run([*_command("pin-monitor"), "report", str(mcap_path)], capture_output=True, text=True,
                                 check=False)

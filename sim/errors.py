@@ -2,7 +2,8 @@
 
     SimError
      ├── ScenarioError      a scenario or sim option that is out of range
-     └── HubError           the CAN hub could not start (port in use, bad address)
+     ├── HubError           the CAN hub could not start (port in use, bad address)
+     └── DemoError          a step of ``pin-sim demo`` failed (the message says which, and where its log is)
 """
 
 from __future__ import annotations
@@ -18,3 +19,7 @@ class ScenarioError(SimError):
 
 class HubError(SimError):
     """The socketcand CAN hub could not be started."""
+
+
+class DemoError(SimError):
+    """A step of the demo failed; the message says which and where its log is."""

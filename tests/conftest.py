@@ -127,8 +127,8 @@ class _StealBursts:
 
 
 def demo_passed(result: subprocess.CompletedProcess[str]) -> bool:
-    """Whether a ``pin-sim demo`` run passed: it exited 0 and its device never faulted (the demo exits 0
-    when the insertion reached its target, even if the device faulted after it)."""
+    """Whether a ``pin-sim demo`` run passed: it exited 0, which it does only when its device never
+    faulted (after the target either), and its summary shows no FAULT."""
     return result.returncode == 0 and "FAULT" not in result.stdout
 
 

@@ -22,6 +22,7 @@ from bench.stack import (
     SIM_STACK_PERIOD_MS,  # the demo's default period too (sim/cli.py)
     faulted_on_a_deadline,
 )
+from sim.demo import faults_in
 from tests.conftest import (
     command,
     demo_passed,
@@ -74,6 +75,23 @@ def test_demo_exits_zero_and_prints_the_summary(demo) -> None:  # noqa: ANN001
     assert str(out) in result.stdout
     assert f"report: {out / 'session.html'}" in result.stdout and (out / "session.html").stat().st_size > 50_000
     assert processes_with(endpoint) == [], "a demo process was left running"
+
+
+def test_the_demo_judges_its_device_by_the_faults_in_the_recording(demo) -> None:  # noqa: ANN001
+    """The demo reads its own recording back (``pin-monitor info --json``) and fails on any state change
+    of the device into FAULT, also one after the target: this run's has none, and one added to its
+    events in the format the station records is found, while an alarm that names FAULT is not one."""
+    _result, out, _ = demo
+    info = subprocess.run([*command("pin-monitor"), "info", str(out / "session.mcap"), "--json"],
+                          capture_output=True, text=True, timeout=60, check=True)
+    summary = json.loads(info.stdout)
+    assert any("state_change: INSERTING -> TARGET_REACHED" in e for e in summary["events"])
+    assert faults_in(summary) == []
+    last = float(summary["events"][-1].split(" ", 1)[0])
+    late = [f"{last + 0.5:.3f} [r1] alarm: device r1 LOST (a FAULT may follow)",
+            f"{last + 0.6:.3f} [r1] state_change: TARGET_REACHED -> FAULT: no PDO 0x181 for 10 periods"]
+    assert faults_in(dict(summary, events=summary["events"] + late)) == [
+        "TARGET_REACHED -> FAULT: no PDO 0x181 for 10 periods"]
 
 
 def _read(path: Path) -> tuple[dict, dict[str, list], dict[str, dict[str, str]]]:
