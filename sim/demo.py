@@ -53,7 +53,7 @@ DEVICE_MISSED_CYCLES = 10
 #: The throwaway site of ``--secure``: its station (which records and commands) and its observer.
 SECURE_STATION = "demo"
 #: a recorded state change into FAULT, as ``pin-monitor info`` prints the device's events
-_INTO_FAULT = re.compile(r"\] state_change: (\w+ -> FAULT: .*)$")
+_INTO_FAULT = re.compile(r"\[(?P<robot>[^\]]+)\] state_change: (?P<change>\w+ -> FAULT: .*)$")
 
 
 def _command(name: str) -> list[str]:
@@ -159,13 +159,19 @@ class _Stack:
         return codes
 
 
-def faults_in(summary: dict[str, object]) -> list[str]:
-    """The device's state changes into FAULT in a ``pin-monitor info --json`` summary (its recorded events,
-    each ``<time> [<robot>] state_change: <from> -> FAULT: <reason>``), as ``<from> -> FAULT: <reason>``."""
-    events = summary.get("events")
-    if not isinstance(events, list):
-        raise DemoError("pin-monitor info --json gave no list of events")
-    return [m.group(1) for e in events if isinstance(e, str) and (m := _INTO_FAULT.search(e))]
+def faults_in(summary: dict[str, object], robot_id: str = ROBOT_ID) -> list[str]:
+    """The device's faults in a ``pin-monitor info --json`` summary, from both of what it recorded: its
+    events' state changes into FAULT (each ``<time> [<robot>] state_change: <from> -> FAULT: <reason>``),
+    as ``<from> -> FAULT: <reason>``, and the states its state key went through (a FAULT there that no
+    event names is one too)."""
+    events, visited = summary.get("events"), summary.get("states_visited")
+    if not isinstance(events, list) or not isinstance(visited, dict):
+        raise DemoError("pin-monitor info --json gave no list of events or no states visited")
+    faults = [m["change"] for e in events
+              if isinstance(e, str) and (m := _INTO_FAULT.search(e)) is not None and m["robot"] == robot_id]
+    if not faults and "FAULT" in (visited.get(robot_id) or ()):
+        faults = ["FAULT on the device's state key (no event names it)"]
+    return faults
 
 
 def _device_faults(mcap_path: Path) -> list[str]:

@@ -9,6 +9,7 @@ import math
 import os
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -21,7 +22,9 @@ from mcap.reader import make_reader
 from bench.stack import (
     SIM_STACK_PERIOD_MS,  # the demo's default period too (sim/cli.py)
     faulted_on_a_deadline,
+    inject,
 )
+from protocol import can_frames as cf
 from sim.demo import faults_in
 from tests.conftest import (
     command,
@@ -78,20 +81,26 @@ def test_demo_exits_zero_and_prints_the_summary(demo) -> None:  # noqa: ANN001
 
 
 def test_the_demo_judges_its_device_by_the_faults_in_the_recording(demo) -> None:  # noqa: ANN001
-    """The demo reads its own recording back (``pin-monitor info --json``) and fails on any state change
-    of the device into FAULT, also one after the target: this run's has none, and one added to its
-    events in the format the station records is found, while an alarm that names FAULT is not one."""
+    """The demo reads its own recording back (``pin-monitor info --json``) and fails on any fault of the
+    device, also one after the target: this run's has none. A state change into FAULT added to its events
+    in the format the station records is found, and so is a FAULT on the state key that no event names;
+    an alarm that names FAULT is not one, nor is another robot's fault."""
     _result, out, _ = demo
     info = subprocess.run([*command("pin-monitor"), "info", str(out / "session.mcap"), "--json"],
                           capture_output=True, text=True, timeout=60, check=True)
     summary = json.loads(info.stdout)
     assert any("state_change: INSERTING -> TARGET_REACHED" in e for e in summary["events"])
+    assert "FAULT" not in summary["states_visited"]["r1"]
     assert faults_in(summary) == []
     last = float(summary["events"][-1].split(" ", 1)[0])
-    late = [f"{last + 0.5:.3f} [r1] alarm: device r1 LOST (a FAULT may follow)",
-            f"{last + 0.6:.3f} [r1] state_change: TARGET_REACHED -> FAULT: no PDO 0x181 for 10 periods"]
-    assert faults_in(dict(summary, events=summary["events"] + late)) == [
+    noise = [f"{last + 0.5:.3f} [r1] alarm: device r1 LOST (a FAULT may follow)",
+             f"{last + 0.55:.3f} [r2] state_change: INSERTING -> FAULT: tip 2.10 mm off the line"]
+    assert faults_in(dict(summary, events=summary["events"] + noise)) == []
+    fault = f"{last + 0.6:.3f} [r1] state_change: TARGET_REACHED -> FAULT: no PDO 0x181 for 10 periods"
+    assert faults_in(dict(summary, events=summary["events"] + noise + [fault])) == [
         "TARGET_REACHED -> FAULT: no PDO 0x181 for 10 periods"]
+    on_state_key = dict(summary, states_visited={"r1": [*summary["states_visited"]["r1"], "FAULT"]})
+    assert faults_in(on_state_key) == ["FAULT on the device's state key (no event names it)"]
 
 
 def _read(path: Path) -> tuple[dict, dict[str, list], dict[str, dict[str, str]]]:
@@ -334,3 +343,38 @@ def test_ctrl_c_mid_insertion_stops_all_three_and_leaves_a_readable_recording(tm
     depth = messages["pin/r1/tip_pose"][-1][1]["depth_m"]
     assert 0.005 < depth < 0.09  # stopped part-way
     assert math.isfinite(depth)
+
+
+def test_a_demo_whose_device_faults_after_its_target_exits_one(tmp_path: Path) -> None:
+    """The insertion reaches its target, then the rail drive falls silent (the sim's fault injection, from
+    a peer on the demo's router) before the demo resets the device: the device faults on its CAN watchdog,
+    and the demo, which read its recording back, exits 1 and names that fault (it exited 0 before)."""
+    out = tmp_path / "late-fault"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([*command("pin-sim"), "demo", "--out", str(out), "--endpoint", endpoint,
+                             "--depth-mm", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        with zenoh.open(zenoh_config(mode="peer", connect=(endpoint,))) as peer:
+            reached = threading.Event()
+
+            def on_state(s: zenoh.Sample) -> None:
+                if json.loads(s.payload.to_bytes())["state"] == "TARGET_REACHED":
+                    reached.set()
+
+            sub = peer.declare_subscriber("pin/r1/state", on_state)
+            assert reached.wait(120), "the insertion did not reach its target"
+            # the demo's reset comes as a new command process, half a second or more after this
+            inject(peer, cf.RAIL_NODE, "silent")
+            sub.undeclare()
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 1, stdout + stderr
+    assert "r1: TARGET_REACHED" in stdout  # the insertion's own command had succeeded
+    assert "the device faulted during the session: TARGET_REACHED -> FAULT: CAN: no PDO 0x181" in stderr
+    _channels, messages, _metadata = _read(out / "session.mcap")
+    states = [b["state"] for _, b in messages["pin/r1/state"]]
+    assert states.index("FAULT") > states.index("TARGET_REACHED")
+    assert processes_with(endpoint) == []
