@@ -296,12 +296,18 @@ def test_rrd_matches_the_recording(demo) -> None:  # noqa: ANN001
     assert "TARGET_REACHED" in joined
 
 
-def test_ctrl_c_mid_insertion_stops_all_three_and_leaves_a_readable_recording(tmp_path: Path) -> None:
-    out = tmp_path / "interrupted"
+def _start_demo(out: Path, depth_mm: float, *, stderr: int) -> tuple[subprocess.Popen[str], str]:
+    """A demo on an endpoint of its own, in a process group of its own (a failed test kills it whole)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen([*command("pin-sim"), "demo", "--out", str(out), "--endpoint", endpoint,
-                             "--depth-mm", "90"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             "--depth-mm", f"{depth_mm:g}"], stdout=subprocess.PIPE, stderr=stderr, text=True,
                             stdin=subprocess.DEVNULL, start_new_session=True)
+    return proc, endpoint
+
+
+def test_ctrl_c_mid_insertion_stops_all_three_and_leaves_a_readable_recording(tmp_path: Path) -> None:
+    out = tmp_path / "interrupted"
+    proc, endpoint = _start_demo(out, 90, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 60
         assert proc.stdout is not None
@@ -350,10 +356,7 @@ def test_a_demo_whose_device_faults_after_its_target_exits_one(tmp_path: Path) -
     a peer on the demo's router) before the demo resets the device: the device faults on its CAN watchdog,
     and the demo, which read its recording back, exits 1 and names that fault (it exited 0 before)."""
     out = tmp_path / "late-fault"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([*command("pin-sim"), "demo", "--out", str(out), "--endpoint", endpoint,
-                             "--depth-mm", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            stdin=subprocess.DEVNULL, start_new_session=True)
+    proc, endpoint = _start_demo(out, 30, stderr=subprocess.PIPE)
     try:
         with zenoh.open(zenoh_config(mode="peer", connect=(endpoint,))) as peer:
             reached = threading.Event()
