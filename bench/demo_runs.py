@@ -6,7 +6,8 @@ Each run is ``pin-sim demo`` exactly as a new user starts it (sim, device and st
 on an embedded loopback router, into a new folder), with ``--demo-arg`` passed on (for example
 ``--demo-arg=--max-missed-cycles=3`` for the robot's CAN watchdog, ``--demo-arg=--period-ms=4``).
 A run passes when the demo exits 0: the insertion reached its target, every process ended
-cleanly, and the recording shows no fault of the device (one after the target fails the run too). Each run's line gives its time, the true tip error the demo printed (the sim's truth) and,
+cleanly, and the recording shows no fault of the device (one after the target fails the run too).
+Each run's line gives its time, the true tip error the demo printed (the sim's truth) and,
 for a failure, the device's fault reason (``FAULT`` with its code, from the demo's output and the
 device's log) or the demo's own error. ``--burner`` runs another process that burns one core
 throughout (``python -c 'while True: pass'``, issue 10's loaded case). The CPU model, the host's
