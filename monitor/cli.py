@@ -4,7 +4,8 @@
     pin-monitor abort --robot r1                      one-shot abort, prints the acknowledgement
     pin-monitor command arm|insert|reset --robot r1 [--depth-mm 60] [--wait-state TARGET_REACHED]
                        [--wait-ready-s 5]             arm/insert: again while the device is not ready
-    pin-monitor info SESSION.mcap [--json]            duration, counts per key, gaps, events, tip error
+    pin-monitor info SESSION.mcap [--json] [--json-out F]
+                                                      duration, counts per key, gaps, events, tip error
     pin-monitor replay SESSION.mcap [--rate 1] [--loop] [--topics G] [--exclude G] [--start-offset S]
                        [--robot NEW_ID] | --to-rrd OUT.rrd
     pin-monitor recover BROKEN.mcap --out FIXED.mcap  salvage a session whose writer was killed
@@ -198,6 +199,8 @@ def _parser() -> argparse.ArgumentParser:
     info = sub.add_parser("info", help="summarise a session file")
     info.add_argument("file", type=Path)
     info.add_argument("--json", action="store_true")
+    info.add_argument("--json-out", type=Path, metavar="PATH",
+                      help="also write the summary as JSON (what --json prints) to PATH; the text is printed")
     info.add_argument("--events", type=int, default=30, help="how many events to list (0: none)")
     info.add_argument("--no-crc", action="store_true", help="skip the chunks' CRC checks (faster)")
     return p
@@ -513,6 +516,12 @@ def _info(ns: argparse.Namespace) -> int:
     except RecordingError as exc:
         print(f"pin-monitor: {exc}", file=sys.stderr)
         return 3
+    if ns.json_out is not None:
+        try:
+            ns.json_out.write_text(json.dumps(info.as_dict(), indent=2))
+        except OSError as exc:
+            print(f"pin-monitor: cannot write the summary to {ns.json_out}: {exc}", file=sys.stderr)
+            return 3
     print(json.dumps(info.as_dict(), indent=2) if ns.json else format_session(info, max_events=ns.events))
     return 0
 

@@ -8,8 +8,8 @@ router binary to install, multicast scouting off) and starts, as commands::
     pin-device --robot-id r1 --can-port P ...   the controller, over CAN to the sim
 
 then arms the device and inserts to ``--depth-mm`` with ``pin-monitor command``, resets it once the
-target is reached, stops the three, prints ``pin-monitor info`` and writes ``pin-monitor report``'s
-``session.html``.
+target is reached, stops the three, prints ``pin-monitor info`` (its JSON into ``session-info.json``)
+and writes ``pin-monitor report``'s ``session.html``.
 
 With ``--secure`` the same runs as a site would: ``pin-monitor pki init DIR/pki`` makes a throwaway CA
 and the identities ``device.r1``, ``station.demo``, ``observer.demo`` and ``imager.r1`` (the sim is the
@@ -174,17 +174,17 @@ def faults_in(summary: dict[str, object], robot_id: str = ROBOT_ID) -> list[str]
     return faults
 
 
-def _device_faults(mcap_path: Path) -> list[str]:
-    """Every fault of the device in the session's recording (read back by ``pin-monitor info``, which the
-    demo runs as a command: the sim does not import the monitor)."""
-    info = subprocess.run([*_command("pin-monitor"), "info", str(mcap_path), "--json"], capture_output=True,
-                          text=True, check=False)
-    if info.returncode != 0:
-        return [f"the recording could not be read back: {info.stderr.strip()}"]
+def _device_faults(summary_path: Path) -> list[str]:
+    """Every fault of the device in the session's summary, as ``pin-monitor info --json-out`` wrote it
+    (the demo runs the monitor as a command: the sim does not import it).
+
+    Raises:
+        DemoError: If the summary cannot be read.
+    """
     try:
-        return faults_in(json.loads(info.stdout))
-    except (ValueError, DemoError) as exc:
-        return [f"the recording's summary could not be read: {exc}"]
+        return faults_in(json.loads(summary_path.read_text()))
+    except (OSError, ValueError) as exc:
+        raise DemoError(f"cannot read the recording's summary {summary_path}: {exc}") from exc
 
 
 def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
@@ -303,12 +303,19 @@ def run_demo(ns: argparse.Namespace, stop: threading.Event) -> int:
     if not mcap_path.exists():
         print("  nothing was recorded: interrupted before the monitor had started", flush=True)
     else:
-        info = subprocess.run([*_command("pin-monitor"), "info", str(mcap_path), "--events", "0"],
-                              capture_output=True, text=True, check=False)
+        summary_path = out / "session-info.json"
+        info = subprocess.run([*_command("pin-monitor"), "info", str(mcap_path), "--events", "0",
+                               "--json-out", str(summary_path)], capture_output=True, text=True, check=False)
         print(info.stdout.rstrip() or info.stderr.rstrip(), flush=True)
+        faults: list[str] = []
         if info.returncode != 0:
             code = code or 1
-        faults = _device_faults(mcap_path)
+        else:  # the summary is written before the text is printed: exit 0 means it is there
+            try:
+                faults = _device_faults(summary_path)
+            except DemoError as exc:
+                print(f"pin-sim demo: {exc}", file=sys.stderr)
+                code = code or 1
         if faults:  # the insertion may have reached its target first: a device that faulted still fails
             print(f"pin-sim demo: the device faulted during the session: {'; '.join(faults)}; logs in {out}",
                   file=sys.stderr)

@@ -81,14 +81,16 @@ def test_demo_exits_zero_and_prints_the_summary(demo) -> None:  # noqa: ANN001
 
 
 def test_the_demo_judges_its_device_by_the_faults_in_the_recording(demo) -> None:  # noqa: ANN001
-    """The demo reads its own recording back (``pin-monitor info --json``) and fails on any fault of the
-    device, also one after the target: this run's has none. A state change into FAULT added to its events
-    in the format the station records is found, and so is a FAULT on the state key that no event names;
-    an alarm that names FAULT is not one, nor is another robot's fault."""
+    """The demo reads its own recording back (``pin-monitor info``, whose JSON it keeps in
+    ``session-info.json``: the same as ``--json`` prints) and fails on any fault of the device, also one
+    after the target: this run's has none. A state change into FAULT added to its events in the format the
+    station records is found, and so is a FAULT on the state key that no event names; an alarm that names
+    FAULT is not one, nor is another robot's fault."""
     _result, out, _ = demo
     info = subprocess.run([*command("pin-monitor"), "info", str(out / "session.mcap"), "--json"],
                           capture_output=True, text=True, timeout=60, check=True)
-    summary = json.loads(info.stdout)
+    summary = json.loads((out / "session-info.json").read_text())
+    assert summary == json.loads(info.stdout)
     assert any("state_change: INSERTING -> TARGET_REACHED" in e for e in summary["events"])
     assert "FAULT" not in summary["states_visited"]["r1"]
     assert faults_in(summary) == []
