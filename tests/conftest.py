@@ -127,9 +127,9 @@ class _StealBursts:
 
 
 def demo_passed(result: subprocess.CompletedProcess[str]) -> bool:
-    """Whether a ``pin-sim demo`` run passed: it exited 0, which it does only when its device never
-    faulted (after the target either), and its summary shows no FAULT."""
-    return result.returncode == 0 and "FAULT" not in result.stdout
+    """Whether a ``pin-sim demo`` run passed: it exited 0, which it does only when its recording shows no
+    fault of its device, after the target either (``sim.demo.faults_in``)."""
+    return result.returncode == 0
 
 
 def _wait_for_a_quiet_host(max_wait_s: float) -> None:
