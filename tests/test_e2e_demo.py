@@ -9,7 +9,6 @@ import math
 import os
 import signal
 import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -21,10 +20,13 @@ from mcap.reader import make_reader
 
 from bench.stack import (
     SIM_STACK_PERIOD_MS,  # the demo's default period too (sim/cli.py)
+    States,
     faulted_on_a_deadline,
     inject,
+    wait_for,
 )
 from protocol import can_frames as cf
+from protocol.messages import DeviceState
 from sim.demo import faults_in
 from tests.conftest import (
     command,
@@ -361,17 +363,12 @@ def test_a_demo_whose_device_faults_after_its_target_exits_one(tmp_path: Path) -
     proc, endpoint = _start_demo(out, 30, stderr=subprocess.PIPE)
     try:
         with zenoh.open(zenoh_config(mode="peer", connect=(endpoint,))) as peer:
-            reached = threading.Event()
-
-            def on_state(s: zenoh.Sample) -> None:
-                if json.loads(s.payload.to_bytes())["state"] == "TARGET_REACHED":
-                    reached.set()
-
-            sub = peer.declare_subscriber("pin/r1/state", on_state)
-            assert reached.wait(120), "the insertion did not reach its target"
+            states = States(peer)
+            wait_for(lambda: states.first(DeviceState.TARGET_REACHED, 0.0) is not None, 120,
+                     "the insertion reaching its target")
             # the demo's reset comes as a new command process, half a second or more after this
             inject(peer, cf.RAIL_NODE, "silent")
-            sub.undeclare()
+            states.close()
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
