@@ -29,17 +29,58 @@ from sim.demo import DEVICE_MISSED_CYCLES
 
 
 def cpu_model() -> str:
-    """The CPU's model name (every timing figure says which CPU gave it)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
+    """The CPU that gives a timing figure, as a bench prints it beside the figure.
 
-    return platform.processor() or "unknown CPU"
+    The model name alone does not say it on these VMs: every AMD host reads "AMD EPYC", whatever its
+    generation, and a new machine of the same kind has run the MPC's compiled call 1.6x faster than the
+    last (0.12 against 0.20 ms). So the name comes with the CPU's family, model and stepping and its
+    cache sizes (from ``/proc/cpuinfo`` and ``/sys``), e.g. "AMD EPYC (family 26 model 2 stepping 1; L2 1 MiB, L3 32 MiB)".
+    """
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        import platform
+
+        return platform.processor() or "unknown CPU"
+    return describe_cpu(cpuinfo, cache_sizes(Path("/sys/devices/system/cpu/cpu0/cache")))
+
+
+def describe_cpu(cpuinfo: str, caches: dict[str, str]) -> str:
+    """:func:`cpu_model`'s text from the first processor's block of ``/proc/cpuinfo`` and the cache sizes
+    by level ("L2": "1 MiB"); fields that are missing are left out."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break  # the first processor's block is enough: the others are the same CPU
+            continue
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or "unknown CPU"
+    ident = " ".join(f"{k} {fields[k]}" for k in ("cpu family", "model", "stepping") if fields.get(k))
+    ident = ident.replace("cpu family", "family")
+    cache = ", ".join(f"{level} {size}" for level, size in sorted(caches.items()) if level in ("L2", "L3"))
+    details = "; ".join(part for part in (ident, cache) if part)
+    return f"{name} ({details})" if details else name
+
+
+def cache_sizes(folder: Path) -> dict[str, str]:
+    """The unified and data caches' sizes by level ("L2": "1 MiB"), from ``/sys``'s cache folders."""
+    sizes: dict[str, str] = {}
+    for index in sorted(folder.glob("index*")):
+        try:
+            level = (index / "level").read_text().strip()
+            kind = (index / "type").read_text().strip()
+            size = (index / "size").read_text().strip()
+        except OSError:
+            continue
+        if kind == "Instruction":
+            continue
+        if size.endswith("K") and size[:-1].isdigit():
+            kib = int(size[:-1])
+            size = f"{kib // 1024} MiB" if kib >= 1024 and kib % 1024 == 0 else f"{kib} KiB"
+        sizes[f"L{level}"] = size
+    return sizes
 
 
 def host_speed_ms() -> float:

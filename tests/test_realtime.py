@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import can
@@ -837,3 +838,38 @@ def test_a_stack_run_that_failed_otherwise_than_on_a_deadline_fails_at_once_howe
     with pytest.raises(AssertionError, match="a key missing"):
         conftest.unless_stolen(asserts, lambda r: r == "ok", lambda r: True)
     assert ran == [0, 0]
+
+
+_CPUINFO_TWO_PROCESSORS = """processor\t: 0
+vendor_id\t: AuthenticAMD
+cpu family\t: 26
+model\t\t: 2
+model name\t: AMD EPYC
+stepping\t: 1
+cpu MHz\t\t: 2596.098
+
+processor\t: 1
+vendor_id\t: AuthenticAMD
+cpu family\t: 25
+model\t\t: 1
+model name\t: another CPU
+stepping\t: 0
+"""
+
+
+def test_the_cpu_a_timing_figure_names_tells_apart_hosts_that_share_a_model_name(tmp_path: Path) -> None:
+    from bench.stack import cache_sizes, describe_cpu
+
+    for index, (level, kind, size) in enumerate((("1", "Data", "48K"), ("1", "Instruction", "32K"),
+                                                 ("2", "Unified", "1024K"), ("3", "Unified", "32768K"))):
+        folder = tmp_path / f"index{index}"
+        folder.mkdir()
+        for name, value in (("level", level), ("type", kind), ("size", size)):
+            (folder / name).write_text(value + "\n")
+    caches = cache_sizes(tmp_path)
+    assert caches == {"L1": "48 KiB", "L2": "1 MiB", "L3": "32 MiB"}  # the instruction cache is not counted
+    # the first processor's block; two EPYC generations both named "AMD EPYC" differ in family and caches
+    assert describe_cpu(_CPUINFO_TWO_PROCESSORS, caches) == \
+        "AMD EPYC (family 26 model 2 stepping 1; L2 1 MiB, L3 32 MiB)"
+    assert describe_cpu("model name\t: Intel Xeon Processor\n", {}) == "Intel Xeon Processor"
+    assert describe_cpu("cpu family\t: 6\n", {"L2": "4 MiB"}) == "unknown CPU (family 6; L2 4 MiB)"
