@@ -10,12 +10,15 @@ makes a withdrawal to the skin (``safety.retract_on = ["OPERATOR_ABORT"]``, at t
 reset. Issue 10's goal is no FAULT in 10 minutes. Printed: each cycle (its insertion's time, the true
 tip error at rest from the sim's truth, which only the bench reads, and the late periods and
 incomplete CAN cycles in it); then the whole run: cycles that reached the target, every safe state
-with its reason, late periods of all periods, CAN misses, telemetry replaced unsent, the MPC's step
-over every solve (p50/p99/max, and its thread's CPU time in it), each process's CPU share and its
-resident memory at the first and the last cycle (a leak grows it), the host's steal, and the
-station's recording read back (messages, and sequence gaps per key). An arm the device refuses as
-not ready (its start interlock) is sent again, as an operator would, for up to ``ARM_WAIT_S``, and
-the refusals are counted. A cycle that does not reach the target, or whose command is refused
+with its reason, late periods of all periods, CAN misses, telemetry replaced unsent, the device's own
+timing (``DeviceStatus.timing``: each phase's p99 over a window of periods; of every window that
+overlaps no other, the median window's and the worst's period error, work, SYNC to the last PDO and
+tick, against issue 10's budgets: work at most half the period, and at 1 kHz the period error under
+0.2 ms), the MPC's step over every solve (p50/p99/max, and its thread's CPU time in it), each
+process's CPU share and its resident memory at the first and the last cycle (a leak grows it), the
+host's steal, and the station's recording read back (messages, and sequence gaps per key). An arm
+the device refuses as not ready (its start interlock) is sent again, as an operator would, for up to
+``ARM_WAIT_S``, and the refusals are counted. A cycle that does not reach the target, or whose command is refused
 otherwise, ends the run, which says where, and the safe state the device took if it took one; a
 failed run's logs and recording are kept, and their folder printed.
 """
@@ -57,7 +60,7 @@ from bench.stack import (
 )
 from monitor.operator import CommandResult, Operator, send_when_ready
 from protocol import codec, keys
-from protocol.messages import CommandKind, ControllerStatus, DeviceState, DeviceStatus, SimTruth
+from protocol.messages import CommandKind, ControllerStatus, DeviceState, DeviceStatus, LoopTiming, SimTruth
 from protocol.runtime import host_steal_s, steal_share
 from protocol.stats import percentile
 
@@ -87,6 +90,10 @@ class Watch:
         self.last: DeviceStatus | None = None
         self._truth: bytes | None = None  # the last one, decoded only when a cycle reads it (once per cycle)
         self.controller: list[bytes] = []
+        # the device's timing (DeviceStatus.timing: each phase's p99 over its last window of periods), one
+        # per window that overlaps no other; the period (seq and the periods replaced unsent) the last ended at
+        self.windows: list[LoopTiming] = []
+        self._window_end = -1
         self._subs = [
             session.declare_subscriber(keys.topic_key(robot, keys.Topic.STATE), self._on_state),
             session.declare_subscriber(keys.topic_key(robot, keys.Topic.SIM_TRUTH), self._on_truth),
@@ -100,6 +107,10 @@ class Watch:
             if self.last is None or msg.state is not self.last.state:
                 self.transitions.append((time.monotonic(), msg))
             self.last = msg
+            t, period = msg.timing, msg.seq + msg.telemetry_dropped
+            if t is not None and t.window_periods > 0 and period - self._window_end >= t.window_periods:
+                self.windows.append(t)
+                self._window_end = period
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         self._truth = sample.payload.to_bytes()
@@ -154,6 +165,7 @@ class SoakResult:
     telemetry_dropped: int = 0
     solves_ms: list[float] = field(default_factory=list)
     solves_cpu_ms: list[float] = field(default_factory=list)  # the CPU time of each step's thread in it
+    windows: list[LoopTiming] = field(default_factory=list)  # the device's timing, one per disjoint window
     cpu_share: dict[str, float] = field(default_factory=dict)
     rss_first_mb: dict[str, float] = field(default_factory=dict)
     rss_last_mb: dict[str, float] = field(default_factory=dict)
@@ -303,6 +315,7 @@ def soak(minutes: float, *, rate_hz: float = 1e3 / SIM_STACK_PERIOD_MS, depth_mm
                 result.telemetry_dropped = last.telemetry_dropped - first.telemetry_dropped
             result.safe_states = [f"{m.state.value} [{m.reason_code.value}] ({m.reason})"
                                   for _, m in watch.transitions if m.state in _SAFE]
+        result.windows = list(watch.windows)
         solved = [m for m in (codec.decode(ControllerStatus, b) for b in watch.controller) if m.iterations >= 1]
         result.solves_ms = [m.compute_time_s * 1e3 for m in solved]
         result.solves_cpu_ms = [m.compute_cpu_s * 1e3 for m in solved if m.compute_cpu_s is not None]
@@ -326,6 +339,18 @@ def _print_cycle(c: Cycle) -> None:
           f"{c.true_error_mm:.3f} mm; late periods {c.late}, incomplete CAN cycles {c.missed}; steal "
           f"{c.steal * 100:.1f} %" + (f"; {c.arms_refused} arms refused as not ready first" if c.arms_refused else ""),
           flush=True)
+
+
+def _windows_line(windows: list[LoopTiming], period_s: float) -> str:
+    """The device's own p99s over the run, from its windows: the median window's and the worst's."""
+    def spread(name: str) -> str:
+        values = [getattr(t, name) * 1e3 for t in windows]
+        return f"{percentile(values, 0.5):.3f} / {max(values):.3f}"
+
+    return (f"the loop's p99 per window of {windows[-1].window_periods} periods ({len(windows)} windows; the median "
+            f"window / the worst, ms): period error {spread('period_error_s')}; work {spread('work_s')} "
+            f"(budget: half the period, {period_s * 500:.3f}); SYNC to the last PDO {spread('sync_to_pdos_s')}; "
+            f"tick {spread('tick_s')} of {period_s * 1e3:.3f}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -357,6 +382,8 @@ def main(argv: list[str] | None = None) -> int:
     share = 100.0 * r.late / r.periods if r.periods else math.nan
     print(f"late periods {r.late} of {r.periods} ({share:.3f} %), incomplete CAN cycles {r.missed}, "
           f"telemetry replaced unsent {r.telemetry_dropped}")
+    if r.windows:
+        print(_windows_line(r.windows, 1.0 / r.rate_hz))
     if r.solves_ms:
         print(f"MPC step, {len(r.solves_ms)} solves: p50 {percentile(r.solves_ms, 0.5):.3f}, p99 "
               f"{percentile(r.solves_ms, 0.99):.3f}, max {max(r.solves_ms):.3f} ms" + (

@@ -34,7 +34,8 @@ def cpu_model() -> str:
     The model name alone does not say it on these VMs: every AMD host reads "AMD EPYC", whatever its
     generation, and a new machine of the same kind has run the MPC's compiled call 1.6x faster than the
     last (0.12 against 0.20 ms). So the name comes with the CPU's family, model and stepping and its
-    cache sizes (from ``/proc/cpuinfo`` and ``/sys``), e.g. "AMD EPYC (family 26 model 2 stepping 1; L2 1 MiB, L3 32 MiB)".
+    cache sizes (from ``/proc/cpuinfo`` and ``/sys``), e.g. "AMD EPYC (family 26 model 2 stepping 1;
+    L2 1 MiB, L3 32 MiB)".
     """
     try:
         cpuinfo = Path("/proc/cpuinfo").read_text()
