@@ -18,9 +18,9 @@ tick, against issue 10's budgets: work at most half the period, and at 1 kHz the
 process's CPU share and its resident memory at the first and the last cycle (a leak grows it), the
 host's steal, and the station's recording read back (messages, and sequence gaps per key). An arm
 the device refuses as not ready (its start interlock) is sent again, as an operator would, for up to
-``ARM_WAIT_S``, and the refusals are counted. A cycle that does not reach the target, or whose command is refused
-otherwise, ends the run, which says where, and the safe state the device took if it took one; a
-failed run's logs and recording are kept, and their folder printed.
+``ARM_WAIT_S``, and the refusals are counted. A cycle that does not reach the target, or whose
+command is refused otherwise, ends the run, which says where, and the safe state the device took if
+it took one; a failed run's logs and recording are kept, and their folder printed.
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import platform
 import re
 import shutil
 import signal
@@ -40,8 +41,6 @@ def cpu_model() -> str:
     try:
         cpuinfo = Path("/proc/cpuinfo").read_text()
     except OSError:
-        import platform
-
         return platform.processor() or "unknown CPU"
     return describe_cpu(cpuinfo, cache_sizes(Path("/sys/devices/system/cpu/cpu0/cache")))
 
@@ -58,8 +57,8 @@ def describe_cpu(cpuinfo: str, caches: dict[str, str]) -> str:
         key, _, value = line.partition(":")
         fields.setdefault(key.strip(), value.strip())
     name = fields.get("model name") or "unknown CPU"
-    ident = " ".join(f"{k} {fields[k]}" for k in ("cpu family", "model", "stepping") if fields.get(k))
-    ident = ident.replace("cpu family", "family")
+    ident = " ".join(f"{label} {fields[key]}" for key, label in (("cpu family", "family"), ("model", "model"),
+                                                                   ("stepping", "stepping")) if fields.get(key))
     cache = ", ".join(f"{level} {size}" for level, size in sorted(caches.items()) if level in ("L2", "L3"))
     details = "; ".join(part for part in (ident, cache) if part)
     return f"{name} ({details})" if details else name
