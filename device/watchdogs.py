@@ -3,6 +3,9 @@
 Each check that trips calls the supervisor's ``fault``, which latches once (repeats are ignored), so a
 cause is logged and published once. The checks run only while the drives may be powered
 (``ENABLED_STATES``); the CAN streaks count on in every state, so a bus that failed before arming trips at once.
+While the drives are off a node whose heartbeat stops trips nothing (the start interlock refuses an arm
+meanwhile), but the station is told at once: an alarm when a node falls silent, a note when it beats
+again, each once per change.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from device.config import DeviceConfig
 from device.supervisor import ENABLED_STATES, Supervisor
 from protocol.can_frames import FT_NODE, FT_STATUS_FAULT, FT_STATUS_SATURATED
 from protocol.cia402 import DriveState
-from protocol.messages import ReasonCode
+from protocol.messages import EventKind, ReasonCode
 
 R = ReasonCode
 _INCOMPLETE_KEPT = 10_000  # more than any interlock window's periods (10 s at 1 kHz)
@@ -49,6 +52,7 @@ class Watchdogs:
         self.counters = counters
         self._period_s = config.loop.period_s
         self._emcy_seen = 0
+        self._silent: frozenset[int] = frozenset()  # the nodes last found silent (told to the station once)
 
     def check(self, meas: Measurements) -> None:
         """Count this cycle's misses and stale data, then, while the drives may be powered, trip on any cause."""
@@ -62,18 +66,34 @@ class Watchdogs:
         c.stale_streak = c.stale_streak + 1 if meas.stale_counter else 0
         if c.missed_streak or c.stale_streak:
             c.incomplete_ticks.append(c.ticks)
+        silent = frozenset(self._master.silent_nodes(safety.node_heartbeat_timeout_s))
         if sup.state in ENABLED_STATES:
             fast = abs(meas.rail.velocity) > safety.overspeed_factor * lim.max_insertion_speed_m_s or \
                 abs(meas.rotation.velocity) > safety.overspeed_factor * lim.max_rotation_speed_rad_s
             c.overspeed_streak = c.overspeed_streak + 1 if fast else 0
-            self._bus(meas)
+            self._bus(meas, silent)
             self._nodes(meas)
             self._limits(meas)
             if c.overrun_streak >= safety.max_overrun_streak:
                 sup.fault(f"{c.overrun_streak} control periods in a row ended late", R.OVERRUN_STREAK)
+            self._silent = silent  # a silent node faults the device here: that is the one report of it
+        else:
+            self._tell_silence(silent)
         self._emcy_seen = len(self._master.emergencies)
 
-    def _bus(self, meas: Measurements) -> None:
+    def _tell_silence(self, silent: frozenset[int]) -> None:
+        """With the drives off: an alarm for each node that fell silent, a note for each that beats again."""
+        lost, back = sorted(silent - self._silent), sorted(self._silent - silent)
+        self._silent = silent
+        if lost:
+            names = ", ".join(NODE_NAMES[n] for n in lost)
+            self._sup.note(EventKind.ALARM, f"heartbeat lost while the drives are off: {names} (silent for "
+                           f"{self._cfg.safety.node_heartbeat_timeout_s * 1e3:.0f} ms); an arm is refused until "
+                           "the bus is whole again", code=R.NODE_HEARTBEAT_LOST)
+        if back:
+            self._sup.note(EventKind.INFO, f"heartbeat back: {', '.join(NODE_NAMES[n] for n in back)}")
+
+    def _bus(self, meas: Measurements, silent: frozenset[int]) -> None:
         cfg, sup, c = self._cfg, self._sup, self.counters
         if c.stale_streak >= cfg.loop.max_missed_cycles:
             nodes = ", ".join(NODE_NAMES.get(n, str(n)) for n in meas.stale_counter)
@@ -82,9 +102,8 @@ class Watchdogs:
         if c.missed_streak >= cfg.loop.max_missed_cycles:
             ids = ", ".join(f"0x{i:03x}" for i in meas.missing)
             sup.fault(f"CAN: no PDO {ids} for {c.missed_streak} periods", R.CAN_TIMEOUT)
-        silent = self._master.silent_nodes(cfg.safety.node_heartbeat_timeout_s)
         if silent:
-            names = ", ".join(NODE_NAMES[n] for n in silent)
+            names = ", ".join(NODE_NAMES[n] for n in sorted(silent))
             sup.fault(f"heartbeat lost: {names}", R.NODE_HEARTBEAT_LOST)
 
     def _nodes(self, meas: Measurements) -> None:

@@ -32,6 +32,8 @@ from protocol.messages import (
     DeviceState,
     DeviceStatus,
     DriveStatus,
+    Event,
+    EventKind,
     ImagingTip,
     ReasonCode,
     TipPose,
@@ -100,9 +102,13 @@ def test_can_faults_stop_within_their_watchdogs_periods(inserting, node: int, fa
 def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: Stack) -> None:
     """The interlock across the real processes: with the F/T sensor silent while the drives are off, an
     arm is refused with the reason, and the device stays IDLE (before, it armed, powered the drives and
-    latched a FAULT at once, for a reset). Once the bus is whole for the interlock's window, it arms."""
+    latched a FAULT at once, for a reset). Once the bus is whole for the interlock's window, it arms. The
+    station hears of the silent node at once, as an alarm, and of its return, each once."""
     states = States(stack.session)
     op = Operator(stack.session, issuer=STATION_ID)
+    events: list[Event] = []
+    events_sub = stack.session.declare_subscriber(keys.topic_key("r1", keys.Topic.EVENTS),
+                                                  lambda s: events.append(codec.decode(Event, s.payload.to_bytes())))
     try:
         assert op.wait_for_device("r1", 10)
         inject(stack.session, cf.FT_NODE, "silent")
@@ -115,6 +121,9 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         assert states.last.state is DeviceState.IDLE and not any(
             s.state in (DeviceState.ARMING, DeviceState.FAULT) for _t, s in states.samples)
         assert states.last.not_ready is not None and "CAN cycle" in states.last.not_ready  # stations see why
+        alarms = [e for e in events if e.kind is EventKind.ALARM]
+        assert len(alarms) == 1 and alarms[0].reason_code is ReasonCode.NODE_HEARTBEAT_LOST, events
+        assert "heartbeat lost while the drives are off: F/T sensor" in alarms[0].detail
         # the station's command line, as an operator would use it: it sends the arm again while the device
         # says it is not ready, and the bus is mended meanwhile
         arm = subprocess.Popen([*command("pin-monitor"), "command", "arm", "--robot", "r1", "--connect",
@@ -138,7 +147,10 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         # the window (1 s) still held the silent cycles just after the clear: refused by their share then
         assert "CAN cycles were incomplete (at most 5% may); sending it again" in err, err
         wait_for(lambda: states.last.not_ready is None, 2, "the state key saying the device is ready")
+        assert [e.detail for e in events if e.detail.startswith("heartbeat")][1:] == ["heartbeat back: F/T sensor"]
+        assert sum(e.kind is EventKind.ALARM for e in events) == 1  # the silence was told once
     finally:
+        events_sub.undeclare()
         op.close()
         states.close()
 

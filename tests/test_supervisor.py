@@ -234,3 +234,59 @@ def test_closing_while_the_drives_are_on_aborts_with_the_local_signal(moving: De
     (event,) = sup.drain_events()
     assert event.kind is EventKind.STATE_CHANGE and event.code is R.LOCAL_SIGNAL
     assert not sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t").accepted
+
+
+class _Heartbeats:
+    """A CAN master whose silent nodes a test sets: no emergencies."""
+
+    emergencies: list[tuple[int, int]] = []
+
+    def __init__(self) -> None:
+        self.silent: list[int] = []
+
+    def silent_nodes(self, _timeout_s: float) -> list[int]:
+        return list(self.silent)
+
+
+def test_a_node_silent_while_the_drives_are_off_is_told_once_and_so_is_its_return() -> None:
+    """In IDLE a silent node trips nothing (the interlock refuses an arm), but the station hears of it at
+    once: one alarm per node that falls silent, one note when nodes beat again; in an enabled state the
+    FAULT is the one report, and the alarm does not follow it."""
+    from device.canbus import Measurements
+    from device.config import load_config
+    from device.watchdogs import LoopCounters, Watchdogs
+    from protocol import can_frames as cf
+
+    sup, master = Supervisor(max_depth_m=0.12), _Heartbeats()
+    dogs = Watchdogs(load_config(), supervisor=sup, master=master, counters=LoopCounters())  # type: ignore[arg-type]
+    short = Measurements(complete=False, missing=(0x183,))
+    dogs.check(Measurements(complete=True))
+    assert sup.drain_events() == []
+    master.silent = [cf.FT_NODE]
+    for _ in range(20):
+        dogs.check(short)
+    alarms = sup.drain_events()
+    assert [(e.kind, e.code, e.state) for e in alarms] == [(EventKind.ALARM, R.NODE_HEARTBEAT_LOST, S.IDLE)]
+    assert alarms[0].detail.startswith("heartbeat lost while the drives are off: F/T sensor (silent for 350 ms)")
+    assert sup.state is S.IDLE
+    master.silent = [cf.RAIL_NODE, cf.FT_NODE]
+    dogs.check(short)
+    dogs.check(short)
+    (second,) = sup.drain_events()
+    assert "off: rail drive (" in second.detail  # only the node that fell silent now
+    master.silent = []
+    dogs.check(Measurements(complete=True))
+    dogs.check(Measurements(complete=True))
+    (back,) = sup.drain_events()
+    assert back.kind is EventKind.INFO and back.detail == "heartbeat back: rail drive, F/T sensor"
+    # armed, a node falls silent: the FAULT says so, and no alarm repeats it once the drives are off
+    assert sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t").accepted
+    sup.drain_events()
+    master.silent = [cf.ROTATION_NODE]
+    dogs.check(Measurements(complete=True))
+    assert sup.state is S.FAULT and sup.code is R.NODE_HEARTBEAT_LOST
+    dogs.check(Measurements(complete=True))
+    assert [e.kind for e in sup.drain_events()] == [EventKind.STATE_CHANGE]
+    master.silent = []
+    dogs.check(Measurements(complete=True))
+    assert [e.detail for e in sup.drain_events()] == ["heartbeat back: rotation drive"]
