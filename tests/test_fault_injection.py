@@ -121,6 +121,7 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         assert states.last.state is DeviceState.IDLE and not any(
             s.state in (DeviceState.ARMING, DeviceState.FAULT) for _t, s in states.samples)
         assert states.last.not_ready is not None and "CAN cycle" in states.last.not_ready  # stations see why
+        wait_for(lambda: any(e.kind is EventKind.ALARM for e in events), 5, "the silent node's alarm")
         alarms = [e for e in events if e.kind is EventKind.ALARM]
         assert len(alarms) == 1 and alarms[0].reason_code is ReasonCode.NODE_HEARTBEAT_LOST, events
         assert "heartbeat lost while the drives are off: F/T sensor" in alarms[0].detail
@@ -147,6 +148,7 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         # the window (1 s) still held the silent cycles just after the clear: refused by their share then
         assert "CAN cycles were incomplete (at most 5% may); sending it again" in err, err
         wait_for(lambda: states.last.not_ready is None, 2, "the state key saying the device is ready")
+        wait_for(lambda: any(e.detail.startswith("heartbeat back") for e in events), 5, "the node's return")
         assert [e.detail for e in events if e.detail.startswith("heartbeat")][1:] == ["heartbeat back: F/T sensor"]
         assert sum(e.kind is EventKind.ALARM for e in events) == 1  # the silence was told once
     finally:

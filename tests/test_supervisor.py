@@ -167,13 +167,17 @@ def test_the_interlock_refuses_arm_and_the_start_of_a_motion_but_never_a_replan_
     assert sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t").state is S.IDLE
 
 
-class _QuietMaster:
-    """What the watchdogs ask of the CAN master: no emergencies, every heartbeat in time."""
+class _Heartbeats:
+    """What the watchdogs ask of the CAN master: no emergencies, and the nodes a test makes silent (none
+    by default: every heartbeat in time)."""
 
     emergencies: list[tuple[int, int]] = []
 
+    def __init__(self) -> None:
+        self.silent: list[int] = []
+
     def silent_nodes(self, _timeout_s: float) -> list[int]:
-        return []
+        return list(self.silent)
 
 
 @pytest.mark.parametrize("limit", [3, 10])
@@ -187,7 +191,7 @@ def test_the_can_watchdog_trips_on_exactly_its_count_of_incomplete_cycles_in_a_r
     sup = _armed()
     sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
     dogs = Watchdogs(load_config(overrides={"loop.max_missed_cycles": limit}), supervisor=sup,
-                     master=_QuietMaster(), counters=LoopCounters())  # type: ignore[arg-type]
+                     master=_Heartbeats(), counters=LoopCounters())  # type: ignore[arg-type]
     missing = Measurements(complete=False, missing=(0x181,))
     for _ in range(limit - 1):
         dogs.check(missing)
@@ -234,18 +238,6 @@ def test_closing_while_the_drives_are_on_aborts_with_the_local_signal(moving: De
     (event,) = sup.drain_events()
     assert event.kind is EventKind.STATE_CHANGE and event.code is R.LOCAL_SIGNAL
     assert not sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t").accepted
-
-
-class _Heartbeats:
-    """A CAN master whose silent nodes a test sets: no emergencies."""
-
-    emergencies: list[tuple[int, int]] = []
-
-    def __init__(self) -> None:
-        self.silent: list[int] = []
-
-    def silent_nodes(self, _timeout_s: float) -> list[int]:
-        return list(self.silent)
 
 
 def test_a_node_silent_while_the_drives_are_off_is_told_once_and_so_is_its_return() -> None:
