@@ -33,10 +33,11 @@ def cpu_model() -> str:
     """The CPU that gives a timing figure, as a bench prints it beside the figure.
 
     The model name alone does not say it on these VMs: every AMD host reads "AMD EPYC", whatever its
-    generation, and a new machine of the same kind has run the MPC's compiled call 1.6x faster than the
-    last (0.12 against 0.20 ms). So the name comes with the CPU's family, model and stepping and its
-    cache sizes (from ``/proc/cpuinfo`` and ``/sys``), e.g. "AMD EPYC (family 26 model 2 stepping 1;
-    L2 1 MiB, L3 32 MiB)".
+    generation (the last VMs had L2 512 KiB and L3 16 MiB, another 1 MiB and 32 MiB). So the name comes
+    with the CPU's family, model and stepping and its cache sizes (from ``/proc/cpuinfo`` and ``/sys``),
+    e.g. "AMD EPYC (family 26 model 2 stepping 1; L2 1 MiB, L3 32 MiB)". The hour matters too (the
+    same VM ran the MPC's compiled call in 0.12 ms at one hour and 0.23 ms later), which the benches
+    print beside it as the host's speed and steal.
     """
     try:
         cpuinfo = Path("/proc/cpuinfo").read_text()
