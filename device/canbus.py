@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import can
@@ -24,6 +24,11 @@ from protocol.errors import CanFrameError
 logger = logging.getLogger(__name__)
 
 NODE_NAMES = {cf.RAIL_NODE: "rail drive", cf.ROTATION_NODE: "rotation drive", cf.FT_NODE: "F/T sensor"}
+
+
+def node_names(nodes: Iterable[int]) -> str:
+    """The nodes by name, in the order given ("rail drive, F/T sensor"; an unknown node by its id)."""
+    return ", ".join(NODE_NAMES.get(n, str(n)) for n in nodes)
 
 #: The six TPDOs each SYNC must bring back.
 _EXPECTED = frozenset(

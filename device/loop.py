@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-from device.canbus import NODE_NAMES, CanMaster, DriveOutput, DriveReading, Measurements
+from device.canbus import CanMaster, DriveOutput, DriveReading, Measurements, node_names
 from device.config import DeviceConfig
 from device.controller import ControlInputs, Controller, ControlOutput, ft_utilisation
 from device.errors import BusError
@@ -215,7 +215,7 @@ class ControlLoop:
             return f"{incomplete} of the last {window} CAN cycles were incomplete (at most {share:.0%} may)"
         silent = self._master.silent_nodes(safety.node_heartbeat_timeout_s)
         if silent:
-            return "no heartbeat from " + ", ".join(NODE_NAMES.get(n, str(n)) for n in silent)
+            return "no heartbeat from " + node_names(silent)
         return None
 
     def timing_summary(self) -> str:

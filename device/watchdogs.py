@@ -14,7 +14,7 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
-from device.canbus import NODE_NAMES, CanMaster, Measurements
+from device.canbus import CanMaster, Measurements, node_names
 from device.config import DeviceConfig
 from device.supervisor import ENABLED_STATES, Supervisor
 from protocol.can_frames import FT_NODE, FT_STATUS_FAULT, FT_STATUS_SATURATED
@@ -86,31 +86,28 @@ class Watchdogs:
         lost, back = sorted(silent - self._silent), sorted(self._silent - silent)
         self._silent = silent
         if lost:
-            names = ", ".join(NODE_NAMES[n] for n in lost)
-            self._sup.note(EventKind.ALARM, f"heartbeat lost while the drives are off: {names} (silent for "
+            self._sup.note(EventKind.ALARM, f"heartbeat lost while the drives are off: {node_names(lost)} (silent for "
                            f"{self._cfg.safety.node_heartbeat_timeout_s * 1e3:.0f} ms); an arm is refused until "
                            "the bus is whole again", code=R.NODE_HEARTBEAT_LOST)
         if back:
-            self._sup.note(EventKind.INFO, f"heartbeat back: {', '.join(NODE_NAMES[n] for n in back)}")
+            self._sup.note(EventKind.INFO, f"heartbeat back: {node_names(back)}")
 
     def _bus(self, meas: Measurements, silent: frozenset[int]) -> None:
         cfg, sup, c = self._cfg, self._sup, self.counters
         if c.stale_streak >= cfg.loop.max_missed_cycles:
-            nodes = ", ".join(NODE_NAMES.get(n, str(n)) for n in meas.stale_counter)
             code = R.FT_FROZEN if FT_NODE in meas.stale_counter else R.CAN_TIMEOUT
-            sup.fault(f"frozen data from {nodes}: sample counter not following SYNC", code)
+            sup.fault(f"frozen data from {node_names(meas.stale_counter)}: sample counter not following SYNC", code)
         if c.missed_streak >= cfg.loop.max_missed_cycles:
             ids = ", ".join(f"0x{i:03x}" for i in meas.missing)
             sup.fault(f"CAN: no PDO {ids} for {c.missed_streak} periods", R.CAN_TIMEOUT)
         if silent:
-            names = ", ".join(NODE_NAMES[n] for n in sorted(silent))
-            sup.fault(f"heartbeat lost: {names}", R.NODE_HEARTBEAT_LOST)
+            sup.fault(f"heartbeat lost: {node_names(sorted(silent))}", R.NODE_HEARTBEAT_LOST)
 
     def _nodes(self, meas: Measurements) -> None:
         sup = self._sup
         if len(self._master.emergencies) > self._emcy_seen:
             node, code = self._master.emergencies[-1]
-            sup.fault(f"EMCY 0x{code:04x} from {NODE_NAMES.get(node, node)}", R.DRIVE_FAULT)
+            sup.fault(f"EMCY 0x{code:04x} from {node_names((node,))}", R.DRIVE_FAULT)
         for name, drive in (("rail", meas.rail), ("rotation", meas.rotation)):
             if drive.state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
                 sup.fault(f"{name} drive reports FAULT (statusword 0x{drive.statusword:04x})", R.DRIVE_FAULT)
