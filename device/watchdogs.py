@@ -77,12 +77,13 @@ class Watchdogs:
             if c.overrun_streak >= safety.max_overrun_streak:
                 sup.fault(f"{c.overrun_streak} control periods in a row ended late", R.OVERRUN_STREAK)
             self._silent = silent  # a silent node faults the device here: that is the one report of it
-        else:
+        elif silent != self._silent:
             self._tell_silence(silent)
         self._emcy_seen = len(self._master.emergencies)
 
     def _tell_silence(self, silent: frozenset[int]) -> None:
-        """With the drives off: an alarm for each node that fell silent, a note for each that beats again."""
+        """With the drives off, once the silent set changed: an alarm for each node that fell silent, a note
+        for each that beats again."""
         lost, back = sorted(silent - self._silent), sorted(self._silent - silent)
         self._silent = silent
         if lost:
