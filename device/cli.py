@@ -17,6 +17,13 @@ from typing import Any
 logger = logging.getLogger("device")
 
 
+#: How long the shutdown event leads the liveliness token's end on an orderly stop. The station
+#: judges the token's end by the events that reached it first (``monitor.station``), and Zenoh does
+#: not promise that a put arrives before a declaration made after it (they travel at different
+#: priorities). The drives are off or stopped by then.
+SHUTDOWN_NOTICE_LEAD_S = 0.1
+
+
 def _parser() -> argparse.ArgumentParser:
     from protocol import transport
 
@@ -199,9 +206,14 @@ def main(argv: list[str] | None = None) -> int:
                 logger.error("drives were not sent a stop before shutdown")
         loop_stop.set()
         thread.join(timeout=2.0)
-        telemetry.close()  # the events still queued (the stop, the abort) go out first
+        orderly = code == 0
+        if orderly:  # the last event: stations then take the token's end for this stop, not for a lost device
+            supervisor.announce_shutdown(f"{why[0] if why else 'stop'} on the device")
+        telemetry.close()  # the events still queued (the stop, the abort, the shutdown) go out first
         if worker is not None:
             worker.close()
+        if orderly:
+            time.sleep(SHUTDOWN_NOTICE_LEAD_S)
         node.close()
         master.close()
         c = loop.counters

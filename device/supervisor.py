@@ -189,6 +189,16 @@ class Supervisor:
         self.abort(reason, code)
         return True
 
+    def announce_shutdown(self, reason: str) -> None:
+        """Queue the device's last event before an orderly exit (after :meth:`close`, once the loop has
+        stopped): an INFO with code ``DEVICE_SHUTDOWN`` and the state it ends in, so that a station takes
+        the liveliness token's end that follows for a shutdown, not for a lost device."""
+        with self._cond:
+            drives = "the drives are off" if self._state is S.IDLE else "the drives were sent a stop"
+            self._events.append(QueuedEvent(
+                EventKind.INFO, self._state, f"shutting down ({reason}) in {self._state.value}: {drives}; "
+                "the device's liveliness token goes next", R.DEVICE_SHUTDOWN))
+
     def fault(self, reason: str, code: ReasonCode) -> None:
         """Latch FAULT (or RETRACTING towards it) now, from any thread, unless already in FAULT."""
         with self._cond:

@@ -110,6 +110,10 @@ class ReasonCode(StrEnum):
     LIMIT_BENDING = "LIMIT_BENDING"
     TARGET_REACHED = "TARGET_REACHED"
     RETRACTED = "RETRACTED"
+    #: An info event, no state change: the device stops in order (a local signal) and its liveliness
+    #: token goes next, so a station tells an orderly stop from a lost device (the event's state says
+    #: whether the drives were off)
+    DEVICE_SHUTDOWN = "DEVICE_SHUTDOWN"
 
 
 class CommandKind(StrEnum):

@@ -240,6 +240,23 @@ def test_closing_while_the_drives_are_on_aborts_with_the_local_signal(moving: De
     assert not sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t").accepted
 
 
+def test_the_shutdown_announcement_names_the_state_it_ends_in_and_the_drives() -> None:
+    idle = Supervisor(max_depth_m=0.12)
+    idle.drain_events()
+    idle.close("SIGTERM on the device")
+    idle.announce_shutdown("SIGTERM on the device")
+    (event,) = idle.drain_events()
+    assert (event.kind, event.code, event.state) == (EventKind.INFO, R.DEVICE_SHUTDOWN, S.IDLE)
+    assert event.detail.startswith("shutting down (SIGTERM on the device) in IDLE: the drives are off")
+    armed = _armed()
+    armed.close("SIGINT on the device")
+    armed.drain_events()
+    armed.announce_shutdown("SIGINT on the device")
+    (event,) = armed.drain_events()
+    assert (event.code, event.state) == (R.DEVICE_SHUTDOWN, S.ABORTED) and "the drives were sent a stop" in event.detail
+    assert armed.state is S.ABORTED  # an announcement, not a transition
+
+
 def test_a_node_silent_while_the_drives_are_off_is_told_once_and_so_is_its_return() -> None:
     """In IDLE a silent node trips nothing (the interlock refuses an arm), but the station hears of it at
     once: one alarm per node that falls silent, one note when nodes beat again; in an enabled state the
