@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -18,8 +19,8 @@ from monitor.records import MonitorEventKind
 from monitor.viewproc import ViewProcess
 from protocol import keys
 from protocol.codec import decode
-from protocol.errors import DecodeError
-from protocol.messages import CommandKind, DeviceInfo, Message
+from protocol.errors import DecodeError, UnknownKeyError
+from protocol.messages import CommandKind, DeviceInfo, DeviceState, Event, Message, ReasonCode
 from protocol.runtime import CollectorPacing, set_realtime
 
 logger = logging.getLogger(__name__)
@@ -32,6 +33,9 @@ INTAKE_BATCH = 2_048
 #: How long :meth:`Station.close` waits for each step that is not the file's own (a Zenoh call, a
 #: thread's end). Each returns in milliseconds when all is well; the file is finished regardless.
 CLOSE_STEP_S = 2.0
+#: A device's shutdown event older than this when its liveliness token ends does not explain that end
+#: (the device sends it 0.1 s before: ``device.cli.SHUTDOWN_NOTICE_LEAD_S``).
+SHUTDOWN_NOTICE_MAX_AGE_S = 5.0
 
 
 def free_stem(out_dir: Path, stem: str = "session") -> str:
@@ -112,6 +116,7 @@ class Station:
         self.operator = Operator(session, issuer=monitor_id)
         self._devices: set[str] = set()
         self._online_since: dict[str, float] = {}
+        self._farewells: dict[str, tuple[float, Event]] = {}  # robot -> its shutdown event, when it came
         self._lock = threading.Lock()
         self._entities: list[object] = []
         self.focus: str | None = None  # the robot the view and the 'a' key are on (None: every robot)
@@ -130,6 +135,8 @@ class Station:
         self._intake_thread = threading.Thread(target=self._intake, args=(sub.handler,), name="zenoh-intake",
                                                daemon=True)
         self._intake_thread.start()
+        self._entities.append(self._session.declare_subscriber(
+            keys.topic_selector(self.robot, keys.Topic.EVENTS), self._on_device_event))
         self._entities.append(self._session.liveliness().declare_subscriber(
             keys.devices_alive_selector(self.robot), self._on_device_liveliness, history=True,
         ))
@@ -273,13 +280,30 @@ class Station:
                 "software_version": info.software_version, "controller": info.controller,
                 "period_s": repr(info.period_s), "config": info.config_json})
 
+    def _on_device_event(self, sample: zenoh.Sample) -> None:
+        """The devices' events, for their shutdown notices (a handful per session; the recorder records
+        every event, and counts the malformed ones it drops)."""
+        try:
+            robot, _topic = keys.parse_topic_key(str(sample.key_expr))
+            event = decode(Event, sample.payload.to_bytes())
+        except (DecodeError, UnknownKeyError):
+            return
+        if event.reason_code is ReasonCode.DEVICE_SHUTDOWN and event.robot_id == robot:
+            with self._lock:
+                self._farewells[robot] = (time.monotonic(), event)
+
     def _on_device_liveliness(self, sample: zenoh.Sample) -> None:
+        """A device's token came (online) or went. It goes on an orderly stop too: that is no alarm when
+        the device announced it with the drives off (an event that came first,
+        :data:`SHUTDOWN_NOTICE_MAX_AGE_S` at most before). Any other end is: a crash, a hang (the
+        lease), a cut link, or a stop with the drives enabled, whose event the alarm then quotes."""
         key = str(sample.key_expr)
         robot = key.split("/")[1]
         if sample.kind == zenoh.SampleKind.PUT:
             with self._lock:
                 self._devices.add(robot)
                 self._online_since[robot] = time.monotonic()
+                self._farewells.pop(robot, None)  # a new life: an old notice explains none of its ends
             self.recorder.submit_event(MonitorEventKind.DEVICE, f"device {robot} online", key=key)
             logger.info("device %s online", robot)
             self.links.watch(robot)
@@ -287,8 +311,17 @@ class Station:
         else:
             with self._lock:
                 self._devices.discard(robot)
+                at, farewell = self._farewells.pop(robot, (-math.inf, None))
             self._stale.discard(robot)
-            self.alarm(f"device {robot} LOST (liveliness token gone)", key=key)
+            if farewell is None or time.monotonic() - at > SHUTDOWN_NOTICE_MAX_AGE_S:
+                self.alarm(f"device {robot} LOST (liveliness token gone)", key=key)
+            elif farewell.state is not DeviceState.IDLE:
+                self.alarm(f"device {robot} LOST (liveliness token gone) after its announcement: {farewell.detail}",
+                           key=key)
+            else:
+                detail = f"device {robot} offline, as it announced: {farewell.detail}"
+                logger.info("%s", detail)
+                self.recorder.submit_event(MonitorEventKind.DEVICE, detail, key=key)
 
     @property
     def devices(self) -> list[str]:

@@ -155,6 +155,11 @@ def data_selector(robot_id: str = "*") -> str:
     return f"{ROOT}/{_robot_chunk(robot_id, wildcard=True)}/*"
 
 
+def topic_selector(robot_id: str, topic: Topic) -> str:
+    """Selector of one data topic of one robot or of all robots (``*``), e.g. ``pin/*/events``."""
+    return f"{ROOT}/{_robot_chunk(robot_id, wildcard=True)}/{topic.value}"
+
+
 def parse_topic_key(key: str) -> tuple[str, Topic]:
     """Split ``pin/<robot_id>/<topic>`` into its robot id and topic.
 

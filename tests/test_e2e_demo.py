@@ -107,6 +107,18 @@ def test_the_demo_judges_its_device_by_the_faults_in_the_recording(demo) -> None
     assert faults_in(on_state_key) == ["FAULT on the device's state key (no event names it)"]
 
 
+def test_the_demo_records_its_device_going_offline_as_announced_not_as_lost(demo) -> None:  # noqa: ANN001
+    """The demo stops its device in IDLE (SIGINT) before the station: the device announces the stop as
+    its last event, and the station records the end of its token as that, not as a lost device."""
+    _result, out, _ = demo
+    events = json.loads((out / "session-info.json").read_text())["events"]
+    assert not [e for e in events if "device r1 LOST" in e], events
+    offline = [e for e in events if "[monitor] device: device r1 offline, as it announced: shutting down" in e]
+    assert len(offline) == 1 and "in IDLE: the drives are off" in offline[0], events
+    device_last = [e for e in events if "[r1]" in e][-1]
+    assert "info: shutting down (SIGINT on the device) in IDLE" in device_last, events
+
+
 def _read(path: Path) -> tuple[dict, dict[str, list], dict[str, dict[str, str]]]:
     channels: dict[str, dict] = {}
     messages: dict[str, list] = {}

@@ -261,6 +261,56 @@ def test_stale_telemetry_and_a_lost_device_raise_alarms(stack: Stack) -> None:
     assert any("ALARM" in t[0] and "STALE" in t[0] for t in texts.column("TextLog:text").to_pylist())
 
 
+def _stop_device_and_read(stack: Stack) -> tuple[list[dict], list[dict]]:
+    """SIGINT the device (an orderly stop), then stop the station: the device's events and the station's."""
+    assert stack.procs.stop("device") == 0
+    wait_for(lambda: any(f"device r1 {end}" in stack.procs.log("monitor") for end in ("offline", "LOST")), 10,
+             "the station's verdict on the device's end")
+    assert stack.procs.stop("monitor") == 0
+    by_topic, _ = _read(stack.out / "session.mcap")
+    return [b for _t, _s, b in by_topic["pin/r1/events"]], [b for _t, _s, b in by_topic["monitor/events"]]
+
+
+def test_a_device_stopped_with_its_drives_off_is_recorded_offline_not_lost(stack: Stack) -> None:
+    """An orderly stop in IDLE: the device's last event announces it (DEVICE_SHUTDOWN, the drives off),
+    so the end of its liveliness token that follows is recorded as the device going offline, with no
+    alarm. (Killed or hung, a device is LOST: the kill and SIGSTOP tests.)"""
+    op = Operator(stack.session, issuer=STATION_ID)
+    try:
+        assert op.wait_for_device("r1", 10)
+    finally:
+        op.close()
+    device_events, station_events = _stop_device_and_read(stack)
+    last = device_events[-1]
+    assert (last["kind"], last["reason_code"], last["state"]) == ("info", "DEVICE_SHUTDOWN", "IDLE"), device_events
+    assert last["detail"].startswith("shutting down (SIGINT on the device) in IDLE: the drives are off")
+    offline = [e for e in station_events if e["kind"] == "device" and "offline" in e["detail"]]
+    assert [e["detail"] for e in offline] == [f"device r1 offline, as it announced: {last['detail']}"]
+    assert [e["detail"] for e in station_events if e["kind"] == "alarm"] == []
+
+
+def test_a_device_stopped_while_armed_is_still_an_alarm_that_quotes_its_announcement(stack: Stack) -> None:
+    """An orderly stop with the drives enabled: the device aborts (the drives stopped), announces its
+    stop in ABORTED, and its end stays an alarm for the station, one that says what the device said."""
+    op = Operator(stack.session, issuer=STATION_ID)
+    states = States(stack.session)
+    try:
+        assert op.wait_for_device("r1", 10)
+        wait_for(lambda: any(m.state is DeviceState.IDLE for _t, m in states.samples), 10, "an IDLE state")
+        assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        wait_for(lambda: any(m.state is DeviceState.ARMED for _t, m in states.samples), 10, "ARMED")
+    finally:
+        states.close()
+        op.close()
+    device_events, station_events = _stop_device_and_read(stack)
+    last = device_events[-1]
+    assert (last["kind"], last["reason_code"], last["state"]) == ("info", "DEVICE_SHUTDOWN", "ABORTED"), device_events
+    assert "the drives were sent a stop" in last["detail"]
+    alarms = [e["detail"] for e in station_events if e["kind"] == "alarm"]
+    assert alarms == [f"device r1 LOST (liveliness token gone) after its announcement: {last['detail']}"]
+    assert not any(e["kind"] == "device" and "offline" in e["detail"] for e in station_events)
+
+
 def test_split_by_size_keeps_every_message(procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
     session, endpoint = router
     out = tmp_path / "split"
