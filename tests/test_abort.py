@@ -15,7 +15,7 @@ from protocol import can_frames as cf
 from protocol import keys
 from protocol.cia402 import Controlword
 from protocol.codec import decode
-from protocol.messages import CommandKind, DeviceState, DeviceStatus
+from protocol.messages import CommandKind, DeviceState, DeviceStatus, EventKind
 from tests.conftest import READY_WAIT_S, STATION_ID, Stack, wait_for
 
 
@@ -144,19 +144,34 @@ class EventWatch:
         self._sub.undeclare()
 
 
-def test_a_signal_on_the_device_in_idle_shuts_it_down_without_an_abort(stack: Stack, operator: Operator) -> None:
-    watch, events = StateWatch(stack), EventWatch(stack)
+def test_a_signal_on_the_device_in_idle_shuts_it_down_without_an_abort_and_its_drives_disabled(
+        stack: Stack, operator: Operator) -> None:
+    """No abort at the end of a normal session; and on its way out the device turns the drives' voltage
+    off (DISABLE VOLTAGE on the bus) and waits until both report SWITCH ON DISABLED. From READY TO
+    SWITCH ON, where IDLE leaves them, the drives fault when the master's heartbeat ends (the kill
+    test in test_fault_injection); disabled, they wait for the next master's enable sequence."""
+    sniffer, watch, events = Sniffer(stack.can_port), StateWatch(stack), EventWatch(stack)
     try:
-        wait_for(lambda: bool(watch.samples), 5, "the device's state")
+        wait_for(lambda: bool(watch.samples) and len(sniffer.frames) > 0, 5, "the device's state and its RPDOs")
         assert watch.last.state is DeviceState.IDLE
+        assert {c.controlword for _t, _n, c in list(sniffer.frames)} == {Controlword.SHUTDOWN}
+        t_signal = time.monotonic()
         assert stack.procs.stop("device") == 0
-        time.sleep(0.3)  # anything the device published last has arrived
+        wait_for(lambda: {n for t, n, c in list(sniffer.frames) if t >= t_signal
+                          and c.controlword == Controlword.DISABLE_VOLTAGE} == set(cf.DRIVE_NODES), 3,
+                 "DISABLE VOLTAGE to both drives")
+        time.sleep(0.8)  # past the drives' heartbeat consumer time (0.5 s); the last publications are in
         assert all(m.state is DeviceState.IDLE for _t, m in watch.samples)
         assert not [e for e in events.events if e.state is DeviceState.ABORTED], events.events
-        assert "in IDLE (drives off): no abort needed" in stack.procs.log("device")
+        device_log, sim_log = stack.procs.log("device"), stack.procs.log("sim")
+        assert "in IDLE (drives off): no abort needed" in device_log
+        assert "both drives report SWITCH ON DISABLED: left so" in device_log
+        assert sim_log.count("READY TO SWITCH ON -> SWITCH ON DISABLED (disable voltage)") == 2, sim_log[-2000:]
+        assert "master heartbeat lost" not in sim_log
     finally:
         events.close()
         watch.close()
+        sniffer.close()
 
 
 def test_a_signal_on_the_device_while_armed_quick_stops_the_drives_before_it_exits(stack: Stack,
@@ -178,8 +193,9 @@ def test_a_signal_on_the_device_while_armed_quick_stops_the_drives_before_it_exi
         assert stack.procs.stop("device") == 0  # returns once the device has exited
         # the frames were on the bus before the device exited; the sniffer's thread may take its time
         wait_for(lambda: stops_seen(t_signal) == set(cf.DRIVE_NODES), 3, "a quick stop to both drives")
-        aborted = [e for e in events.events if e.state is DeviceState.ABORTED]
+        aborted = [e for e in events.events if e.state is DeviceState.ABORTED and e.kind is EventKind.STATE_CHANGE]
         assert len(aborted) == 1 and aborted[0].reason_code is ReasonCode.LOCAL_SIGNAL, events.events
+        assert events.events[-1].reason_code is ReasonCode.DEVICE_SHUTDOWN  # then its shutdown, in ABORTED
     finally:
         events.close()
         watch.close()
