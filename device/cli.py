@@ -22,6 +22,9 @@ logger = logging.getLogger("device")
 #: not promise that a put arrives before a declaration made after it (they travel at different
 #: priorities). The drives are off or stopped by then.
 SHUTDOWN_NOTICE_LEAD_S = 0.1
+#: How long an orderly stop in IDLE waits for both drives to report SWITCH ON DISABLED (the loop
+#: commands it once the device is closing: two or three periods at any rate the loop runs).
+PARK_TIMEOUT_S = 0.5
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -204,6 +207,12 @@ def main(argv: list[str] | None = None) -> int:
         if code == 0 and supervisor.close(f"{why[0] if why else 'stop'} on the device", ReasonCode.LOCAL_SIGNAL):
             if not supervisor.wait_stop_sent(0.5):
                 logger.error("drives were not sent a stop before shutdown")
+        elif code == 0:  # IDLE: the loop turns the drives' voltage off
+            if loop.parked.wait(PARK_TIMEOUT_S):
+                logger.info("both drives report SWITCH ON DISABLED: left so")
+            else:
+                logger.warning("the drives did not report their voltage off within %.1f s of the stop: left as "
+                               "they are", PARK_TIMEOUT_S)
         loop_stop.set()
         thread.join(timeout=2.0)
         orderly = code == 0

@@ -51,6 +51,10 @@ _ENABLE_STEP = {
     DriveState.QUICK_STOP_ACTIVE: Controlword.DISABLE_VOLTAGE,
 }
 
+#: Drive states an orderly shutdown leaves a drive in: its voltage off (a faulted drive stays so until
+#: a master resets it).
+_PARKED_DRIVE_STATES = frozenset({DriveState.SWITCH_ON_DISABLED, DriveState.NOT_READY_TO_SWITCH_ON, DriveState.FAULT})
+
 
 class Telemetry(Protocol):
     """Where a period's values go (``device.telemetry.ThreadedTelemetry`` or ``InlineTelemetry``)."""
@@ -95,6 +99,7 @@ class ControlLoop:
         self._late = False
         self._reacquisitions = estimator.reacquisitions  # alarmed up to here
         self.ended = threading.Event()  # run() returned (a stop, or a bus failure)
+        self.parked = threading.Event()  # shutting down in IDLE, both drives report their voltage off
 
     # --- run ----------------------------------------------------------------------------------
 
@@ -361,7 +366,12 @@ class ControlLoop:
             return _ENABLE_STEP.get(drive.state, Controlword.SHUTDOWN)
         if state in ENABLED_STATES:
             return Controlword.ENABLE_OPERATION
-        # IDLE: power off; after a reset, pulse fault reset for a few periods to clear drive faults.
+        # IDLE: power off. Shutting down, the voltage too: the drives are left in SWITCH ON DISABLED,
+        # where only a master's enable sequence moves them, and where their heartbeat consumer has
+        # nothing to stop when this master falls silent (they fault on it from READY TO SWITCH ON).
+        if self._sup.closing:
+            return Controlword.DISABLE_VOLTAGE
+        # After a reset, pulse fault reset for a few periods to clear drive faults.
         if self._fault_reset_ticks > 0 and drive.state is DriveState.FAULT:
             return Controlword.FAULT_RESET if self._fault_reset_ticks % 2 == 0 else Controlword.SHUTDOWN
         return Controlword.SHUTDOWN
@@ -373,6 +383,9 @@ class ControlLoop:
             if meas.rail.position < _OUT_OF_TISSUE_M:  # a new needle track: forget the old path
                 self._estimator.reset()
         self._last_state = state
+        if state is DeviceState.IDLE and self._sup.closing and meas.rail.state in _PARKED_DRIVE_STATES \
+                and meas.rotation.state in _PARKED_DRIVE_STATES:
+            self.parked.set()
         if self._fault_reset_ticks > 0:
             self._fault_reset_ticks -= 1
         moving = state is DeviceState.INSERTING

@@ -113,6 +113,11 @@ class Supervisor:
         not call back into the supervisor."""
         self._interlock = check
 
+    @property
+    def closing(self) -> bool:
+        """:meth:`close` was called: the device is shutting down (a plain read: the flag only ever goes on)."""
+        return self._closing
+
     def not_ready(self) -> str | None:
         """What the start interlock objects to now (None: an arm would pass it)."""
         return self._interlock()
