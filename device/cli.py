@@ -204,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
                 break
         # A local signal takes the same path as an operator abort (stop the drives, then leave), except
         # in IDLE: the drives are off there, and a session that ended normally does not end in ABORTED.
-        if code == 0 and supervisor.close(f"{why[0] if why else 'stop'} on the device", ReasonCode.LOCAL_SIGNAL):
+        stop_reason = f"{why[0] if why else 'stop'} on the device"
+        if code == 0 and supervisor.close(stop_reason, ReasonCode.LOCAL_SIGNAL):
             if not supervisor.wait_stop_sent(0.5):
                 logger.error("drives were not sent a stop before shutdown")
         elif code == 0:  # IDLE: the loop turns the drives' voltage off
@@ -217,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         thread.join(timeout=2.0)
         orderly = code == 0
         if orderly:  # the last event: stations then take the token's end for this stop, not for a lost device
-            supervisor.announce_shutdown(f"{why[0] if why else 'stop'} on the device")
+            supervisor.announce_shutdown(stop_reason)
         telemetry.close()  # the events still queued (the stop, the abort, the shutdown) go out first
         if worker is not None:
             worker.close()
