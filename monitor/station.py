@@ -16,6 +16,7 @@ from monitor.links import LinkMonitor
 from monitor.operator import CommandResult, Operator
 from monitor.recorder import ChannelSink, RecordingSummary, SessionRecorder
 from monitor.records import MonitorEventKind
+from monitor.viewer import LOST, OFFLINE
 from monitor.viewproc import ViewProcess
 from protocol import keys
 from protocol.codec import decode
@@ -306,6 +307,8 @@ class Station:
                 self._farewells.pop(robot, None)  # a new life: an old notice explains none of its ends
             self.recorder.submit_event(MonitorEventKind.DEVICE, f"device {robot} online", key=key)
             logger.info("device %s online", robot)
+            if self.viewer is not None:
+                self.viewer.presence(robot, None)
             self.links.watch(robot)
             threading.Thread(target=self._fetch_info, args=(robot,), daemon=True).start()
         else:
@@ -313,7 +316,10 @@ class Station:
                 self._devices.discard(robot)
                 at, farewell = self._farewells.pop(robot, (-math.inf, None))
             self._stale.discard(robot)
-            if farewell is None or time.monotonic() - at > SHUTDOWN_NOTICE_MAX_AGE_S:
+            orderly = farewell is not None and time.monotonic() - at <= SHUTDOWN_NOTICE_MAX_AGE_S
+            if self.viewer is not None:  # before the alarm: the fleet table is redrawn on it
+                self.viewer.presence(robot, OFFLINE if orderly and farewell.state is DeviceState.IDLE else LOST)
+            if not orderly:
                 self.alarm(f"device {robot} LOST (liveliness token gone)", key=key)
             elif farewell.state is not DeviceState.IDLE:
                 self.alarm(f"device {robot} LOST (liveliness token gone) after its announcement: {farewell.detail}",

@@ -36,6 +36,11 @@ logger = logging.getLogger(__name__)
 SERIES_FLUSH_S = 0.25
 _LEVEL = {"alarm": "ERROR", "state_change": "INFO", "command": "INFO", "info": "DEBUG"}
 _STOPPED = ("ABORTED", "FAULT")
+#: A robot's presence in the fleet table once its liveliness token is gone: it announced an orderly
+#: stop with its drives off (offline), or it did not (LOST: a crash, a hang, a cut link).
+OFFLINE, LOST = "offline", "LOST"
+#: What a note carries: an alarm's or an event's text, a focus, or a robot's presence
+Note = str | tuple[str, str | None]
 
 
 def blueprint(focus: str | None = None) -> rrb.Blueprint:
@@ -76,6 +81,7 @@ class FleetRow:
     gaps: int = 0
     backlog: int = 0
     not_ready: str | None = None  # what the device's start interlock objects to (DeviceStatus.not_ready)
+    presence: str | None = None  # None while its liveliness token is there; else "offline" or "LOST"
 
 
 def fleet_markdown(rows: dict[str, FleetRow], focus: str | None) -> str:
@@ -90,8 +96,10 @@ def fleet_markdown(rows: dict[str, FleetRow], focus: str | None) -> str:
         r = rows[robot]
         name = f"**{robot}** (focus)" if robot == focus else robot
         state = f"**{r.state}**" if r.state in _STOPPED else r.state
-        ready = "-" if r.state == "-" else "yes" if r.not_ready is None else \
+        ready = "-" if r.state == "-" or r.presence else "yes" if r.not_ready is None else \
             "**no**: " + r.not_ready.replace("|", "/")
+        if r.presence:  # the token is gone: its last status is history, not the robot's state
+            state = f"**{r.presence}** (last {r.state})" if r.presence == LOST else f"{r.presence} (last {r.state})"
         lines.append(f"| {name} | {state} | {ready} | {num(r.depth_mm, '.1f')} | {num(r.lateral_mm, '.3f')} | "
                      f"{r.alarms} | {num(r.latency_p99_ms, '.2f')} | {r.gaps} | {r.backlog} |")
     return "\n".join(lines)
@@ -200,7 +208,7 @@ class RerunViewer:
         self._last_tip: dict[str, list[float]] = {}
         self.dropped = 0
         self.logged = 0
-        self._notes: collections.deque[tuple[str, str]] = collections.deque(maxlen=500)
+        self._notes: collections.deque[tuple[str, Note]] = collections.deque(maxlen=500)
         self._notes_lock = threading.Lock()
         self.notes_dropped = 0
         self._robots: set[str] = set()
@@ -216,12 +224,17 @@ class RerunViewer:
         and counted in ``notes_dropped``)."""
         self._note(("alarm", text))
 
+    def presence(self, robot: str, presence: str | None) -> None:
+        """The station saw ``robot``'s liveliness token come (None) or go (:data:`OFFLINE`, :data:`LOST`):
+        the fleet table shows it instead of the robot's last state (from any thread, never blocking)."""
+        self._note(("presence", (robot, presence)))
+
     def monitor_event(self, event: MonitorEvent) -> None:
         """The monitor's own events (gaps, rejects, commands and their acks) go into the view too."""
         if event.kind.value != "alarm":  # alarms arrive through alarm()
             self._note(("monitor", f"{event.kind.value}: {event.detail}"))
 
-    def _note(self, item: tuple[str, str]) -> None:
+    def _note(self, item: tuple[str, Note]) -> None:
         with self._notes_lock:
             if len(self._notes) == self._notes.maxlen:
                 self.notes_dropped += 1
@@ -311,7 +324,7 @@ class RerunViewer:
             if item[0]:
                 self._safe_log(item)
 
-    def _safe_log(self, item: tuple[str, Message | str]) -> None:
+    def _safe_log(self, item: tuple[str, Message | LinkStats | Note]) -> None:
         try:
             self._log(*item)
         except Exception:  # a view problem must never take the monitor down
@@ -357,7 +370,12 @@ class RerunViewer:
                                                             labels=["true tip (sim)"]), static=True)
         self._robots.add(robot)
 
-    def _log(self, key: str, msg: Message | LinkStats | str) -> None:
+    def _log(self, key: str, msg: Message | LinkStats | Note) -> None:
+        if key == "presence":
+            robot, presence = msg
+            self.fleet.setdefault(robot, FleetRow()).presence = presence
+            self._draw_fleet(force=True)
+            return
         if key == "focus":
             self.focus = str(msg) or None
             self._rec.send_blueprint(blueprint(self.focus))

@@ -109,7 +109,8 @@ def test_the_demo_judges_its_device_by_the_faults_in_the_recording(demo) -> None
 
 def test_the_demo_records_its_device_going_offline_as_announced_not_as_lost(demo) -> None:  # noqa: ANN001
     """The demo stops its device in IDLE (SIGINT) before the station: the device announces the stop as
-    its last event, and the station records the end of its token as that, not as a lost device."""
+    its last event, and the station records the end of its token as that, not as a lost device, and
+    shows it so in the view's fleet table."""
     _result, out, _ = demo
     events = json.loads((out / "session-info.json").read_text())["events"]
     assert not [e for e in events if "device r1 LOST" in e], events
@@ -117,6 +118,11 @@ def test_the_demo_records_its_device_going_offline_as_announced_not_as_lost(demo
     assert len(offline) == 1 and "in IDLE: the drives are off" in offline[0], events
     device_last = [e for e in events if "[r1]" in e][-1]
     assert "info: shutting down (SIGINT on the device) in IDLE" in device_last, events
+    # and the view's fleet table (through the view's own process) shows it so, read with Rerun's reader
+    chunks = read_rrd(out / "session.rrd").stream().filter(content="/fleet", is_static=True).to_chunks()
+    tables = [str(t) for c in chunks for t in pa.Table.from_batches([c.to_record_batch()])
+              .column("TextDocument:text").to_pylist()]
+    assert "| r1 | offline (last IDLE) | - |" in tables[-1], tables[-1]
 
 
 def _read(path: Path) -> tuple[dict, dict[str, list], dict[str, dict[str, str]]]:

@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 
 from bench.fleet import EMULATOR
 from monitor.operator import Operator
-from monitor.viewer import FleetRow, fleet_markdown
+from monitor.viewer import LOST, OFFLINE, FleetRow, RerunViewer, fleet_markdown
 from protocol import codec
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
 from tests.conftest import (
@@ -83,8 +83,9 @@ def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router:
     table = pa.concat_tables([pa.Table.from_batches([c.to_record_batch()]) for c in chunks],
                              promote_options="default")
     text = " ".join(str(t) for t in table.column("TextDocument:text").to_pylist())
-    assert "| e1 |" in text and "| e2 |" in text and "INSERTING" in text
-    assert "| ready to start |" in text and "| INSERTING | yes |" in text  # the start interlock's verdict
+    assert "| ready to start |" in text
+    # the table as the session ended: the emulated robots had gone, with no announcement of an orderly stop
+    assert all(f"| {r} | **LOST** (last INSERTING) | - |" in text for r in ("e1", "e2")), text
     info = subprocess.run([*command("pin-monitor"), "info", str(out / "session.mcap"), "--events", "0"],
                           capture_output=True, text=True, timeout=60, check=True)
     assert "link e1 (the station's last figures): latency p50" in info.stdout and "link e2" in info.stdout
@@ -172,3 +173,32 @@ def test_the_fleet_table_says_which_robot_may_start_and_why_another_may_not() ->
     assert lines[3].startswith("| **r2** (focus) | INSERTING | yes | 12.0 |")
     assert lines[4].startswith("| r3 | - | - |")  # nothing heard from it yet: no verdict
     assert all(line.count("|") == lines[0].count("|") for line in lines)
+
+
+def test_a_robot_whose_token_went_is_shown_offline_or_lost_with_its_last_state_as_history(tmp_path: Path) -> None:
+    """A robot whose liveliness token went is not shown as still inserting, nor as ready to start: LOST
+    (no announcement: a crash, a hang, a cut link) or offline (an orderly stop with the drives off),
+    with the state it was last in; when its token comes back, its row is its status again."""
+    rows = {"r1": FleetRow(state="INSERTING", depth_mm=31.0, presence=LOST),
+            "r2": FleetRow(state="IDLE", presence=OFFLINE)}
+    lines = fleet_markdown(rows, focus=None).splitlines()
+    assert lines[2].startswith("| r1 | **LOST** (last INSERTING) | - | 31.0 |")
+    assert lines[3].startswith("| r2 | offline (last IDLE) | - |")
+    viewer = RerunViewer(tmp_path / "v.rrd", recording_id="t")
+    for i, (robot, state) in enumerate((("r1", DeviceState.INSERTING), ("r2", DeviceState.IDLE),
+                                        ("r3", DeviceState.IDLE))):
+        viewer.submit(f"pin/{robot}/state", DeviceStatus(robot_id=robot, seq=i, t_ns=time.time_ns(), state=state,
+                                                         reason="x", abort_latched=False, depth_m=0.03, overruns=0,
+                                                         missed_can_cycles=0))
+    viewer.presence("r1", LOST)
+    viewer.presence("r2", OFFLINE)
+    viewer.presence("r3", OFFLINE)
+    viewer.presence("r3", None)  # it came back
+    viewer.close()
+    store = read_rrd(tmp_path / "v.rrd")
+    chunks = store.stream().filter(content="/fleet", is_static=True).to_chunks()
+    tables = [str(t) for c in chunks for t in pa.Table.from_batches([c.to_record_batch()])
+              .column("TextDocument:text").to_pylist()]
+    last = tables[-1]
+    assert "| r1 | **LOST** (last INSERTING) | - |" in last and "| r2 | offline (last IDLE) | - |" in last, last
+    assert "| r3 | IDLE | yes |" in last, last
