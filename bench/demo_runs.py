@@ -7,16 +7,19 @@ on an embedded loopback router, into a new folder), with ``--demo-arg`` passed o
 ``--demo-arg=--max-missed-cycles=3`` for the robot's CAN watchdog, ``--demo-arg=--period-ms=4``).
 A run passes when the demo exits 0: the insertion reached its target, every process ended
 cleanly, and the recording shows no fault of the device (one after the target fails the run too).
-Each run's line gives its time, the true tip error the demo printed (the sim's truth) and,
-for a failure, the device's fault reason (``FAULT`` with its code, from the demo's output and the
-device's log) or the demo's own error. ``--burner`` runs another process that burns one core
-throughout (``python -c 'while True: pass'``, issue 10's loaded case). The CPU model, the host's
-speed before the runs (``bench.stack.host_speed_ms``) and the steal time over each run come with it.
+Each run's line gives its time, the true tip error the demo printed (the sim's truth), the station's
+alarms in the recording (an ordinary session has none) and what the drives did when the device left
+(left disabled, or faulted on the master's lost heartbeat), and, for a failure, the device's fault
+reason (``FAULT`` with its code, from the demo's output and the device's log) or the demo's own
+error. ``--burner`` runs another process that burns one core throughout (``python -c 'while True:
+pass'``, issue 10's loaded case). The CPU model, the host's speed before the runs
+(``bench.stack.host_speed_ms``) and the steal time over each run come with it.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import shutil
@@ -40,6 +43,24 @@ def _why(output: str, log_dir: Path) -> str:
         return f"{safe.state} {safe.code} ({safe.reason})"
     errors = [line for line in output.splitlines() if line.startswith("pin-sim demo:")]
     return errors[0] if errors else "exit code only (see the logs)"
+
+
+def _ending(out: Path) -> str:
+    """How the session ended, once the target was behind it: the station's alarms (from the recording's
+    summary, ``session-info.json``) and what the drives did when the device left (the sim's log)."""
+    try:
+        events = json.loads((out / "session-info.json").read_text())["events"]
+    except (OSError, ValueError, KeyError):
+        return "no recording summary"
+    alarms = [e.split(" ", 1)[1] for e in events if "] alarm: " in e]
+    sim_log = (out / "sim.log").read_text(errors="replace") if (out / "sim.log").exists() else ""
+    if "master heartbeat lost" in sim_log:
+        drives = "the drives faulted on the master's heartbeat"
+    elif "SWITCH ON DISABLED (disable voltage)" in sim_log:
+        drives = "the drives left disabled"
+    else:
+        drives = "the drives left as they were"
+    return f"{len(alarms)} station alarm(s){': ' + alarms[0] if alarms else ''}; {drives}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
             steal_pct = 100.0 * steal_share(steal_s, took_s)
             m = _TRUE_ERROR.search(output)
             error = f"true tip error {m.group(1)} mm" if m else "no true tip error printed"
+            error += f"; {_ending(out)}"
             if code == 0:
                 passed += 1
                 shutil.rmtree(out, ignore_errors=True)
