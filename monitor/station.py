@@ -265,11 +265,15 @@ class Station:
                 if stale and robot not in self._stale and (seen is not None or robot in self._online_since and
                                                            now - self._online_since[robot] > self.stale_after_s):
                     self._stale.add(robot)
+                    if self.viewer is not None:
+                        self.viewer.stale(robot, True)
                     age = "never" if seen is None else f"{(now - seen) * 1e3:.0f} ms ago"
                     self.alarm(f"{robot}: telemetry STALE (last tip pose {age})",
                                key=keys.topic_key(robot, keys.Topic.TIP_POSE))
                 elif not stale and robot in self._stale:
                     self._stale.discard(robot)
+                    if self.viewer is not None:
+                        self.viewer.stale(robot, False)
                     self.recorder.submit_event(MonitorEventKind.DEVICE, f"{robot}: telemetry resumed")
 
     def _fetch_info(self, robot: str) -> None:
@@ -319,6 +323,7 @@ class Station:
             orderly = farewell is not None and time.monotonic() - at <= SHUTDOWN_NOTICE_MAX_AGE_S
             if self.viewer is not None:  # before the alarm: the fleet table is redrawn on it
                 self.viewer.presence(robot, OFFLINE if orderly and farewell.state is DeviceState.IDLE else LOST)
+                self.viewer.stale(robot, False)  # the watchdog forgets it too: its return starts afresh
             if not orderly:
                 self.alarm(f"device {robot} LOST (liveliness token gone)", key=key)
             elif farewell.state is not DeviceState.IDLE:

@@ -39,8 +39,8 @@ _STOPPED = ("ABORTED", "FAULT")
 #: A robot's presence in the fleet table once its liveliness token is gone: it announced an orderly
 #: stop with its drives off (offline), or it did not (LOST: a crash, a hang, a cut link).
 OFFLINE, LOST = "offline", "LOST"
-#: What a note carries: an alarm's or an event's text, a focus, or a robot's presence
-Note = str | tuple[str, str | None]
+#: What a note carries: an alarm's or an event's text, a focus, or a robot's presence or staleness
+Note = str | tuple[str, str | bool | None]
 
 
 def blueprint(focus: str | None = None) -> rrb.Blueprint:
@@ -82,6 +82,7 @@ class FleetRow:
     backlog: int = 0
     not_ready: str | None = None  # what the device's start interlock objects to (DeviceStatus.not_ready)
     presence: str | None = None  # None while its liveliness token is there; else "offline" or "LOST"
+    stale: bool = False  # its token is there but its telemetry stopped (the station's STALE alarm)
 
 
 def fleet_markdown(rows: dict[str, FleetRow], focus: str | None) -> str:
@@ -96,10 +97,12 @@ def fleet_markdown(rows: dict[str, FleetRow], focus: str | None) -> str:
         r = rows[robot]
         name = f"**{robot}** (focus)" if robot == focus else robot
         state = f"**{r.state}**" if r.state in _STOPPED else r.state
-        ready = "-" if r.state == "-" or r.presence else "yes" if r.not_ready is None else \
+        ready = "-" if r.state == "-" or r.presence or r.stale else "yes" if r.not_ready is None else \
             "**no**: " + r.not_ready.replace("|", "/")
         if r.presence:  # the token is gone: its last status is history, not the robot's state
             state = f"**{r.presence}** (last {r.state})" if r.presence == LOST else f"{r.presence} (last {r.state})"
+        elif r.stale:
+            state = f"**STALE** (last {r.state})"
         lines.append(f"| {name} | {state} | {ready} | {num(r.depth_mm, '.1f')} | {num(r.lateral_mm, '.3f')} | "
                      f"{r.alarms} | {num(r.latency_p99_ms, '.2f')} | {r.gaps} | {r.backlog} |")
     return "\n".join(lines)
@@ -228,6 +231,11 @@ class RerunViewer:
         """The station saw ``robot``'s liveliness token come (None) or go (:data:`OFFLINE`, :data:`LOST`):
         the fleet table shows it instead of the robot's last state (from any thread, never blocking)."""
         self._note(("presence", (robot, presence)))
+
+    def stale(self, robot: str, stale: bool) -> None:
+        """The station's verdict on ``robot``'s telemetry: stopped (True, its STALE alarm) or flowing
+        again; the fleet table shows it (from any thread, never blocking)."""
+        self._note(("stale", (robot, stale)))
 
     def monitor_event(self, event: MonitorEvent) -> None:
         """The monitor's own events (gaps, rejects, commands and their acks) go into the view too."""
@@ -374,6 +382,11 @@ class RerunViewer:
         if key == "presence":
             robot, presence = msg
             self.fleet.setdefault(robot, FleetRow()).presence = presence
+            self._draw_fleet(force=True)
+            return
+        if key == "stale":
+            robot, stale = msg
+            self.fleet.setdefault(robot, FleetRow()).stale = bool(stale)
             self._draw_fleet(force=True)
             return
         if key == "focus":

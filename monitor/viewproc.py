@@ -9,7 +9,7 @@ the Zenoh intake, and every millisecond it held the GIL was latency of the sampl
 child (``fork`` after ``zenoh.open`` hangs the child: middleware.md) through two bounded queues:
 
 - telemetry: dropped and counted when the view falls behind, never blocking the recorder;
-- notes (alarms, the monitor's events, link figures, focus, presence): drained first by the child, so an
+- notes (alarms, the monitor's events, link figures, focus, presence, staleness): drained first by the child, so an
   alarm is never behind telemetry; past their bound they are dropped and counted too.
 
 The child ends when it is told to (:meth:`ViewProcess.close`, which finishes the .rrd), and also when
@@ -112,6 +112,8 @@ def _dispatch(viewer: Any, note: tuple[str, Any]) -> None:
         viewer.set_focus(body)
     elif kind == "presence":
         viewer.presence(*body)
+    elif kind == "stale":
+        viewer.stale(*body)
 
 
 class ViewProcess:
@@ -181,6 +183,9 @@ class ViewProcess:
 
     def presence(self, robot: str, presence: str | None) -> None:
         self._note("presence", (robot, presence))
+
+    def stale(self, robot: str, stale: bool) -> None:
+        self._note("stale", (robot, stale))
 
     def link(self, stats: LinkStats) -> None:
         self._note("link", stats)

@@ -178,12 +178,16 @@ def test_the_fleet_table_says_which_robot_may_start_and_why_another_may_not() ->
 def test_a_robot_whose_token_went_is_shown_offline_or_lost_with_its_last_state_as_history(tmp_path: Path) -> None:
     """A robot whose liveliness token went is not shown as still inserting, nor as ready to start: LOST
     (no announcement: a crash, a hang, a cut link) or offline (an orderly stop with the drives off),
-    with the state it was last in; when its token comes back, its row is its status again."""
+    with the state it was last in; when its token comes back, its row is its status again. One whose
+    telemetry stopped while its token is there is STALE."""
     rows = {"r1": FleetRow(state="INSERTING", depth_mm=31.0, presence=LOST),
-            "r2": FleetRow(state="IDLE", presence=OFFLINE)}
+            "r2": FleetRow(state="IDLE", presence=OFFLINE), "r3": FleetRow(state="INSERTING", stale=True),
+            "r4": FleetRow(state="INSERTING", stale=True, presence=LOST)}
     lines = fleet_markdown(rows, focus=None).splitlines()
     assert lines[2].startswith("| r1 | **LOST** (last INSERTING) | - | 31.0 |")
     assert lines[3].startswith("| r2 | offline (last IDLE) | - |")
+    assert lines[4].startswith("| r3 | **STALE** (last INSERTING) | - |")  # its token there, its telemetry not
+    assert lines[5].startswith("| r4 | **LOST** (last INSERTING) | - |")  # the token's end says more
     viewer = RerunViewer(tmp_path / "v.rrd", recording_id="t")
     for i, (robot, state) in enumerate((("r1", DeviceState.INSERTING), ("r2", DeviceState.IDLE),
                                         ("r3", DeviceState.IDLE))):
@@ -194,6 +198,8 @@ def test_a_robot_whose_token_went_is_shown_offline_or_lost_with_its_last_state_a
     viewer.presence("r2", OFFLINE)
     viewer.presence("r3", OFFLINE)
     viewer.presence("r3", None)  # it came back
+    viewer.stale("r2", True)
+    viewer.stale("r2", False)  # its telemetry flowed again: its presence still says it went
     viewer.close()
     store = read_rrd(tmp_path / "v.rrd")
     chunks = store.stream().filter(content="/fleet", is_static=True).to_chunks()
