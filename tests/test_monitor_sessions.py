@@ -43,7 +43,8 @@ def _read(path: Path) -> tuple[dict[str, list[tuple[int, int, dict]]], dict[str,
     return by_topic, meta
 
 
-def _drive_insertion(stack: Stack, depth_m: float = 0.04) -> None:
+def _drive_insertion(stack: Stack, depth_m: float | None = 0.04) -> None:
+    """Arm the device, then (unless ``depth_m`` is None: armed, waiting) insert to ``depth_m``."""
     op = Operator(stack.session, issuer=STATION_ID)
     states = States(stack.session)
     try:
@@ -52,6 +53,9 @@ def _drive_insertion(stack: Stack, depth_m: float = 0.04) -> None:
         # idle device is being seen through the router (so the recording starts in IDLE)
         wait_for(lambda: any(m.state is DeviceState.IDLE for _t, m in states.samples), 10, "an IDLE state")
         assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        if depth_m is None:
+            wait_for(lambda: any(m.state is DeviceState.ARMED for _t, m in states.samples), 10, "ARMED")
+            return
         time.sleep(0.2)
         assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=depth_m, wait_ready_s=READY_WAIT_S).ok
     finally:
@@ -297,16 +301,7 @@ def test_a_device_stopped_with_its_drives_off_is_recorded_offline_not_lost(stack
 def test_a_device_stopped_while_armed_is_still_an_alarm_that_quotes_its_announcement(stack: Stack) -> None:
     """An orderly stop with the drives enabled: the device aborts (the drives stopped), announces its
     stop in ABORTED, and its end stays an alarm for the station, one that says what the device said."""
-    op = Operator(stack.session, issuer=STATION_ID)
-    states = States(stack.session)
-    try:
-        assert op.wait_for_device("r1", 10)
-        wait_for(lambda: any(m.state is DeviceState.IDLE for _t, m in states.samples), 10, "an IDLE state")
-        assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
-        wait_for(lambda: any(m.state is DeviceState.ARMED for _t, m in states.samples), 10, "ARMED")
-    finally:
-        states.close()
-        op.close()
+    _drive_insertion(stack, depth_m=None)
     device_events, station_events = _stop_device_and_read(stack)
     last = device_events[-1]
     assert (last["kind"], last["reason_code"], last["state"]) == ("info", "DEVICE_SHUTDOWN", "ABORTED"), device_events
