@@ -9,8 +9,9 @@ the Zenoh intake, and every millisecond it held the GIL was latency of the sampl
 child (``fork`` after ``zenoh.open`` hangs the child: middleware.md) through two bounded queues:
 
 - telemetry: dropped and counted when the view falls behind, never blocking the recorder;
-- notes (alarms, the monitor's events, link figures, focus, presence, staleness): drained first by the child, so an
-  alarm is never behind telemetry; past their bound they are dropped and counted too.
+- notes (alarms, the monitor's events, link figures, focus, each robot's presence and staleness):
+  drained first by the child, so an alarm is never behind telemetry; past their bound they are
+  dropped and counted too.
 
 The child ends when it is told to (:meth:`ViewProcess.close`, which finishes the .rrd), and also when
 the station dies however it dies: the kernel sends it SIGTERM (``PR_SET_PDEATHSIG``), on which it
