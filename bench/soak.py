@@ -112,6 +112,14 @@ class Watch:
                 self.windows.append(t)
                 self._window_end = period
 
+    def windows_from_now(self) -> None:
+        """Keep only the timing windows that begin after the last status so far: the device's first
+        periods run late (its warm-up), and a window over them is the start's, not the soak's."""
+        with self._lock:
+            if self.last is not None:
+                self._window_end = self.last.seq + self.last.telemetry_dropped
+            self.windows.clear()
+
     def _on_truth(self, sample: zenoh.Sample) -> None:
         self._truth = sample.payload.to_bytes()
 
@@ -289,6 +297,7 @@ def soak(minutes: float, *, rate_hz: float = 1e3 / SIM_STACK_PERIOD_MS, depth_mm
             cpu0 = {name: cpu_seconds(pid, children=True) for name, pid in pids.items()}
             steal0, t0 = host_steal_s(), time.monotonic()
             first = watch.last
+            watch.windows_from_now()
             # the insertion's time at the MPC's speed is ~0.25 s per mm here; give it four times that
             timeout_s = max(60.0, depth_mm * 1.0)
             while time.monotonic() - t0 < minutes * 60.0 and len(result.cycles) < (max_cycles or sys.maxsize):

@@ -41,9 +41,10 @@ def _check(r: SoakResult) -> None:
     assert r.late <= MAX_LATE_SHARE * r.periods, (r.late, r.periods)
     assert r.periods > 0 and r.recorded > r.periods  # the station recorded every period's keys and more
     assert not any(r.gaps.values()), r.gaps
-    # the device's timing windows: disjoint, so that together they cover the run once at most
-    assert r.windows and sum(w.window_periods for w in r.windows) <= r.periods + r.telemetry_dropped + \
-        r.windows[0].window_periods, (len(r.windows), r.periods)
+    # the device's timing windows: disjoint and inside the run (none over the device's warm-up), so
+    # that together they cover the run once at most
+    assert r.windows and sum(w.window_periods for w in r.windows) <= r.periods + r.telemetry_dropped, \
+        (len(r.windows), r.periods)
     assert all(0.0 < w.work_s < w.tick_s for w in r.windows)
 
 
