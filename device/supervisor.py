@@ -185,12 +185,17 @@ class Supervisor:
     def close(self, reason: str, code: ReasonCode = ReasonCode.LOCAL_SIGNAL) -> bool:
         """Before the device exits: from now on every command but abort is refused. In IDLE the drives
         are off, so there is nothing to stop: no state change, returns False. In any other state this
-        is :meth:`abort` (the drives quick-stopped first), returns True."""
+        is :meth:`abort` (the drives quick-stopped first), returns True; a retraction is stopped where
+        it is (ABORTED): it needs the loop that is about to end, and leaving would leave the drives
+        enabled at its speed."""
         with self._cond:
             self._closing = True
             if self._state is S.IDLE:
                 logger.info("%s in IDLE (drives off): no abort needed", reason)
                 return False
+            if self._state is S.RETRACTING:
+                self._transition(S.ABORTED, f"{reason}: the retraction stops where it is", code)
+                return True
         self.abort(reason, code)
         return True
 

@@ -6,9 +6,11 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import can
 import pytest
+import zenoh
 
 from monitor.operator import Operator
 from protocol import can_frames as cf
@@ -16,7 +18,7 @@ from protocol import keys
 from protocol.cia402 import Controlword
 from protocol.codec import decode
 from protocol.messages import CommandKind, DeviceState, DeviceStatus, EventKind
-from tests.conftest import READY_WAIT_S, STATION_ID, Stack, wait_for
+from tests.conftest import READY_WAIT_S, STATION_ID, Procs, Stack, start_stack, wait_for
 
 
 class Sniffer:
@@ -200,3 +202,44 @@ def test_a_signal_on_the_device_while_armed_quick_stops_the_drives_before_it_exi
         events.close()
         watch.close()
         sniffer.close()
+
+
+def test_a_signal_on_the_device_while_it_retracts_stops_the_retraction_before_it_exits(
+        procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    """With the operator's abort as a withdrawal (``safety.retract_on``), a signal mid-retraction quick-
+    stops both drives and latches ABORTED before the device exits: it does not leave them enabled at
+    the retraction's speed, which only its loop would have ended."""
+    from bench.soak import SOAK_DEVICE_CONFIG
+    from protocol.messages import ReasonCode
+
+    session, endpoint = router
+    config = tmp_path / "retract.toml"
+    config.write_text(SOAK_DEVICE_CONFIG)
+    can_port = start_stack(procs, session, endpoint, tmp_path / "session", monitor_args=("--no-rrd",),
+                           device_args=("--controller", "pid", "--config", str(config)))
+    stack = Stack(endpoint, can_port, tmp_path / "session", procs, session)
+    op = Operator(session, issuer=STATION_ID)
+    sniffer, watch, events = Sniffer(can_port), StateWatch(stack), EventWatch(stack)
+    try:
+        assert op.wait_for_device("r1", timeout_s=10)
+        assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        wait_for(lambda: bool(watch.samples) and watch.last.state is DeviceState.ARMED, 10, "ARMED")
+        assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.02, wait_ready_s=READY_WAIT_S).ok
+        wait_for(lambda: watch.last.depth_m > 0.01, 30, "10 mm inserted")
+        assert op.send("r1", CommandKind.ABORT).ok
+        wait_for(lambda: watch.last.state is DeviceState.RETRACTING and watch.last.depth_m < 0.009, 10,
+                 "the retraction under way")
+        t_signal = time.monotonic()
+        assert stack.procs.stop("device") == 0
+        wait_for(lambda: {n for t, n, c in list(sniffer.frames) if t >= t_signal and c.controlword ==
+                          Controlword.QUICK_STOP and c.target_velocity_counts_s == 0} == set(cf.DRIVE_NODES), 3,
+                 "a quick stop to both drives")
+        changes = [e for e in events.events if e.kind is EventKind.STATE_CHANGE]
+        assert changes[-1].detail.startswith("RETRACTING -> ABORTED: SIGINT on the device: the retraction stops"), \
+            changes
+        assert changes[-1].reason_code is ReasonCode.LOCAL_SIGNAL
+    finally:
+        events.close()
+        watch.close()
+        sniffer.close()
+        op.close()

@@ -240,6 +240,27 @@ def test_closing_while_the_drives_are_on_aborts_with_the_local_signal(moving: De
     assert not sup.handle_command(CommandKind.RESET, target_depth_m=None, issuer="t").accepted
 
 
+def test_closing_while_retracting_stops_the_retraction_instead_of_leaving_the_drives_moving() -> None:
+    """A retraction needs the device's loop: one that exits during it would leave both drives enabled
+    at the retraction's speed, for whatever the drives do when their master falls silent. Closing
+    latches ABORTED instead (a quick stop, which the exit waits for), naming the cause."""
+    sup = Supervisor(max_depth_m=0.12, retract_on=[R.OPERATOR_ABORT])
+    sup.handle_command(CommandKind.ARM, target_depth_m=None, issuer="t")
+    sup.advance(S.ARMED, "enabled")
+    sup.handle_command(CommandKind.INSERT, target_depth_m=0.06, issuer="t")
+    sup.abort("abort from the station")
+    assert sup.state is S.RETRACTING
+    sup.stop_sent()  # the loop commanded the retraction
+    sup.drain_events()
+    assert sup.close("SIGTERM on the device") is True
+    assert sup.state is S.ABORTED and sup.code is R.LOCAL_SIGNAL
+    (event,) = sup.drain_events()
+    assert event.kind is EventKind.STATE_CHANGE and "RETRACTING -> ABORTED: SIGTERM on the device" in event.detail
+    assert not sup.wait_stop_sent(0.01)  # the exit waits for the quick stop to go out
+    sup.stop_sent()
+    assert sup.wait_stop_sent(0.01)
+
+
 def test_the_shutdown_announcement_names_the_state_it_ends_in_and_the_drives() -> None:
     idle = Supervisor(max_depth_m=0.12)
     idle.drain_events()
