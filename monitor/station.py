@@ -259,7 +259,11 @@ class Station:
                 self._on_recorder_failure(self.recorder.path, self.recorder.error or RuntimeError(
                     "the recorder's writer thread ended"))
             now = time.monotonic()
+            with self._lock:
+                leaving = {r for r, (at, _e) in self._farewells.items() if now - at <= SHUTDOWN_NOTICE_MAX_AGE_S}
             for robot in self.devices:
+                if robot in leaving:  # it announced its stop: its telemetry is meant to end
+                    continue
                 seen = self._last_tip.get(robot)
                 stale = seen is None or now - seen > self.stale_after_s
                 if stale and robot not in self._stale and (seen is not None or robot in self._online_since and

@@ -20,8 +20,19 @@ from monitor.foxglove import FoxgloveScene
 from monitor.recorder import SessionRecorder
 from monitor.station import Station
 from monitor.viewer import RerunViewer
-from protocol import codec
-from protocol.messages import DeviceState, DeviceStatus, Event, EventKind, Heading, Pose, Time, TipPose, Vector3
+from protocol import codec, keys
+from protocol.messages import (
+    DeviceState,
+    DeviceStatus,
+    Event,
+    EventKind,
+    Heading,
+    Pose,
+    ReasonCode,
+    Time,
+    TipPose,
+    Vector3,
+)
 from tests.conftest import liveliness_present, read_rrd, rrd_table, wait_for
 
 
@@ -193,3 +204,33 @@ def test_a_view_process_that_dies_raises_one_alarm_and_the_recording_goes_on(rou
         alarms = [json.loads(m.data)["detail"] for _s, _c, m in make_reader(f).iter_messages(topics=["monitor/events"])
                   if json.loads(m.data)["kind"] == "alarm"]
     assert len(alarms) == 1 and "Rerun view's process ended" in alarms[0] and "-9" in alarms[0]
+
+
+def test_a_device_that_announced_its_stop_is_not_stale_while_it_winds_down(router: tuple[zenoh.Session, str],
+                                                                           tmp_path: Path) -> None:
+    """After a device's shutdown announcement its telemetry is meant to end: no STALE alarm while it
+    winds down (here 1 s, twice the station's 0.5 s), and its token's end is the device going offline.
+    The test's session plays the device: its token, its tip poses, its last event."""
+    session, endpoint = router
+    with zenoh.open(zenoh_config(mode="client", connect=(endpoint,))) as client:
+        station = _started(client, session, tmp_path, robot="r1", rrd=False)
+        token = session.liveliness().declare_token(keys.device_alive_key("r1"))
+        wait_for(lambda: "r1" in station.devices, 10, "the station seeing the device")
+        t0 = time.time_ns()
+        for i in range(50):  # 0.5 s of tip poses
+            session.put(keys.topic_key("r1", keys.Topic.TIP_POSE), codec.encode(TipPose(
+                robot_id="r1", seq=i, t_ns=time.time_ns(), timestamp=Time.from_ns(t0),
+                pose=Pose(position=Vector3(z=0.01)), depth_m=0.0, lateral_error_m=0.0, source="encoders")))
+            time.sleep(0.01)
+        session.put(keys.topic_key("r1", keys.Topic.EVENTS), codec.encode(Event(
+            robot_id="r1", seq=0, t_ns=time.time_ns(), kind=EventKind.INFO, state=DeviceState.IDLE,
+            detail="shutting down (SIGTERM on the device) in IDLE: the drives are off",
+            reason_code=ReasonCode.DEVICE_SHUTDOWN)))
+        time.sleep(1.0)  # no tip pose: stale by the station's 0.5 s, but announced
+        token.undeclare()
+        wait_for(lambda: "r1" not in station.devices, 10, "the token's end")
+        summary = station.close()
+    with open(summary.path, "rb") as f:
+        events = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=["monitor/events"])]
+    assert [e["detail"] for e in events if e["kind"] == "alarm"] == [], events
+    assert any(e["detail"].startswith("device r1 offline, as it announced: shutting down") for e in events), events
