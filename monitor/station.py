@@ -259,10 +259,8 @@ class Station:
                 self._on_recorder_failure(self.recorder.path, self.recorder.error or RuntimeError(
                     "the recorder's writer thread ended"))
             now = time.monotonic()
-            with self._lock:
-                leaving = {r for r, (at, _e) in self._farewells.items() if now - at <= SHUTDOWN_NOTICE_MAX_AGE_S}
             for robot in self.devices:
-                if robot in leaving:  # it announced its stop: its telemetry is meant to end
+                if self._farewell(robot) is not None:  # it announced its stop: its telemetry is meant to end
                     continue
                 seen = self._last_tip.get(robot)
                 stale = seen is None or now - seen > self.stale_after_s
@@ -322,21 +320,26 @@ class Station:
         else:
             with self._lock:
                 self._devices.discard(robot)
-                at, farewell = self._farewells.pop(robot, (-math.inf, None))
+            farewell = self._farewell(robot, take=True)
             self._stale.discard(robot)
-            orderly = farewell is not None and time.monotonic() - at <= SHUTDOWN_NOTICE_MAX_AGE_S
+            offline = farewell is not None and farewell.state is DeviceState.IDLE
             if self.viewer is not None:  # before the alarm: the fleet table is redrawn on it
-                self.viewer.presence(robot, OFFLINE if orderly and farewell.state is DeviceState.IDLE else LOST)
+                self.viewer.presence(robot, OFFLINE if offline else LOST)
                 self.viewer.stale(robot, False)  # the watchdog forgets it too: its return starts afresh
-            if not orderly:
-                self.alarm(f"device {robot} LOST (liveliness token gone)", key=key)
-            elif farewell.state is not DeviceState.IDLE:
-                self.alarm(f"device {robot} LOST (liveliness token gone) after its announcement: {farewell.detail}",
-                           key=key)
-            else:
+            if offline:
                 detail = f"device {robot} offline, as it announced: {farewell.detail}"
                 logger.info("%s", detail)
                 self.recorder.submit_event(MonitorEventKind.DEVICE, detail, key=key)
+            else:
+                announced = f" after its announcement: {farewell.detail}" if farewell is not None else ""
+                self.alarm(f"device {robot} LOST (liveliness token gone){announced}", key=key)
+
+    def _farewell(self, robot: str, *, take: bool = False) -> Event | None:
+        """``robot``'s shutdown announcement if it came at most :data:`SHUTDOWN_NOTICE_MAX_AGE_S` ago
+        (``take``: and forget it)."""
+        with self._lock:
+            at, event = (self._farewells.pop if take else self._farewells.get)(robot, (-math.inf, None))
+        return event if time.monotonic() - at <= SHUTDOWN_NOTICE_MAX_AGE_S else None
 
     @property
     def devices(self) -> list[str]:
