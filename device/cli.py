@@ -205,10 +205,11 @@ def main(argv: list[str] | None = None) -> int:
         # A local signal takes the same path as an operator abort (stop the drives, then leave), except
         # in IDLE: the drives are off there, and a session that ended normally does not end in ABORTED.
         stop_reason = f"{why[0] if why else 'stop'} on the device"
-        if code == 0 and supervisor.close(stop_reason, ReasonCode.LOCAL_SIGNAL):
+        orderly = code == 0  # a signal; not the loop ending on a bus failure
+        if orderly and supervisor.close(stop_reason, ReasonCode.LOCAL_SIGNAL):
             if not supervisor.wait_stop_sent(0.5):
                 logger.error("drives were not sent a stop before shutdown")
-        elif code == 0:  # IDLE: the loop turns the drives' voltage off
+        elif orderly:  # IDLE: the loop turns the drives' voltage off
             if loop.parked.wait(PARK_TIMEOUT_S):
                 logger.info("both drives report SWITCH ON DISABLED: left so")
             else:
@@ -216,7 +217,6 @@ def main(argv: list[str] | None = None) -> int:
                                "they are", PARK_TIMEOUT_S)
         loop_stop.set()
         thread.join(timeout=2.0)
-        orderly = code == 0
         if orderly:  # the last event: stations then take the token's end for this stop, not for a lost device
             supervisor.announce_shutdown(stop_reason)
         telemetry.close()  # the events still queued (the stop, the abort, the shutdown) go out first
