@@ -246,6 +246,16 @@ def processes_with(text: str) -> list[int]:
     return pids
 
 
+def fleet_tables(store: object) -> list[str]:
+    """The fleet tables an .rrd store holds (the view logs its markdown static at ``/fleet``), in the
+    order they were logged: the last is the table as the session ended."""
+    import pyarrow as pa
+
+    chunks = store.stream().filter(content="/fleet", is_static=True).to_chunks()  # type: ignore[attr-defined]
+    return [str(t) for c in chunks for t in pa.Table.from_batches([c.to_record_batch()])
+            .column("TextDocument:text").to_pylist()]
+
+
 def rrd_table(store: object, entity: str) -> object:
     """One entity's non-static rows of an .rrd store (read with Rerun's own reader) as an Arrow table;
     chunks logged on different sets of timelines are unified."""

@@ -31,6 +31,7 @@ from sim.demo import faults_in
 from tests.conftest import (
     command,
     demo_passed,
+    fleet_tables,
     free_port,
     processes_with,
     read_rrd,
@@ -119,10 +120,8 @@ def test_the_demo_records_its_device_going_offline_as_announced_not_as_lost(demo
     device_last = [e for e in events if "[r1]" in e][-1]
     assert "info: shutting down (SIGINT on the device) in IDLE" in device_last, events
     # and the view's fleet table (through the view's own process) shows it so, read with Rerun's reader
-    chunks = read_rrd(out / "session.rrd").stream().filter(content="/fleet", is_static=True).to_chunks()
-    tables = [str(t) for c in chunks for t in pa.Table.from_batches([c.to_record_batch()])
-              .column("TextDocument:text").to_pylist()]
-    assert "| r1 | offline (last IDLE) | - |" in tables[-1], tables[-1]
+    last = fleet_tables(read_rrd(out / "session.rrd"))[-1]
+    assert "| r1 | offline (last IDLE) | - |" in last, last
 
 
 def _read(path: Path) -> tuple[dict, dict[str, list], dict[str, dict[str, str]]]:

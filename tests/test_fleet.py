@@ -11,7 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-import pyarrow as pa
 import zenoh
 from mcap.reader import make_reader
 
@@ -26,6 +25,7 @@ from tests.conftest import (
     STATION_ID,
     Procs,
     command,
+    fleet_tables,
     liveliness_present,
     read_rrd,
     start_stack,
@@ -78,11 +78,7 @@ def test_a_station_shows_and_records_each_robot_of_a_fleet(procs: Procs, router:
     # the Foxglove 3D scene at the fleet's 3D rate (15 Hz per robot, not the plots' 30): 6 s of e1
     assert 10 * 6 < len(messages["foxglove/e1/scene"]) <= 15 * 6 + 2
     # the fleet table in the Rerun view lists both robots, read back with Rerun's reader
-    store = read_rrd(out / "session.rrd")
-    chunks = store.stream().filter(content="/fleet", is_static=True).to_chunks()
-    table = pa.concat_tables([pa.Table.from_batches([c.to_record_batch()]) for c in chunks],
-                             promote_options="default")
-    text = " ".join(str(t) for t in table.column("TextDocument:text").to_pylist())
+    text = " ".join(fleet_tables(read_rrd(out / "session.rrd")))
     assert "| ready to start |" in text
     # the table as the session ended: the emulated robots had gone, with no announcement of an orderly stop
     assert all(f"| {r} | **LOST** (last INSERTING) | - |" in text for r in ("e1", "e2")), text
@@ -201,10 +197,6 @@ def test_a_robot_whose_token_went_is_shown_offline_or_lost_with_its_last_state_a
     viewer.stale("r2", True)
     viewer.stale("r2", False)  # its telemetry flowed again: its presence still says it went
     viewer.close()
-    store = read_rrd(tmp_path / "v.rrd")
-    chunks = store.stream().filter(content="/fleet", is_static=True).to_chunks()
-    tables = [str(t) for c in chunks for t in pa.Table.from_batches([c.to_record_batch()])
-              .column("TextDocument:text").to_pylist()]
-    last = tables[-1]
+    last = fleet_tables(read_rrd(tmp_path / "v.rrd"))[-1]
     assert "| r1 | **LOST** (last INSERTING) | - |" in last and "| r2 | offline (last IDLE) | - |" in last, last
     assert "| r3 | IDLE | yes |" in last, last

@@ -9,7 +9,6 @@ import subprocess
 import time
 from pathlib import Path
 
-import pyarrow as pa
 import pytest
 import zenoh
 from mcap.reader import make_reader
@@ -24,6 +23,7 @@ from tests.conftest import (
     Procs,
     Stack,
     command,
+    fleet_tables,
     free_port,
     liveliness_present,
     read_rrd,
@@ -264,9 +264,7 @@ def test_stale_telemetry_and_a_lost_device_raise_alarms(stack: Stack) -> None:
     store = read_rrd(stack.out / "session.rrd")
     texts = rrd_table(store, "/events")
     assert any("ALARM" in t[0] and "STALE" in t[0] for t in texts.column("TextLog:text").to_pylist())
-    fleet = store.stream().filter(content="/fleet", is_static=True).to_chunks()
-    last = [str(t) for c in fleet for t in pa.Table.from_batches([c.to_record_batch()])
-            .column("TextDocument:text").to_pylist()][-1]
+    last = fleet_tables(store)[-1]
     assert "| r1 | **LOST** (last " in last, last  # the killed device's row, not its last state
 
 
