@@ -21,7 +21,7 @@ import subprocess
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,7 +29,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bench.stack import TokensGone, sim_device_args
+from bench.stack import TokensGone, is_deadline_fault, sim_device_args
 from monitor import pki
 from protocol import codec, keys, transport
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus, ImagingTip, TipPose, Vector3
@@ -37,9 +37,11 @@ from tests.conftest import (
     HOLD_AFTER_STATION_GONE_MS,
     HUNG_STATION_DROPPED_S,
     READY_WAIT_S,
+    Attempt,
     Procs,
     command,
     liveliness_present,
+    unless_stolen,
     wait_for,
 )
 
@@ -123,6 +125,71 @@ class Site:
     def last(self) -> DeviceStatus:
         return self.states[-1]
 
+    def arm(self) -> subprocess.CompletedProcess[str]:
+        return self.station_cmd("command", "arm", "--robot", "r1", *READY, "--wait-state", "ARMED",
+                                "--wait-timeout-s", "10")
+
+    def reset(self) -> subprocess.CompletedProcess[str]:
+        return self.station_cmd("command", "reset", "--robot", "r1", "--wait-state", "IDLE")
+
+    def on_time(self, motion: Callable[[], Steps]) -> tuple[Attempted, list[Attempt[Attempted]]]:
+        """``motion()`` (the station's commands that move r1) run again while it fell short on a deadline
+        the host made the device miss (conftest.unless_stolen, as the loopback stacks are): the attempt
+        that passed or failed otherwise, and every attempt. CI once saw the imager's test's arm refused
+        for its whole 10 s, 9-36 of each 100 periods late with r1 at rest, and a FAULT on late periods
+        mid-insertion: the watchdogs doing their work on a host that stopped the VM. Each attempt after
+        the first starts from IDLE."""
+        def once(k: int) -> Attempted:
+            if k and self.last.state is not DeviceState.IDLE:
+                self.reset()
+            since = len(self.states)
+            steps = motion()
+            return Attempted(steps, self.states[since:])
+
+        return unless_stolen(once, Attempted.passed, Attempted.missed_a_deadline)
+
+
+#: The station's commands of one attempt, by name, in the order sent
+Steps = dict[str, subprocess.CompletedProcess[str]]
+
+
+def _outcome(r: subprocess.CompletedProcess[str]) -> str:
+    """A command's outcome in a line: ok, or its last answer (or exit code) when it failed."""
+    if r.returncode == 0:
+        return "ok"
+    lines = r.stdout.strip().splitlines()
+    return f"failed: {lines[-1]}" if lines else f"failed: exit {r.returncode}"
+
+
+def _refused_on_timing(r: subprocess.CompletedProcess[str]) -> bool:
+    """Whether the device's start interlock refused an arm or insert on its loop's timing for all the
+    station's wait (``Loop.timing_readiness``: periods ended late, or CAN cycles were incomplete)."""
+    return r.returncode != 0 and ("control periods ended late" in r.stdout or "CAN cycle" in r.stdout)
+
+
+@dataclass(frozen=True)
+class Attempted:
+    """One attempt at moving r1 from the station: its commands' answers, and r1's states meanwhile."""
+
+    steps: Steps
+    states: list[DeviceStatus]
+
+    def passed(self) -> bool:
+        return all(r.returncode == 0 for r in self.steps.values())
+
+    def missed_a_deadline(self) -> bool:
+        """A start refused on the loop's timing, or a watchdog's FAULT on a missed deadline."""
+        return any(_refused_on_timing(r) for r in self.steps.values()) or any(
+            m.state is DeviceState.FAULT and is_deadline_fault(m.reason_code.value, m.reason) for m in self.states)
+
+    def failures(self) -> list[tuple[str, str]]:
+        return [(name, r.stdout + r.stderr) for name, r in self.steps.items() if r.returncode != 0]
+
+    def __repr__(self) -> str:  # an attempt in a test's message: each step's outcome, the first FAULT
+        said = ", ".join(f"{name} {_outcome(r)}" for name, r in self.steps.items())
+        fault = next((m for m in self.states if m.state is DeviceState.FAULT), None)
+        return said + (f"; FAULT [{fault.reason_code.value}] ({fault.reason})" if fault is not None else "")
+
 
 def client(pki_dir: Path, name: str, *, connect: str = f"tls/{ROBOT_THIRD[0]}:7447",
            timeout_ms: int | None = None, config: Path | None = None) -> zenoh.Config:
@@ -200,8 +267,9 @@ def test_the_device_refuses_a_plain_transport_when_tls_is_required(tmp_path: Pat
 class Insertion:
     """What one secure insertion left: the CLI's answers, the state it reached, its recording."""
 
-    steps: dict[str, subprocess.CompletedProcess[str]]
-    reached: DeviceStatus
+    attempted: Attempted
+    attempts: str
+    reached: DeviceStatus | None
     station_exit: int | None
     recording: Path
 
@@ -211,24 +279,32 @@ def insertion(site: Site) -> Insertion:
     """Arm, insert and reset r1 from station s1, recorded by the station in ``station/``, which then stops;
     a second recording station takes over (the device holds without one). Module-scoped: the tests
     that read the recording get it whichever runs first, or alone."""
-    steps = {"arm": site.station_cmd("command", "arm", "--robot", "r1", *READY, "--wait-state", "ARMED",
-                                     "--wait-timeout-s", "10")}
-    steps["insert"] = site.station_cmd("command", "insert", "--robot", "r1", "--depth-mm", f"{DEPTH_MM:g}", *READY,
-                                       "--wait-state", "TARGET_REACHED", "--wait-timeout-s", "60", timeout=90)
-    reached = site.last
-    time.sleep(0.3)
-    steps["reset"] = site.station_cmd("command", "reset", "--robot", "r1", "--wait-state", "IDLE")
+    reached: list[DeviceStatus] = []
+
+    def motion() -> Steps:
+        steps = {"arm": site.arm()}
+        if steps["arm"].returncode == 0:
+            steps["insert"] = site.station_cmd("command", "insert", "--robot", "r1", "--depth-mm", f"{DEPTH_MM:g}",
+                                               *READY, "--wait-state", "TARGET_REACHED", "--wait-timeout-s", "60",
+                                               timeout=90)
+            reached.append(site.last)
+            time.sleep(0.3)
+        steps["reset"] = site.reset()
+        return steps
+
+    attempted, attempts = site.on_time(motion)
     code = site.procs.stop("station")
     site.start_station("station-2")
-    return Insertion(steps, reached, code, site.out / "station" / "session.mcap")
+    return Insertion(attempted, "; ".join(map(str, attempts)), reached[-1] if reached else None, code,
+                     site.out / "station" / "session.mcap")
 
 
 def test_a_secure_insertion_across_two_hosts_reaches_its_target_and_is_recorded_on_the_station(
         insertion: Insertion) -> None:
-    for name, r in insertion.steps.items():
-        assert r.returncode == 0, (name, r.stdout + r.stderr)
+    assert insertion.attempted.passed(), (insertion.attempted.failures(), insertion.attempts)
     reached = insertion.reached
-    assert reached.state is DeviceState.TARGET_REACHED and abs(reached.depth_m - DEPTH_MM / 1e3) < 2e-4
+    assert reached is not None and reached.state is DeviceState.TARGET_REACHED
+    assert abs(reached.depth_m - DEPTH_MM / 1e3) < 2e-4
     assert insertion.station_exit == 0
     with open(insertion.recording, "rb") as f:
         reader = make_reader(f)
@@ -364,8 +440,22 @@ def test_a_recorded_session_replayed_on_the_live_network_moves_nothing(site: Sit
 
 
 def test_the_station_that_armed_hung_by_sigstop_holds_the_device_on_pins_lease(site: Site) -> None:
-    r = site.station_cmd("command", "arm", "--robot", "r1", *READY, "--wait-state", "ARMED", "--wait-timeout-s", "10")
-    assert r.returncode == 0, r.stdout + r.stderr
+    def motion() -> Steps:
+        steps = {"arm": site.arm()}
+        if steps["arm"].returncode == 0:
+            try:
+                _hang_the_station_that_armed(site)
+            finally:  # the site is shared with the next tests: leave r1 IDLE even when an assertion failed
+                wait_for(lambda: liveliness_present(site.observer, "pin/r1/alive/monitor/s1"), 10, "the station back")
+                steps["reset"] = site.reset()
+        return steps
+
+    attempted, attempts = site.on_time(motion)
+    assert attempted.passed(), (attempted.failures(), "; ".join(map(str, attempts)))
+
+
+def _hang_the_station_that_armed(site: Site) -> None:
+    """SIGSTOP the station that armed r1 while another station's token stays: r1 holds, on PIN's lease."""
     station = site.procs.procs["station"]
     gone = TokensGone(site.observer, "pin/r1/alive/monitor/s1")  # at the router: the observer is its client
     try:
@@ -388,16 +478,11 @@ def test_the_station_that_armed_hung_by_sigstop_holds_the_device_on_pins_lease(s
             finally:
                 os.kill(station.pid, signal.SIGCONT)
             token.undeclare()
-    finally:  # the site is shared with the next tests: leave r1 IDLE even when an assertion above failed
+    finally:
         gone.close()
-        wait_for(lambda: liveliness_present(site.observer, "pin/r1/alive/monitor/s1"), 10, "the station back")
-        r = site.station_cmd("command", "reset", "--robot", "r1", "--wait-state", "IDLE")
-    assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_an_authorised_imager_sending_4_mm_outliers_is_gated_and_the_target_is_still_reached(site: Site) -> None:
-    r = site.station_cmd("command", "arm", "--robot", "r1", *READY, "--wait-state", "ARMED", "--wait-timeout-s", "10")
-    assert r.returncode == 0, r.stdout + r.stderr
     stop = threading.Event()
     sent = [0]
 
@@ -411,18 +496,31 @@ def test_an_authorised_imager_sending_4_mm_outliers_is_gated_and_the_target_is_s
                                                 position_m=Vector3(x=tip.x + 0.004, y=tip.y, z=tip.z))))
                 sent[0] += 1
 
-    with zenoh.open(client(site.pki_dir, "imager.r1")) as imager:
-        thread = threading.Thread(target=forge, args=(imager,), daemon=True)
-        thread.start()
-        try:
-            # on from where the first insertion stopped (40 mm) to 80 mm
-            r = site.station_cmd("command", "insert", "--robot", "r1", "--depth-mm", f"{2 * DEPTH_MM:g}",
-                                 "--wait-state", "TARGET_REACHED", "--wait-timeout-s", "60", timeout=90)
-        finally:
-            stop.set()
-            thread.join()
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert sent[0] > 20 and site.last.imaging_gated >= 0.9 * sent[0], (sent[0], site.last.imaging_gated)
+    gated_before = [0]
+
+    def motion() -> Steps:
+        steps = {"arm": site.arm()}
+        if steps["arm"].returncode != 0:
+            return steps
+        sent[0], gated_before[0] = 0, site.last.imaging_gated  # this attempt's (a FAULT's reset renews the filter)
+        stop.clear()
+        with zenoh.open(client(site.pki_dir, "imager.r1")) as imager:
+            thread = threading.Thread(target=forge, args=(imager,), daemon=True)
+            thread.start()
+            try:
+                # on from where the first insertion stopped (40 mm), or an attempt faulted, to 80 mm
+                steps["insert"] = site.station_cmd("command", "insert", "--robot", "r1", "--depth-mm",
+                                                   f"{2 * DEPTH_MM:g}", "--wait-state", "TARGET_REACHED",
+                                                   "--wait-timeout-s", "60", timeout=90)
+            finally:
+                stop.set()
+                thread.join()
+        return steps
+
+    attempted, attempts = site.on_time(motion)
+    assert attempted.passed(), (attempted.failures(), "; ".join(map(str, attempts)))
+    gated = site.last.imaging_gated - gated_before[0]
+    assert sent[0] > 20 and gated >= 0.9 * sent[0], (sent[0], gated)
     time.sleep(0.5)  # at rest
     assert site.procs.stop("sim") == 0
     truth = json.loads((site.out / "truth.json").read_text())
