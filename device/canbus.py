@@ -16,12 +16,15 @@ from dataclasses import dataclass, field
 import can
 
 from device.config import CanConfig
-from device.errors import BusError, NodeMissingError
+from device.errors import BusError, NodeConfigError, NodeMissingError
 from protocol import can_frames as cf
 from protocol.cia402 import DriveState, drive_state
 from protocol.errors import CanFrameError
 
 logger = logging.getLogger(__name__)
+
+#: ``can.drive_on_master_lost`` as CiA 402's 0x6007 codes it
+_ABORT_CONNECTION_OPTION = {"fault": 1, "disable_voltage": 2, "quick_stop": 3}
 
 NODE_NAMES = {cf.RAIL_NODE: "rail drive", cf.ROTATION_NODE: "rotation drive", cf.FT_NODE: "F/T sensor"}
 
@@ -145,14 +148,16 @@ class CanMaster:
     # --- start-up -----------------------------------------------------------------------------
 
     def start_nodes(self) -> None:
-        """Put every node in OPERATIONAL and wait until each one's heartbeat says it is.
+        """Put every node in OPERATIONAL and wait until each one's heartbeat says it is, then give the
+        drives their watch on this master (:meth:`configure_drives`), before any SYNC or RPDO is sent.
 
         A node that missed the NMT start (it booted later, or the frame was lost) still sends
         heartbeats, from PRE-OPERATIONAL, and no PDOs: the start is repeated until every node reports
-        OPERATIONAL.
+        OPERATIONAL. A drive that does not take its watch sends every node back to PRE-OPERATIONAL.
 
         Raises:
             NodeMissingError: If a node is silent, or not OPERATIONAL, after ``node_start_timeout_s``.
+            NodeConfigError: If a drive does not take its watch on the master.
         """
         self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, 0))
         deadline = time.monotonic() + self._config.node_start_timeout_s
@@ -180,7 +185,64 @@ class CanMaster:
             msg = self._recv(0.05)
             if msg is not None:
                 self._dispatch(msg, self._last)
+        try:
+            self.configure_drives()
+        except NodeConfigError:
+            self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.PRE_OPERATIONAL, 0))
+            raise
         logger.info("all CAN nodes answered: %s", ", ".join(NODE_NAMES.values()))
+
+    def configure_drives(self) -> None:
+        """Give each drive a watch on this master of its own, and read it back: 0x1016:1 (consumer
+        heartbeat time: this node's heartbeat, ``can.drive_master_timeout_s``) and 0x6007 (abort
+        connection option code: ``can.drive_on_master_lost``).
+
+        A drive leaves the factory watching no one, and then goes on at the last velocity it was sent
+        after this process dies (kill -9, a crash, a cut cable): the drive's own watchdog is the stop
+        that needs no master. The loop's watchdogs cover everything else.
+
+        Raises:
+            NodeConfigError: If a drive refuses a write (an SDO abort), does not answer within
+                ``can.sdo_timeout_s``, or reads back another value than it was given.
+        """
+        cfg = self._config
+        timeout_ms = round(cfg.drive_master_timeout_s * 1e3)
+        objects = ((0x1016, 1, (cf.MASTER_NODE << 16) | timeout_ms, 4),
+                   (0x6007, 0, _ABORT_CONNECTION_OPTION[cfg.drive_on_master_lost], 2))
+        for node in cf.DRIVE_NODES:
+            for index, subindex, value, size in objects:
+                self._sdo(node, cf.pack_sdo_download(index, subindex, value, size), index, subindex)
+                read = self._sdo(node, cf.pack_sdo_upload(index, subindex), index, subindex).value
+                if read != value:
+                    raise NodeConfigError(f"{NODE_NAMES[node]} (node {node}) object 0x{index:04x}:{subindex}: "
+                                          f"wrote {value:#x}, read back {read if read is None else hex(read)}")
+        logger.info("both drives watch the device's heartbeat: silent %d ms, they %s", timeout_ms,
+                    cfg.drive_on_master_lost.replace("_", " "))
+
+    def _sdo(self, node: int, request: bytes, index: int, subindex: int) -> cf.SdoResponse:
+        """One expedited SDO request to ``node`` and its answer; the frames that arrive meanwhile are
+        dispatched as usual (the nodes' heartbeats)."""
+        what = f"{NODE_NAMES[node]} (node {node}) object 0x{index:04x}:{subindex}"
+        timeout_s = self._config.sdo_timeout_s
+        self._send(cf.sdo_request_id(node), request)
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self._recv(left)
+            if msg is None:
+                break
+            if msg.arbitration_id != cf.sdo_response_id(node):
+                self._dispatch(msg, self._last)
+                continue
+            try:
+                answer = cf.unpack_sdo_response(bytes(msg.data))
+            except CanFrameError as exc:
+                raise NodeConfigError(f"{what}: {exc}") from exc
+            if (answer.index, answer.subindex) != (index, subindex):
+                continue  # an answer to an earlier request
+            if answer.abort is not None:
+                raise NodeConfigError(f"{what}: the drive refused it: {answer.abort_reason}")
+            return answer
+        raise NodeConfigError(f"{what}: no SDO answer within {timeout_s * 1e3:.0f} ms")
 
     # --- the cycle ----------------------------------------------------------------------------
 

@@ -35,6 +35,23 @@ class CanConfig(_Section):
         0.6, gt=0.05, lt=1.0, description="wait for TPDOs at most this fraction of a period after SYNC"
     )
     heartbeat_period_s: float = Field(0.1, gt=0.0, le=1.0, description="the device's own heartbeat")
+    drive_master_timeout_s: float = Field(
+        0.5, ge=0.001, le=65.535, description="written to each drive at start (0x1016, consumer heartbeat time): "
+        "the device's heartbeat silent this long, the drive stops by itself (drive_on_master_lost); what stops the "
+        "needle when this process dies. At least twice heartbeat_period_s")
+    drive_on_master_lost: Literal["fault", "disable_voltage", "quick_stop"] = Field(
+        "fault", description="written to each drive at start (0x6007, abort connection option code): fault "
+        "(the drive's fault reaction, then latched until a fault reset), disable_voltage, or quick_stop (stop and "
+        "hold the position, powered)")
+    sdo_timeout_s: float = Field(0.5, gt=0.0, le=10.0, description="each SDO request's answer during start-up")
+
+    @model_validator(mode="after")
+    def _drive_watch(self) -> CanConfig:
+        if self.drive_master_timeout_s < 2 * self.heartbeat_period_s:
+            raise ValueError(f"can.drive_master_timeout_s ({self.drive_master_timeout_s:g} s) must be at least twice "
+                             f"can.heartbeat_period_s ({self.heartbeat_period_s:g} s): a drive would stop between "
+                             "two of the device's heartbeats")
+        return self
 
     def bus_kwargs(self) -> dict[str, Any]:
         kwargs: dict[str, Any] = {"interface": self.interface, "channel": self.channel}

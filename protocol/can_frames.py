@@ -16,6 +16,8 @@ COB-ID     dir      payload
 0x300+n    dev->    drive RPDO2: target position i32, mode of operation i8, 3 pad
 0x183      ->dev    F/T TPDO1: fx, fy, fz i16 (1 mN), status u8, SYNC counter u8
 0x283      ->dev    F/T TPDO2: tx, ty, tz i16 (10 uN m), status u8, SYNC counter u8
+0x600+n    dev->    SDO request (expedited only): command u8, index u16, sub-index u8, data 4 bytes
+0x580+n    ->dev    SDO response: command u8, index u16, sub-index u8, data or abort code u32
 0x700+n    both     heartbeat: NMT state u8
 =========  =======  ============================================================================
 
@@ -47,6 +49,8 @@ TPDO1_BASE = 0x180
 RPDO1_BASE = 0x200
 TPDO2_BASE = 0x280
 RPDO2_BASE = 0x300
+SDO_RESPONSE_BASE = 0x580
+SDO_REQUEST_BASE = 0x600
 HEARTBEAT_BASE = 0x700
 
 # Scaling of drive units.
@@ -102,6 +106,14 @@ def heartbeat_id(node: int) -> int:
 
 def emcy_id(node: int) -> int:
     return EMCY_BASE + node
+
+
+def sdo_request_id(node: int) -> int:
+    return SDO_REQUEST_BASE + node
+
+
+def sdo_response_id(node: int) -> int:
+    return SDO_RESPONSE_BASE + node
 
 
 def _check_len(data: bytes | bytearray, size: int, what: str) -> None:
@@ -167,6 +179,87 @@ def unpack_heartbeat(data: bytes | bytearray) -> NmtState:
         return NmtState(data[0] & 0x7F)
     except ValueError:
         raise CanFrameError(f"heartbeat: unknown NMT state 0x{data[0]:02x}") from None
+
+
+# --- SDO (CiA 301 7.2.4), expedited transfers of at most 4 bytes -------------------------------------
+
+_SDO_DOWNLOAD = 0x20  # client command specifier 1: initiate download (write)
+_SDO_UPLOAD = 0x40  # client command specifier 2: initiate upload (read)
+_SDO_DOWNLOADED = 0x60  # server command specifier 3: download confirmed
+_SDO_ABORT = 0x80
+_SDO_EXPEDITED_SIZED = 0x03  # e = 1 (expedited), s = 1 (size in n)
+
+#: CiA 301 abort codes a master meets while configuring a node, as their meaning
+SDO_ABORTS = {
+    0x05040000: "SDO protocol timed out",
+    0x05040001: "command specifier not valid or unknown",
+    0x06010000: "unsupported access to an object",
+    0x06010002: "attempt to write a read only object",
+    0x06020000: "object does not exist in the object dictionary",
+    0x06040043: "general parameter incompatibility",
+    0x06070010: "data type does not match, length of service parameter does not match",
+    0x06090011: "sub-index does not exist",
+    0x06090030: "invalid value for parameter",
+    0x06090031: "value of parameter written too high",
+    0x06090032: "value of parameter written too low",
+    0x08000000: "general error",
+    0x08000020: "data cannot be transferred or stored to the application",
+    0x08000022: "data cannot be transferred or stored because of the present device state",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class SdoResponse:
+    """A server's answer to an expedited request: ``value`` read (an upload), or the ``abort`` code."""
+
+    index: int
+    subindex: int
+    value: int | None = None
+    abort: int | None = None
+
+    @property
+    def abort_reason(self) -> str:
+        if self.abort is None:
+            return ""
+        return f"abort 0x{self.abort:08x} ({SDO_ABORTS.get(self.abort, 'unknown abort code')})"
+
+
+def _sdo_address(index: int, subindex: int) -> bytes:
+    if not (0 <= index <= 0xFFFF and 0 <= subindex <= 0xFF):
+        raise CanFrameError(f"SDO: object 0x{index:x}:{subindex} outside 0x0000..0xffff:0..255")
+    return struct.pack("<HB", index, subindex)
+
+
+def pack_sdo_download(index: int, subindex: int, value: int, size: int) -> bytes:
+    """An expedited write of ``value`` as an unsigned or two's complement integer of ``size`` bytes."""
+    if size not in (1, 2, 4):
+        raise CanFrameError(f"SDO download of 0x{index:04x}:{subindex}: size {size} is not 1, 2 or 4 bytes")
+    if not -(1 << (8 * size - 1)) <= value < (1 << (8 * size)):
+        raise CanFrameError(f"SDO download of 0x{index:04x}:{subindex}: {value} does not fit in {size} bytes")
+    command = _SDO_DOWNLOAD | ((4 - size) << 2) | _SDO_EXPEDITED_SIZED
+    data = (value & ((1 << (8 * size)) - 1)).to_bytes(size, "little")
+    return bytes([command]) + _sdo_address(index, subindex) + data.ljust(4, b"\0")
+
+
+def pack_sdo_upload(index: int, subindex: int) -> bytes:
+    return bytes([_SDO_UPLOAD]) + _sdo_address(index, subindex) + bytes(4)
+
+
+def unpack_sdo_response(data: bytes | bytearray) -> SdoResponse:
+    """A server's answer: a download's confirmation, an expedited upload's value (unsigned), or an
+    abort. A segmented upload (an object over 4 bytes) is not an answer this master asks for."""
+    _check_len(data, 8, "SDO response")
+    command = data[0]
+    index, subindex = struct.unpack_from("<HB", data, 1)
+    payload = data[4:8]
+    if command == _SDO_ABORT:
+        return SdoResponse(index, subindex, abort=int.from_bytes(payload, "little"))
+    if command == _SDO_DOWNLOADED:
+        return SdoResponse(index, subindex)
+    if command & 0xE0 == _SDO_UPLOAD and command & 0x02:  # expedited upload response
+        size = 4 - ((command >> 2) & 0x03) if command & 0x01 else 4
+        return SdoResponse(index, subindex, value=int.from_bytes(payload[:size], "little"))
+    raise CanFrameError(f"SDO response 0x{command:02x} to 0x{index:04x}:{subindex}: not an expedited answer")
 
 
 # --- drives (CiA 402) ----------------------------------------------------------------------------

@@ -31,6 +31,7 @@ from typing import Any
 import can
 import canopen
 import numpy as np
+from canopen.sdo.exceptions import SdoAbortedError
 from pydantic import BaseModel, ConfigDict, Field
 
 from protocol import can_frames as cf
@@ -42,7 +43,7 @@ from sim import kernels
 from sim.canhub import PassTimes
 from sim.drives import ServoLoop
 from sim.needle import NeedleTissue
-from sim.nodes import HEARTBEAT_ERROR, Cia402Drive
+from sim.nodes import HEARTBEAT_ERROR, AbortConnectionOption, Cia402Drive
 from sim.scenario import Scenario
 from sim.sensors import ForceTorqueSensor, TipTracker
 
@@ -59,7 +60,6 @@ class HardwareConfig(BaseModel):
 
     robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     sync_period_s: float = Field(0.002, gt=0.0, le=0.1, description="the master's nominal SYNC period")
-    heartbeat_consumer_s: float = Field(0.5, gt=0.0, le=10.0, description="master silent this long: drives fault")
     scenario: Scenario = Scenario()
 
 
@@ -136,8 +136,8 @@ class EmulatedHardware:
                                   jitter_s=sc.imaging.latency_jitter_ms * 1e-3,
                                   outlier_rate=sc.noise.imaging_outlier_rate,
                                   outlier_sigma_m=sc.noise.imaging_outlier_mm * 1e-3)
-        self.rail = Cia402Drive(cf.RAIL_NODE, "rail", heartbeat_consumer_s=config.heartbeat_consumer_s)
-        self.rotation = Cia402Drive(cf.ROTATION_NODE, "rotation", heartbeat_consumer_s=config.heartbeat_consumer_s)
+        self.rail = Cia402Drive(cf.RAIL_NODE, "rail")
+        self.rotation = Cia402Drive(cf.ROTATION_NODE, "rotation")
         self.drives = {cf.RAIL_NODE: self.rail, cf.ROTATION_NODE: self.rotation}
         self.network = canopen.Network(bus)
         self.od: dict[int, canopen.LocalNode] = {}
@@ -150,6 +150,7 @@ class EmulatedHardware:
         self._publish_imaging = publish_imaging
         self._imaging_seq = 0
         self._last_master_heartbeat: float | None = None
+        self._master_lost: set[int] = set()  # the drives that reacted to this silence of the master's
         self._next_heartbeat: dict[int, float] = {}
         self.counters = HardwareCounters()
         self._lock = threading.Lock()
@@ -252,7 +253,13 @@ class EmulatedHardware:
         drive = self.drives.get(node_id)
         if drive is None:
             return
-        if index == 0x6060:
+        if index == 0x1016:
+            drive.watch(value)
+        elif index == 0x6007:
+            if value not in AbortConnectionOption._value2member_map_:  # canopen does not hold the EDS's limits
+                raise SdoAbortedError(0x06090030)  # invalid value for parameter (manufacturer codes < 0: none)
+            drive.on_master_lost = AbortConnectionOption(value)
+        elif index == 0x6060:
             drive.inputs.mode = value
         elif index == 0x6040:
             drive.apply_controlword(value)
@@ -293,13 +300,18 @@ class EmulatedHardware:
             if period > 0 and now >= self._next_heartbeat.get(node_id, 0.0):
                 self._next_heartbeat[node_id] = now + period
                 self._send(cf.heartbeat_id(node_id), cf.pack_heartbeat(self.nmt_state(node_id)))
-        if self._last_master_heartbeat is not None:
-            silent = now - self._last_master_heartbeat
-            for drive in self.drives.values():
-                if silent > drive.heartbeat_consumer_s and drive.state not in _SAFE_DRIVE_STATES:
-                    logger.warning("drive %s: master heartbeat lost for %.0f ms: fault stop", drive.name, silent * 1e3)
-                    drive.fault(HEARTBEAT_ERROR, "heartbeat consumer timeout")
-                    self._send(cf.emcy_id(drive.node_id), HEARTBEAT_ERROR.to_bytes(2, "little") + bytes(6))
+        if self._last_master_heartbeat is None:  # a consumer watches from the first heartbeat it hears
+            return
+        silent = now - self._last_master_heartbeat
+        for node, drive in self.drives.items():
+            if (drive.watched_node != cf.MASTER_NODE or silent <= drive.master_timeout_s or node in self._master_lost
+                    or drive.state in _SAFE_DRIVE_STATES):
+                continue
+            self._master_lost.add(node)  # once per silence: the master's next heartbeat re-arms the watch
+            logger.warning("drive %s: master heartbeat lost for %.0f ms: %s", drive.name, silent * 1e3,
+                           drive.on_master_lost.name)
+            drive.master_lost("heartbeat consumer timeout")
+            self._send(cf.emcy_id(drive.node_id), HEARTBEAT_ERROR.to_bytes(2, "little") + bytes(6))
 
     def handle(self, can_id: int, data: bytes, now: float) -> None:
         """Handle one frame from the bus."""
@@ -315,6 +327,7 @@ class EmulatedHardware:
         elif can_id == cf.heartbeat_id(cf.MASTER_NODE):
             cf.unpack_heartbeat(data)
             self._last_master_heartbeat = now
+            self._master_lost.clear()
         elif 0x600 < can_id <= 0x67F:  # SDO requests: the canopen SDO servers answer
             try:
                 self.network.notify(can_id, bytearray(data), now)

@@ -2,13 +2,16 @@
 
 Shutdown, switch on, enable operation, quick stop, disable voltage, fault and fault reset (rising
 edge of bit 7), as tabulated in CiA 402 part 2. The NMT slave and the object dictionary are the
-canopen library's (``sim.hardware``); a drive whose master falls silent faults and stops there.
+canopen library's (``sim.hardware``). A drive watches its master only as the master configured it
+(0x1016, consumer heartbeat time: off as a drive leaves the factory) and reacts to its silence as 0x6007
+(abort connection option code) says.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from enum import IntEnum
 
 from protocol.cia402 import STATUSWORD, Controlword, DriveState, Mode
 
@@ -28,13 +31,27 @@ class DriveInputs:
     mode: int = int(Mode.NONE)
 
 
+class AbortConnectionOption(IntEnum):
+    """CiA 402 0x6007: what a drive does when its master's heartbeat stops (values 1-3 act in any state
+    that powers motion; the drive leaves the factory at FAULT)."""
+
+    NO_ACTION = 0
+    FAULT = 1
+    DISABLE_VOLTAGE = 2
+    QUICK_STOP = 3
+
+
 class Cia402Drive:
     """The CiA 402 device-control state machine of one emulated drive."""
 
-    def __init__(self, node_id: int, name: str, *, heartbeat_consumer_s: float) -> None:
+    def __init__(self, node_id: int, name: str) -> None:
         self.node_id = node_id
         self.name = name
-        self.heartbeat_consumer_s = heartbeat_consumer_s
+        #: 0x1016:1 as the master set it: whose heartbeat this drive watches (None: no one) and how long
+        #: it may be silent; 0x6007: what then
+        self.watched_node: int | None = None
+        self.master_timeout_s = 0.0
+        self.on_master_lost = AbortConnectionOption.FAULT
         self.state = DriveState.SWITCH_ON_DISABLED
         self.inputs = DriveInputs()
         self.error_code = 0
@@ -76,6 +93,24 @@ class Cia402Drive:
                 self._set(DriveState.OPERATION_ENABLED, "enable operation")
             elif st is DriveState.QUICK_STOP_ACTIVE:
                 self._set(DriveState.OPERATION_ENABLED, "quick stop released")
+
+    def watch(self, consumer_heartbeat: int) -> None:
+        """0x1016:1 written: node id in bits 16-23, time in ms in bits 0-15 (either 0: no watch)."""
+        node, ms = (consumer_heartbeat >> 16) & 0xFF, consumer_heartbeat & 0xFFFF
+        self.watched_node, self.master_timeout_s = (node, ms / 1e3) if node and ms else (None, 0.0)
+        logger.info("drive %s (node %d): watches %s", self.name, self.node_id,
+                    f"node {node}'s heartbeat, {ms} ms" if self.watched_node else "no heartbeat")
+
+    def master_lost(self, why: str) -> bool:
+        """The watched heartbeat stopped: the reaction 0x6007 names; whether it changed the state."""
+        before, option = self.state, self.on_master_lost
+        if option is AbortConnectionOption.FAULT:
+            self.fault(HEARTBEAT_ERROR, why)
+        elif option is AbortConnectionOption.DISABLE_VOLTAGE:
+            self._set(DriveState.SWITCH_ON_DISABLED, f"{why}: disable voltage")
+        elif option is AbortConnectionOption.QUICK_STOP and self.state is DriveState.OPERATION_ENABLED:
+            self._set(DriveState.QUICK_STOP_ACTIVE, f"{why}: quick stop")
+        return self.state is not before
 
     def fault(self, error_code: int, why: str) -> None:
         if self.state is not DriveState.FAULT:

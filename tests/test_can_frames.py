@@ -68,3 +68,30 @@ def test_sync_counter_wraps_at_240() -> None:
 def test_statusword_of_every_state_decodes_to_that_state(state: DriveState) -> None:
     assert drive_state(STATUSWORD[state]) is state
     assert drive_state(STATUSWORD[state] | 0x0400 | 0x0200) is state  # target reached, remote bits ignored
+
+
+def test_expedited_sdo_requests_are_cia_301s_bytes() -> None:
+    # command byte: ccs 1 (download) | n unused bytes << 2 | expedited | size indicated; index LE; sub-index
+    assert cf.pack_sdo_download(0x1016, 1, (0x7F << 16) | 500, 4) == bytes.fromhex("23161001f4017f00")
+    assert cf.pack_sdo_download(0x6007, 0, 3, 2) == bytes.fromhex("2b07600003000000")
+    assert cf.pack_sdo_download(0x6060, 0, -3, 1) == bytes.fromhex("2f606000fd000000")  # two's complement
+    assert cf.pack_sdo_upload(0x6007, 0) == bytes.fromhex("4007600000000000")
+    assert cf.sdo_request_id(2) == 0x602 and cf.sdo_response_id(2) == 0x582
+
+
+def test_expedited_sdo_answers_decode_and_anything_else_is_a_frame_error() -> None:
+    assert cf.unpack_sdo_response(bytes.fromhex("6007600000000000")) == cf.SdoResponse(0x6007, 0)
+    assert cf.unpack_sdo_response(bytes.fromhex("4b07600003000000")).value == 3  # 2 bytes
+    assert cf.unpack_sdo_response(bytes.fromhex("43161001f4017f00")).value == (0x7F << 16) | 500
+    assert cf.unpack_sdo_response(bytes.fromhex("4f606000fdffffff")).value == 0xFD  # 1 byte; the rest is padding
+    aborted = cf.unpack_sdo_response(bytes.fromhex("8016100100000206"))
+    assert aborted.abort == 0x06020000 and "object does not exist" in aborted.abort_reason
+    assert "unknown abort code" in cf.unpack_sdo_response(bytes.fromhex("8016100178563412")).abort_reason
+    with pytest.raises(CanFrameError, match="not an expedited answer"):
+        cf.unpack_sdo_response(bytes.fromhex("4108100014000000"))  # a segmented upload's start
+    with pytest.raises(CanFrameError, match="expected 8 data bytes"):
+        cf.unpack_sdo_response(bytes.fromhex("600760"))
+    with pytest.raises(CanFrameError, match="does not fit in 2 bytes"):
+        cf.pack_sdo_download(0x6007, 0, 70_000, 2)
+    with pytest.raises(CanFrameError, match="size 3"):
+        cf.pack_sdo_download(0x6007, 0, 1, 3)

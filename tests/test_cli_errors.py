@@ -33,6 +33,9 @@ def test_device_config_out_of_range_names_the_field(tmp_path: Path) -> None:
     cfg.write_text("robot_id = [")
     r = _run([*command("pin-device"), "--config", str(cfg), "--connect", "tcp/127.0.0.1:1"])
     assert r.returncode == 2 and "not valid TOML" in r.stderr
+    cfg.write_text("[can]\ndrive_master_timeout_s = 0.15\n")  # the drives would stop between two heartbeats
+    r = _run([*command("pin-device"), "--config", str(cfg), "--connect", "tcp/127.0.0.1:1"])
+    assert r.returncode == 2 and "can.drive_master_timeout_s (0.15 s) must be at least twice" in r.stderr, r.stderr
 
 
 def test_a_client_without_an_endpoint_is_refused() -> None:

@@ -13,6 +13,7 @@ import pytest
 from protocol import can_frames as cf
 from protocol.cia402 import Controlword, DriveState, Mode, drive_state
 from sim.hardware import EmulatedHardware, HardwareConfig
+from sim.nodes import AbortConnectionOption
 from sim.scenario import load_scenario
 
 
@@ -43,6 +44,22 @@ class Rig:
                 got[msg.arbitration_id] = bytes(msg.data)
         return got
 
+    def sdo(self, node: int, request: bytes) -> cf.SdoResponse:
+        """One expedited SDO request, as a master sends it, and the node's answer."""
+        self.send(cf.sdo_request_id(node), request)
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            msg = self.bus.recv(0.1)
+            if msg is not None and msg.arbitration_id == cf.sdo_response_id(node):
+                return cf.unpack_sdo_response(bytes(msg.data))
+        raise TimeoutError(f"no SDO answer from node {node}")
+
+    def watch_master(self, timeout_ms: int, option: AbortConnectionOption) -> None:
+        """Configure both drives' watch on the master (0x1016:1, 0x6007), as the device does at start."""
+        for node in cf.DRIVE_NODES:
+            assert self.sdo(node, cf.pack_sdo_download(0x1016, 1, (cf.MASTER_NODE << 16) | timeout_ms, 4)).abort is None
+            assert self.sdo(node, cf.pack_sdo_download(0x6007, 0, option, 2)).abort is None
+
     def command(self, node: int, cw: int, velocity_counts_s: int = 0) -> None:
         self.send(cf.rpdo1_id(node), cf.pack_drive_rpdo1(cf.DriveCommand(cw, 0, velocity_counts_s)))
 
@@ -56,7 +73,7 @@ class Rig:
 @pytest.fixture
 def rig() -> Iterator[Rig]:
     scenario = load_scenario(None, {"imaging.rate_hz": 0, "tip.bevel_angle_deg": 0.0})
-    r = Rig(HardwareConfig(heartbeat_consumer_s=0.3, scenario=scenario))
+    r = Rig(HardwareConfig(scenario=scenario))
     yield r
     r.close()
 
@@ -113,19 +130,47 @@ def test_cia402_sequence_motion_and_quick_stop(rig: Rig) -> None:
     assert abs(cf.rail_counts_to_m(cf.unpack_drive_tpdo2(frames[cf.tpdo2_id(cf.RAIL_NODE)])[0])) < 2e-4
 
 
-def test_drives_fault_when_the_master_heartbeat_stops(rig: Rig) -> None:
-    _enable(rig)
-    assert _state(rig.sync(), cf.RAIL_NODE) is DriveState.OPERATION_ENABLED
+def _first_emcy_after_silence(rig: Rig, within_s: float) -> float | None:
     t0 = time.monotonic()
-    emcy = None
-    while time.monotonic() - t0 < 2.0 and emcy is None:
+    while time.monotonic() - t0 < within_s:
         msg = rig.bus.recv(0.05)
         if msg is not None and msg.arbitration_id in (cf.emcy_id(1), cf.emcy_id(2)):
-            emcy = time.monotonic() - t0
+            return time.monotonic() - t0
+    return None
+
+
+@pytest.mark.parametrize(("option", "reached"), [(AbortConnectionOption.FAULT, DriveState.FAULT),
+                                                 (AbortConnectionOption.DISABLE_VOLTAGE, DriveState.SWITCH_ON_DISABLED),
+                                                 (AbortConnectionOption.QUICK_STOP, DriveState.QUICK_STOP_ACTIVE)])
+def test_drives_configured_to_watch_the_master_react_to_its_silence_as_0x6007_says(
+        rig: Rig, option: AbortConnectionOption, reached: DriveState) -> None:
+    rig.watch_master(300, option)
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(0x1016, 1)).value == (cf.MASTER_NODE << 16) | 300
+    assert rig.sdo(cf.ROTATION_NODE, cf.pack_sdo_upload(0x6007, 0)).value == option
+    _enable(rig)
+    assert _state(rig.sync(), cf.RAIL_NODE) is DriveState.OPERATION_ENABLED
+    emcy = _first_emcy_after_silence(rig, 2.0)  # the master's heartbeat stops with _enable's last
     assert emcy is not None and 0.25 < emcy < 0.6
     frames = rig.sync()
-    assert _state(frames, cf.RAIL_NODE) is DriveState.FAULT and _state(frames, cf.ROTATION_NODE) is DriveState.FAULT
-    rig.command(cf.RAIL_NODE, Controlword.SHUTDOWN)
-    rig.command(cf.RAIL_NODE, Controlword.FAULT_RESET)  # rising edge of bit 7
-    time.sleep(0.02)
-    assert _state(rig.sync(), cf.RAIL_NODE) is DriveState.SWITCH_ON_DISABLED
+    assert _state(frames, cf.RAIL_NODE) is reached and _state(frames, cf.ROTATION_NODE) is reached
+    if reached is DriveState.FAULT:
+        rig.command(cf.RAIL_NODE, Controlword.SHUTDOWN)
+        rig.command(cf.RAIL_NODE, Controlword.FAULT_RESET)  # rising edge of bit 7
+        time.sleep(0.02)
+        assert _state(rig.sync(), cf.RAIL_NODE) is DriveState.SWITCH_ON_DISABLED
+
+
+def test_drives_as_they_leave_the_factory_watch_no_master(rig: Rig) -> None:
+    # what the device's start-up must change (device.canbus.CanMaster.configure_drives): an unconfigured
+    # drive goes on at its last target while its master is dead
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(0x1016, 1)).value == 0
+    _enable(rig)
+    assert _first_emcy_after_silence(rig, 1.0) is None
+    assert _state(rig.sync(), cf.RAIL_NODE) is DriveState.OPERATION_ENABLED
+
+
+def test_an_abort_connection_option_the_drive_does_not_know_is_refused_and_changes_nothing(rig: Rig) -> None:
+    refused = rig.sdo(cf.RAIL_NODE, cf.pack_sdo_download(0x6007, 0, 7, 2))
+    assert refused.abort == 0x06090030
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(0x6007, 0)).value == AbortConnectionOption.FAULT
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_download(0x1016, 1, 1, 2)).abort == 0x06070010  # 2 bytes of 4
