@@ -11,7 +11,7 @@ import subprocess
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Generic, TypeVar
@@ -24,7 +24,9 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
     STATION_ID,
     Procs,
     command,
+    first_safe_state_in,
     free_port,
+    is_deadline_fault,
     liveliness_present,
     start_stack,
     wait_for,
@@ -176,6 +178,62 @@ def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool],
     pytest.xfail(f"no verdict: the host stole more than {STEAL_RETRY_SHARE:.0%} of the vCPUs, or "
                  f"{STEAL_BURST_S * 1e3:.0f} ms in {STEAL_BURST_WINDOW_S:g} s, in each of {STEAL_ATTEMPTS} attempts "
                  f"that missed a deadline: {'; '.join(map(str, attempts))}")
+
+
+_HOST_WATCH = pytest.StashKey[tuple[_StealBursts, float, float]]()
+
+
+@pytest.fixture(autouse=True)
+def _host_watch(request: pytest.FixtureRequest) -> Iterator[None]:
+    """For a test marked ``host_deadlines``: what the host steals while it runs, its stacks' start included."""
+    if request.node.get_closest_marker("host_deadlines") is None:
+        yield
+        return
+    with _StealBursts() as bursts:
+        request.node.stash[_HOST_WATCH] = (bursts, host_steal_s(), time.monotonic())
+        yield
+
+
+def no_verdict(item: pytest.Item) -> str | None:
+    """Why a failed ``host_deadlines`` test has no verdict on this host at this hour, or None.
+
+    Such a test runs devices on real stacks for a verdict that is not about their deadlines (routing,
+    recording, aborts, the viewers), and, unlike the stacks under :func:`unless_stolen`, once. When the
+    first safe state of a device its stacks ran (a ``device*.log`` under its ``tmp_path``) is a FAULT on
+    a missed deadline (``bench.stack.is_deadline_fault``) and the host stole from the test as
+    :attr:`Attempt.stolen` counts it, the watchdogs did their work on a VM the host stopped: the test is
+    an expected failure with both named, never a pass. A failure without both fails the test. CI once
+    faulted the Foxglove test's device on 10 late periods while the host stole 250 ms in 162 ms."""
+    watch = item.stash.get(_HOST_WATCH, None)
+    tmp = getattr(item, "funcargs", {}).get("tmp_path")
+    if watch is None or not isinstance(tmp, Path):
+        return None
+    bursts, steal0, t0 = watch
+    share = steal_share(host_steal_s() - steal0, time.monotonic() - t0)
+    if share <= STEAL_RETRY_SHARE and bursts.max_s < STEAL_BURST_S:
+        return None
+    for log in sorted(tmp.rglob("device*.log")):
+        safe = first_safe_state_in(log)
+        if safe is not None and safe.state == "FAULT" and is_deadline_fault(safe.code, safe.reason):
+            return (f"no verdict: {log.relative_to(tmp)} went to FAULT on a missed deadline first ({safe.code}: "
+                    f"{safe.reason}) while the host stole {share:.1%} of the vCPUs, at most "
+                    f"{bursts.max_s * 1e3:.0f} ms in {STEAL_BURST_WINDOW_S:g} s (tests/conftest.py, no_verdict)")
+    return None
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None],
+                              ) -> Generator[None, pytest.TestReport, pytest.TestReport]:
+    """A failed ``host_deadlines`` test that has :func:`no_verdict` is reported as an xfail that says why."""
+    report = yield
+    if report.failed and report.when in ("setup", "call"):
+        why = no_verdict(item)
+        if why is not None:
+            lines = report.longreprtext.strip().splitlines()
+            failure = next((line[1:].strip() for line in lines if line.startswith("E ")), lines[-1] if lines else "?")
+            report.outcome = "skipped"
+            report.wasxfail = f"{why}; the failure: {failure}"  # type: ignore[attr-defined]
+    return report
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -20,6 +20,9 @@ from protocol.codec import decode
 from protocol.messages import CommandKind, DeviceState, DeviceStatus, EventKind
 from tests.conftest import READY_WAIT_S, STATION_ID, Procs, Stack, start_stack, wait_for
 
+#: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
+pytestmark = pytest.mark.host_deadlines
+
 
 class Sniffer:
     """Listens to the sim's CAN bus like a bus analyser: every RPDO1 the device sends the drives."""

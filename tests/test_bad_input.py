@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 
+import pytest
 from mcap.reader import make_reader
 
 from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID
@@ -15,6 +16,10 @@ from tests.conftest import READY_WAIT_S, Stack, wait_for
 
 GARBAGE = [b"", b"\xff\xfe\x00", b"{", b'{"robot_id": "r1"}', b"[1, 2, 3]", b'{"robot_id":"r1","seq":"x"}',
            b"x" * (codec.MAX_PAYLOAD_BYTES + 10)]
+
+
+#: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
+pytestmark = pytest.mark.host_deadlines
 
 
 def test_garbage_on_every_input_is_counted_and_the_session_goes_on(stack: Stack) -> None:

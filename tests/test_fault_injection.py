@@ -230,6 +230,7 @@ def _rail(status: DeviceStatus) -> DriveStatus:
     return next(d for d in status.drives if d.name == "rail")
 
 
+@pytest.mark.host_deadlines  # an injection of no deadline's: a deadline FAULT under steal is no verdict
 def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> None:  # noqa: ANN001
     stack, states, op = inserting
     monitor = stack.procs.procs["monitor"]
@@ -269,6 +270,7 @@ def test_kill_9_of_the_monitor_makes_the_device_hold_within_50_ms(inserting) -> 
     assert r.returncode == 0 and "recovered" in r.stdout
 
 
+@pytest.mark.host_deadlines  # an injection of no deadline's: a deadline FAULT under steal is no verdict
 def test_a_hung_monitor_makes_the_device_hold_on_pins_lease(inserting) -> None:  # noqa: ANN001
     stack, states, _op = inserting
     monitor = stack.procs.procs["monitor"]
@@ -290,6 +292,7 @@ def test_a_hung_monitor_makes_the_device_hold_on_pins_lease(inserting) -> None: 
     assert device_ms < HOLD_AFTER_STATION_GONE_MS, f"HOLD {device_ms:.0f} ms after its token went ({lease_s:.2f} s)"
 
 
+@pytest.mark.host_deadlines  # an injection of no deadline's: a deadline FAULT under steal is no verdict
 def test_kill_9_of_the_device_alarms_the_monitor_and_the_drives_stop_by_themselves(inserting) -> None:  # noqa: ANN001
     stack, _states, _op = inserting
     tips: list[tuple[float, float]] = []
@@ -335,6 +338,7 @@ def two_hosts() -> Iterator[tuple[str, str]]:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, check=False)
 
 
+@pytest.mark.host_deadlines  # an injection of no deadline's: a deadline FAULT under steal is no verdict
 def test_a_network_cut_between_two_hosts_is_detected_on_both_sides_and_recording_resumes(
         two_hosts: tuple[str, str], tmp_path: Path) -> None:
     a, b = two_hosts

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
 from mcap.reader import make_reader
 
@@ -31,6 +32,9 @@ from tests.conftest import (
     start_stack,
     wait_for,
 )
+
+#: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
+pytestmark = pytest.mark.host_deadlines
 
 
 def _read(path: Path) -> tuple[dict[str, list[tuple[int, dict]]], dict[str, dict[str, str]]]:

@@ -42,6 +42,10 @@ DEPTH_M = 0.08
 FORGED_SEQ = 999_999
 
 
+#: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
+pytestmark = pytest.mark.host_deadlines
+
+
 def client_config(pki_dir: Path, identity: str, endpoint: str) -> zenoh.Config:
     return transport.build_config(zenoh.Config, transport.ZenohArgs(config_file=str(pki_dir / f"{identity}.json5"),
                                                                      connect=(endpoint,)))

@@ -27,6 +27,10 @@ DEPTH_M = 0.05
 WANTED = ("pin/r1/tip_pose", "pin/r1/state", "foxglove/r1/scene", "foxglove/tf", "foxglove/log")
 
 
+#: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
+pytestmark = pytest.mark.host_deadlines
+
+
 def _advertised(ws: ClientConnection, wanted: tuple[str, ...], timeout_s: float) -> tuple[dict, dict[str, dict]]:
     """serverInfo, then channels advertised until every wanted topic is there."""
     info: dict = {}

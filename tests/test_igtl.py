@@ -37,6 +37,10 @@ DEPTH_M = 0.05
 REGISTRATION = np.array([[0.0, -1.0, 0.0, 10.0], [1.0, 0.0, 0.0, -20.0], [0.0, 0.0, 1.0, 30.0], [0, 0, 0, 1]])
 
 
+#: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
+pytestmark = pytest.mark.host_deadlines
+
+
 @pytest.fixture(scope="module")
 def peer() -> Path:
     return igtl_peer()

@@ -31,6 +31,9 @@ from tests.conftest import (
     wait_for,
 )
 
+#: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
+pytestmark = pytest.mark.host_deadlines
+
 
 def _read(path: Path) -> tuple[dict[str, list[tuple[int, int, dict]]], dict[str, dict[str, str]]]:
     by_topic: dict[str, list[tuple[int, int, dict]]] = {}

@@ -9,9 +9,14 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
+
 from protocol import codec, keys
 from protocol.messages import DeviceState, DeviceStatus
 from tests.conftest import STATION_ID, Stack, command, liveliness_present, wait_for
+
+#: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
+pytestmark = pytest.mark.host_deadlines
 
 
 def test_a_key_press_in_the_running_monitor_aborts(stack: Stack, tmp_path: Path) -> None:

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -838,6 +839,32 @@ def test_a_stack_run_that_failed_otherwise_than_on_a_deadline_fails_at_once_howe
     with pytest.raises(AssertionError, match="a key missing"):
         conftest.unless_stolen(asserts, lambda r: r == "ok", lambda r: True)
     assert ran == [0, 0]
+
+
+@pytest.mark.parametrize(("steal_s", "burst_s", "line", "verdict"), [
+    (10.0, 0.0, "state INSERTING -> FAULT [OVERRUN_STREAK] (10 control periods in a row ended late)", False),
+    (0.0, 0.06, "state ARMED -> FAULT [CAN_TIMEOUT] (no PDO 0x181 for 10 periods)", False),  # a burst
+    (0.0, 0.0, "state INSERTING -> FAULT [OVERRUN_STREAK] (10 control periods in a row ended late)", True),
+    (10.0, 0.06, "state INSERTING -> FAULT [LIMIT_LATERAL] (tip 5.2 mm off the line)", True),  # not a deadline
+    (10.0, 0.06, "state INSERTING -> HOLD [MONITOR_LOST] (no monitor)", True),  # the first safe state is no FAULT
+])
+def test_a_host_deadlines_test_has_no_verdict_only_when_a_device_faulted_on_a_deadline_while_stolen_from(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, steal_s: float, burst_s: float, line: str,
+        verdict: bool) -> None:
+    (tmp_path / "attempt").mkdir()
+    (tmp_path / "attempt" / "device-r2.log").write_text(
+        "2026-12-25 02:46:25,824 INFO device.supervisor: state ARMED -> INSERTING [OPERATOR] (insert to 50 mm)\n"
+        f"2026-12-25 02:46:26,773 WARNING device.supervisor: {line}\n"
+        "2026-12-25 02:46:27,000 WARNING device.supervisor: state FAULT -> FAULT [OVERRUN_STREAK] (late)\n")
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: steal_s)
+    item = types.SimpleNamespace(stash=pytest.Stash(), funcargs={"tmp_path": tmp_path})
+    item.stash[conftest._HOST_WATCH] = (types.SimpleNamespace(max_s=burst_s), 0.0, time.monotonic() - 60.0)
+    why = conftest.no_verdict(item)  # type: ignore[arg-type]
+    assert (why is None) == verdict, why
+    if why is not None:
+        assert "attempt/device-r2.log went to FAULT on a missed deadline first" in why and line.split("[")[1][:8] in why
+    unmarked = types.SimpleNamespace(stash=pytest.Stash(), funcargs={"tmp_path": tmp_path})
+    assert conftest.no_verdict(unmarked) is None  # type: ignore[arg-type]
 
 
 _CPUINFO_TWO_PROCESSORS = """processor\t: 0

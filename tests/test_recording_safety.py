@@ -40,6 +40,9 @@ from protocol import codec
 from protocol.messages import CommandKind, DeviceState, Heading
 from tests.conftest import READY_WAIT_S
 
+#: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
+pytestmark = pytest.mark.host_deadlines
+
 
 @pytest.fixture()
 def tiny_disk(tmp_path: Path) -> Iterator[Path]:
