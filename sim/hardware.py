@@ -256,9 +256,10 @@ class EmulatedHardware:
         if index == 0x1016:
             drive.watch(value)
         elif index == 0x6007:
-            if value not in AbortConnectionOption._value2member_map_:  # canopen does not hold the EDS's limits
-                raise SdoAbortedError(0x06090030)  # invalid value for parameter (manufacturer codes < 0: none)
-            drive.on_master_lost = AbortConnectionOption(value)
+            try:
+                drive.on_master_lost = AbortConnectionOption(value)
+            except ValueError:  # canopen does not hold a write to the EDS's limits
+                raise SdoAbortedError(0x06090030) from None  # invalid value for parameter
         elif index == 0x6060:
             drive.inputs.mode = value
         elif index == 0x6040:

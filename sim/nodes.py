@@ -32,8 +32,8 @@ class DriveInputs:
 
 
 class AbortConnectionOption(IntEnum):
-    """CiA 402 0x6007: what a drive does when its master's heartbeat stops (values 1-3 act in any state
-    that powers motion; the drive leaves the factory at FAULT)."""
+    """CiA 402 0x6007: what a drive does when its master's heartbeat stops (in a state that powers
+    motion; the factory's value is FAULT). Manufacturer codes (below 0) the emulated drive has none of."""
 
     NO_ACTION = 0
     FAULT = 1
@@ -101,16 +101,15 @@ class Cia402Drive:
         logger.info("drive %s (node %d): watches %s", self.name, self.node_id,
                     f"node {node}'s heartbeat, {ms} ms" if self.watched_node else "no heartbeat")
 
-    def master_lost(self, why: str) -> bool:
-        """The watched heartbeat stopped: the reaction 0x6007 names; whether it changed the state."""
-        before, option = self.state, self.on_master_lost
+    def master_lost(self, why: str) -> None:
+        """The watched heartbeat stopped: the reaction 0x6007 names."""
+        option = self.on_master_lost
         if option is AbortConnectionOption.FAULT:
             self.fault(HEARTBEAT_ERROR, why)
         elif option is AbortConnectionOption.DISABLE_VOLTAGE:
             self._set(DriveState.SWITCH_ON_DISABLED, f"{why}: disable voltage")
         elif option is AbortConnectionOption.QUICK_STOP and self.state is DriveState.OPERATION_ENABLED:
             self._set(DriveState.QUICK_STOP_ACTIVE, f"{why}: quick stop")
-        return self.state is not before
 
     def fault(self, error_code: int, why: str) -> None:
         if self.state is not DriveState.FAULT:
