@@ -210,7 +210,7 @@ def no_verdict(item: pytest.Item) -> str | None:
         return None
     bursts, steal0, t0 = watch
     share = steal_share(host_steal_s() - steal0, time.monotonic() - t0)
-    if share <= STEAL_RETRY_SHARE and bursts.max_s < STEAL_BURST_S:
+    if not Attempt(None, share, steal_burst_s=bursts.max_s).stolen:
         return None
     for log in sorted(tmp.rglob("device*.log")):
         safe = first_safe_state_in(log)
