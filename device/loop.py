@@ -188,7 +188,8 @@ class ControlLoop:
         return f"no tracker fix fused in the last {gap_s:g} s: the tracker is silent"
 
     def timing_readiness(self) -> str | None:
-        """Why the loop cannot be trusted to keep its deadlines if the needle started moving now, or None.
+        """Why the loop cannot be trusted to keep its deadlines if the needle started moving now (every
+        cause, joined by "; ": a silent node and the late periods of a host that stalls are two), or None.
 
         Over the last ``safety.interlock_window_s`` at most
         ``safety.interlock_max_share`` of the periods may have ended late, and as many may have had an
@@ -209,19 +210,20 @@ class ControlLoop:
         if c.ticks < window:
             return f"the control loop has run {c.ticks} periods, {window} are needed to judge its timing"
         share = safety.interlock_max_share
+        causes: list[str] = []
         late, judged = self.phases.late_in_last(window)  # judged: at most the phase log's 1000 periods
         if late > share * judged:
-            return f"{late} of the last {judged} control periods ended late (at most {share:.0%} may)"
-        if c.missed_streak or c.stale_streak:
-            return f"the last CAN cycle was incomplete ({c.missed_can_cycles} since the start)"
+            causes.append(f"{late} of the last {judged} control periods ended late (at most {share:.0%} may)")
         ticks = tuple(c.incomplete_ticks)  # copied in one C call: the loop appends meanwhile (ascending)
         incomplete = len(ticks) - bisect.bisect_right(ticks, c.ticks - window)
-        if incomplete > share * window:
-            return f"{incomplete} of the last {window} CAN cycles were incomplete (at most {share:.0%} may)"
+        if c.missed_streak or c.stale_streak:
+            causes.append(f"the last CAN cycle was incomplete ({c.missed_can_cycles} since the start)")
+        elif incomplete > share * window:
+            causes.append(f"{incomplete} of the last {window} CAN cycles were incomplete (at most {share:.0%} may)")
         silent = self._master.silent_nodes(safety.node_heartbeat_timeout_s)
         if silent:
-            return "no heartbeat from " + node_names(silent)
-        return None
+            causes.append("no heartbeat from " + node_names(silent))
+        return "; ".join(causes) or None
 
     def timing_summary(self) -> str:
         t = self.phases.summary()

@@ -127,26 +127,27 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         assert "heartbeat lost while the drives are off: F/T sensor" in alarms[0].detail
         # the station's command line, as an operator would use it: it sends the arm again while the device
         # says it is not ready, and the bus is mended meanwhile
-        arm = subprocess.Popen([*command("pin-monitor"), "command", "arm", "--robot", "r1", "--connect",
-                                stack.endpoint, "--station", STATION_ID, "--wait-ready-s", "15", "--wait-state",
-                                "ARMED", "--wait-timeout-s", "5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True)
-        try:
-            first = ""
-            for line in arm.stderr:  # type: ignore[union-attr]  # its log, then the first refusal
-                first += line
-                if "sending it again" in line:
-                    break
-            assert "the last CAN cycle was incomplete" in first and first.rstrip().endswith("; sending it again"), \
-                first
-            inject(stack.session, cf.FT_NODE, "clear")
-            out, err = arm.communicate(timeout=30)
-        finally:
-            arm.kill()
+        with subprocess.Popen([*command("pin-monitor"), "command", "arm", "--robot", "r1", "--connect",
+                               stack.endpoint, "--station", STATION_ID, "--wait-ready-s", "15", "--wait-state",
+                               "ARMED", "--wait-timeout-s", "5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) as arm:  # its pipes closed and the process reaped, whatever fails
+            try:
+                first = ""
+                for line in arm.stderr:  # type: ignore[union-attr]  # its log, then the first refusal
+                    first += line
+                    if "sending it again" in line:
+                        break
+                # every cause is named: CI once had late periods too, on a host that stole from the stack
+                assert "the last CAN cycle was incomplete" in first and first.rstrip().endswith("; sending it again"), \
+                    first
+                inject(stack.session, cf.FT_NODE, "clear")
+                out, err = arm.communicate(timeout=30)
+            finally:
+                arm.kill()
         assert arm.returncode == 0, out + first + err
         assert "arm -> r1: accepted" in out and "r1: ARMED" in out
         # the window (1 s) still held the silent cycles just after the clear: refused by their share then
-        assert "CAN cycles were incomplete (at most 5% may); sending it again" in err, err
+        assert "CAN cycles were incomplete (at most 5% may)" in err, err
         wait_for(lambda: states.last.not_ready is None, 2, "the state key saying the device is ready")
         wait_for(lambda: any(e.detail.startswith("heartbeat back") for e in events), 5, "the node's return")
         assert [e.detail for e in events if e.detail.startswith("heartbeat")][1:] == ["heartbeat back: F/T sensor"]
