@@ -163,7 +163,7 @@ def _outcome(r: subprocess.CompletedProcess[str]) -> str:
 
 def _refused_on_timing(r: subprocess.CompletedProcess[str]) -> bool:
     """Whether the device's start interlock refused an arm or insert on its loop's timing for all the
-    station's wait (``Loop.timing_readiness``: periods ended late, or CAN cycles were incomplete)."""
+    station's wait (``ControlLoop.timing_readiness``: periods ended late, or CAN cycles were incomplete)."""
     return r.returncode != 0 and ("control periods ended late" in r.stdout or "CAN cycle" in r.stdout)
 
 
