@@ -18,13 +18,10 @@ import can
 from device.config import CanConfig
 from device.errors import BusError, NodeConfigError, NodeMissingError
 from protocol import can_frames as cf
-from protocol.cia402 import DriveState, drive_state
+from protocol.cia402 import ABORT_CONNECTION_OPTION_INDEX, AbortConnectionOption, DriveState, drive_state
 from protocol.errors import CanFrameError
 
 logger = logging.getLogger(__name__)
-
-#: ``can.drive_on_master_lost`` as CiA 402's 0x6007 codes it
-_ABORT_CONNECTION_OPTION = {"fault": 1, "disable_voltage": 2, "quick_stop": 3}
 
 NODE_NAMES = {cf.RAIL_NODE: "rail drive", cf.ROTATION_NODE: "rotation drive", cf.FT_NODE: "F/T sensor"}
 
@@ -207,8 +204,8 @@ class CanMaster:
         """
         cfg = self._config
         timeout_ms = round(cfg.drive_master_timeout_s * 1e3)
-        objects = ((0x1016, 1, (cf.MASTER_NODE << 16) | timeout_ms, 4),
-                   (0x6007, 0, _ABORT_CONNECTION_OPTION[cfg.drive_on_master_lost], 2))
+        objects = ((cf.CONSUMER_HEARTBEAT_INDEX, 1, cf.pack_consumer_heartbeat(cf.MASTER_NODE, timeout_ms), 4),
+                   (ABORT_CONNECTION_OPTION_INDEX, 0, AbortConnectionOption[cfg.drive_on_master_lost.upper()], 2))
         for node in cf.DRIVE_NODES:
             for index, subindex, value, size in objects:
                 self._sdo(node, cf.pack_sdo_download(index, subindex, value, size), index, subindex)

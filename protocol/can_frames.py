@@ -108,6 +108,22 @@ def emcy_id(node: int) -> int:
     return EMCY_BASE + node
 
 
+#: Object index of the consumer heartbeat time (CiA 301; sub-index 1: the first producer watched)
+CONSUMER_HEARTBEAT_INDEX = 0x1016
+
+
+def pack_consumer_heartbeat(node: int, timeout_ms: int) -> int:
+    """0x1016:n's value: the producer's node id in bits 16-23, its silence allowed in ms in bits 0-15."""
+    if not (0 <= node <= 0x7F and 0 <= timeout_ms <= 0xFFFF):
+        raise CanFrameError(f"consumer heartbeat: node {node} or {timeout_ms} ms outside 0..127, 0..65535")
+    return (node << 16) | timeout_ms
+
+
+def unpack_consumer_heartbeat(value: int) -> tuple[int, int]:
+    """(node id, ms) of a 0x1016:n value; either 0 means no watch."""
+    return (value >> 16) & 0xFF, value & 0xFFFF
+
+
 def sdo_request_id(node: int) -> int:
     return SDO_REQUEST_BASE + node
 

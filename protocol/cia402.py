@@ -30,6 +30,20 @@ class Mode(IntEnum):
     CYCLIC_SYNC_TORQUE = 10
 
 
+#: Object index of the abort connection option code (the reaction to a lost master's heartbeat)
+ABORT_CONNECTION_OPTION_INDEX = 0x6007
+
+
+class AbortConnectionOption(IntEnum):
+    """0x6007: what a drive does when its master's heartbeat stops (in a state that powers motion; the
+    factory's value is FAULT). Manufacturer codes (below 0) the emulated drive has none of."""
+
+    NO_ACTION = 0
+    FAULT = 1
+    DISABLE_VOLTAGE = 2
+    QUICK_STOP = 3
+
+
 class DriveState(StrEnum):
     NOT_READY_TO_SWITCH_ON = "NOT READY TO SWITCH ON"
     SWITCH_ON_DISABLED = "SWITCH ON DISABLED"

@@ -35,7 +35,7 @@ from canopen.sdo.exceptions import SdoAbortedError
 from pydantic import BaseModel, ConfigDict, Field
 
 from protocol import can_frames as cf
-from protocol.cia402 import DriveState
+from protocol.cia402 import ABORT_CONNECTION_OPTION_INDEX, AbortConnectionOption, DriveState
 from protocol.errors import CanFrameError
 from protocol.messages import ImagingTip, SimTruth, Vector3
 from protocol.runtime import CollectorPacing
@@ -43,7 +43,7 @@ from sim import kernels
 from sim.canhub import PassTimes
 from sim.drives import ServoLoop
 from sim.needle import NeedleTissue
-from sim.nodes import HEARTBEAT_ERROR, AbortConnectionOption, Cia402Drive
+from sim.nodes import HEARTBEAT_ERROR, Cia402Drive
 from sim.scenario import Scenario
 from sim.sensors import ForceTorqueSensor, TipTracker
 
@@ -253,9 +253,9 @@ class EmulatedHardware:
         drive = self.drives.get(node_id)
         if drive is None:
             return
-        if index == 0x1016:
+        if index == cf.CONSUMER_HEARTBEAT_INDEX:
             drive.watch(value)
-        elif index == 0x6007:
+        elif index == ABORT_CONNECTION_OPTION_INDEX:
             try:
                 drive.on_master_lost = AbortConnectionOption(value)
             except ValueError:  # canopen does not hold a write to the EDS's limits

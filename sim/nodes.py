@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from enum import IntEnum
 
-from protocol.cia402 import STATUSWORD, Controlword, DriveState, Mode
+from protocol import can_frames as cf
+from protocol.cia402 import STATUSWORD, AbortConnectionOption, Controlword, DriveState, Mode
 
 logger = logging.getLogger(__name__)
 
@@ -29,16 +29,6 @@ class DriveInputs:
     target_torque_permille: int = 0
     target_position_counts: int = 0
     mode: int = int(Mode.NONE)
-
-
-class AbortConnectionOption(IntEnum):
-    """CiA 402 0x6007: what a drive does when its master's heartbeat stops (in a state that powers
-    motion; the factory's value is FAULT). Manufacturer codes (below 0) the emulated drive has none of."""
-
-    NO_ACTION = 0
-    FAULT = 1
-    DISABLE_VOLTAGE = 2
-    QUICK_STOP = 3
 
 
 class Cia402Drive:
@@ -96,7 +86,7 @@ class Cia402Drive:
 
     def watch(self, consumer_heartbeat: int) -> None:
         """0x1016:1 written: node id in bits 16-23, time in ms in bits 0-15 (either 0: no watch)."""
-        node, ms = (consumer_heartbeat >> 16) & 0xFF, consumer_heartbeat & 0xFFFF
+        node, ms = cf.unpack_consumer_heartbeat(consumer_heartbeat)
         self.watched_node, self.master_timeout_s = (node, ms / 1e3) if node and ms else (None, 0.0)
         logger.info("drive %s (node %d): watches %s", self.name, self.node_id,
                     f"node {node}'s heartbeat, {ms} ms" if self.watched_node else "no heartbeat")

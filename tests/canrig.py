@@ -11,8 +11,8 @@ import uuid
 import can
 
 from protocol import can_frames as cf
+from protocol.cia402 import ABORT_CONNECTION_OPTION_INDEX, AbortConnectionOption
 from sim.hardware import EmulatedHardware, HardwareConfig
-from sim.nodes import AbortConnectionOption
 
 
 class Rig:
@@ -55,8 +55,9 @@ class Rig:
     def watch_master(self, timeout_ms: int, option: AbortConnectionOption) -> None:
         """Configure both drives' watch on the master (0x1016:1, 0x6007), as the device does at start."""
         for node in cf.DRIVE_NODES:
-            assert self.sdo(node, cf.pack_sdo_download(0x1016, 1, (cf.MASTER_NODE << 16) | timeout_ms, 4)).abort is None
-            assert self.sdo(node, cf.pack_sdo_download(0x6007, 0, option, 2)).abort is None
+            watch = cf.pack_consumer_heartbeat(cf.MASTER_NODE, timeout_ms)
+            assert self.sdo(node, cf.pack_sdo_download(cf.CONSUMER_HEARTBEAT_INDEX, 1, watch, 4)).abort is None
+            assert self.sdo(node, cf.pack_sdo_download(ABORT_CONNECTION_OPTION_INDEX, 0, option, 2)).abort is None
 
     def command(self, node: int, cw: int, velocity_counts_s: int = 0) -> None:
         self.send(cf.rpdo1_id(node), cf.pack_drive_rpdo1(cf.DriveCommand(cw, 0, velocity_counts_s)))

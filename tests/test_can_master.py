@@ -11,8 +11,8 @@ from device.canbus import CanMaster
 from device.config import CanConfig
 from device.errors import NodeConfigError
 from protocol import can_frames as cf
+from protocol.cia402 import AbortConnectionOption
 from sim.hardware import HardwareConfig
-from sim.nodes import AbortConnectionOption
 from sim.scenario import load_scenario
 from tests.canrig import Rig
 from tests.conftest import wait_for

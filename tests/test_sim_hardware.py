@@ -8,9 +8,8 @@ from collections.abc import Iterator
 import pytest
 
 from protocol import can_frames as cf
-from protocol.cia402 import Controlword, DriveState, Mode, drive_state
+from protocol.cia402 import AbortConnectionOption, Controlword, DriveState, Mode, drive_state
 from sim.hardware import HardwareConfig
-from sim.nodes import AbortConnectionOption
 from sim.scenario import load_scenario
 from tests.canrig import Rig
 
