@@ -401,10 +401,15 @@ def is_deadline_fault(code: str, reason: str) -> bool:
         code == "CONTROLLER_FAILED" and "after it was due" in reason)
 
 
+def deadline_fault_in(device_log_path: Path) -> SafeState | None:
+    """The first safe state in a device's log file if it is a FAULT on a missed deadline, else None."""
+    safe = first_safe_state_in(device_log_path)
+    return safe if safe is not None and safe.state == "FAULT" and is_deadline_fault(safe.code, safe.reason) else None
+
+
 def faulted_on_a_deadline(device_log_path: Path) -> bool:
     """Whether the first safe state in a device's log file is a FAULT on a missed deadline."""
-    safe = first_safe_state_in(device_log_path)
-    return safe is not None and safe.state == "FAULT" and is_deadline_fault(safe.code, safe.reason)
+    return deadline_fault_in(device_log_path) is not None
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,8 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
     STATION_ID,
     Procs,
     command,
-    first_safe_state_in,
+    deadline_fault_in,
     free_port,
-    is_deadline_fault,
     liveliness_present,
     start_stack,
     wait_for,
@@ -213,8 +212,8 @@ def no_verdict(item: pytest.Item) -> str | None:
     if not Attempt(None, share, steal_burst_s=bursts.max_s).stolen:
         return None
     for log in sorted(tmp.rglob("device*.log")):
-        safe = first_safe_state_in(log)
-        if safe is not None and safe.state == "FAULT" and is_deadline_fault(safe.code, safe.reason):
+        safe = deadline_fault_in(log)
+        if safe is not None:
             return (f"no verdict: {log.relative_to(tmp)} went to FAULT on a missed deadline first ({safe.code}: "
                     f"{safe.reason}) while the host stole {share:.1%} of the vCPUs, at most "
                     f"{bursts.max_s * 1e3:.0f} ms in {STEAL_BURST_WINDOW_S:g} s (tests/conftest.py, no_verdict)")
