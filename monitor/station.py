@@ -266,16 +266,12 @@ class Station:
                 stale = seen is None or now - seen > self.stale_after_s
                 if stale and robot not in self._stale and (seen is not None or robot in self._online_since and
                                                            now - self._online_since[robot] > self.stale_after_s):
-                    self._stale.add(robot)
-                    if self.viewer is not None:
-                        self.viewer.stale(robot, True)
+                    self._mark_stale(robot, True)
                     age = "never" if seen is None else f"{(now - seen) * 1e3:.0f} ms ago"
                     self.alarm(f"{robot}: telemetry STALE (last tip pose {age})",
                                key=keys.topic_key(robot, keys.Topic.TIP_POSE))
                 elif not stale and robot in self._stale:
-                    self._stale.discard(robot)
-                    if self.viewer is not None:
-                        self.viewer.stale(robot, False)
+                    self._mark_stale(robot, False)
                     self.recorder.submit_event(MonitorEventKind.DEVICE, f"{robot}: telemetry resumed")
 
     def _fetch_info(self, robot: str) -> None:
@@ -321,11 +317,10 @@ class Station:
             with self._lock:
                 self._devices.discard(robot)
             farewell = self._farewell(robot, take=True)
-            self._stale.discard(robot)
             offline = farewell is not None and farewell.state is DeviceState.IDLE
             if self.viewer is not None:  # before the alarm: the fleet table is redrawn on it
                 self.viewer.presence(robot, OFFLINE if offline else LOST)
-                self.viewer.stale(robot, False)  # the watchdog forgets it too: its return starts afresh
+            self._mark_stale(robot, False)  # the watchdog forgets it too: its return starts afresh
             if offline:
                 detail = f"device {robot} offline, as it announced: {farewell.detail}"
                 logger.info("%s", detail)
@@ -333,6 +328,12 @@ class Station:
             else:
                 announced = f" after its announcement: {farewell.detail}" if farewell is not None else ""
                 self.alarm(f"device {robot} LOST (liveliness token gone){announced}", key=key)
+
+    def _mark_stale(self, robot: str, stale: bool) -> None:
+        """The watchdog's verdict on ``robot``'s telemetry, kept here and in the fleet table."""
+        (self._stale.add if stale else self._stale.discard)(robot)
+        if self.viewer is not None:
+            self.viewer.stale(robot, stale)
 
     def _farewell(self, robot: str, *, take: bool = False) -> Event | None:
         """``robot``'s shutdown announcement if it came at most :data:`SHUTDOWN_NOTICE_MAX_AGE_S` ago

@@ -379,14 +379,9 @@ class RerunViewer:
         self._robots.add(robot)
 
     def _log(self, key: str, msg: Message | LinkStats | Note) -> None:
-        if key == "presence":
-            robot, presence = msg
-            self.fleet.setdefault(robot, FleetRow()).presence = presence
-            self._draw_fleet(force=True)
-            return
-        if key == "stale":
-            robot, stale = msg
-            self.fleet.setdefault(robot, FleetRow()).stale = bool(stale)
+        if key in ("presence", "stale"):  # a fleet row's field, set from the station's verdict
+            robot, value = msg
+            setattr(self.fleet.setdefault(robot, FleetRow()), key, value)
             self._draw_fleet(force=True)
             return
         if key == "focus":
