@@ -15,8 +15,8 @@ Run it on an otherwise idle machine with ``--jobs 1`` for the figure; more jobs 
 bench.mpc_timing --solves 300 --replays 300``, then ``perf report -i mpc.perf --sort dso,sym``.
 ``--cold`` replays the call again with the caches emptied before each call (``COLD_EVICT_MIB``
 streamed, or the MiB given: 4 empties L1 and L2 only), as the device runs it. ``--parts`` times
-parts of that call the same way, each compiled alone: the residuals and their condensed Jacobian,
-those with the Gauss-Newton products on top, one rollout (the rest is the QP).
+parts of that call the same way, each compiled alone: the condensing (device/mpc_condense.c), one
+rollout (the rest is the QP).
 ``--idle MS`` replays the call after the thread slept MS (50: the MPC's period), as the solver thread
 does between two solves, on at most ``IDLE_REPLAY_SOLVES`` of the recorded inputs; then the
 same with ``IDLE_SPIN_S`` spun after the sleep, which wakes the core without touching the call's
@@ -30,17 +30,18 @@ import argparse
 import logging
 import statistics
 import sys
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 from bench.lockstep import LockstepRig, run_once
 from bench.stack import cpu_model
 from device.config import load_config
 from device.mpc import NonlinearMpc, make_solver
-from device.mpc_codegen import Layout, compile_functions, least_squares_functions
+from device.mpc_codegen import Layout, compile_functions, condense_function, least_squares_functions
 from protocol.stats import percentile
 from sim.scenario import load_scenario
 
@@ -108,21 +109,19 @@ def _replay(states: list[dict[str, np.ndarray]], passes: int = 1, *, evict_mib: 
 
 def _parts(states: list[dict[str, np.ndarray]], passes: int = 1) -> dict[str, list[float]]:
     """Parts of the RTI call, each compiled alone as the step builds it (device/mpc_codegen.py) and
-    replayed on the recorded inputs: the residuals and their condensed Jacobian (the stage-by-stage
-    sensitivities), those and the Gauss-Newton products ``J^T J``, ``J^T r`` on top, and one rollout of
-    a plan (the step makes one for the new plan's cost and path). The rest of the step's call is the QP
-    (DAQP) and the checks around it."""
+    replayed on the recorded inputs: the condensing (device/mpc_condense.c: the stages with their
+    Jacobians, the sensitivities, ``J^T J`` and ``J^T r``), and one rollout of a plan (the step makes
+    one for the new plan's cost and path). The rest of the step's call is the QP (DAQP) and the checks
+    around it."""
     cfg = load_config()
     lim, lay = cfg.limits, Layout(cfg.needle.modes, cfg.mpc.horizon_steps)
-    lsq, _j0, _jw, _cost, rollout = least_squares_functions(cfg.needle, cfg.mpc, v_max=lim.max_insertion_speed_m_s,
-                                                            w_max=lim.max_rotation_speed_rad_s)
-    x0, us, params = ca.MX.sym("x0", lay.nx), ca.MX.sym("us", lay.nu), ca.MX.sym("P", lay.n_params)
-    _r_u, r_m, j_m = lsq(x0, us, params)
-    gauss_newton = ca.Function("pin_bench_gauss_newton", [x0, us, params],
-                               [ca.mtimes(j_m.T, j_m), ca.mtimes(j_m.T, r_m)])
-    # the least squares take the inputs scaled by their bounds, the rollout the physical ones
-    names = (("residuals and Jacobian", True), ("with J^T J and J^T r", True), ("rollout of a plan", False))
-    built = compile_functions([lsq, gauss_newton, rollout], cfg.mpc)
+    bounds = {"v_max": lim.max_insertion_speed_m_s, "w_max": lim.max_rotation_speed_rad_s}
+    _lsq, _j0, _jw, _cost, rollout = least_squares_functions(cfg.needle, cfg.mpc, **bounds)
+    # the condensing takes the inputs scaled by their bounds, the rollout the physical ones
+    names = (("condensing (stages, J^T J, J^T r)", True), ("rollout of a plan", False))
+    with tempfile.TemporaryDirectory(prefix="pin-bench-") as tmp:
+        condense = condense_function(cfg.needle, cfg.mpc, workdir=Path(tmp), **bounds)
+        built = [condense.fn, *compile_functions([rollout], cfg.mpc)]
     scale = np.tile([lim.max_insertion_speed_m_s, lim.max_rotation_speed_rad_s], lay.horizon)
     times: dict[str, list[float]] = {}
     for (name, scaled), fn in zip(names, built, strict=True):
@@ -165,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="also replay the RTI call with the thread asleep MS before each call (50: the MPC's "
                         "period at its 20 Hz), then with 1 ms spun after the sleep")
     p.add_argument("--parts", action="store_true",
-                   help="also time parts of the RTI call (the Jacobian, the Gauss-Newton products, a rollout)")
+                   help="also time parts of the RTI call (the condensing, a rollout)")
     ns = p.parse_args(argv)
     if ns.cold < 0:
         p.error("--cold takes the MiB to stream, 0 or more")

@@ -1,5 +1,7 @@
 """The MPC's code generation: the prediction model, the least-squares problem and the RTI step as CasADi
-Functions, generated to C and compiled once (cached by the hash of the source).
+Functions, generated to C and compiled once (cached by the hash of the source). The compiled step's
+condensing is hand-written C (device/mpc_condense.c) around the generated stage functions; its
+CasADi original here is what every build is checked against (:func:`check_compiled`).
 
 The runtime that calls them every MPC period is device/mpc.py; the model, cost and solver are
 described there. Nothing here runs in the control loop: it builds, once per process and
@@ -28,6 +30,13 @@ from device.errors import ControllerError
 from device.needle_model import NeedleModel, Statics
 
 logger = logging.getLogger(__name__)
+
+#: the generated SX functions merge their common subexpressions (CasADi's ``cse``): less code to run and
+#: to fetch into a cold cache, the same arithmetic
+_CSE = {"cse": True}
+
+#: a symbolic expression: the runtime's functions are SX, the graphs that call them MX
+Expr = ca.SX | ca.MX
 
 # residual scales: what counts as "one" in the cost
 TIP_SCALE_M = 1e-4
@@ -94,7 +103,7 @@ def maps_function(needle: NeedleModelConfig) -> ca.Function:
         packed += [ca.dot(phi_l, q_b), ca.mtimes(q_m.T, phi_l), ca.dot(phi_l, q_g),
                    ca.dot(dphi_l, q_b), ca.mtimes(q_m.T, dphi_l), ca.dot(dphi_l, q_g),
                    advect, ca.mtimes(gram, q_b), ca.vec(ca.mtimes(gram, q_m).T), ca.mtimes(gram, q_g)]
-    return ca.Function("pin_mpc_maps", [rows], [ca.vertcat(*packed)], ["rows"], ["maps"])
+    return ca.Function("pin_mpc_maps", [rows], [ca.vertcat(*packed)], ["rows"], ["maps"], _CSE)
 
 
 @dataclass(frozen=True)
@@ -189,9 +198,11 @@ def stage_functions(needle: NeedleModelConfig, mpc: MpcConfig) -> tuple[ca.Funct
 
     ``stage(x, u, P) -> (x+, e, head, tip)``: one RK4 step, the stage's state-dependent residuals
     ``e`` (the tip against the reference at the new state, the tissue force), the heading and the tip;
-    ``stage_jac`` adds ``A = dx+/dx``, ``B = dx+/du``, ``Ex``, ``Eu``, ``Hx``, ``Hu``;
-    ``terminal(xN, headN, P) -> t`` is the tip at rest extrapolated to the target depth, and
-    ``terminal_jac`` adds ``dt/dxN`` and ``dt/dheadN``. ``u`` is physical (m/s, rad/s).
+    ``stage_jac(x, u, P) -> (x+, e, head, D)`` adds ``D``, the dense Jacobian of ``(x+, e, head)`` in
+    ``(x, u)``; ``terminal(xN, headN, P) -> t`` is the tip at rest extrapolated to the target depth,
+    and ``terminal_jac(xN, headN, P) -> (t, T)`` adds ``T``, the dense Jacobian of ``t`` in ``(xN, headN)``.
+    ``u`` is physical (m/s, rad/s). The condensing (device/mpc_condense.c, and its CasADi original
+    :func:`least_squares_functions`) reads the blocks of ``D`` and ``T``; :func:`split_stage_jacobian`.
     """
     n, big_n = needle.modes, mpc.horizon_steps
     lay = Layout(n, big_n)
@@ -207,22 +218,36 @@ def stage_functions(needle: NeedleModelConfig, mpc: MpcConfig) -> tuple[ca.Funct
     tip, head, force = out(x1, u, p)
     ref_k = ref * ca.fmin(1.0, x1[0] / scal("target_depth"))
     e = ca.vertcat(w_tip * (tip - ref_k) / TIP_SCALE_M, w_force * force / FORCE_SCALE_N)
-    stage = ca.Function("pin_mpc_stage", [x, u, p], [x1, e, head, tip])
-    stage_jac = ca.Function("pin_mpc_stage_jac", [x, u, p], [
-        x1, e, head, ca.jacobian(x1, x), ca.jacobian(x1, u), ca.jacobian(e, x), ca.jacobian(e, u),
-        ca.jacobian(head, x), ca.jacobian(head, u)])
+    stage = ca.Function("pin_mpc_stage", [x, u, p], [x1, e, head, tip], _CSE)
+    # one Jacobian of all three outputs in (x, u): one forward sweep through the RK4 step, whose
+    # sensitivities the residuals and the heading reuse (six Jacobians apart repeated that sweep: 21 000
+    # instructions against 8 000 with the common subexpressions merged, in the C every solve runs 15 times)
+    jac = ca.densify(ca.jacobian(ca.vertcat(x1, e, head), ca.vertcat(x, u)))
+    stage_jac = ca.Function("pin_mpc_stage_jac", [x, u, p], [x1, e, head, jac], _CSE)
     # where the tip comes to rest: with the insertion stopped the bevel no longer loads it
     # (the needle keeps cutting along its loaded heading until the target, then springs back)
     xn, hn = ca.SX.sym("xN", lay.nx), ca.SX.sym("headN", 2)
     tip_rest, _head_rest, _f = out(xn, ca.DM.zeros(2), p)
     t = math.sqrt(mpc.weight_terminal) * (tip_rest + scal("lookahead") * hn - ref) / TIP_SCALE_M
-    terminal = ca.Function("pin_mpc_terminal", [xn, hn, p], [t])
-    terminal_jac = ca.Function("pin_mpc_terminal_jac", [xn, hn, p], [t, ca.jacobian(t, xn), ca.jacobian(t, hn)])
+    terminal = ca.Function("pin_mpc_terminal", [xn, hn, p], [t], _CSE)
+    terminal_jac = ca.Function("pin_mpc_terminal_jac", [xn, hn, p],
+                               [t, ca.densify(ca.jacobian(t, ca.vertcat(xn, hn)))], _CSE)
     return stage, stage_jac, terminal, terminal_jac
 
 
-def _input_residuals(mpc: MpcConfig, big_n: int, uu: ca.MX, v_ref: ca.MX, v_prev: ca.MX,
-                     w_prev: ca.MX, price: ca.MX) -> list[ca.MX]:
+def stage_residuals(needle: NeedleModelConfig) -> int:
+    """The length of one stage's residuals ``e``: the tip's two, the tissue force's two planes of modes."""
+    return 2 + 2 * needle.modes
+
+
+def split_stage_jacobian(d: ca.MX, nx: int, ne: int) -> tuple[ca.MX, ...]:
+    """``A = dx+/dx``, ``B = dx+/du``, ``Ex``, ``Eu``, ``Hx``, ``Hu``: the blocks of ``stage_jac``'s ``D``."""
+    rows = (slice(0, nx), slice(nx, nx + ne), slice(nx + ne, nx + ne + 2))
+    return tuple(d[r, c] for r in rows for c in (slice(0, nx), slice(nx, nx + 2)))
+
+
+def _input_residuals(mpc: MpcConfig, big_n: int, uu: Expr, v_ref: Expr, v_prev: Expr,
+                     w_prev: Expr, price: Expr) -> list[Expr]:
     """Per stage, the residuals of the inputs alone (linear in them): speed against the depth loop's,
     the rates of both inputs, the rotation speed (its weight times ``price``, the turn budget's factor:
     device/mpc.py, ``turn_price``)."""
@@ -262,9 +287,11 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
     ``cost(x0, U, P)`` is ``(|r_u|^2 + |r_m|^2) / 2`` of a physical plan;
     ``rollout(x0, U, P) -> (tip path, depth path, cost)``. The Jacobian is
     built stage by stage from the small per-stage Jacobians (multiple-shooting sensitivities
-    ``S_{k+1} = A_k S_k + B_k``, condensed), so the generated C holds one copy of the stage and its
-    derivatives and a loop's worth of small dense products, instead of an expanded single-shooting
-    Jacobian (10 MB of C that took minutes to compile and fell out of the cache between solves).
+    ``S_{k+1} = A_k S_k + B_k``, condensed), so the C holds one copy of the stage and its derivatives,
+    instead of an expanded single-shooting Jacobian (10 MB of C that took minutes to compile and fell
+    out of the cache between solves). ``lsq`` is the CasADi original of the compiled step's
+    condensing (device/mpc_condense.c: the same sums in loops, without CasADi's sparse products,
+    their patterns and work vector); the cost and the rollout are the compiled step's own.
     """
     n, big_n = needle.modes, mpc.horizon_steps
     lay = Layout(n, big_n)
@@ -285,7 +312,8 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
     head = head_jac = None
     for k in range(big_n):
         uk = uu[2 * k:2 * k + 2]
-        x1, e, head, a, b, ex, eu, hx, hu = stage_jac(xk, uk, p)
+        x1, e, head, d = stage_jac(xk, uk, p)
+        a, b, ex, eu, hx, hu = split_stage_jacobian(d, nx, stage_residuals(needle))
         res.append(e)
         # the model's rows are in physical inputs until col_scale
         jac.append(ca.mtimes(ca.mtimes(ex, sens) + _block(eu, k, nu), col_scale))
@@ -293,7 +321,8 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
             head_jac = ca.mtimes(hx, sens) + _block(hu, k, nu)
         sens = ca.mtimes(a, sens) + _block(b, k, nu)
         xk = x1
-    t, tx, th = terminal_jac(xk, head, p)
+    t, tj = terminal_jac(xk, head, p)
+    tx, th = tj[:, :nx], tj[:, nx:]
     res.append(t)
     jac.append(ca.mtimes(ca.mtimes(tx, sens) + ca.mtimes(th, head_jac), col_scale))
     lsq = ca.Function("pin_mpc_lsq", [x0, us, p], [ca.vertcat(*u_res), ca.vertcat(*res), ca.vertcat(*jac)],
@@ -323,9 +352,24 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
     return lsq, j_0, j_w, cost_fn, rollout
 
 
-def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
-                   w_max: float) -> tuple[ca.Function, ca.Function]:
+def input_residuals_function(mpc: MpcConfig, lay: Layout, *, v_max: float, w_max: float) -> ca.Function:
+    """``r_u(us, P)``: the residuals of the inputs alone (:func:`_input_residuals`) of the inputs scaled by
+    their bounds, as one SX function (the compiled step's; the original has them inside its ``lsq``)."""
+    us, p = ca.SX.sym("us", lay.nu), ca.SX.sym("P", lay.n_params)
+    uu = us * ca.DM(np.tile([v_max, w_max], lay.horizon))
+    res = _input_residuals(mpc, lay.horizon, uu, *(p[lay.scalar(k)] for k in ("v_ref", "v_prev", "w_prev",
+                                                                            "rotation_price")))
+    return ca.Function("pin_mpc_input_residuals", [us, p], [ca.vertcat(*res)], _CSE)
+
+
+def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float, w_max: float,
+                   condense: ca.Function | None = None) -> tuple[ca.Function, ca.Function]:
     """The RTI step as one CasADi Function, and the cost of a plan (to choose the linearisation point).
+
+    ``condense``: the compiled condensing (:func:`condense_function`), which the step then calls for the
+    model's residuals, ``J_m^T J_m`` and ``J_m^T r_m``; without it (the CasADi original, which the
+    compiled step is checked against, and ``mpc.codegen = false``) the step builds them from
+    :func:`least_squares_functions`.
 
     Inputs: x0 (nx), U (2N, physical: v0, w0, v1, w1, ...), P (params), lbu, ubu (2N, physical),
     lba, uba (2N, rate bounds on the scaled inputs), lam_x0, lam_a0 (2N each).
@@ -350,14 +394,19 @@ def build_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float,
     mlx, mla = ca.MX.sym("lam_x0", lay.nu), ca.MX.sym("lam_a0", lay.nu)
     mscale = ca.MX(scale)
     us0 = mu / mscale
-    r_u, r_m, j_m = lsq(mx0, us0, mp)
+    if condense is None:
+        r_u, r_m, j_m = lsq(mx0, us0, mp)
+        h_m, g_m = ca.mtimes(j_m.T, j_m), ca.mtimes(j_m.T, r_m)
+    else:
+        r_u = input_residuals_function(mpc, lay, v_max=v_max, w_max=w_max)(us0, mp)
+        r_m, h_m, g_m = condense(mx0, us0, mp)
     # Gauss-Newton: the input residuals' part of J^T J is constant but for the rotation's price
     # (J_0 and J_w share no row). Levenberg-Marquardt damping of the step (plus the regularisation
     # DAQP needs, control.md)
     price = mp[lay.scalar("rotation_price")]
-    h = (ca.mtimes(j_m.T, j_m) + ca.MX(ca.mtimes(j_0.T, j_0)) + price ** 2 * ca.MX(ca.mtimes(j_w.T, j_w))
+    h = (h_m + ca.MX(ca.mtimes(j_0.T, j_0)) + price ** 2 * ca.MX(ca.mtimes(j_w.T, j_w))
          + (1e-6 + mp[lay.scalar("damping")]) * ca.MX.eye(lay.nu))
-    g = ca.mtimes(j_m.T, r_m) + ca.mtimes(ca.MX(j_0.T) + price * ca.MX(j_w.T), r_u)
+    g = g_m + ca.mtimes(ca.MX(j_0.T) + price * ca.MX(j_w.T), r_u)
     a = ca.MX(ca.DM(rate))
     a_us0 = ca.mtimes(a, us0)
     lbx, ubx = mlbu / mscale - us0, mubu / mscale - us0
@@ -394,35 +443,50 @@ def _cache_dir(mpc: MpcConfig) -> Path:
     return Path(base) / "pin-mpc"
 
 
-def compile_functions(fns: list[ca.Function], mpc: MpcConfig) -> list[ca.Function]:
-    """Generate C for ``fns`` (one file), compile it once (cached by the source's hash), load them.
+def compile_functions(fns: list[ca.Function], mpc: MpcConfig, *, sources: tuple[Path, ...] = (),
+                      defines: tuple[str, ...] = ()) -> list[ca.Function]:
+    """Generate C for ``fns`` (one file), compile it with ``sources`` (more C: an external function the
+    generated code calls, and what it calls) and ``defines`` (``-D`` flags) once (cached by the
+    sources' hash), load them.
 
     Raises:
         ControllerError: If the compiler is missing or fails.
     """
-    cas = Path(ca.GlobalOptions.getCasadiPath())
-    inc = Path(ca.GlobalOptions.getCasadiIncludePath())
     with tempfile.TemporaryDirectory(prefix="pin-mpc-") as tmp:
-        src = Path(tmp) / "pin_mpc_rti.c"
-        gen = ca.CodeGenerator(src.name, {"with_header": False})
-        for fn in fns:
-            gen.add(fn)
-        gen.generate(f"{tmp}/")
-        flags = ["-O3", "-march=native", *_NO_AVX512, "-fPIC", "-shared"]
-        digest = hashlib.sha256(src.read_bytes() + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()
-        cache = _cache_dir(mpc)
-        lib = cache / f"pin_mpc_rti_{digest[:20]}.so"
-        cache.mkdir(parents=True, exist_ok=True)
-        with open(cache / ".lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # one compile per machine: the others wait, then load it
-            if not lib.exists():
-                _compile(src, lib, flags, inc, cas)
+        src = _generate(fns, Path(tmp) / "pin_mpc_rti.c")
+        lib = _library([src, *sources], defines, mpc)
     return [ca.external(fn.name(), str(lib)) for fn in fns]
 
 
-def _compile(src: Path, lib: Path, flags: list[str], inc: Path, cas: Path) -> None:
+def _generate(fns: list[ca.Function], path: Path) -> Path:
+    gen = ca.CodeGenerator(path.name, {"with_header": False})
+    for fn in fns:
+        gen.add(fn)
+    gen.generate(f"{path.parent}/")
+    return path
+
+
+def _library(sources: list[Path], defines: tuple[str, ...], mpc: MpcConfig) -> Path:
+    """The shared library of ``sources`` in the cache (built once per machine; the others wait, then load it)."""
+    flags = ["-O3", "-march=native", *_NO_AVX512, "-fPIC", "-shared", *(f"-D{d}" for d in defines)]
+    text = b"".join(src.read_bytes() for src in sources)
+    digest = hashlib.sha256(text + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()
+    cache = _cache_dir(mpc)
+    lib = cache / f"pin_mpc_rti_{digest[:20]}.so"
+    cache.mkdir(parents=True, exist_ok=True)
+    with open(cache / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not lib.exists():
+            _compile(sources, lib, flags)
+    return lib
+
+
+def _compile(sources: list[Path], lib: Path, flags: list[str]) -> None:
+    cas = Path(ca.GlobalOptions.getCasadiPath())
+    inc = Path(ca.GlobalOptions.getCasadiIncludePath())
     partial = lib.parent / f".{lib.name}.{os.getpid()}.tmp"
-    cmd = ["gcc", *flags, str(src), f"-I{inc}", f"-L{cas}", "-ldaqp", f"-Wl,-rpath,{cas}", "-o", str(partial)]
+    cmd = ["gcc", *flags, *map(str, sources), f"-I{inc}", f"-L{cas}", "-ldaqp", "-lm", f"-Wl,-rpath,{cas}",
+           "-Wl,-z,defs", "-o", str(partial)]  # -z defs: a missing symbol fails the link, not the process
     logger.info("compiling the MPC's generated C once (a few seconds) -> %s", lib)
     t0 = time.perf_counter()
     try:
@@ -435,6 +499,43 @@ def _compile(src: Path, lib: Path, flags: list[str], inc: Path, cas: Path) -> No
         raise ControllerError("compiling the MPC took longer than 900 s") from exc
     os.replace(partial, lib)  # atomic: a reader sees either nothing or the whole library
     logger.info("compiled the MPC in %.1f s", time.perf_counter() - t0)
+
+
+#: the condensing in C (its header says what it computes and why it is not CasADi's own)
+CONDENSE_SOURCE = Path(__file__).with_name("mpc_condense.c")
+
+
+@dataclass(frozen=True)
+class CondenseBuild:
+    """The compiled condensing: the function to build the RTI step with, and the C it is made of (the
+    step's own library compiles it in again, with the same ``defines``)."""
+
+    fn: ca.Function
+    sources: tuple[Path, ...]
+    defines: tuple[str, ...]
+
+
+def condense_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float, w_max: float,
+                      workdir: Path) -> CondenseBuild:
+    """``pin_mpc_condense(x0, us, P) -> (r_m, J_m^T J_m, J_m^T r_m)`` compiled from device/mpc_condense.c
+    and the generated per-stage functions (:func:`stage_functions`' ``stage_jac`` and ``terminal_jac``),
+    whose sources are written to ``workdir``.
+
+    Raises:
+        ControllerError: If the compiler is missing or fails.
+    """
+    _stage, stage_jac, _terminal, terminal_jac = stage_functions(needle, mpc)
+    lay = Layout(needle.modes, mpc.horizon_steps)
+    stages = _generate([stage_jac, terminal_jac], workdir / "pin_mpc_stages.c")
+    work = [max(fn.sz_arg(), 3) for fn in (stage_jac, terminal_jac)], [fn.sz_res() for fn in (stage_jac, terminal_jac)]
+    defines = (f"PIN_NX={lay.nx}", f"PIN_NE={stage_residuals(needle)}", f"PIN_N={lay.horizon}",
+               f"PIN_NP={lay.n_params}", f"PIN_V_MAX={v_max!r}", f"PIN_W_MAX={w_max!r}",
+               f"PIN_KS_ARG={max(work[0])}", f"PIN_KS_RES={max(work[1])}",
+               f"PIN_KS_IW={max(stage_jac.sz_iw(), terminal_jac.sz_iw())}",
+               f"PIN_KS_W={max(stage_jac.sz_w(), terminal_jac.sz_w())}")
+    sources = (stages, CONDENSE_SOURCE)
+    lib = _library(list(sources), defines, mpc)
+    return CondenseBuild(ca.external("pin_mpc_condense", str(lib)), sources, defines)
 
 
 PREPARE_SCALARS = ("warm", "v_ref", "f_w", "v_now", "w_now", "w_max", "s0")
@@ -482,7 +583,7 @@ def prepare_function(config: DeviceConfig) -> ca.Function:
     outs = [u, lam_x, lam_a, interleave(0.5 * v_ref, -w_max), interleave(v_ref, w_max),
             interleave(dv_lo, -dw) + first, interleave(dv_hi, dw) + first, s_end]
     return ca.Function("pin_mpc_prepare", [prev, q], outs, ["prev", "q"],
-                       ["U", "lam_x", "lam_a", "lbu", "ubu", "lba", "uba", "s_end"])
+                       ["U", "lam_x", "lam_a", "lbu", "ubu", "lba", "uba", "s_end"], _CSE)
 
 
 def candidates_function(config: DeviceConfig, cost_fn: ca.Function) -> ca.Function:
@@ -537,12 +638,18 @@ def compiled_rti(config: DeviceConfig) -> Compiled:
     mpc, lim = config.mpc, config.limits
     key = "|".join(m.model_dump_json() for m in (config.needle, mpc, lim))
     if key not in _BUILT:
-        fn, cost_fn = build_function(config.needle, mpc, v_max=lim.max_insertion_speed_m_s,
-                                     w_max=lim.max_rotation_speed_rad_s)
+        bounds = {"v_max": lim.max_insertion_speed_m_s, "w_max": lim.max_rotation_speed_rad_s}
+        fn, cost_fn = build_function(config.needle, mpc, **bounds)
         fns = [fn, cost_fn, maps_function(config.needle), prepare_function(config),
                candidates_function(config, cost_fn)]
-        compiled = compile_functions(fns, mpc) if mpc.codegen else fns
+        compiled = fns
         if mpc.codegen:
+            # the compiled step condenses in C (device/mpc_condense.c); checked against CasADi's original
+            with tempfile.TemporaryDirectory(prefix="pin-mpc-") as tmp:
+                condense = condense_function(config.needle, mpc, workdir=Path(tmp), **bounds)
+                fast, _cost = build_function(config.needle, mpc, condense=condense.fn, **bounds)
+                compiled = compile_functions([fast, *fns[1:]], mpc, sources=condense.sources,
+                                             defines=condense.defines)
             check_compiled(config, fns, compiled)
         _BUILT[key] = Compiled(*compiled, symbolic=fn)
     return _BUILT[key]
@@ -553,8 +660,9 @@ def check_compiled(config: DeviceConfig, originals: list[ca.Function], compiled:
     mm, the target 0.36 mm off the line, the bevel turned a quarter) and refuse a build whose results differ.
 
     The C compiler is part of the controller: gcc 12.2 with AVX-512 compiled the half-turn candidates
-    wrong (7 rotation steps instead of 6) while every other function came out right. This runs once per
-    process and configuration, before the first solve.
+    wrong (7 rotation steps instead of 6) while every other function came out right. And the compiled
+    RTI step condenses in hand-written C (device/mpc_condense.c), its original in CasADi. This runs once
+    per process and configuration, before the first solve.
 
     Raises:
         ControllerError: Naming the function and the largest difference.
@@ -586,5 +694,6 @@ def check_compiled(config: DeviceConfig, originals: list[ca.Function], compiled:
             if not np.allclose(a, b, rtol=1e-9, atol=1e-12, equal_nan=True):
                 worst = float(np.max(np.abs(a - b)))
                 raise ControllerError(f"the compiled MPC's {original.name()} (output {original.name_out(i)}) differs "
-                                      f"from its CasADi original by up to {worst:.3g}: the C compiler built it "
-                                      "wrong; set mpc.codegen = false or use another compiler")
+                                      f"from its CasADi original by up to {worst:.3g}: the C compiler (or "
+                                      "device/mpc_condense.c) built it wrong; set mpc.codegen = false or use "
+                                      "another compiler")

@@ -19,6 +19,7 @@ import pytest
 
 from device.config import DeviceConfig
 from device.controller import ControlInputs, ControlOutput
+from device.errors import ControllerError
 from device.estimator import ModelState, NeedleEstimator
 from device.mpc import NonlinearMpc, make_solver
 from device.mpc_codegen import (
@@ -27,6 +28,8 @@ from device.mpc_codegen import (
     SPEED_SCALE_M_S,
     TIP_SCALE_M,
     Layout,
+    compile_functions,
+    condense_function,
     least_squares_functions,
     model_functions,
 )
@@ -117,6 +120,60 @@ def test_the_condensed_jacobian_equals_the_single_shooting_one() -> None:
         np.testing.assert_allclose(np.array(j_0 + price * j_w), j_ref[rows_u], rtol=1e-12, atol=1e-12)
         assert np.abs(np.array(j_w)).max() > 0.0 and not np.any(np.array(j_0)[np.abs(np.array(j_w)) > 0])
         assert np.abs(j_ref[rows_m]).max() > 1.0  # the comparison is not of zeros
+
+
+def test_the_compiled_c_condensing_equals_the_gauss_newton_products_of_the_single_shooting_jacobian(
+        tmp_path: Path) -> None:
+    """device/mpc_condense.c, which the compiled RTI step calls, against the oracle's J^T J and J^T r on
+    states the MPC linearises at: its own loops, not CasADi's, so a wrong index or stage fails here."""
+    lim = CONFIG.limits
+    lay = Layout(CONFIG.needle.modes, CONFIG.mpc.horizon_steps)
+    cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"cache_dir": str(tmp_path / "cache")})})
+    condense = condense_function(cfg.needle, cfg.mpc, v_max=lim.max_insertion_speed_m_s,
+                                 w_max=lim.max_rotation_speed_rad_s, workdir=tmp_path).fn
+    per_stage = 4 + 2 + 2 * lay.n
+    rows_u = np.array([k * per_stage + i for k in range(lay.horizon) for i in range(4)])
+    rows_m = np.setdiff1d(np.arange(lay.horizon * per_stage + 2), rows_u)
+    oracle = _single_shooting_lsq(CONFIG)
+    solver, _fn = make_solver(CONFIG)
+    mpc = NonlinearMpc(CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.0,
+                                                                                      "solver_thread": False})}),
+                       solver=solver)
+    model = NeedleModel(CONFIG.needle)
+    rng = np.random.default_rng(11)
+    for axial_force_n in (0.2, 1.0, 6.0):  # up to where the needle's axial compliance matters
+        s = float(rng.uniform(0.01, 0.09))
+        st = model.statics(s, axial_force_n)
+        off = rng.normal(0.0, 3e-4, 2)
+        est = ModelState(s_m=s, phi_rad=float(rng.uniform(-3, 3)), m_x=off[0] * st.phi_bar, m_y=off[1] * st.phi_bar,
+                         guide_offset_m=(float(off[0]), float(off[1])), bevel_force_n=0.15,
+                         axial_force_n=axial_force_n)
+        mpc.reset()
+        out = mpc.step(ControlInputs(depth_m=s, target_depth_m=0.1, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
+                                     phi_rad=est.phi_rad, dt_s=0.05, model=est))
+        assert out.status == "ok"
+        us = rng.uniform(-1, 1, lay.nu)
+        r_m, h_m, g_m = (np.array(v) for v in condense(solver.x0, us, solver.P))
+        r_ref, j_ref = (np.array(v) for v in oracle(solver.x0, us, solver.P))
+        r_ref, j_ref = r_ref[rows_m].ravel(), j_ref[rows_m]
+        np.testing.assert_allclose(r_m.ravel(), r_ref, rtol=1e-10, atol=1e-9)
+        h_ref, g_ref = j_ref.T @ j_ref, j_ref.T @ r_ref
+        np.testing.assert_allclose(h_m, h_ref, rtol=1e-8, atol=1e-9 * np.abs(h_ref).max())
+        np.testing.assert_allclose(g_m.ravel(), g_ref, rtol=1e-8, atol=1e-9 * np.abs(g_ref).max())
+        assert np.array_equal(h_m, h_m.T)
+        assert np.abs(h_ref).max() > 1.0 and np.abs(g_ref).max() > 1e-3  # not a comparison of zeros
+
+
+def test_a_compiled_library_with_a_missing_symbol_fails_its_build_not_the_process(tmp_path: Path) -> None:
+    """A library that links with a symbol left undefined would kill the process at its first call (the
+    dynamic linker's "symbol lookup error"): the build refuses it with the compiler's message instead."""
+    broken = tmp_path / "broken.c"
+    broken.write_text("int pin_nowhere(void);\nint pin_uses_nowhere(void) { return pin_nowhere(); }\n")
+    x = ca.SX.sym("x")
+    mpc = CONFIG.mpc.model_copy(update={"cache_dir": str(tmp_path / "cache")})
+    with pytest.raises(ControllerError, match=r"(?s)compiling the MPC failed.*undefined reference to .pin_nowhere"):
+        compile_functions([ca.Function("pin_test_square", [x], [x * x])], mpc, sources=(broken,))
+    assert not list((tmp_path / "cache").glob("*.so"))
 
 
 def _numpy_modes_step(plant: NeedleTissue, f_w: float, idx: slice) -> None:
