@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 import types
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -21,7 +22,7 @@ from device.config import DeviceConfig
 from device.controller import ControlInputs, ControlOutput
 from device.errors import ControllerError
 from device.estimator import ModelState, NeedleEstimator
-from device.mpc import NonlinearMpc, make_solver
+from device.mpc import NonlinearMpc, RtiSolver, make_solver
 from device.mpc_codegen import (
     FORCE_SCALE_N,
     ROTATION_SCALE_RAD_S,
@@ -83,32 +84,47 @@ def _single_shooting_lsq(cfg: DeviceConfig) -> ca.Function:
     return ca.Function("oracle", [x0, us, p], [r, ca.jacobian(r, us)])
 
 
+def _oracle_rows(lay: Layout) -> tuple[np.ndarray, np.ndarray]:
+    """The single-shooting oracle's rows of the input residuals and of the model's (its order: each stage's
+    input residuals, tip, tissue force; then the terminal one)."""
+    per_stage = 4 + 2 + 2 * lay.n
+    rows_u = np.array([k * per_stage + i for k in range(lay.horizon) for i in range(4)])
+    return rows_u, np.setdiff1d(np.arange(lay.horizon * per_stage + 2), rows_u)
+
+
+def _linearised(rng: np.random.Generator, axial_forces_n: tuple[float, ...]) -> Iterator[RtiSolver]:
+    """The MPC's solver after one step from a random state at each axial force: states the MPC really
+    linearises at (it fills x0 and P itself)."""
+    solver, _fn = make_solver(CONFIG)
+    mpc = NonlinearMpc(CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.0,
+                                                                                      "solver_thread": False})}),
+                       solver=solver)
+    model = NeedleModel(CONFIG.needle)
+    for axial_force_n in axial_forces_n:
+        s = float(rng.uniform(0.01, 0.09))
+        st = model.statics(s, axial_force_n)
+        off = rng.normal(0.0, 3e-4, 2)
+        est = ModelState(s_m=s, phi_rad=float(rng.uniform(-3, 3)), m_x=off[0] * st.phi_bar, m_y=off[1] * st.phi_bar,
+                         guide_offset_m=(float(off[0]), float(off[1])), bevel_force_n=0.15,
+                         axial_force_n=axial_force_n)
+        mpc.reset()
+        out = mpc.step(ControlInputs(depth_m=s, target_depth_m=0.1, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
+                                     phi_rad=est.phi_rad, dt_s=0.05, model=est))
+        assert out.status == "ok"
+        yield solver
+
+
 def test_the_condensed_jacobian_equals_the_single_shooting_one() -> None:
     lim = CONFIG.limits
     lsq, j_0, j_w, _cost, _rollout = least_squares_functions(CONFIG.needle, CONFIG.mpc,
                                                              v_max=lim.max_insertion_speed_m_s,
                                                              w_max=lim.max_rotation_speed_rad_s)
     lay = Layout(CONFIG.needle.modes, CONFIG.mpc.horizon_steps)
-    per_stage = 4 + 2 + 2 * lay.n  # the oracle's order: each stage's input residuals, tip, tissue force
-    rows_u = np.array([k * per_stage + i for k in range(lay.horizon) for i in range(4)])
-    rows_m = np.setdiff1d(np.arange(lay.horizon * per_stage + 2), rows_u)
+    rows_u, rows_m = _oracle_rows(lay)
     oracle = _single_shooting_lsq(CONFIG)
-    solver, _fn = make_solver(CONFIG)
-    mpc = NonlinearMpc(CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.0,
-                                                                                      "solver_thread": False})}),
-                       solver=solver)
-    model = NeedleModel(CONFIG.needle)
     rng = np.random.default_rng(7)
-    for _ in range(4):  # states the MPC really linearises at: it fills x0 and P itself
-        s = float(rng.uniform(0.01, 0.09))
-        st = model.statics(s, 1.0)
-        off = rng.normal(0.0, 3e-4, 2)
-        est = ModelState(s_m=s, phi_rad=float(rng.uniform(-3, 3)), m_x=off[0] * st.phi_bar, m_y=off[1] * st.phi_bar,
-                         guide_offset_m=(float(off[0]), float(off[1])), bevel_force_n=0.15, axial_force_n=1.0)
-        out = mpc.step(ControlInputs(depth_m=s, target_depth_m=0.1, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
-                                     phi_rad=est.phi_rad, dt_s=0.05, model=est))
-        assert out.status == "ok"
-        us = rng.uniform(-1, 1, Layout(CONFIG.needle.modes, CONFIG.mpc.horizon_steps).nu)
+    for solver in _linearised(rng, (1.0,) * 4):
+        us = rng.uniform(-1, 1, lay.nu)
         solver.P[lay.scalar("rotation_price")] = float(rng.uniform(1.0, 4.0))  # the turn budget's factor
         r_u, r_m, j_m = (np.array(v) for v in lsq(solver.x0, us, solver.P))
         r_ref, j_ref = (np.array(v) for v in oracle(solver.x0, us, solver.P))
@@ -131,27 +147,10 @@ def test_the_compiled_c_condensing_equals_the_gauss_newton_products_of_the_singl
     cfg = CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"cache_dir": str(tmp_path / "cache")})})
     condense = condense_function(cfg.needle, cfg.mpc, v_max=lim.max_insertion_speed_m_s,
                                  w_max=lim.max_rotation_speed_rad_s, workdir=tmp_path).fn
-    per_stage = 4 + 2 + 2 * lay.n
-    rows_u = np.array([k * per_stage + i for k in range(lay.horizon) for i in range(4)])
-    rows_m = np.setdiff1d(np.arange(lay.horizon * per_stage + 2), rows_u)
+    _rows_u, rows_m = _oracle_rows(lay)
     oracle = _single_shooting_lsq(CONFIG)
-    solver, _fn = make_solver(CONFIG)
-    mpc = NonlinearMpc(CONFIG.model_copy(update={"mpc": CONFIG.mpc.model_copy(update={"solve_delay_s": 0.0,
-                                                                                      "solver_thread": False})}),
-                       solver=solver)
-    model = NeedleModel(CONFIG.needle)
     rng = np.random.default_rng(11)
-    for axial_force_n in (0.2, 1.0, 6.0):  # up to where the needle's axial compliance matters
-        s = float(rng.uniform(0.01, 0.09))
-        st = model.statics(s, axial_force_n)
-        off = rng.normal(0.0, 3e-4, 2)
-        est = ModelState(s_m=s, phi_rad=float(rng.uniform(-3, 3)), m_x=off[0] * st.phi_bar, m_y=off[1] * st.phi_bar,
-                         guide_offset_m=(float(off[0]), float(off[1])), bevel_force_n=0.15,
-                         axial_force_n=axial_force_n)
-        mpc.reset()
-        out = mpc.step(ControlInputs(depth_m=s, target_depth_m=0.1, tip_x_m=0, tip_y_m=0, slope_x=0, slope_y=0,
-                                     phi_rad=est.phi_rad, dt_s=0.05, model=est))
-        assert out.status == "ok"
+    for solver in _linearised(rng, (0.2, 1.0, 6.0)):  # up to where the needle's axial compliance matters
         us = rng.uniform(-1, 1, lay.nu)
         r_m, h_m, g_m = (np.array(v) for v in condense(solver.x0, us, solver.P))
         r_ref, j_ref = (np.array(v) for v in oracle(solver.x0, us, solver.P))
