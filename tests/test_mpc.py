@@ -423,3 +423,20 @@ def test_a_compiled_mpc_that_differs_from_its_casadi_original_is_refused_at_buil
     refused = r"pin_mpc_candidates \(output turns\) differs from its CasADi original by up to 1e-06"
     with pytest.raises(ControllerError, match=refused):
         check_compiled(CONFIG, originals, [*originals[:4], wrong])
+
+
+@pytest.mark.parametrize(("modes", "horizon_steps"), [(1, 2), (6, 24)])
+def test_the_compiled_mpc_is_its_casadi_original_at_other_sizes_of_model_and_horizon(
+        tmp_path: Path, modes: int, horizon_steps: int) -> None:
+    """The C condensing's loops and stack arrays are sized by the model (modes) and the horizon at compile
+    time: at the smallest model and horizon, and at the largest model with a longer horizon, the
+    compiled step is checked against its CasADi original on one realistic solve, as at every start
+    (check_compiled raises on a difference)."""
+    from device.mpc_codegen import compiled_rti
+
+    mpc = CONFIG.mpc.model_copy(update={"horizon_steps": horizon_steps, "cache_dir": str(tmp_path)})
+    cfg = CONFIG.model_copy(update={"mpc": mpc, "needle": CONFIG.needle.model_copy(update={"modes": modes})})
+    built = compiled_rti(cfg)  # checked against the original inside
+    lay = Layout(modes, horizon_steps)
+    assert built.rti.size1_in(0) == lay.nx and built.rti.size1_in(1) == lay.nu
+    assert len(list(tmp_path.glob("pin_mpc_rti_*.so"))) == 2  # the condensing's own, and the step's
