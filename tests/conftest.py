@@ -75,6 +75,9 @@ QUIET_WAIT_S = 10.0
 STEAL_BURST_S = 0.05
 STEAL_BURST_WINDOW_S = 0.25
 _STEAL_SAMPLE_S = 0.01  # /proc/stat's steal moves in ticks of 10 ms
+#: an attempt's result is shown up to this many characters in a test's message (a soak's holds every
+#: solve time: kilobytes per attempt)
+ATTEMPT_RESULT_CHARS = 800
 
 
 @dataclass(frozen=True)
@@ -94,6 +97,8 @@ class Attempt(Generic[T]):
 
     def __str__(self) -> str:
         outcome = f"raised {self.error!r}" if self.error is not None else repr(self.result)
+        if len(outcome) > ATTEMPT_RESULT_CHARS:
+            outcome = f"{outcome[:ATTEMPT_RESULT_CHARS]}... ({len(outcome)} characters)"
         return (f"{outcome} at {self.steal_share:.1%} steal, at most {self.steal_burst_s * 1e3:.0f} ms in "
                 f"{STEAL_BURST_WINDOW_S:g} s")
 

@@ -897,6 +897,18 @@ def test_a_stack_run_that_failed_otherwise_than_on_a_deadline_fails_at_once_howe
     assert ran == [0, 0]
 
 
+def test_an_attempt_names_a_long_result_by_its_start_and_length_only() -> None:
+    """A soak's result holds every solve time; an xfail naming three attempts printed kilobytes each."""
+    solve_times = [0.000271] * 2000
+    long = conftest.Attempt(result=solve_times, steal_share=0.031, steal_burst_s=0.06)
+    text = str(long)
+    assert len(text) < conftest.ATTEMPT_RESULT_CHARS + 120
+    assert text.startswith("[0.000271, 0.000271") and f"({len(repr(solve_times))} characters)" in text
+    assert text.endswith("at 3.1% steal, at most 60 ms in 0.25 s")
+    assert str(conftest.Attempt(result="late 12 of 100", steal_share=0.0)) == (
+        "'late 12 of 100' at 0.0% steal, at most 0 ms in 0.25 s")
+
+
 @pytest.mark.parametrize(("steal_s", "burst_s", "line", "verdict"), [
     (10.0, 0.0, "state INSERTING -> FAULT [OVERRUN_STREAK] (10 control periods in a row ended late)", False),
     (0.0, 0.06, "state ARMED -> FAULT [CAN_TIMEOUT] (no PDO 0x181 for 10 periods)", False),  # a burst
