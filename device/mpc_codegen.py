@@ -527,12 +527,11 @@ def condense_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float
     _stage, stage_jac, _terminal, terminal_jac = stage_functions(needle, mpc)
     lay = Layout(needle.modes, mpc.horizon_steps)
     stages = _generate([stage_jac, terminal_jac], workdir / "pin_mpc_stages.c")
-    work = [max(fn.sz_arg(), 3) for fn in (stage_jac, terminal_jac)], [fn.sz_res() for fn in (stage_jac, terminal_jac)]
+    called = (stage_jac, terminal_jac)
     defines = (f"PIN_NX={lay.nx}", f"PIN_NE={stage_residuals(needle)}", f"PIN_N={lay.horizon}",
                f"PIN_NP={lay.n_params}", f"PIN_V_MAX={v_max!r}", f"PIN_W_MAX={w_max!r}",
-               f"PIN_KS_ARG={max(work[0])}", f"PIN_KS_RES={max(work[1])}",
-               f"PIN_KS_IW={max(stage_jac.sz_iw(), terminal_jac.sz_iw())}",
-               f"PIN_KS_W={max(stage_jac.sz_w(), terminal_jac.sz_w())}")
+               f"PIN_KS_ARG={max(fn.sz_arg() for fn in called)}", f"PIN_KS_RES={max(fn.sz_res() for fn in called)}",
+               f"PIN_KS_IW={max(fn.sz_iw() for fn in called)}", f"PIN_KS_W={max(fn.sz_w() for fn in called)}")
     sources = (stages, CONDENSE_SOURCE)
     lib = _library(list(sources), defines, mpc)
     return CondenseBuild(ca.external("pin_mpc_condense", str(lib)), sources, defines)

@@ -116,11 +116,15 @@ static void accumulate(const double* j, int rows, int ld, int cols, const double
   }
 }
 
+/* CasADi passes a null pointer for an input that is all zeros */
+#define PIN_ZEROS (NX > NU ? (NX > PIN_NP ? NX : PIN_NP) : (NU > PIN_NP ? NU : PIN_NP))
+static const double zeros[PIN_ZEROS];
+
 int pin_mpc_condense(const double** arg, double** res, casadi_int* iw, double* w, int mem) {
   static const double scale[2] = {PIN_V_MAX, PIN_W_MAX};
-  const double* x0 = arg[0];
-  const double* us = arg[1];
-  const double* p = arg[2];
+  const double* x0 = arg[0] ? arg[0] : zeros;
+  const double* us = arg[1] ? arg[1] : zeros;
+  const double* p = arg[2] ? arg[2] : zeros;
   double s[NX * NU];     /* S_k = d x_k / d(physical U), columns 0 .. 2k-1 (the rest is zero) */
   double jk[NE * NU];    /* stage k's rows of J_m, scaled by columns */
   double jt[2 * NU];     /* the terminal rows */
