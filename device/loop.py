@@ -214,12 +214,14 @@ class ControlLoop:
         late, judged = self.phases.late_in_last(window)  # judged: at most the phase log's 1000 periods
         if late > share * judged:
             causes.append(f"{late} of the last {judged} control periods ended late (at most {share:.0%} may)")
-        ticks = tuple(c.incomplete_ticks)  # copied in one C call: the loop appends meanwhile (ascending)
-        incomplete = len(ticks) - bisect.bisect_right(ticks, c.ticks - window)
         if c.missed_streak or c.stale_streak:
             causes.append(f"the last CAN cycle was incomplete ({c.missed_can_cycles} since the start)")
-        elif incomplete > share * window:
-            causes.append(f"{incomplete} of the last {window} CAN cycles were incomplete (at most {share:.0%} may)")
+        else:
+            ticks = tuple(c.incomplete_ticks)  # copied in one C call: the loop appends meanwhile (ascending)
+            incomplete = len(ticks) - bisect.bisect_right(ticks, c.ticks - window)
+            if incomplete > share * window:
+                causes.append(f"{incomplete} of the last {window} CAN cycles were incomplete "
+                              f"(at most {share:.0%} may)")
         silent = self._master.silent_nodes(safety.node_heartbeat_timeout_s)
         if silent:
             causes.append("no heartbeat from " + node_names(silent))
