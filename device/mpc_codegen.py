@@ -122,6 +122,11 @@ class Layout:
         return 2 * self.horizon
 
     @property
+    def ne(self) -> int:
+        """Length of one stage's residuals ``e``: the tip's two, the tissue force's two planes of modes."""
+        return 2 + 2 * self.n
+
+    @property
     def n_maps(self) -> int:
         """Length of :func:`pack_maps`' vector."""
         return 4 + 4 * self.n + 2 * self.n * self.n
@@ -235,11 +240,6 @@ def stage_functions(needle: NeedleModelConfig, mpc: MpcConfig) -> tuple[ca.Funct
     return stage, stage_jac, terminal, terminal_jac
 
 
-def stage_residuals(needle: NeedleModelConfig) -> int:
-    """The length of one stage's residuals ``e``: the tip's two, the tissue force's two planes of modes."""
-    return 2 + 2 * needle.modes
-
-
 def split_stage_jacobian(d: ca.MX, nx: int, ne: int) -> tuple[ca.MX, ...]:
     """``A = dx+/dx``, ``B = dx+/du``, ``Ex``, ``Eu``, ``Hx``, ``Hu``: the blocks of ``stage_jac``'s ``D``."""
     rows = (slice(0, nx), slice(nx, nx + ne), slice(nx + ne, nx + ne + 2))
@@ -313,7 +313,7 @@ def least_squares_functions(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max:
     for k in range(big_n):
         uk = uu[2 * k:2 * k + 2]
         x1, e, head, d = stage_jac(xk, uk, p)
-        a, b, ex, eu, hx, hu = split_stage_jacobian(d, nx, stage_residuals(needle))
+        a, b, ex, eu, hx, hu = split_stage_jacobian(d, nx, lay.ne)
         res.append(e)
         # the model's rows are in physical inputs until col_scale
         jac.append(ca.mtimes(ca.mtimes(ex, sens) + _block(eu, k, nu), col_scale))
@@ -528,7 +528,7 @@ def condense_function(needle: NeedleModelConfig, mpc: MpcConfig, *, v_max: float
     lay = Layout(needle.modes, mpc.horizon_steps)
     stages = _generate([stage_jac, terminal_jac], workdir / "pin_mpc_stages.c")
     called = (stage_jac, terminal_jac)
-    defines = (f"PIN_NX={lay.nx}", f"PIN_NE={stage_residuals(needle)}", f"PIN_N={lay.horizon}",
+    defines = (f"PIN_NX={lay.nx}", f"PIN_NE={lay.ne}", f"PIN_N={lay.horizon}",
                f"PIN_NP={lay.n_params}", f"PIN_V_MAX={v_max!r}", f"PIN_W_MAX={w_max!r}",
                f"PIN_KS_ARG={max(fn.sz_arg() for fn in called)}", f"PIN_KS_RES={max(fn.sz_res() for fn in called)}",
                f"PIN_KS_IW={max(fn.sz_iw() for fn in called)}", f"PIN_KS_W={max(fn.sz_w() for fn in called)}")
