@@ -13,7 +13,7 @@
  * us are the inputs scaled by their bounds (v, w interleaved), r_m the model's residuals (each stage's,
  * then the terminal one), H_m = J_m^T J_m and g_m = J_m^T r_m with J_m = d r_m / d us.
  *
- * The per-stage derivatives come from two generated functions (same translation unit's link):
+ * The per-stage derivatives come from two generated functions, compiled into the same library:
  *   pin_mpc_stage_jac(x, u, P) -> (x1[nx], e[ne], head[2], D[(nx+ne+2) x (nx+2)])
  *   pin_mpc_terminal_jac(xN, headN, P) -> (t[2], T[2 x (nx+2)])
  * D is the dense Jacobian of (x1, e, head) in (x, u), T that of t in (xN, headN), both column-major.
@@ -116,6 +116,33 @@ static void accumulate(const double* j, int rows, int ld, int cols, const double
   }
 }
 
+/* out (rows x columns 0 .. cols-1, column-major) = D[row0 .., 0 .. NX-1] S[:, 0 .. cols-1]: a block of rows of
+ * a stage's Jacobian in x, times the sensitivities; column c times scale[c & 1] if scaled */
+static void rows_times_s(const double* d, int row0, int rows, const double* s, int cols, double* out, int scaled) {
+  static const double scale[2] = {PIN_V_MAX, PIN_W_MAX};
+  int c, i, j;
+  for (c = 0; c < cols; ++c) {
+    const double* sc = s + c * NX;
+    for (i = 0; i < rows; ++i) {
+      double v = 0.0;
+      for (j = 0; j < NX; ++j) v += d[j * NR + row0 + i] * sc[j];
+      out[c * rows + i] = scaled ? v * scale[c & 1] : v;
+    }
+  }
+}
+
+/* out's columns 2k, 2k+1 (column-major, rows high) = D[row0 .., NX .. NX+1]: the same rows in stage k's
+ * inputs; times scale if scaled */
+static void rows_of_inputs(const double* d, int row0, int rows, int k, double* out, int scaled) {
+  static const double scale[2] = {PIN_V_MAX, PIN_W_MAX};
+  int c, i;
+  for (c = 0; c < 2; ++c)
+    for (i = 0; i < rows; ++i) {
+      double v = d[(NX + c) * NR + row0 + i];
+      out[(2 * k + c) * rows + i] = scaled ? v * scale[c] : v;
+    }
+}
+
 /* CasADi passes a null pointer for an input that is all zeros */
 #define PIN_ZEROS (NX > NU ? (NX > PIN_NP ? NX : PIN_NP) : (NU > PIN_NP ? NU : PIN_NP))
 static const double zeros[PIN_ZEROS];
@@ -125,19 +152,19 @@ int pin_mpc_condense(const double** arg, double** res, casadi_int* iw, double* w
   const double* x0 = arg[0] ? arg[0] : zeros;
   const double* us = arg[1] ? arg[1] : zeros;
   const double* p = arg[2] ? arg[2] : zeros;
-  double s[NX * NU];     /* S_k = d x_k / d(physical U), columns 0 .. 2k-1 (the rest is zero) */
+  double s[2][NX * NU];  /* S_k = d x_k / d(physical U), columns 0 .. 2k-1 (the rest is never read) */
   double jk[NE * NU];    /* stage k's rows of J_m, scaled by columns */
   double jt[2 * NU];     /* the terminal rows */
   double hj[2 * NU];     /* d head_{N-1} / d(physical U) */
   double h[NU * NU];
   double g[NU];
   double rm[NM];
-  double x[2][NX], uk[2], e[NE], head[2], d[NR * (NX + 2)], t[2], tj[2 * (NX + 2)], col[NX];
+  double x[2][NX], uk[2], head[2], d[NR * (NX + 2)], t[2], tj[2 * (NX + 2)];
   const double* sarg[PIN_KS_ARG];
   double* sres[PIN_KS_RES];
   casadi_int siw[PIN_KS_IW > 0 ? PIN_KS_IW : 1];
   double sw[PIN_KS_W > 0 ? PIN_KS_W : 1];
-  int k, c, i, j, cols, cur = 0;
+  int k, c, i, j, cur = 0;
   (void)iw;
   (void)w;
   (void)mem;
@@ -146,6 +173,7 @@ int pin_mpc_condense(const double** arg, double** res, casadi_int* iw, double* w
   memset(g, 0, sizeof g);
   memcpy(x[cur], x0, sizeof x[cur]);
   for (k = 0; k < PIN_N; ++k) {
+    double* e = rm + k * NE; /* the stage's residuals, in place */
     uk[0] = us[2 * k] * scale[0];
     uk[1] = us[2 * k + 1] * scale[1];
     sarg[0] = x[cur];
@@ -156,44 +184,17 @@ int pin_mpc_condense(const double** arg, double** res, casadi_int* iw, double* w
     sres[2] = head;
     sres[3] = d;
     if (pin_mpc_stage_jac(sarg, sres, siw, sw, 0)) return 1;
-    memcpy(rm + k * NE, e, sizeof e);
-    cols = 2 * k + 2;
-    /* J_k = (Ex S_k + Eu at block k) diag(scale): Ex is D's rows NX.., columns 0..NX-1 */
-    for (c = 0; c < 2 * k; ++c) {
-      const double* sc = s + c * NX;
-      for (i = 0; i < NE; ++i) {
-        double v = 0.0;
-        for (j = 0; j < NX; ++j) v += d[j * NR + NX + i] * sc[j];
-        jk[c * NE + i] = v * scale[c & 1];
-      }
-    }
-    for (c = 0; c < 2; ++c)
-      for (i = 0; i < NE; ++i) jk[(2 * k + c) * NE + i] = d[(NX + c) * NR + NX + i] * scale[c];
-    accumulate(jk, NE, NE, cols, e, h, g);
+    /* J_k = (Ex S_k + Eu at block k) diag(scale), then its products */
+    rows_times_s(d, NX, NE, s[cur], 2 * k, jk, 1);
+    rows_of_inputs(d, NX, NE, k, jk, 1);
+    accumulate(jk, NE, NE, 2 * k + 2, e, h, g);
     if (k == PIN_N - 1) { /* the heading's sensitivity, for the terminal residual: Hx S_k + Hu at block k */
-      for (c = 0; c < 2 * k; ++c) {
-        const double* sc = s + c * NX;
-        for (i = 0; i < 2; ++i) {
-          double v = 0.0;
-          for (j = 0; j < NX; ++j) v += d[j * NR + NX + NE + i] * sc[j];
-          hj[c * 2 + i] = v;
-        }
-      }
-      for (c = 0; c < 2; ++c)
-        for (i = 0; i < 2; ++i) hj[(2 * k + c) * 2 + i] = d[(NX + c) * NR + NX + NE + i];
+      rows_times_s(d, NX + NE, 2, s[cur], 2 * k, hj, 0);
+      rows_of_inputs(d, NX + NE, 2, k, hj, 0);
     }
-    /* S_{k+1} = A S_k + B at block k: A is D's rows 0..NX-1, columns 0..NX-1 */
-    for (c = 0; c < 2 * k; ++c) {
-      double* sc = s + c * NX;
-      for (i = 0; i < NX; ++i) {
-        double v = 0.0;
-        for (j = 0; j < NX; ++j) v += d[j * NR + i] * sc[j];
-        col[i] = v;
-      }
-      memcpy(sc, col, sizeof col);
-    }
-    for (c = 0; c < 2; ++c)
-      for (i = 0; i < NX; ++i) s[(2 * k + c) * NX + i] = d[(NX + c) * NR + i];
+    /* S_{k+1} = A S_k + B at block k */
+    rows_times_s(d, 0, NX, s[cur], 2 * k, s[1 - cur], 0);
+    rows_of_inputs(d, 0, NX, k, s[1 - cur], 0);
     cur = 1 - cur;
   }
   /* the terminal residual: t(x_N, head_{N-1}); its rows T [tx | th] */
@@ -208,7 +209,7 @@ int pin_mpc_condense(const double** arg, double** res, casadi_int* iw, double* w
   for (c = 0; c < NU; ++c)
     for (i = 0; i < 2; ++i) {
       double v = tj[NX * 2 + i] * hj[c * 2] + tj[(NX + 1) * 2 + i] * hj[c * 2 + 1];
-      for (j = 0; j < NX; ++j) v += tj[j * 2 + i] * s[c * NX + j];
+      for (j = 0; j < NX; ++j) v += tj[j * 2 + i] * s[cur][c * NX + j];
       jt[c * 2 + i] = v * scale[c & 1];
     }
   accumulate(jt, 2, 2, NU, t, h, g);
