@@ -177,3 +177,19 @@ def test_the_tuning_objective_charges_each_insertion_for_its_turns_beyond_the_ca
     capped = {name: objective(runs, cap_price_mm=0.5) for name, runs in (("even", even), ("spread", spread))}
     assert capped["even"]["revolutions_over_cap"] == 0.0 and capped["spread"]["revolutions_over_cap"] == 1.5
     assert capped["spread"]["J"] - capped["even"]["J"] == pytest.approx(1.5 * 0.5)
+
+
+def test_the_elastic_share_is_measured_in_the_seeds_plant_and_the_cut_path_stays_above_it() -> None:
+    """bench.path_bound's floor: the loaded tip's lead over the tip at rest grows with the seed's bevel
+    force and falls with its tissue's stiffness, and a steered insertion in that plant cuts a path
+    whose max over the second half is above it (realistic, 50 mm: seeds 1009, the stiffest tissue
+    and the weakest bevel of the first ten, and 1004, the softest and the strongest)."""
+    from bench.path_bound import elastic_share_mm
+
+    sc = load_scenario("realistic")
+    stiff, soft = elastic_share_mm(sc, 0.05, 1009), elastic_share_mm(sc, 0.05, 1004)
+    # measured 0.29 and 0.89 mm at 100 mm; the calibration's 2.7 mm per N at 0.13 and 0.20 N bounds neither
+    assert 0.2 < stiff < 0.4 and 0.7 < soft < 1.0
+    run = run_once(sc, "mpc", 0.05, 1009)
+    assert run.state == "TARGET_REACHED"
+    assert stiff < run.cut_path_max_mm < stiff + 0.4
