@@ -14,7 +14,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from device.errors import ConfigError
-from protocol import settings
+from protocol import can_frames, settings
 from protocol.messages import ReasonCode
 
 
@@ -29,7 +29,10 @@ class CanConfig(_Section):
     channel: str = "pin0"
     host: str | None = Field("127.0.0.1", description="socketcand only")
     port: int | None = Field(29536, ge=1, le=65535, description="socketcand only")
-    bitrate: int | None = Field(None, ge=10_000, le=1_000_000)
+    bitrate: int | None = Field(
+        None, ge=10_000, le=1_000_000, description="the bus's bit rate, bit/s: what `ip link` set for socketcan "
+        "(required there), passed to interfaces that set it; the device refuses a loop.period_s this bus cannot "
+        "carry. None on the emulated bus (socketcand, virtual), which has no bit time")
     node_start_timeout_s: float = Field(5.0, gt=0.0, le=60.0, description="wait for every node's heartbeat")
     pdo_deadline_fraction: float = Field(
         0.6, gt=0.05, lt=1.0, description="wait for TPDOs at most this fraction of a period after SYNC"
@@ -47,6 +50,9 @@ class CanConfig(_Section):
 
     @model_validator(mode="after")
     def _drive_watch(self) -> CanConfig:
+        if self.interface == "socketcan" and self.bitrate is None:
+            raise ValueError("can.bitrate is required with can.interface socketcan: the bus's bit rate (as `ip link` "
+                             "set it) decides which loop.period_s the bus can carry")
         if self.drive_master_timeout_s < 2 * self.heartbeat_period_s:
             raise ValueError(f"can.drive_master_timeout_s ({self.drive_master_timeout_s:g} s) must be at least twice "
                              f"can.heartbeat_period_s ({self.heartbeat_period_s:g} s): a drive would stop between "
@@ -350,7 +356,29 @@ class DeviceConfig(_Section):
             raise ValueError(f"loop.telemetry_priority {tp} must be below loop.realtime_priority {rt}")
         if self.loop.spin_s >= 0.5 * self.loop.period_s:
             raise ValueError(f"loop.spin_s {self.loop.spin_s} s: at most half of loop.period_s {self.loop.period_s} s")
+        self._bus_carries_the_period()
         return self
+
+    def _bus_carries_the_period(self) -> None:
+        """A real bus (its bit rate known) must carry a period's frames in the worst case: the SYNC's
+        answer within the PDO window, and the whole period within the period (``can_frames.bus_time``).
+        Otherwise every cycle would miss PDOs, and the device would fault at ARM or mid-insertion."""
+        if self.can.bitrate is None:
+            return
+        t = can_frames.bus_time(self.can.bitrate)
+        period = self.loop.period_s
+        window = self.can.pdo_deadline_fraction * period
+        where = f"loop.period_s {period * 1e3:g} ms at can.bitrate {self.can.bitrate} bit/s"
+        if t.sync_answer_s > window:
+            raise ValueError(
+                f"{where}: the SYNC's answer takes up to {t.sync_answer_s * 1e3:.3f} ms on the bus (a SYNC and six "
+                f"TPDOs, after one frame already on the wire), beyond the PDO window of {window * 1e3:.3f} ms "
+                f"(can.pdo_deadline_fraction {self.can.pdo_deadline_fraction:g} of the period): a longer period or a "
+                "faster bus")
+        if t.period_s > period:
+            raise ValueError(
+                f"{where}: one period's frames take up to {t.period_s * 1e3:.3f} ms on the bus (the SYNC's answer, "
+                "both drives' RPDOs and the heartbeats), beyond the period: a longer period or a faster bus")
 
 
 def load_config(path: Path | None = None, overrides: dict[str, Any] | None = None) -> DeviceConfig:

@@ -23,6 +23,10 @@ COB-ID     dir      payload
 
 Drive units (the drives' factor group): rail 0.1 um per count, rotation 2^16 counts per revolution,
 velocities in counts/s, torque in per mille of the rated force/torque below.
+
+What one SYNC period puts on the bus (:data:`SYNC_ANSWER`, :data:`PERIOD_COMMANDS`) and how long
+that takes at a bit rate in the worst case (:func:`bus_time`): the device refuses a period its
+robot's bus cannot carry (``device.config``), and ``bench.bus_load`` prints the table.
 """
 
 from __future__ import annotations
@@ -374,6 +378,76 @@ def unpack_ft_tpdo(data: bytes | bytearray, per_count: float) -> tuple[tuple[flo
     _check_len(data, 8, "F/T TPDO")
     a, b, c, status, counter = struct.unpack("<hhhBB", data)
     return (a * per_count, b * per_count, c * per_count), status, counter
+
+
+# --- bus time ----------------------------------------------------------------------------------
+
+
+def frame_bits(data_bytes: int, *, worst_case: bool = True) -> int:
+    """Bits on the wire of one classic CAN data frame with an 11-bit identifier (ISO 11898-1), the
+    3-bit intermission that must follow it included: 47 + 8 n; ``worst_case`` adds the most stuff
+    bits the frame can need, one per 4 of the 34 + 8 n bits from SOF to the CRC after the first
+    (Davis, Burns, Bril and Lukkien 2007, eq. 1: 55 + 10 n in all).
+
+    Raises:
+        CanFrameError: If ``data_bytes`` is outside 0..8.
+    """
+    if not 0 <= data_bytes <= 8:
+        raise CanFrameError(f"a classic CAN frame carries 0..8 data bytes, not {data_bytes}")
+    bits = 47 + 8 * data_bytes
+    return bits + (34 + 8 * data_bytes - 1) // 4 if worst_case else bits
+
+
+@dataclass(frozen=True, slots=True)
+class FrameGroup:
+    """Frames of one kind in a period: ``count`` frames of ``data_bytes`` each."""
+
+    what: str
+    data_bytes: int
+    count: int
+
+
+#: A SYNC and every TPDO the master waits for after it, the burst that must be on the bus before
+#: the master's PDO deadline (device.canbus: two per drive, two of the F/T sensor)
+SYNC_ANSWER = (
+    FrameGroup("SYNC", 1, 1),
+    FrameGroup("drive TPDO1 and TPDO2", 8, 2 * len(DRIVE_NODES)),
+    FrameGroup("F/T TPDO1 and TPDO2", 8, 2),
+)
+#: The rest of a period at its busiest: both drives' RPDO1 (every period), their RPDO2 (on a change of
+#: mode), and the heartbeats of the master and the three nodes falling into the same period
+PERIOD_COMMANDS = (
+    FrameGroup("drive RPDO1", 8, len(DRIVE_NODES)),
+    FrameGroup("drive RPDO2 (a change of mode)", 8, len(DRIVE_NODES)),
+    FrameGroup("heartbeats", 1, 2 + len(DRIVE_NODES)),
+)
+
+
+@dataclass(frozen=True, slots=True)
+class BusTime:
+    """Worst-case bus time of one period at ``bitrate`` (bit/s)."""
+
+    bitrate: int
+    #: the SYNC's answer, after one frame already on the wire when the SYNC was due (a frame is
+    #: never preempted: the longest, an 8-byte one, blocks it)
+    sync_answer_s: float
+    period_s: float  # everything of one period at its busiest: the SYNC's answer and the commands
+
+
+def bus_time(bitrate: int) -> BusTime:
+    """The worst-case bus time of PIN's period at ``bitrate``.
+
+    Raises:
+        CanFrameError: If ``bitrate`` is not positive.
+    """
+    if bitrate <= 0:
+        raise CanFrameError(f"bit rate {bitrate} bit/s: must be positive")
+
+    def bits(groups: tuple[FrameGroup, ...]) -> int:
+        return sum(g.count * frame_bits(g.data_bytes) for g in groups)
+
+    answer = bits(SYNC_ANSWER)
+    return BusTime(bitrate, (frame_bits(8) + answer) / bitrate, (answer + bits(PERIOD_COMMANDS)) / bitrate)
 
 
 # --- unit conversion -----------------------------------------------------------------------------

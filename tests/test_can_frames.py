@@ -95,3 +95,17 @@ def test_expedited_sdo_answers_decode_and_anything_else_is_a_frame_error() -> No
         cf.pack_sdo_download(0x6007, 0, 70_000, 2)
     with pytest.raises(CanFrameError, match="size 3"):
         cf.pack_sdo_download(0x6007, 0, 1, 3)
+
+
+def test_frame_bits_are_iso_11898s_with_worst_case_stuffing() -> None:
+    # 47 + 8n bits (the 3-bit intermission included); the worst case adds floor((33 + 8n) / 4): 55 + 10n
+    assert [cf.frame_bits(n, worst_case=False) for n in (0, 1, 8)] == [47, 55, 111]
+    assert [cf.frame_bits(n) for n in range(9)] == [55 + 10 * n for n in range(9)]
+    with pytest.raises(CanFrameError, match="0..8 data bytes, not 9"):
+        cf.frame_bits(9)
+    t = cf.bus_time(1_000_000)  # one blocking frame, a SYNC and six TPDOs; then 2 + 2 RPDOs, 4 heartbeats
+    assert t.sync_answer_s == pytest.approx((135 + 65 + 6 * 135) * 1e-6)
+    assert t.period_s == pytest.approx((65 + 10 * 135 + 4 * 65) * 1e-6)
+    assert cf.bus_time(250_000).period_s == pytest.approx(4 * t.period_s)
+    with pytest.raises(CanFrameError, match="must be positive"):
+        cf.bus_time(0)

@@ -60,3 +60,87 @@ def test_a_drive_that_does_not_answer_its_sdo_stops_the_start(rig: Rig) -> None:
 def test_a_watch_shorter_than_two_of_the_masters_heartbeats_is_a_config_error() -> None:
     with pytest.raises(ValueError, match=r"can.drive_master_timeout_s \(0.15 s\) must be at least twice"):
         CanConfig(drive_master_timeout_s=0.15, heartbeat_period_s=0.1)
+
+
+def test_a_period_the_robots_bus_cannot_carry_is_refused_at_start() -> None:
+    """At 1 Mbit/s a SYNC's answer takes up to 1.01 ms, the busiest period 1.675 ms (bench.bus_load):
+    500 Hz fits the PDO window (1.2 ms), 1 kHz does not; a slower bus refuses 500 Hz; the emulated bus
+    has no bit time and is not checked; a real bus must say its bit rate."""
+    from pathlib import Path
+
+    from device.config import load_config
+    from device.errors import ConfigError
+
+    robot = Path(__file__).resolve().parents[1] / "device" / "configs" / "robot.toml"
+    assert load_config(robot).loop.period_s == 0.002
+    with pytest.raises(ConfigError, match=r"loop.period_s 1 ms at can.bitrate 1000000 bit/s: the SYNC's answer takes "
+                                          r"up to 1.010 ms .* beyond the PDO window of 0.600 ms"):
+        load_config(robot, {"loop.period_s": 0.001})
+    with pytest.raises(ConfigError, match=r"one period's frames take up to 1.675 ms on the bus .* beyond the period"):
+        load_config(robot, {"loop.period_s": 0.0015, "can.pdo_deadline_fraction": 0.9})
+    with pytest.raises(ConfigError, match=r"loop.period_s 2 ms at can.bitrate 500000 bit/s"):
+        load_config(robot, {"can.bitrate": 500_000})
+    assert load_config(robot, {"can.bitrate": 500_000, "loop.period_s": 0.004}).loop.period_s == 0.004
+    with pytest.raises(ConfigError, match=r"can.bitrate is required with can.interface socketcan"):
+        load_config(robot, {"can.bitrate": None})
+    assert load_config(None, {"loop.period_s": 0.001}).can.bitrate is None  # the sim's socketcand
+
+
+def _frame_group(can_id: int) -> str | None:
+    """The contract's frame group (protocol.can_frames.SYNC_ANSWER, PERIOD_COMMANDS) of a COB-ID."""
+    drives = [cf.tpdo1_id(n) for n in cf.DRIVE_NODES] + [cf.tpdo2_id(n) for n in cf.DRIVE_NODES]
+    groups = {cf.SYNC_ID: "SYNC", **dict.fromkeys(drives, "drive TPDO1 and TPDO2"),
+              cf.tpdo1_id(cf.FT_NODE): "F/T TPDO1 and TPDO2", cf.tpdo2_id(cf.FT_NODE): "F/T TPDO1 and TPDO2",
+              **{cf.rpdo1_id(n): "drive RPDO1" for n in cf.DRIVE_NODES},
+              **{cf.rpdo2_id(n): "drive RPDO2 (a change of mode)" for n in cf.DRIVE_NODES}}
+    if cf.HEARTBEAT_BASE < can_id <= cf.HEARTBEAT_BASE + 0x7F:
+        return "heartbeats"
+    return groups.get(can_id)
+
+
+def test_every_period_on_the_bus_is_within_the_contracts_frame_budget() -> None:
+    """What the bus-time check (device.config, bench.bus_load) counts is what a running device and its
+    nodes put on the bus: no frame of a kind, size or number the contract's period leaves out (a new
+    PDO must be counted there), and the SYNC's answer complete in the periods of an insertion."""
+    from bench.lockstep import LockstepRig
+    from protocol.messages import CommandKind
+
+    rig = LockstepRig(load_scenario("paper"), "pid", 0.02, seed=1)
+    frames: list[tuple[int, int]] = []
+    send, recv = rig.bus.send, rig.bus.recv
+
+    def sent(msg, timeout=None):  # noqa: ANN001, ANN202 - python-can's signature
+        frames.append((msg.arbitration_id, msg.dlc))
+        send(msg, timeout)
+
+    def received(timeout=None):  # noqa: ANN001, ANN202
+        msg = recv(timeout)
+        if msg is not None:
+            frames.append((msg.arbitration_id, msg.dlc))
+        return msg
+
+    rig.bus.send, rig.bus.recv = sent, received  # type: ignore[method-assign]
+    try:
+        rig.arm()
+        rig.sup.handle_command(CommandKind.INSERT, target_depth_m=0.02, issuer="test")
+        for _ in range(1500):  # 3 s at 500 Hz: the insertion under way
+            rig.loop.tick()
+    finally:
+        rig.close()
+    budget = {g.what: g for g in (*cf.SYNC_ANSWER, *cf.PERIOD_COMMANDS)}
+    periods: list[dict[str, int]] = []
+    for can_id, dlc in frames:
+        group = _frame_group(can_id)
+        assert group is not None, f"frame 0x{can_id:03x} in a period: not in the contract's bus budget"
+        assert dlc <= budget[group].data_bytes, f"frame 0x{can_id:03x}: {dlc} B, the budget counts {group} smaller"
+        if group == "SYNC":
+            periods.append({})
+        if periods:
+            periods[-1][group] = periods[-1].get(group, 0) + 1
+    assert len(periods) > 1500
+    for counts in periods:
+        for group, n in counts.items():
+            assert n <= budget[group].count, f"{n} x {group} in one period, the budget counts {budget[group].count}"
+    answer = [g.what for g in cf.SYNC_ANSWER if g.what != "SYNC"]
+    full = sum(all(c.get(g) == budget[g].count for g in answer) for c in periods)
+    assert full > 0.99 * len(periods)

@@ -36,6 +36,9 @@ def test_device_config_out_of_range_names_the_field(tmp_path: Path) -> None:
     cfg.write_text("[can]\ndrive_master_timeout_s = 0.15\n")  # the drives would stop between two heartbeats
     r = _run([*command("pin-device"), "--config", str(cfg), "--connect", "tcp/127.0.0.1:1"])
     assert r.returncode == 2 and "can.drive_master_timeout_s (0.15 s) must be at least twice" in r.stderr, r.stderr
+    robot = Path(__file__).resolve().parents[1] / "device" / "configs" / "robot.toml"
+    r = _run([*command("pin-device"), "--config", str(robot), "--period-ms", "1", "--connect", "tcp/127.0.0.1:1"])
+    assert r.returncode == 2 and "loop.period_s 1 ms at can.bitrate 1000000 bit/s" in r.stderr, r.stderr
 
 
 def test_a_client_without_an_endpoint_is_refused() -> None:
