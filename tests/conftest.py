@@ -31,6 +31,7 @@ from bench.stack import (  # noqa: F401 - re-exported for the tests
     wait_for,
     zenoh_config,
 )
+from monitor.operator import CommandResult
 from monitor.viewer import read_rrd  # noqa: F401 - re-exported for the tests
 from protocol.runtime import host_steal_s, steal_share
 
@@ -48,6 +49,32 @@ FLEET_DEVICE_ARGS = ("--controller", "pid")
 #: do that for a moment, and a test about routing, recording or aborts is not a test of that verdict
 #: (test_supervisor, test_realtime and test_fault_injection test it, with plain sends).
 READY_WAIT_S = 10.0
+
+
+#: The start interlock's verdicts on the device's own timing (``device.loop.ControlLoop.not_ready``)
+TIMING_REFUSALS = ("control periods ended late", "CAN cycle was incomplete", "CAN cycles were incomplete")
+
+
+class NotReadyTimeout(TimeoutError):
+    """The start interlock still refused a command when the wait ran out; ``timing``: for the
+    device's periods or CAN cycles (a host that held the VM does that), not for its tracker or nodes."""
+
+    def __init__(self, message: str, *, timing: bool = False) -> None:
+        super().__init__(message)
+        self.timing = timing
+
+
+def accepted(result: CommandResult) -> bool:
+    """Whether a command sent with ``Operator.send_ready`` was accepted. One the start interlock still
+    refused as not ready when the wait ran out raises :class:`NotReadyTimeout`, with the device's
+    reason: a wait that timed out, which :func:`unless_stolen` judges as a missed deadline, and
+    :func:`no_verdict` as one when the refusal was for the device's timing, where an AssertionError
+    would fail at once (a CI run at 48 % steal failed so on an arm the interlock refused for 10 s)."""
+    if result.not_ready:
+        detail = result.ack.detail if result.ack is not None else ""
+        raise NotReadyTimeout(f"still refused after {READY_WAIT_S:g} s: {result.describe()}",
+                              timing=any(t in detail for t in TIMING_REFUSALS))
+    return result.ok
 #: A hung (SIGSTOPped) station: the router drops it on PIN's lease (0.75 s; measured p50 0.63 s by
 #: `bench.fault_injection`, 0.75 s under host load, and CI once took 2.07 s to the device's HOLD).
 #: Zenoh's default lease (10 s) would take far longer: the tests bound the mechanism, not the figure.
@@ -177,7 +204,9 @@ def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool],
         deadline = isinstance(error, TimeoutError) or (error is None and missed_a_deadline(result))  # type: ignore[arg-type]
         if passed or not deadline or not attempt.stolen:
             if error is not None:
-                raise type(error)(f"{error} (attempts: {'; '.join(map(str, attempts))})") from error
+                again = type(error)(f"{error} (attempts: {'; '.join(map(str, attempts))})")
+                again.__dict__.update(vars(error))  # what the error carries (NotReadyTimeout.timing)
+                raise again from error
             return result, attempts  # type: ignore[return-value]
     pytest.xfail(f"no verdict: the host stole more than {STEAL_RETRY_SHARE:.0%} of the vCPUs, or "
                  f"{STEAL_BURST_S * 1e3:.0f} ms in {STEAL_BURST_WINDOW_S:g} s, in each of {STEAL_ATTEMPTS} attempts "
@@ -198,16 +227,18 @@ def _host_watch(request: pytest.FixtureRequest) -> Iterator[None]:
         yield
 
 
-def no_verdict(item: pytest.Item) -> str | None:
+def no_verdict(item: pytest.Item, error: BaseException | None = None) -> str | None:
     """Why a failed ``host_deadlines`` test has no verdict on this host at this hour, or None.
 
     Such a test runs devices on real stacks for a verdict that is not about their deadlines (routing,
     recording, aborts, the viewers), and, unlike the stacks under :func:`unless_stolen`, once. When the
     first safe state of a device its stacks ran (a ``device*.log`` under its ``tmp_path``) is a FAULT on
-    a missed deadline (``bench.stack.is_deadline_fault``) and the host stole from the test as
-    :attr:`Attempt.stolen` counts it, the watchdogs did their work on a VM the host stopped: the test is
-    an expected failure with both named, never a pass. A failure without both fails the test. CI once
-    faulted the Foxglove test's device on 10 late periods while the host stole 250 ms in 162 ms."""
+    a missed deadline (``bench.stack.is_deadline_fault``), or the test failed on a start the interlock
+    refused for the device's timing to the end of its wait (``error``, a :class:`NotReadyTimeout`), and
+    the host stole from the test as :attr:`Attempt.stolen` counts it, the watchdogs did their work on a
+    VM the host stopped: the test is an expected failure with both named, never a pass. A failure
+    without both fails the test. CI once faulted the Foxglove test's device on 10 late periods while
+    the host stole 250 ms in 162 ms."""
     watch = item.stash.get(_HOST_WATCH, None)
     tmp = getattr(item, "funcargs", {}).get("tmp_path")
     if watch is None or not isinstance(tmp, Path):
@@ -216,12 +247,15 @@ def no_verdict(item: pytest.Item) -> str | None:
     share = steal_share(host_steal_s() - steal0, time.monotonic() - t0)
     if not Attempt(None, share, steal_burst_s=bursts.max_s).stolen:
         return None
+    stolen = (f"while the host stole {share:.1%} of the vCPUs, at most {bursts.max_s * 1e3:.0f} ms in "
+              f"{STEAL_BURST_WINDOW_S:g} s (tests/conftest.py, no_verdict)")
     for log in sorted(tmp.rglob("device*.log")):
         safe = deadline_fault_in(log)
         if safe is not None:
-            return (f"no verdict: {log.relative_to(tmp)} went to FAULT on a missed deadline first ({safe.code}: "
-                    f"{safe.reason}) while the host stole {share:.1%} of the vCPUs, at most "
-                    f"{bursts.max_s * 1e3:.0f} ms in {STEAL_BURST_WINDOW_S:g} s (tests/conftest.py, no_verdict)")
+            return f"no verdict: {log.relative_to(tmp)} went to FAULT on a missed deadline first ({safe.code}: " \
+                   f"{safe.reason}) {stolen}"
+    if isinstance(error, NotReadyTimeout) and error.timing:
+        return f"no verdict: the start interlock refused for the device's timing to the end of the wait {stolen}"
     return None
 
 
@@ -231,7 +265,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None],
     """A failed ``host_deadlines`` test that has :func:`no_verdict` is reported as an xfail that says why."""
     report = yield
     if report.failed and report.when in ("setup", "call"):
-        why = no_verdict(item)
+        why = no_verdict(item, call.excinfo.value if call.excinfo is not None else None)
         if why is not None:
             lines = report.longreprtext.strip().splitlines()
             failure = next((line[1:].strip() for line in lines if line.startswith("E ")), lines[-1] if lines else "?")

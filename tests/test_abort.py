@@ -18,7 +18,7 @@ from protocol import keys
 from protocol.cia402 import Controlword
 from protocol.codec import decode
 from protocol.messages import CommandKind, DeviceState, DeviceStatus, EventKind
-from tests.conftest import READY_WAIT_S, STATION_ID, Procs, Stack, start_stack, wait_for
+from tests.conftest import READY_WAIT_S, STATION_ID, Procs, Stack, accepted, start_stack, wait_for
 
 #: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
 pytestmark = pytest.mark.host_deadlines
@@ -78,9 +78,9 @@ def test_abort_during_insertion_is_acknowledged_latched_and_stops_the_drives(sta
     sniffer = Sniffer(stack.can_port)
     watch = StateWatch(stack)
     try:
-        assert operator.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(operator.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: bool(watch.samples) and watch.last.state is DeviceState.ARMED, 5, "ARMED")
-        assert operator.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(operator.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: watch.last.depth_m > 0.01, 10, "insertion under way")
 
         t_cmd = time.monotonic()
@@ -120,7 +120,7 @@ def test_abort_during_insertion_is_acknowledged_latched_and_stops_the_drives(sta
         # Reset leaves ABORTED; the device can be armed again.
         reset = operator.send("r1", CommandKind.RESET)
         assert reset.ok and reset.ack is not None and reset.ack.state is DeviceState.IDLE
-        assert operator.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(operator.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: watch.last.state is DeviceState.ARMED, 5, "ARMED again after reset")
     finally:
         watch.close()
@@ -192,7 +192,7 @@ def test_a_signal_on_the_device_while_armed_quick_stops_the_drives_before_it_exi
     try:
         # the analyser is listening before anything happens (it sees the device's IDLE commands)
         wait_for(lambda: len(sniffer.frames) > 0, 5, "the sniffer's first RPDO")
-        assert operator.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(operator.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: bool(watch.samples) and watch.last.state is DeviceState.ARMED, 5, "ARMED")
         t_signal = time.monotonic()
         assert stack.procs.stop("device") == 0  # returns once the device has exited
@@ -225,9 +225,9 @@ def test_a_signal_on_the_device_while_it_retracts_stops_the_retraction_before_it
     sniffer, watch, events = Sniffer(can_port), StateWatch(stack), EventWatch(stack)
     try:
         assert op.wait_for_device("r1", timeout_s=10)
-        assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: bool(watch.samples) and watch.last.state is DeviceState.ARMED, 10, "ARMED")
-        assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.02, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.02, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: watch.last.depth_m > 0.01, 30, "10 mm inserted")
         assert op.send("r1", CommandKind.ABORT).ok
         wait_for(lambda: watch.last.state is DeviceState.RETRACTING and watch.last.depth_m < 0.009, 10,

@@ -12,7 +12,7 @@ from bench.stack import SIM_STACK_PERIOD_MS, STATION_ID
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import Command, CommandKind, DeviceState, DeviceStatus
-from tests.conftest import READY_WAIT_S, Stack, wait_for
+from tests.conftest import READY_WAIT_S, Stack, accepted, wait_for
 
 GARBAGE = [b"", b"\xff\xfe\x00", b"{", b'{"robot_id": "r1"}', b"[1, 2, 3]", b'{"robot_id":"r1","seq":"x"}',
            b"x" * (codec.MAX_PAYLOAD_BYTES + 10)]
@@ -53,7 +53,7 @@ def test_garbage_on_every_input_is_counted_and_the_session_goes_on(stack: Stack)
         wait_for(lambda: states[-1].rejected_messages >= expected, 5, "the device to count every reject")
         assert states[-1].state is DeviceState.IDLE  # no garbage changed the state
         # The device still obeys real commands.
-        assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: states[-1].state is DeviceState.ARMED, 5, "ARMED")
         time.sleep(0.3)
     finally:

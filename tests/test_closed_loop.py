@@ -19,7 +19,7 @@ from bench.stack import STATION_ID, Procs, is_deadline_fault, start_stack, wait_
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
-from tests.conftest import READY_WAIT_S, unless_stolen
+from tests.conftest import READY_WAIT_S, accepted, unless_stolen
 
 DEPTH_M = 0.06
 SEEDS = (0, 1, 2)
@@ -70,9 +70,9 @@ def _insert_once(session: zenoh.Session, endpoint: str, out: Path, controller: s
         op = Operator(session, issuer=STATION_ID)
         try:
             assert op.wait_for_device("r1", timeout_s=20)
-            assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+            assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
             wait_for(lambda: bool(states) and states[-1].state is DeviceState.ARMED, 10, "ARMED")
-            assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=DEPTH_M, wait_ready_s=READY_WAIT_S).ok
+            assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=DEPTH_M, wait_ready_s=READY_WAIT_S))
             wait_for(lambda: states[-1].state not in (DeviceState.INSERTING, DeviceState.ARMED), 30,
                      "the end of the insertion")
             if states[-1].state is not DeviceState.TARGET_REACHED:

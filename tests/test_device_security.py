@@ -23,7 +23,7 @@ from device.supervisor import Supervisor
 from monitor.operator import Operator
 from protocol import codec, keys
 from protocol.messages import Command, CommandAck, CommandKind, DeviceState, ImagingTip, ReasonCode, Vector3
-from tests.conftest import READY_WAIT_S, free_port, insert_with_forged_fixes, wait_for, zenoh_config
+from tests.conftest import READY_WAIT_S, accepted, free_port, insert_with_forged_fixes, wait_for, zenoh_config
 
 S = DeviceState
 
@@ -186,7 +186,7 @@ def test_the_station_that_armed_owns_the_robot_and_its_loss_holds_whatever_else_
         t2 = _token(rig.other, "s2")  # a second station stays connected throughout
         s1 = _ready(Rig(rig.node, rig.sup, rig.estimator, rig.device, station1, rig.endpoint), "s1")
         s2 = _ready(rig, "s2")
-        assert s1.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok and rig.node.owner == "s1"
+        assert accepted(s1.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S)) and rig.node.owner == "s1"
         rig.sup.advance(S.ARMED, "test")
         refused = s2.send("r1", CommandKind.INSERT, target_depth_m=0.05)
         assert refused.ack is not None and not refused.ack.accepted and "armed by station s1" in refused.ack.detail

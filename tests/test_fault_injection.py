@@ -45,6 +45,7 @@ from tests.conftest import (
     READY_WAIT_S,
     Procs,
     Stack,
+    accepted,
     command,
     free_port,
     start_stack,
@@ -57,9 +58,9 @@ def inserting(stack: Stack) -> Iterator[tuple[Stack, States, Operator]]:
     states = States(stack.session)
     op = Operator(stack.session, issuer=STATION_ID)
     assert op.wait_for_device("r1", 10)
-    assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+    assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
     wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
-    assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S).ok
+    assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S))
     wait_for(lambda: states.last.depth_m > 0.008, 10, "insertion under way")
     yield stack, states, op
     op.close()
@@ -214,7 +215,7 @@ def test_a_silent_tracker_refuses_the_start_until_its_fixes_are_fused(procs: Pro
         imager = threading.Thread(target=image, args=(0,), daemon=True)
         imager.start()
         armed = op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S)
-        assert armed.ok, armed.describe()
+        assert accepted(armed), armed.describe()
         wait_for(lambda: states.last.state is DeviceState.ARMED and states.last.not_ready is None, 5,
                  "ARMED, and the state key saying the device is ready")
         assert not any(s.state is DeviceState.FAULT for _t, s in states.samples)

@@ -25,6 +25,7 @@ from tests.conftest import (
     READY_WAIT_S,
     STATION_ID,
     Procs,
+    accepted,
     command,
     fleet_tables,
     liveliness_present,
@@ -108,10 +109,10 @@ def test_aborting_one_robot_leaves_the_other_inserting_and_abort_all_confirms_ea
     try:
         for robot in states:
             assert op.wait_for_device(robot, timeout_s=10)
-            assert op.send_ready(robot, CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+            assert accepted(op.send_ready(robot, CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: all(s and s[-1].state is DeviceState.ARMED for s in states.values()), 10, "both ARMED")
         for robot in states:
-            assert op.send_ready(robot, CommandKind.INSERT, target_depth_m=0.06, wait_ready_s=READY_WAIT_S).ok
+            assert accepted(op.send_ready(robot, CommandKind.INSERT, target_depth_m=0.06, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: all(s[-1].depth_m > 0.005 for s in states.values()), 20, "both inserting")
         one = subprocess.run([*command("pin-monitor"), "abort", "--robot", "r1", "--connect", endpoint, "--station",
                               STATION_ID], capture_output=True, text=True, timeout=60, check=False)

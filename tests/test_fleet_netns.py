@@ -28,6 +28,7 @@ from tests.conftest import (
     READY_WAIT_S,
     STATION_ID,
     Procs,
+    accepted,
     command,
     liveliness_present,
     wait_for,
@@ -134,12 +135,12 @@ def test_two_robot_hosts_one_station_host_abort_one_and_cut_one(procs: Procs, tm
                 op = Operator(session, issuer=STATION_ID)
                 try:
                     for robot in ROBOTS:
-                        assert op.send_ready(robot, CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+                        assert accepted(op.send_ready(robot, CommandKind.ARM, wait_ready_s=READY_WAIT_S))
                     wait_for(lambda: all(s and s[-1].state is DeviceState.ARMED for s in states.values()), 15,
                              "both ARMED")
                     for robot in ROBOTS:
-                        assert op.send_ready(robot, CommandKind.INSERT, target_depth_m=DEPTH_M,
-                                             wait_ready_s=READY_WAIT_S).ok
+                        assert accepted(op.send_ready(robot, CommandKind.INSERT, target_depth_m=DEPTH_M,
+                                                      wait_ready_s=READY_WAIT_S))
                     wait_for(lambda: all(s[-1].depth_m > 0.008 for s in states.values()), 30, "both inserting")
                     _forge_r2_from_h1(net, site)  # (secure) r1's host cannot speak for r2
 

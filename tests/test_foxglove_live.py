@@ -19,7 +19,7 @@ from websockets.sync.client import ClientConnection, connect
 from bench.stack import SIM_STACK_PERIOD_MS
 from monitor.operator import Operator
 from protocol.messages import CommandKind
-from tests.conftest import READY_WAIT_S, STATION_ID, Procs, command, free_port, start_stack, wait_for
+from tests.conftest import READY_WAIT_S, STATION_ID, Procs, accepted, command, free_port, start_stack, wait_for
 from tests.peers import foxglove_schemas
 
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -64,9 +64,9 @@ def test_a_live_foxglove_client_sees_the_insertion(procs: Procs, router: tuple[z
             assert op.wait_for_device("r1", timeout_s=10)
             info, channels = _advertised(ws, WANTED, 10.0)  # the device publishes from the start
             assert info["capabilities"] == []  # read-only: no client publish, services or parameters
-            assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+            assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
             wait_for(lambda: states and states[-1] == "ARMED", 10, "ARMED")
-            assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=DEPTH_M, wait_ready_s=READY_WAIT_S).ok
+            assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=DEPTH_M, wait_ready_s=READY_WAIT_S))
             subs = {i: channels[t] for i, t in enumerate(WANTED, start=1)}
             ws.send(json.dumps({"op": "subscribe",
                                 "subscriptions": [{"id": i, "channelId": c["id"]} for i, c in subs.items()]}))

@@ -28,7 +28,7 @@ from monitor.igtl import load_registration
 from monitor.operator import Operator
 from protocol import codec
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
-from tests.conftest import READY_WAIT_S, STATION_ID, Procs, command, free_port, start_stack, wait_for
+from tests.conftest import READY_WAIT_S, STATION_ID, Procs, accepted, command, free_port, start_stack, wait_for
 from tests.peers import igtl_example, igtl_peer
 
 DEPTH_M = 0.05
@@ -96,9 +96,9 @@ def test_slicer_peers_receive_the_recorded_tip_live_and_in_replay(procs: Procs, 
                                                                                           s.payload.to_bytes())))
     try:
         assert op.wait_for_device("r1", timeout_s=10)
-        assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: states and states[-1].state is DeviceState.ARMED, 10, "ARMED")
-        assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=DEPTH_M, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=DEPTH_M, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: states[-1].state is DeviceState.TARGET_REACHED, 60, "TARGET_REACHED")
         time.sleep(1.5)  # the State string repeats once a second: the last one is out
     finally:
@@ -183,7 +183,7 @@ def test_a_slicer_target_moves_nothing_until_the_operator_confirms_it(
     ras = (REGISTRATION @ np.append(template_mm, 1.0))[:3]
     try:
         assert op.wait_for_device("r1", timeout_s=10)
-        assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: states and states[-1].state is DeviceState.ARMED, 10, "ARMED")
 
         # 1. A bridge with no console: Slicer's target is shown, and nothing is sent.

@@ -22,6 +22,7 @@ from tests.conftest import (
     READY_WAIT_S,
     Procs,
     Stack,
+    accepted,
     command,
     fleet_tables,
     free_port,
@@ -55,12 +56,12 @@ def _drive_insertion(stack: Stack, depth_m: float | None = 0.04) -> None:
         # the device's first states go out before Zenoh's routes to the station are up: arm once the
         # idle device is being seen through the router (so the recording starts in IDLE)
         wait_for(lambda: any(m.state is DeviceState.IDLE for _t, m in states.samples), 10, "an IDLE state")
-        assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         if depth_m is None:
             wait_for(lambda: any(m.state is DeviceState.ARMED for _t, m in states.samples), 10, "ARMED")
             return
         time.sleep(0.2)
-        assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=depth_m, wait_ready_s=READY_WAIT_S).ok
+        assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=depth_m, wait_ready_s=READY_WAIT_S))
     finally:
         states.close()
         op.close()

@@ -909,6 +909,51 @@ def test_an_attempt_names_a_long_result_by_its_start_and_length_only() -> None:
         "'late 12 of 100' at 0.0% steal, at most 0 ms in 0.25 s")
 
 
+def test_a_start_the_interlock_still_refuses_when_the_wait_ends_is_a_wait_that_timed_out(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """conftest.accepted: an arm still refused as not ready is a TimeoutError (unless_stolen may retry
+    it), one refused otherwise is not accepted (the test's assertion fails at once)."""
+    from monitor.operator import CommandResult
+    from protocol.messages import NOT_READY, Command, CommandAck, CommandKind, DeviceState
+
+    cmd = Command(robot_id="r1", seq=0, t_ns=1, command=CommandKind.ARM, command_id="c1", issuer="s1")
+
+    def result(accepted: bool, detail: str) -> CommandResult:
+        ack = CommandAck(robot_id="r1", seq=0, t_ns=2, command_id="c1", command=CommandKind.ARM, accepted=accepted,
+                         state=DeviceState.IDLE, detail=detail, drives_stopped=False)
+        return CommandResult(cmd, ack, 0.001, "query")
+
+    assert conftest.accepted(result(True, "armed"))
+    assert not conftest.accepted(result(False, "refused: the target is beyond limits.max_depth_m"))
+    late = f"arm refused: {NOT_READY}: 662 of the last 1000 control periods ended late (at most 5% may)"
+    with pytest.raises(TimeoutError, match=r"still refused after 10 s: arm -> r1: REFUSED.*periods ended late") as e:
+        conftest.accepted(result(False, late))
+    assert e.value.timing
+    with pytest.raises(conftest.NotReadyTimeout) as e:
+        conftest.accepted(result(False, f"arm refused: {NOT_READY}: no heartbeat from F/T sensor"))
+    assert not e.value.timing  # a silent node is no verdict on the host
+    # unless_stolen raises the last attempt's error again, with the attempts named and what it carries
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: 0.0)  # a quiet host: one attempt
+    with pytest.raises(conftest.NotReadyTimeout, match=r"\(attempts: raised") as e:
+        conftest.unless_stolen(lambda _k: conftest.accepted(result(False, late)), lambda _r: True, lambda _r: False)
+    assert e.value.timing
+
+
+def test_a_host_deadlines_test_refused_for_its_timing_while_stolen_from_has_no_verdict(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    late = conftest.NotReadyTimeout("still refused after 10 s: ... control periods ended late", timing=True)
+    node = conftest.NotReadyTimeout("still refused after 10 s: ... no heartbeat from F/T sensor", timing=False)
+    item = types.SimpleNamespace(stash=pytest.Stash(), funcargs={"tmp_path": tmp_path})
+    item.stash[conftest._HOST_WATCH] = (types.SimpleNamespace(max_s=0.0), 0.0, time.monotonic() - 60.0)
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: 10.0)  # 8 % of two vCPUs over the minute
+    why = conftest.no_verdict(item, late)  # type: ignore[arg-type]
+    assert why is not None and "the start interlock refused for the device's timing" in why
+    assert conftest.no_verdict(item, node) is None  # type: ignore[arg-type]
+    assert conftest.no_verdict(item, AssertionError("wrong tip")) is None  # type: ignore[arg-type]
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: 0.0)  # no steal: the refusal is a failure
+    assert conftest.no_verdict(item, late) is None  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize(("steal_s", "burst_s", "line", "verdict"), [
     (10.0, 0.0, "state INSERTING -> FAULT [OVERRUN_STREAK] (10 control periods in a row ended late)", False),
     (0.0, 0.06, "state ARMED -> FAULT [CAN_TIMEOUT] (no PDO 0x181 for 10 periods)", False),  # a burst

@@ -25,7 +25,7 @@ from bench.stack import (
 )
 from monitor.operator import Operator
 from protocol.messages import CommandKind, DeviceState, DeviceStatus
-from tests.conftest import READY_WAIT_S, demo_passed, unless_stolen
+from tests.conftest import READY_WAIT_S, accepted, demo_passed, unless_stolen
 
 #: At most this share of periods may end late in an insertion (measured: bench.loop_phases).
 MAX_LATE_SHARE = 0.01
@@ -98,10 +98,10 @@ def _insert_50_mm(session: zenoh.Session, endpoint: str, out: Path) -> _Insertio
         op = Operator(session, issuer=STATION_ID)
         try:
             assert op.wait_for_device("r1", timeout_s=20)
-            assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+            assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
             wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 10, "ARMED")
             start = states.last
-            assert op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.05, wait_ready_s=READY_WAIT_S).ok
+            assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.05, wait_ready_s=READY_WAIT_S))
             wait_for(lambda: states.last.state not in (DeviceState.INSERTING, DeviceState.ARMED), 40,
                      "the end of the insertion")
             time.sleep(1.0)  # the timing window refreshes twice a second

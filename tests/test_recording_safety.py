@@ -38,7 +38,7 @@ from monitor.operator import Operator
 from monitor.station import CLOSE_STEP_S, Station
 from protocol import codec
 from protocol.messages import CommandKind, DeviceState, Heading
-from tests.conftest import READY_WAIT_S
+from tests.conftest import READY_WAIT_S, accepted
 
 #: a device's FAULT on a missed deadline while the host stole from a test is no verdict (tests/conftest.py, no_verdict)
 pytestmark = pytest.mark.host_deadlines
@@ -79,7 +79,7 @@ def test_a_full_disk_alarms_holds_the_device_refuses_arm_and_exits_non_zero(tiny
                         "the monitor")
             op = Operator(router, issuer=STATION_ID)
             assert op.wait_for_device("r1", 10)
-            assert op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S).ok
+            assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
             wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 10, "ARMED")
             monitor = procs.procs["monitor"]
             monitor.wait(timeout=120)  # it fills the disk and stops by itself
