@@ -8,7 +8,11 @@ command. Scored from the plant's truth, after the step: the line is the straight
 to the new target. Overshoot: the largest error beyond that line after the step, in percent of the
 step (the loaded tip, as it cuts: the bevel's elastic share included; the tip's error when the step
 comes is too small and too variable to divide by); also the error at rest at the end against the new
-target. Printed per controller over the seeds: p50 and p95. Percentiles: protocol.stats.
+target. And the same overshoot of the tip at rest, the shaft's own way: the loaded tip less the seed's
+elastic share in the bevel's direction (the share measured in that seed's plant as
+``bench.path_bound`` does; the bevel's direction from the plant's rotation), which is where the tip
+would spring back to if the insertion stopped, and the part of the overshoot the steering owns. Printed
+per controller over the seeds: p50 and p95. Percentiles: protocol.stats.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 
 from bench.lockstep import Run, run_once
+from bench.path_bound import elastic_share_mm
 from bench.study import EVALUATION_SEED_BASE
 from protocol.stats import percentile
 from sim.scenario import Scenario, load_scenario
@@ -36,6 +41,22 @@ def overshoot_pct(run: Run, step_m: float) -> float:
         return math.nan
     beyond = max(t["x_mm"][i] - t["ref_x_mm"][i] for i in after)
     return 100.0 * max(0.0, beyond) / (step_m * 1e3)
+
+
+def rest_overshoot_pct(run: Run, step_m: float, share_mm: float) -> float:
+    """The same for the tip at rest: the loaded tip less ``share_mm`` in the bevel's direction (the
+    plant's rotation ``phi``: the bevel points along (cos phi, sin phi))."""
+    t = run.trace
+    after = [i for i, r in enumerate(t["ref_x_mm"]) if r > 0.0]
+    if not after:
+        return math.nan
+    beyond = max(t["x_mm"][i] - share_mm * math.cos(t["phi_rad"][i]) - t["ref_x_mm"][i] for i in after)
+    return 100.0 * max(0.0, beyond) / (step_m * 1e3)
+
+
+def _share(args: tuple[Scenario, float, int]) -> float:
+    logging.getLogger("device").setLevel(logging.ERROR)
+    return elastic_share_mm(*args)
 
 
 def _task(args: tuple[Scenario, str, float, int, float]) -> Run:
@@ -59,14 +80,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"step of {ns.step_mm} mm at half depth, scenario {scenario.name}, {ns.depth_mm:.0f} mm, "
           f"seeds {seeds[0]}-{seeds[-1]}")
     with ProcessPoolExecutor(max_workers=ns.jobs) as pool:
+        shares = dict(zip(seeds, pool.map(_share, [(scenario, ns.depth_mm / 1e3, s) for s in seeds]), strict=True))
         for controller in ns.controllers.split(","):
             runs = [r for r in pool.map(_task, [(scenario, controller, ns.depth_mm / 1e3, s, ns.step_mm / 1e3)
                                                 for s in seeds]) if not r.faulted]
             over = [v for v in (overshoot_pct(r, ns.step_mm / 1e3) for r in runs) if not math.isnan(v)]
+            shaft = [v for v in (rest_overshoot_pct(r, ns.step_mm / 1e3, shares[r.seed]) for r in runs)
+                     if not math.isnan(v)]
             rest = [r.lateral_mm for r in runs]
-            print(f"  {controller:<6} overshoot p50 {percentile(over, 0.5):.0f} %  p95 {percentile(over, 0.95):.0f} %;"
+            print(f"  {controller:<6} overshoot p50 {percentile(over, 0.5):.0f} %  p95 {percentile(over, 0.95):.0f} %"
+                  f" (of the tip at rest p50 {percentile(shaft, 0.5):.0f} %  p95 {percentile(shaft, 0.95):.0f} %);"
                   f"  error at rest p50 {percentile(rest, 0.5):.3f}  p95 {percentile(rest, 0.95):.3f} mm "
                   f"({len(runs)} runs reached the target)", flush=True)
+    print(f"  the seeds' elastic share at {ns.depth_mm:.0f} mm: {min(shares.values()):.3f}-{max(shares.values()):.3f} "
+          "mm (bench.path_bound)")
     return 0
 
 
