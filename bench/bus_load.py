@@ -23,10 +23,6 @@ from device.errors import ConfigError
 from protocol import can_frames as cf
 
 
-def _bits(groups: tuple[cf.FrameGroup, ...], *, worst_case: bool) -> int:
-    return sum(g.count * cf.frame_bits(g.data_bytes, worst_case=worst_case) for g in groups)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rates-hz", default="100,250,500,1000")
@@ -37,9 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     for g in (*cf.SYNC_ANSWER, *cf.PERIOD_COMMANDS):
         print(f"  {g.count} x {g.what}, {g.data_bytes} B: {cf.frame_bits(g.data_bytes)} / "
               f"{cf.frame_bits(g.data_bytes, worst_case=False)}")
-    answer_bits = cf.frame_bits(8) + _bits(cf.SYNC_ANSWER, worst_case=True)
-    period_bits = _bits(cf.SYNC_ANSWER, worst_case=True) + _bits(cf.PERIOD_COMMANDS, worst_case=True)
-    plain_bits = _bits(cf.SYNC_ANSWER, worst_case=False) + _bits(cf.PERIOD_COMMANDS, worst_case=False)
+    answer_bits = cf.frame_bits(8) + cf.group_bits(cf.SYNC_ANSWER)
+    period_bits = cf.group_bits(cf.SYNC_ANSWER) + cf.group_bits(cf.PERIOD_COMMANDS)
+    plain_bits = cf.group_bits(cf.SYNC_ANSWER, worst_case=False) + cf.group_bits(cf.PERIOD_COMMANDS, worst_case=False)
     print(f"  the SYNC's answer after one blocking frame: {answer_bits} bits; the busiest period: {period_bits} "
           f"bits ({plain_bits} without stuffing)")
     print(f"PDO window: can.pdo_deadline_fraction {fraction:g} of the period")

@@ -419,8 +419,13 @@ SYNC_ANSWER = (
 PERIOD_COMMANDS = (
     FrameGroup("drive RPDO1", 8, len(DRIVE_NODES)),
     FrameGroup("drive RPDO2 (a change of mode)", 8, len(DRIVE_NODES)),
-    FrameGroup("heartbeats", 1, 2 + len(DRIVE_NODES)),
+    FrameGroup("heartbeats", 1, len((MASTER_NODE, *DRIVE_NODES, FT_NODE))),
 )
+
+
+def group_bits(groups: tuple[FrameGroup, ...], *, worst_case: bool = True) -> int:
+    """Bits on the wire of every frame in ``groups`` (:func:`frame_bits`)."""
+    return sum(g.count * frame_bits(g.data_bytes, worst_case=worst_case) for g in groups)
 
 
 @dataclass(frozen=True, slots=True)
@@ -442,12 +447,8 @@ def bus_time(bitrate: int) -> BusTime:
     """
     if bitrate <= 0:
         raise CanFrameError(f"bit rate {bitrate} bit/s: must be positive")
-
-    def bits(groups: tuple[FrameGroup, ...]) -> int:
-        return sum(g.count * frame_bits(g.data_bytes) for g in groups)
-
-    answer = bits(SYNC_ANSWER)
-    return BusTime(bitrate, (frame_bits(8) + answer) / bitrate, (answer + bits(PERIOD_COMMANDS)) / bitrate)
+    answer = group_bits(SYNC_ANSWER)
+    return BusTime(bitrate, (frame_bits(8) + answer) / bitrate, (answer + group_bits(PERIOD_COMMANDS)) / bitrate)
 
 
 # --- unit conversion -----------------------------------------------------------------------------

@@ -75,6 +75,8 @@ def accepted(result: CommandResult) -> bool:
         raise NotReadyTimeout(f"still refused after {READY_WAIT_S:g} s: {result.describe()}",
                               timing=any(t in detail for t in TIMING_REFUSALS))
     return result.ok
+
+
 #: A hung (SIGSTOPped) station: the router drops it on PIN's lease (0.75 s; measured p50 0.63 s by
 #: `bench.fault_injection`, 0.75 s under host load, and CI once took 2.07 s to the device's HOLD).
 #: Zenoh's default lease (10 s) would take far longer: the tests bound the mechanism, not the figure.
