@@ -79,14 +79,24 @@ class _Insertion:
         """More late periods or incomplete CAN cycles than MAX_LATE_SHARE of the periods."""
         return max(self.late, self.missed) > MAX_LATE_SHARE * self.periods
 
+    @property
+    def over_the_budget(self) -> bool:
+        """The published timing window's p99 over issue 10's budget: the work over half the period, or
+        SYNC to the last PDO over the PDO window (can.pdo_deadline_fraction, 0.6). A p99 is a deadline
+        too: CI once had 7 late periods of 858 in the window, within the bound, and SYNC to the last
+        PDO at 6.2 ms of the 6 ms window while the host stole 27-54 % from the tests around it."""
+        t, period_s = self.end.timing, SIM_STACK_PERIOD_MS / 1e3
+        return t is not None and (t.work_s > 0.5 * period_s or t.sync_to_pdos_s >= 0.6 * period_s)
+
     def kept_its_periods(self) -> bool:
-        return self.end.state is DeviceState.TARGET_REACHED and not self.over_the_bound
+        return self.end.state is DeviceState.TARGET_REACHED and not self.over_the_bound and not self.over_the_budget
 
     def missed_deadlines(self) -> bool:
-        """Late periods or incomplete CAN cycles over the bound, or a watchdog's FAULT on a deadline."""
+        """Late periods or incomplete CAN cycles over the bound, the timing's p99 over the budget, or a
+        watchdog's FAULT on a deadline."""
         if self.end.state is DeviceState.FAULT:
             return is_deadline_fault(self.end.reason_code.value, self.end.reason)
-        return self.over_the_bound
+        return self.over_the_bound or self.over_the_budget
 
 
 def _insert_50_mm(session: zenoh.Session, endpoint: str, out: Path) -> _Insertion:
