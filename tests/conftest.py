@@ -55,6 +55,12 @@ READY_WAIT_S = 10.0
 TIMING_REFUSALS = ("control periods ended late", "CAN cycle was incomplete", "CAN cycles were incomplete")
 
 
+def timing_refusal(not_ready: str | None) -> bool:
+    """Whether the start interlock's objection (an ack's detail, ``DeviceStatus.not_ready``) is to the
+    device's own timing (:data:`TIMING_REFUSALS`), which a host that held the VM causes."""
+    return bool(not_ready) and any(t in not_ready for t in TIMING_REFUSALS)  # type: ignore[operator]
+
+
 class NotReadyTimeout(TimeoutError):
     """The start interlock still refused a command when the wait ran out; ``timing``: for the
     device's periods or CAN cycles (a host that held the VM does that), not for its tracker or nodes."""
@@ -71,9 +77,8 @@ def accepted(result: CommandResult) -> bool:
     :func:`no_verdict` as one when the refusal was for the device's timing, where an AssertionError
     would fail at once (a CI run at 48 % steal failed so on an arm the interlock refused for 10 s)."""
     if result.not_ready:
-        detail = result.ack.detail if result.ack is not None else ""
         raise NotReadyTimeout(f"still refused after {READY_WAIT_S:g} s: {result.describe()}",
-                              timing=any(t in detail for t in TIMING_REFUSALS))
+                              timing=timing_refusal(result.ack.detail if result.ack is not None else None))
     return result.ok
 
 

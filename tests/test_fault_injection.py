@@ -43,12 +43,14 @@ from tests.conftest import (
     HOLD_AFTER_STATION_GONE_MS,
     HUNG_STATION_DROPPED_S,
     READY_WAIT_S,
+    NotReadyTimeout,
     Procs,
     Stack,
     accepted,
     command,
     free_port,
     start_stack,
+    timing_refusal,
     wait_for,
 )
 
@@ -159,6 +161,7 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         states.close()
 
 
+@pytest.mark.host_deadlines  # the interlock's timing part under steal is no verdict on its imaging part
 def test_a_silent_tracker_refuses_the_start_until_its_fixes_are_fused(procs: Procs, router: tuple[zenoh.Session, str],
                                                                       tmp_path: Path) -> None:
     """The interlock's imaging part across the real processes. With the sim's tracker off the device still
@@ -216,8 +219,12 @@ def test_a_silent_tracker_refuses_the_start_until_its_fixes_are_fused(procs: Pro
         imager.start()
         armed = op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S)
         assert accepted(armed), armed.describe()
-        wait_for(lambda: states.last.state is DeviceState.ARMED and states.last.not_ready is None, 5,
-                 "ARMED, and the state key saying the device is ready")
+        try:
+            wait_for(lambda: states.last.state is DeviceState.ARMED and states.last.not_ready is None, 5,
+                     "ARMED, and the state key saying the device is ready")
+        except TimeoutError as exc:  # CI at 7 % steal: ARMED, and the state key objecting to 20 % late periods
+            why = states.last.not_ready
+            raise NotReadyTimeout(f"{exc}; the state key: {why}", timing=timing_refusal(why)) from exc
         assert not any(s.state is DeviceState.FAULT for _t, s in states.samples)
     finally:
         stop.set()

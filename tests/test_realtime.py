@@ -932,6 +932,8 @@ def test_a_start_the_interlock_still_refuses_when_the_wait_ends_is_a_wait_that_t
     with pytest.raises(conftest.NotReadyTimeout) as e:
         conftest.accepted(result(False, f"arm refused: {NOT_READY}: no heartbeat from F/T sensor"))
     assert not e.value.timing  # a silent node is no verdict on the host
+    assert conftest.timing_refusal("9 of the last 100 CAN cycles were incomplete (at most 5% may)")
+    assert not conftest.timing_refusal(None) and not conftest.timing_refusal("no tracker fix fused in the last 0.5 s")
     # unless_stolen raises the last attempt's error again, with the attempts named and what it carries
     monkeypatch.setattr(conftest, "host_steal_s", lambda: 0.0)  # a quiet host: one attempt
     with pytest.raises(conftest.NotReadyTimeout, match=r"\(attempts: raised") as e:
