@@ -6,6 +6,7 @@ process a test starts is stopped (SIGINT, then kill) when the test ends, whateve
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import threading
@@ -180,6 +181,24 @@ def _wait_for_a_quiet_host(max_wait_s: float) -> None:
         time.sleep(1.0)
         if steal_share(host_steal_s() - steal0, time.monotonic() - t0) <= STEAL_RETRY_SHARE:
             return
+
+
+@contextlib.contextmanager
+def no_verdict_if_stolen(what: str) -> Iterator[None]:
+    """Around a stack's start (a fixture's arm and insert, before the test's own verdict): a
+    :class:`NotReadyTimeout` for the device's timing while the host stole from it (:attr:`Attempt.stolen`)
+    is an expected failure naming both, never a pass; anything else goes through. A CI run at 9 %
+    steal had the interlock refuse a CAN-fault test's arm for 10 s with 66 of 100 periods late."""
+    with _StealBursts() as bursts:
+        steal0, t0 = host_steal_s(), time.monotonic()
+        try:
+            yield
+        except NotReadyTimeout as exc:
+            share = steal_share(host_steal_s() - steal0, time.monotonic() - t0)
+            if exc.timing and Attempt(None, share, steal_burst_s=bursts.max_s).stolen:
+                pytest.xfail(f"no verdict: {what}: {exc}, while the host stole {share:.1%} of the vCPUs, at most "
+                             f"{bursts.max_s * 1e3:.0f} ms in {STEAL_BURST_WINDOW_S:g} s (tests/conftest.py)")
+            raise
 
 
 def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool],

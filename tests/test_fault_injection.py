@@ -28,6 +28,7 @@ from monitor.operator import Operator
 from protocol import can_frames as cf
 from protocol import codec, keys
 from protocol.messages import (
+    NOT_READY,
     CommandKind,
     DeviceState,
     DeviceStatus,
@@ -49,6 +50,7 @@ from tests.conftest import (
     accepted,
     command,
     free_port,
+    no_verdict_if_stolen,
     start_stack,
     timing_refusal,
     wait_for,
@@ -60,9 +62,10 @@ def inserting(stack: Stack) -> Iterator[tuple[Stack, States, Operator]]:
     states = States(stack.session)
     op = Operator(stack.session, issuer=STATION_ID)
     assert op.wait_for_device("r1", 10)
-    assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
-    wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
-    assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S))
+    with no_verdict_if_stolen("the stack did not start inserting"):
+        assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
+        wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
+        assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S))
     wait_for(lambda: states.last.depth_m > 0.008, 10, "insertion under way")
     yield stack, states, op
     op.close()
@@ -102,7 +105,8 @@ def test_can_faults_stop_within_their_watchdogs_periods(inserting, node: int, fa
         analyser.close()
 
 
-def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: Stack) -> None:
+@pytest.mark.host_deadlines  # its verdict is the interlock's node part: a deadline FAULT under steal is none
+def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: Stack, tmp_path: Path) -> None:
     """The interlock across the real processes: with the F/T sensor silent while the drives are off, an
     arm is refused with the reason, and the device stays IDLE (before, it armed, powered the drives and
     latched a FAULT at once, for a reset). Once the bus is whole for the interlock's window, it arms. The
@@ -119,7 +123,9 @@ def test_a_bus_short_of_a_node_refuses_the_arm_and_the_device_stays_idle(stack: 
         refused = op.send("r1", CommandKind.ARM)
         assert refused.ack is not None and not refused.ack.accepted, refused.describe()
         assert refused.ack.state is DeviceState.IDLE
-        assert "arm refused: the device is not ready: the last CAN cycle was incomplete" in refused.ack.detail
+        # the node's cause is named; under steal the loop's late periods may come first (CI: 53 of 100)
+        assert refused.ack.detail.startswith(f"arm refused: {NOT_READY}: "), refused.describe()
+        assert "the last CAN cycle was incomplete" in refused.ack.detail, refused.describe()
         time.sleep(0.6)  # the state key's readiness is refreshed twice a second
         assert states.last.state is DeviceState.IDLE and not any(
             s.state in (DeviceState.ARMING, DeviceState.FAULT) for _t, s in states.samples)
@@ -188,6 +194,9 @@ def test_a_silent_tracker_refuses_the_start_until_its_fixes_are_fused(procs: Pro
         while refused.not_ready and "tracker" not in refused.ack.detail and time.monotonic() < deadline:  # type: ignore[union-attr]
             time.sleep(0.2)  # a steal burst made the loop's timing the first objection
             refused = op.send("r1", CommandKind.ARM)
+        if refused.not_ready and timing_refusal(refused.ack.detail) and "tracker" not in refused.ack.detail:  # type: ignore[union-attr]
+            raise NotReadyTimeout(f"the interlock's timing objection outlasted the wait: {refused.describe()}",
+                                  timing=True)  # CI at 9 % steal: 42 of 100 periods late for 10 s
         assert refused.ack is not None and refused.ack.detail == f"arm refused: {silent}", refused.describe()
         assert refused.ack.state is DeviceState.IDLE
         wait_for(lambda: bool(states.samples) and states.last.not_ready == silent.split(": ", 1)[1], 2,

@@ -941,6 +941,23 @@ def test_a_start_the_interlock_still_refuses_when_the_wait_ends_is_a_wait_that_t
     assert e.value.timing
 
 
+def test_a_stack_start_refused_for_its_timing_is_no_verdict_only_while_stolen_from(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    late = conftest.NotReadyTimeout("still refused after 10 s: ... control periods ended late", timing=True)
+    clock = iter(range(0, 10**6, 5))  # 5 s of steal per call: the host stole everything
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: float(next(clock)))
+    with pytest.raises(pytest.xfail.Exception, match="no verdict: the start: still refused"):
+        with conftest.no_verdict_if_stolen("the start"):
+            raise late
+    with pytest.raises(conftest.NotReadyTimeout):  # a silent node: no verdict on the host
+        with conftest.no_verdict_if_stolen("the start"):
+            raise conftest.NotReadyTimeout("no heartbeat from F/T sensor", timing=False)
+    monkeypatch.setattr(conftest, "host_steal_s", lambda: 0.0)  # a quiet host: the refusal fails the test
+    with pytest.raises(conftest.NotReadyTimeout):
+        with conftest.no_verdict_if_stolen("the start"):
+            raise late
+
+
 def test_a_host_deadlines_test_refused_for_its_timing_while_stolen_from_has_no_verdict(
         monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     late = conftest.NotReadyTimeout("still refused after 10 s: ... control periods ended late", timing=True)
