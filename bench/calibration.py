@@ -20,22 +20,33 @@ import sys
 
 from bench.lockstep import run_once
 from device.config import load_config
-from sim.scenario import load_scenario
+from sim.scenario import Scenario, load_scenario
 
 #: physics.md: bevel force (N) -> tip deflection range at 100 mm (mm)
 PUBLISHED_MM = {0.1: (2.0, 2.6), 0.3: (6.0, 7.8)}
 
 
+def straight_insertion_mm(scenario: Scenario, depth_m: float, seed: int = 1) -> tuple[float, float]:
+    """(while cutting at the depth, at rest after it): the tip's distance from the line for one straight
+    insertion to ``depth_m`` in ``scenario``'s plant drawn for ``seed``, the bevel held at angle 0, no
+    entry offset, the depth loop alone and the lateral safety limit lifted (the bevel bends the needle
+    its way)."""
+    straight = scenario.model_copy(update={
+        "tip": scenario.tip.model_copy(update={"bevel_angle_deg": 0.0}),
+        "template": scenario.template.model_copy(update={"offset_mm": 0.0}),
+    })
+    run = run_once(straight, "open-loop", depth_m, seed, load_config(None, {"safety.max_lateral_m": 0.03}))
+    if run.faulted or not run.cut_path_mm:
+        raise RuntimeError(f"seed {seed}: the straight insertion did not reach {depth_m * 1e3:.0f} mm: {run.reason}")
+    return run.cut_path_mm[-1], run.lateral_mm
+
+
 def deflection_mm(bevel_force_n: float, depth_m: float = 0.1, overrides: dict[str, object] | None = None
                   ) -> tuple[float, float]:
     """(while cutting at the depth, at rest after it) for one straight insertion with the bevel at 0."""
-    scenario = load_scenario(None, {"tip.bevel_force_n": bevel_force_n, "tip.bevel_angle_deg": 0.0,
-                                    "template.offset_mm": 0.0, "randomize.enabled": False, **(overrides or {})})
-    config = load_config(None, {"safety.max_lateral_m": 0.03})
-    run = run_once(scenario, "open-loop", depth_m, 1, config)
-    if run.faulted:
-        raise RuntimeError(f"the calibration insertion did not reach {depth_m * 1e3:.0f} mm: {run.reason}")
-    return run.cut_path_mm[-1], run.lateral_mm
+    scenario = load_scenario(None, {"tip.bevel_force_n": bevel_force_n, "randomize.enabled": False,
+                                    **(overrides or {})})
+    return straight_insertion_mm(scenario, depth_m)
 
 
 def main(argv: list[str] | None = None) -> int:

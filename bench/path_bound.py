@@ -33,28 +33,22 @@ import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 
+from bench.calibration import straight_insertion_mm
 from bench.lockstep import Run, run_once
 from bench.study import EVALUATION_SEED_BASE
-from device.config import load_config
 from protocol.stats import percentile
 from sim.scenario import Scenario, load_scenario
 
 
 def elastic_share_mm(scenario: Scenario, depth_m: float, seed: int) -> float:
     """The loaded tip's distance from the line minus the same at rest, for a straight insertion to
-    ``depth_m`` in ``scenario``'s plant drawn for ``seed`` (the bevel held at one angle)."""
-    straight = scenario.model_copy(update={
-        "tip": scenario.tip.model_copy(update={"bevel_angle_deg": 0.0}),
-        "template": scenario.template.model_copy(update={"offset_mm": 0.0}),
-    })
-    config = load_config(None, {"safety.max_lateral_m": 0.03})  # let the bevel bend the needle its way
-    run = run_once(straight, "open-loop", depth_m, seed, config)
-    if run.faulted or not run.cut_path_mm:
-        raise RuntimeError(f"seed {seed}: the straight insertion did not reach {depth_m * 1e3:.0f} mm: {run.reason}")
-    return run.cut_path_mm[-1] - run.lateral_mm
+    ``depth_m`` in ``scenario``'s plant drawn for ``seed`` (``bench.calibration.straight_insertion_mm``)."""
+    cutting, rest = straight_insertion_mm(scenario, depth_m, seed)
+    return cutting - rest
 
 
-def _share(args: tuple[Scenario, float, int]) -> float:
+def share_task(args: tuple[Scenario, float, int]) -> float:
+    """:func:`elastic_share_mm` in a worker process (the device's logging quiet)."""
     logging.getLogger("device").setLevel(logging.ERROR)
     return elastic_share_mm(*args)
 
@@ -78,8 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = list(range(ns.seed_base, ns.seed_base + ns.seeds))
     controllers = ns.controllers.split(",")
     with ProcessPoolExecutor(max_workers=ns.jobs) as pool:
-        mid = list(pool.map(_share, [(scenario, depth_m / 2, s) for s in seeds]))
-        end = list(pool.map(_share, [(scenario, depth_m, s) for s in seeds]))
+        mid = list(pool.map(share_task, [(scenario, depth_m / 2, s) for s in seeds]))
+        end = list(pool.map(share_task, [(scenario, depth_m, s) for s in seeds]))
         runs = {c: list(pool.map(_insert, [(scenario, c, depth_m, s) for s in seeds])) for c in controllers}
     bound = [min(a, b) for a, b in zip(mid, end, strict=True)]
 

@@ -25,7 +25,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 
 from bench.lockstep import Run, run_once
-from bench.path_bound import elastic_share_mm
+from bench.path_bound import share_task
 from bench.study import EVALUATION_SEED_BASE
 from protocol.stats import percentile
 from sim.scenario import Scenario, load_scenario
@@ -33,18 +33,9 @@ from sim.scenario import Scenario, load_scenario
 _TRACE_EVERY = 5
 
 
-def overshoot_pct(run: Run, step_m: float) -> float:
-    """The largest error beyond the new line after the step, in % of the step."""
-    t = run.trace
-    after = [i for i, r in enumerate(t["ref_x_mm"]) if r > 0.0]
-    if not after:
-        return math.nan
-    beyond = max(t["x_mm"][i] - t["ref_x_mm"][i] for i in after)
-    return 100.0 * max(0.0, beyond) / (step_m * 1e3)
-
-
-def rest_overshoot_pct(run: Run, step_m: float, share_mm: float) -> float:
-    """The same for the tip at rest: the loaded tip less ``share_mm`` in the bevel's direction (the
+def overshoot_pct(run: Run, step_m: float, share_mm: float = 0.0) -> float:
+    """The largest error beyond the new line after the step, in % of the step: of the loaded tip, or,
+    with ``share_mm``, of the tip at rest (the loaded tip less that share in the bevel's direction, the
     plant's rotation ``phi``: the bevel points along (cos phi, sin phi))."""
     t = run.trace
     after = [i for i, r in enumerate(t["ref_x_mm"]) if r > 0.0]
@@ -52,11 +43,6 @@ def rest_overshoot_pct(run: Run, step_m: float, share_mm: float) -> float:
         return math.nan
     beyond = max(t["x_mm"][i] - share_mm * math.cos(t["phi_rad"][i]) - t["ref_x_mm"][i] for i in after)
     return 100.0 * max(0.0, beyond) / (step_m * 1e3)
-
-
-def _share(args: tuple[Scenario, float, int]) -> float:
-    logging.getLogger("device").setLevel(logging.ERROR)
-    return elastic_share_mm(*args)
 
 
 def _task(args: tuple[Scenario, str, float, int, float]) -> Run:
@@ -80,12 +66,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"step of {ns.step_mm} mm at half depth, scenario {scenario.name}, {ns.depth_mm:.0f} mm, "
           f"seeds {seeds[0]}-{seeds[-1]}")
     with ProcessPoolExecutor(max_workers=ns.jobs) as pool:
-        shares = dict(zip(seeds, pool.map(_share, [(scenario, ns.depth_mm / 1e3, s) for s in seeds]), strict=True))
+        shares = dict(zip(seeds, pool.map(share_task, [(scenario, ns.depth_mm / 1e3, s) for s in seeds]), strict=True))
         for controller in ns.controllers.split(","):
             runs = [r for r in pool.map(_task, [(scenario, controller, ns.depth_mm / 1e3, s, ns.step_mm / 1e3)
                                                 for s in seeds]) if not r.faulted]
             over = [v for v in (overshoot_pct(r, ns.step_mm / 1e3) for r in runs) if not math.isnan(v)]
-            shaft = [v for v in (rest_overshoot_pct(r, ns.step_mm / 1e3, shares[r.seed]) for r in runs)
+            shaft = [v for v in (overshoot_pct(r, ns.step_mm / 1e3, shares[r.seed]) for r in runs)
                      if not math.isnan(v)]
             rest = [r.lateral_mm for r in runs]
             print(f"  {controller:<6} overshoot p50 {percentile(over, 0.5):.0f} %  p95 {percentile(over, 0.95):.0f} %"
