@@ -33,11 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     for g in (*cf.SYNC_ANSWER, *cf.PERIOD_COMMANDS):
         print(f"  {g.count} x {g.what}, {g.data_bytes} B: {cf.frame_bits(g.data_bytes)} / "
               f"{cf.frame_bits(g.data_bytes, worst_case=False)}")
-    answer_bits = cf.frame_bits(8) + cf.group_bits(cf.SYNC_ANSWER)
-    period_bits = cf.group_bits(cf.SYNC_ANSWER) + cf.group_bits(cf.PERIOD_COMMANDS)
+    bits = cf.bus_time(1_000_000)  # the bit counts are the same at any rate
     plain_bits = cf.group_bits(cf.SYNC_ANSWER, worst_case=False) + cf.group_bits(cf.PERIOD_COMMANDS, worst_case=False)
-    print(f"  the SYNC's answer after one blocking frame: {answer_bits} bits; the busiest period: {period_bits} "
-          f"bits ({plain_bits} without stuffing)")
+    print(f"  the SYNC's answer after one blocking frame: {bits.sync_answer_bits} bits; the busiest period: "
+          f"{bits.period_bits} bits ({plain_bits} without stuffing)")
     print(f"PDO window: can.pdo_deadline_fraction {fraction:g} of the period")
     print("  bit/s     rate  period   answer / window      period's frames / period   device accepts")
     for bitrate in (int(b) for b in ns.bitrates.split(",")):

@@ -435,8 +435,16 @@ class BusTime:
     bitrate: int
     #: the SYNC's answer, after one frame already on the wire when the SYNC was due (a frame is
     #: never preempted: the longest, an 8-byte one, blocks it)
-    sync_answer_s: float
-    period_s: float  # everything of one period at its busiest: the SYNC's answer and the commands
+    sync_answer_bits: int
+    period_bits: int  # everything of one period at its busiest: the SYNC's answer and the commands
+
+    @property
+    def sync_answer_s(self) -> float:
+        return self.sync_answer_bits / self.bitrate
+
+    @property
+    def period_s(self) -> float:
+        return self.period_bits / self.bitrate
 
 
 def bus_time(bitrate: int) -> BusTime:
@@ -448,7 +456,7 @@ def bus_time(bitrate: int) -> BusTime:
     if bitrate <= 0:
         raise CanFrameError(f"bit rate {bitrate} bit/s: must be positive")
     answer = group_bits(SYNC_ANSWER)
-    return BusTime(bitrate, (frame_bits(8) + answer) / bitrate, (answer + group_bits(PERIOD_COMMANDS)) / bitrate)
+    return BusTime(bitrate, frame_bits(8) + answer, answer + group_bits(PERIOD_COMMANDS))
 
 
 # --- unit conversion -----------------------------------------------------------------------------
