@@ -116,10 +116,12 @@ static void accumulate(const double* j, int rows, int ld, int cols, const double
   }
 }
 
+/* the inputs' bounds, v and w: a physical input is its scaled one times these */
+static const double scale[2] = {PIN_V_MAX, PIN_W_MAX};
+
 /* out (rows x columns 0 .. cols-1, column-major) = D[row0 .., 0 .. NX-1] S[:, 0 .. cols-1]: a block of rows of
  * a stage's Jacobian in x, times the sensitivities; column c times scale[c & 1] if scaled */
 static void rows_times_s(const double* d, int row0, int rows, const double* s, int cols, double* out, int scaled) {
-  static const double scale[2] = {PIN_V_MAX, PIN_W_MAX};
   int c, i, j;
   for (c = 0; c < cols; ++c) {
     const double* sc = s + c * NX;
@@ -134,7 +136,6 @@ static void rows_times_s(const double* d, int row0, int rows, const double* s, i
 /* out's columns 2k, 2k+1 (column-major, rows high) = D[row0 .., NX .. NX+1]: the same rows in stage k's
  * inputs; times scale if scaled */
 static void rows_of_inputs(const double* d, int row0, int rows, int k, double* out, int scaled) {
-  static const double scale[2] = {PIN_V_MAX, PIN_W_MAX};
   int c, i;
   for (c = 0; c < 2; ++c)
     for (i = 0; i < rows; ++i) {
@@ -148,7 +149,6 @@ static void rows_of_inputs(const double* d, int row0, int rows, int k, double* o
 static const double zeros[PIN_ZEROS];
 
 int pin_mpc_condense(const double** arg, double** res, casadi_int* iw, double* w, int mem) {
-  static const double scale[2] = {PIN_V_MAX, PIN_W_MAX};
   const double* x0 = arg[0] ? arg[0] : zeros;
   const double* us = arg[1] ? arg[1] : zeros;
   const double* p = arg[2] ? arg[2] : zeros;
