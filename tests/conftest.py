@@ -115,6 +115,16 @@ _STEAL_SAMPLE_S = 0.01  # /proc/stat's steal moves in ticks of 10 ms
 ATTEMPT_RESULT_CHARS = 800
 
 
+def host_stole(share: float, burst_s: float) -> bool:
+    """Whether the host took enough to explain a missed deadline: ``share`` of the vCPUs over a run, or
+    ``burst_s`` (both vCPUs summed) within one ``STEAL_BURST_WINDOW_S``."""
+    return share > STEAL_RETRY_SHARE or burst_s >= STEAL_BURST_S
+
+
+def stolen_text(share: float, burst_s: float) -> str:
+    return f"{share:.1%} steal, at most {burst_s * 1e3:.0f} ms in {STEAL_BURST_WINDOW_S:g} s"
+
+
 @dataclass(frozen=True)
 class Attempt(Generic[T]):
     """One run of :func:`unless_stolen`: its result (None if it raised), what it raised, the share of the
@@ -128,32 +138,53 @@ class Attempt(Generic[T]):
     @property
     def stolen(self) -> bool:
         """Whether the host took enough to explain a missed deadline: over the run, or in one burst."""
-        return self.steal_share > STEAL_RETRY_SHARE or self.steal_burst_s >= STEAL_BURST_S
+        return host_stole(self.steal_share, self.steal_burst_s)
 
     def __str__(self) -> str:
         outcome = f"raised {self.error!r}" if self.error is not None else repr(self.result)
         if len(outcome) > ATTEMPT_RESULT_CHARS:
             outcome = f"{outcome[:ATTEMPT_RESULT_CHARS]}... ({len(outcome)} characters)"
-        return (f"{outcome} at {self.steal_share:.1%} steal, at most {self.steal_burst_s * 1e3:.0f} ms in "
-                f"{STEAL_BURST_WINDOW_S:g} s")
+        return f"{outcome} at {stolen_text(self.steal_share, self.steal_burst_s)}"
 
 
-class _StealBursts:
-    """The most steal (both vCPUs summed) within any ``STEAL_BURST_WINDOW_S`` while it runs, sampled
-    every 10 ms on a thread of its own."""
+class StealWatch:
+    """What the host steals while it runs: the share of the vCPUs since it began (``share``) and the
+    most (both vCPUs summed) within any ``STEAL_BURST_WINDOW_S`` (``burst_s``), sampled every 10 ms on
+    a thread of its own; counted from its making, read live or as they stood when it ended. The one
+    measure of every no-verdict rule here (:func:`unless_stolen`, :func:`no_verdict_if_stolen`,
+    :func:`no_verdict`)."""
 
-    def __init__(self) -> None:
-        self.max_s = 0.0
+    def __init__(self, *, steal0_s: float | None = None, t0: float | None = None) -> None:
+        """``steal0_s``, ``t0``: the host's steal counter and the monotonic clock it counts from (default:
+        now; a unit test passes a watch as if begun earlier)."""
+        self.burst_s = 0.0
+        self._steal0 = host_steal_s() if steal0_s is None else steal0_s
+        self._t0 = time.monotonic() if t0 is None else t0
+        self._share: float | None = None  # frozen at the end
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="steal-bursts", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="steal-watch", daemon=True)
 
-    def __enter__(self) -> _StealBursts:
+    def __enter__(self) -> StealWatch:
         self._thread.start()
         return self
 
     def __exit__(self, *_exc: object) -> None:
+        self._share = self.share
         self._stop.set()
         self._thread.join()
+
+    @property
+    def share(self) -> float:
+        if self._share is not None:
+            return self._share
+        return steal_share(host_steal_s() - self._steal0, time.monotonic() - self._t0)
+
+    @property
+    def stolen(self) -> bool:
+        return host_stole(self.share, self.burst_s)
+
+    def __str__(self) -> str:
+        return stolen_text(self.share, self.burst_s)
 
     def _run(self) -> None:
         window: deque[tuple[float, float]] = deque()
@@ -162,7 +193,7 @@ class _StealBursts:
             window.append((now, steal))
             while now - window[0][0] > STEAL_BURST_WINDOW_S:
                 window.popleft()
-            self.max_s = max(self.max_s, steal - window[0][1])
+            self.burst_s = max(self.burst_s, steal - window[0][1])
             if self._stop.wait(_STEAL_SAMPLE_S):
                 return
 
@@ -189,15 +220,12 @@ def no_verdict_if_stolen(what: str) -> Iterator[None]:
     :class:`NotReadyTimeout` for the device's timing while the host stole from it (:attr:`Attempt.stolen`)
     is an expected failure naming both, never a pass; anything else goes through. A CI run at 9 %
     steal had the interlock refuse a CAN-fault test's arm for 10 s with 66 of 100 periods late."""
-    with _StealBursts() as bursts:
-        steal0, t0 = host_steal_s(), time.monotonic()
+    with StealWatch() as watch:
         try:
             yield
         except NotReadyTimeout as exc:
-            share = steal_share(host_steal_s() - steal0, time.monotonic() - t0)
-            if exc.timing and Attempt(None, share, steal_burst_s=bursts.max_s).stolen:
-                pytest.xfail(f"no verdict: {what}: {exc}, while the host stole {share:.1%} of the vCPUs, at most "
-                             f"{bursts.max_s * 1e3:.0f} ms in {STEAL_BURST_WINDOW_S:g} s (tests/conftest.py)")
+            if exc.timing and watch.stolen:
+                pytest.xfail(f"no verdict: {what}: {exc}, while the host stole: {watch} (tests/conftest.py)")
             raise
 
 
@@ -216,15 +244,14 @@ def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool],
     for k in range(STEAL_ATTEMPTS):
         if k > 0:
             _wait_for_a_quiet_host(QUIET_WAIT_S)
-        steal0, t0 = host_steal_s(), time.monotonic()
         result: T | None = None
         error: AssertionError | TimeoutError | None = None
-        with _StealBursts() as bursts:
+        with StealWatch() as watch:
             try:
                 result = run(k)
             except (AssertionError, TimeoutError) as exc:
                 error = exc
-        attempt = Attempt(result, steal_share(host_steal_s() - steal0, time.monotonic() - t0), error, bursts.max_s)
+        attempt = Attempt(result, watch.share, error, watch.burst_s)
         attempts.append(attempt)
         passed = error is None and ok(result)  # type: ignore[arg-type]
         deadline = isinstance(error, TimeoutError) or (error is None and missed_a_deadline(result))  # type: ignore[arg-type]
@@ -239,7 +266,7 @@ def unless_stolen(run: Callable[[int], T], ok: Callable[[T], bool],
                  f"that missed a deadline: {'; '.join(map(str, attempts))}")
 
 
-_HOST_WATCH = pytest.StashKey[tuple[_StealBursts, float, float]]()
+_HOST_WATCH = pytest.StashKey[StealWatch]()
 
 
 @pytest.fixture(autouse=True)
@@ -248,8 +275,8 @@ def _host_watch(request: pytest.FixtureRequest) -> Iterator[None]:
     if request.node.get_closest_marker("host_deadlines") is None:
         yield
         return
-    with _StealBursts() as bursts:
-        request.node.stash[_HOST_WATCH] = (bursts, host_steal_s(), time.monotonic())
+    with StealWatch() as watch:
+        request.node.stash[_HOST_WATCH] = watch
         yield
 
 
@@ -269,12 +296,9 @@ def no_verdict(item: pytest.Item, error: BaseException | None = None) -> str | N
     tmp = getattr(item, "funcargs", {}).get("tmp_path")
     if watch is None or not isinstance(tmp, Path):
         return None
-    bursts, steal0, t0 = watch
-    share = steal_share(host_steal_s() - steal0, time.monotonic() - t0)
-    if not Attempt(None, share, steal_burst_s=bursts.max_s).stolen:
+    if not watch.stolen:
         return None
-    stolen = (f"while the host stole {share:.1%} of the vCPUs, at most {bursts.max_s * 1e3:.0f} ms in "
-              f"{STEAL_BURST_WINDOW_S:g} s (tests/conftest.py, no_verdict)")
+    stolen = f"while the host stole: {watch} (tests/conftest.py, no_verdict)"
     for log in sorted(tmp.rglob("device*.log")):
         safe = deadline_fault_in(log)
         if safe is not None:

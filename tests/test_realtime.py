@@ -963,7 +963,7 @@ def test_a_host_deadlines_test_refused_for_its_timing_while_stolen_from_has_no_v
     late = conftest.NotReadyTimeout("still refused after 10 s: ... control periods ended late", timing=True)
     node = conftest.NotReadyTimeout("still refused after 10 s: ... no heartbeat from F/T sensor", timing=False)
     item = types.SimpleNamespace(stash=pytest.Stash(), funcargs={"tmp_path": tmp_path})
-    item.stash[conftest._HOST_WATCH] = (types.SimpleNamespace(max_s=0.0), 0.0, time.monotonic() - 60.0)
+    item.stash[conftest._HOST_WATCH] = conftest.StealWatch(steal0_s=0.0, t0=time.monotonic() - 60.0)
     monkeypatch.setattr(conftest, "host_steal_s", lambda: 10.0)  # 8 % of two vCPUs over the minute
     why = conftest.no_verdict(item, late)  # type: ignore[arg-type]
     assert why is not None and "the start interlock refused for the device's timing" in why
@@ -990,7 +990,8 @@ def test_a_host_deadlines_test_has_no_verdict_only_when_a_device_faulted_on_a_de
         "2026-12-25 02:46:27,000 WARNING device.supervisor: state FAULT -> FAULT [OVERRUN_STREAK] (late)\n")
     monkeypatch.setattr(conftest, "host_steal_s", lambda: steal_s)
     item = types.SimpleNamespace(stash=pytest.Stash(), funcargs={"tmp_path": tmp_path})
-    item.stash[conftest._HOST_WATCH] = (types.SimpleNamespace(max_s=burst_s), 0.0, time.monotonic() - 60.0)
+    item.stash[conftest._HOST_WATCH] = watch = conftest.StealWatch(steal0_s=0.0, t0=time.monotonic() - 60.0)
+    watch.burst_s = burst_s
     why = conftest.no_verdict(item)  # type: ignore[arg-type]
     assert (why is None) == verdict, why
     if why is not None:
