@@ -400,27 +400,38 @@ def frame_bits(data_bytes: int, *, worst_case: bool = True) -> int:
 
 @dataclass(frozen=True, slots=True)
 class FrameGroup:
-    """Frames of one kind in a period: ``count`` frames of ``data_bytes`` each."""
+    """Frames of one kind in a period: one of ``data_bytes`` for each COB-ID in ``cob_ids``."""
 
     what: str
     data_bytes: int
-    count: int
+    cob_ids: tuple[int, ...]
+
+    @property
+    def count(self) -> int:
+        return len(self.cob_ids)
 
 
 #: A SYNC and every TPDO the master waits for after it, the burst that must be on the bus before
 #: the master's PDO deadline (device.canbus: two per drive, two of the F/T sensor)
 SYNC_ANSWER = (
-    FrameGroup("SYNC", 1, 1),
-    FrameGroup("drive TPDO1 and TPDO2", 8, 2 * len(DRIVE_NODES)),
-    FrameGroup("F/T TPDO1 and TPDO2", 8, 2),
+    FrameGroup("SYNC", 1, (SYNC_ID,)),
+    FrameGroup("drive TPDO1 and TPDO2", 8, tuple(f(n) for n in DRIVE_NODES for f in (tpdo1_id, tpdo2_id))),
+    FrameGroup("F/T TPDO1 and TPDO2", 8, (tpdo1_id(FT_NODE), tpdo2_id(FT_NODE))),
 )
 #: The rest of a period at its busiest: both drives' RPDO1 (every period), their RPDO2 (on a change of
 #: mode), and the heartbeats of the master and the three nodes falling into the same period
 PERIOD_COMMANDS = (
-    FrameGroup("drive RPDO1", 8, len(DRIVE_NODES)),
-    FrameGroup("drive RPDO2 (a change of mode)", 8, len(DRIVE_NODES)),
-    FrameGroup("heartbeats", 1, len((MASTER_NODE, *DRIVE_NODES, FT_NODE))),
+    FrameGroup("drive RPDO1", 8, tuple(rpdo1_id(n) for n in DRIVE_NODES)),
+    FrameGroup("drive RPDO2 (a change of mode)", 8, tuple(rpdo2_id(n) for n in DRIVE_NODES)),
+    FrameGroup("heartbeats", 1, tuple(heartbeat_id(n) for n in (MASTER_NODE, *DRIVE_NODES, FT_NODE))),
 )
+_GROUP_OF = {cob: g for g in (*SYNC_ANSWER, *PERIOD_COMMANDS) for cob in g.cob_ids}
+
+
+def frame_group(cob_id: int) -> FrameGroup | None:
+    """The group of the bus budget (SYNC_ANSWER, PERIOD_COMMANDS) a frame with ``cob_id`` belongs to;
+    None: the budget has no room for it in a period."""
+    return _GROUP_OF.get(cob_id)
 
 
 def group_bits(groups: tuple[FrameGroup, ...], *, worst_case: bool = True) -> int:

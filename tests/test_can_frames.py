@@ -109,3 +109,18 @@ def test_frame_bits_are_iso_11898s_with_worst_case_stuffing() -> None:
     assert cf.bus_time(250_000).period_s == pytest.approx(4 * t.period_s)
     with pytest.raises(CanFrameError, match="must be positive"):
         cf.bus_time(0)
+
+
+def test_each_frame_of_a_period_has_one_group_of_the_bus_budget_and_any_other_has_none() -> None:
+    groups = (*cf.SYNC_ANSWER, *cf.PERIOD_COMMANDS)
+    ids = [cob for g in groups for cob in g.cob_ids]
+    assert len(ids) == len(set(ids))  # no COB-ID counted twice
+    assert cf.frame_group(cf.SYNC_ID) is cf.SYNC_ANSWER[0]
+    for node in cf.DRIVE_NODES:
+        assert cf.frame_group(cf.tpdo2_id(node)).what == "drive TPDO1 and TPDO2"  # type: ignore[union-attr]
+        assert cf.frame_group(cf.rpdo2_id(node)).what == "drive RPDO2 (a change of mode)"  # type: ignore[union-attr]
+    assert cf.frame_group(cf.tpdo1_id(cf.FT_NODE)).what == "F/T TPDO1 and TPDO2"  # type: ignore[union-attr]
+    assert cf.frame_group(cf.heartbeat_id(cf.MASTER_NODE)).what == "heartbeats"  # type: ignore[union-attr]
+    # an SDO, an EMCY and the heartbeat of a node the robot does not have are in no period's budget
+    assert [cf.frame_group(i) for i in (0x600 + cf.DRIVE_NODES[0], 0x081, cf.heartbeat_id(0x30))] == [None] * 3
+    assert sum(g.count for g in cf.SYNC_ANSWER) == 1 + 2 * len(cf.DRIVE_NODES) + 2

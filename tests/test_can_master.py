@@ -86,18 +86,6 @@ def test_a_period_the_robots_bus_cannot_carry_is_refused_at_start() -> None:
     assert load_config(None, {"loop.period_s": 0.001}).can.bitrate is None  # the sim's socketcand
 
 
-def _frame_group(can_id: int) -> str | None:
-    """The contract's frame group (protocol.can_frames.SYNC_ANSWER, PERIOD_COMMANDS) of a COB-ID."""
-    drives = [cf.tpdo1_id(n) for n in cf.DRIVE_NODES] + [cf.tpdo2_id(n) for n in cf.DRIVE_NODES]
-    groups = {cf.SYNC_ID: "SYNC", **dict.fromkeys(drives, "drive TPDO1 and TPDO2"),
-              cf.tpdo1_id(cf.FT_NODE): "F/T TPDO1 and TPDO2", cf.tpdo2_id(cf.FT_NODE): "F/T TPDO1 and TPDO2",
-              **{cf.rpdo1_id(n): "drive RPDO1" for n in cf.DRIVE_NODES},
-              **{cf.rpdo2_id(n): "drive RPDO2 (a change of mode)" for n in cf.DRIVE_NODES}}
-    if cf.HEARTBEAT_BASE < can_id <= cf.HEARTBEAT_BASE + 0x7F:
-        return "heartbeats"
-    return groups.get(can_id)
-
-
 def test_every_period_on_the_bus_is_within_the_contracts_frame_budget() -> None:
     """What the bus-time check (device.config, bench.bus_load) counts is what a running device and its
     nodes put on the bus: no frame of a kind, size or number the contract's period leaves out (a new
@@ -130,10 +118,11 @@ def test_every_period_on_the_bus_is_within_the_contracts_frame_budget() -> None:
     budget = {g.what: g for g in (*cf.SYNC_ANSWER, *cf.PERIOD_COMMANDS)}
     periods: list[dict[str, int]] = []
     for can_id, dlc in frames:
-        group = _frame_group(can_id)
-        assert group is not None, f"frame 0x{can_id:03x} in a period: not in the contract's bus budget"
-        assert dlc <= budget[group].data_bytes, f"frame 0x{can_id:03x}: {dlc} B, the budget counts {group} smaller"
-        if group == "SYNC":
+        found = cf.frame_group(can_id)
+        assert found is not None, f"frame 0x{can_id:03x} in a period: not in the contract's bus budget"
+        group = found.what
+        assert dlc <= found.data_bytes, f"frame 0x{can_id:03x}: {dlc} B, the budget counts {group} smaller"
+        if can_id == cf.SYNC_ID:
             periods.append({})
         if periods:
             periods[-1][group] = periods[-1].get(group, 0) + 1
@@ -141,6 +130,6 @@ def test_every_period_on_the_bus_is_within_the_contracts_frame_budget() -> None:
     for counts in periods:
         for group, n in counts.items():
             assert n <= budget[group].count, f"{n} x {group} in one period, the budget counts {budget[group].count}"
-    answer = [g.what for g in cf.SYNC_ANSWER if g.what != "SYNC"]
+    answer = [g.what for g in cf.SYNC_ANSWER if g.cob_ids != (cf.SYNC_ID,)]
     full = sum(all(c.get(g) == budget[g].count for g in answer) for c in periods)
     assert full > 0.99 * len(periods)
