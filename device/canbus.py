@@ -18,7 +18,13 @@ import can
 from device.config import CanConfig
 from device.errors import BusError, NodeConfigError, NodeMissingError
 from protocol import can_frames as cf
-from protocol.cia402 import ABORT_CONNECTION_OPTION_INDEX, AbortConnectionOption, DriveState, drive_state
+from protocol.cia402 import (
+    ABORT_CONNECTION_OPTION_INDEX,
+    QUICK_STOP_DECELERATION_INDEX,
+    AbortConnectionOption,
+    DriveState,
+    drive_state,
+)
 from protocol.errors import CanFrameError
 
 logger = logging.getLogger(__name__)
@@ -190,13 +196,15 @@ class CanMaster:
         logger.info("all CAN nodes answered: %s", ", ".join(NODE_NAMES.values()))
 
     def configure_drives(self) -> None:
-        """Give each drive a watch on this master of its own, and read it back: 0x1016:1 (consumer
-        heartbeat time: this node's heartbeat, ``can.drive_master_timeout_s``) and 0x6007 (abort
-        connection option code: ``can.drive_on_master_lost``).
+        """Give each drive a watch on this master of its own and the ramp of its own stops, and read them
+        back: 0x1016:1 (consumer heartbeat time: this node's heartbeat, ``can.drive_master_timeout_s``),
+        0x6007 (abort connection option code: ``can.drive_on_master_lost``) and 0x6085 (quick stop
+        deceleration: ``can.drive_quick_stop_rail_m_s2``, ``can.drive_quick_stop_rotation_rad_s2``).
 
         A drive leaves the factory watching no one, and then goes on at the last velocity it was sent
         after this process dies (kill -9, a crash, a cut cable): the drive's own watchdog is the stop
-        that needs no master. The loop's watchdogs cover everything else.
+        that needs no master, and its quick stop ramp how far the needle moves in that stop (a factory
+        value of the drive's otherwise). The loop's watchdogs cover everything else.
 
         Raises:
             NodeConfigError: If a drive refuses a write (an SDO abort), does not answer within
@@ -204,17 +212,20 @@ class CanMaster:
         """
         cfg = self._config
         timeout_ms = round(cfg.drive_master_timeout_s * 1e3)
-        objects = ((cf.CONSUMER_HEARTBEAT_INDEX, 1, cf.pack_consumer_heartbeat(cf.MASTER_NODE, timeout_ms), 4),
-                   (ABORT_CONNECTION_OPTION_INDEX, 0, AbortConnectionOption[cfg.drive_on_master_lost.upper()], 2))
+        watch = ((cf.CONSUMER_HEARTBEAT_INDEX, 1, cf.pack_consumer_heartbeat(cf.MASTER_NODE, timeout_ms), 4),
+                 (ABORT_CONNECTION_OPTION_INDEX, 0, AbortConnectionOption[cfg.drive_on_master_lost.upper()], 2))
+        ramps = {cf.RAIL_NODE: round(cf.rail_m_to_counts(cfg.drive_quick_stop_rail_m_s2)),
+                 cf.ROTATION_NODE: round(cf.rotation_rad_to_counts(cfg.drive_quick_stop_rotation_rad_s2))}
         for node in cf.DRIVE_NODES:
-            for index, subindex, value, size in objects:
+            for index, subindex, value, size in (*watch, (QUICK_STOP_DECELERATION_INDEX, 0, ramps[node], 4)):
                 self._sdo(node, cf.pack_sdo_download(index, subindex, value, size), index, subindex)
                 read = self._sdo(node, cf.pack_sdo_upload(index, subindex), index, subindex).value
                 if read != value:
                     raise NodeConfigError(f"{NODE_NAMES[node]} (node {node}) object 0x{index:04x}:{subindex}: "
                                           f"wrote {value:#x}, read back {read if read is None else hex(read)}")
-        logger.info("both drives watch the device's heartbeat: silent %d ms, they %s", timeout_ms,
-                    cfg.drive_on_master_lost.replace("_", " "))
+        logger.info("both drives watch the device's heartbeat: silent %d ms, they %s; their own stops ramp down at "
+                    "%g m/s^2 (rail) and %g rad/s^2 (rotation)", timeout_ms, cfg.drive_on_master_lost.replace("_", " "),
+                    cfg.drive_quick_stop_rail_m_s2, cfg.drive_quick_stop_rotation_rad_s2)
 
     def _sdo(self, node: int, request: bytes, index: int, subindex: int) -> cf.SdoResponse:
         """One expedited SDO request to ``node`` and its answer; the frames that arrive meanwhile are

@@ -46,6 +46,12 @@ class CanConfig(_Section):
         "fault", description="written to each drive at start (0x6007, abort connection option code): fault "
         "(the drive's fault reaction, then latched until a fault reset), disable_voltage, or quick_stop (stop and "
         "hold the position, powered)")
+    drive_quick_stop_rail_m_s2: float = Field(
+        5.0, gt=0.0, le=100.0, description="written to the rail drive at start (0x6085, quick stop deceleration): "
+        "the ramp of every stop the drive makes by itself (its fault reaction, a quick stop, its master lost); at "
+        "limits.max_insertion_speed_m_s v the needle then moves v^2 / 2a further (10 um at 10 mm/s and 5 m/s^2)")
+    drive_quick_stop_rotation_rad_s2: float = Field(
+        1000.0, gt=0.0, le=1e5, description="the same for the rotation drive (0.08 rad at 2 rev/s and 1000 rad/s^2)")
     sdo_timeout_s: float = Field(0.5, gt=0.0, le=10.0, description="each SDO request's answer during start-up")
 
     @model_validator(mode="after")

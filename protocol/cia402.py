@@ -32,6 +32,10 @@ class Mode(IntEnum):
 
 #: Object index of the abort connection option code (the reaction to a lost master's heartbeat)
 ABORT_CONNECTION_OPTION_INDEX = 0x6007
+#: Object index of the quick stop deceleration (UNSIGNED32): the ramp of every stop a drive makes by
+#: itself (a quick stop, its fault reaction, its master lost), in the drive's position counts per s^2
+#: (protocol.can_frames: RAIL_COUNTS_PER_M, ROTATION_COUNTS_PER_RAD)
+QUICK_STOP_DECELERATION_INDEX = 0x6085
 
 
 class AbortConnectionOption(IntEnum):

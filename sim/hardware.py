@@ -35,7 +35,12 @@ from canopen.sdo.exceptions import SdoAbortedError
 from pydantic import BaseModel, ConfigDict, Field
 
 from protocol import can_frames as cf
-from protocol.cia402 import ABORT_CONNECTION_OPTION_INDEX, AbortConnectionOption, DriveState
+from protocol.cia402 import (
+    ABORT_CONNECTION_OPTION_INDEX,
+    QUICK_STOP_DECELERATION_INDEX,
+    AbortConnectionOption,
+    DriveState,
+)
 from protocol.errors import CanFrameError
 from protocol.messages import ImagingTip, SimTruth, Vector3
 from protocol.runtime import CollectorPacing
@@ -96,6 +101,11 @@ def eds_path(name: str) -> str:
     return str(resources.files("sim") / "eds" / name)
 
 
+#: The emulated drives' quick stop deceleration (0x6085) as they leave the factory; the device writes
+#: its own at start (device.canbus.CanMaster.configure_drives)
+FACTORY_RAIL_QUICK_STOP_M_S2 = 5.0
+FACTORY_ROTATION_QUICK_STOP_RAD_S2 = 1000.0
+
 _NMT_STATES = {0: cf.NmtState.BOOT_UP, 4: cf.NmtState.STOPPED, 5: cf.NmtState.OPERATIONAL,
                127: cf.NmtState.PRE_OPERATIONAL}
 
@@ -126,9 +136,10 @@ class EmulatedHardware:
         kernels.warm_up()  # compiled (or loaded from the cache) now, not at the first SYNC
         d = sc.drives
         self.rail_servo = ServoLoop(self.plant.m_rail, d.rail_max_force_n, cf.RAIL_RATED_FORCE_N,
-                                    d.velocity_bandwidth_hz, quick_stop_decel=5.0)
+                                    d.velocity_bandwidth_hz, quick_stop_decel=FACTORY_RAIL_QUICK_STOP_M_S2)
         self.rotation_servo = ServoLoop(d.rotation_inertia_kg_m2, d.rotation_max_torque_nm,
-                                        cf.ROTATION_RATED_TORQUE_NM, d.velocity_bandwidth_hz, quick_stop_decel=1000.0)
+                                        cf.ROTATION_RATED_TORQUE_NM, d.velocity_bandwidth_hz,
+                                        quick_stop_decel=FACTORY_ROTATION_QUICK_STOP_RAD_S2)
         self.ft = ForceTorqueSensor(sigma_n=sc.noise.ft_sigma_n, drift_n_per_min=sc.noise.ft_drift_n,
                                     seed=sc.noise.seed)
         self.tracker = TipTracker(rate_hz=sc.imaging.rate_hz, latency_s=sc.imaging.latency_ms * 1e-3,
@@ -147,6 +158,10 @@ class EmulatedHardware:
             self.od[node_id] = self._make_node(node_id, eds_path(eds))
         self.od[cf.RAIL_NODE].sdo[0x6076].raw = round(cf.RAIL_RATED_FORCE_N * 1e3)  # mN (a linear axis)
         self.od[cf.ROTATION_NODE].sdo[0x6076].raw = round(cf.ROTATION_RATED_TORQUE_NM * 1e3)  # mN m
+        self.od[cf.RAIL_NODE].sdo[QUICK_STOP_DECELERATION_INDEX].raw = round(
+            cf.rail_m_to_counts(FACTORY_RAIL_QUICK_STOP_M_S2))
+        self.od[cf.ROTATION_NODE].sdo[QUICK_STOP_DECELERATION_INDEX].raw = round(
+            cf.rotation_rad_to_counts(FACTORY_ROTATION_QUICK_STOP_RAD_S2))
         self._publish_imaging = publish_imaging
         self._imaging_seq = 0
         self._last_master_heartbeat: float | None = None
@@ -260,6 +275,13 @@ class EmulatedHardware:
                 drive.on_master_lost = AbortConnectionOption(value)
             except ValueError:  # canopen does not hold a write to the EDS's limits
                 raise SdoAbortedError(0x06090030) from None  # invalid value for parameter
+        elif index == QUICK_STOP_DECELERATION_INDEX:
+            if value < 1:  # a drive that cannot stop by itself
+                raise SdoAbortedError(0x06090032)  # value of parameter written too low
+            if drive is self.rail:
+                self.rail_servo.quick_stop_decel = cf.rail_counts_to_m(value)
+            else:
+                self.rotation_servo.quick_stop_decel = cf.rotation_counts_to_rad(value)
         elif index == 0x6060:
             drive.inputs.mode = value
         elif index == 0x6040:

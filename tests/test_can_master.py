@@ -33,10 +33,14 @@ def rig() -> Iterator[Rig]:
                                                  ("quick_stop", AbortConnectionOption.QUICK_STOP)])
 def test_start_up_gives_each_drive_its_watch_on_the_master_before_the_first_sync(
         rig: Rig, on_lost: str, option: AbortConnectionOption) -> None:
-    master = _master(rig, drive_master_timeout_s=0.4, drive_on_master_lost=on_lost)
+    master = _master(rig, drive_master_timeout_s=0.4, drive_on_master_lost=on_lost, drive_quick_stop_rail_m_s2=2.0,
+                     drive_quick_stop_rotation_rad_s2=500.0)
     master.start_nodes()
     for drive in (rig.hw.rail, rig.hw.rotation):
         assert (drive.watched_node, drive.master_timeout_s, drive.on_master_lost) == (cf.MASTER_NODE, 0.4, option)
+    # and the ramp of the drives' own stops, not the factory's (5 m/s^2, 1000 rad/s^2)
+    assert rig.hw.rail_servo.quick_stop_decel == pytest.approx(2.0, rel=1e-6)
+    assert rig.hw.rotation_servo.quick_stop_decel == pytest.approx(500.0, rel=1e-6)
     assert all(rig.hw.nmt_state(n) is cf.NmtState.OPERATIONAL for n in (1, 2, 3))
 
 

@@ -118,3 +118,46 @@ def test_an_abort_connection_option_the_drive_does_not_know_is_refused_and_chang
     assert refused.abort == 0x06090030
     assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(0x6007, 0)).value == AbortConnectionOption.FAULT
     assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_download(0x1016, 1, 1, 2)).abort == 0x06070010  # 2 bytes of 4
+
+
+def _quick_stop_travel_m(rig: Rig) -> tuple[float, float]:
+    """The rail's speed when a quick stop comes at 5 mm/s (its velocity loop lags a little), and its
+    travel from there to its standstill."""
+    _enable(rig)
+    v = round(cf.rail_m_to_counts(0.005))
+    for _ in range(100):  # 0.2 s to reach the speed
+        rig.command(cf.RAIL_NODE, Controlword.ENABLE_OPERATION, v)
+        frames = rig.sync()
+    at_stop = cf.unpack_drive_tpdo1(frames[cf.tpdo1_id(cf.RAIL_NODE)])[1]
+    speed = cf.rail_counts_to_m(cf.unpack_drive_tpdo2(frames[cf.tpdo2_id(cf.RAIL_NODE)])[0])
+    rig.command(cf.RAIL_NODE, Controlword.QUICK_STOP, v)
+    for _ in range(300):  # 0.6 s
+        frames = rig.sync()
+    assert abs(cf.rail_counts_to_m(cf.unpack_drive_tpdo2(frames[cf.tpdo2_id(cf.RAIL_NODE)])[0])) < 2e-4
+    return speed, cf.rail_counts_to_m(cf.unpack_drive_tpdo1(frames[cf.tpdo1_id(cf.RAIL_NODE)])[1] - at_stop)
+
+
+#: after a stop the tissue's load pushes the needle back a little (measured 41 um here) before the
+#: drive's position hold takes it
+RECOIL_M = 6e-5
+
+
+@pytest.mark.parametrize("decel_m_s2", [None, 0.02])
+def test_a_quick_stop_ramps_down_at_the_deceleration_0x6085_holds(rig: Rig, decel_m_s2: float | None) -> None:
+    """The factory's ramp (5 m/s^2) stops the rail within micrometres (and the recoil); one the master
+    wrote (0.02 m/s^2) takes v^2 / 2a: 0.5 mm from 4.8 mm/s here, the factory's ramp 2 um."""
+    if decel_m_s2 is not None:
+        counts = round(cf.rail_m_to_counts(decel_m_s2))
+        assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_download(0x6085, 0, counts, 4)).abort is None
+        assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(0x6085, 0)).value == counts
+    speed, travel = _quick_stop_travel_m(rig)
+    assert speed == pytest.approx(0.005, rel=0.1)
+    ramp = speed ** 2 / (2 * (decel_m_s2 or 5.0))
+    assert 0.85 * ramp - RECOIL_M < travel < 1.15 * ramp  # the velocity loop follows the ramp within 15 %
+
+
+def test_a_drive_refuses_a_quick_stop_ramp_of_zero_and_keeps_its_own(rig: Rig) -> None:
+    factory = rig.sdo(cf.ROTATION_NODE, cf.pack_sdo_upload(0x6085, 0)).value
+    assert factory == round(cf.rotation_rad_to_counts(1000.0))
+    assert rig.sdo(cf.ROTATION_NODE, cf.pack_sdo_download(0x6085, 0, 0, 4)).abort == 0x06090032
+    assert rig.sdo(cf.ROTATION_NODE, cf.pack_sdo_upload(0x6085, 0)).value == factory
