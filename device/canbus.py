@@ -20,9 +20,11 @@ from device.errors import BusError, NodeConfigError, NodeMissingError
 from protocol import can_frames as cf
 from protocol.cia402 import (
     ABORT_CONNECTION_OPTION_INDEX,
+    FAULT_REACTION_OPTION_INDEX,
     QUICK_STOP_DECELERATION_INDEX,
     AbortConnectionOption,
     DriveState,
+    FaultReactionOption,
     drive_state,
 )
 from protocol.errors import CanFrameError
@@ -198,8 +200,9 @@ class CanMaster:
     def configure_drives(self) -> None:
         """Give each drive a watch on this master of its own and the ramp of its own stops, and read them
         back: 0x1016:1 (consumer heartbeat time: this node's heartbeat, ``can.drive_master_timeout_s``),
-        0x6007 (abort connection option code: ``can.drive_on_master_lost``) and 0x6085 (quick stop
-        deceleration: ``can.drive_quick_stop_rail_m_s2``, ``can.drive_quick_stop_rotation_rad_s2``).
+        0x6007 (abort connection option code: ``can.drive_on_master_lost``), 0x6085 (quick stop
+        deceleration: ``can.drive_quick_stop_rail_m_s2``, ``can.drive_quick_stop_rotation_rad_s2``) and
+        0x605E (fault reaction option code: the quick stop ramp, so that a fault stops on that one too).
 
         A drive leaves the factory watching no one, and then goes on at the last velocity it was sent
         after this process dies (kill -9, a crash, a cut cable): the drive's own watchdog is the stop
@@ -213,7 +216,8 @@ class CanMaster:
         cfg = self._config
         timeout_ms = round(cfg.drive_master_timeout_s * 1e3)
         watch = ((cf.CONSUMER_HEARTBEAT_INDEX, 1, cf.pack_consumer_heartbeat(cf.MASTER_NODE, timeout_ms), 4),
-                 (ABORT_CONNECTION_OPTION_INDEX, 0, AbortConnectionOption[cfg.drive_on_master_lost.upper()], 2))
+                 (ABORT_CONNECTION_OPTION_INDEX, 0, AbortConnectionOption[cfg.drive_on_master_lost.upper()], 2),
+                 (FAULT_REACTION_OPTION_INDEX, 0, FaultReactionOption.QUICK_STOP_RAMP, 2))
         ramps = {cf.RAIL_NODE: round(cf.rail_m_to_counts(cfg.drive_quick_stop_rail_m_s2)),
                  cf.ROTATION_NODE: round(cf.rotation_rad_to_counts(cfg.drive_quick_stop_rotation_rad_s2))}
         for node in cf.DRIVE_NODES:

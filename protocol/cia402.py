@@ -36,6 +36,19 @@ ABORT_CONNECTION_OPTION_INDEX = 0x6007
 #: itself (a quick stop, its fault reaction, its master lost), in the drive's position counts per s^2
 #: (protocol.can_frames: RAIL_COUNTS_PER_M, ROTATION_COUNTS_PER_RAD)
 QUICK_STOP_DECELERATION_INDEX = 0x6085
+#: Object index of the fault reaction option code (INTEGER16): how a drive stops when it faults
+FAULT_REACTION_OPTION_INDEX = 0x605E
+
+
+class FaultReactionOption(IntEnum):
+    """0x605E: the ramp of a drive's fault reaction (CiA 402). The device writes QUICK_STOP_RAMP, so
+    that a fault stops the needle on the ramp it wrote in 0x6085; the emulated drive has that one only."""
+
+    DISABLE_DRIVE = 0  # the motor coasts
+    SLOW_DOWN_RAMP = 1  # 0x6084
+    QUICK_STOP_RAMP = 2  # 0x6085
+    CURRENT_LIMIT = 3
+    VOLTAGE_LIMIT = 4
 
 
 class AbortConnectionOption(IntEnum):

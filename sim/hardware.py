@@ -37,9 +37,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from protocol import can_frames as cf
 from protocol.cia402 import (
     ABORT_CONNECTION_OPTION_INDEX,
+    FAULT_REACTION_OPTION_INDEX,
     QUICK_STOP_DECELERATION_INDEX,
     AbortConnectionOption,
     DriveState,
+    FaultReactionOption,
 )
 from protocol.errors import CanFrameError
 from protocol.messages import ImagingTip, SimTruth, Vector3
@@ -275,6 +277,9 @@ class EmulatedHardware:
                 drive.on_master_lost = AbortConnectionOption(value)
             except ValueError:  # canopen does not hold a write to the EDS's limits
                 raise SdoAbortedError(0x06090030) from None  # invalid value for parameter
+        elif index == FAULT_REACTION_OPTION_INDEX:
+            if value != FaultReactionOption.QUICK_STOP_RAMP:  # the emulated drive's only fault reaction
+                raise SdoAbortedError(0x06090030)  # invalid value for parameter
         elif index == QUICK_STOP_DECELERATION_INDEX:
             if value < 1:  # a drive that cannot stop by itself
                 raise SdoAbortedError(0x06090032)  # value of parameter written too low

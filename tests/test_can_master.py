@@ -54,6 +54,14 @@ def test_a_drive_without_a_consumer_heartbeat_object_stops_the_start_naming_it(r
              "every node sent back to PRE-OPERATIONAL")
 
 
+@pytest.mark.parametrize(("index", "name"), [(0x605E, "0x605e:0"), (0x6085, "0x6085:0")])
+def test_a_drive_that_cannot_set_the_ramp_of_its_own_stops_stops_the_start(rig: Rig, index: int, name: str) -> None:
+    """The fault reaction (0x605E, the quick stop ramp) and the ramp itself (0x6085) are written, not assumed."""
+    del rig.hw.od[cf.RAIL_NODE].object_dictionary[index]
+    with pytest.raises(NodeConfigError, match=rf"rail drive \(node 1\) object {name}: the drive refused it"):
+        _master(rig).start_nodes()
+
+
 def test_a_drive_that_does_not_answer_its_sdo_stops_the_start(rig: Rig) -> None:
     rig.hw.network.unsubscribe(cf.sdo_request_id(cf.RAIL_NODE))  # heartbeats go on; SDO requests go unheard
     master = _master(rig, sdo_timeout_s=0.2)

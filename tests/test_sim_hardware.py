@@ -161,3 +161,13 @@ def test_a_drive_refuses_a_quick_stop_ramp_of_zero_and_keeps_its_own(rig: Rig) -
     assert factory == round(cf.rotation_rad_to_counts(1000.0))
     assert rig.sdo(cf.ROTATION_NODE, cf.pack_sdo_download(0x6085, 0, 0, 4)).abort == 0x06090032
     assert rig.sdo(cf.ROTATION_NODE, cf.pack_sdo_upload(0x6085, 0)).value == factory
+
+
+def test_the_emulated_drives_fault_reaction_is_the_quick_stop_ramp_and_it_refuses_another(rig: Rig) -> None:
+    """0x605E: the emulated drive models one fault reaction (the quick stop ramp, as the device writes);
+    a coasting one (0) or an unknown code is refused, not silently emulated as a ramp."""
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(0x605E, 0)).value == 2
+    for code in (0, 1, 7):
+        assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_download(0x605E, 0, code, 2)).abort == 0x06090030
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_download(0x605E, 0, 2, 2)).abort is None
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(0x605E, 0)).value == 2
