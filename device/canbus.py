@@ -215,13 +215,13 @@ class CanMaster:
         """
         cfg = self._config
         timeout_ms = round(cfg.drive_master_timeout_s * 1e3)
-        watch = ((cf.CONSUMER_HEARTBEAT_INDEX, 1, cf.pack_consumer_heartbeat(cf.MASTER_NODE, timeout_ms), 4),
-                 (ABORT_CONNECTION_OPTION_INDEX, 0, AbortConnectionOption[cfg.drive_on_master_lost.upper()], 2),
-                 (FAULT_REACTION_OPTION_INDEX, 0, FaultReactionOption.QUICK_STOP_RAMP, 2))
+        every_drive = ((cf.CONSUMER_HEARTBEAT_INDEX, 1, cf.pack_consumer_heartbeat(cf.MASTER_NODE, timeout_ms), 4),
+                       (ABORT_CONNECTION_OPTION_INDEX, 0, AbortConnectionOption[cfg.drive_on_master_lost.upper()], 2),
+                       (FAULT_REACTION_OPTION_INDEX, 0, FaultReactionOption.QUICK_STOP_RAMP, 2))
         ramps = {cf.RAIL_NODE: round(cf.rail_m_to_counts(cfg.drive_quick_stop_rail_m_s2)),
                  cf.ROTATION_NODE: round(cf.rotation_rad_to_counts(cfg.drive_quick_stop_rotation_rad_s2))}
         for node in cf.DRIVE_NODES:
-            for index, subindex, value, size in (*watch, (QUICK_STOP_DECELERATION_INDEX, 0, ramps[node], 4)):
+            for index, subindex, value, size in (*every_drive, (QUICK_STOP_DECELERATION_INDEX, 0, ramps[node], 4)):
                 self._sdo(node, cf.pack_sdo_download(index, subindex, value, size), index, subindex)
                 read = self._sdo(node, cf.pack_sdo_upload(index, subindex), index, subindex).value
                 if read != value:
