@@ -243,13 +243,19 @@ class EmulatedHardware:
     def nmt_state(self, node_id: int) -> cf.NmtState:
         return _NMT_STATES.get(self.od[node_id].nmt._state, cf.NmtState.STOPPED)  # noqa: SLF001
 
+    def _axis(self, drive: Cia402Drive) -> tuple[ServoLoop, Callable[[float], float], Callable[[float], float]]:
+        """A drive's servo loop and its position unit's conversions: SI to counts, counts to SI (also
+        per second and per second squared)."""
+        if drive is self.rail:
+            return self.rail_servo, cf.rail_m_to_counts, cf.rail_counts_to_m
+        return self.rotation_servo, cf.rotation_rad_to_counts, cf.rotation_counts_to_rad
+
     def _read_live(self, node_id: int, index: int, subindex: int) -> Any:
         """Process values read by SDO are the live ones."""
         st = self.plant.st
         drive = self.drives.get(node_id)
         if drive is not None:
-            servo = self.rail_servo if drive is self.rail else self.rotation_servo
-            to_counts = cf.rail_m_to_counts if drive is self.rail else cf.rotation_rad_to_counts
+            servo, to_counts, _to_si = self._axis(drive)
             live = {
                 0x6040: drive.inputs.controlword, 0x6041: drive.statusword, 0x6060: drive.inputs.mode,
                 0x6061: drive.inputs.mode, 0x6071: drive.inputs.target_torque_permille,
@@ -283,10 +289,8 @@ class EmulatedHardware:
         elif index == QUICK_STOP_DECELERATION_INDEX:
             if value < 1:  # a drive that cannot stop by itself
                 raise SdoAbortedError(0x06090032)  # value of parameter written too low
-            if drive is self.rail:
-                self.rail_servo.quick_stop_decel = cf.rail_counts_to_m(value)
-            else:
-                self.rotation_servo.quick_stop_decel = cf.rotation_counts_to_rad(value)
+            servo, _to_counts, to_si = self._axis(drive)
+            servo.quick_stop_decel = to_si(value)
         elif index == 0x6060:
             drive.inputs.mode = value
         elif index == 0x6040:
