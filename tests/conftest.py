@@ -208,9 +208,9 @@ def _wait_for_a_quiet_host(max_wait_s: float) -> None:
     """Until a second passes with the host stealing at most STEAL_RETRY_SHARE, or ``max_wait_s``."""
     deadline = time.monotonic() + max_wait_s
     while time.monotonic() < deadline:
-        steal0, t0 = host_steal_s(), time.monotonic()
+        second = StealWatch()  # its share alone: a burst needs no thread here
         time.sleep(1.0)
-        if steal_share(host_steal_s() - steal0, time.monotonic() - t0) <= STEAL_RETRY_SHARE:
+        if second.share <= STEAL_RETRY_SHARE:
             return
 
 

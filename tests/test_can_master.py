@@ -127,13 +127,11 @@ def test_every_period_on_the_bus_is_within_the_contracts_frame_budget() -> None:
             rig.loop.tick()
     finally:
         rig.close()
-    budget = {g.what: g for g in (*cf.SYNC_ANSWER, *cf.PERIOD_COMMANDS)}
-    periods: list[dict[str, int]] = []
+    periods: list[dict[cf.FrameGroup, int]] = []
     for can_id, dlc in frames:
-        found = cf.frame_group(can_id)
-        assert found is not None, f"frame 0x{can_id:03x} in a period: not in the contract's bus budget"
-        group = found.what
-        assert dlc <= found.data_bytes, f"frame 0x{can_id:03x}: {dlc} B, the budget counts {group} smaller"
+        group = cf.frame_group(can_id)
+        assert group is not None, f"frame 0x{can_id:03x} in a period: not in the contract's bus budget"
+        assert dlc <= group.data_bytes, f"frame 0x{can_id:03x}: {dlc} B, the budget counts {group.what} smaller"
         if can_id == cf.SYNC_ID:
             periods.append({})
         if periods:
@@ -141,7 +139,7 @@ def test_every_period_on_the_bus_is_within_the_contracts_frame_budget() -> None:
     assert len(periods) > 1500
     for counts in periods:
         for group, n in counts.items():
-            assert n <= budget[group].count, f"{n} x {group} in one period, the budget counts {budget[group].count}"
-    answer = [g.what for g in cf.SYNC_ANSWER if g.cob_ids != (cf.SYNC_ID,)]
-    full = sum(all(c.get(g) == budget[g].count for g in answer) for c in periods)
+            assert n <= group.count, f"{n} x {group.what} in one period, the budget counts {group.count}"
+    answer = [g for g in cf.SYNC_ANSWER if g.cob_ids != (cf.SYNC_ID,)]
+    full = sum(all(c.get(g) == g.count for g in answer) for c in periods)
     assert full > 0.99 * len(periods)
