@@ -128,6 +128,21 @@ def unpack_consumer_heartbeat(value: int) -> tuple[int, int]:
     return (value >> 16) & 0xFF, value & 0xFFFF
 
 
+#: Object index of the error behaviour (CiA 301; sub-index 1: the NMT state a node enters on a
+#: communication error, a consumer heartbeat's timeout among them)
+ERROR_BEHAVIOUR_INDEX = 0x1029
+
+
+class ErrorBehaviour(IntEnum):
+    """0x1029:1: where a node goes in NMT when it finds a communication error. The device writes
+    PRE_OPERATIONAL (CiA 301's default, written rather than assumed): a drive that lost its master then
+    takes no RPDO until a master starts it again on purpose, and keeps its configuration."""
+
+    PRE_OPERATIONAL = 0  # only from OPERATIONAL
+    NO_CHANGE = 1
+    STOPPED = 2
+
+
 def sdo_request_id(node: int) -> int:
     return SDO_REQUEST_BASE + node
 

@@ -164,6 +164,8 @@ class EmulatedHardware:
             cf.rail_m_to_counts(FACTORY_RAIL_QUICK_STOP_M_S2))
         self.od[cf.ROTATION_NODE].sdo[QUICK_STOP_DECELERATION_INDEX].raw = round(
             cf.rotation_rad_to_counts(FACTORY_ROTATION_QUICK_STOP_RAD_S2))
+        #: what a reset restores (CiA 301): each node's stored objects as it left the factory
+        self._factory_store = {n: {i: dict(subs) for i, subs in node.data_store.items()} for n, node in self.od.items()}
         self._publish_imaging = publish_imaging
         self._imaging_seq = 0
         self._last_master_heartbeat: float | None = None
@@ -283,6 +285,11 @@ class EmulatedHardware:
                 drive.on_master_lost = AbortConnectionOption(value)
             except ValueError:  # canopen does not hold a write to the EDS's limits
                 raise SdoAbortedError(0x06090030) from None  # invalid value for parameter
+        elif index == cf.ERROR_BEHAVIOUR_INDEX:
+            try:
+                drive.on_comm_error = cf.ErrorBehaviour(value)
+            except ValueError:
+                raise SdoAbortedError(0x06090030) from None  # invalid value for parameter
         elif index == FAULT_REACTION_OPTION_INDEX:
             if value != FaultReactionOption.QUICK_STOP_RAMP:  # the emulated drive's only fault reaction
                 raise SdoAbortedError(0x06090030)  # invalid value for parameter
@@ -344,6 +351,20 @@ class EmulatedHardware:
                            drive.on_master_lost.name)
             drive.master_lost("heartbeat consumer timeout")
             self._send(cf.emcy_id(drive.node_id), HEARTBEAT_ERROR.to_bytes(2, "little") + bytes(6))
+            self._after_comm_error(node, drive)
+
+    def _after_comm_error(self, node: int, drive: Cia402Drive) -> None:
+        """The NMT state 0x1029:1 names for a communication error: PRE-OPERATIONAL (from OPERATIONAL
+        only) or STOPPED; either way the drive takes no more RPDOs and sends no TPDOs until a master's
+        NMT start, and keeps its object dictionary."""
+        if drive.on_comm_error is cf.ErrorBehaviour.PRE_OPERATIONAL and self.nmt_state(node) is cf.NmtState.OPERATIONAL:
+            self.od[node].nmt.send_command(cf.NmtCommand.PRE_OPERATIONAL)
+        elif drive.on_comm_error is cf.ErrorBehaviour.STOPPED:
+            self.od[node].nmt.send_command(cf.NmtCommand.STOP)
+        else:
+            return
+        logger.warning("drive %s: error behaviour %s: NMT %s", drive.name, drive.on_comm_error.name,
+                       self.nmt_state(node).name)
 
     def handle(self, can_id: int, data: bytes, now: float) -> None:
         """Handle one frame from the bus."""
@@ -388,9 +409,32 @@ class EmulatedHardware:
             if command in (cf.NmtCommand.RESET_NODE, cf.NmtCommand.STOP) and n in self.drives:
                 self.drives[n].apply_controlword(0)  # the drive leaves OPERATION ENABLED
             if command in (cf.NmtCommand.RESET_NODE, cf.NmtCommand.RESET_COMMUNICATION):
+                self._factory_reset(n, application=command is cf.NmtCommand.RESET_NODE)
                 self.od[n].nmt.send_command(0x81)  # boot-up message, then PRE-OPERATIONAL
                 self.od[n].nmt.send_command(0x80)
         logger.info("NMT %s for node(s) %s", command.name, targets)
+
+    def _factory_reset(self, node: int, *, application: bool) -> None:
+        """A reset's object dictionary (CiA 301): the communication area (0x1000-0x1FFF) as the node left
+        the factory, and with a node reset the application area too; the drive's settings with them (its
+        watch on the master, its error behaviour; its abort connection option and quick stop ramp)."""
+        def reset(index: int) -> bool:
+            return application or index < 0x2000
+
+        store = self.od[node].data_store
+        for index in [i for i in store if reset(i)]:
+            del store[index]
+        store.update({i: dict(subs) for i, subs in self._factory_store[node].items() if reset(i)})
+        self._heartbeat_s[node] = self.od[node].object_dictionary[0x1017].default / 1e3
+        drive = self.drives.get(node)
+        if drive is None:
+            return
+        drive.watch(0)
+        drive.on_comm_error = cf.ErrorBehaviour.PRE_OPERATIONAL
+        if application:
+            drive.on_master_lost = AbortConnectionOption.FAULT
+            self._axis(drive)[0].quick_stop_decel = (FACTORY_RAIL_QUICK_STOP_M_S2 if drive is self.rail
+                                                     else FACTORY_ROTATION_QUICK_STOP_RAD_S2)
 
     # --- the synchronous cycle ----------------------------------------------------------------
 

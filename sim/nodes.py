@@ -4,7 +4,8 @@ Shutdown, switch on, enable operation, quick stop, disable voltage, fault and fa
 edge of bit 7), as tabulated in CiA 402 part 2. The NMT slave and the object dictionary are the
 canopen library's (``sim.hardware``). A drive watches its master only as the master configured it
 (0x1016, consumer heartbeat time: off as a drive leaves the factory) and reacts to its silence as 0x6007
-(abort connection option code) says.
+(abort connection option code) says, in CiA 402, and as 0x1029:1 (error behaviour) says, in NMT
+(``sim.hardware``).
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ class Cia402Drive:
         self.watched_node: int | None = None
         self.master_timeout_s = 0.0
         self.on_master_lost = AbortConnectionOption.FAULT
+        #: 0x1029:1: the NMT state this drive enters then (CiA 301's default: PRE-OPERATIONAL)
+        self.on_comm_error = cf.ErrorBehaviour.PRE_OPERATIONAL
         self.state = DriveState.SWITCH_ON_DISABLED
         self.inputs = DriveInputs()
         self.error_code = 0

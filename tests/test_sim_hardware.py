@@ -83,6 +83,21 @@ def _first_emcy_after_silence(rig: Rig, within_s: float) -> float | None:
     return None
 
 
+def _heartbeat_state(rig: Rig, node: int) -> cf.NmtState:
+    """The NMT state in ``node``'s next heartbeat."""
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        msg = rig.bus.recv(0.05)
+        if msg is not None and msg.arbitration_id == cf.heartbeat_id(node):
+            return cf.unpack_heartbeat(bytes(msg.data))
+    raise TimeoutError(f"no heartbeat from node {node}")
+
+
+def _statusword_state(rig: Rig, node: int) -> DriveState:
+    """The drive's CiA 402 state read by SDO (served in PRE-OPERATIONAL too, where no TPDO is sent)."""
+    return drive_state(rig.sdo(node, cf.pack_sdo_upload(0x6041, 0)).value)
+
+
 @pytest.mark.parametrize(("option", "reached"), [(AbortConnectionOption.FAULT, DriveState.FAULT),
                                                  (AbortConnectionOption.DISABLE_VOLTAGE, DriveState.SWITCH_ON_DISABLED),
                                                  (AbortConnectionOption.QUICK_STOP, DriveState.QUICK_STOP_ACTIVE)])
@@ -95,13 +110,77 @@ def test_drives_configured_to_watch_the_master_react_to_its_silence_as_0x6007_sa
     assert _state(rig.sync(), cf.RAIL_NODE) is DriveState.OPERATION_ENABLED
     emcy = _first_emcy_after_silence(rig, 2.0)  # the master's heartbeat stops with _enable's last
     assert emcy is not None and 0.25 < emcy < 0.6
-    frames = rig.sync()
-    assert _state(frames, cf.RAIL_NODE) is reached and _state(frames, cf.ROTATION_NODE) is reached
+    assert _statusword_state(rig, cf.RAIL_NODE) is reached and _statusword_state(rig, cf.ROTATION_NODE) is reached
+    # and, as 0x1029:1 says as the drive leaves the factory, PRE-OPERATIONAL: no TPDO answers a SYNC and
+    # no RPDO is taken (a fault reset changes nothing) until a master starts the drives again
+    assert _heartbeat_state(rig, cf.RAIL_NODE) is cf.NmtState.PRE_OPERATIONAL
+    assert _heartbeat_state(rig, cf.FT_NODE) is cf.NmtState.OPERATIONAL  # it watches no master
+    assert set(rig.sync()) == {cf.tpdo1_id(cf.FT_NODE), cf.tpdo2_id(cf.FT_NODE)}
+    rig.command(cf.RAIL_NODE, Controlword.SHUTDOWN)
+    rig.command(cf.RAIL_NODE, Controlword.FAULT_RESET)
+    time.sleep(0.02)
+    assert _statusword_state(rig, cf.RAIL_NODE) is reached
+    rig.send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, cf.RAIL_NODE))
+    time.sleep(0.02)
+    assert _state(rig.sync(), cf.RAIL_NODE) is reached
     if reached is DriveState.FAULT:
         rig.command(cf.RAIL_NODE, Controlword.SHUTDOWN)
         rig.command(cf.RAIL_NODE, Controlword.FAULT_RESET)  # rising edge of bit 7
         time.sleep(0.02)
         assert _state(rig.sync(), cf.RAIL_NODE) is DriveState.SWITCH_ON_DISABLED
+
+
+@pytest.mark.parametrize(("behaviour", "nmt"), [(cf.ErrorBehaviour.NO_CHANGE, cf.NmtState.OPERATIONAL),
+                                                (cf.ErrorBehaviour.STOPPED, cf.NmtState.STOPPED)])
+def test_a_drives_error_behaviour_names_its_nmt_state_after_its_master_is_lost(
+        rig: Rig, behaviour: cf.ErrorBehaviour, nmt: cf.NmtState) -> None:
+    rig.watch_master(300, AbortConnectionOption.QUICK_STOP)
+    for node in cf.DRIVE_NODES:
+        assert rig.sdo(node, cf.pack_sdo_download(cf.ERROR_BEHAVIOUR_INDEX, 1, behaviour, 1)).abort is None
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(cf.ERROR_BEHAVIOUR_INDEX, 1)).value == behaviour
+    _enable(rig)
+    assert _first_emcy_after_silence(rig, 2.0) is not None
+    assert _heartbeat_state(rig, cf.RAIL_NODE) is nmt and _heartbeat_state(rig, cf.ROTATION_NODE) is nmt
+    frames = rig.sync()
+    if nmt is cf.NmtState.OPERATIONAL:
+        assert _state(frames, cf.RAIL_NODE) is DriveState.QUICK_STOP_ACTIVE
+    else:
+        assert cf.tpdo1_id(cf.RAIL_NODE) not in frames
+
+
+def test_an_error_behaviour_the_drive_does_not_know_is_refused_and_changes_nothing(rig: Rig) -> None:
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_download(cf.ERROR_BEHAVIOUR_INDEX, 1, 3, 1)).abort == 0x06090030
+    assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(cf.ERROR_BEHAVIOUR_INDEX, 1)).value == \
+        cf.ErrorBehaviour.PRE_OPERATIONAL
+    assert rig.hw.rail.on_comm_error is cf.ErrorBehaviour.PRE_OPERATIONAL
+
+
+def test_a_reset_restores_the_factory_configuration_of_its_area(rig: Rig) -> None:
+    """CiA 301: a communication reset restores 0x1000-0x1FFF (the watch, the error behaviour), a node
+    reset the application area too (the abort connection option, the quick stop ramp)."""
+    from sim.hardware import FACTORY_RAIL_QUICK_STOP_M_S2
+
+    rail = cf.RAIL_NODE
+    rig.watch_master(300, AbortConnectionOption.QUICK_STOP)
+    ramp = round(cf.rail_m_to_counts(0.5))
+    assert rig.sdo(rail, cf.pack_sdo_download(0x6085, 0, ramp, 4)).abort is None
+    assert rig.sdo(rail, cf.pack_sdo_download(cf.ERROR_BEHAVIOUR_INDEX, 1, cf.ErrorBehaviour.STOPPED, 1)).abort is None
+    rig.send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.RESET_COMMUNICATION, rail))
+    time.sleep(0.05)
+    assert rig.sdo(rail, cf.pack_sdo_upload(0x1016, 1)).value == 0 and rig.hw.rail.watched_node is None
+    assert rig.sdo(rail, cf.pack_sdo_upload(cf.ERROR_BEHAVIOUR_INDEX, 1)).value == cf.ErrorBehaviour.PRE_OPERATIONAL
+    assert rig.hw.rail.on_comm_error is cf.ErrorBehaviour.PRE_OPERATIONAL
+    assert rig.sdo(rail, cf.pack_sdo_upload(0x6007, 0)).value == AbortConnectionOption.QUICK_STOP  # kept
+    assert rig.sdo(rail, cf.pack_sdo_upload(0x6085, 0)).value == ramp
+    assert rig.hw.rail_servo.quick_stop_decel == pytest.approx(0.5, rel=1e-6)
+    assert rig.hw.rotation.watched_node == cf.MASTER_NODE  # the other drive was not reset
+    rig.send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.RESET_NODE, rail))
+    time.sleep(0.05)
+    assert rig.sdo(rail, cf.pack_sdo_upload(0x6007, 0)).value == AbortConnectionOption.FAULT
+    assert rig.hw.rail.on_master_lost is AbortConnectionOption.FAULT
+    factory_ramp = round(cf.rail_m_to_counts(FACTORY_RAIL_QUICK_STOP_M_S2))
+    assert rig.sdo(rail, cf.pack_sdo_upload(0x6085, 0)).value == factory_ramp
+    assert rig.hw.rail_servo.quick_stop_decel == FACTORY_RAIL_QUICK_STOP_M_S2
 
 
 def test_drives_as_they_leave_the_factory_watch_no_master(rig: Rig) -> None:
