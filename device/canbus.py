@@ -9,6 +9,7 @@ thread as what makes a 500 Hz - 1 kHz cycle hold its deadline in Python.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -38,6 +39,8 @@ def node_names(nodes: Iterable[int]) -> str:
     """The nodes by name, in the order given ("rail drive, F/T sensor"; an unknown node by its id)."""
     return ", ".join(NODE_NAMES.get(n, str(n)) for n in nodes)
 
+#: How long a node is given to report OPERATIONAL after an NMT start before it is sent another
+_NMT_RETRY_S = 0.5
 #: The six TPDOs each SYNC must bring back.
 _EXPECTED = frozenset(
     [cf.tpdo1_id(n) for n in (*cf.DRIVE_NODES, cf.FT_NODE)] + [cf.tpdo2_id(n) for n in (*cf.DRIVE_NODES, cf.FT_NODE)]
@@ -111,6 +114,11 @@ class CanMaster:
         self.emergencies: list[tuple[int, int]] = []
         self.heartbeat_at: dict[int, float] = {}
         self.nmt_states: dict[int, cf.NmtState] = {}  # as each node's last heartbeat reported it
+        #: nodes whose boot-up message came after start_nodes: their object dictionary is the factory's
+        self.rebooted: set[int] = set()
+        self._started = False
+        self._told_rebooted: set[int] = set()
+        self._restart_sent_at: dict[int, float] = {}
 
     def open(self) -> CanMaster:
         if self._bus is None:
@@ -166,7 +174,7 @@ class CanMaster:
         """
         self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, 0))
         deadline = time.monotonic() + self._config.node_start_timeout_s
-        next_nmt = time.monotonic() + 0.5
+        next_nmt = time.monotonic() + _NMT_RETRY_S
 
         def operational() -> set[int]:
             return {n for n, s in self.nmt_states.items() if s is cf.NmtState.OPERATIONAL}
@@ -186,7 +194,7 @@ class CanMaster:
                 )
             if now > next_nmt:  # a node that booted after our first NMT start needs another
                 self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, 0))
-                next_nmt = now + 0.5
+                next_nmt = now + _NMT_RETRY_S
             msg = self._recv(0.05)
             if msg is not None:
                 self._dispatch(msg, self._last)
@@ -195,14 +203,45 @@ class CanMaster:
         except NodeConfigError:
             self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.PRE_OPERATIONAL, 0))
             raise
+        self._started = True
         logger.info("all CAN nodes answered: %s", ", ".join(NODE_NAMES.values()))
+
+    def restart_fallen(self) -> list[int]:
+        """NMT start each node whose last heartbeat reports PRE-OPERATIONAL or STOPPED (a drive's error
+        behaviour after it lost this master, 0x1029; someone else's NMT command), at most once every
+        ``_NMT_RETRY_S`` per node, and return those started now. Call it with the drives off.
+
+        A node that booted since :meth:`start_nodes` is not started: it lost its watch on this master
+        and its ramps (:meth:`configure_drives`), and sends no PDOs until this process starts again, so
+        the start interlock refuses an arm meanwhile (logged once).
+        """
+        now = self._clock()
+        started = []
+        for node, state in sorted(self.nmt_states.items()):
+            if state not in (cf.NmtState.PRE_OPERATIONAL, cf.NmtState.STOPPED):
+                continue
+            if node in self.rebooted:
+                if node not in self._told_rebooted:
+                    self._told_rebooted.add(node)
+                    logger.error("node %d (%s) rebooted since the start: its configuration is the factory's; restart "
+                                 "pin-device to give it its watch on the master again", node, NODE_NAMES[node])
+                continue
+            if now - self._restart_sent_at.get(node, -math.inf) < _NMT_RETRY_S:
+                continue
+            self._restart_sent_at[node] = now
+            logger.warning("node %d (%s) is in %s: NMT start", node, NODE_NAMES[node], state.name)
+            self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, node))
+            started.append(node)
+        return started
 
     def configure_drives(self) -> None:
         """Give each drive a watch on this master of its own and the ramp of its own stops, and read them
         back: 0x1016:1 (consumer heartbeat time: this node's heartbeat, ``can.drive_master_timeout_s``),
-        0x6007 (abort connection option code: ``can.drive_on_master_lost``), 0x6085 (quick stop
-        deceleration: ``can.drive_quick_stop_rail_m_s2``, ``can.drive_quick_stop_rotation_rad_s2``) and
-        0x605E (fault reaction option code: the quick stop ramp, so that a fault stops on that one too).
+        0x6007 (abort connection option code: ``can.drive_on_master_lost``), 0x1029:1 (error behaviour:
+        PRE-OPERATIONAL, so that a drive that lost its master takes no RPDO until :meth:`restart_fallen`),
+        0x6085 (quick stop deceleration: ``can.drive_quick_stop_rail_m_s2``,
+        ``can.drive_quick_stop_rotation_rad_s2``) and 0x605E (fault reaction option code: the quick stop
+        ramp, so that a fault stops on that one too).
 
         A drive leaves the factory watching no one, and then goes on at the last velocity it was sent
         after this process dies (kill -9, a crash, a cut cable): the drive's own watchdog is the stop
@@ -217,6 +256,7 @@ class CanMaster:
         timeout_ms = round(cfg.drive_master_timeout_s * 1e3)
         every_drive = ((cf.CONSUMER_HEARTBEAT_INDEX, 1, cf.pack_consumer_heartbeat(cf.MASTER_NODE, timeout_ms), 4),
                        (ABORT_CONNECTION_OPTION_INDEX, 0, AbortConnectionOption[cfg.drive_on_master_lost.upper()], 2),
+                       (cf.ERROR_BEHAVIOUR_INDEX, 1, cf.ErrorBehaviour.PRE_OPERATIONAL, 1),
                        (FAULT_REACTION_OPTION_INDEX, 0, FaultReactionOption.QUICK_STOP_RAMP, 2))
         ramps = {cf.RAIL_NODE: round(cf.rail_m_to_counts(cfg.drive_quick_stop_rail_m_s2)),
                  cf.ROTATION_NODE: round(cf.rotation_rad_to_counts(cfg.drive_quick_stop_rotation_rad_s2))}
@@ -349,6 +389,8 @@ class CanMaster:
                 if node in NODE_NAMES:
                     self.heartbeat_at[node] = self._clock()
                     self.nmt_states[node] = state
+                    if state is cf.NmtState.BOOT_UP and self._started:
+                        self.rebooted.add(node)
             elif cf.EMCY_BASE < can_id <= cf.EMCY_BASE + 0x7F and len(data) == 8:
                 code = int.from_bytes(data[:2], "little")
                 self.emergencies.append((can_id - cf.EMCY_BASE, code))

@@ -387,6 +387,8 @@ class ControlLoop:
             if meas.rail.position < _OUT_OF_TISSUE_M:  # a new needle track: forget the old path
                 self._estimator.reset()
         self._last_state = state
+        if state is DeviceState.IDLE and not self._sup.closing:
+            self._master.restart_fallen()  # a drive that lost this master went PRE-OPERATIONAL (0x1029)
         if state is DeviceState.IDLE and self._sup.closing and meas.rail.state in _PARKED_DRIVE_STATES \
                 and meas.rotation.state in _PARKED_DRIVE_STATES:
             self.parked.set()

@@ -3,6 +3,7 @@ each drive is given its own watch on the master, by SDO, and read back, before a
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -11,7 +12,7 @@ from device.canbus import CanMaster
 from device.config import CanConfig
 from device.errors import NodeConfigError
 from protocol import can_frames as cf
-from protocol.cia402 import AbortConnectionOption
+from protocol.cia402 import AbortConnectionOption, DriveState
 from sim.hardware import HardwareConfig
 from sim.scenario import load_scenario
 from tests.canrig import Rig
@@ -38,6 +39,7 @@ def test_start_up_gives_each_drive_its_watch_on_the_master_before_the_first_sync
     master.start_nodes()
     for drive in (rig.hw.rail, rig.hw.rotation):
         assert (drive.watched_node, drive.master_timeout_s, drive.on_master_lost) == (cf.MASTER_NODE, 0.4, option)
+        assert drive.on_comm_error is cf.ErrorBehaviour.PRE_OPERATIONAL
     # and the ramp of the drives' own stops, not the factory's (5 m/s^2, 1000 rad/s^2)
     assert rig.hw.rail_servo.quick_stop_decel == pytest.approx(2.0, rel=1e-6)
     assert rig.hw.rotation_servo.quick_stop_decel == pytest.approx(500.0, rel=1e-6)
@@ -54,12 +56,54 @@ def test_a_drive_without_a_consumer_heartbeat_object_stops_the_start_naming_it(r
              "every node sent back to PRE-OPERATIONAL")
 
 
-@pytest.mark.parametrize(("index", "name"), [(0x605E, "0x605e:0"), (0x6085, "0x6085:0")])
-def test_a_drive_that_cannot_set_the_ramp_of_its_own_stops_stops_the_start(rig: Rig, index: int, name: str) -> None:
-    """The fault reaction (0x605E, the quick stop ramp) and the ramp itself (0x6085) are written, not assumed."""
+@pytest.mark.parametrize(("index", "name"), [(0x605E, "0x605e:0"), (0x6085, "0x6085:0"), (0x1029, "0x1029:1")])
+def test_a_drive_that_cannot_set_how_it_stops_stops_the_start(rig: Rig, index: int, name: str) -> None:
+    """The fault reaction (0x605E, the quick stop ramp), the ramp itself (0x6085) and the NMT state after a
+    lost master (0x1029:1) are written, not assumed."""
     del rig.hw.od[cf.RAIL_NODE].object_dictionary[index]
     with pytest.raises(NodeConfigError, match=rf"rail drive \(node 1\) object {name}: the drive refused it"):
         _master(rig).start_nodes()
+
+
+def _enable_then_fall_silent(master: CanMaster) -> None:
+    """Enable both drives through the master's commands (its heartbeat with them), then stop commanding:
+    the master's heartbeat stops, as a device's does when its process hangs."""
+    from device.canbus import DriveOutput
+    from protocol.cia402 import Controlword, Mode
+
+    for cw in (Controlword.SHUTDOWN, Controlword.SWITCH_ON, Controlword.ENABLE_OPERATION, Controlword.ENABLE_OPERATION):
+        master.command(rail=DriveOutput(cw, 0.0), rotation=DriveOutput(cw, 0.0), mode=Mode.CYCLIC_SYNC_VELOCITY)
+        master.cycle()
+    assert master.cycle().rail.state is DriveState.OPERATION_ENABLED
+
+
+def test_the_master_starts_again_the_drives_their_lost_master_sent_to_pre_operational(rig: Rig) -> None:
+    """A drive that lost this master's heartbeat faults (0x6007) and leaves OPERATIONAL (0x1029:1); back,
+    with the drives off, the master starts it again (CanMaster.restart_fallen, every IDLE period), once
+    per retry interval, and its PDOs and its fault reset work again. A drive that rebooted meanwhile
+    lost its configuration and is left alone."""
+    master = _master(rig, drive_master_timeout_s=0.3, heartbeat_period_s=0.1)
+    master.start_nodes()
+    _enable_then_fall_silent(master)
+    wait_for(lambda: master.cycle() is not None and all(
+        master.nmt_states[n] is cf.NmtState.PRE_OPERATIONAL for n in cf.DRIVE_NODES), 3.0,
+        "both drives PRE-OPERATIONAL after their master's silence")
+    assert not master.cycle().complete  # only the F/T sensor answers
+    assert master.restart_fallen() == [cf.RAIL_NODE, cf.ROTATION_NODE]
+    assert master.restart_fallen() == []  # their heartbeats have not told yet: not sent again at once
+    meas = None
+    for _ in range(5):
+        meas = master.cycle()
+    assert meas is not None and meas.complete and meas.rail.state is DriveState.FAULT
+    wait_for(lambda: master.cycle() is not None and master.nmt_states[cf.RAIL_NODE] is cf.NmtState.OPERATIONAL,
+             2.0, "the rail's heartbeat OPERATIONAL again")
+    rig.send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.RESET_NODE, cf.RAIL_NODE))  # someone else resets the rail
+    wait_for(lambda: master.cycle() is not None and master.nmt_states[cf.RAIL_NODE] is cf.NmtState.PRE_OPERATIONAL,
+             2.0, "the rail's heartbeat PRE-OPERATIONAL after its boot")
+    assert master.rebooted == {cf.RAIL_NODE}
+    time.sleep(0.5)  # past the retry interval
+    assert master.restart_fallen() == []
+    assert rig.hw.rail.watched_node is None  # its factory configuration: what a restart would have run with
 
 
 def test_a_drive_that_does_not_answer_its_sdo_stops_the_start(rig: Rig) -> None:

@@ -332,6 +332,55 @@ def test_kill_9_of_the_device_alarms_the_monitor_and_the_drives_stop_by_themselv
     assert (lost[0]["t_ns"] - time.time_ns()) / 1e9 + (time.monotonic() - t_kill) < 1.0
 
 
+#: the drives' watch on the device in the hung-device test: shorter than the stack's (0.5 s), so that the
+#: hang that trips it (0.45 s) stays well inside PIN's lease (0.75 s), after which the router would drop the
+#: device's session
+HUNG_DEVICE_WATCH_S, HUNG_DEVICE_FOR_S = 0.25, 0.45
+
+
+@pytest.mark.host_deadlines  # the resumed device's late periods under steal are no verdict on the drives
+def test_a_hung_device_finds_its_drives_stopped_by_themselves_and_a_reset_starts_them_again(
+        procs: Procs, router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    """SIGSTOP the device mid-insertion for longer than the drives' watch on it: each drive faults on its
+    own (0x6007) and leaves OPERATIONAL (0x1029:1, written at start), so that the device, running again,
+    cannot move it with a stale command; the device faults. A reset, with the drives off, starts them
+    again by NMT (they kept their configuration), clears their fault, and a new arm is accepted."""
+    session, endpoint = router
+    config = tmp_path / "device.toml"
+    config.write_text(f"[can]\ndrive_master_timeout_s = {HUNG_DEVICE_WATCH_S}\n")
+    start_stack(procs, session, endpoint, tmp_path / "session", device_args=("--config", str(config)),
+                monitor_args=("--no-rrd",))
+    states = States(session)
+    op = Operator(session, issuer=STATION_ID)
+    try:
+        assert op.wait_for_device("r1", 10)
+        with no_verdict_if_stolen("the stack did not start inserting"):
+            assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
+            wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
+            assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S))
+        wait_for(lambda: states.last.depth_m > 0.008, 10, "insertion under way")
+        device = procs.procs["device"]
+        device.send_signal(signal.SIGSTOP)
+        try:
+            time.sleep(HUNG_DEVICE_FOR_S)
+        finally:
+            device.send_signal(signal.SIGCONT)
+        wait_for(lambda: states.last.state is DeviceState.FAULT, 5, "the resumed device's FAULT")
+        sim_log = procs.log("sim")
+        assert "FAULT (heartbeat consumer timeout)" in sim_log
+        assert sim_log.count("error behaviour PRE_OPERATIONAL: NMT PRE_OPERATIONAL") == 2, sim_log[-2000:]
+        reset = op.send("r1", CommandKind.RESET)
+        assert reset.ok and reset.ack is not None and reset.ack.state is DeviceState.IDLE
+        wait_for(lambda: "(rotation drive) is in PRE_OPERATIONAL: NMT start" in procs.log("device"), 5,
+                 "the device starting the drives again")
+        with no_verdict_if_stolen("the device did not arm again"):
+            assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
+            wait_for(lambda: states.last.state is DeviceState.ARMED, 5, "ARMED again after the reset")
+    finally:
+        op.close()
+        states.close()
+
+
 def _ip(*args: str) -> None:
     subprocess.run(["ip", *args], check=True, capture_output=True)
 
