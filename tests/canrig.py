@@ -42,15 +42,23 @@ class Rig:
                 got[msg.arbitration_id] = bytes(msg.data)
         return got
 
+    def next_frame(self, can_id: int, what: str) -> bytes:
+        """The data of the next frame with ``can_id`` within 1 s (the others are read past)."""
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            msg = self.bus.recv(0.05)
+            if msg is not None and msg.arbitration_id == can_id:
+                return bytes(msg.data)
+        raise TimeoutError(f"no {what} within 1 s")
+
     def sdo(self, node: int, request: bytes) -> cf.SdoResponse:
         """One expedited SDO request, as a master sends it, and the node's answer."""
         self.send(cf.sdo_request_id(node), request)
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            msg = self.bus.recv(0.1)
-            if msg is not None and msg.arbitration_id == cf.sdo_response_id(node):
-                return cf.unpack_sdo_response(bytes(msg.data))
-        raise TimeoutError(f"no SDO answer from node {node}")
+        return cf.unpack_sdo_response(self.next_frame(cf.sdo_response_id(node), f"SDO answer from node {node}"))
+
+    def heartbeat_state(self, node: int) -> cf.NmtState:
+        """The NMT state in ``node``'s next heartbeat."""
+        return cf.unpack_heartbeat(self.next_frame(cf.heartbeat_id(node), f"heartbeat from node {node}"))
 
     def watch_master(self, timeout_ms: int, option: AbortConnectionOption) -> None:
         """Configure both drives' watch on the master (0x1016:1, 0x6007), as the device does at start."""

@@ -57,16 +57,21 @@ from tests.conftest import (
 )
 
 
-@pytest.fixture
-def inserting(stack: Stack) -> Iterator[tuple[Stack, States, Operator]]:
-    states = States(stack.session)
-    op = Operator(stack.session, issuer=STATION_ID)
+def _start_inserting(states: States, op: Operator) -> None:
+    """Arm r1 and insert toward 90 mm; back once the needle is 8 mm in."""
     assert op.wait_for_device("r1", 10)
     with no_verdict_if_stolen("the stack did not start inserting"):
         assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
         wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
         assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S))
     wait_for(lambda: states.last.depth_m > 0.008, 10, "insertion under way")
+
+
+@pytest.fixture
+def inserting(stack: Stack) -> Iterator[tuple[Stack, States, Operator]]:
+    states = States(stack.session)
+    op = Operator(stack.session, issuer=STATION_ID)
+    _start_inserting(states, op)
     yield stack, states, op
     op.close()
     states.close()
@@ -353,12 +358,7 @@ def test_a_hung_device_finds_its_drives_stopped_by_themselves_and_a_reset_starts
     states = States(session)
     op = Operator(session, issuer=STATION_ID)
     try:
-        assert op.wait_for_device("r1", 10)
-        with no_verdict_if_stolen("the stack did not start inserting"):
-            assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
-            wait_for(lambda: bool(states.samples) and states.last.state is DeviceState.ARMED, 5, "ARMED")
-            assert accepted(op.send_ready("r1", CommandKind.INSERT, target_depth_m=0.09, wait_ready_s=READY_WAIT_S))
-        wait_for(lambda: states.last.depth_m > 0.008, 10, "insertion under way")
+        _start_inserting(states, op)
         device = procs.procs["device"]
         device.send_signal(signal.SIGSTOP)
         try:

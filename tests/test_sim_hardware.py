@@ -83,16 +83,6 @@ def _first_emcy_after_silence(rig: Rig, within_s: float) -> float | None:
     return None
 
 
-def _heartbeat_state(rig: Rig, node: int) -> cf.NmtState:
-    """The NMT state in ``node``'s next heartbeat."""
-    deadline = time.monotonic() + 1.0
-    while time.monotonic() < deadline:
-        msg = rig.bus.recv(0.05)
-        if msg is not None and msg.arbitration_id == cf.heartbeat_id(node):
-            return cf.unpack_heartbeat(bytes(msg.data))
-    raise TimeoutError(f"no heartbeat from node {node}")
-
-
 def _statusword_state(rig: Rig, node: int) -> DriveState:
     """The drive's CiA 402 state read by SDO (served in PRE-OPERATIONAL too, where no TPDO is sent)."""
     return drive_state(rig.sdo(node, cf.pack_sdo_upload(0x6041, 0)).value)
@@ -113,8 +103,8 @@ def test_drives_configured_to_watch_the_master_react_to_its_silence_as_0x6007_sa
     assert _statusword_state(rig, cf.RAIL_NODE) is reached and _statusword_state(rig, cf.ROTATION_NODE) is reached
     # and, as 0x1029:1 says as the drive leaves the factory, PRE-OPERATIONAL: no TPDO answers a SYNC and
     # no RPDO is taken (a fault reset changes nothing) until a master starts the drives again
-    assert _heartbeat_state(rig, cf.RAIL_NODE) is cf.NmtState.PRE_OPERATIONAL
-    assert _heartbeat_state(rig, cf.FT_NODE) is cf.NmtState.OPERATIONAL  # it watches no master
+    assert rig.heartbeat_state(cf.RAIL_NODE) is cf.NmtState.PRE_OPERATIONAL
+    assert rig.heartbeat_state(cf.FT_NODE) is cf.NmtState.OPERATIONAL  # it watches no master
     assert set(rig.sync()) == {cf.tpdo1_id(cf.FT_NODE), cf.tpdo2_id(cf.FT_NODE)}
     rig.command(cf.RAIL_NODE, Controlword.SHUTDOWN)
     rig.command(cf.RAIL_NODE, Controlword.FAULT_RESET)
@@ -140,7 +130,7 @@ def test_a_drives_error_behaviour_names_its_nmt_state_after_its_master_is_lost(
     assert rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(cf.ERROR_BEHAVIOUR_INDEX, 1)).value == behaviour
     _enable(rig)
     assert _first_emcy_after_silence(rig, 2.0) is not None
-    assert _heartbeat_state(rig, cf.RAIL_NODE) is nmt and _heartbeat_state(rig, cf.ROTATION_NODE) is nmt
+    assert rig.heartbeat_state(cf.RAIL_NODE) is nmt and rig.heartbeat_state(cf.ROTATION_NODE) is nmt
     frames = rig.sync()
     if nmt is cf.NmtState.OPERATIONAL:
         assert _state(frames, cf.RAIL_NODE) is DriveState.QUICK_STOP_ACTIVE
