@@ -207,36 +207,45 @@ class CanMaster:
         logger.info("all CAN nodes answered: %s", ", ".join(NODE_NAMES.values()))
 
     def restart_fallen(self) -> list[int]:
-        """NMT start each node whose last heartbeat reports PRE-OPERATIONAL or STOPPED (a drive's error
-        behaviour after it lost this master, 0x1029; someone else's NMT command), at most once every
-        ``_NMT_RETRY_S`` per node, and return those started now. Call it with the drives off.
+        """NMT start each node whose last heartbeat reports PRE-OPERATIONAL or STOPPED, at most once every
+        ``_NMT_RETRY_S`` per node, and return those started now. Call it with the drives off: the SDOs of
+        a drive configured again hold this thread for a few ms.
 
-        A node that booted since :meth:`start_nodes` is not started: it lost its watch on this master
-        and its ramps (:meth:`configure_drives`), and sends no PDOs until this process starts again, so
-        the start interlock refuses an arm meanwhile (logged once).
+        Such a node either kept its configuration (a drive's error behaviour after it lost this master,
+        0x1029; someone else's NMT command) or booted since :meth:`start_nodes` (a power cycle; its
+        boot-up message seen), with the factory's: a rebooted drive is given its watch on this master and
+        its ramps again (:meth:`configure_drives`) before it is started; one that refuses stays
+        PRE-OPERATIONAL, sending no PDOs, so the start interlock refuses an arm (logged once per node).
         """
         now = self._clock()
         started = []
         for node, state in sorted(self.nmt_states.items()):
             if state not in (cf.NmtState.PRE_OPERATIONAL, cf.NmtState.STOPPED):
                 continue
-            if node in self.rebooted:
-                if node not in self._told_rebooted:
-                    self._told_rebooted.add(node)
-                    logger.error("node %d (%s) rebooted since the start: its configuration is the factory's; restart "
-                                 "pin-device to give it its watch on the master again", node, NODE_NAMES[node])
-                continue
             if now - self._restart_sent_at.get(node, -math.inf) < _NMT_RETRY_S:
                 continue
             self._restart_sent_at[node] = now
+            if node in self.rebooted and node in cf.DRIVE_NODES:
+                try:
+                    self.configure_drives((node,))
+                except NodeConfigError as exc:
+                    if node not in self._told_rebooted:
+                        self._told_rebooted.add(node)
+                        logger.error("node %d (%s) rebooted and cannot be configured again, left in %s: %s",
+                                     node, NODE_NAMES[node], state.name, exc)
+                    continue
+            if node in self.rebooted:
+                logger.warning("node %d (%s) rebooted since the start: configured again", node, NODE_NAMES[node])
+            self.rebooted.discard(node)
+            self._told_rebooted.discard(node)
             logger.warning("node %d (%s) is in %s: NMT start", node, NODE_NAMES[node], state.name)
             self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, node))
             started.append(node)
         return started
 
-    def configure_drives(self) -> None:
-        """Give each drive a watch on this master of its own and the ramp of its own stops, and read them
-        back: 0x1016:1 (consumer heartbeat time: this node's heartbeat, ``can.drive_master_timeout_s``),
+    def configure_drives(self, nodes: tuple[int, ...] = cf.DRIVE_NODES) -> None:
+        """Give each drive of ``nodes`` a watch on this master of its own and the ramp of its own stops, and
+        read them back: 0x1016:1 (consumer heartbeat time: this node's heartbeat, ``can.drive_master_timeout_s``),
         0x6007 (abort connection option code: ``can.drive_on_master_lost``), 0x1029:1 (error behaviour:
         PRE-OPERATIONAL, so that a drive that lost its master takes no RPDO until :meth:`restart_fallen`),
         0x6085 (quick stop deceleration: ``can.drive_quick_stop_rail_m_s2``,
@@ -260,16 +269,17 @@ class CanMaster:
                        (FAULT_REACTION_OPTION_INDEX, 0, FaultReactionOption.QUICK_STOP_RAMP, 2))
         ramps = {cf.RAIL_NODE: round(cf.rail_m_to_counts(cfg.drive_quick_stop_rail_m_s2)),
                  cf.ROTATION_NODE: round(cf.rotation_rad_to_counts(cfg.drive_quick_stop_rotation_rad_s2))}
-        for node in cf.DRIVE_NODES:
+        for node in nodes:
             for index, subindex, value, size in (*every_drive, (QUICK_STOP_DECELERATION_INDEX, 0, ramps[node], 4)):
                 self._sdo(node, cf.pack_sdo_download(index, subindex, value, size), index, subindex)
                 read = self._sdo(node, cf.pack_sdo_upload(index, subindex), index, subindex).value
                 if read != value:
                     raise NodeConfigError(f"{NODE_NAMES[node]} (node {node}) object 0x{index:04x}:{subindex}: "
                                           f"wrote {value:#x}, read back {read if read is None else hex(read)}")
-        logger.info("both drives watch the device's heartbeat: silent %d ms, they %s; their own stops ramp down at "
-                    "%g m/s^2 (rail) and %g rad/s^2 (rotation)", timeout_ms, cfg.drive_on_master_lost.replace("_", " "),
-                    cfg.drive_quick_stop_rail_m_s2, cfg.drive_quick_stop_rotation_rad_s2)
+        logger.info("%s watch the device's heartbeat: silent %d ms, then %s; own stops ramp down at %g m/s^2 (rail) "
+                    "and %g rad/s^2 (rotation)", node_names(nodes), timeout_ms,
+                    cfg.drive_on_master_lost.replace("_", " "), cfg.drive_quick_stop_rail_m_s2,
+                    cfg.drive_quick_stop_rotation_rad_s2)
 
     def _sdo(self, node: int, request: bytes, index: int, subindex: int) -> cf.SdoResponse:
         """One expedited SDO request to ``node`` and its answer; the frames that arrive meanwhile are

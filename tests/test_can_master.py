@@ -80,8 +80,7 @@ def _enable_then_fall_silent(master: CanMaster) -> None:
 def test_the_master_starts_again_the_drives_their_lost_master_sent_to_pre_operational(rig: Rig) -> None:
     """A drive that lost this master's heartbeat faults (0x6007) and leaves OPERATIONAL (0x1029:1); back,
     with the drives off, the master starts it again (CanMaster.restart_fallen, every IDLE period), once
-    per retry interval, and its PDOs and its fault reset work again. A drive that rebooted meanwhile
-    lost its configuration and is left alone."""
+    per retry interval, and its PDOs and its fault reset work again."""
     master = _master(rig, drive_master_timeout_s=0.3, heartbeat_period_s=0.1)
     master.start_nodes()
     _enable_then_fall_silent(master)
@@ -97,13 +96,44 @@ def test_the_master_starts_again_the_drives_their_lost_master_sent_to_pre_operat
     assert meas is not None and meas.complete and meas.rail.state is DriveState.FAULT
     wait_for(lambda: master.cycle() is not None and master.nmt_states[cf.RAIL_NODE] is cf.NmtState.OPERATIONAL,
              2.0, "the rail's heartbeat OPERATIONAL again")
-    rig.send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.RESET_NODE, cf.RAIL_NODE))  # someone else resets the rail
+    assert master.rebooted == set()
+
+
+def _reboot_rail(rig: Rig, master: CanMaster) -> None:
+    """A power cycle of the rail drive, as the master sees it: a boot-up message, then PRE-OPERATIONAL."""
+    rig.send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.RESET_NODE, cf.RAIL_NODE))
     wait_for(lambda: master.cycle() is not None and master.nmt_states[cf.RAIL_NODE] is cf.NmtState.PRE_OPERATIONAL,
              2.0, "the rail's heartbeat PRE-OPERATIONAL after its boot")
     assert master.rebooted == {cf.RAIL_NODE}
-    time.sleep(0.5)  # past the retry interval
+    assert rig.hw.rail.watched_node is None  # the factory's configuration: a start now would run without it
+
+
+def test_a_drive_that_rebooted_is_configured_again_before_it_is_started(rig: Rig) -> None:
+    master = _master(rig, drive_master_timeout_s=0.4, drive_quick_stop_rail_m_s2=2.0)
+    master.start_nodes()
+    _reboot_rail(rig, master)
+    assert master.restart_fallen() == [cf.RAIL_NODE]
+    drive = rig.hw.rail
+    assert (drive.watched_node, drive.master_timeout_s, drive.on_comm_error) == (
+        cf.MASTER_NODE, 0.4, cf.ErrorBehaviour.PRE_OPERATIONAL)
+    assert rig.hw.rail_servo.quick_stop_decel == pytest.approx(2.0, rel=1e-6)
+    wait_for(lambda: master.cycle().complete, 2.0, "every TPDO again")
+    assert master.rebooted == set()
+
+
+def test_a_rebooted_drive_that_refuses_its_configuration_is_left_pre_operational(
+        rig: Rig, caplog: pytest.LogCaptureFixture) -> None:
+    master = _master(rig)
+    master.start_nodes()
+    del rig.hw.od[cf.RAIL_NODE].object_dictionary[0x1029]  # the drive that came back cannot take it
+    _reboot_rail(rig, master)
     assert master.restart_fallen() == []
-    assert rig.hw.rail.watched_node is None  # its factory configuration: what a restart would have run with
+    time.sleep(0.55)  # past the retry interval: tried again, refused again
+    assert master.restart_fallen() == []
+    assert rig.hw.nmt_state(cf.RAIL_NODE) is cf.NmtState.PRE_OPERATIONAL
+    assert not master.cycle().complete and master.rebooted == {cf.RAIL_NODE}
+    told = [r.getMessage() for r in caplog.records if "cannot be configured again" in r.getMessage()]
+    assert len(told) == 1 and "object 0x1029:1: the drive refused it" in told[0], told
 
 
 def test_a_drive_that_does_not_answer_its_sdo_stops_the_start(rig: Rig) -> None:

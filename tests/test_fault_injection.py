@@ -381,6 +381,35 @@ def test_a_hung_device_finds_its_drives_stopped_by_themselves_and_a_reset_starts
         states.close()
 
 
+@pytest.mark.host_deadlines  # the arm's interlock under steal is no verdict on the drive's configuration
+def test_a_drive_power_cycled_mid_insertion_is_configured_again_after_the_reset(inserting) -> None:  # noqa: ANN001
+    """A drive that reboots (here an NMT reset from another node on the bus, as a power cycle looks to the
+    master) comes back with the factory's configuration, watching no one. The device faults on its
+    missing PDOs; after the operator's reset it writes the drive's watch and ramps again, then starts it,
+    and a new arm is accepted."""
+    import can
+
+    stack, states, op = inserting
+    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=stack.can_port, channel="pin0", tcp_tune=True)
+    try:
+        bus.send(can.Message(arbitration_id=cf.NMT_ID, data=cf.pack_nmt(cf.NmtCommand.RESET_NODE, cf.RAIL_NODE),
+                             is_extended_id=False))
+    finally:
+        bus.shutdown()
+    wait_for(lambda: states.last.state is DeviceState.FAULT, 5, "the FAULT on the rebooted drive's silence")
+    watch = "drive rail (node 1): watches node 127's heartbeat"
+    assert stack.procs.log("sim").count(watch) == 1
+    assert "drive rail (node 1): watches no heartbeat" in stack.procs.log("sim")  # its reset
+    reset = op.send("r1", CommandKind.RESET)
+    assert reset.ok and reset.ack is not None and reset.ack.state is DeviceState.IDLE
+    wait_for(lambda: "node 1 (rail drive) rebooted since the start: configured again" in stack.procs.log("device"),
+             5, "the device configuring the rail again")
+    assert stack.procs.log("sim").count(watch) == 2
+    with no_verdict_if_stolen("the device did not arm again"):
+        assert accepted(op.send_ready("r1", CommandKind.ARM, wait_ready_s=READY_WAIT_S))
+        wait_for(lambda: states.last.state is DeviceState.ARMED, 5, "ARMED again after the reset")
+
+
 def _ip(*args: str) -> None:
     subprocess.run(["ip", *args], check=True, capture_output=True)
 
