@@ -118,6 +118,8 @@ class CanMaster:
         self.rebooted: set[int] = set()
         self._started = False
         self._told_rebooted: set[int] = set()
+        #: each node's identity (0x1018) as read at start: a node that reboots must come back as itself
+        self.identities: dict[int, cf.NodeIdentity] = {}
         self._restart_sent_at: dict[int, float] = {}
 
     def open(self) -> CanMaster:
@@ -199,12 +201,28 @@ class CanMaster:
             if msg is not None:
                 self._dispatch(msg, self._last)
         try:
+            self.identities = {node: self.read_identity(node) for node in NODE_NAMES}
             self.configure_drives()
         except NodeConfigError:
             self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.PRE_OPERATIONAL, 0))
             raise
         self._started = True
-        logger.info("all CAN nodes answered: %s", ", ".join(NODE_NAMES.values()))
+        logger.info("all CAN nodes answered: %s",
+                    "; ".join(f"{NODE_NAMES[n]} ({ident})" for n, ident in self.identities.items()))
+
+    def read_identity(self, node: int) -> cf.NodeIdentity:
+        """The node's identity object (0x1018:1-4), by SDO.
+
+        Raises:
+            NodeConfigError: If the node refuses a read or does not answer within ``can.sdo_timeout_s``.
+        """
+        def read(sub: int) -> int:
+            value = self._sdo(node, cf.pack_sdo_upload(cf.IDENTITY_INDEX, sub), cf.IDENTITY_INDEX, sub).value
+            if value is None:
+                raise NodeConfigError(f"{NODE_NAMES[node]} (node {node}) object 0x1018:{sub}: no value in its answer")
+            return value
+
+        return cf.NodeIdentity(vendor_id=read(1), product_code=read(2), revision=read(3), serial=read(4))
 
     def restart_fallen(self) -> list[int]:
         """NMT start each node whose last heartbeat reports PRE-OPERATIONAL or STOPPED, at most once every
@@ -213,9 +231,10 @@ class CanMaster:
 
         Such a node either kept its configuration (a drive's error behaviour after it lost this master,
         0x1029; someone else's NMT command) or booted since :meth:`start_nodes` (a power cycle; its
-        boot-up message seen), with the factory's: a rebooted drive is given its watch on this master and
-        its ramps again (:meth:`configure_drives`) before it is started; one that refuses stays
-        PRE-OPERATIONAL, sending no PDOs, so the start interlock refuses an arm (logged once per node).
+        boot-up message seen), with the factory's: a rebooted node must answer with the identity (0x1018)
+        it had at start, and a rebooted drive is given its watch on this master and its ramps again
+        (:meth:`configure_drives`), before it is started; one that fails either stays PRE-OPERATIONAL,
+        sending no PDOs, so the start interlock refuses an arm (logged once per node).
         """
         now = self._clock()
         started = []
@@ -225,9 +244,11 @@ class CanMaster:
             if now - self._restart_sent_at.get(node, -math.inf) < _NMT_RETRY_S:
                 continue
             self._restart_sent_at[node] = now
-            if node in self.rebooted and node in cf.DRIVE_NODES:
+            if node in self.rebooted:
                 try:
-                    self.configure_drives((node,))
+                    self._check_identity(node)
+                    if node in cf.DRIVE_NODES:
+                        self.configure_drives((node,))
                 except NodeConfigError as exc:
                     if node not in self._told_rebooted:
                         self._told_rebooted.add(node)
@@ -242,6 +263,14 @@ class CanMaster:
             self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, node))
             started.append(node)
         return started
+
+    def _check_identity(self, node: int) -> None:
+        """Raise NodeConfigError if ``node`` is not the device that answered there at start (a swapped
+        drive: another product, revision or serial number)."""
+        now, then = self.read_identity(node), self.identities.get(node)
+        if then is not None and now != then:
+            raise NodeConfigError(f"{NODE_NAMES[node]} (node {node}) came back as another device: {now}; at start: "
+                                  f"{then}")
 
     def configure_drives(self, nodes: tuple[int, ...] = cf.DRIVE_NODES) -> None:
         """Give each drive of ``nodes`` a watch on this master of its own and the ramp of its own stops, and

@@ -158,12 +158,15 @@ def main(argv: list[str] | None = None) -> int:
             return 3
         import time
 
+        from device.canbus import NODE_NAMES
         from protocol import __version__
-        from protocol.messages import DeviceInfo
+        from protocol.messages import CanNode, DeviceInfo
 
         info = DeviceInfo(robot_id=config.robot_id, seq=0, t_ns=time.time_ns(), software_version=__version__,
                           controller=controller.name, period_s=config.loop.period_s,
-                          config_json=config.model_dump_json())
+                          config_json=config.model_dump_json(),
+                          can_nodes=tuple(CanNode(node_id=n, name=NODE_NAMES[n], **vars(ident))
+                                          for n, ident in master.identities.items()))
         node = DeviceNode(session, robot_id=config.robot_id, supervisor=supervisor, estimator=estimator,
                           imaging_max_age_s=config.zenoh.imaging_max_age_s,
                           imaging_max_future_s=config.zenoh.imaging_max_future_s,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
@@ -281,7 +282,8 @@ class Station:
             self.links.add_probe(robot, t_send, info.t_ns, t_receive)  # the first clock probe, too
             self.recorder.submit_metadata(f"device/{robot}", {
                 "software_version": info.software_version, "controller": info.controller,
-                "period_s": repr(info.period_s), "config": info.config_json})
+                "period_s": repr(info.period_s), "config": info.config_json,
+                "can_nodes": json.dumps([n.model_dump() for n in info.can_nodes])})
 
     def _on_device_event(self, sample: zenoh.Sample) -> None:
         """The devices' events, for their shutdown notices (a handful per session; the recorder records

@@ -128,6 +128,25 @@ def unpack_consumer_heartbeat(value: int) -> tuple[int, int]:
     return (value >> 16) & 0xFF, value & 0xFFFF
 
 
+#: Object index of the identity object (CiA 301; sub-indices 1-4: vendor id, product code, revision
+#: number, serial number, each UNSIGNED32)
+IDENTITY_INDEX = 0x1018
+
+
+@dataclass(frozen=True)
+class NodeIdentity:
+    """A node's identity object (0x1018), as read by SDO: which device answers at a node id."""
+
+    vendor_id: int
+    product_code: int
+    revision: int
+    serial: int
+
+    def __str__(self) -> str:
+        return (f"vendor 0x{self.vendor_id:08x}, product 0x{self.product_code:08x}, revision 0x{self.revision:08x}, "
+                f"serial {self.serial}")
+
+
 #: Object index of the error behaviour (CiA 301; sub-index 1: the NMT state a node enters on a
 #: communication error, a consumer heartbeat's timeout among them)
 ERROR_BEHAVIOUR_INDEX = 0x1029

@@ -314,16 +314,29 @@ class SimFault(Message):
     fault: Literal["silent", "garbage", "fault", "frozen", "clear"]
 
 
-class DeviceInfo(Message):
-    """What a device is: answered by its ``info`` queryable, stored in every session's metadata. Its
-    ``t_ns`` is the device's clock when it answered: a station measures the two clocks' offset with it
-    (half the round trip is the bound)."""
+class CanNode(_Model):
+    """One CAN node of the robot as the device found it at start: its identity object (0x1018)."""
 
-    SCHEMA: ClassVar[str] = "pin.DeviceInfo/1"
+    node_id: int = Field(ge=1, le=127)
+    name: str = Field(max_length=32)
+    vendor_id: int = Field(ge=0, le=0xFFFF_FFFF)
+    product_code: int = Field(ge=0, le=0xFFFF_FFFF)
+    revision: int = Field(ge=0, le=0xFFFF_FFFF)
+    serial: int = Field(ge=0, le=0xFFFF_FFFF)
+
+
+class DeviceInfo(Message):
+    """What a device is: answered by its ``info`` queryable, stored in every session's metadata (with
+    the serial numbers of the drives and the sensor that moved and measured the needle). Its ``t_ns``
+    is the device's clock when it answered: a station measures the two clocks' offset with it (half
+    the round trip is the bound)."""
+
+    SCHEMA: ClassVar[str] = "pin.DeviceInfo/2"
     software_version: str = Field(max_length=64)
     controller: str = Field(max_length=32)
     period_s: float = Field(gt=0.0)
     config_json: str = Field(max_length=32_000, description="the validated device configuration")
+    can_nodes: tuple[CanNode, ...] = Field(default=(), max_length=16)
 
 
 def _new_command_id() -> str:

@@ -108,6 +108,9 @@ def eds_path(name: str) -> str:
 FACTORY_RAIL_QUICK_STOP_M_S2 = 5.0
 FACTORY_ROTATION_QUICK_STOP_RAD_S2 = 1000.0
 
+#: The emulated nodes' serial numbers (0x1018:4): each its own, as on a robot, so that a swap shows
+EMULATED_SERIALS = {cf.RAIL_NODE: 2_612_001, cf.ROTATION_NODE: 2_612_002, cf.FT_NODE: 2_612_003}
+
 _NMT_STATES = {0: cf.NmtState.BOOT_UP, 4: cf.NmtState.STOPPED, 5: cf.NmtState.OPERATIONAL,
                127: cf.NmtState.PRE_OPERATIONAL}
 
@@ -164,6 +167,8 @@ class EmulatedHardware:
             cf.rail_m_to_counts(FACTORY_RAIL_QUICK_STOP_M_S2))
         self.od[cf.ROTATION_NODE].sdo[QUICK_STOP_DECELERATION_INDEX].raw = round(
             cf.rotation_rad_to_counts(FACTORY_ROTATION_QUICK_STOP_RAD_S2))
+        for node_id, serial in EMULATED_SERIALS.items():
+            self.od[node_id].sdo[cf.IDENTITY_INDEX][4].raw = serial
         #: what a reset restores (CiA 301): each node's stored objects as it left the factory
         self._factory_store = {n: {i: dict(subs) for i, subs in node.data_store.items()} for n, node in self.od.items()}
         self._publish_imaging = publish_imaging

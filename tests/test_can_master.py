@@ -44,6 +44,10 @@ def test_start_up_gives_each_drive_its_watch_on_the_master_before_the_first_sync
     assert rig.hw.rail_servo.quick_stop_decel == pytest.approx(2.0, rel=1e-6)
     assert rig.hw.rotation_servo.quick_stop_decel == pytest.approx(500.0, rel=1e-6)
     assert all(rig.hw.nmt_state(n) is cf.NmtState.OPERATIONAL for n in (1, 2, 3))
+    from sim.hardware import EMULATED_SERIALS
+
+    assert {n: i.serial for n, i in master.identities.items()} == EMULATED_SERIALS
+    assert master.identities[cf.RAIL_NODE].product_code == 0x402  # a CiA 402 drive (its EDS's)
 
 
 def test_a_drive_without_a_consumer_heartbeat_object_stops_the_start_naming_it(rig: Rig) -> None:
@@ -121,6 +125,20 @@ def test_a_drive_that_rebooted_is_configured_again_before_it_is_started(rig: Rig
     assert master.rebooted == set()
 
 
+def test_a_drive_that_comes_back_as_another_device_is_left_pre_operational(rig: Rig) -> None:
+    """A swapped drive (another serial number at the same node id) is not configured and started: it
+    may have other gains, limits or counts per unit than the one the device started with."""
+    master = _master(rig)
+    master.start_nodes()
+    _reboot_rail(rig, master)
+    rig.hw.od[cf.RAIL_NODE].sdo[cf.IDENTITY_INDEX][4].raw = 2_612_999  # the drive that came back
+    assert master.restart_fallen() == []
+    assert rig.hw.rail.watched_node is None and rig.hw.nmt_state(cf.RAIL_NODE) is cf.NmtState.PRE_OPERATIONAL
+    rig.hw.od[cf.RAIL_NODE].sdo[cf.IDENTITY_INDEX][4].raw = master.identities[cf.RAIL_NODE].serial  # put back
+    time.sleep(0.55)
+    assert master.restart_fallen() == [cf.RAIL_NODE]
+
+
 def test_a_rebooted_drive_that_refuses_its_configuration_is_left_pre_operational(
         rig: Rig, caplog: pytest.LogCaptureFixture) -> None:
     master = _master(rig)
@@ -139,7 +157,7 @@ def test_a_rebooted_drive_that_refuses_its_configuration_is_left_pre_operational
 def test_a_drive_that_does_not_answer_its_sdo_stops_the_start(rig: Rig) -> None:
     rig.hw.network.unsubscribe(cf.sdo_request_id(cf.RAIL_NODE))  # heartbeats go on; SDO requests go unheard
     master = _master(rig, sdo_timeout_s=0.2)
-    with pytest.raises(NodeConfigError, match=r"rail drive \(node 1\) object 0x1016:1: no SDO answer within 200 ms"):
+    with pytest.raises(NodeConfigError, match=r"rail drive \(node 1\) object 0x1018:1: no SDO answer within 200 ms"):
         master.start_nodes()
 
 

@@ -14,6 +14,7 @@ from protocol import codec, keys
 from protocol.errors import DecodeError, UnknownKeyError
 from protocol.messages import (
     ALL_MESSAGES,
+    CanNode,
     Command,
     CommandAck,
     CommandKind,
@@ -60,7 +61,9 @@ def examples() -> list[Message]:
         Command(**base, command=CommandKind.INSERT, issuer="mon", target_depth_m=0.06),
         CommandAck(**base, command_id="abc", command=CommandKind.ABORT, accepted=True, state=DeviceState.ABORTED,
                    detail="abort", drives_stopped=True),
-        DeviceInfo(**base, software_version="0.1.0", controller="pid", period_s=0.002, config_json='{"a": 1}'),
+        DeviceInfo(**base, software_version="0.1.0", controller="pid", period_s=0.002, config_json='{"a": 1}',
+                   can_nodes=(CanNode(node_id=1, name="rail drive", vendor_id=0, product_code=0x402, revision=1,
+                                      serial=2_612_001),)),
         SimFault(**base, node=3, fault="frozen"),
         SimTruth(**base, sim_time_s=4.2, tip_m=Vector3(x=1e-4, y=-3e-5, z=0.06), heading=(1e-3, -2e-3),
                  target_m=Vector3(z=0.06), rail_m=0.06, rail_speed_m_s=0.0, phi_rad=1.5, seed=1003),

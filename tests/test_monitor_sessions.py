@@ -246,6 +246,13 @@ def test_device_info_goes_into_the_session_metadata(stack: Stack) -> None:
     config = json.loads(info["config"])
     assert info["controller"] == "mpc" and config["robot_id"] == "r1"
     assert config["loop"]["period_s"] == SIM_STACK_PERIOD_MS / 1e3
+    # which drives and which sensor moved and measured the needle: their identity objects, read by the device
+    from sim.hardware import EMULATED_SERIALS
+
+    nodes = {n["name"]: n for n in json.loads(info["can_nodes"])}
+    assert {name: n["serial"] for name, n in nodes.items()} == {
+        "rail drive": EMULATED_SERIALS[1], "rotation drive": EMULATED_SERIALS[2], "F/T sensor": EMULATED_SERIALS[3]}
+    assert nodes["rail drive"]["product_code"] == 0x402 and nodes["rail drive"]["node_id"] == 1
 
 
 @pytest.mark.rerun_view
