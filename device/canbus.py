@@ -252,7 +252,7 @@ class CanMaster:
                 except NodeConfigError as exc:
                     if node not in self._told_rebooted:
                         self._told_rebooted.add(node)
-                        logger.error("node %d (%s) rebooted and cannot be configured again, left in %s: %s",
+                        logger.error("node %d (%s) rebooted and is not started, left in %s: %s",
                                      node, NODE_NAMES[node], state.name, exc)
                     continue
             if node in self.rebooted:

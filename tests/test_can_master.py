@@ -150,7 +150,7 @@ def test_a_rebooted_drive_that_refuses_its_configuration_is_left_pre_operational
     assert master.restart_fallen() == []
     assert rig.hw.nmt_state(cf.RAIL_NODE) is cf.NmtState.PRE_OPERATIONAL
     assert not master.cycle().complete and master.rebooted == {cf.RAIL_NODE}
-    told = [r.getMessage() for r in caplog.records if "cannot be configured again" in r.getMessage()]
+    told = [r.getMessage() for r in caplog.records if "rebooted and is not started" in r.getMessage()]
     assert len(told) == 1 and "object 0x1029:1: the drive refused it" in told[0], told
 
 
