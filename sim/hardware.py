@@ -387,6 +387,9 @@ class EmulatedHardware:
             self._last_master_heartbeat = now
             self._master_lost.clear()
         elif 0x600 < can_id <= 0x67F:  # SDO requests: the canopen SDO servers answer
+            node = can_id - 0x600
+            if node in self.od and self.nmt_state(node) is cf.NmtState.STOPPED:
+                return  # CiA 301: a STOPPED node serves NMT and its heartbeat only
             try:
                 self.network.notify(can_id, bytearray(data), now)
             except Exception as exc:  # noqa: BLE001 - the SOUP's own faults on malformed requests (found by fuzzing)

@@ -136,6 +136,8 @@ def test_a_drives_error_behaviour_names_its_nmt_state_after_its_master_is_lost(
         assert _state(frames, cf.RAIL_NODE) is DriveState.QUICK_STOP_ACTIVE
     else:
         assert cf.tpdo1_id(cf.RAIL_NODE) not in frames
+        with pytest.raises(TimeoutError, match="no SDO answer from node 1"):  # STOPPED: NMT and heartbeat only
+            rig.sdo(cf.RAIL_NODE, cf.pack_sdo_upload(0x6041, 0))
 
 
 def test_an_error_behaviour_the_drive_does_not_know_is_refused_and_changes_nothing(rig: Rig) -> None:
