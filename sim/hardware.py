@@ -25,8 +25,9 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import IntEnum
 from importlib import resources
-from typing import Any
+from typing import Any, TypeVar
 
 import can
 import canopen
@@ -110,6 +111,18 @@ FACTORY_ROTATION_QUICK_STOP_RAD_S2 = 1000.0
 
 #: The emulated nodes' serial numbers (0x1018:4): each its own, as on a robot, so that a swap shows
 EMULATED_SERIALS = {cf.RAIL_NODE: 2_612_001, cf.ROTATION_NODE: 2_612_002, cf.FT_NODE: 2_612_003}
+
+_Option = TypeVar("_Option", bound=IntEnum)
+
+
+def _option(options: type[_Option], value: int) -> _Option:
+    """An option code written by SDO, or the abort a drive answers one it does not know with (canopen
+    does not hold a write to the EDS's limits)."""
+    try:
+        return options(value)
+    except ValueError:
+        raise SdoAbortedError(0x06090030) from None  # invalid value for parameter
+
 
 _NMT_STATES = {0: cf.NmtState.BOOT_UP, 4: cf.NmtState.STOPPED, 5: cf.NmtState.OPERATIONAL,
                127: cf.NmtState.PRE_OPERATIONAL}
@@ -286,15 +299,9 @@ class EmulatedHardware:
         if index == cf.CONSUMER_HEARTBEAT_INDEX:
             drive.watch(value)
         elif index == ABORT_CONNECTION_OPTION_INDEX:
-            try:
-                drive.on_master_lost = AbortConnectionOption(value)
-            except ValueError:  # canopen does not hold a write to the EDS's limits
-                raise SdoAbortedError(0x06090030) from None  # invalid value for parameter
+            drive.on_master_lost = _option(AbortConnectionOption, value)
         elif index == cf.ERROR_BEHAVIOUR_INDEX:
-            try:
-                drive.on_comm_error = cf.ErrorBehaviour(value)
-            except ValueError:
-                raise SdoAbortedError(0x06090030) from None  # invalid value for parameter
+            drive.on_comm_error = _option(cf.ErrorBehaviour, value)
         elif index == FAULT_REACTION_OPTION_INDEX:
             if value != FaultReactionOption.QUICK_STOP_RAMP:  # the emulated drive's only fault reaction
                 raise SdoAbortedError(0x06090030)  # invalid value for parameter
