@@ -255,10 +255,10 @@ class CanMaster:
                         logger.error("node %d (%s) rebooted and is not started, left in %s: %s",
                                      node, NODE_NAMES[node], state.name, exc)
                     continue
-            if node in self.rebooted:
-                logger.warning("node %d (%s) rebooted since the start: configured again", node, NODE_NAMES[node])
-            self.rebooted.discard(node)
-            self._told_rebooted.discard(node)
+                logger.warning("node %d (%s) rebooted since the start: %s", node, NODE_NAMES[node],
+                               "configured again" if node in cf.DRIVE_NODES else "the same identity")
+                self.rebooted.discard(node)
+                self._told_rebooted.discard(node)
             logger.warning("node %d (%s) is in %s: NMT start", node, NODE_NAMES[node], state.name)
             self._send(cf.NMT_ID, cf.pack_nmt(cf.NmtCommand.START, node))
             started.append(node)
