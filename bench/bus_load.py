@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {g.count} x {g.what}, {g.data_bytes} B: {cf.frame_bits(g.data_bytes)} / "
               f"{cf.frame_bits(g.data_bytes, worst_case=False)}")
     bits = cf.bus_time(1_000_000)  # the bit counts are the same at any rate
-    plain_bits = cf.group_bits(cf.SYNC_ANSWER, worst_case=False) + cf.group_bits(cf.PERIOD_COMMANDS, worst_case=False)
+    plain_bits = cf.bus_time(1_000_000, worst_case=False).period_bits
     print(f"  the SYNC's answer after one blocking frame: {bits.sync_answer_bits} bits; the busiest period: "
           f"{bits.period_bits} bits ({plain_bits} without stuffing)")
     print(f"PDO window: can.pdo_deadline_fraction {fraction:g} of the period")

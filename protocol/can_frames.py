@@ -492,16 +492,17 @@ class BusTime:
         return self.period_bits / self.bitrate
 
 
-def bus_time(bitrate: int) -> BusTime:
-    """The worst-case bus time of PIN's period at ``bitrate``.
+def bus_time(bitrate: int, *, worst_case: bool = True) -> BusTime:
+    """The worst-case bus time of PIN's period at ``bitrate`` (``worst_case=False``: without stuff bits).
 
     Raises:
         CanFrameError: If ``bitrate`` is not positive.
     """
     if bitrate <= 0:
         raise CanFrameError(f"bit rate {bitrate} bit/s: must be positive")
-    answer = group_bits(SYNC_ANSWER)
-    return BusTime(bitrate, frame_bits(8) + answer, answer + group_bits(PERIOD_COMMANDS))
+    answer = group_bits(SYNC_ANSWER, worst_case=worst_case)
+    return BusTime(bitrate, frame_bits(8, worst_case=worst_case) + answer,
+                   answer + group_bits(PERIOD_COMMANDS, worst_case=worst_case))
 
 
 # --- unit conversion -----------------------------------------------------------------------------
